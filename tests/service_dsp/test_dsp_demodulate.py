@@ -121,17 +121,32 @@ def test_harmonics_2_and_3_do_not_leak_with_default_model():
     t = k / FS
     harmonics = 0.1 * np.cos(2 * 2 * np.pi * FC * t + 0.3) + 0.05 * np.cos(3 * 2 * np.pi * FC * t - 1.0)
     v = 2.0 + 500.0 * t + carrier(V_PH, k) + harmonics
-    d = demodulate(v, v, FS, FC)  # n_cycles=2, trend_order=1, n_harmonics=3
+    d = demodulate(v, v, FS, FC)  # n_cycles=2, trend_order=2, n_harmonics=3
     assert np.max(np.abs(d.v_ac_v - V_PH)) / 3.0 < 1e-9
     # Without the harmonic columns, the ramp column makes harmonics leak; the amount is
     # exactly the projection of the harmonic onto the carrier estimator, A^+ h.
-    d_no = demodulate(v, v, FS, FC, n_harmonics=1)
+    d_no = demodulate(v, v, FS, FC, trend_order=1, n_harmonics=1)
     _, pinv = projection_matrix(N, 2, 1, 1)
     h0 = harmonics[:40]  # window 0 (start index 0: relative phase = absolute phase)
     c = pinv @ h0
     predicted = c[2] - 1j * c[3]
     assert abs(d_no.v_ac_v[0] - V_PH) == pytest.approx(abs(predicted), rel=1e-6)
     assert abs(predicted) > 1e-3  # i.e. > 0.03 % of 3 V: not negligible for L
+
+
+def test_default_trend_keeps_a_50hz_drive_modulation_out_of_the_carrier():
+    # A DC current modulated at 50 Hz (the top of the Ep row) is curved over a 2 ms window; a
+    # ramp-only trend leaves the curvature to leak into the carrier at ~5e-3 of the modulation
+    # amplitude (a few per cent of a 16 mA carrier current for 0.1 A of modulation).
+    k = np.arange(4000)
+    t = k / FS
+    i = 0.1 + 0.1 * np.sin(2 * np.pi * 50.0 * t + 0.4) + carrier(0.016, k)
+    err1 = np.max(np.abs(demodulate(i, i, FS, FC, trend_order=1).i_ac_a - 0.016))
+    err_default = np.max(np.abs(demodulate(i, i, FS, FC).i_ac_a - 0.016))
+    err3 = np.max(np.abs(demodulate(i, i, FS, FC, trend_order=3).i_ac_a - 0.016))
+    assert err1 > 2e-4                 # order 1: > 1 % of the carrier
+    assert err_default < err1 / 8      # order 2 (default): an order of magnitude less
+    assert err3 < err_default / 8
 
 
 # ----------------------------------------------------------------------------- (iii) noise
@@ -269,7 +284,7 @@ def test_streaming_reset_and_empty_feed():
     (dict(f_carrier_hz=1100.0), "must be an integer"),
     (dict(fs_hz=-1.0), "fs_hz must be a positive"),
     (dict(f_carrier_hz=10_000.0), "at least 4 samples"),
-    (dict(trend_order=3), "trend_order"),
+    (dict(trend_order=4), "trend_order"),
     (dict(n_harmonics=10), "below Nyquist"),
     (dict(n_cycles=0), "n_cycles"),
     (dict(hop=0), "hop"),

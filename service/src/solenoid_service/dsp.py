@@ -50,11 +50,16 @@ n_cycles   order  H    harmonic 2, 3 -> carrier  noise std / sigma sqrt(2/W), wo
 A saturating iron core with a DC bias makes a few per cent of 2nd (and some 3rd)
 harmonic, so a one-cycle window with a ramp term would turn that into per-cent errors in
 L. The defaults are therefore ``n_cycles=2`` (a 2 ms window at 1 kHz, still hopped by
-one cycle: one estimate per carrier cycle), ``trend_order=1`` and ``n_harmonics=3``
-(harmonics 2 and 3 fitted and discarded): the ramp no longer leaks, harmonics 2 and 3
-do not leak, higher ones leak at most 5 %, and noise is within 9 % of the plain DFT's
-``sigma sqrt(2/W)``. ``trend_order=2`` adds curvature (helps in the first milliseconds
-of an exponential R-L transient) at little cost for two-cycle windows; use
+one cycle: one estimate per carrier cycle), ``trend_order=2`` and ``n_harmonics=3``
+(harmonics 2 and 3 fitted and discarded): ramp and curvature no longer leak, harmonics 2
+and 3 do not leak, higher ones leak at most 5 %, and noise is within 9 % of the plain
+DFT's ``sigma sqrt(2/W)``. Curvature matters because the DC drive itself moves: a DC
+current modulated at ``f_m`` with amplitude ``A`` is curved over the window, and with a
+ramp-only trend that curvature leaks into the carrier at ``~5e-3 A`` for ``f_m = 50 Hz``
+(``2e-4 A`` at 10 Hz), a few per cent of the carrier current when the Ep row drives
+0.1 A of modulation. ``trend_order=2`` cuts this ~10x (``5e-4 A`` at 50 Hz) at no cost in
+the worse quadrature's noise (1.09 either way; the better one goes 1.00 -> 1.03);
+``trend_order=3`` another ~15x for +13 % noise. Use
 :func:`projection_matrix` to compute the exact noise gain of any configuration.
 
 Phasor and phase convention: ``y(k) ~ Re(Y * exp(1j * 2 pi f_c k / fs)) + DC terms``, with
@@ -82,7 +87,7 @@ __all__ = [
 ]
 
 DEFAULT_N_CYCLES = 2
-DEFAULT_TREND_ORDER = 1
+DEFAULT_TREND_ORDER = 2
 DEFAULT_N_HARMONICS = 3
 
 
@@ -210,8 +215,8 @@ def _check_config(n_per_cycle: int, n_cycles, hop, trend_order, n_harmonics) -> 
         hop = n_per_cycle
     if isinstance(hop, bool) or int(hop) != hop or hop < 1:
         raise ValueError(f"hop must be an integer number of samples >= 1, got {hop!r}")
-    if trend_order not in (0, 1, 2):
-        raise ValueError(f"trend_order must be 0, 1 or 2, got {trend_order!r}")
+    if trend_order not in (0, 1, 2, 3):
+        raise ValueError(f"trend_order must be 0, 1, 2 or 3, got {trend_order!r}")
     if isinstance(n_harmonics, bool) or int(n_harmonics) != n_harmonics or n_harmonics < 1:
         raise ValueError(f"n_harmonics must be an integer >= 1, got {n_harmonics!r}")
     if 2 * n_harmonics >= n_per_cycle:
@@ -308,8 +313,8 @@ def demodulate(v, i, fs_hz: float, f_carrier_hz: float, axis: int = -1, n_cycles
         Window length in carrier cycles (default 2).
     hop : int, optional
         Samples between window starts (default one carrier cycle, ``N``).
-    trend_order : {0, 1, 2}, optional
-        Degree of the DC polynomial (default 1: level and slope).
+    trend_order : {0, 1, 2, 3}, optional
+        Degree of the DC polynomial (default 2: level, slope and curvature).
     n_harmonics : int, optional
         Highest carrier harmonic fitted (default 3; only the first is reported).
     first_index : int, optional
