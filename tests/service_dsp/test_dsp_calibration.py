@@ -325,3 +325,65 @@ def test_fit_alpha_static_balance():
     assert fit2.alpha == pytest.approx(4.55, rel=1e-6) and fit2.x0_m == pytest.approx(0.004, rel=1e-6)
     with pytest.raises(CalibrationError, match="fit_alpha"):
         fit_alpha([0.0, 0.0], [0.003, 0.003], q, 50.0, 0.004)
+
+
+# ----------------------------------------------------------------------------- surface
+def _surface_points(rng, n_per_level=400, levels=(0.0, 0.05, 0.1, 0.15, 0.2, 0.25), noise_h=0.0):
+    """A positioner calibration of the saturating coil: x swept at each held current."""
+    x = np.concatenate([rng.uniform(0.0002, 0.0048, n_per_level) for _ in levels])
+    i = np.repeat(levels, n_per_level)
+    lh = l_q(x) / (1 + (i / I_SAT) ** 2) + rng.normal(0.0, noise_h, x.size)
+    return lh, i, x
+
+
+def test_fit_surface_recovers_saturating_coil_over_the_stroke():
+    from solenoid_service.calibration import fit_surface
+
+    rng = np.random.default_rng(5)
+    lh, i, x = _surface_points(rng, noise_h=2e-6)  # ~1 um of noise per point
+    lh[::97] += 5e-4  # transients: a few points 250 um off, rejected by the fit
+    fit = fit_surface(lh, i, x)
+    assert fit.n_rejected >= lh[::97].size
+    m = fit.model
+    xg, ig = np.meshgrid(np.linspace(0.0005, 0.0045, 21), np.linspace(0.0, 0.25, 6))
+    lg = l_q(xg) / (1 + (ig / I_SAT) ** 2)
+    err = m.position_m(lg, ig) - xg
+    assert np.sqrt(np.mean(err ** 2)) < 1.0e-6
+    np.testing.assert_allclose(m.dl_dx_h_per_m(xg, ig), dldx_true(xg, ig), rtol=1e-2)
+    # the same points through the paper's quadratic at I = 0 are off by tens of um at 0.25 A
+    assert np.nanmax(np.abs(paper_quadratic().position_m(lg[-1], extrapolate=True) - xg[-1])) > 50e-6
+
+
+def test_surface_is_nan_outside_its_box_and_round_trips_through_toml(tmp_path):
+    from solenoid_service.calibration import SurfaceCalibration, fit_surface
+
+    lh, i, x = _surface_points(np.random.default_rng(6))
+    m = fit_surface(lh, i, x).model
+    assert isinstance(m, SurfaceCalibration)
+    est = m.evaluate([l_q(0.0025), l_q(0.0025), l_q(0.0001)], [0.1, 0.4, 0.0])
+    assert est.in_range.tolist() == [True, False, False]  # current beyond the box; x beyond it
+    assert np.isfinite(est.position_m[0]) and np.isnan(est.position_m[1:]).all()
+    cal = paper_calibration(m)
+    path = tmp_path / "surface.toml"
+    save_calibration(cal, path)
+    back = load_calibration(path)
+    assert back.position == m and back == cal
+    assert tomllib.loads(path.read_text())["model"] == "surface"
+
+
+def test_surface_refuses_a_pair_that_is_not_mutually_inverse():
+    from solenoid_service.calibration import SurfaceCalibration, fit_surface
+
+    lh, i, x = _surface_points(np.random.default_rng(7))
+    m = fit_surface(lh, i, x).model
+    kw = {k: getattr(m, k) for k in SurfaceCalibration._SCALARS}
+    bad = np.array(m.position_coef)
+    bad[0, 0] += 100e-6  # the forward polynomial shifted by 100 um
+    with pytest.raises(CalibrationError, match="not inverse"):
+        SurfaceCalibration(**kw, position_coef=bad, inductance_coef=m.inductance_coef)
+    flat = np.zeros_like(m.inductance_coef)
+    flat[0, 0] = 0.015
+    with pytest.raises(CalibrationError, match="monotonic"):
+        SurfaceCalibration(**kw, position_coef=m.position_coef, inductance_coef=flat)
+    with pytest.raises(CalibrationError, match="current level"):
+        fit_surface(lh[i == 0.1], i[i == 0.1], x[i == 0.1])

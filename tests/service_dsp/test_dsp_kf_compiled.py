@@ -4,15 +4,29 @@ import math
 import numpy as np
 import pytest
 
-from solenoid_service.calibration import Calibration, QuadraticCalibration
+from solenoid_service.calibration import Calibration, QuadraticCalibration, SurfaceCalibration, fit_surface
 from solenoid_service.observer import KalmanEstimator, update_batch
 
+A, B, C = 33.5, -1.56, 0.0178  # paper Table 1 in SI
 
-def cal():
-    a, b, c = 33.5, -1.56, 0.0178  # paper Table 1 in SI
-    lo = (-b - math.sqrt(b * b - 4 * a * (c - 0.005))) / (2 * a)
-    hi = (-b - math.sqrt(b * b - 4 * a * c)) / (2 * a)
-    return Calibration(QuadraticCalibration(a, b, c, lo, hi), alpha=4.55, spring_k_n_per_m=50.0, mass_kg=0.0048,
+
+def _quadratic():
+    lo = (-B - math.sqrt(B * B - 4 * A * (C - 0.005))) / (2 * A)
+    hi = (-B - math.sqrt(B * B - 4 * A * C)) / (2 * A)
+    return QuadraticCalibration(A, B, C, lo, hi)
+
+
+def _surface():
+    """The paper's curve with an inductance that falls 5 % at 0.2 A, fitted as a surface."""
+    q = _quadratic()
+    xg, ig = np.meshgrid(np.linspace(0.0002, 0.0048, 40), np.linspace(0.0, 0.2, 6))
+    lh = q.inductance_h_at(xg) * (1.0 - 0.05 * (ig / 0.2) ** 2)
+    return fit_surface(lh.ravel(), ig.ravel(), xg.ravel()).model
+
+
+def cal(model="quadratic"):
+    pos = _quadratic() if model == "quadratic" else _surface()
+    return Calibration(pos, alpha=4.55, spring_k_n_per_m=50.0, mass_kg=0.0048,
                        x0_m=0.003, r_nominal_ohm=20.0, r_reference_c=20.0, stroke_min_m=0.0, stroke_max_m=0.005,
                        cal_frequency_hz=1000.0)
 
@@ -29,12 +43,16 @@ def scenario(n=600, seed=3):
     return t, x, i, valid, t + 0.0005
 
 
+@pytest.mark.parametrize("model", ["quadratic", "surface"])
 @pytest.mark.parametrize("stiff", [True, False])
-def test_compiled_batch_equals_python_steps(stiff):
+def test_compiled_batch_equals_python_steps(stiff, model):
     t, x, i, valid, trep = scenario()
-    ref = KalmanEstimator(cal(), magnetic_stiffness=stiff)
+    if model == "surface":
+        i = i * 2.5  # up to 0.25 A: beyond the surface's 0.2 A box, where the force law is held
+    ref = KalmanEstimator(cal(model), magnetic_stiffness=stiff)
     py = [ref.update(t[j], x[j], i[j], bool(valid[j]), trep[j]) for j in range(len(t))]
-    kf = KalmanEstimator(cal(), magnetic_stiffness=stiff)
+    kf = KalmanEstimator(cal(model), magnetic_stiffness=stiff)
+    assert kf.compiled_ok
     # in uneven chunks, as the pipeline would feed it
     parts = []
     edges = [0, 1, 7, 50, 51, 299, 300, 301, 450, len(t)]
@@ -55,3 +73,15 @@ def test_compiled_path_rejects_time_going_back():
     update_batch(kf, t, x, i, valid, trep)
     with pytest.raises(ValueError):
         update_batch(kf, t[:2], x[:2], i[:2], valid[:2], trep[:2])
+
+
+def test_surface_force_law_closed_form_matches_finite_differences():
+    c = cal("surface")
+    assert isinstance(c.position, SurfaceCalibration)
+    for x, i in ((0.001, 0.05), (0.0025, 0.15), (0.004, 0.19)):
+        f, g = c.force_mag_and_stiffness(x, i)
+        assert f == pytest.approx(float(c.force_mag_n(x, i)), rel=1e-12)
+        assert g == pytest.approx(float(c.magnetic_stiffness_n_per_m(x, i)), rel=1e-5)
+        # dL/dx from the surface's own L(x, I) equals the quadratic's times the saturation factor
+        want = float(_quadratic().dl_dx_h_per_m(x)) * (1.0 - 0.05 * (i / 0.2) ** 2)
+        assert float(c.position.dl_dx_h_per_m(x, i)) == pytest.approx(want, rel=5e-3)  # degree-6 fit of a sqrt

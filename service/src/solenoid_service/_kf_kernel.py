@@ -3,9 +3,10 @@
 The same equations as the Python methods ``KalmanEstimator._predict`` /
 ``update`` / ``_report`` (closed-form spring-mass discretisation, 6-point
 Gauss-Legendre process noise, Joseph-form scalar update, prediction to the
-report instant), for the quadratic position model whose force law has the
-closed form ``F = (alpha/2) I^2 D^-1/2``, ``dF/dx = -alpha a I^2 D^-3/2`` with
-``D = b^2 - 4 a (c - x)``. It exists because a Python step costs ~35 µs and a
+report instant), for the position models whose force law has a closed form: the
+quadratic, ``F = (alpha/2) I^2 D^-1/2``, ``dF/dx = -alpha a I^2 D^-3/2`` with
+``D = b^2 - 4 a (c - x)``, and the surface, whose ``L(x, I)`` polynomial gives ``dL/dx``
+and ``d2L/dx2`` directly. It exists because a Python step costs ~35 µs and a
 service handles thousands of windows per second per core; the Python
 implementation stays the reference (tests compare the two to rounding).
 
@@ -24,9 +25,12 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(6)
 GL_NODES = 0.5 * (_GL_X + 1.0)
 GL_WEIGHTS = 0.5 * _GL_W
 
-# params layout
-P_M, P_K, P_X0, P_ALPHA, P_A, P_B, P_C, P_LO, P_HI, P_QA, P_QF, P_R, P_P0V, P_P0F, P_MAGSTIFF = range(15)
-N_PARAMS = 15
+# params layout (P_A, P_B, P_C: quadratic model; P_XC, P_XS, P_IS, P_IMAX: surface model, whose
+# L(x, I) coefficients come as the separate 2-D array ``cl``)
+(P_M, P_K, P_X0, P_ALPHA, P_A, P_B, P_C, P_LO, P_HI, P_QA, P_QF, P_R, P_P0V, P_P0F, P_MAGSTIFF,
+ P_MODEL, P_XC, P_XS, P_IS, P_IMAX) = range(20)
+N_PARAMS = 20
+MODEL_QUADRATIC, MODEL_SURFACE = 0.0, 1.0
 # meta layout: t_last, i_last, initialised
 M_T, M_I, M_INIT = range(3)
 
@@ -49,10 +53,36 @@ def _osc(lam, t):
 
 
 @njit(cache=True)
-def _force(p, x, i):
+def _surface_slopes(cl, s, u):
+    """``dL/ds`` and ``d2L/ds2`` of ``L = sum cl[p, q] s**p u**q``."""
+    d1 = 0.0
+    d2 = 0.0
+    for p in range(cl.shape[0] - 1, 0, -1):
+        col = 0.0
+        for q in range(cl.shape[1] - 1, -1, -1):
+            col = col * u + cl[p, q]
+        d1 = d1 * s + p * col
+        if p >= 2:
+            d2 = d2 * s + p * (p - 1) * col
+    return d1, d2
+
+
+@njit(cache=True)
+def _force(p, cl, x, i):
     lo, hi = p[P_LO], p[P_HI]
     inside = lo <= x <= hi
     xc = min(max(x, lo), hi)
+    if p[P_MODEL] == MODEL_SURFACE:
+        # F = (alpha/2) |dL/dx| I^2, dF/dx = (alpha/2) sign(dL/dx) d2L/dx2 I^2 (held at the box's edge)
+        ic = min(abs(i), p[P_IMAX])
+        u = (ic / p[P_IS]) ** 2
+        xs = p[P_XS]
+        d1, d2 = _surface_slopes(cl, (xc - p[P_XC]) / xs, u)
+        d1 /= xs
+        d2 /= xs * xs
+        f = 0.5 * p[P_ALPHA] * abs(d1) * i * i
+        g = 0.5 * p[P_ALPHA] * math.copysign(1.0, d1) * d2 * i * i if inside else 0.0
+        return f, g
     d = p[P_B] ** 2 - 4.0 * p[P_A] * (p[P_C] - xc)
     if not d > 0:
         return math.nan, math.nan
@@ -74,7 +104,7 @@ def _abat(a, b, out):
 
 
 @njit(cache=True)
-def _predict(p, s, P, dt, i, nodes, weights, s_out, P_out, with_noise):
+def _predict(p, cl, s, P, dt, i, nodes, weights, s_out, P_out, with_noise):
     """Returns False when the closed form does not apply (caller falls back)."""
     if dt <= 0:
         s_out[:] = s
@@ -82,7 +112,7 @@ def _predict(p, s, P, dt, i, nodes, weights, s_out, P_out, with_noise):
         return True
     m, k = p[P_M], p[P_K]
     x_hat = s[0]
-    f_mag, g = _force(p, x_hat, i)
+    f_mag, g = _force(p, cl, x_hat, i)
     if p[P_MAGSTIFF] == 0.0:
         g = 0.0
     lam = (k + g) / m
@@ -136,7 +166,7 @@ def _predict(p, s, P, dt, i, nodes, weights, s_out, P_out, with_noise):
 
 
 @njit(cache=True)
-def kf_batch(params, state, P, meta, t, x, i, valid, t_rep, out, nodes, weights):
+def kf_batch(params, cl, state, P, meta, t, x, i, valid, t_rep, out, nodes, weights):
     """Run windows ``0..n-1``; returns the number done (``< n``: step ``n_done`` needs Python).
 
     ``out`` columns: position, velocity, force_ext, force_mag, force_spring, measurement_used,
@@ -161,7 +191,7 @@ def kf_batch(params, state, P, meta, t, x, i, valid, t_rep, out, nodes, weights)
                     out[j, q] = math.nan
                 out[j, 5] = 0.0
                 continue
-            f0 = params[P_K] * (params[P_X0] - xj) - _force(params, xj, ij)[0]
+            f0 = params[P_K] * (params[P_X0] - xj) - _force(params, cl, xj, ij)[0]
             state[0] = xj
             state[1] = 0.0
             state[2] = f0
@@ -173,7 +203,7 @@ def kf_batch(params, state, P, meta, t, x, i, valid, t_rep, out, nodes, weights)
             meta[M_I] = ij
             meta[M_INIT] = 1.0
         else:
-            if not _predict(params, state, P, t[j] - meta[M_T], ij, nodes, weights, s_pred, P_pred, True):
+            if not _predict(params, cl, state, P, t[j] - meta[M_T], ij, nodes, weights, s_pred, P_pred, True):
                 return j
             if use:
                 innov = xj - s_pred[0]
@@ -213,7 +243,7 @@ def kf_batch(params, state, P, meta, t, x, i, valid, t_rep, out, nodes, weights)
             meta[M_T] = t[j]
             meta[M_I] = ij
         # report: a copy predicted to t_rep
-        if not _predict(params, state, P, t_rep[j] - meta[M_T], ij, nodes, weights, s_rep, P_rep, True):
+        if not _predict(params, cl, state, P, t_rep[j] - meta[M_T], ij, nodes, weights, s_rep, P_rep, True):
             # A report horizon beyond the closed form's reach (not for a window's half length):
             # the step itself is done, only this report is unavailable.
             for q in range(8):
@@ -224,7 +254,7 @@ def kf_batch(params, state, P, meta, t, x, i, valid, t_rep, out, nodes, weights)
         out[j, 0] = xr
         out[j, 1] = s_rep[1]
         out[j, 2] = s_rep[2]
-        out[j, 3] = _force(params, xr, ij)[0]
+        out[j, 3] = _force(params, cl, xr, ij)[0]
         out[j, 4] = params[P_K] * (params[P_X0] - xr)
         out[j, 5] = 1.0 if use else 0.0
         out[j, 6] = math.sqrt(max(P_rep[0, 0], 0.0))
@@ -235,5 +265,5 @@ def kf_batch(params, state, P, meta, t, x, i, valid, t_rep, out, nodes, weights)
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernel now rather than on the first live batch."""
     out = np.empty((1, 8))
-    kf_batch(np.ones(N_PARAMS), np.zeros(3), np.zeros((3, 3)), np.zeros(3), np.zeros(1), np.zeros(1), np.zeros(1),
+    kf_batch(np.ones(N_PARAMS), np.zeros((2, 1)), np.zeros(3), np.zeros((3, 3)), np.zeros(3), np.zeros(1), np.zeros(1), np.zeros(1),
              np.zeros(1, np.bool_), np.zeros(1), out, GL_NODES, GL_WEIGHTS)

@@ -79,7 +79,8 @@ from solenoid_protocol.payloads import StateFlags, board_name, truth_key
 
 from . import __version__
 from .calibration import (AlphaFit, Calibration, PositionModel, QuadraticCalibration, SaturationFit,
-                          TableCalibration, fit_alpha, fit_quadratic, fit_quadratic_saturating, fit_saturation,
+                          SurfaceCalibration, SurfaceFit, TableCalibration, fit_alpha, fit_quadratic,
+                          fit_quadratic_saturating, fit_saturation, fit_surface, load_calibration,
                           save_calibration, saturation_table)
 from .config import ServiceConfig, load_config
 from .errors import CalibrationError, CommandRejected, ConfigError, ServiceError
@@ -105,6 +106,10 @@ CHECK_PERIOD_S = 0.05
 R_MIN_CURRENT_A = 0.01
 #: Default sweep maximum as a fraction of the pull-in current predicted from INFO.
 PULL_IN_FRACTION = 0.9
+#: Default top current of a positioner calibration, as a fraction of limits.current_a_max: the
+#: stage holds the mover, so pull-in does not bound it, and the estimator should be calibrated
+#: over the currents a controller may command.
+POSITIONER_MAX_FRACTION = 0.75
 #: Half-widths of the calibrated inductance range beyond the extreme points, in per-window
 #: standard deviations: single estimates at the extreme levels scatter by this much around
 #: their mean, and without the margin half of them (e.g. every other estimate at rest) would
@@ -425,7 +430,8 @@ class BoardConstants:
 def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: Calibration | None,
                f_carrier_hz: float, force_table: bool = False, coil_temperature_c: float | None = None,
                stop_tol_m: float = 20e-6, min_current_span_a: float = 1e-3,
-               description: str = "") -> FitReport:
+               description: str = "", position_model: PositionModel | None = None,
+               position_model_source: str = "") -> FitReport:
     """Fit Eq. 20, the saturation table and ``alpha`` to the sweep's points (pure).
 
     Parameters
@@ -446,6 +452,12 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
         See :func:`detect_end_stop`.
     description : str, optional
         Stored in the calibration file.
+    position_model : PositionModel, optional
+        Keep this position model (e.g. a positioner calibration's surface) instead of the one
+        fitted here; ``alpha`` and ``x0`` are then fitted with its ``dL/dx``. The quadratic and
+        table are still fitted and reported, for comparison.
+    position_model_source : str, optional
+        Where ``position_model`` came from (for the report).
 
     Raises
     ------
@@ -536,6 +548,13 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
     else:
         kind, reason = "quadratic", "the quadratic's residual does not grow with current"
     model: PositionModel = table if kind == "table" else quad  # type: ignore[assignment]
+    if position_model is not None:
+        model = position_model
+        kind, reason = position_model.kind, f"given ({position_model_source or 'position model'})"
+        missing = int(np.sum(~np.isfinite(position_model.position_m(lh[used], cur[used]))))
+        if missing:
+            raise CalibrationError(f"the given position model does not cover {missing} of the sweep's "
+                                   f"{int(used.sum())} points")
 
     k = constants.spring_k_n_per_m
     a_fit = fit_alpha(cur[used], x[used], model, k, constants.x0_m, fit_x0=True)
@@ -571,6 +590,204 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
                      alpha=a_fit, alpha_info_x0=a_info_x0,
                      alpha_residual_n=a_res, info=info, info_rms_m=info_rms, r_nominal_ohm=r_nom,
                      r_reference_c=t_ref, r_source=r_src, calibration=cal)
+
+
+# ============================================================================ positioner
+@dataclass(frozen=True)
+class PositionerLevel:
+    """One held current of a positioner calibration: the estimates and the reference over its dwell."""
+
+    setpoint_a: float
+    t_ns: np.ndarray          # estimate instants (host CLOCK_REALTIME ns)
+    inductance_h: np.ndarray
+    current_a: np.ndarray
+    ref_t_ns: np.ndarray
+    ref_position_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class PositionerReport:
+    """What :func:`fit_positioner` found, and the calibration built from it."""
+
+    levels: tuple[PositionerLevel, ...]
+    lag_s: float
+    lag_curve: tuple[np.ndarray, np.ndarray]  # (candidate lag (s), forward-fit RMS (m))
+    inductance_h: np.ndarray
+    current_a: np.ndarray
+    position_m: np.ndarray
+    fit: SurfaceFit
+    residual_m: np.ndarray
+    info_rms_m: float
+    force_law_source: str
+    calibration: Calibration
+
+    @property
+    def model(self) -> PositionModel:
+        return self.calibration.position
+
+
+def pair_with_reference(t_ns: np.ndarray, ref_t_ns: np.ndarray, ref_position_m: np.ndarray,
+                        lag_ns: float = 0.0, max_gap_ns: int = 5_000_000) -> np.ndarray:
+    """The reference position at each estimate instant ``t_ns + lag_ns`` (linear interpolation, m).
+
+    NaN where the instant lies outside the reference's coverage or inside a gap of more than
+    ``max_gap_ns`` between reference samples (a dropped block must not be bridged by a line).
+    """
+    t = np.asarray(t_ns, dtype=np.float64) + float(lag_ns)
+    rt = np.asarray(ref_t_ns, dtype=np.int64)
+    if rt.size < 2:
+        return np.full(t.shape, np.nan)
+    base = rt[0]
+    rtf = (rt - base).astype(np.float64)
+    tf = t - base
+    x = np.interp(tf, rtf, np.asarray(ref_position_m, dtype=np.float64))
+    k = np.clip(np.searchsorted(rtf, tf), 1, rtf.size - 1)
+    bad = (tf < rtf[0]) | (tf > rtf[-1]) | ((rtf[k] - rtf[k - 1]) > max_gap_ns)
+    return np.where(bad, np.nan, x)
+
+
+def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants, *, f_carrier_hz: float,
+                   info: Calibration | None = None, force_law: Calibration | None = None,
+                   force_law_source: str = "INFO", coil_temperature_c: float | None = None,
+                   lag_search_s: float = 0.005, lag_step_s: float = 1e-4, description: str = "") -> PositionerReport:
+    """Fit :class:`~.calibration.SurfaceCalibration` to a positioner calibration (pure).
+
+    Every per-cycle estimate ``(L, I_dc)`` is paired with the reference position at its instant.
+    The two clocks can be offset by a fixed lag (the service places an estimate at the instant its
+    samples describe to within the transport delay it cannot see; a reference node has its own
+    latency), and with the mover moving at mm/s one millisecond is micrometres. The lag is found
+    as the one that minimises the surface fit's residual (the positioner moves both ways, so a
+    wrong lag shows as a hysteresis the smooth surface cannot follow), searched over
+    ``+-lag_search_s`` in steps of ``lag_step_s`` and refined by a parabola through the best three.
+
+    The force law (``alpha``, ``k``, mass, ``x0``, R) is not measured here: it comes from
+    ``force_law`` (an earlier sweep's calibration file) or the board's INFO (``constants``); a
+    free-mover sweep with ``--position-model`` then fits ``alpha`` and ``x0`` with this surface.
+    """
+    lv = tuple(levels)
+    if not lv:
+        raise CalibrationError("no positioner levels measured")
+    t = np.concatenate([v.t_ns for v in lv]).astype(np.int64)
+    lh = np.concatenate([v.inductance_h for v in lv])
+    cur = np.concatenate([v.current_a for v in lv])
+
+    def paired(lag_ns):
+        return np.concatenate([pair_with_reference(v.t_ns, v.ref_t_ns, v.ref_position_m, lag_ns) for v in lv])
+
+    # Lag search on a forward-only least-squares fit (the full fit, with its inverse and checks, once).
+    lags = np.arange(-lag_search_s, lag_search_s + 0.5 * lag_step_s, lag_step_s)
+    lc, ls = 0.5 * (np.nanmax(lh) + np.nanmin(lh)), 0.5 * (np.nanmax(lh) - np.nanmin(lh))
+    i_s = max(float(np.nanmax(np.abs(cur))), 1e-9)
+    from .calibration import _surface_design
+    design = _surface_design((lh - lc) / max(ls, 1e-12), (cur / i_s) ** 2, 5, 2)
+    rms = np.full(lags.size, np.inf)
+    for j, lag in enumerate(lags):
+        x = paired(lag * 1e9)
+        ok = np.isfinite(x) & np.all(np.isfinite(design), axis=1)
+        if ok.sum() < 4 * design.shape[1]:
+            continue
+        coef, *_ = np.linalg.lstsq(design[ok], x[ok], rcond=None)
+        r = design[ok] @ coef - x[ok]
+        rms[j] = float(np.sqrt(np.mean(r * r)))
+    if not np.isfinite(rms).any():
+        raise CalibrationError("the estimates and the reference do not overlap in time (is the reference "
+                               "sensor's clock the host's? see --reference-key)")
+    jb = int(np.argmin(rms))
+    lag = float(lags[jb])
+    if 0 < jb < lags.size - 1 and np.all(np.isfinite(rms[jb - 1:jb + 2])):
+        y0, y1, y2 = rms[jb - 1:jb + 2]
+        den = y0 - 2 * y1 + y2
+        if den > 0:
+            lag += 0.5 * (y0 - y2) / den * lag_step_s
+    x = paired(lag * 1e9)
+    fit = fit_surface(lh, cur, x)
+    resid = x - fit.model.position_m(lh, cur)
+    info_rms = float("nan")
+    if info is not None:
+        pos = info.position
+        xi = pos.position_m(lh, extrapolate=True) if isinstance(pos, QuadraticCalibration) else pos.position_m(lh, cur)
+        info_rms = _rms((x - xi)[np.isfinite(x)])
+    src = force_law if force_law is not None else None
+    t_ref = constants.r_reference_c if coil_temperature_c is None else float(coil_temperature_c)
+    if src is not None:
+        cal = Calibration(position=fit.model, alpha=src.alpha, spring_k_n_per_m=src.spring_k_n_per_m,
+                          mass_kg=src.mass_kg, x0_m=src.x0_m, r_nominal_ohm=src.r_nominal_ohm,
+                          r_reference_c=src.r_reference_c, stroke_min_m=src.stroke_min_m,
+                          stroke_max_m=src.stroke_max_m, cal_frequency_hz=float(f_carrier_hz),
+                          temp_coefficient_per_k=src.temp_coefficient_per_k, description=description)
+    else:
+        cal = Calibration(position=fit.model, alpha=constants.alpha, spring_k_n_per_m=constants.spring_k_n_per_m,
+                          mass_kg=constants.mass_kg, x0_m=constants.x0_m, r_nominal_ohm=constants.r_nominal_ohm,
+                          r_reference_c=t_ref, stroke_min_m=constants.stroke_min_m,
+                          stroke_max_m=constants.stroke_max_m, cal_frequency_hz=float(f_carrier_hz),
+                          description=description)
+    return PositionerReport(levels=lv, lag_s=lag, lag_curve=(lags, rms), inductance_h=lh, current_a=cur,
+                            position_m=x, fit=fit, residual_m=resid, info_rms_m=info_rms,
+                            force_law_source=force_law_source, calibration=cal)
+
+
+def plot_positioner(report: PositionerReport, path: str | Path, *, title: str = "") -> None:
+    """PNG: the measured L(x) at every held current with the surface, and the residual over x."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = report.model
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4.6))
+    cmap = plt.get_cmap("viridis")
+    top = max(float(np.nanmax(np.abs(report.current_a))), 1e-9)
+    ok = np.isfinite(report.position_m)
+    step = max(1, int(ok.sum() // 6000))
+    sel = np.flatnonzero(ok)[::step]
+    ax1.scatter(report.position_m[sel] * 1e3, report.inductance_h[sel] * 1e3, s=1, c=np.abs(report.current_a[sel]),
+                cmap=cmap, vmin=0, vmax=top)
+    xg = np.linspace(m.x_min_m, m.x_max_m, 200)
+    for lvl in report.levels:
+        ia = abs(lvl.setpoint_a)
+        ax1.plot(xg * 1e3, m.inductance_h_at(xg, min(ia, m.i_max_a)) * 1e3, color=cmap(ia / top), lw=1,
+                 label=f"{ia * 1e3:.0f} mA")
+    ax1.set_xlabel("reference position x (mm)")
+    ax1.set_ylabel("carrier inductance L (mH)")
+    ax1.set_title("measured (dots) and surface L(x, I)")
+    ax1.legend(fontsize=7, ncol=2)
+    ax2.scatter(report.position_m[sel] * 1e3, report.residual_m[sel] * 1e6, s=1, c=np.abs(report.current_a[sel]),
+                cmap=cmap, vmin=0, vmax=top)
+    ax2.axhline(0, color="k", lw=0.5)
+    ax2.set_xlabel("reference position x (mm)")
+    ax2.set_ylabel("x_ref - x(L, I) (um)")
+    ax2.set_title(f"per-cycle residual, RMS {report.fit.residual_rms_m * 1e6:.2f} um"
+                  + (f" (INFO quadratic: {report.info_rms_m * 1e6:.0f} um)" if math.isfinite(report.info_rms_m) else ""))
+    lags, rms = report.lag_curve
+    fin = np.isfinite(rms)
+    ax3.plot(lags[fin] * 1e3, rms[fin] * 1e6)
+    ax3.axvline(report.lag_s * 1e3, color="r", lw=0.8)
+    ax3.set_xlabel("reference lag (ms)")
+    ax3.set_ylabel("fit RMS (um)")
+    ax3.set_title(f"time alignment: lag {report.lag_s * 1e3:.2f} ms")
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def positioner_summary_lines(report: PositionerReport) -> list[str]:
+    f = report.fit
+    m = report.model
+    lines = [f"positioner calibration: {len(report.levels)} current levels "
+             f"({', '.join(f'{abs(v.setpoint_a) * 1e3:.0f}' for v in report.levels)} mA), "
+             f"{f.n_points} per-cycle points ({f.n_rejected} rejected)",
+             f"  surface x(L, I) over {m.x_min_m * 1e3:.3f} .. {m.x_max_m * 1e3:.3f} mm, |I| <= {m.i_max_a * 1e3:.0f} mA: "
+             f"residual RMS {f.residual_rms_m * 1e6:.2f} um (max {f.residual_max_m * 1e6:.1f} um; one cycle's "
+             f"noise included), inverse L(x, I) {f.inverse_residual_rms_m * 1e6:.2f} um",
+             f"  reference lag {report.lag_s * 1e3:.3f} ms (estimate instants vs reference)"]
+    if math.isfinite(report.info_rms_m):
+        lines.append(f"  INFO quadratic on the same points: {report.info_rms_m * 1e6:.1f} um RMS")
+    c = report.calibration
+    lines.append(f"  force law from {report.force_law_source}: alpha {c.alpha:.4g}, k {c.spring_k_n_per_m:.4g} N/m, "
+                 f"x0 {c.x0_m * 1e3:.4f} mm (run a free-mover sweep with --position-model to fit alpha and x0 "
+                 f"with this surface)")
+    return lines
 
 
 def equilibrium_curve(model: PositionModel, alpha: float, spring_k_n_per_m: float, x0_m: float,
@@ -767,6 +984,19 @@ class EstimateCollector:
         fault = bool(np.any(flags & int(StateFlags.BOARD_FAULT)))
         return arr[good, 1], arr[good, 2], arr[good, 3], fault
 
+    def series(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """``(t_ns, L, I)`` of the good estimates with ``t0_ns <= t_ns < t1_ns``, and the fault flag."""
+        with self._cond:
+            rows = [r for r in self._buf if t0_ns <= r[0] < t1_ns]
+        if not rows:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0), False
+        t = np.array([r[0] for r in rows], dtype=np.int64)
+        arr = np.array([r[1:4] for r in rows], dtype=np.float64)
+        flags = np.array([r[4] for r in rows], dtype=np.int64)
+        good = ((flags & int(BAD_FLAGS)) == 0) & np.isfinite(arr[:, 0]) & np.isfinite(arr[:, 1])
+        fault = bool(np.any(flags & int(StateFlags.BOARD_FAULT)))
+        return t[good], arr[good, 0], arr[good, 1], fault
+
 
 class ReferenceSubscriber:
     """The reference position sensor: TRUTH v1 payloads on one Zenoh key, kept for averaging."""
@@ -812,6 +1042,20 @@ class ReferenceSubscriber:
             return np.zeros(0)
         v = np.concatenate(parts)
         return v[np.isfinite(v)]
+
+    def series(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(t_ns, position_m)`` of the finite reference samples with ``t0_ns <= t < t1_ns``, in time order."""
+        with self._cond:
+            parts = [(t[(t >= t0_ns) & (t < t1_ns)], p[(t >= t0_ns) & (t < t1_ns)])
+                     for t, p in self._blocks if t[-1] >= t0_ns and t[0] < t1_ns]
+        if not parts:
+            return np.zeros(0, np.int64), np.zeros(0)
+        t = np.concatenate([a for a, _ in parts]).astype(np.int64)
+        x = np.concatenate([b for _, b in parts])
+        order = np.argsort(t, kind="stable")
+        t, x = t[order], x[order]
+        ok = np.isfinite(x)
+        return t[ok], x[ok]
 
     def close(self) -> None:
         try:
@@ -897,6 +1141,10 @@ class Options:
     online_timeout_s: float
     coil_temperature_c: float | None
     stop_tol_m: float = 20e-6
+    positioner: bool = False
+    dwell_s: float = 10.0
+    force_law: Path | None = None
+    position_model: Path | None = None
 
 
 class Calibrator:
@@ -1108,13 +1356,7 @@ class Calibrator:
 
         # Ramp, paced by board time: a step would ring the lightly damped mover (zeta ~ 0.05)
         # and, near the top of the sweep, its overshoot could pull it in.
-        start = self._setpoint
-        n_ramp = max(1, math.ceil(plan.ramp_s / RAMP_UPDATE_S))
-        for j in range(1, n_ramp + 1):
-            self.set_drive(start + (setpoint - start) * j / n_ramp)
-            if j < n_ramp:
-                self._wait_board_time(time.time_ns() + int(RAMP_UPDATE_S * 1e9), 5.0, "estimates while ramping",
-                                      tick)
+        self._ramp_to(setpoint, plan.ramp_s, tick)
         t_a = time.time_ns() + int(plan.settle_s * 1e9)
         t_b = t_a + int(plan.average_s * 1e9)
         budget = plan.settle_s + plan.average_s + 5.0
@@ -1144,6 +1386,65 @@ class Calibrator:
                          f"V_dc = {point.voltage_v:6.3f} V  x_ref = {point.position_m * 1e3:.4f} mm  "
                          f"({point.n_estimates} estimates, {point.n_reference} reference samples)")
         return point
+
+    def _ramp_to(self, setpoint: float, ramp_s: float, tick=None) -> None:
+        """Ramp the drive to ``setpoint``, paced by board time (a step would ring the mover)."""
+        start = self._setpoint
+        n_ramp = max(1, math.ceil(ramp_s / RAMP_UPDATE_S))
+        for j in range(1, n_ramp + 1):
+            self.set_drive(start + (setpoint - start) * j / n_ramp)
+            if j < n_ramp:
+                self._wait_board_time(time.time_ns() + int(RAMP_UPDATE_S * 1e9), 5.0, "estimates while ramping",
+                                      tick)
+
+    def hold_level(self, k: int, n: int, setpoint_a: float, settle_s: float, dwell_s: float,
+                   ramp_s: float) -> PositionerLevel:
+        """Positioner mode: hold ``setpoint_a`` for ``dwell_s`` and keep every estimate and reference sample."""
+        self.ui.step_begin(k + 1, n, f"hold {setpoint_a * 1e3:8.2f} mA")
+        t_begin = time.time_ns()
+        total_ns = int((ramp_s + settle_s + dwell_s) * 1e9)
+        c = self.collector
+
+        def tick():
+            if c.newest_ns is not None:
+                self.ui.step_progress((c.newest_ns - t_begin) / total_ns)
+
+        self._ramp_to(setpoint_a, ramp_s, tick)
+        t_a = time.time_ns() + int(settle_s * 1e9)
+        t_b = t_a + int(dwell_s * 1e9)
+        self._wait_board_time(t_b, settle_s + dwell_s + 5.0, f"estimates at level {k + 1}", tick)
+        ref = self.ref
+        self._wait(lambda: ref.newest_ns is not None and ref.newest_ns >= t_b + 20_000_000, 5.0,
+                   f"the reference sensor on {ref.key!r} at level {k + 1}", tick)
+        t, lh, cur, fault = c.series(t_a, t_b)
+        if fault:
+            raise DriveInterrupted(f"board {self.sess.name} reported a fault while holding level {k + 1}")
+        rt, rx = ref.series(t_a - 20_000_000, t_b + 20_000_000)
+        expected = dwell_s * self.sess.excitation_frequency_hz
+        if t.size < 0.5 * expected or rt.size < 2:
+            raise DriveInterrupted(f"level {k + 1}: only {t.size} good estimates of ~{expected:.0f} and "
+                                   f"{rt.size} reference samples")
+        self.ui.step_end(f"{t.size} estimates, I_dc = {np.mean(cur) * 1e3:7.2f} mA, x_ref "
+                         f"{np.min(rx) * 1e3:.3f} .. {np.max(rx) * 1e3:.3f} mm")
+        return PositionerLevel(float(setpoint_a), t, lh, cur, rt, rx)
+
+    def positioner(self, levels_a: Sequence[float], settle_s: float, dwell_s: float, ramp_s: float,
+                   retries: int = 2) -> list[PositionerLevel]:
+        n = len(levels_a)
+        self.ui.sweep_begin(n)
+        out = []
+        for k, sp in enumerate(levels_a):
+            for attempt in range(retries + 1):
+                try:
+                    out.append(self.hold_level(k, n, sp, settle_s, dwell_s, ramp_s))
+                    break
+                except DriveInterrupted as err:
+                    if attempt == retries:
+                        raise
+                    self.ui.info(f"  {err}; holding this level again (retry {attempt + 1}/{retries})")
+                    self._wait_online()
+        self._ramp_to(0.0, ramp_s)
+        return out
 
     def sweep(self, plan: SweepPlan, retries: int = 2) -> list[CalPoint]:
         """Measure every level; a level interrupted (board silent, watchdog) is measured again."""
@@ -1289,6 +1590,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="board time to average over at each level (default %(default)s)")
     p.add_argument("--ramp-s", type=_non_negative_float, default=0.2, metavar="S",
                    help="ramp time between levels (default %(default)s)")
+    p.add_argument("--positioner", action="store_true",
+                   help="positioner calibration: an external stage moves the mover slowly back and forth over "
+                        "the whole stroke (the reference sensor measures it) while the DC current is held at "
+                        "--steps + 1 levels from 0 to --max-current-a for --dwell-s each; fits a surface "
+                        "x(L, I_dc) valid over the whole stroke and current range (needs --mode current)")
+    p.add_argument("--dwell-s", type=_positive_float, default=10.0, metavar="S",
+                   help="--positioner: time held at each current (s; at least one full stroke of the stage; "
+                        "default 10)")
+    p.add_argument("--force-law", metavar="FILE",
+                   help="--positioner: take alpha, k, mass, x0 and R from this calibration file (an earlier "
+                        "sweep) instead of the board's INFO")
+    p.add_argument("--position-model", metavar="FILE",
+                   help="sweep: keep the position model of this calibration file (e.g. a --positioner "
+                        "surface) and fit only alpha and x0 with it")
     p.add_argument("--out", metavar="FILE", help="calibration file to write (default: <board>-calibration.toml)")
     p.add_argument("--plot", metavar="FILE", help="PNG to write (default: the --out file with .png)")
     p.add_argument("--table", action="store_true",
@@ -1331,11 +1646,26 @@ def options_from_args(args: argparse.Namespace, cfg: ServiceConfig) -> Options:
             raise UsageError(f"{name}: {str(pth)!r} is a directory")
     if cfg.stream.excitation_amplitude_v <= 0:
         raise UsageError("stream.excitation_amplitude_v must be > 0 to measure inductance")
+    if args.positioner and args.mode != "current":
+        raise UsageError("--positioner needs --mode current (the current is held while the stage moves)")
+    if args.positioner and args.position_model:
+        raise UsageError("--position-model is for the free-mover sweep; --positioner fits the position model")
+    if args.force_law and not args.positioner:
+        raise UsageError("--force-law needs --positioner (a sweep fits the force law itself)")
+    files = {}
+    for name, val in (("--force-law", args.force_law), ("--position-model", args.position_model)):
+        if val:
+            pth = Path(val)
+            if not pth.is_file():
+                raise UsageError(f"{name}: no such file {val!r}")
+            files[name] = pth
     return Options(board=args.board, reference_key=args.reference_key,
                    reference_connect=ref, mode=args.mode, maximum=maximum, steps=args.steps,
                    settle_s=args.settle_s, average_s=args.average_s, ramp_s=args.ramp_s, out=out, plot=plot,
                    table=args.table, online_timeout_s=args.online_timeout_s,
-                   coil_temperature_c=args.coil_temperature_c)
+                   coil_temperature_c=args.coil_temperature_c, positioner=bool(args.positioner),
+                   dwell_s=args.dwell_s, force_law=files.get("--force-law"),
+                   position_model=files.get("--position-model"))
 
 
 def _sweep_maximum(opts: Options, cfg: ServiceConfig, info_cal: Calibration | None,
@@ -1427,6 +1757,8 @@ def run(cfg: ServiceConfig, opts: Options, display: Display) -> int:
                 log.warning("board %s: INFO calibration unusable (%s); no comparison", sess.name, err)
                 info_cal = None
             constants = BoardConstants.from_info(info.calibration)
+            if opts.positioner:
+                return _run_positioner(cal_tool, cfg, opts, display, info_cal, constants)
             maximum = _sweep_maximum(opts, cfg, info_cal, constants)
             plan = sweep_plan(opts.mode, maximum, opts.steps, settle_s=opts.settle_s, average_s=opts.average_s,
                               ramp_s=opts.ramp_s)
@@ -1450,14 +1782,53 @@ def run(cfg: ServiceConfig, opts: Options, display: Display) -> int:
     desc = (f"{PROG} {__version__}, {now}: board {board}, {opts.mode} sweep 0..{maximum:.4g} {plan.unit} "
             f"in {opts.steps} steps up and down, excitation {cfg.stream.excitation_amplitude_v:g} V "
             f"{f_carrier:g} Hz, reference {key}")
+    given = None
+    if opts.position_model is not None:
+        given = load_calibration(opts.position_model).position
+        desc += f", position model from {opts.position_model.name}"
     report = fit_points(points, constants, info=info_cal, f_carrier_hz=f_carrier, force_table=opts.table,
                         coil_temperature_c=opts.coil_temperature_c, stop_tol_m=opts.stop_tol_m,
-                        min_current_span_a=min_span, description=desc)
+                        min_current_span_a=min_span, description=desc, position_model=given,
+                        position_model_source=str(opts.position_model) if given is not None else "")
     out = opts.out or Path(f"{board}-calibration.toml")
     plot = opts.plot or out.with_suffix(".png")
     save_calibration(report.calibration, out)
     plot_fit(report, plot, title=desc.split(": ", 1)[-1])
     for line in summary_lines(report):
+        print(line, file=display.stream)
+    print(f"wrote {out} and {plot}", file=display.stream, flush=True)
+    return 0
+
+
+def _run_positioner(cal_tool: "Calibrator", cfg: ServiceConfig, opts: Options, display: Display,
+                    info_cal: Calibration | None, constants: BoardConstants) -> int:
+    """``--positioner``: hold current levels while the stage moves, fit the surface, write (inside ``run``)."""
+    sess = cal_tool.sess
+    force_law = load_calibration(opts.force_law) if opts.force_law is not None else None
+    maximum = opts.maximum if opts.maximum is not None else POSITIONER_MAX_FRACTION * cfg.limits.current_a_max
+    levels = [maximum * k / opts.steps for k in range(opts.steps + 1)]
+    f_carrier = float(cfg.stream.excitation_frequency_hz)
+    duration_s = len(levels) * (opts.ramp_s + opts.settle_s + opts.dwell_s)
+    display.info(f"board {sess.name} (serial {sess.serial}, node {sess.node}) online; excitation "
+                 f"{cfg.stream.excitation_amplitude_v:g} V at {f_carrier:g} Hz; positioner calibration at "
+                 f"{len(levels)} currents 0 .. {maximum * 1e3:.0f} mA, {opts.dwell_s:g} s each (~{duration_s:.0f} s)")
+    cal_tool.prepare()
+    display.info(f"reference sensor: {cal_tool.ref.key}")
+    held = cal_tool.positioner(levels, opts.settle_s, opts.dwell_s, opts.ramp_s)
+    f_carrier = float(sess.excitation_frequency_hz)
+    board = sess.name
+    now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    src = str(opts.force_law) if opts.force_law is not None else "board INFO"
+    desc = (f"{PROG} {__version__}, {now}: board {board}, positioner calibration at {len(levels)} currents "
+            f"0..{maximum:.4g} A, {opts.dwell_s:g} s each, excitation {cfg.stream.excitation_amplitude_v:g} V "
+            f"{f_carrier:g} Hz, reference {cal_tool.ref.key}, force law from {src}")
+    report = fit_positioner(held, constants, f_carrier_hz=f_carrier, info=info_cal, force_law=force_law,
+                            force_law_source=src, coil_temperature_c=opts.coil_temperature_c, description=desc)
+    out = opts.out or Path(f"{board}-calibration.toml")
+    plot = opts.plot or out.with_suffix(".png")
+    save_calibration(report.calibration, out)
+    plot_positioner(report, plot, title=desc.split(": ", 1)[-1])
+    for line in positioner_summary_lines(report):
         print(line, file=display.stream)
     print(f"wrote {out} and {plot}", file=display.stream, flush=True)
     return 0

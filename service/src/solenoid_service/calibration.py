@@ -52,6 +52,7 @@ __all__ = [
     "PositionEstimate",
     "QuadraticCalibration",
     "TableCalibration",
+    "SurfaceCalibration",
     "PositionModel",
     "Calibration",
     "load_calibration",
@@ -60,6 +61,8 @@ __all__ = [
     "loads_calibration",
     "fit_quadratic",
     "fit_table",
+    "SurfaceFit",
+    "fit_surface",
     "AlphaFit",
     "fit_alpha",
     "SaturationFit",
@@ -418,7 +421,178 @@ class TableCalibration:
         return PositionEstimate(x.reshape(shape), good.reshape(shape), dldx.reshape(shape))
 
 
-PositionModel = Union[QuadraticCalibration, TableCalibration]
+# ----------------------------------------------------------------------------- surface
+def _poly2(coef: np.ndarray, s: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``sum_{p, q} coef[p, q] s**p u**q`` by Horner in ``s`` over columns evaluated in ``u``."""
+    q_n = coef.shape[1]
+    col = [np.polynomial.polynomial.polyval(u, coef[p]) for p in range(coef.shape[0])]
+    out = np.zeros(np.broadcast_shapes(np.shape(s), np.shape(u)))
+    for p in range(coef.shape[0] - 1, -1, -1):
+        out = out * s + col[p]
+    del q_n
+    return out
+
+
+def _poly2_ds(coef: np.ndarray, order: int = 1) -> np.ndarray:
+    """Coefficients of ``d^order/ds^order`` of :func:`_poly2`'s polynomial."""
+    c = coef
+    for _ in range(order):
+        if c.shape[0] == 1:
+            return np.zeros((1, coef.shape[1]))
+        c = c[1:] * np.arange(1, c.shape[0])[:, None]
+    return c
+
+
+class SurfaceCalibration:
+    """Position over the whole stroke and current range: ``x(L, |I|)`` and ``L(x, |I|)`` as 2-D polynomials.
+
+    The model a positioner calibration produces (``solenoid-calibrate --positioner``): the mover
+    is moved across the stroke by an external stage while the DC current is held at several
+    levels, so position and current vary independently and the carrier inductance's fall with
+    current (saturation) is measured at every position, not only on the DC-equilibrium path.
+
+    With normalised variables ``l = (L - l_center_h) / l_scale_h``, ``s = (x - x_center_m) /
+    x_scale_m`` and ``u = (I / i_scale_a)**2`` (saturation is even in the current)::
+
+        x(L, I) = sum_{p, q} position_coef[p, q] l**p u**q          (m)
+        L(x, I) = sum_{p, q} inductance_coef[p, q] s**p u**q        (H)
+
+    The first gives the position estimate; the second, fitted to the same points, gives the
+    force law's ``dL/dx = dL/ds / x_scale_m`` and ``d2L/dx2`` in closed form at any ``(x, I)``
+    (polynomial derivatives: cheap enough for the compiled Kalman step, unlike a table's
+    inversion). For the simulated DS-05A degrees (5, 2) and (6, 2) leave ~0.1 um RMS of model
+    error over 0.1-4.9 mm and 0-0.25 A, where the paper's quadratic leaves tens of um.
+
+    Valid region: ``|I| <= i_max_a`` and ``x_min_m <= x <= x_max_m`` (the calibrated box; a
+    polynomial is not trusted outside the data). Construction checks that the two polynomials
+    are inverse to each other on that box within ``consistency_tol_m`` and that ``L(x)`` is
+    strictly monotonic there, so a bad fit cannot load.
+    """
+
+    kind = "surface"
+    _SCALARS = ("l_center_h", "l_scale_h", "x_center_m", "x_scale_m", "i_scale_a", "i_max_a", "x_min_m", "x_max_m")
+    __slots__ = _SCALARS + ("position_coef", "inductance_coef", "_dl1", "_dl2", "_sign")
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"SurfaceCalibration is immutable (cannot set {name!r})")
+
+    def __init__(self, *, l_center_h, l_scale_h, x_center_m, x_scale_m, i_scale_a, i_max_a, x_min_m, x_max_m,
+                 position_coef, inductance_coef, consistency_tol_m: float = 20e-6):
+        owner = "SurfaceCalibration"
+        vals = dict(l_center_h=l_center_h, l_scale_h=l_scale_h, x_center_m=x_center_m, x_scale_m=x_scale_m,
+                    i_scale_a=i_scale_a, i_max_a=i_max_a, x_min_m=x_min_m, x_max_m=x_max_m)
+        for name, v in vals.items():
+            object.__setattr__(self, name, _finite_number(owner, name, v))
+        for name in ("l_scale_h", "x_scale_m", "i_scale_a"):
+            if not getattr(self, name) > 0:
+                raise CalibrationError(f"{owner}.{name}: must be > 0, got {getattr(self, name)!r}", key=name)
+        if not self.i_max_a >= 0:
+            raise CalibrationError(f"{owner}.i_max_a: must be >= 0, got {self.i_max_a!r}", key="i_max_a")
+        if not self.x_min_m < self.x_max_m:
+            raise CalibrationError(f"{owner}: need x_min_m < x_max_m, got {self.x_min_m!r} >= {self.x_max_m!r}",
+                                   key="x_min_m")
+        for name, c in (("position_coef", position_coef), ("inductance_coef", inductance_coef)):
+            try:
+                arr = np.array(c, dtype=np.float64)
+            except (TypeError, ValueError) as err:
+                raise CalibrationError(f"{owner}.{name}: expected a rectangular array of numbers ({err})",
+                                       key=name) from None
+            if arr.ndim != 2 or arr.shape[0] < 2 or arr.shape[1] < 1:
+                raise CalibrationError(f"{owner}.{name}: expected shape (degree + 1 >= 2, current degree + 1 >= 1), "
+                                       f"got {arr.shape}", key=name)
+            if not np.all(np.isfinite(arr)):
+                raise CalibrationError(f"{owner}.{name}: all coefficients must be finite", key=name)
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        dl1, dl2 = _poly2_ds(self.inductance_coef, 1), _poly2_ds(self.inductance_coef, 2)
+        for arr in (dl1, dl2):
+            arr.setflags(write=False)
+        object.__setattr__(self, "_dl1", dl1)
+        object.__setattr__(self, "_dl2", dl2)
+        # Check on the calibrated box: L(x) strictly monotonic, and x(L(x)) = x.
+        xg, ig = np.meshgrid(np.linspace(self.x_min_m, self.x_max_m, 61), np.linspace(0.0, self.i_max_a, 7))
+        slope = self._dl_dx_raw(xg, ig)
+        if not (np.all(slope > 0) or np.all(slope < 0)):
+            raise CalibrationError(f"{owner}.inductance_coef: L(x) is not strictly monotonic on "
+                                   f"[x_min_m, x_max_m] x [0, i_max_a]", key="inductance_coef")
+        object.__setattr__(self, "_sign", 1.0 if slope.flat[0] > 0 else -1.0)
+        err = np.max(np.abs(self._x_raw(self._l_raw(xg, ig), ig) - xg))
+        if not err <= consistency_tol_m:
+            raise CalibrationError(f"{owner}: position_coef and inductance_coef are not inverse to each other "
+                                   f"on the calibrated box (worst |x(L(x)) - x| = {err * 1e6:.1f} um > "
+                                   f"{consistency_tol_m * 1e6:.1f} um)", key="position_coef")
+
+    def __repr__(self) -> str:
+        return (f"SurfaceCalibration(x=[{self.x_min_m * 1e3:.3f}..{self.x_max_m * 1e3:.3f}] mm, "
+                f"|I|<={self.i_max_a:.4g} A, degrees {self.position_coef.shape[0] - 1}/"
+                f"{self.position_coef.shape[1] - 1} and {self.inductance_coef.shape[0] - 1}/"
+                f"{self.inductance_coef.shape[1] - 1})")
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SurfaceCalibration):
+            return NotImplemented
+        return (all(getattr(self, k) == getattr(other, k) for k in self._SCALARS)
+                and np.array_equal(self.position_coef, other.position_coef)
+                and np.array_equal(self.inductance_coef, other.inductance_coef))
+
+    # -- raw polynomials (no range check)
+    def _u(self, i_dc_a):
+        return (np.asarray(0.0 if i_dc_a is None else i_dc_a, dtype=np.float64) / self.i_scale_a) ** 2
+
+    def _x_raw(self, inductance_h, i_dc_a):
+        lh = np.asarray(inductance_h, dtype=np.float64)
+        return _poly2(self.position_coef, (lh - self.l_center_h) / self.l_scale_h, self._u(i_dc_a))
+
+    def _l_raw(self, position_m, i_dc_a):
+        x = np.asarray(position_m, dtype=np.float64)
+        return _poly2(self.inductance_coef, (x - self.x_center_m) / self.x_scale_m, self._u(i_dc_a))
+
+    def _dl_dx_raw(self, position_m, i_dc_a):
+        x = np.asarray(position_m, dtype=np.float64)
+        return _poly2(self._dl1, (x - self.x_center_m) / self.x_scale_m, self._u(i_dc_a)) / self.x_scale_m
+
+    def d2l_dx2_raw(self, position_m, i_dc_a):
+        """``d2L/dx2`` (H/m**2) at ``(x, I)``, no range check (for the force law's stiffness)."""
+        x = np.asarray(position_m, dtype=np.float64)
+        return _poly2(self._dl2, (x - self.x_center_m) / self.x_scale_m, self._u(i_dc_a)) / self.x_scale_m ** 2
+
+    def _inside(self, position_m, i_dc_a):
+        x = np.asarray(position_m, dtype=np.float64)
+        cur = np.abs(np.asarray(0.0 if i_dc_a is None else i_dc_a, dtype=np.float64))
+        with np.errstate(invalid="ignore"):
+            return (x >= self.x_min_m) & (x <= self.x_max_m) & (cur <= self.i_max_a)
+
+    # -- public API (same as QuadraticCalibration)
+    def position_m(self, inductance_h, i_dc_a=None) -> np.ndarray:
+        """Position (m) at inductance (H) and DC current (A); NaN outside the calibrated box."""
+        x = self._x_raw(inductance_h, i_dc_a)
+        return np.where(self._inside(x, i_dc_a), x, np.nan)
+
+    def in_range(self, inductance_h, i_dc_a=None) -> np.ndarray:
+        return np.isfinite(self.position_m(inductance_h, i_dc_a))
+
+    def position_range_m(self, i_dc_a=None) -> tuple[float, float]:
+        """``(x_min_m, x_max_m)``: the box is the same at every current up to ``i_max_a``."""
+        return self.x_min_m, self.x_max_m
+
+    def inductance_h_at(self, position_m, i_dc_a=None) -> np.ndarray:
+        lh = self._l_raw(position_m, i_dc_a)
+        return np.where(self._inside(position_m, i_dc_a), lh, np.nan)
+
+    def dl_dx_h_per_m(self, position_m, i_dc_a=None) -> np.ndarray:
+        """``dL/dx`` (H/m) at ``(x, |I_dc|)`` from ``L(x, I)``; NaN outside the box."""
+        d = self._dl_dx_raw(position_m, i_dc_a)
+        return np.where(self._inside(position_m, i_dc_a), d, np.nan)
+
+    def evaluate(self, inductance_h, i_dc_a=None) -> PositionEstimate:
+        """Position, range flag and ``dL/dx`` from inductance and current in one call."""
+        x = self._x_raw(inductance_h, i_dc_a)
+        ok = self._inside(x, i_dc_a)
+        x = np.where(ok, x, np.nan)
+        return PositionEstimate(x, ok, np.where(ok, self._dl_dx_raw(x, i_dc_a), np.nan))
+
+
+PositionModel = Union[QuadraticCalibration, TableCalibration, SurfaceCalibration]
 
 
 # ----------------------------------------------------------------------------- record
@@ -473,8 +647,9 @@ class Calibration:
                  "temp_coefficient_per_k")
 
     def __post_init__(self) -> None:
-        if not isinstance(self.position, (QuadraticCalibration, TableCalibration)):
-            raise CalibrationError(f"Calibration.position: expected a QuadraticCalibration or TableCalibration, "
+        if not isinstance(self.position, (QuadraticCalibration, TableCalibration, SurfaceCalibration)):
+            raise CalibrationError(f"Calibration.position: expected a QuadraticCalibration, TableCalibration or "
+                                   f"SurfaceCalibration, "
                                    f"got {type(self.position).__name__}", key="position")
         for name in self._NUMERIC:
             object.__setattr__(self, name, _finite_number("Calibration", name, getattr(self, name)))
@@ -525,7 +700,11 @@ class Calibration:
         extrapolation for the observer, not a position estimate.
         """
         i = np.asarray(i_dc_a, dtype=np.float64)
-        dldx = self.position.dl_dx_h_per_m(self._clipped(position_m, i), i)
+        pos = self.position
+        if isinstance(pos, SurfaceCalibration):  # a current beyond the box: dL/dx held at i_max_a
+            dldx = pos._dl_dx_raw(self._clipped(position_m, i), np.clip(i, -pos.i_max_a, pos.i_max_a))
+        else:
+            dldx = pos.dl_dx_h_per_m(self._clipped(position_m, i), i)
         return 0.5 * self.alpha * np.abs(dldx) * i * i
 
     def force_mag_and_stiffness(self, position_m: float, i_dc_a: float) -> tuple[float, float]:
@@ -548,6 +727,15 @@ class Calibration:
                 return float("nan"), float("nan")
             f = 0.5 * self.alpha * i * i / math.sqrt(d)
             g = -self.alpha * pos.a_m_per_h2 * i * i / (d * math.sqrt(d)) if inside else 0.0
+            return f, g
+        if isinstance(pos, SurfaceCalibration):
+            # |dL/dx| and its derivative from L(x, I) in closed form; the law is held at the box's edge.
+            inside = pos.x_min_m <= x <= pos.x_max_m
+            xc = min(max(x, pos.x_min_m), pos.x_max_m)
+            ic = math.copysign(min(abs(i), pos.i_max_a), i)
+            d1 = float(pos._dl_dx_raw(xc, ic))
+            f = 0.5 * self.alpha * abs(d1) * i * i
+            g = 0.5 * self.alpha * math.copysign(1.0, d1) * float(pos.d2l_dx2_raw(xc, ic)) * i * i if inside else 0.0
             return f, g
         return float(self.force_mag_n(x, i)), float(self.magnetic_stiffness_n_per_m(x, i))
 
@@ -573,6 +761,8 @@ _TOP_KEYS = ("alpha", "spring_k_n_per_m", "mass_kg", "x0_m", "r_nominal_ohm", "r
 _TOP_OPTIONAL = ("temp_coefficient_per_k", "description")
 _QUAD_KEYS = ("a_m_per_h2", "b_m_per_h", "c_m", "l_min_h", "l_max_h")
 _TABLE_KEYS = ("inductance_h", "current_a", "position_m")
+_SURFACE_ARRAYS = ("position_coef", "inductance_coef")
+_MODELS = ("quadratic", "table", "surface")
 
 
 def _toml_float(x: float) -> str:
@@ -607,6 +797,18 @@ def dumps_calibration(cal: Calibration) -> str:
         out.append("[quadratic]")
         for key in _QUAD_KEYS:
             out.append(f"{key} = {_toml_float(getattr(pos, key))}")
+    elif isinstance(pos, SurfaceCalibration):
+        out.append("# l = (L - l_center_h)/l_scale_h, s = (x - x_center_m)/x_scale_m, u = (I_dc/i_scale_a)^2;")
+        out.append("# x = sum position_coef[p][q] l^p u^q (m), L = sum inductance_coef[p][q] s^p u^q (H),")
+        out.append("# valid for x_min_m <= x <= x_max_m and |I_dc| <= i_max_a")
+        out.append("[surface]")
+        for key in SurfaceCalibration._SCALARS:
+            out.append(f"{key} = {_toml_float(getattr(pos, key))}")
+        for key in ("position_coef", "inductance_coef"):
+            out.append(f"{key} = [")
+            for row in getattr(pos, key):
+                out.append("    [" + ", ".join(_toml_float(v) for v in row) + "],")
+            out.append("]")
     else:
         out.append("# position_m[j][k] = x at current_a[j] (|I_dc|), inductance_h[k]; nan = not calibrated")
         out.append("[table]")
@@ -622,11 +824,12 @@ def dumps_calibration(cal: Calibration) -> str:
 def save_calibration(cal: Calibration, path: str | os.PathLike) -> None:
     """Write ``cal`` as TOML (atomically: temporary file, then rename).
 
-    The file has top-level keys ``format``, ``version``, ``model`` (``"quadratic"`` or
-    ``"table"``), ``description``, the force-law constants (``alpha``,
-    ``spring_k_n_per_m``, ``mass_kg``, ``x0_m``, ...), and a ``[quadratic]`` table
-    (``a_m_per_h2``, ``b_m_per_h``, ``c_m``, ``l_min_h``, ``l_max_h``) or a ``[table]``
-    table (``inductance_h``, ``current_a``, ``position_m``).
+    The file has top-level keys ``format``, ``version``, ``model`` (``"quadratic"``,
+    ``"table"`` or ``"surface"``), ``description``, the force-law constants (``alpha``,
+    ``spring_k_n_per_m``, ``mass_kg``, ``x0_m``, ...), and one of: a ``[quadratic]`` table
+    (``a_m_per_h2``, ``b_m_per_h``, ``c_m``, ``l_min_h``, ``l_max_h``), a ``[table]``
+    table (``inductance_h``, ``current_a``, ``position_m``), or a ``[surface]`` table
+    (:class:`SurfaceCalibration`'s scalars and its two coefficient arrays).
     """
     path = Path(path)
     text = dumps_calibration(cal)
@@ -662,18 +865,19 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
     except tomllib.TOMLDecodeError as err:
         raise CalibrationError(f"{source}: not valid TOML: {err}") from err
     _check_keys(source, "", data, ("format", "version", "model") + _TOP_KEYS,
-                _TOP_OPTIONAL + ("quadratic", "table"))
+                _TOP_OPTIONAL + _MODELS)
     if data["format"] != CALIBRATION_FORMAT:
         raise CalibrationError(f"{source}: format = {data['format']!r}, expected {CALIBRATION_FORMAT!r}", key="format")
     if data["version"] != CALIBRATION_VERSION or isinstance(data["version"], bool):
         raise CalibrationError(f"{source}: version = {data['version']!r}, only {CALIBRATION_VERSION} is supported",
                                key="version")
     model = data["model"]
-    if model not in ("quadratic", "table"):
-        raise CalibrationError(f"{source}: model = {model!r}, expected 'quadratic' or 'table'", key="model")
-    other = "table" if model == "quadratic" else "quadratic"
-    if other in data:
-        raise CalibrationError(f"{source}: model = {model!r} but a [{other}] table is present", key=other)
+    if model not in _MODELS:
+        raise CalibrationError(f"{source}: model = {model!r}, expected 'quadratic', 'table' or 'surface'",
+                               key="model")
+    for other in _MODELS:
+        if other != model and other in data:
+            raise CalibrationError(f"{source}: model = {model!r} but a [{other}] table is present", key=other)
     if model not in data or not isinstance(data[model], dict):
         raise CalibrationError(f"{source}: model = {model!r} needs a [{model}] table", key=model)
     sec = data[model]
@@ -682,6 +886,19 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
             _check_keys(source, "quadratic.", sec, _QUAD_KEYS)
             vals = {k: _number(source, "quadratic.", k, sec[k]) for k in _QUAD_KEYS}
             pos: PositionModel = QuadraticCalibration(**vals)
+        elif model == "surface":
+            _check_keys(source, "surface.", sec, SurfaceCalibration._SCALARS + _SURFACE_ARRAYS)
+            vals = {k: _number(source, "surface.", k, sec[k]) for k in SurfaceCalibration._SCALARS}
+            for key in _SURFACE_ARRAYS:
+                rows = sec[key]
+                if not isinstance(rows, list) or not rows or not all(isinstance(r, list) for r in rows):
+                    raise CalibrationError(f"{source}: surface.{key}: expected an array of arrays of numbers",
+                                           key=key)
+                arr = [[_number(source, "surface.", key, v) for v in r] for r in rows]
+                if len({len(r) for r in arr}) > 1:
+                    raise CalibrationError(f"{source}: surface.{key}: rows differ in length", key=key)
+                vals[key] = arr
+            pos = SurfaceCalibration(**vals)
         else:
             _check_keys(source, "table.", sec, _TABLE_KEYS)
             grids = {}
@@ -836,6 +1053,89 @@ def fit_table(inductance_h, i_dc_a, position_m, *, inductance_grid_h=None, curre
         raise CalibrationError(f"fit_table: cannot triangulate the calibration points: {err}") from err
     table = np.where(inside.reshape(table.shape), table, np.nan)
     return TableCalibration(lgrid, igrid, table)
+
+
+@dataclass(frozen=True)
+class SurfaceFit:
+    """Result of :func:`fit_surface`: the model and how well it fits its points."""
+
+    model: SurfaceCalibration
+    residual_rms_m: float
+    residual_max_m: float
+    inverse_residual_rms_m: float
+    n_points: int
+    n_rejected: int
+
+
+def _surface_design(s: np.ndarray, u: np.ndarray, deg_s: int, deg_u: int) -> np.ndarray:
+    return np.stack([s ** p * u ** q for p in range(deg_s + 1) for q in range(deg_u + 1)], axis=-1)
+
+
+def fit_surface(inductance_h, i_dc_a, position_m, *, degree_inductance: int = 5, degree_position: int = 6,
+                degree_current_sq: int = 2, reject_sigma: float = 4.0, iterations: int = 3,
+                x_range_m: tuple[float, float] | None = None, i_max_a: float | None = None) -> SurfaceFit:
+    """:class:`SurfaceCalibration` from scattered ``(L, I_dc, x)`` points (a positioner calibration).
+
+    Both polynomials are fitted by linear least squares in the normalised variables (see
+    :class:`SurfaceCalibration`); points further than ``reject_sigma`` robust standard deviations
+    (1.4826 MAD of the position residual) from the fit are dropped and the fit repeated, so a few
+    windows hit by a transient do not bend the surface. The box is the data's: positions
+    ``[min x, max x]`` (or ``x_range_m``) and currents up to the largest ``|I|`` (plus 2 % and
+    1 mA, the current loop's ripple around its top level).
+
+    Raises
+    ------
+    CalibrationError
+        Too few points, fewer distinct current levels than the current degree needs, or a
+        fitted pair that is not monotonic or not mutually inverse on the box.
+    """
+    lh = np.asarray(inductance_h, dtype=np.float64).ravel()
+    cur = np.abs(np.asarray(i_dc_a, dtype=np.float64).ravel())
+    x = np.asarray(position_m, dtype=np.float64).ravel()
+    if not lh.shape == cur.shape == x.shape:
+        raise CalibrationError("fit_surface: inductance_h, i_dc_a and position_m must have the same length")
+    ok = np.isfinite(lh) & np.isfinite(cur) & np.isfinite(x)
+    lh, cur, x = lh[ok], cur[ok], x[ok]
+    n_terms = (max(degree_inductance, degree_position) + 1) * (degree_current_sq + 1)
+    if lh.size < 4 * n_terms:
+        raise CalibrationError(f"fit_surface: need at least {4 * n_terms} finite points, got {lh.size}")
+    levels = np.unique(np.round(cur, 3))
+    if levels.size < degree_current_sq + 1:
+        raise CalibrationError(f"fit_surface: the points hold {levels.size} distinct current level(s) "
+                               f"({', '.join(f'{v * 1e3:.0f} mA' for v in levels)}); a current degree of "
+                               f"{degree_current_sq} needs at least {degree_current_sq + 1}")
+    l_c, l_s = 0.5 * (lh.max() + lh.min()), 0.5 * (lh.max() - lh.min())
+    x_c, x_s = 0.5 * (x.max() + x.min()), 0.5 * (x.max() - x.min())
+    i_s = float(cur.max())
+    if not (l_s > 0 and x_s > 0 and i_s > 0):
+        raise CalibrationError("fit_surface: the points do not span a range of inductance, position and current")
+    u = (cur / i_s) ** 2
+    a_fwd = _surface_design((lh - l_c) / l_s, u, degree_inductance, degree_current_sq)
+    a_inv = _surface_design((x - x_c) / x_s, u, degree_position, degree_current_sq)
+    keep = np.ones(x.size, dtype=bool)
+    for _ in range(max(1, int(iterations))):
+        c_fwd, *_ = np.linalg.lstsq(a_fwd[keep], x[keep], rcond=None)
+        r = a_fwd @ c_fwd - x
+        sigma = 1.4826 * np.median(np.abs(r[keep] - np.median(r[keep])))
+        new_keep = np.abs(r) <= reject_sigma * max(sigma, 1e-9)
+        if np.array_equal(new_keep, keep) or new_keep.sum() < 4 * n_terms:
+            break
+        keep = new_keep
+    c_fwd, *_ = np.linalg.lstsq(a_fwd[keep], x[keep], rcond=None)
+    c_inv, *_ = np.linalg.lstsq(a_inv[keep], lh[keep], rcond=None)
+    r = (a_fwd @ c_fwd - x)[keep]
+    lo, hi = (float(x[keep].min()), float(x[keep].max())) if x_range_m is None else map(float, x_range_m)
+    model = SurfaceCalibration(
+        l_center_h=l_c, l_scale_h=l_s, x_center_m=x_c, x_scale_m=x_s, i_scale_a=i_s,
+        i_max_a=float(i_s * 1.02 + 1e-3) if i_max_a is None else float(i_max_a), x_min_m=lo, x_max_m=hi,
+        position_coef=c_fwd.reshape(degree_inductance + 1, degree_current_sq + 1),
+        inductance_coef=c_inv.reshape(degree_position + 1, degree_current_sq + 1))
+    # The inverse's residual in position units: L error divided by the local slope.
+    l_err = (a_inv @ c_inv - lh)[keep]
+    slope = model._dl_dx_raw(x[keep], cur[keep])
+    inv_rms = float(np.sqrt(np.mean((l_err / slope) ** 2)))
+    return SurfaceFit(model, float(np.sqrt(np.mean(r ** 2))), float(np.max(np.abs(r))), inv_rms,
+                      int(keep.sum()), int((~keep).sum()))
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from typing import Protocol
 import numpy as np
 from scipy.linalg import expm
 
-from .calibration import Calibration, QuadraticCalibration
+from .calibration import Calibration, QuadraticCalibration, SurfaceCalibration
 from .errors import ConfigError
 
 __all__ = ["Estimate", "EstimateBatch", "update_batch", "Estimator", "DirectEstimator", "KalmanEstimator", "ESTIMATORS", "make_estimator",
@@ -373,10 +373,10 @@ class KalmanEstimator:
         self.covariance: np.ndarray | None = None
         self._i_last = 0.0
 
-    # -- compiled batch path (quadratic position model only: its force law has a closed form)
+    # -- compiled batch path (quadratic and surface position models: their force laws have closed forms)
     @property
     def compiled_ok(self) -> bool:
-        return isinstance(self.calibration.position, QuadraticCalibration)
+        return isinstance(self.calibration.position, (QuadraticCalibration, SurfaceCalibration))
 
     def _kernel_params(self) -> np.ndarray:
         from . import _kf_kernel as K
@@ -388,7 +388,14 @@ class KalmanEstimator:
             lo, hi = pos.position_range_m()
             p = np.zeros(K.N_PARAMS)
             p[K.P_M], p[K.P_K], p[K.P_X0], p[K.P_ALPHA] = cal.mass_kg, cal.spring_k_n_per_m, cal.x0_m, cal.alpha
-            p[K.P_A], p[K.P_B], p[K.P_C] = pos.a_m_per_h2, pos.b_m_per_h, pos.c_m
+            if isinstance(pos, SurfaceCalibration):
+                p[K.P_MODEL] = K.MODEL_SURFACE
+                p[K.P_XC], p[K.P_XS], p[K.P_IS], p[K.P_IMAX] = pos.x_center_m, pos.x_scale_m, pos.i_scale_a, pos.i_max_a
+                self._kcoef = np.ascontiguousarray(pos.inductance_coef, dtype=np.float64)
+            else:
+                p[K.P_MODEL] = K.MODEL_QUADRATIC
+                p[K.P_A], p[K.P_B], p[K.P_C] = pos.a_m_per_h2, pos.b_m_per_h, pos.c_m
+                self._kcoef = np.zeros((2, 1))
             p[K.P_LO], p[K.P_HI] = lo, hi
             p[K.P_QA], p[K.P_QF], p[K.P_R] = self.qc[1, 1], self.qc[2, 2], self.r
             p[K.P_P0V], p[K.P_P0F] = self._p0_v, self._p0_f
@@ -412,7 +419,7 @@ class KalmanEstimator:
         meta = np.array([self._t if self._t is not None else 0.0, self._i_last, 0.0 if self.state is None else 1.0])
         j = 0
         while j < n:
-            done = K.kf_batch(self._kernel_params(), state, cov, meta, t[j:], x[j:], i[j:], valid[j:], t_rep[j:],
+            done = K.kf_batch(self._kernel_params(), self._kcoef, state, cov, meta, t[j:], x[j:], i[j:], valid[j:], t_rep[j:],
                               out[j:], K.GL_NODES, K.GL_WEIGHTS)
             self._t = float(meta[K.M_T]) if meta[K.M_INIT] else None
             self._i_last = float(meta[K.M_I])
