@@ -193,3 +193,43 @@ def test_fit_points_refuses_a_sweep_that_did_not_move_the_mover():
            for k in range(7)]
     with pytest.raises(CalibrationError, match="hardly moved"):
         fit_points(pts, CONSTANTS, info=None, f_carrier_hz=1000.0)
+
+
+def test_first_drive_starts_eq18_above_its_current_threshold():
+    from solenoid_service.calibrate import first_drive
+    from solenoid_service.config import parse_config
+
+    imp = parse_config({"estimation": {"inductance_method": "impedance"}})
+    eq18 = parse_config({"estimation": {"inductance_method": "eq18", "min_idc_a": 0.015}})
+    assert first_drive(imp, "current", 20.0) == 0.0
+    assert first_drive(eq18, "current", 20.0) == pytest.approx(0.03)  # twice min_idc_a
+    assert first_drive(eq18, "voltage", 20.0) == pytest.approx(0.6)  # the same current through R
+
+
+def test_positioner_fit_finds_the_clock_lag_and_the_surface():
+    """Synthetic positioner data: a stage sine, estimates stamped 1.7 ms late, three held currents."""
+    from solenoid_service.calibrate import PositionerLevel, fit_positioner
+
+    a, b, c = 33.5, -1.56, 0.0178
+
+    def l_of(x, i):  # the paper's curve, falling 4 % at 0.2 A
+        return (-b - np.sqrt(b * b - 4 * a * (c - x))) / (2 * a) * (1 - 0.04 * (i / 0.2) ** 2)
+
+    rng = np.random.default_rng(2)
+    levels = []
+    for k, i_a in enumerate((0.0, 0.1, 0.2)):
+        t_ref = (np.arange(4000) * 0.5e-3 + 2.0 * k) * 1e9  # reference at 2 kS/s, 2 s per level
+        x_ref = 2.5e-3 + 2.2e-3 * np.sin(2 * np.pi * 0.5 * t_ref / 1e9)
+        t_est = t_ref[10:-10:2]  # estimates at 1 kS/s, within the reference's span
+        x_true = np.interp(t_est - 1.7e6, t_ref, x_ref)  # an estimate stamped t describes t - 1.7 ms
+        lh = l_of(x_true, i_a) + rng.normal(0, 2e-6, t_est.size)
+        levels.append(PositionerLevel(i_a, t_est.astype(np.int64), lh, np.full(t_est.size, i_a),
+                                      t_ref.astype(np.int64), x_ref))
+    const = BoardConstants(50.0, 4.8e-3, 3e-3, 4.55, 20.0, 20.0, 0.0, 5e-3)
+    rep = fit_positioner(levels, const, f_carrier_hz=1000.0)
+    assert rep.lag_s == pytest.approx(-1.7e-3, abs=0.05e-3)
+    xs = np.linspace(0.5e-3, 4.5e-3, 9)
+    for i_a in (0.05, 0.15):  # currents between the held levels
+        err = rep.model.position_m(l_of(xs, i_a), i_a) - xs
+        assert np.max(np.abs(err)) < 3e-6
+    assert rep.calibration.alpha == 4.55 and rep.force_law_source == "INFO"

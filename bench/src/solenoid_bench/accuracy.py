@@ -771,15 +771,10 @@ def _calibration_slopes(ctx: Ctx, x_m: float) -> dict:
         if not path:
             continue
         cal = load_calibration(path)
-        # invert x(L) along the table row at this current (fine grid; the table is monotonic in L)
-        lg = np.linspace(cal.position.inductance_h[0], cal.position.inductance_h[-1], 4001) \
-            if hasattr(cal.position, "inductance_h") else np.linspace(cal.position.l_min_h, cal.position.l_max_h, 4001)
-        xg = cal.position.position_m(lg, np.full(lg.shape, STATIC_CURRENT_A))
-        ok = np.isfinite(xg)
-        lh = float(lg[ok][np.argmin(np.abs(xg[ok] - x_m))])
-        dl = 1e-6
-        x1, x2 = cal.position.position_m(np.array([lh - dl, lh + dl]), np.full(2, STATIC_CURRENT_A))
-        out[v.name] = {"inductance_h": lh, "dx_dl_m_per_h": float((x2 - x1) / (2 * dl))}
+        # every position model inverts itself and gives dL/dx at (x, I)
+        lh = float(cal.position.inductance_h_at(x_m, STATIC_CURRENT_A))
+        dldx = float(cal.position.dl_dx_h_per_m(x_m, STATIC_CURRENT_A))
+        out[v.name] = {"inductance_h": lh, "dx_dl_m_per_h": 1.0 / dldx}
     return out
 
 

@@ -215,103 +215,129 @@ def tool_plan(short: bool) -> list[str]:
     return ["--steps", "4", "--settle-s", "0.6", "--average-s", "0.4"] if short else []
 
 
+def positioner_plan(short: bool) -> dict:
+    """The stage (the simulator's ``shaker`` scenario, slow and over the whole stroke) and the tool's levels."""
+    f = 0.5 if short else 0.2
+    return {"stage": {"center_m": 2.5e-3, "amplitude_m": 2.3e-3, "frequency_hz": f},
+            "args": ["--positioner", "--steps", "2" if short else "5", "--max-current-a", "0.25",
+                     "--dwell-s", f"{1.0 / f:g}", "--settle-s", "0.3"]}
+
+
+def _run_tool_once(rig, group, sim_flags, cfg: Path, port: int, name: str, extra_sim: list[str], args: list[str],
+                   log) -> tuple[int, str]:
+    """One ``solenoid-calibrate`` run against a fresh simulator (one retry when a loaded host starved it)."""
+    import subprocess
+
+    from .rig import BIN
+    from .runs import NODE, SERIAL_BASE
+
+    cmd = [str(BIN / "solenoid-calibrate"), "--config", str(cfg), "--board", f"sn{SERIAL_BASE + NODE}",
+           "--reference-connect", f"tcp/127.0.0.1:{port}", "--online-timeout-s", "30", *args]
+    text, rc = "", 1
+    for attempt in range(2):
+        sim = rig.start_sim(group, "--watchdog-ms", "0", "--zenoh-listen", f"tcp/127.0.0.1:{port}", *extra_sim,
+                            *sim_flags, nodes=(NODE,), serial_base=SERIAL_BASE, name=f"sim-{name}-{attempt}")
+        try:
+            p = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
+        finally:
+            rig.stop(sim)
+        text, rc = p.stdout + p.stderr, p.returncode
+        (rig.workdir / f"{name}.out").write_text(text)
+        if rc == 0 or attempt == 1:
+            break
+        first = next((ln for ln in text.splitlines() if ln.startswith("solenoid-calibrate:")), "")
+        log(f"  solenoid-calibrate ({name}) failed ({first.strip()}); trying once more")
+    return rc, text
+
+
 def run_tool(rig, group, sim_flags, tag: str, short: bool, out_dir: Path, log=print,
              methods=("impedance", "eq18")) -> tuple[dict, Result]:
-    """``solenoid-calibrate`` once per inductance method, each against a fresh simulator."""
-    import subprocess
+    """``solenoid-calibrate`` per inductance method, as a user with a calibration stage would run it.
+
+    1. ``--positioner``: the simulator's slow full-stroke ``shaker`` stands in for the stage (and its
+       truth for the laser sensor); the tool holds currents 0..0.25 A and fits the surface
+       ``x(L, I)`` over the whole stroke.
+    2. The free-mover sweep with ``--position-model`` (that surface), which fits ``alpha`` and ``x0``.
+    Each run against a fresh (cold) simulator.
+    """
     import time as _time
 
     from solenoid_service.calibration import load_calibration
 
-    from .rig import BIN, can_table
-    from .runs import NODE, SERIAL_BASE
+    from .rig import can_table
 
+    pp = positioner_plan(short)
     res = Result(name=f"calibration_{tag}", title=f"Calibration with solenoid-calibrate (non-idealities {tag})",
                  paper="Sect. 5, Fig. 4 (x(L)), Fig. 5 (alpha), Table 1", mode="short" if short else "full")
-    res.settings = {"procedure": "solenoid-calibrate (the project's tool), one run per inductance method",
-                    "sim_flags": list(sim_flags), "tool_args": tool_plan(short),
+    res.settings = {"procedure": "solenoid-calibrate (the project's tool) per inductance method: --positioner "
+                                 "on a slow full-stroke stage, then the free-mover sweep with --position-model",
+                    "sim_flags": list(sim_flags), "tool_args": tool_plan(short), "positioner": pp,
                     "reference": "the simulator's ground truth (TRUTH v1) standing in for the laser sensor"}
     files: dict[str, Path] = {}
     for k, method in enumerate(methods):
         port = TOOL_PORT + k
-        if short and method == "eq18":
-            # The tool cannot start an Eq. 18 calibration (no estimate at I_dc = 0; see the full run's
-            # record); the smoke mode does not spend its time showing that again.
-            res.note("eq18 (short mode): calibrated by the bench's DC sweep without trying solenoid-calibrate")
-            files[method] = dc_sweep(rig, group, sim_flags, tag, short, out_dir, method, log, res)
-            continue
         cfg = rig.workdir / f"calibrate-{tag}-{method}.toml"
         cfg.write_text("\n".join([
             "[service]", f'name = "bench-calibrate-{method}"', 'log_level = "warning"',
             *can_table(group),
             "[zenoh]", "listen = []", "connect = []", "multicast_scouting = false",
             "[estimation]", f'inductance_method = "{method}"']) + "\n")
-        sim = rig.start_sim(group, "--watchdog-ms", "0", "--zenoh-listen", f"tcp/127.0.0.1:{port}", *sim_flags,
-                            nodes=(NODE,), serial_base=SERIAL_BASE, name=f"sim-calibrate-{tag}-{method}")
+        surf = out_dir / f"calibration_{tag}_{method}_surface.toml"
         out = out_dir / f"calibration_{tag}_{method}.toml"
         png = out_dir / f"calibration_{tag}_{method}.png"
-        cmd = [str(BIN / "solenoid-calibrate"), "--config", str(cfg), "--board", f"sn{SERIAL_BASE + NODE}",
-               "--reference-connect", f"tcp/127.0.0.1:{port}", "--out", str(out), "--plot", str(png),
-               "--online-timeout-s", "30", *tool_plan(short)]
-        log(f"calibration {tag}: solenoid-calibrate, inductance method {method}")
+        stage = [a for key, val in pp["stage"].items() for a in ("--set", f"{key}={val}")]
+        log(f"calibration {tag}: solenoid-calibrate --positioner, inductance method {method}")
         t0 = _time.monotonic()
-        for attempt in range(2):
-            try:
-                p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-            finally:
-                rig.stop(sim)
-            text = p.stdout + p.stderr
-            # A shared, loaded machine can starve the tool (keep-alives late, board "offline"); one more try.
-            # Eq. 18 fails for a reason of its own (no estimate at I_dc = 0): no retry for that.
-            if p.returncode == 0 or attempt == 1 or "valid estimates" in text:
-                break
-            first = next((ln for ln in text.splitlines() if ln.startswith("solenoid-calibrate:")), "")
-            log(f"  solenoid-calibrate ({method}) failed ({first.strip()}); trying once more")
-            sim = rig.start_sim(group, "--watchdog-ms", "0", "--zenoh-listen", f"tcp/127.0.0.1:{port}", *sim_flags,
-                                nodes=(NODE,), serial_base=SERIAL_BASE, name=f"sim-calibrate-{tag}-{method}-2")
-        (rig.workdir / f"calibrate-{tag}-{method}.out").write_text(text)
-        if p.returncode != 0 or not out.exists():
-            first = next((ln for ln in text.splitlines() if ln.startswith("solenoid-calibrate:")), text[-300:])
-            if method != "eq18":
-                raise RuntimeError(f"solenoid-calibrate ({method}) failed with exit {p.returncode}:\n{text[-3000:]}")
-            # Eq. 18 has no estimate at I_dc = 0, where the tool starts; fit the same way (DC sweep,
-            # Eq. 20, alpha) from the service's own estimates instead, and say so.
-            log(f"  solenoid-calibrate failed for eq18 ({first.strip()}); bench DC sweep with fit_quadratic instead")
-            res.note(f"eq18: solenoid-calibrate failed ({first.strip()}); calibrated by the bench's DC sweep "
-                     f"(same procedure: current staircase up and down, fit_quadratic, fit_alpha with x0)")
-            res.goal("solenoid-calibrate works with inductance_method eq18", 0.0, "bool",
-                     "the tool calibrates with either inductance method", False, nonideal=tag,
-                     limited_by=first.strip())
-            out = dc_sweep(rig, group, sim_flags, tag, short, out_dir, method, log, res)
-            files[method] = out
-            continue
-        log(f"  done in {_time.monotonic() - t0:.0f} s: " + "; ".join(
-            ln.strip() for ln in text.splitlines() if ln.startswith(("model written", "  residual", "alpha"))))
+        rc, text_p = _run_tool_once(rig, group, sim_flags, cfg, port, f"calibrate-positioner-{tag}-{method}",
+                                    ["--scenario", "shaker", *stage], [*pp["args"], "--out", str(surf)], log)
+        tags = {"method": method, "nonideal": tag}
+        if rc != 0 or not surf.exists():
+            raise RuntimeError(f"solenoid-calibrate --positioner ({method}) failed with exit {rc}:\n{text_p[-3000:]}")
+        log(f"calibration {tag}: solenoid-calibrate sweep with --position-model, inductance method {method}")
+        rc, text = _run_tool_once(rig, group, sim_flags, cfg, port, f"calibrate-{tag}-{method}", [],
+                                  [*tool_plan(short), "--position-model", str(surf), "--out", str(out),
+                                   "--plot", str(png)], log)
+        res.goal("solenoid-calibrate works with inductance_method eq18" if method == "eq18"
+                 else "solenoid-calibrate works with inductance_method impedance", float(rc == 0), "bool",
+                 "the tool calibrates with either inductance method", rc == 0, nonideal=tag,
+                 **({} if rc == 0 else {"limited_by": next((ln for ln in text.splitlines()
+                                                            if ln.startswith("solenoid-calibrate:")), text[-200:])}))
+        if rc != 0 or not out.exists():
+            raise RuntimeError(f"solenoid-calibrate ({method}) failed with exit {rc}:\n{text[-3000:]}")
+        log(f"  done in {_time.monotonic() - t0:.0f} s")
         cal = load_calibration(out)
         files[method] = out
-        tags = {"method": method, "nonideal": tag}
-        kind = cal.position.kind
-        res.add("model", kind, "", "model the tool wrote", **tags)
+        res.add("model", cal.position.kind, "", "model the tool wrote", **tags)
         res.add("alpha", cal.alpha, "1", "fitted force coefficient", **tags)
         res.add("x0", cal.x0_m * 1e3, "mm", "fitted rest gap", **tags)
-        lo, hi = cal.position.position_range_m(0.05 if method == "eq18" else 0.0)
+        lo, hi = cal.position.position_range_m(0.05)
         res.add("range_min", float(np.nanmin(lo)) * 1e3, "mm", "calibrated position range, low end", **tags)
         res.add("range_max", float(np.nanmax(hi)) * 1e3, "mm", "calibrated position range, high end", **tags)
-        for ln in text.splitlines():
-            m = re.search(r"residual ([0-9.]+) um RMS", ln)
-            if m and ln.strip().startswith("residual"):
-                res.add("quadratic_residual_rms", float(m.group(1)), "um", "the tool's quadratic fit residual", **tags)
-            m = re.search(r"table x\(L, \|I_dc\|\).*residual ([0-9.]+) um RMS", ln)
+        for ln in text_p.splitlines():
+            m = re.search(r"residual RMS ([0-9.]+) um", ln)
             if m:
-                res.add("table_residual_rms", float(m.group(1)), "um", "the tool's table fit residual", **tags)
+                res.add("surface_residual_rms", float(m.group(1)), "um",
+                        "the positioner fit's per-cycle residual (one cycle's noise included)", **tags)
+            m = re.search(r"reference lag (-?[0-9.]+) ms", ln)
+            if m:
+                res.add("reference_lag", float(m.group(1)), "ms",
+                        "estimate instants vs the reference (found by the positioner fit)", **tags)
             m = re.search(r"INFO quadratic on the same points: ([0-9.]+) um RMS", ln)
             if m:
                 res.add("plug_and_play_error_rms", float(m.group(1)), "um",
-                        "the board's stored quadratic (INFO) on the sweep points", **tags)
-        res.note(f"{method}: " + " | ".join(ln.strip() for ln in text.splitlines() if ln.strip()
-                                            and not ln.startswith("wrote")))
-        if png.exists():
-            res.pngs.append(png.name)
+                        "the board's stored quadratic (INFO) over the stage's stroke", **tags)
+        for ln in text.splitlines():
+            m = re.search(r"residual ([0-9.]+) um RMS", ln)
+            if m and ln.strip().startswith("residual"):
+                res.add("quadratic_residual_rms", float(m.group(1)), "um",
+                        "the sweep's own quadratic fit residual (on the DC-equilibrium path)", **tags)
+        res.note(f"{method} positioner: " + " | ".join(ln.strip() for ln in text_p.splitlines() if ln.strip()
+                                                       and ln.startswith(("positioner", "  "))))
+        res.note(f"{method} sweep: " + " | ".join(ln.strip() for ln in text.splitlines() if ln.strip()
+                                                  and not ln.startswith("wrote")))
+        for pth in (png, surf.with_suffix(".png")):
+            if pth.exists():
+                res.pngs.append(pth.name)
     res.settings["files"] = {m: pth.name for m, pth in files.items()}
     return files, res
 
@@ -334,66 +360,3 @@ def rest_points(path: Path, currents_a=np.linspace(0.04, 0.14, 11)) -> dict:
             out_i.append(float(i))
             out_x.append(float(xs[j] - f[j] * (xs[j + 1] - xs[j]) / (f[j + 1] - f[j])))
     return {"current_a": out_i, "position_m": out_x}
-
-
-def dc_sweep(rig, group, sim_flags, tag: str, short: bool, out_dir: Path, method: str, log, res: Result) -> Path:
-    """The tool's procedure done by the bench: DC staircase up and down on the free mover, the
-    service's per-cycle inductance (direct estimator, INFO calibration) and the truth position
-    averaged per level, ``fit_quadratic`` (Eq. 20) and ``fit_alpha`` (with ``x0``)."""
-    from solenoid_service.calibration import QuadraticCalibration, fit_quadratic
-
-    bench = Bench(rig, group, variants=[Variant(method, "direct")], sim_flags=tuple(sim_flags), log=log)
-    bench.start_services()
-    steps = 4 if short else 8
-    top = 0.124
-    levels = [top * k / steps for k in range(steps + 1)]
-    levels = levels + levels[-2::-1]
-    step_s, avg_s = (1.2, 0.4) if short else (1.5, 0.5)
-    info: dict = {}
-    try:
-        data = bench.run(f"cal-dc-{tag}-{method}", scenario=None, current_a=levels[0], settle_s=0.0,
-                         dwell_s=len(levels) * step_s, schedule=[(k * step_s, i) for k, i in enumerate(levels) if k],
-                         on_online=lambda b: info.update(_info_calibration(b)))
-    finally:
-        bench.stop_services()
-    v = bench.variants[0].name
-    L, I, X = [], [], []
-    for k, _ in enumerate(levels):
-        lo, hi = data.segment((k + 1) * step_s - avg_s, (k + 1) * step_s)
-        st = data.est_range(v, lo, hi, valid_only=False)
-        st = st[np.isfinite(st["inductance_h"]) & ((st["flags"] & _BAD) == 0)]
-        tr = data.truth_range(lo, hi)
-        if len(st) < 0.3 * avg_s * 1000 or len(tr["t_ns"]) == 0:
-            continue
-        L.append(float(np.mean(st["inductance_h"])))
-        I.append(float(np.mean(tr["current_a"])))
-        X.append(float(np.mean(tr["position_m"])))
-    L, I, X = map(np.asarray, (L, I, X))
-    keep = X > 0.1e-3  # not on the end stop
-    q = fit_quadratic(L[keep], X[keep])
-    q = QuadraticCalibration(q.a_m_per_h2, q.b_m_per_h, q.c_m, float(L[keep].min()) * 0.998,
-                             float(L[keep].max()) * 1.002)
-    resid = q.position_m(L[keep], extrapolate=True) - X[keep]
-    zero = np.abs(I) < 1e-3
-    x0_start = float(np.mean(X[zero])) if zero.any() else info["x0_m"]
-    use = keep & (np.abs(I) > 1e-3)
-    af = fit_alpha(I[use], X[use], q, info["spring_k_n_per_m"], x0_start, fit_x0=int(use.sum()) >= 4)
-    cal = Calibration(position=q, alpha=af.alpha, spring_k_n_per_m=info["spring_k_n_per_m"], mass_kg=info["mass_kg"],
-                      x0_m=af.x0_m, r_nominal_ohm=info["r_nominal_ohm"], r_reference_c=info["r_reference_c"],
-                      stroke_min_m=info["stroke_min_m"], stroke_max_m=info["stroke_max_m"],
-                      cal_frequency_hz=info["cal_frequency_hz"],
-                      description=f"solenoid-bench DC sweep ({method}, non-idealities {tag}): {len(levels)} levels "
-                                  f"0..{top * 1e3:.0f} mA up and down, fit_quadratic, fit_alpha with x0")
-    out = out_dir / f"calibration_{tag}_{method}.toml"
-    save_calibration(cal, out)
-    tags = {"method": method, "nonideal": tag}
-    res.add("model", "quadratic", "", "bench DC sweep (the tool's procedure)", **tags)
-    res.add("alpha", af.alpha, "1", "fitted force coefficient", **tags)
-    res.add("x0", af.x0_m * 1e3, "mm", "fitted rest gap", **tags)
-    res.add("quadratic_residual_rms", rms(resid) * 1e6, "um", "fit residual over the levels", **tags)
-    lo_x, hi_x = q.position_range_m()
-    res.add("range_min", lo_x * 1e3, "mm", "calibrated position range, low end", **tags)
-    res.add("range_max", hi_x * 1e3, "mm", "calibrated position range, high end", **tags)
-    log(f"  eq18 DC sweep: {int(keep.sum())} levels, residual {rms(resid) * 1e6:.2f} um, alpha {af.alpha:.3f}, "
-        f"x0 {af.x0_m * 1e3:.3f} mm")
-    return out

@@ -79,7 +79,7 @@ from solenoid_protocol.payloads import StateFlags, board_name, truth_key
 
 from . import __version__
 from .calibration import (AlphaFit, Calibration, PositionModel, QuadraticCalibration, SaturationFit,
-                          SurfaceCalibration, SurfaceFit, TableCalibration, fit_alpha, fit_quadratic,
+                          SurfaceFit, TableCalibration, fit_alpha, fit_quadratic,
                           fit_quadratic_saturating, fit_saturation, fit_surface, load_calibration,
                           save_calibration, saturation_table)
 from .config import ServiceConfig, load_config
@@ -160,6 +160,14 @@ class SweepPlan:
     @property
     def unit(self) -> str:
         return "A" if self.mode == "current" else "V"
+
+
+def first_drive(cfg: ServiceConfig, mode: str, r_nominal_ohm: float) -> float:
+    """The lowest drive that yields estimates: 0, or for Eq. 18 twice ``estimation.min_idc_a`` (A or V)."""
+    if cfg.estimation.inductance_method != "eq18":
+        return 0.0
+    i_a = max(2.0 * cfg.estimation.min_idc_a, 0.02)
+    return i_a if mode == "current" else i_a * r_nominal_ohm
 
 
 def sweep_plan(mode: str, maximum: float, steps: int, *, settle_s: float, average_s: float,
@@ -667,7 +675,6 @@ def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants,
     lv = tuple(levels)
     if not lv:
         raise CalibrationError("no positioner levels measured")
-    t = np.concatenate([v.t_ns for v in lv]).astype(np.int64)
     lh = np.concatenate([v.inductance_h for v in lv])
     cur = np.concatenate([v.current_a for v in lv])
 
@@ -1316,7 +1323,10 @@ class Calibrator:
         self.command("excitation", {"amplitude_v": s.excitation_amplitude_v,
                                     "frequency_hz": s.excitation_frequency_hz})
         self.command("stream", {"action": "start"})
-        self.set_drive(0.0)
+        # Eq. 18 divides by I_dc: at zero drive there is no estimate to wait for, so start at the
+        # smallest current it measures (the sweep's zero levels are then dropped, with a warning).
+        self.set_drive(first_drive(self.cfg, self.opts.mode,
+                                   self.sess.info.calibration.r_nominal_ohm if self.sess.info else 20.0))
         c = self.collector
 
         def healthy():
@@ -1806,7 +1816,8 @@ def _run_positioner(cal_tool: "Calibrator", cfg: ServiceConfig, opts: Options, d
     sess = cal_tool.sess
     force_law = load_calibration(opts.force_law) if opts.force_law is not None else None
     maximum = opts.maximum if opts.maximum is not None else POSITIONER_MAX_FRACTION * cfg.limits.current_a_max
-    levels = [maximum * k / opts.steps for k in range(opts.steps + 1)]
+    lowest = first_drive(cfg, "current", constants.r_nominal_ohm)  # Eq. 18: none at I_dc = 0
+    levels = [lowest + (maximum - lowest) * k / opts.steps for k in range(opts.steps + 1)]
     f_carrier = float(cfg.stream.excitation_frequency_hz)
     duration_s = len(levels) * (opts.ramp_s + opts.settle_s + opts.dwell_s)
     display.info(f"board {sess.name} (serial {sess.serial}, node {sess.node}) online; excitation "
