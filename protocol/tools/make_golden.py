@@ -86,7 +86,8 @@ VECTORS: list[tuple[str, int, codec.Message]] = [
             255)),
     ("booting", 0, Status(1, BoardState.BOOTING, DriveMode.OFF, 0, 0.0, 0.0, 0.0, 0, 0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0)),
     ("identity", 1, InfoIdentity(3, 1, 1, 2, 3, 12, 20, 1001, 200000, 20000, 3.0, 1000.0)),
-    ("ADC scaling of a 12-bit front end", 1, InfoScaling(0.0064453125, 2048.0, 0.000244140625, 2048.0, 12.0, 0.5, 2e-05)),
+    ("ADC scaling of a 12-bit front end", 1, InfoScaling(0.0064453125, 2048.0, 0.000244140625, 2048.0, 12.0, 0.5, 2e-05,
+                                                                  0.00038)),
     # Table 1 of Nagai et al. (2016) in SI: a = 0.0335 mm/mH^2 = 33.5 m/H^2,
     # b = -1.56 mm/mH = -1.56 m/H, c = 17.8 mm = 0.0178 m; alpha = 4.55; k = 50 N/m;
     # m = 4.80 g; R = 20 ohm. Stroke 0..5 mm is L = 20.0..10.6 mH on that curve.

@@ -11,7 +11,8 @@ import scipy.signal
 from fakes import FakeHardware
 
 from solenoid_protocol import codec
-from solenoid_sim.board import Board, Decimator, allowed_stream_rates, check_stream_rate, design_decimation_filter
+from solenoid_sim.board import (PASSBAND_FRACTION, Board, Decimator, allowed_stream_rates, check_stream_rate,
+                                design_decimation_filter)
 
 FS_ADC = 200_000
 
@@ -25,17 +26,19 @@ def test_fir_is_linear_phase_with_60_db_at_the_new_nyquist(decimation):
     w, resp = scipy.signal.freqz(h, worN=1 << 15, fs=FS_ADC)
     mag_db = 20 * np.log10(np.maximum(np.abs(resp), 1e-12))
     assert mag_db[w >= 0.5 * fs_out].max() <= -60.0
-    passband = mag_db[w <= 0.4 * fs_out]
+    passband = mag_db[w <= PASSBAND_FRACTION * fs_out]
     assert np.abs(passband).max() < 0.01  # dB
 
 
 def test_fir_for_20ks_has_the_documented_edges():
     h = design_decimation_filter(10, FS_ADC)
-    w, resp = scipy.signal.freqz(h, worN=[1000.0, 8000.0, 10000.0], fs=FS_ADC)
+    w, resp = scipy.signal.freqz(h, worN=[1000.0, 3000.0, 5000.0, 10000.0], fs=FS_ADC)
     mag = np.abs(resp)
     assert mag[0] == pytest.approx(1.0, abs=1e-3)  # the 1 kHz carrier passes at unit gain
-    assert mag[1] == pytest.approx(1.0, abs=1e-3)  # passband edge 8 kHz
-    assert mag[2] < 1e-3  # 10 kHz, the new Nyquist: >= 60 dB down
+    assert mag[1] == pytest.approx(1.0, abs=1e-3)  # its 3rd harmonic, the highest the host fits
+    assert mag[2] == pytest.approx(1.0, abs=1e-3)  # passband edge 5 kHz
+    assert mag[3] < 1e-3  # 10 kHz, the new Nyquist: >= 60 dB down
+    assert (h.size - 1) // 2 / FS_ADC < 0.4e-3  # group delay: what every sample waits before it is sent
 
 
 def _push_in_chunks(dec: Decimator, x: np.ndarray, chunks: list[int]) -> tuple[int, np.ndarray]:
@@ -50,7 +53,7 @@ def _push_in_chunks(dec: Decimator, x: np.ndarray, chunks: list[int]) -> tuple[i
     return k0, np.concatenate(outs, axis=1)
 
 
-@pytest.mark.parametrize("decimation, f_hz", [(10, 1000.0), (10, 7000.0), (5, 3000.0), (40, 1000.0)])
+@pytest.mark.parametrize("decimation, f_hz", [(10, 1000.0), (10, 4500.0), (5, 3000.0), (40, 1000.0)])
 def test_decimated_sinusoid_has_unit_gain_and_zero_phase(decimation, f_hz):
     fs = FS_ADC / decimation
     n = 40000
@@ -122,3 +125,17 @@ def test_board_stream_of_known_sinusoid_index_is_instant():
     c = np.exp(-1j * 2 * np.pi * f_hz * k / 20000)
     assert abs(np.angle(np.sum(v * c) / np.sum(ref * c))) < 1e-3  # rad: < 0.16 µs at 1 kHz
     assert abs(np.abs(np.sum(v * c)) / np.abs(np.sum(ref * c)) - 1) < 2e-3
+
+
+def test_info_reports_the_filter_latency_at_the_stream_rate():
+    board = Board(1, FakeHardware(), boot_id=0)
+    page = board.info_pages()[1]
+    dec = Decimator(10, FS_ADC)  # the default 20 kS/s from 200 kS/s
+    assert page.sample_latency_s == pytest.approx(dec.half / FS_ADC)
+    assert 0.3e-3 < page.sample_latency_s < 0.4e-3
+    # at a lower stream rate the filter is longer, and INFO says so
+    board.advance(12000)  # past booting
+    board.handle_frame(*codec.encode(codec.StreamControl(1, 10000), 1))
+    board.advance(2000)
+    slower = board.info_pages()[1].sample_latency_s
+    assert slower == pytest.approx(Decimator(20, FS_ADC).half / FS_ADC) and slower > page.sample_latency_s

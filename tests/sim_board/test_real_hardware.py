@@ -109,7 +109,7 @@ def test_stream_current_is_the_plant_current_at_the_sample_instant():
     sel = k >= 2000  # after 0.1 s: settled loop, the 1 kHz ripple of ~30 mA peak remains
     ref = i_t[np.searchsorted(k_t, k[sel])]
     lsb = b.spec.current_scale_a_per_lsb
-    # The ripple is far inside the 8 kHz passband; what is left is re-quantisation (0.5 LSB) and the
+    # The ripple is inside the 5 kHz passband; what is left is re-quantisation (0.5 LSB) and the
     # ripple's few harmonics the FIR trims. A one-sample (50 µs) misalignment would be ~9 mA.
     err = i[sel] - ref
     assert np.abs(err).max() < 2.0 * lsb

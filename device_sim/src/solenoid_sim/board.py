@@ -57,8 +57,11 @@ WATCHDOG_RAMP_S = 0.010
 #: CAN FD bus (PROTOCOL.md section 5), so 5000 frames/s (100 kS/s) is 84 % of such a bus.
 MAX_FRAME_RATE_HZ = 5000
 MIN_STREAM_RATE_SPS = 1000
-#: The FIR passes up to PASSBAND_FRACTION * fs and stops from the new Nyquist fs/2 on.
-PASSBAND_FRACTION = 0.4
+#: The FIR passes up to PASSBAND_FRACTION * fs and stops from the new Nyquist fs/2 on. fs/4 is the
+#: highest carrier a stream rate allows (N >= 4 samples per cycle); at 20 kS/s that keeps the
+#: carrier and the harmonics the host fits (1-3 kHz) in the passband. A wider passband costs group
+#: delay, which every sample waits for before it can be sent: 0.93 ms at 0.4 fs, 0.37 ms at 0.25 fs.
+PASSBAND_FRACTION = 0.25
 STOPBAND_ATTENUATION_DB = 62.0
 #: Board reactions (PROTOCOL.md 4.4). Every fault but the watchdog puts the board in FAULT.
 #: These switch the output stage off at once (DC drive and excitation) while latched:
@@ -79,7 +82,7 @@ def allowed_stream_rates(adc_rate_sps: int, exc_frequency_hz: int) -> list[int]:
 
     A rate is ``adc_rate_sps / D`` for an integer ``D`` such that the rate is an integer multiple
     of 10 S/s (STATUS reports it in 10 S/s steps), a whole number N >= 4 of samples spans one
-    carrier cycle (so the carrier lies well inside the FIR passband, 0.4 fs), and ``rate / 20``
+    carrier cycle (so the carrier lies inside the FIR passband, 0.25 fs), and ``rate / 20``
     frames per second fit (:data:`MAX_FRAME_RATE_HZ`).
     """
     return [adc_rate_sps // d for d in range(adc_rate_sps // MIN_STREAM_RATE_SPS, 0, -1)
@@ -112,7 +115,7 @@ def design_decimation_filter(decimation: int, adc_rate_sps: int) -> np.ndarray:
     Kaiser-window design: passband to ``PASSBAND_FRACTION * fs_out``, at least
     ``STOPBAND_ATTENUATION_DB`` (>= 60 dB) from ``fs_out / 2`` on, unit DC gain. Its group delay is
     ``(len - 1) / 2`` ADC ticks, an integer, so it can be removed from the sample index exactly.
-    For 20 kS/s from 200 kS/s: 8 kHz passband, 10 kHz stopband edge, ~370 taps.
+    For 20 kS/s from 200 kS/s: 5 kHz passband, 10 kHz stopband edge, ~150 taps (0.37 ms delay).
     """
     if decimation < 1:
         raise ValueError(f"decimation must be >= 1, got {decimation}")
@@ -757,7 +760,10 @@ class Board:
         scaling = codec.InfoScaling(
             voltage_scale_v_per_lsb=s.voltage_scale_v_per_lsb, voltage_offset_lsb=s.voltage_offset_lsb,
             current_scale_a_per_lsb=s.current_scale_a_per_lsb, current_offset_lsb=s.current_offset_lsb,
-            voltage_limit_v=s.voltage_limit_v, current_limit_a=s.current_limit_a, dac_period_s=s.dac_period_s)
+            voltage_limit_v=s.voltage_limit_v, current_limit_a=s.current_limit_a, dac_period_s=s.dac_period_s,
+            # The sample index is compensated for the FIR's group delay, so a sample is final (and
+            # its frame can go) that long after the instant it describes.
+            sample_latency_s=self._decimator.half / self._adc_rate)
         cal_fields = {f.name for f in dataclasses.fields(codec.InfoCalibration)}
         cal = {k: v for k, v in s.calibration.items() if k in cal_fields}
         cal["cal_model"] = int(cal.get("cal_model", CAL_MODEL_QUADRATIC))

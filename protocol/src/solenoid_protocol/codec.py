@@ -267,6 +267,9 @@ class InfoScaling(_Msg):
     voltage_limit_v: float
     current_limit_a: float
     dac_period_s: float
+    #: Instant of a frame's last sample -> start of its transmission (s), at the stream rate in
+    #: effect: what a receiver subtracts when it places samples in time from arrival times.
+    sample_latency_s: float = 0.0
 
 
 @dataclass(frozen=True)
