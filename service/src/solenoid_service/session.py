@@ -13,6 +13,7 @@ session itself does no Zenoh and no threading (the daemon holds its lock).
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -127,6 +128,13 @@ class BoardSession:
         prev = self.status
         self.status = st
         self.status_ns = arrival_ns
+        if (self.info is not None and not self.needs_info and st.stream_rate_sps
+                and int(st.stream_rate_sps) != int(self.info.identity.info_stream_rate_sps)):
+            # INFO (its latency, its rate) describes the stream as it was when INFO was sent.
+            log.info("board %s: stream rate now %d S/s (INFO said %d); requesting INFO again", self.name,
+                     st.stream_rate_sps, self.info.identity.info_stream_rate_sps)
+            self.needs_info = True
+            self._info_req_ns = 0
         if self._boot_id is not None and st.boot_id != self._boot_id:
             log.warning("board %s reset (boot_id %d -> %d); restarting its pipeline", self.name, self._boot_id, st.boot_id)
             self.tracker.board_reset()
@@ -162,8 +170,14 @@ class BoardSession:
     def _rebuild_pipeline(self) -> None:
         if self.make_pipeline is None or self.info is None:
             return
+        # The board's own latency (its anti-alias filter's group delay) is part of every arrival's
+        # delay that the minimum-delay filter cannot see; INFO says how long it is.
+        board_latency_s = float(self.info.scaling.sample_latency_s)
+        if not (math.isfinite(board_latency_s) and 0.0 <= board_latency_s < 1.0):
+            log.warning("board %s: INFO sample_latency_s = %r ignored", self.name, board_latency_s)
+            board_latency_s = 0.0
         self.clock = ClockMapper(fs_hz=float(self.stream_rate_sps),
-                                 fixed_latency_ns=int(self.cfg.clock.fixed_latency_s * 1e9))
+                                 fixed_latency_ns=int(round((self.cfg.clock.fixed_latency_s + board_latency_s) * 1e9)))
         try:
             self.pipeline = self.make_pipeline(self)
         except Exception as err:  # a bad calibration must not take the service down
