@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, Union
 
 import numpy as np
+from numba import njit
 from scipy.optimize import least_squares
 from scipy.spatial import Delaunay
 
@@ -422,14 +423,27 @@ class TableCalibration:
 
 
 # ----------------------------------------------------------------------------- surface
-def _poly2(coef: np.ndarray, s: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """``sum_{p, q} coef[p, q] s**p u**q`` by Horner in ``s`` over columns evaluated in ``u``."""
-    q_n = coef.shape[1]
-    col = [np.polynomial.polynomial.polyval(u, coef[p]) for p in range(coef.shape[0])]
-    out = np.zeros(np.broadcast_shapes(np.shape(s), np.shape(u)))
-    for p in range(coef.shape[0] - 1, -1, -1):
-        out = out * s + col[p]
-    del q_n
+@njit(cache=True)
+def _poly2_flat(coef, s, u, out):
+    """``out[j] = sum_{p, q} coef[p, q] s[j]**p u[j]**q`` (Horner in both variables)."""
+    n_p, n_q = coef.shape
+    for j in range(s.shape[0]):
+        sj, uj = s[j], u[j]
+        acc = 0.0
+        for p in range(n_p - 1, -1, -1):
+            col = 0.0
+            for q in range(n_q - 1, -1, -1):
+                col = col * uj + coef[p, q]
+            acc = acc * sj + col
+        out[j] = acc
+
+
+def _poly2(coef: np.ndarray, s, u) -> np.ndarray:
+    """``sum_{p, q} coef[p, q] s**p u**q`` for broadcastable ``s``, ``u`` (compiled: the pipeline calls
+    this once per frame, where numpy's per-operation overhead would dominate a handful of values)."""
+    sb, ub = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(u, dtype=np.float64))
+    out = np.empty(sb.shape)
+    _poly2_flat(coef, np.ascontiguousarray(sb).ravel(), np.ascontiguousarray(ub).ravel(), out.reshape(-1))
     return out
 
 
