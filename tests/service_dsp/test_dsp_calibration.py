@@ -349,6 +349,9 @@ def test_fit_surface_recovers_saturating_coil_over_the_stroke():
     lg = l_q(xg) / (1 + (ig / I_SAT) ** 2)
     err = m.position_m(lg, ig) - xg
     assert np.sqrt(np.mean(err ** 2)) < 1.0e-6
+    est = m.evaluate(lg, ig)  # the compiled path equals the array methods
+    np.testing.assert_allclose(est.position_m, m.position_m(lg, ig), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(est.dl_dx_h_per_m, m.dl_dx_h_per_m(est.position_m, ig), rtol=1e-12)
     np.testing.assert_allclose(m.dl_dx_h_per_m(xg, ig), dldx_true(xg, ig), rtol=1e-2)
     # the same points through the paper's quadratic at I = 0 are off by tens of um at 0.25 A
     assert np.nanmax(np.abs(paper_quadratic().position_m(lg[-1], extrapolate=True) - xg[-1])) > 50e-6

@@ -438,6 +438,38 @@ def _poly2_flat(coef, s, u, out):
         out[j] = acc
 
 
+@njit(cache=True)
+def _surface_evaluate(pc, dl1, lh, cur, k, x_out, ok_out, d_out):
+    """:meth:`SurfaceCalibration.evaluate` for 1-D arrays: ``k`` = (l_center, l_scale, x_center,
+    x_scale, i_scale, i_max, x_min, x_max)."""
+    n_p, n_q = pc.shape
+    m_p, m_q = dl1.shape
+    for j in range(lh.shape[0]):
+        s = (lh[j] - k[0]) / k[1]
+        u = (cur[j] / k[4]) ** 2
+        acc = 0.0
+        for p in range(n_p - 1, -1, -1):
+            col = 0.0
+            for q in range(n_q - 1, -1, -1):
+                col = col * u + pc[p, q]
+            acc = acc * s + col
+        ok = k[6] <= acc <= k[7] and abs(cur[j]) <= k[5]  # False for NaN
+        ok_out[j] = ok
+        if not ok:
+            x_out[j] = np.nan
+            d_out[j] = np.nan
+            continue
+        x_out[j] = acc
+        sx = (acc - k[2]) / k[3]
+        d = 0.0
+        for p in range(m_p - 1, -1, -1):
+            col = 0.0
+            for q in range(m_q - 1, -1, -1):
+                col = col * u + dl1[p, q]
+            d = d * sx + col
+        d_out[j] = d / k[3]
+
+
 def _poly2(coef: np.ndarray, s, u) -> np.ndarray:
     """``sum_{p, q} coef[p, q] s**p u**q`` for broadcastable ``s``, ``u`` (compiled: the pipeline calls
     this once per frame, where numpy's per-operation overhead would dominate a handful of values)."""
@@ -485,7 +517,7 @@ class SurfaceCalibration:
 
     kind = "surface"
     _SCALARS = ("l_center_h", "l_scale_h", "x_center_m", "x_scale_m", "i_scale_a", "i_max_a", "x_min_m", "x_max_m")
-    __slots__ = _SCALARS + ("position_coef", "inductance_coef", "_dl1", "_dl2", "_sign")
+    __slots__ = _SCALARS + ("position_coef", "inductance_coef", "_dl1", "_dl2", "_sign", "_consts")
 
     def __setattr__(self, name, value):
         raise AttributeError(f"SurfaceCalibration is immutable (cannot set {name!r})")
@@ -523,6 +555,10 @@ class SurfaceCalibration:
             arr.setflags(write=False)
         object.__setattr__(self, "_dl1", dl1)
         object.__setattr__(self, "_dl2", dl2)
+        consts = np.array([self.l_center_h, self.l_scale_h, self.x_center_m, self.x_scale_m, self.i_scale_a,
+                           self.i_max_a, self.x_min_m, self.x_max_m])
+        consts.setflags(write=False)
+        object.__setattr__(self, "_consts", consts)
         # Check on the calibrated box: L(x) strictly monotonic, and x(L(x)) = x.
         xg, ig = np.meshgrid(np.linspace(self.x_min_m, self.x_max_m, 61), np.linspace(0.0, self.i_max_a, 7))
         slope = self._dl_dx_raw(xg, ig)
@@ -599,11 +635,14 @@ class SurfaceCalibration:
         return np.where(self._inside(position_m, i_dc_a), d, np.nan)
 
     def evaluate(self, inductance_h, i_dc_a=None) -> PositionEstimate:
-        """Position, range flag and ``dL/dx`` from inductance and current in one call."""
-        x = self._x_raw(inductance_h, i_dc_a)
-        ok = self._inside(x, i_dc_a)
-        x = np.where(ok, x, np.nan)
-        return PositionEstimate(x, ok, np.where(ok, self._dl_dx_raw(x, i_dc_a), np.nan))
+        """Position, range flag and ``dL/dx`` from inductance and current in one call (compiled)."""
+        lh, cur = np.broadcast_arrays(np.asarray(inductance_h, dtype=np.float64),
+                                      np.asarray(0.0 if i_dc_a is None else i_dc_a, dtype=np.float64))
+        shape = lh.shape
+        lh, cur = np.ascontiguousarray(lh).ravel(), np.ascontiguousarray(cur).ravel()
+        x, ok, d = np.empty(lh.size), np.empty(lh.size, dtype=np.bool_), np.empty(lh.size)
+        _surface_evaluate(self.position_coef, self._dl1, lh, cur, self._consts, x, ok, d)
+        return PositionEstimate(x.reshape(shape), ok.reshape(shape), d.reshape(shape))
 
 
 PositionModel = Union[QuadraticCalibration, TableCalibration, SurfaceCalibration]
