@@ -135,8 +135,11 @@ def inductance_impedance(v_ac_v, i_ac_a, omega_rad_s) -> tuple[np.ndarray, np.nd
     w = _omega(omega_rad_s)
     vv = np.asarray(v_ac_v, dtype=np.complex128)
     ii = np.asarray(i_ac_a, dtype=np.complex128)
-    z = np.full(np.broadcast_shapes(vv.shape, ii.shape), complex(np.nan, np.nan))
-    np.divide(vv, ii, out=z, where=ii != 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = vv / ii
+    zero = ii == 0
+    if zero.any():  # rare: keep NaN (not inf) where there is no carrier current
+        z = np.where(zero, complex(np.nan, np.nan), z)
     return z.imag / w, z.real
 
 
