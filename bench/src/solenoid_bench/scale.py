@@ -131,6 +131,7 @@ def measure_scale(rig: Rig, short: bool, log=print, progress=lambda: None) -> di
             time.sleep(1.5)  # let the new boards' estimators warm up, the clock mappers settle
             lag_before = {p.name: len(_LAG.findall(p.output(10 ** 7))) for p in sims}
             h0 = _health(rig)
+            th0 = time.monotonic()  # (the record just arrived: its counters are as of now)
             c0, w0 = sum(proc.cpu_times()[:2]), time.monotonic()
             sim_c0 = [sum(psutil.Process(p.pid).cpu_times()[:2]) for p in sims]
             t0_ns = time.time_ns()
@@ -139,6 +140,7 @@ def measure_scale(rig: Rig, short: bool, log=print, progress=lambda: None) -> di
             sim_c1 = [sum(psutil.Process(p.pid).cpu_times()[:2]) for p in sims]
             t1_ns = time.time_ns()
             h1 = _health(rig)
+            th1 = time.monotonic()
             mem = proc.memory_info()
             cores = (c1 - c0) / (w1 - w0)
             s0, s1 = _sum_boards(h0, names), _sum_boards(h1, names)
@@ -151,10 +153,12 @@ def measure_scale(rig: Rig, short: bool, log=print, progress=lambda: None) -> di
                 "window_s": w1 - w0, "service_cpu_cores": cores, "service_cpu_per_board": cores / n,
                 "service_rss_bytes": mem.rss, "lost_frames": s1["lost_frames"] - s0["lost_frames"],
                 "gaps": s1["gaps"] - s0["gaps"], "board_tx_overruns": s1["tx_overruns"] - s0["tx_overruns"],
-                "estimate_rate_hz": (s1["estimates"] - s0["estimates"]) / max(1e-9, (w1 - w0)),
+                # over the time between the two health records, which is what the counters span
+                "estimate_rate_hz": (s1["estimates"] - s0["estimates"]) / max(1e-9, (th1 - th0)),
                 "expected_rate_hz": 1000.0 * n,
                 "service_latency_ms": h1.get("latency_ms"), "subscriber_latency_ms": percentiles(lat, (50, 90, 99, 100)),
                 "subscriber_samples": int(len(lat)),
+                "subscriber_rate_hz": len(lat) / max(1e-9, (t1_ns - t0_ns) / 1e9),
                 "sim_cpu_cores": [(b - a) / (w1 - w0) for a, b in zip(sim_c0, sim_c1)],
                 "sim_lag_warnings": sum(lag_after[k] - lag_before.get(k, 0) for k in lag_after),
                 "loadavg_1": psutil.getloadavg()[0],
@@ -170,6 +174,32 @@ def measure_scale(rig: Rig, short: bool, log=print, progress=lambda: None) -> di
             rig.stop(p)
         rig.stop(svc)
     return {"steps": steps_out}
+
+
+KEEP_UP_RATE = 0.98  # estimates per second at least this fraction of 1000 per board
+
+
+def keeps_up(step: dict) -> bool:
+    """A step counts for boards per core only if the whole chain kept up: no frame lost, no board
+    overrun, every board's estimates delivered at (nearly) the full rate, and no simulator fallen
+    behind the wall clock. A service starved of CPU on a small machine loses no frame for a while
+    (its socket buffers absorb seconds) but publishes late and too few estimates: its low CPU
+    figure there is not a measure of boards per core."""
+    return (step["lost_frames"] == 0 and step["board_tx_overruns"] == 0
+            and step["estimate_rate_hz"] >= KEEP_UP_RATE * step["expected_rate_hz"]
+            and step.get("sim_lag_warnings", 0) == 0)
+
+
+def why_not(step: dict) -> str:
+    """Why a step does not keep up (empty if it does)."""
+    reasons = []
+    if step["lost_frames"] or step["board_tx_overruns"]:
+        reasons.append(f"{step['lost_frames']} lost frames, {step['board_tx_overruns']} board overruns")
+    if step["estimate_rate_hz"] < KEEP_UP_RATE * step["expected_rate_hz"]:
+        reasons.append(f"{step['estimate_rate_hz']:.0f} of {step['expected_rate_hz']:.0f} estimates/s")
+    if step.get("sim_lag_warnings", 0):
+        reasons.append("simulators behind the wall clock (this machine's CPU)")
+    return "; ".join(reasons)
 
 
 def report_scale(scale: dict, single: dict | None, mode: str, out_dir: Path) -> Result:
@@ -190,14 +220,19 @@ def report_scale(scale: dict, single: dict | None, mode: str, out_dir: Path) -> 
         res.add("service_rss", s["service_rss_bytes"] / 2 ** 20, "MiB", "service resident memory", **t)
         res.add("lost_frames", s["lost_frames"], "frames", "SAMPLES frames the service saw missing", **t)
         res.add("estimate_rate", s["estimate_rate_hz"], "1/s", f"expected {s['expected_rate_hz']:.0f}", **t)
+        if "subscriber_rate_hz" in s:
+            res.add("subscriber_rate", s["subscriber_rate_hz"], "1/s",
+                    f"estimates of {LATENCY_BOARD} that reached the subscriber (expected 1000)", **t)
         for k, v in s["subscriber_latency_ms"].items():
             res.add(f"latency_{k}", v, "ms", "arrival at the subscriber - described instant", **t)
         res.add("sim_lag_warnings", s["sim_lag_warnings"], "count", "simulator fell > 20 ms behind the wall clock",
                 **t)
     if steps:
         first, last = steps[0], steps[-1]
-        ok = [s for s in steps if s["lost_frames"] == 0 and s["board_tx_overruns"] == 0]
+        ok = [s for s in steps if keeps_up(s)]
         best = max(ok, key=lambda s: s["boards"]) if ok else None
+        failing = next((s for s in steps if not keeps_up(s)), None)
+        limited_by = f"{failing['boards']} boards: {why_not(failing)}" if failing is not None else ""
         res.add("cpu_per_board_1", first["service_cpu_per_board"] * 100, "% of one core", "one board", boards=1)
         res.add("cpu_per_board_max", last["service_cpu_per_board"] * 100, "% of one core",
                 f"{last['boards']} boards", boards=last["boards"])
@@ -211,14 +246,15 @@ def report_scale(scale: dict, single: dict | None, mode: str, out_dir: Path) -> 
                     f"{best['service_cpu_cores']:.2f} cores", boards=best["boards"])
             res.goal("Boards per core, end to end, no dropped frames", bpc, "boards/core",
                      ">= 16 boards per core (4 buses x 4 boards)", bpc >= 16 and best["boards"] >= 16, limit=16.0,
+                     limited_by=limited_by, keeps_up="no lost frames or overruns, >= 98 % of the estimates, no simulator lag",
                      boards_tested=best["boards"], service_cpu_cores=best["service_cpu_cores"],
                      sim_lag_warnings=best["sim_lag_warnings"])
         else:
             res.goal("Boards per core, end to end, no dropped frames", 0, "boards/core", ">= 16 boards per core",
-                     False, limit=16.0)
+                     False, limit=16.0, limited_by=limited_by)
         if best is not None:
             res.add("extrapolated_boards_per_core", 1.0 / max(best["service_cpu_per_board"], 1e-9), "boards/core",
-                    f"1 / CPU per board at {best['boards']} boards (the most boards without lost frames)",
+                    f"1 / CPU per board at {best['boards']} boards (the most boards that kept up)",
                     boards=best["boards"])
         for s, label in ((first, "1 board"), (last, f"{last['boards']} boards")):
             lat = s["subscriber_latency_ms"]
@@ -239,10 +275,10 @@ def report_scale(scale: dict, single: dict | None, mode: str, out_dir: Path) -> 
         ax1.plot(n, [s["service_cpu_per_board"] * 100 for s in steps], "s--", label="per board")
         ax1.axhline(100, color="0.5", lw=0.8, ls=":")
         ax1.plot([16], [100], "*", color="tab:green", ms=12, label="goal: 16 boards in one core")
-        lost = [s for s in steps if s["lost_frames"] > 0]
+        lost = [s for s in steps if not keeps_up(s)]
         if lost:
             ax1.plot([s["boards"] for s in lost], [s["service_cpu_cores"] * 100 for s in lost], "x", color="tab:red",
-                     ms=10, label="frames lost")
+                     ms=10, label="not keeping up (lost frames, late or too few estimates)")
         ax1b = ax1.twinx()
         ax1b.plot(n, [s["service_rss_bytes"] / 2 ** 20 for s in steps], "^:", color="tab:brown", label="RSS (MiB)")
         ax1b.set_ylabel("service RSS (MiB)")

@@ -1,15 +1,27 @@
-"""The service's one hardware seam: building python-can buses from configuration.
+"""The service's one hardware seam: building python-can buses from configuration, reading them.
 
 Only this module knows python-can backends. A ``[[can]]`` table becomes
 ``can.Bus(**kwargs)`` with only the keys the user gave; python-can fills the
 rest from its config files and ``CAN_*`` environment variables. CAN FD is
 always requested (protocol v1 needs 64-byte frames). For ``udp_multicast`` the
 hop limit defaults to 0 so that frames never leave the host unless the user
-asks for it.
+asks for it, and the socket's receive buffer is enlarged so that a few hundred
+milliseconds without CPU (a loaded host) do not cost frames.
+
+:func:`selectable_fd` says whether a bus can be waited on with ``select`` (so one
+thread can serve every channel), and :func:`make_drainer` gives the function the
+service uses to read every frame already queued on a bus without waiting: the
+generic one calls ``bus.recv(0)`` until it returns nothing; the one for
+python-can's ``udp_multicast`` bus reads the datagrams itself with the same
+decoding python-can does (same :class:`can.Message`, same timestamp, same errors)
+at about half the cost per frame, which matters at 16 boards' 16,000 frames/s.
 """
 from __future__ import annotations
 
 import logging
+import os
+import socket
+import struct
 
 import can
 
@@ -51,7 +63,142 @@ def open_bus(ch: CanChannelConfig) -> can.BusABC:
         bus.shutdown()
         raise BusError(f"CAN channel {ch.label} is classical CAN 2.0 only; protocol v1 needs CAN FD "
                        f"(for vcan: ip link set vcan0 mtu 72)")
+    if kwargs.get("interface") == "udp_multicast":
+        _enlarge_receive_buffer(bus)
     return bus
+
+
+UDP_RECEIVE_BUFFER_BYTES = 4 << 20  # the kernel caps it at net.core.rmem_max
+
+
+def _enlarge_receive_buffer(bus: can.BusABC) -> None:
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None:
+        return
+    try:
+        if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < UDP_RECEIVE_BUFFER_BYTES:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
+    except OSError as err:  # not fatal: the default buffer works, it only absorbs less
+        log.debug("cannot enlarge the receive buffer: %s", err)
+
+
+#: Buses whose descriptor is readable exactly when ``recv`` has a frame (no frames buffered in
+#: Python behind a quiet descriptor), by class name. Any other bus is read by its own thread.
+SELECTABLE_BUS_TYPES = {"SocketcanBus", "UdpMulticastBus"}
+
+
+def selectable_fd(bus: can.BusABC) -> int | None:
+    """The file descriptor that becomes readable when ``bus`` has a frame, or None (e.g. ``virtual``)."""
+    if type(bus).__name__ not in SELECTABLE_BUS_TYPES:
+        return None
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError, ValueError):
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
+
+
+class Drainer:
+    """Reads the frames already queued on a bus, never waiting: ``drain(limit)`` -> list of messages."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+
+    def drain(self, limit: int) -> list[can.Message]:
+        out: list[can.Message] = []
+        recv = self.bus.recv
+        while len(out) < limit:
+            m = recv(0.0)
+            if m is None:
+                break
+            out.append(m)
+        return out
+
+    def close(self) -> None:
+        pass
+
+
+_SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@ll")
+
+
+class UdpMulticastDrainer(Drainer):
+    """python-can's ``udp_multicast`` receive path without its per-call ``select``.
+
+    python-can's ``recv`` costs a ``select`` and several Python layers per datagram; here the
+    socket is read with ``MSG_DONTWAIT`` until it is empty, through a duplicate of the bus's
+    descriptor (its own non-blocking socket object, so python-can's send timeout on the original
+    never applies to these reads). Decoding is python-can's, step for step: msgpack, the kernel's
+    SO_TIMESTAMPNS receive time as ``seconds + nanoseconds * 1e-9``, ``can.Message(check=True)``,
+    and the same :class:`can.CanOperationError` for a datagram it would refuse.
+    """
+
+    def __init__(self, bus: can.BusABC) -> None:
+        super().__init__(bus)
+        import msgpack
+
+        mc = bus._multicast  # noqa: SLF001 - checked by usable() before we get here
+        self._unpackb = msgpack.unpackb
+        self._max = int(mc.max_buffer)
+        self._anc = int(mc.received_ancillary_buffer_size)
+        self._sock = socket.socket(fileno=os.dup(mc._socket.fileno()))  # noqa: SLF001
+        self._sock.settimeout(0.0)
+
+    @staticmethod
+    def usable(bus: can.BusABC) -> bool:
+        try:
+            from can.interfaces.udp_multicast import UdpMulticastBus
+        except ImportError:  # python-can without the interface
+            return False
+        mc = getattr(bus, "_multicast", None)
+        return (isinstance(bus, UdpMulticastBus) and mc is not None and getattr(mc, "_socket", None) is not None
+                and getattr(mc, "timestamp_nanosecond", False) is True
+                and isinstance(getattr(mc, "max_buffer", None), int)
+                and isinstance(getattr(mc, "received_ancillary_buffer_size", None), int)
+                and getattr(bus, "protocol", None) == can.CanProtocol.CAN_FD
+                and getattr(bus, "_filters", None) is None)  # python-can would filter in software
+
+    def drain(self, limit: int) -> list[can.Message]:
+        out: list[can.Message] = []
+        recvmsg, unpackb, message = self._sock.recvmsg, self._unpackb, can.Message
+        size, anc_size, flags = self._max, self._anc, socket.MSG_DONTWAIT
+        sol, tsns, unpack_ts = socket.SOL_SOCKET, _SO_TIMESTAMPNS, _TIMESPEC.unpack
+        while len(out) < limit:
+            try:
+                data, anc, _flags, _addr = recvmsg(size, anc_size, flags)
+            except (BlockingIOError, InterruptedError):
+                break
+            if len(anc) != 1:
+                raise can.CanOperationError("Only requested a single extra field but got a different amount")
+            level, kind, cdata = anc[0]
+            if level != sol or kind != tsns:
+                raise can.CanOperationError("received control message type that was not requested")
+            sec, nsec = unpack_ts(cdata)
+            if nsec >= 1e9:
+                raise can.CanOperationError(f"Timestamp nanoseconds field was out of range: {nsec} not less than 1e9")
+            try:
+                fields = unpackb(data, raw=False)
+                fields["timestamp"] = sec + nsec * 1.0e-9
+                out.append(message(check=True, **fields))
+            except Exception as exception:
+                raise can.CanOperationError("could not unpack received message") from exception
+        return out
+
+    def close(self) -> None:
+        try:
+            self._sock.close()
+        except OSError:
+            pass
+
+
+def make_drainer(bus: can.BusABC) -> Drainer:
+    """The fastest correct way to read what ``bus`` has queued (see the module docstring)."""
+    if UdpMulticastDrainer.usable(bus):
+        try:
+            return UdpMulticastDrainer(bus)
+        except (OSError, ValueError, AttributeError, ImportError) as err:
+            log.debug("udp_multicast fast path unavailable (%s); using recv()", err)
+    return Drainer(bus)
 
 
 def make_message(arbitration_id: int, data: bytes) -> can.Message:

@@ -1,11 +1,20 @@
 """The service: CAN channels in, estimates out on Zenoh, as a systemd-style daemon.
 
-Threads: one reader per CAN channel (receive, drain whatever else has arrived,
-process it as one batch per board -- batches grow by themselves under load and
-stay one frame long when idle, which keeps latency low), and one housekeeping
-thread (INFO requests, keep-alives, liveliness, health, systemd notify). Zenoh
-callbacks (commands, info queries) run on Zenoh's threads. One lock guards the
-board sessions.
+Threads: one *ingest* thread serves every channel whose bus can be waited on with
+``select`` (socketcan, udp_multicast): it waits until any of them has frames,
+reads everything queued on every ready channel without waiting any further, and
+processes it as one batch per board. Batches therefore stay one frame long when
+the service is idle (latency is that of one frame: nothing ever waits for more
+frames) and grow by themselves under load, which is what amortises the
+pipeline's per-call cost over many frames. Only when the thread is saturated
+(frames are waiting the moment a pass ends) does it hold the next pass back a
+little (:class:`IngestPacer`), so that it does not burn a whole core on small
+batches. One thread per channel opens it (and
+re-opens it with back-off after a failure) and, for a bus that cannot be
+selected (python-can's ``virtual``), also reads it in the same way. One
+housekeeping thread does INFO requests, keep-alives, liveliness, health and
+systemd notify. Zenoh callbacks (commands, info queries) run on Zenoh's threads.
+One lock guards the board sessions.
 
 A failing channel (bus error, vanished interface, CAN 2.0 where FD is needed)
 is reported loudly, closed and re-opened with back-off; it never stops the
@@ -15,11 +24,15 @@ and logged at a limited rate.
 from __future__ import annotations
 
 import collections
+import ctypes
 import logging
 import os
 import resource
+import selectors
+import sys
 import threading
 import time
+from dataclasses import dataclass, field
 from typing import Callable
 
 import can
@@ -28,7 +41,7 @@ from solenoid_protocol import DecodeError, encode
 from solenoid_protocol.payloads import decode_json, encode_state
 
 from . import __version__
-from .canbus import make_message, open_bus
+from .canbus import Drainer, make_drainer, make_message, open_bus, selectable_fd
 from .commands import CommandContext, build_commands
 from .config import ServiceConfig
 from .errors import BusError, CommandRejected
@@ -40,14 +53,95 @@ log = logging.getLogger("solenoid_service")
 
 
 HOUSEKEEPING_S = 0.05
-
-
-def batch_window_s(n_boards: int) -> float:
-    """How long a reader collects frames before processing: 0 for up to 2 boards, then 0.4 ms
-    per board up to 6 ms (16 boards: 6 ms, about 6 frames per board per pipeline call)."""
-    return 0.0 if n_boards <= 2 else min(0.006, 0.0004 * n_boards)
 HEALTH_PERIOD_S = 1.0
-MAX_BATCH = 512
+MAX_BATCH = 512            # frames read from one channel per pass (the others get their turn)
+POLL_S = 0.05              # longest wait in recv/select: how soon a stop or a new channel is seen
+SWITCH_INTERVAL_S = 0.001  # GIL hand-over: a thread woken by its socket waits at most this long
+BUSY_TARGET = 0.85         # under saturation, keep the ingest thread busy about this fraction of the time
+MAX_LINGER_S = 0.005       # ... by waiting at most this long between passes
+
+
+class IngestPacer:
+    """When the ingest thread may start its next pass: at once, unless it is saturated.
+
+    The pipeline costs much more per call than per frame, so a saturated loop (one that finds
+    frames waiting the moment it finishes a pass) would spend a whole core on small batches.
+    Then, and only then, the next pass is held back until the last one's work is ``busy_target``
+    of the time since it started (at most ``max_linger_s`` more): batches grow, the CPU the
+    service needs falls, and latency grows by about that linger. A loop that had to wait for
+    its frames (idle, or one or a few boards) is never held back: a frame is processed the
+    moment it arrives, so a single board's latency is that of one frame.
+
+    Pure logic on times given by the caller (seconds, any monotonic clock).
+    """
+
+    def __init__(self, busy_target: float = BUSY_TARGET, max_linger_s: float = MAX_LINGER_S,
+                 idle_s: float = 0.0002) -> None:
+        if not 0.0 < busy_target <= 1.0:
+            raise ValueError(f"busy_target must be in (0, 1], got {busy_target}")
+        self.busy_target = float(busy_target)
+        self.max_linger_s = float(max_linger_s)
+        self.idle_s = float(idle_s)   # a wait shorter than this does not count as idle
+        self.not_before = float("-inf")
+
+    def pass_done(self, started: float, waited_s: float, finished: float) -> float:
+        """Record a pass that began at ``started`` after waiting ``waited_s`` for frames (not
+        counting any linger) and ended at ``finished``; returns the earliest start of the next."""
+        busy = max(0.0, finished - started)
+        if waited_s > self.idle_s or self.busy_target >= 1.0:
+            self.not_before = float("-inf")  # frames had to be waited for: not saturated
+        else:
+            self.not_before = min(started + busy / self.busy_target, finished + self.max_linger_s)
+        return self.not_before
+
+    def linger_s(self, now: float) -> float:
+        """How long to wait before the next pass (0: go)."""
+        return max(0.0, self.not_before - now)
+
+
+@dataclass(eq=False)
+class _Channel:
+    """An open, selectable channel while the ingest thread serves it."""
+
+    idx: int
+    bus: can.BusABC
+    fd: int
+    drainer: Drainer
+    done: threading.Event = field(default_factory=threading.Event)
+    error: BaseException | None = None
+
+
+def limit_blas_threads(n: int = 1) -> int:
+    """Run every OpenBLAS loaded in this process (numpy's, scipy's) on ``n`` threads.
+
+    The pipeline's matrices are tiny: BLAS threads gain nothing there, but an OpenBLAS worker
+    spins for a while after every call it was woken for, which costs the service up to half a
+    core at 16 boards. ``OPENBLAS_NUM_THREADS`` set by the user is respected. Returns the number
+    of libraries changed (0 where none is loaded or this is not Linux).
+    """
+    if os.environ.get("OPENBLAS_NUM_THREADS") or not sys.platform.startswith("linux"):
+        return 0
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ln.rstrip().split()[-1].startswith("/")}
+    except OSError:
+        return 0
+    changed = 0
+    for path in sorted(libs):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for sym in ("openblas_set_num_threads", "scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_",
+                    "openblas_set_num_threads64_"):
+            fn = getattr(lib, sym, None)
+            if fn is not None:
+                fn.argtypes = [ctypes.c_int]
+                fn.restype = None
+                fn(int(n))
+                changed += 1
+                break
+    return changed
 
 
 class Service:
@@ -95,6 +189,14 @@ class Service:
         self._latency_ns: collections.deque = collections.deque(maxlen=5000)
         self._recorder = None
         self._started_ns = 0
+        self._selector: selectors.BaseSelector | None = None   # made in start()
+        self._wake_r = self._wake_w = -1
+        self._prev_switch_s: float | None = None
+        self._chan_lock = threading.Lock()
+        self._pending: list[_Channel] = []       # handed over, not yet registered by the ingest thread
+        self._handed: dict[int, _Channel] = {}   # idx -> channel handed over and not finished
+        self._serving: dict[int, _Channel] = {}  # idx -> channel the ingest thread serves (its thread only)
+        self.pacer = IngestPacer()
 
     # ================================================================ lifecycle
     def start(self) -> None:
@@ -118,8 +220,19 @@ class Service:
         self.zio = ZenohIO(session, self.cfg.prefix, self.cfg.name, self._command, self._info, owns_session=owns)
         if self.cfg.record:
             self._recorder = can.Logger(self.cfg.record)
+        limit_blas_threads(1)
+        if sys.getswitchinterval() > SWITCH_INTERVAL_S:
+            self._prev_switch_s = sys.getswitchinterval()
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
+        self._selector = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        t = threading.Thread(target=self._ingest, name="can-ingest", daemon=True)
+        t.start()
+        self._threads.append(t)
         for idx in range(len(self.cfg.can)):
-            t = threading.Thread(target=self._reader, args=(idx,), name=f"can-reader-{idx}", daemon=True)
+            t = threading.Thread(target=self._channel, args=(idx,), name=f"can-channel-{idx}", daemon=True)
             t.start()
             self._threads.append(t)
         t = threading.Thread(target=self._housekeeping, name="housekeeping", daemon=True)
@@ -137,9 +250,20 @@ class Service:
             for s in self.sessions.values():
                 s.drive_off()
         self._stop.set()
+        self._wake()
+        with self._chan_lock:
+            for ch in self._handed.values():
+                ch.done.set()
         deadline = time.monotonic() + timeout_s
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))
+        if not any(t.is_alive() for t in self._threads):  # else leave them: never write to a reused fd
+            for fd in (self._wake_r, self._wake_w):
+                if fd >= 0:
+                    os.close(fd)
+            self._wake_r = self._wake_w = -1
+        if self._prev_switch_s is not None and sys.getswitchinterval() == SWITCH_INTERVAL_S:
+            sys.setswitchinterval(self._prev_switch_s)
         if self.zio is not None:
             self.zio.close()
         if self._given_buses is None:
@@ -174,7 +298,8 @@ class Service:
         log.info("CAN channel %s open", self.cfg.can[idx].label)
         return bus
 
-    def _reader(self, idx: int) -> None:
+    def _channel(self, idx: int) -> None:
+        """Open channel ``idx``, have it read, and re-open it with back-off when it fails."""
         backoff = 0.2
         st = self.channel_stats[idx]
         label = self.cfg.can[idx].label
@@ -190,41 +315,160 @@ class Service:
                     self._buses[idx] = bus
                 st.reopen += 1
                 backoff = 0.2
+            fd = selectable_fd(bus)
+            err = self._poll_bus(idx, bus) if fd is None else self._serve(idx, bus, fd)
+            if err is None:
+                break  # stopping
+            st.errors += 1
+            st.last_error = str(err)
+            log.error("CAN channel %s failed: %s; re-opening", label, err)
+            if self._given_buses is None:
+                with self._bus_locks[idx]:
+                    try:
+                        bus.shutdown()
+                    except Exception:  # the bus is already broken
+                        pass
+                    self._buses[idx] = None
+            self._stop.wait(backoff)
+            backoff = min(backoff * 2, 5.0)
+
+    def _serve(self, idx: int, bus: can.BusABC, fd: int) -> BaseException | None:
+        """Hand a selectable bus to the ingest thread until it fails (its error) or we stop (None).
+
+        The ingest thread owns the channel's drainer from here on and closes it when it drops the
+        channel; this thread only waits (without waking up periodically: no GIL traffic).
+        """
+        ch = _Channel(idx, bus, fd, make_drainer(bus))
+        with self._chan_lock:
+            self._handed[idx] = ch
+            self._pending.append(ch)
+            stopping = self._stop.is_set()
+        if stopping:  # stop() may have looked at _handed before we got here
+            ch.done.set()
+        self._wake()
+        ch.done.wait()
+        with self._chan_lock:
+            self._handed.pop(idx, None)
+        if stopping or self._stop.is_set():
+            return None
+        return ch.error
+
+    def _poll_bus(self, idx: int, bus: can.BusABC) -> BaseException | None:
+        """Read a bus that cannot be selected, in this thread: wait for one frame, take what else is queued."""
+        drainer = make_drainer(bus)
+        while not self._stop.is_set():
             try:
-                msg = bus.recv(0.05)
+                msg = bus.recv(POLL_S)
                 if msg is None:
                     continue
                 batch = [msg]
-                # With many boards, wait a little for more frames: per-call costs in the pipeline
-                # dwarf per-frame ones, and a few ms of batching is what lets one core keep up.
-                # With one or two boards there is no wait, so the latency stays that of one frame.
-                wait_s = batch_window_s(len(self.sessions))
-                deadline = time.monotonic() + wait_s
-                while len(batch) < MAX_BATCH:
-                    left = deadline - time.monotonic()
-                    m = bus.recv(left if left > 0 else 0.0)
-                    if m is None:
-                        break
-                    batch.append(m)
+                batch.extend(drainer.drain(MAX_BATCH - 1))  # never waits: latency stays that of one frame
             except (can.CanError, OSError, ValueError) as err:
-                st.errors += 1
-                st.last_error = str(err)
-                log.error("CAN channel %s failed: %s; re-opening", label, err)
-                if self._given_buses is None:
-                    with self._bus_locks[idx]:
-                        try:
-                            bus.shutdown()
-                        except Exception:  # the bus is already broken
-                            pass
-                        self._buses[idx] = None
-                self._stop.wait(backoff)
-                backoff = min(backoff * 2, 5.0)
+                return err
+            self._handle(idx, batch, time.time_ns())
+        return None
+
+    def _wake(self) -> None:
+        if self._wake_w < 0:
+            return
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:  # pipe full: a wake-up is pending anyway
+            pass
+
+    def _apply_pending(self) -> None:
+        with self._chan_lock:
+            pending, self._pending = self._pending, []
+        for ch in pending:
+            if ch.done.is_set():  # stopped before it was served
+                ch.drainer.close()
                 continue
-            arrival_ns = time.time_ns()
             try:
-                self._process(idx, batch, arrival_ns)
-            except Exception:  # resilient in the loop: a bug in one batch must not stop ingest
-                log.exception("internal error while processing a batch on %s", label)
+                self._selector.register(ch.fd, selectors.EVENT_READ, ch)
+            except (KeyError, ValueError, OSError) as err:
+                self._drop(ch, err)
+                continue
+            self._serving[ch.idx] = ch
+
+    def _drop(self, ch: _Channel, err: BaseException | None = None) -> None:
+        """Stop serving ``ch`` (ingest thread only); its channel thread takes over with ``err``."""
+        if self._serving.get(ch.idx) is ch:
+            try:
+                self._selector.unregister(ch.fd)
+            except (KeyError, ValueError, OSError):
+                pass
+            del self._serving[ch.idx]
+        ch.drainer.close()
+        ch.error = err
+        ch.done.set()
+
+    def _ingest(self) -> None:
+        """Every selectable channel: wait for frames, read all that is queued, process, repeat."""
+        self._selector.register(self._wake_r, selectors.EVENT_READ, None)
+        pacer, select, now = self.pacer, self._selector.select, time.monotonic
+        try:
+            while not self._stop.is_set():
+                try:
+                    linger = pacer.linger_s(now())
+                    if linger > 0.0:
+                        time.sleep(linger)  # saturated: let the batches grow (see IngestPacer)
+                    t_wait = now()
+                    try:
+                        events = select(POLL_S)
+                    except (OSError, ValueError) as err:  # a descriptor went bad under us: drop that channel
+                        self._drop_bad_descriptors(err)
+                        continue
+                    started = now()
+                    batches = []
+                    for key, _ in events:
+                        ch = key.data
+                        if ch is None:
+                            try:
+                                while os.read(self._wake_r, 4096):
+                                    pass
+                            except BlockingIOError:
+                                pass
+                            self._apply_pending()
+                            continue
+                        if self._serving.get(ch.idx) is not ch:  # dropped earlier in this pass
+                            continue
+                        try:
+                            batch = ch.drainer.drain(MAX_BATCH)
+                        except Exception as err:  # noqa: BLE001 - the channel is re-opened, never the thread lost
+                            self._drop(ch, err)
+                            continue
+                        if batch:
+                            batches.append((ch.idx, batch))
+                    if batches:
+                        arrival = time.time_ns()
+                        for idx, batch in batches:
+                            self._handle(idx, batch, arrival)
+                        pacer.pass_done(started, started - t_wait, now())
+                except Exception:  # resilient: a bug here must not stop ingest for every channel
+                    log.exception("internal error in the ingest loop")
+                    time.sleep(POLL_S)
+        finally:
+            for ch in list(self._serving.values()):
+                self._drop(ch)
+            with self._chan_lock:
+                pending, self._pending = self._pending, []
+            for ch in pending:
+                ch.drainer.close()
+                ch.done.set()
+            self._selector.close()
+
+    def _drop_bad_descriptors(self, err: BaseException) -> None:
+        for ch in list(self._serving.values()):
+            try:
+                os.fstat(ch.fd)
+            except OSError:
+                self._drop(ch, err)
+
+    def _handle(self, idx: int, batch: list[can.Message], arrival_ns: int) -> None:
+        try:
+            self._process(idx, batch, arrival_ns)
+        except Exception:  # resilient in the loop: a bug in one batch must not stop ingest
+            log.exception("internal error while processing a batch on %s", self.cfg.can[idx].label)
 
     def _process(self, idx: int, batch: list[can.Message], arrival_ns: int) -> None:
         if self._recorder is not None:
@@ -234,9 +478,9 @@ class Service:
         with self._lock:
             published = self.proc.process(idx, batch, arrival_ns)
         for sess, states in published:
-            ch = self.zio.board(sess.name)
+            put = self.zio.board(sess.name).publish_state
             for s in states:
-                ch.publish_state(encode_state(s))
+                put(encode_state(s))
             now = time.time_ns()
             self._latency_ns.append(now - states[-1].t_ns)
             self._estimates_total += len(states)

@@ -61,7 +61,23 @@ def timestamp_us_ns(ts: float) -> int:
 
     ``round(ts * 1e6)`` can differ from the decimal ``f"{ts:.6f}"`` by 1 µs at ties (the
     product is rounded in binary first); formatting is the rounding the log writers use.
+    That rounding is done here in exact integer arithmetic on the float's value (correct
+    rounding, ties to even, as ``format`` does), which gives the same integer at half the cost.
     """
+    if ts > 0.0:
+        try:
+            num, den = ts.as_integer_ratio()  # den is a power of two: exact
+        except (OverflowError, ValueError):  # inf, nan: as the formatting path reports them
+            return _timestamp_us_ns_text(ts)
+        q, r = divmod(num * 1_000_000, den)
+        r += r
+        if r > den or (r == den and q & 1):
+            q += 1
+        return q * 1000
+    return _timestamp_us_ns_text(ts)
+
+
+def _timestamp_us_ns_text(ts: float) -> int:
     whole, _, frac = f"{ts:.6f}".partition(".")
     return (int(whole) * 1_000_000 + int(frac)) * 1000
 
@@ -77,6 +93,7 @@ class FrameProcessor:
         self._trust_timestamps = trust_timestamps  # replay: recorded times are the arrival times
         self.sessions: dict[tuple[int, int], BoardSession] = {}
         self.channel_stats = [ChannelStats() for _ in cfg.can]
+        self._ids: dict[int, tuple[MessageType, int]] = {}  # arbitration id -> (type, node), known ids only
 
     def session(self, idx: int, node: int, now_ns: int | None = None) -> BoardSession:
         key = (idx, node)
@@ -102,6 +119,7 @@ class FrameProcessor:
         st.frames += len(batch)
         samples: dict[int, tuple[list, list]] = {}
         published: list[tuple[BoardSession, list[State]]] = []
+        ids = self._ids
 
         def flush(node: int) -> None:
             # SAMPLES of one board are estimated in one vectorised call, but never across another
@@ -124,12 +142,16 @@ class FrameProcessor:
             if m.is_extended_id or m.is_remote_frame:
                 st.unknown_ids += 1
                 continue
-            try:
-                mtype, node = split_arbitration_id(m.arbitration_id)
-            except UnknownFrameError:
-                st.unknown_ids += 1
-                log.warning("CAN channel %s: unknown identifier 0x%03X", label, m.arbitration_id)
-                continue
+            arb = m.arbitration_id
+            split = ids.get(arb)
+            if split is None:
+                try:
+                    split = ids[arb] = split_arbitration_id(arb)
+                except UnknownFrameError:
+                    st.unknown_ids += 1
+                    log.warning("CAN channel %s: unknown identifier 0x%03X", label, arb)
+                    continue
+            mtype, node = split
             if mtype in COMMAND_TYPES:
                 st.foreign_commands += 1  # another host commanding the bus (or our own, recorded)
                 continue

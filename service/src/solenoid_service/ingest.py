@@ -216,9 +216,17 @@ class ClockMapper:
 
     def frozen(self) -> "ClockMapper":
         """A copy that keeps today's mapping (for estimates of frames already observed)."""
+        return self.frozen_from(self.mapping())
+
+    def mapping(self) -> tuple:
+        """Today's mapping as an opaque immutable value (cheap, unlike :meth:`frozen`)."""
+        return self._fit, self._epoch_ns
+
+    def frozen_from(self, mapping: tuple) -> "ClockMapper":
+        """A copy that keeps ``mapping`` (an earlier :meth:`mapping` of this mapper)."""
         c = ClockMapper(fs_hz=self.fs_hz, fixed_latency_ns=self.fixed_latency_ns, slot_s=self.slot_s,
                         n_slots=self.n_slots)
-        c._fit, c._epoch_ns = self._fit, self._epoch_ns
+        c._fit, c._epoch_ns = mapping
         return c
 
     def to_host_ns(self, index) -> np.ndarray | int:
@@ -231,3 +239,35 @@ class ClockMapper:
         if np.ndim(rel) == 0:
             return self._epoch_ns + int(round(float(rel)))
         return self._epoch_ns + np.round(rel).astype(np.int64)
+
+
+class SegmentedClock:
+    """Several successive mappings of one :class:`ClockMapper`, each for a range of sample indices.
+
+    ``mappings[k]`` (from :meth:`ClockMapper.mapping`) maps the indices below ``bounds[k]`` and
+    at or above ``bounds[k - 1]``; the last mapping maps everything from ``bounds[-1]`` on. An
+    estimate reported at a window's newest sample is thus mapped exactly as it would have been
+    had its window been fed with the frames up to its own, whatever else came in the same batch.
+    Only :meth:`to_host_ns` is segmented; any other attribute is the live mapper's.
+    """
+
+    def __init__(self, clock: ClockMapper, bounds: list[int], mappings: list[tuple]) -> None:
+        if len(mappings) != len(bounds) + 1 or any(b1 <= b0 for b0, b1 in zip(bounds, bounds[1:])):
+            raise ValueError("need increasing bounds and one mapping more than bounds")
+        self._clock = clock
+        self._bounds = list(bounds)
+        self._frozen = [clock.frozen_from(m) for m in mappings]
+
+    def __getattr__(self, name):
+        return getattr(self._clock, name)
+
+    def to_host_ns(self, index) -> np.ndarray | int:
+        idx = np.asarray(index, dtype=np.float64)
+        seg = np.searchsorted(np.asarray(self._bounds, dtype=np.float64), idx, side="right")
+        if np.ndim(idx) == 0:
+            return self._frozen[int(seg)].to_host_ns(index)
+        out = np.empty(idx.shape, dtype=np.int64)
+        for k in np.unique(seg).tolist():
+            sel = seg == k
+            out[sel] = self._frozen[k].to_host_ns(idx[sel])
+        return out

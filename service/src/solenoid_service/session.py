@@ -24,14 +24,15 @@ from solenoid_protocol import (BoardInfo, BoardState, ClearFaults, DecodeError, 
                                InfoAssembler, InfoCalibration, InfoIdentity, InfoScaling, KeepAlive,
                                RequestInfo, SamplesBatch, SetDrive, SetExcitation, SetWatchdog, Status,
                                StreamControl, decode_samples_batch, fault_names)
-from solenoid_protocol.payloads import State, board_name
+from solenoid_protocol.payloads import State, StateFlags, board_name
 
 from .config import ServiceConfig
-from .ingest import DUPLICATE, FIRST, GAP, LATE, RESET, ClockMapper, SampleTracker
+from .ingest import DUPLICATE, FIRST, GAP, LATE, RESET, ClockMapper, SampleTracker, SegmentedClock
 
 log = logging.getLogger(__name__)
 
 INFO_RETRY_S = 0.5
+_VALID = int(StateFlags.VALID)  # a plain int: IntFlag arithmetic goes through enum machinery
 
 
 @dataclass
@@ -217,35 +218,57 @@ class BoardSession:
         run_start = None
         run_rows: list[int] = []
         run_gap = False
+        pipeline, clock, tracker = self.pipeline, self.clock, self.tracker
+        # Where the clock mapping moves inside a run, the frames before keep the mapping they had.
+        # A pipeline that reports each window at its newest sample (the Kalman observer's
+        # PREDICTED instant) gets the whole run in one call and a clock that maps every window
+        # with the mapping in force when its last frame arrived; any other is called once per
+        # piece. Both give exactly what frame-by-frame feeding gives.
+        one_call = getattr(pipeline, "predicts", False) is True
+        seg_bounds: list[int] = []     # first sample index of each frame where the mapping moved
+        seg_maps: list[tuple] = []     # the mapping before each of those frames
 
-        def flush(clock=None):
+        def flush(clock_for_run=None):
             nonlocal run_rows, run_start, run_gap
             if run_rows:
-                rows = np.asarray(run_rows)
-                out.extend(self.pipeline.feed(run_start, batch.v_codes[rows].ravel(), batch.i_codes[rows].ravel(),
-                                              after_gap=run_gap, status=self.status, clock=clock or self.clock,
-                                              stale=heartbeat_stale))
+                r0, r1 = run_rows[0], run_rows[-1] + 1
+                if r1 - r0 == len(run_rows):  # contiguous rows (the usual case): views, no copies
+                    v, i = batch.v_codes[r0:r1].ravel(), batch.i_codes[r0:r1].ravel()
+                else:
+                    rows = np.asarray(run_rows)
+                    v, i = batch.v_codes[rows].ravel(), batch.i_codes[rows].ravel()
+                if seg_bounds:
+                    clock_for_run = SegmentedClock(self.clock, seg_bounds, [*seg_maps, self.clock.mapping()])
+                out.extend(pipeline.feed(run_start, v, i, after_gap=run_gap, status=self.status,
+                                         clock=clock_for_run or self.clock, stale=heartbeat_stale))
             run_rows, run_start, run_gap = [], None, False
+            seg_bounds.clear()
+            seg_maps.clear()
 
-        for r in range(batch.seq.shape[0]):
-            verdict, absolute = self.tracker.classify(int(batch.seq[r]), int(batch.sample_index[r]))
+        seqs, indices = batch.seq.tolist(), batch.sample_index.tolist()
+        for r in range(len(seqs)):
+            verdict, absolute = tracker.classify(seqs[r], indices[r])
             if verdict in (DUPLICATE, LATE):
                 continue
             if verdict == RESET:
                 flush()
                 log.warning("board %s: sample index went back; board reset assumed", self.name)
-                self.clock.reset()
-                self.pipeline.reset()
-            if verdict in (GAP,):
+                clock.reset()
+                pipeline.reset()
+            if verdict == GAP:
                 flush()
                 self._pending_gap = True
             if verdict == FIRST:
                 self._pending_gap = False
-            before = self.clock.frozen()
-            if self.clock.observe(absolute + spf - 1, arrivals_ns[r]) and run_rows:
+            before = clock.mapping()
+            if clock.observe(absolute + spf - 1, arrivals_ns[r]) and run_rows:
                 # The mapping moved: frames before this one keep the mapping they had, so the
                 # result does not depend on where a batch happens to end (replay == live).
-                flush(before)
+                if one_call:
+                    seg_bounds.append(absolute)
+                    seg_maps.append(before)
+                else:
+                    flush(clock.frozen_from(before))
             if run_start is None:
                 run_start = absolute
                 run_gap = self._pending_gap
@@ -254,7 +277,7 @@ class BoardSession:
         flush()
         if out:
             self.counters.estimates += len(out)
-            self.counters.invalid_estimates += sum(1 for s in out if not s.valid)
+            self.counters.invalid_estimates += sum(1 for s in out if not s.flags & _VALID)
             self.last_estimate = out[-1]
         return out
 

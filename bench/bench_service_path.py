@@ -1,0 +1,373 @@
+#!/usr/bin/env python3
+"""The service's own cost per board, without simulators competing for the CPU.
+
+``solenoid-bench --rows scale`` runs one simulator process per bus; on a small machine the
+simulators (about half a core per four boards) take the CPU the service needs, so beyond a few
+boards that row measures the machine rather than the service. This script replaces the
+simulators by a *player*: one light process that sends pre-encoded protocol v1 frames (INFO,
+STATUS at 10 Hz, SAMPLES at 1000 frames/s per board) on the udp_multicast buses at the boards'
+real-time rate, in the same per-bus bursts the simulator sends (one burst per simulator tick).
+The SAMPLES content is a steady-state stream the simulator itself produced (``--ideal``, DC
+current 0.08 A), looped on whole carrier cycles, so the service's pipeline sees realistic data.
+
+One ``solenoid-service`` process (the real command, or ``--service-cmd``) listens on four buses;
+boards are added step by step (``--boards 1,4,8,12,16``) without restarting it. Per step it
+reports the service's CPU (user+sys, by PID), CPU per board, lost frames and estimate rate from
+the service's health record, and the end-to-end latency (described instant -> arrival at a Zenoh
+subscriber) of one board's estimates. ``--threads`` adds CPU per OS thread of the service.
+
+udp_multicast with hop limit 0 inside ``tools/in-netns`` only:
+
+    tools/in-netns .venv/bin/python bench/bench_service_path.py --boards 1,4,16 --dwell 10
+
+It prints and (``--output``) writes JSON; it asserts nothing and keeps no fixed figures.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import socket
+import struct
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+
+from solenoid_protocol import MessageType, codec, payloads as pl
+from solenoid_protocol.codec import BoardState, DriveMode
+
+from solenoid_bench.analysis import percentiles
+from solenoid_bench.rig import BIN, BusAddr, Proc, Rig, ServiceSpec, require_private_netns
+
+PREFIX = "bench-svcpath"
+SERVICE = "svc-path"
+BOARDS_PER_BUS = 4
+SERIAL_BASE = 300000
+GROUPS = [BusAddr.number(40 + k) for k in range(4)]
+HUB_PORT = 18790
+FS = 20000
+SPF = codec.SAMPLES_PER_FRAME
+
+
+# ---------------------------------------------------------------------------------- template
+@dataclasses.dataclass
+class Template:
+    info: list            # InfoIdentity, InfoScaling, InfoCalibration of the recorded board
+    status: codec.Status
+    v_codes: np.ndarray   # (frames, 20): steady-state stream, whole carrier cycles per frame
+    i_codes: np.ndarray
+    index_residue: int    # first sample index mod 20: the carrier phase is locked to the index
+
+
+def make_template(seconds: float = 3.0, keep_s: float = 1.0) -> Template:
+    """Run one simulated board (ideal, 0.08 A) as fast as possible on a virtual bus; keep its
+    INFO record, a STATUS and the last ``keep_s`` of SAMPLES."""
+    import can
+
+    from solenoid_sim.plant import Nonidealities
+    from solenoid_sim.runner import BoardConfig, SimRunner
+
+    chan = f"svcpath-template-{os.getpid()}"
+    tx = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
+    rx = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
+    cfg = BoardConfig(node_id=1, nonideal=Nonidealities.all_off(), autostream=True, watchdog_timeout_ms=0,
+                      initial_drive=(int(DriveMode.CURRENT), 0.08))
+    runner = SimRunner(tx, [cfg], realtime=False)
+    rows, status = [], None
+    info = None
+    try:
+        board = runner.boards[1]
+        info = board.info_pages()
+        runner.run_for(seconds)
+        while True:
+            m = rx.recv(0.0)
+            if m is None:
+                break
+            mtype, _node = codec.split_arbitration_id(m.arbitration_id)
+            if mtype is MessageType.SAMPLES:
+                rows.append(bytes(m.data))
+            elif mtype is MessageType.STATUS:
+                status = codec.decode(m.arbitration_id, m.data)[1]
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    if status is None or not rows:
+        raise RuntimeError("template run produced no STATUS or no SAMPLES")
+    keep = int(keep_s * FS / SPF)
+    batch = codec.decode_samples_batch(np.frombuffer(b"".join(rows[-keep:]), np.uint8).reshape(-1, 64))
+    return Template(info=info, status=status, v_codes=np.asarray(batch.v_codes), i_codes=np.asarray(batch.i_codes),
+                    index_residue=int(batch.sample_index[0]) % SPF)
+
+
+# ---------------------------------------------------------------------------------- player
+def _pack(arb: int, data: bytes) -> bytes:
+    """The datagram python-can's udp_multicast bus sends for one CAN FD frame (msgpack)."""
+    import msgpack
+
+    return msgpack.packb({"timestamp": 0.0, "arbitration_id": arb, "is_extended_id": False,
+                          "is_remote_frame": False, "is_error_frame": False, "channel": None,
+                          "dlc": len(data), "data": data, "is_fd": True, "bitrate_switch": True,
+                          "error_state_indicator": False}, use_bin_type=True)
+
+
+class PlayerBoard:
+    def __init__(self, tpl: Template, node: int, serial: int, k0: int, boot_id: int):
+        self.node, self.serial = node, serial
+        ident = dataclasses.replace(tpl.info[0], serial_number=serial)
+        self.info_dgrams = [_pack(*codec.encode(m, node)) for m in (ident, *tpl.info[1:])]
+        self.status_tpl = dataclasses.replace(tpl.status, boot_id=boot_id, state=int(BoardState.STREAMING),
+                                              watchdog_timeout_ms=0)
+        self.k = k0            # index of the next frame's first sample
+        self.seq = 0
+        self.hb = 0
+        self.row = (node * 97) % tpl.v_codes.shape[0]
+        self.tpl = tpl
+        self.samples_arb = codec.make_arbitration_id(MessageType.SAMPLES, node)
+
+    def status_dgram(self) -> bytes:
+        st = dataclasses.replace(self.status_tpl, sample_counter=self.k & 0xFFFFFFFF, heartbeat_seq=self.hb & 0xFF)
+        self.hb += 1
+        return _pack(*codec.encode(st, self.node))
+
+    def samples_dgrams(self, n: int) -> list[bytes]:
+        L = self.tpl.v_codes.shape[0]
+        r = (self.row + np.arange(n)) % L
+        seqs = (self.seq + np.arange(n)) & 0xFF
+        idx = (self.k + SPF * np.arange(n)) % codec.SAMPLES_INDEX_MODULO
+        enc = codec.encode_samples_batch(seqs, idx, self.tpl.v_codes[r], self.tpl.i_codes[r])
+        self.row = (self.row + n) % L
+        self.seq = (self.seq + n) & 0xFF
+        self.k += SPF * n
+        return [_pack(self.samples_arb, row.tobytes()) for row in enc]
+
+
+class Player:
+    """Boards on the udp_multicast buses, paced to the wall clock, one thread for all buses."""
+
+    def __init__(self, tpl: Template):
+        self.tpl = tpl
+        self.buses: list[dict] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.late_s_max = 0.0
+        self.sent = 0
+
+    def add_bus(self, addr: BusAddr, nodes: list[int], serial_base: int) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 0))  # never leaves the host
+        now = time.time()
+        k0 = int(now * FS) // SPF * SPF + self.tpl.index_residue  # index ~ wall clock, same carrier phase
+        boot = (serial_base // 100) & 0xFF
+        boards = [PlayerBoard(self.tpl, n, serial_base + n, k0, boot) for n in nodes]
+        tick = min(0.02, max(0.001, 0.0005 * len(nodes)))   # the simulator's default tick
+        bus = {"addr": addr, "sock": sock, "boards": boards, "tick": tick, "t0": time.monotonic(), "k0": k0,
+               "next": time.monotonic() + tick, "next_status": time.monotonic(), "next_info": time.monotonic(),
+               "info_period": 0.25}
+        with self._lock:
+            self.buses.append(bus)
+
+    def clear(self) -> None:
+        with self._lock:
+            for b in self.buses:
+                b["sock"].close()
+            self.buses = []
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="player", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5)
+        self.clear()
+
+    def _send(self, bus: dict, dgrams: list[bytes]) -> None:
+        dst = (bus["addr"].group, bus["addr"].port)
+        for d in dgrams:
+            try:
+                bus["sock"].sendto(d, dst)
+                self.sent += 1
+            except OSError:  # a full socket buffer: the frame is lost, as on a busy bus
+                pass
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                buses = list(self.buses)
+            if not buses:
+                self._stop.wait(0.01)
+                continue
+            now = time.monotonic()
+            nxt = min(b["next"] for b in buses)
+            if nxt > now:
+                time.sleep(nxt - now)
+                continue
+            for b in buses:
+                now = time.monotonic()
+                if now < b["next"]:
+                    continue
+                self.late_s_max = max(self.late_s_max, now - b["next"])
+                if now >= b["next_info"]:
+                    self._send(b, [d for pb in b["boards"] for d in pb.info_dgrams])
+                    b["next_info"] = now + b["info_period"]
+                    b["info_period"] = min(2.0, b["info_period"] * 2)
+                if now >= b["next_status"]:
+                    self._send(b, [pb.status_dgram() for pb in b["boards"]])
+                    b["next_status"] += 0.1
+                # frames whose last sample has passed (board time = wall time since the bus began)
+                due_k = b["k0"] + int((now - b["t0"]) * FS)
+                out = []
+                for pb in b["boards"]:
+                    n = max(0, (due_k - pb.k) // SPF)
+                    if n:
+                        out.extend(pb.samples_dgrams(min(n, 200)))
+                self._send(b, out)
+                b["next"] += b["tick"]
+                if b["next"] < now - 0.1:  # far behind: do not try to catch up in one go
+                    b["next"] = now + b["tick"]
+
+
+# ---------------------------------------------------------------------------------- measuring
+def thread_cpu(pid: int) -> dict[str, float]:
+    """CPU seconds (user+sys) per OS thread of ``pid``, keyed ``<tid>:<name>`` (``main``: tid == pid)."""
+    tck = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            raw = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        name = "main" if int(tid) == pid else raw[raw.index("(") + 1:raw.rindex(")")]
+        f = raw.rsplit(")", 1)[1].split()
+        out[f"{tid}:{name}"] = (int(f[11]) + int(f[12])) / tck
+    return out
+
+
+def health(rig: Rig, timeout_s: float = 4.0) -> dict | None:
+    return rig.hub.latest_json(pl.service_health_key(SERVICE, PREFIX), timeout_s)
+
+
+def board_sums(h: dict) -> dict:
+    tot = {"lost_frames": 0, "gaps": 0, "estimates": 0, "online": 0, "duplicates": 0, "late": 0}
+    for b in (h or {}).get("boards", []):
+        tot["lost_frames"] += b["stream"]["lost_frames"]
+        tot["gaps"] += b["stream"]["gaps"]
+        tot["duplicates"] += b["stream"]["duplicates"]
+        tot["late"] += b["stream"]["late"]
+        tot["estimates"] += b["estimates"]
+        tot["online"] += 1 if b.get("online") else 0
+    return tot
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--boards", default="1,4,8,12,16", help="board counts, ascending (default 1,4,8,12,16)")
+    ap.add_argument("--dwell", type=float, default=10.0, help="seconds measured per step")
+    ap.add_argument("--settle", type=float, default=2.0, help="seconds after all boards are online")
+    ap.add_argument("--service-cmd", default=str(BIN / "solenoid-service"),
+                    help="the service command (its --config is appended)")
+    ap.add_argument("--threads", action="store_true", help="CPU per OS thread of the service")
+    ap.add_argument("--during", default=None, metavar="CMD",
+                    help="run CMD ({pid}: the service's PID, {boards}: the step) during each step's dwell, "
+                         "e.g. 'py-spy record -p {pid} -d 8 -o /tmp/spy-{boards}.txt -f raw'")
+    ap.add_argument("--workdir", default=None, help="process logs and config (default: a temporary dir)")
+    ap.add_argument("--output", default=None, help="write the steps as JSON here")
+    args = ap.parse_args(argv)
+    require_private_netns()
+    steps_n = [int(x) for x in args.boards.split(",")]
+    import tempfile
+
+    workdir = Path(args.workdir or tempfile.mkdtemp(prefix="svcpath-"))
+    tpl = make_template()
+    latency_board = pl.board_name(SERIAL_BASE + 1)
+    results = []
+    with Rig(workdir, hub_port=HUB_PORT, state_keys=(f"{PREFIX}/{latency_board}/state",)) as rig:
+        cfg = rig.service_config(ServiceSpec(name=SERVICE, prefix=PREFIX, buses=GROUPS))
+        svc = Proc(args.service_cmd.split() + ["--config", str(cfg)], workdir / f"{SERVICE}.log", name=SERVICE)
+        rig.procs.append(svc)
+        proc = psutil.Process(svc.pid)
+        player = Player(tpl)
+        player.start()
+        try:
+            nodes_on_bus = [0] * len(GROUPS)
+            for n in steps_n:
+                # fill buses one after the other (one board alone first, then whole buses)
+                player.clear()
+                left = n
+                for k in range(len(GROUPS)):
+                    nodes_on_bus[k] = min(BOARDS_PER_BUS, left)
+                    left -= nodes_on_bus[k]
+                for k, cnt in enumerate(nodes_on_bus):
+                    if cnt:
+                        player.add_bus(GROUPS[k], list(range(1, cnt + 1)), SERIAL_BASE + 100 * k)
+                names = {pl.board_name(SERIAL_BASE + 100 * k + j) for k, c in enumerate(nodes_on_bus)
+                         for j in range(1, c + 1)}
+                t_wait = time.monotonic()
+                while True:
+                    h = health(rig)
+                    online = sum(1 for b in (h or {}).get("boards", []) if b.get("online") and b["board"] in names)
+                    if online == len(names):
+                        break
+                    if not svc.alive() or time.monotonic() - t_wait > 60:
+                        raise RuntimeError(f"only {online} of {len(names)} boards online\n{rig.logs()}")
+                time.sleep(args.settle)
+                h0 = health(rig)
+                c0, w0, t0_ns = sum(proc.cpu_times()[:2]), time.monotonic(), time.time_ns()
+                th0 = thread_cpu(svc.pid) if args.threads else {}
+                pc0 = time.process_time()
+                during = None
+                if args.during:
+                    import subprocess
+
+                    during = subprocess.Popen(args.during.format(pid=svc.pid, boards=n), shell=True)
+                time.sleep(args.dwell)
+                if during is not None:
+                    during.wait()
+                c1, w1, t1_ns = sum(proc.cpu_times()[:2]), time.monotonic(), time.time_ns()
+                th1 = thread_cpu(svc.pid) if args.threads else {}
+                pc1 = time.process_time()
+                h1 = health(rig)
+                s0, s1 = board_sums(h0), board_sums(h1)
+                st = rig.hub.states(PREFIX, latency_board, t0_ns)
+                st = st[st["rx_ns"] < t1_ns]
+                lat = (st["rx_ns"] - st["t_ns"]) / 1e6
+                cores = (c1 - c0) / (w1 - w0)
+                step = {"boards": n, "service_cpu_cores": cores, "service_cpu_per_board": cores / n,
+                        "lost_frames": s1["lost_frames"] - s0["lost_frames"], "gaps": s1["gaps"] - s0["gaps"],
+                        "duplicates": s1["duplicates"] - s0["duplicates"], "late": s1["late"] - s0["late"],
+                        "estimate_rate_hz": (s1["estimates"] - s0["estimates"]) / (w1 - w0),
+                        "expected_rate_hz": 1000.0 * n,
+                        "latency_ms": percentiles(lat, (50, 90, 99, 100)) if lat.size else None,
+                        "latency_samples": int(lat.size), "service_latency_ms": (h1 or {}).get("latency_ms"),
+                        "player_cpu_cores": (pc1 - pc0) / (w1 - w0), "player_late_ms_max": player.late_s_max * 1e3,
+                        "loadavg_1": psutil.getloadavg()[0]}
+                if args.threads:
+                    step["threads_cpu_cores"] = sorted(((tid, (th1[tid] - th0.get(tid, 0.0)) / (w1 - w0))
+                                                        for tid in th1), key=lambda x: -x[1])[:6]
+                player.late_s_max = 0.0
+                results.append(step)
+                lat_s = (f"{step['latency_ms']['p50']:.2f}/{step['latency_ms']['p99']:.2f}/"
+                         f"{step['latency_ms']['max']:.1f}" if step["latency_ms"] else "-")
+                print(f"{n:2d} boards: service {cores * 100:5.1f} % of a core ({cores / n * 100:5.1f} % per board, "
+                      f"{1 / max(cores / n, 1e-9):5.1f} boards/core), lost {step['lost_frames']}, estimates "
+                      f"{step['estimate_rate_hz']:.0f}/{step['expected_rate_hz']:.0f} /s, latency p50/p99/max "
+                      f"{lat_s} ms, player {step['player_cpu_cores'] * 100:.0f} %", flush=True)
+                if args.threads:
+                    print("    threads (tid, cores): " + ", ".join(f"{t}:{c:.3f}" for t, c in step["threads_cpu_cores"]))
+        finally:
+            player.stop()
+            rig.stop(svc)
+    if args.output:
+        Path(args.output).write_text(json.dumps({"steps": results, "service_cmd": args.service_cmd}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
