@@ -9,47 +9,24 @@ the truth over whole stage periods (so the clock offset between the two, which s
 with the stage's direction, averages out in each position bin), against the INFO quadratic on
 the same estimates.
 """
-import contextlib
-import io
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from solenoid_service import calibrate
 from solenoid_service.calibration import Calibration, SurfaceCalibration, load_calibration
 from solenoid_service.commands import CommandContext, build_commands
 from solenoid_service.config import parse_config
 from solenoid_service.daemon import Service
-from solenoid_sim.runner import BoardConfig, SimRunner
-from solenoid_sim.truth import MemoryTruthSink, TeeTruthSink, ZenohTruthPublisher, zenoh_config
-
 from .test_calibrate_sim import BOARD, Rig, free_port
 
 STAGE = {"center_m": 2.5e-3, "amplitude_m": 2.2e-3, "frequency_hz": 0.5}
 
 
-class StageRig(Rig):
-    def __init__(self, tmp) -> None:  # the Rig with the stage scenario instead of a free mover
-        import can
-        import uuid
-
-        self.tmp = tmp
-        self.channel = f"positioner-{uuid.uuid4().hex[:8]}"
-        self.truth_port = free_port()
-        self.bus = can.Bus(interface="virtual", channel=self.channel)
-        self.truth = MemoryTruthSink()
-        self.publisher = ZenohTruthPublisher(zenoh_config(listen=[f"tcp/127.0.0.1:{self.truth_port}"]))
-        self.runner = SimRunner(self.bus, [BoardConfig(node_id=1, scenario="shaker", scenario_overrides=STAGE,
-                                                       seed=12)],
-                                realtime=True, truth=TeeTruthSink([self.publisher, self.truth]))
-        self.runner.start()
-
-
 @pytest.fixture(scope="module")
 def stage(tmp_path_factory):
-    r = StageRig(tmp_path_factory.mktemp("positioner"))
+    r = Rig(tmp_path_factory.mktemp("positioner"), scenario="shaker", overrides=STAGE, seed=12)
     yield r
     r.close()
 
