@@ -1800,11 +1800,18 @@ def run(cfg: ServiceConfig, opts: Options, display: Display) -> int:
                         coil_temperature_c=opts.coil_temperature_c, stop_tol_m=opts.stop_tol_m,
                         min_current_span_a=min_span, description=desc, position_model=given,
                         position_model_source=str(opts.position_model) if given is not None else "")
+    return _write_outputs(opts, display, board, report.calibration, desc, lambda path, title: plot_fit(
+        report, path, title=title), summary_lines(report))
+
+
+def _write_outputs(opts: Options, display: Display, board: str, calibration: Calibration, desc: str,
+                   plot_fn: Callable[[Path, str], None], lines: list[str]) -> int:
+    """Write the calibration file and its PNG, print the summary; exit code 0."""
     out = opts.out or Path(f"{board}-calibration.toml")
     plot = opts.plot or out.with_suffix(".png")
-    save_calibration(report.calibration, out)
-    plot_fit(report, plot, title=desc.split(": ", 1)[-1])
-    for line in summary_lines(report):
+    save_calibration(calibration, out)
+    plot_fn(plot, desc.split(": ", 1)[-1])
+    for line in lines:
         print(line, file=display.stream)
     print(f"wrote {out} and {plot}", file=display.stream, flush=True)
     return 0
@@ -1835,14 +1842,8 @@ def _run_positioner(cal_tool: "Calibrator", cfg: ServiceConfig, opts: Options, d
             f"{f_carrier:g} Hz, reference {cal_tool.ref.key}, force law from {src}")
     report = fit_positioner(held, constants, f_carrier_hz=f_carrier, info=info_cal, force_law=force_law,
                             force_law_source=src, coil_temperature_c=opts.coil_temperature_c, description=desc)
-    out = opts.out or Path(f"{board}-calibration.toml")
-    plot = opts.plot or out.with_suffix(".png")
-    save_calibration(report.calibration, out)
-    plot_positioner(report, plot, title=desc.split(": ", 1)[-1])
-    for line in positioner_summary_lines(report):
-        print(line, file=display.stream)
-    print(f"wrote {out} and {plot}", file=display.stream, flush=True)
-    return 0
+    return _write_outputs(opts, display, board, report.calibration, desc, lambda path, title: plot_positioner(
+        report, path, title=title), positioner_summary_lines(report))
 
 
 if __name__ == "__main__":

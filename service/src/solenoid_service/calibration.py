@@ -424,50 +424,36 @@ class TableCalibration:
 
 # ----------------------------------------------------------------------------- surface
 @njit(cache=True)
-def _poly2_flat(coef, s, u, out):
-    """``out[j] = sum_{p, q} coef[p, q] s[j]**p u[j]**q`` (Horner in both variables)."""
+def _horner2(coef, s, u):
+    """``sum_{p, q} coef[p, q] s**p u**q`` for scalars (Horner in both variables)."""
     n_p, n_q = coef.shape
+    acc = 0.0
+    for p in range(n_p - 1, -1, -1):
+        col = 0.0
+        for q in range(n_q - 1, -1, -1):
+            col = col * u + coef[p, q]
+        acc = acc * s + col
+    return acc
+
+
+@njit(cache=True)
+def _poly2_flat(coef, s, u, out):
+    """``out[j] = sum_{p, q} coef[p, q] s[j]**p u[j]**q``."""
     for j in range(s.shape[0]):
-        sj, uj = s[j], u[j]
-        acc = 0.0
-        for p in range(n_p - 1, -1, -1):
-            col = 0.0
-            for q in range(n_q - 1, -1, -1):
-                col = col * uj + coef[p, q]
-            acc = acc * sj + col
-        out[j] = acc
+        out[j] = _horner2(coef, s[j], u[j])
 
 
 @njit(cache=True)
 def _surface_evaluate(pc, dl1, lh, cur, k, x_out, ok_out, d_out):
     """:meth:`SurfaceCalibration.evaluate` for 1-D arrays: ``k`` = (l_center, l_scale, x_center,
     x_scale, i_scale, i_max, x_min, x_max)."""
-    n_p, n_q = pc.shape
-    m_p, m_q = dl1.shape
     for j in range(lh.shape[0]):
-        s = (lh[j] - k[0]) / k[1]
         u = (cur[j] / k[4]) ** 2
-        acc = 0.0
-        for p in range(n_p - 1, -1, -1):
-            col = 0.0
-            for q in range(n_q - 1, -1, -1):
-                col = col * u + pc[p, q]
-            acc = acc * s + col
-        ok = k[6] <= acc <= k[7] and abs(cur[j]) <= k[5]  # False for NaN
+        x = _horner2(pc, (lh[j] - k[0]) / k[1], u)
+        ok = k[6] <= x <= k[7] and abs(cur[j]) <= k[5]  # False for NaN
         ok_out[j] = ok
-        if not ok:
-            x_out[j] = np.nan
-            d_out[j] = np.nan
-            continue
-        x_out[j] = acc
-        sx = (acc - k[2]) / k[3]
-        d = 0.0
-        for p in range(m_p - 1, -1, -1):
-            col = 0.0
-            for q in range(m_q - 1, -1, -1):
-                col = col * u + dl1[p, q]
-            d = d * sx + col
-        d_out[j] = d / k[3]
+        x_out[j] = x if ok else np.nan
+        d_out[j] = _horner2(dl1, (x - k[2]) / k[3], u) / k[3] if ok else np.nan
 
 
 def _poly2(coef: np.ndarray, s, u) -> np.ndarray:
@@ -1029,6 +1015,17 @@ def fit_quadratic(inductance_h, position_m, l_min_h: float | None = None,
                                 float(lh[ok].max()) if l_max_h is None else l_max_h)
 
 
+def _finite_points(owner: str, inductance_h, i_dc_a, position_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flat ``(L, |I|, x)`` arrays of the points where all three are finite."""
+    lh = np.asarray(inductance_h, dtype=np.float64).ravel()
+    cur = np.abs(np.asarray(i_dc_a, dtype=np.float64).ravel())
+    x = np.asarray(position_m, dtype=np.float64).ravel()
+    if not lh.shape == cur.shape == x.shape:
+        raise CalibrationError(f"{owner}: inductance_h, i_dc_a and position_m must have the same length")
+    ok = np.isfinite(lh) & np.isfinite(cur) & np.isfinite(x)
+    return lh[ok], cur[ok], x[ok]
+
+
 def fit_table(inductance_h, i_dc_a, position_m, *, inductance_grid_h=None, current_grid_a=None,
               n_inductance: int = 33, degree_inductance: int = 3, degree_current_sq: int = 2) -> TableCalibration:
     """Table ``x(L, |I|)`` from scattered calibration points by a smooth 2-D polynomial.
@@ -1058,13 +1055,7 @@ def fit_table(inductance_h, i_dc_a, position_m, *, inductance_grid_h=None, curre
     CalibrationError
         Too few points for the polynomial, or a fitted row that is not monotonic in L.
     """
-    lh = np.asarray(inductance_h, dtype=np.float64).ravel()
-    cur = np.abs(np.asarray(i_dc_a, dtype=np.float64).ravel())
-    x = np.asarray(position_m, dtype=np.float64).ravel()
-    if not lh.shape == cur.shape == x.shape:
-        raise CalibrationError("fit_table: inductance_h, i_dc_a and position_m must have the same length")
-    ok = np.isfinite(lh) & np.isfinite(cur) & np.isfinite(x)
-    lh, cur, x = lh[ok], cur[ok], x[ok]
+    lh, cur, x = _finite_points("fit_table", inductance_h, i_dc_a, position_m)
     n_terms = (degree_inductance + 1) * (degree_current_sq + 1)
     if lh.size < 2 * n_terms:
         raise CalibrationError(f"fit_table: need at least {2 * n_terms} finite points for degrees "
@@ -1142,13 +1133,7 @@ def fit_surface(inductance_h, i_dc_a, position_m, *, degree_inductance: int = 5,
         Too few points, fewer distinct current levels than the current degree needs, or a
         fitted pair that is not monotonic or not mutually inverse on the box.
     """
-    lh = np.asarray(inductance_h, dtype=np.float64).ravel()
-    cur = np.abs(np.asarray(i_dc_a, dtype=np.float64).ravel())
-    x = np.asarray(position_m, dtype=np.float64).ravel()
-    if not lh.shape == cur.shape == x.shape:
-        raise CalibrationError("fit_surface: inductance_h, i_dc_a and position_m must have the same length")
-    ok = np.isfinite(lh) & np.isfinite(cur) & np.isfinite(x)
-    lh, cur, x = lh[ok], cur[ok], x[ok]
+    lh, cur, x = _finite_points("fit_surface", inductance_h, i_dc_a, position_m)
     n_terms = (max(degree_inductance, degree_position) + 1) * (degree_current_sq + 1)
     if lh.size < 4 * n_terms:
         raise CalibrationError(f"fit_surface: need at least {4 * n_terms} finite points, got {lh.size}")
