@@ -297,8 +297,8 @@ def report_realtime(by_tag: dict, ep_by_tag: dict, mode: str, out_dir: Path, sin
     if single:
         r = single
         res.add("dt_arrival_single_service", r["arrival"]["dt_s"] * 1e3, "ms",
-                "Eq. 23 shift at arrival, one service, one board (the deployment case)", variant="impedance-kalman",
-                nonideal="on")
+                f"Eq. 23 shift at arrival, one service, one board (the deployment case; calibration: "
+                f"{r.get('calibration', 'board INFO')})", variant="impedance-kalman", nonideal="on")
         res.add("dt_described_single_service", r["described"]["dt_s"] * 1e3, "ms", "Eq. 23 shift at t_ns, one "
                 "service", variant="impedance-kalman", nonideal="on")
         res.add("dt_index_single_service", r["index"]["dt_s"] * 1e3, "ms", "Eq. 23 shift in board time (estimator "
@@ -309,9 +309,14 @@ def report_realtime(by_tag: dict, ep_by_tag: dict, mode: str, out_dir: Path, sin
         if "service_cpu_cores" in r:
             res.add("service_cpu", r["service_cpu_cores"] * 100, "% of one core", "the service, one board",
                     variant="impedance-kalman", nonideal="on")
+        lat = r.get("latency_all_ms", {})
+        why = "" if r["arrival"]["dt_s"] <= 1e-3 else (
+            f"estimator {r['index']['dt_s'] * 1e3:.2f} ms + host-time mapping {(r['described']['dt_s'] - r['index']['dt_s']) * 1e3:.2f} ms "
+            f"(the board's filter delay and transport it cannot see) + delivery to the subscriber "
+            f"(p50 {lat.get('p50', float('nan')):.2f} ms: Python receive, pipeline, Zenoh)")
         res.goal("Real-time Dt, end to end", r["arrival"]["dt_s"] * 1e3, "ms", "end-to-end Dt <= 1 ms",
                  r["arrival"]["dt_s"] <= 1e-3, limit=1.0, paper="2 ms (experiment), 0.328 ms (simulation)",
-                 variant="impedance-kalman", nonideal="on", setup="one service, one board")
+                 limited_by=why, variant="impedance-kalman", nonideal="on", setup="one service, one board")
         ax.plot(np.asarray(r["shifts_s"]) * 1e3, np.asarray(r["arrival"]["curve_rms_m"]) * 1e6, color="k", lw=1.5,
                 label="impedance-kalman, one service, arrival")
     ax.plot([0.328], [0.12], "D", color="0.45", label="paper Fig. 7 (sim): 0.12 um at 0.328 ms (approx.)")

@@ -371,7 +371,9 @@ def _scale(rows, short, mode, out_dir, workdir, prog, written, errors) -> None:
     with Rig(workdir / "scale", hub_port=HUB_PORT_BASE + 1, state_keys=keys) as rig:
         if "latency" in rows:
             prog.stage("latency and Eq. 23, one service and one board")
-            single = _guard("latency", errors, prog, scale.measure_single, rig, short, prog.log)
+            cal = out_dir / "calibration_on_impedance.toml"
+            single = _guard("latency", errors, prog, scale.measure_single, rig, short, prog.log,
+                            cal if cal.exists() else None)
             prog.advance()
         data = None
         if "scale" in rows:

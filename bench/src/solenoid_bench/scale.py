@@ -18,7 +18,6 @@ import re
 import time
 from pathlib import Path
 
-import numpy as np
 import psutil
 
 from solenoid_protocol import payloads as pl
@@ -42,10 +41,11 @@ def board_steps(short: bool) -> list[int]:
     return [1, 4] if short else [1, 4, 8, 12, 16]
 
 
-def measure_single(rig: Rig, short: bool, log=print) -> dict:
-    """Eq. 23 and latency with one service and one board: the deployment case."""
+def measure_single(rig: Rig, short: bool, log=print, calibration_file=None) -> dict:
+    """Eq. 23 and latency with one service and one board: the deployment case (with the board's
+    calibration file when the accuracy rows have made one, as a user would run it)."""
     bench = Bench(rig, BusAddr.number(30), variants=[DEFAULT_VARIANT], log=log)
-    bench.start_services()
+    bench.start_services({DEFAULT_VARIANT.name: calibration_file} if calibration_file else None)
     try:
         proc = psutil.Process(bench.services[DEFAULT_VARIANT.name].pid)
         cpu = {}
@@ -64,6 +64,7 @@ def measure_single(rig: Rig, short: bool, log=print) -> dict:
         rt["shifts_s"] = RT_SHIFTS_S.tolist()
         rt["latency_all_ms"] = percentiles(lat, (50, 90, 99, 100))
         rt["service_cpu_cores"] = (c1[0] - cpu["t0"][0]) / (c1[1] - cpu["t0"][1]) if "t0" in cpu else float("nan")
+        rt["calibration"] = Path(calibration_file).name if calibration_file else "board INFO"
         log(f"  one service: Dt(arrival) {rt.get('arrival', {}).get('dt_s', float('nan')) * 1e3:.2f} ms, latency p50 "
             f"{rt['latency_all_ms']['p50']:.2f} ms, p99 {rt['latency_all_ms']['p99']:.2f} ms")
         return rt
