@@ -390,3 +390,27 @@ def test_surface_refuses_a_pair_that_is_not_mutually_inverse():
         SurfaceCalibration(**kw, position_coef=m.position_coef, inductance_coef=flat)
     with pytest.raises(CalibrationError, match="current level"):
         fit_surface(lh[i == 0.1], i[i == 0.1], x[i == 0.1])
+
+
+def test_warm_up_compiles_the_specialisations_live_calls_use():
+    """In a fresh interpreter (other tests here have compiled the live types already)."""
+    import subprocess
+    import sys
+
+    code = """
+import numpy as np
+from solenoid_service import calibration as c
+c.warm_up()
+before = {f: len(getattr(c, f).signatures) for f in ("_poly2_flat", "_surface_evaluate")}
+rng = np.random.default_rng(8)
+x = np.tile(np.linspace(0.0002, 0.0048, 200), 3)
+i = np.repeat([0.0, 0.1, 0.2], 200)
+lh = 0.02 - 1.9 * x - 1e-3 * (i / 0.2) ** 2  # a falling L(x) that saturates with I
+m = c.fit_surface(lh, i, x).model
+m.evaluate(lh[:3], i[:3]); m.evaluate(float(lh[0]), 0.1); m.position_m(lh[:3], i[:3])
+m.dl_dx_h_per_m(0.002, np.array([0.1, 0.2]))
+after = {f: len(getattr(c, f).signatures) for f in before}
+assert before == after and all(before.values()), (before, after)
+"""
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]

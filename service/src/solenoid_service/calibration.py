@@ -456,12 +456,25 @@ def _surface_evaluate(pc, dl1, lh, cur, k, x_out, ok_out, d_out):
         d_out[j] = _horner2(dl1, (x - k[2]) / k[3], u) / k[3] if ok else np.nan
 
 
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the surface model's kernels now, not on a live frame."""
+    # The same array types as the live calls (numba specialises on them): read-only coefficients and
+    # constants (a SurfaceCalibration's arrays are frozen), writable contiguous data.
+    c = np.zeros((2, 1))
+    k = np.ones(8)
+    for a in (c, k):
+        a.setflags(write=False)
+    _poly2_flat(c, np.zeros(1), np.zeros(1), np.empty(1))
+    _surface_evaluate(c, c, np.zeros(1), np.zeros(1), k, np.empty(1), np.empty(1, dtype=np.bool_), np.empty(1))
+
+
 def _poly2(coef: np.ndarray, s, u) -> np.ndarray:
     """``sum_{p, q} coef[p, q] s**p u**q`` for broadcastable ``s``, ``u`` (compiled: the pipeline calls
     this once per frame, where numpy's per-operation overhead would dominate a handful of values)."""
     sb, ub = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(u, dtype=np.float64))
     out = np.empty(sb.shape)
-    _poly2_flat(coef, np.ascontiguousarray(sb).ravel(), np.ascontiguousarray(ub).ravel(), out.reshape(-1))
+    # copies: writable and contiguous whatever came in (one compiled specialisation)
+    _poly2_flat(coef, np.array(sb, dtype=np.float64).ravel(), np.array(ub, dtype=np.float64).ravel(), out.reshape(-1))
     return out
 
 
@@ -625,7 +638,7 @@ class SurfaceCalibration:
         lh, cur = np.broadcast_arrays(np.asarray(inductance_h, dtype=np.float64),
                                       np.asarray(0.0 if i_dc_a is None else i_dc_a, dtype=np.float64))
         shape = lh.shape
-        lh, cur = np.ascontiguousarray(lh).ravel(), np.ascontiguousarray(cur).ravel()
+        lh, cur = np.array(lh, dtype=np.float64).ravel(), np.array(cur, dtype=np.float64).ravel()
         x, ok, d = np.empty(lh.size), np.empty(lh.size, dtype=np.bool_), np.empty(lh.size)
         _surface_evaluate(self.position_coef, self._dl1, lh, cur, self._consts, x, ok, d)
         return PositionEstimate(x.reshape(shape), ok.reshape(shape), d.reshape(shape))

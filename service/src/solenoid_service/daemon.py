@@ -204,14 +204,18 @@ class Service:
 
         import zenoh
 
+        # Compile (first run) or load the compiled kernels before any frame can wait on them: the
+        # observer's, and the surface position model's (any board may have a surface calibration file).
+        from .calibration import warm_up as warm_up_calibration
+
+        t0 = time.monotonic()
+        warm_up_calibration()
         if self.cfg.estimation.force_estimator == "kalman":
-            # Compile (first run) or load the observer's kernel before any frame can wait on it.
             from ._kf_kernel import warm_up
 
-            t0 = time.monotonic()
             warm_up()
-            if time.monotonic() - t0 > 1.0:
-                log.info("estimator kernel compiled in %.1f s (cached for later starts)", time.monotonic() - t0)
+        if time.monotonic() - t0 > 1.0:
+            log.info("estimator kernels compiled in %.1f s (cached for later starts)", time.monotonic() - t0)
         self._started_ns = time.time_ns()
         ru = resource.getrusage(resource.RUSAGE_SELF)
         self._cpu_mark = (ru.ru_utime + ru.ru_stime, time.monotonic())
