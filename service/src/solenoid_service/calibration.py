@@ -7,7 +7,7 @@ the paper's quadratic) or through a calibration file (:func:`load_calibration`),
 may instead hold a table ``x(L, I_dc)`` for a coil whose incremental inductance at the
 carrier falls with DC current (saturation).
 
-Position models (both return NaN and an out-of-range flag outside their calibrated
+Position models (all return NaN and an out-of-range flag outside their calibrated
 range, never a clipped, valid-looking number):
 
 * :class:`QuadraticCalibration`, the paper's Eq. 20 in SI units: ``x = a L**2 + b L + c``
@@ -18,6 +18,9 @@ range, never a clipped, valid-looking number):
   paper's Eq. 21 is the case ``s = -1`` (L falls as the gap opens).
   Table 1 of the paper (mm, mH): a = 0.0335 mm/mH**2, b = -1.56 mm/mH, c = 17.8 mm, i.e.
   a = 0.0335e-3 m / (1e-3 H)**2 = 33.5 m/H**2, b = -1.56 m/H, c = 0.0178 m.
+* :class:`SurfaceCalibration`: ``x(L, |I|)`` and ``L(x, |I|)`` as 2-D polynomials over the
+  whole stroke and current range, from a positioner calibration (``solenoid-calibrate
+  --positioner``); its force law is in closed form, so the compiled Kalman filter uses it.
 * :class:`TableCalibration`: ``x`` on a grid of ``(|I_dc|, L)``, bilinear interpolation;
   ``dL/dx`` at ``(x, I)`` by inverting the interpolated row at that current and
   interpolating the row's (second-order, central) ``dx/dL``.
