@@ -9,7 +9,6 @@ the truth over whole stage periods (so the clock offset between the two, which s
 with the stage's direction, averages out in each position bin), against the INFO quadratic on
 the same estimates.
 """
-import threading
 import time
 
 import numpy as np
@@ -17,9 +16,7 @@ import pytest
 
 from solenoid_service.calibration import Calibration, SurfaceCalibration, load_calibration
 from solenoid_service.commands import CommandContext, build_commands
-from solenoid_service.config import parse_config
-from solenoid_service.daemon import Service
-from .test_calibrate_sim import BOARD, Rig, free_port
+from .test_calibrate_sim import BOARD, Rig, VerifyService
 
 STAGE = {"center_m": 2.5e-3, "amplitude_m": 2.2e-3, "frequency_hz": 0.5}
 
@@ -43,33 +40,9 @@ def positioner_run(stage):
 
 def binned_errors(stage, cal_path, current_a: float, periods: int = 2):
     """Service positions (file and INFO model) minus truth, averaged in 0.4 mm bins over whole periods."""
-    cfg = parse_config({
-        "service": {"name": "verify-positioner"},
-        "can": [{"interface": "virtual", "channel": stage.channel, "options": {"protocol": "CAN_FD"}}],
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
-        "estimation": {"force_estimator": "direct", "stale_after_s": 3.0},
-        "keepalive": {"mode": "always", "board_watchdog_ms": 10000},
-        "board": [{"node": 1, "calibration_file": str(cal_path)}],
-    })
-    cond = threading.Condition()
-    states = []
-
-    def on_states(_sess, st):
-        with cond:
-            states.extend(st)
-            cond.notify_all()
-
-    with Service(cfg, on_states=on_states) as svc:
-        def board():
-            with svc._lock:
-                for s in svc.sessions.values():
-                    if s.online and s.pipeline is not None and s.pipeline.calibration_source == str(cal_path):
-                        return s
-            return None
-
-        with cond:
-            assert cond.wait_for(lambda: board() is not None and board().status is not None and states, timeout=10)
-        sess = board()
+    with VerifyService(stage, cal_path, "verify-positioner") as vs:
+        svc, cfg, cond, states = vs.svc, vs.cfg, vs.cond, vs.states
+        sess = vs.sess
         ctx = CommandContext(sess.stream_rate_sps, sess.excitation_frequency_hz)
         with svc._lock:
             sess.send_commands(build_commands("current", {"current_a": current_a}, cfg.limits, ctx))

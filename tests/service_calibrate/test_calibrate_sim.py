@@ -105,41 +105,63 @@ def default_run(rig):
     return {"rc": rc, "stdout": stdout, "stderr": stderr, "out": out, "plot": plot}
 
 
+class VerifyService:
+    """A service running the board with ``cal_path`` (direct estimator), collecting its estimates.
+
+    Direct estimator: it publishes the measured position itself. Watchdog and staleness far longer
+    than any stall of a loaded CI host: the checks are about positions.
+    """
+
+    def __init__(self, rig: Rig, cal_path: Path, name: str = "verify") -> None:
+        self.cal_path = cal_path
+        self.cfg = parse_config({
+            "service": {"name": name},
+            "can": [{"interface": "virtual", "channel": rig.channel, "options": {"protocol": "CAN_FD"}}],
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
+            "estimation": {"force_estimator": "direct", "stale_after_s": 3.0},
+            "keepalive": {"mode": "always", "board_watchdog_ms": 10000},
+            "board": [{"node": 1, "calibration_file": str(cal_path)}],
+        })
+        self.cond = threading.Condition()
+        self.states = []
+        self.svc = Service(self.cfg, on_states=self._on_states)
+
+    def _on_states(self, _sess, st):
+        with self.cond:
+            self.states.extend(st)
+            self.cond.notify_all()
+
+    def _board(self):
+        with self.svc._lock:
+            for s in self.svc.sessions.values():
+                if s.online and s.pipeline is not None and s.pipeline.calibration_source == str(self.cal_path):
+                    return s
+        return None
+
+    def __enter__(self):
+        self.svc.__enter__()
+        try:
+            with self.cond:
+                # Its heartbeat too: the board, left by the last controller, is in WATCHDOG_TIMEOUT,
+                # which send_commands clears only once the session has seen that state.
+                assert self.cond.wait_for(lambda: self._board() is not None and self._board().status is not None
+                                          and self.states, timeout=10), "verify service: no board"
+        except BaseException:
+            self.svc.__exit__(None, None, None)  # the with-block never starts: stop the service here
+            raise
+        self.sess = self._board()
+        return self
+
+    def __exit__(self, *exc):
+        return self.svc.__exit__(*exc)
+
+
 def static_errors(rig: Rig, cal_path: Path, currents_a, settle_s=0.5, average_s=0.3) -> dict:
     """Position errors at static currents: the service running with ``cal_path``, and INFO."""
-    cfg = parse_config({
-        "service": {"name": "verify"},
-        "can": [{"interface": "virtual", "channel": rig.channel, "options": {"protocol": "CAN_FD"}}],
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
-        # Direct estimator: publishes the measured position itself. Watchdog and staleness far
-        # longer than any stall of a loaded CI host: this check is about positions.
-        "estimation": {"force_estimator": "direct", "stale_after_s": 3.0},
-        "keepalive": {"mode": "always", "board_watchdog_ms": 10000},
-        "board": [{"node": 1, "calibration_file": str(cal_path)}],
-    })
-    cond = threading.Condition()
-    states = []
-
-    def on_states(_sess, st):
-        with cond:
-            states.extend(st)
-            cond.notify_all()
-
     rows = []
-    with Service(cfg, on_states=on_states) as svc:
-        def board():
-            with svc._lock:
-                for s in svc.sessions.values():
-                    if s.online and s.pipeline is not None and s.pipeline.calibration_source == str(cal_path):
-                        return s
-            return None
-
-        with cond:
-            # Its heartbeat too: the board, left by the last controller, is in WATCHDOG_TIMEOUT,
-            # which send_commands clears only once the session has seen that state.
-            assert cond.wait_for(lambda: board() is not None and board().status is not None and states,
-                                 timeout=10), "verify service: no board"
-        sess = board()
+    with VerifyService(rig, cal_path) as vs:
+        svc, cfg, cond, states = vs.svc, vs.cfg, vs.cond, vs.states
+        sess = vs.sess
         info_cal = Calibration.from_info(sess.info.calibration)
         file_cal = load_calibration(cal_path)
         ctx = CommandContext(sess.stream_rate_sps, sess.excitation_frequency_hz)
