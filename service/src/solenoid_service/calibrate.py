@@ -45,6 +45,16 @@ Why these choices:
   half of it, significantly (:func:`residual_grows_with_current` explains why a single path
   calls for this form of the test). Both residuals are reported.
 
+Positioner mode (``--positioner``): a DC sweep only visits the DC equilibria (about 1.5-3.0 mm of
+the DS-05A's 5 mm), where position and current change together, so saturation cannot be told
+from position. With a stage moving the mover slowly back and forth over the stroke, the tool
+holds ``--steps`` + 1 currents (0 .. ``--max-current-a``; Eq. 18 from twice ``min_idc_a``) for
+``--dwell-s`` each, pairs every per-cycle estimate with the reference position at its instant
+(the clock lag between the two is found as the one that minimises the fit residual, see
+:func:`fit_positioner`) and fits :class:`~.calibration.SurfaceCalibration`, valid over the whole
+stroke and current range. The force law comes from ``--force-law FILE`` or INFO; a free-mover
+sweep with ``--position-model`` that file then fits ``alpha`` and ``x0`` with the surface.
+
 Reference sensor: any node publishing TRUTH v1 payloads (:mod:`solenoid_protocol.payloads`,
 PROTOCOL.md) on ``--reference-key`` works, e.g. a laser-sensor node: only the header (``t0_ns``
 of the first sample in host CLOCK_REALTIME ns, ``dt_ns``) and the ``position_m`` array are read;
