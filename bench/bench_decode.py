@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import sys
 import time
@@ -32,22 +31,7 @@ BATCH_TARGET_FRAMES_PER_S = 50_000.0
 
 
 # One definition for every benchmark: the bench package's (read from .git, no git process).
-from solenoid_bench.meta import cpu_model, git_revision  # noqa: E402
-
-
-def pin_to_one_core() -> int | None:
-    """Run on a single CPU so the figure is per core (numpy here uses no threads, but be explicit)."""
-    if not hasattr(os, "sched_setaffinity"):
-        return None
-    # Stay on the CPU the scheduler already chose (it picked a quiet one) rather than CPU 0.
-    try:
-        cpu = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[36])
-    except (OSError, IndexError, ValueError):
-        cpu = min(os.sched_getaffinity(0))
-    if cpu not in os.sched_getaffinity(0):
-        cpu = min(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cpu})
-    return cpu
+from solenoid_bench.meta import cpu_model, git_revision, pin_to_one_core  # noqa: E402
 
 
 def make_frames(n: int, seed: int = 1) -> np.ndarray:

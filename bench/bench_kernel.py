@@ -31,7 +31,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
 import argparse  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -48,6 +47,9 @@ from solenoid_service.calibration import Calibration, QuadraticCalibration  # no
 from solenoid_service.dsp import StreamingDemodulator, demodulate  # noqa: E402
 from solenoid_service.estimation import estimate_inductance  # noqa: E402
 from solenoid_service.observer import make_estimator  # noqa: E402
+
+# One definition for every benchmark: the bench package's.
+from solenoid_bench.meta import cpu_model, git_revision, pin_to_one_core  # noqa: E402
 
 FS_HZ = 20_000.0
 F_CARRIER_HZ = 1_000.0
@@ -154,35 +156,6 @@ def best_time(fn, repeat: int) -> tuple[float, object]:
         result = fn()
         best = min(best, time.perf_counter() - t0)
     return best, result
-
-
-def git_revision() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
-        if out.returncode == 0:
-            return out.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return "unknown"
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def pin_to_one_core() -> int | None:
-    try:
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return cpu
-    except (AttributeError, OSError):
-        return None
 
 
 def main(duration_s: float = 10.0, estimator: str = "kalman", repeat: int = 3,

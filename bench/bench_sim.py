@@ -33,7 +33,6 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import sys
 import threading
 import time
@@ -52,6 +51,8 @@ import numpy as np  # noqa: E402
 from solenoid_protocol.codec import DriveMode  # noqa: E402
 from solenoid_sim.runner import BoardConfig, SimRunner, default_tick_s  # noqa: E402
 from solenoid_sim.truth import MemoryTruthSink  # noqa: E402
+
+from solenoid_bench.meta import cpu_model, git_revision  # noqa: E402  (one definition for every benchmark)
 
 
 SPEED_TICK_S = 0.02  # the runner's default in fast mode
@@ -195,35 +196,6 @@ def bench_capacity(seconds: float, start: int, step: int, max_boards: int, truth
     ]
 
 
-def _git_rev() -> str:
-    """The checked-out commit, read from .git (no git process)."""
-    git = ROOT / ".git"
-    try:
-        head = (git / "HEAD").read_text().strip()
-        if not head.startswith("ref: "):
-            return head
-        ref = head[5:]
-        path = git / ref
-        if path.exists():
-            return path.read_text().strip()
-        for line in (git / "packed-refs").read_text().splitlines():
-            if line.endswith(" " + ref):
-                return line.split()[0]
-    except OSError:
-        pass
-    return "unknown"
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--only", choices=["speed", "capacity"], help="run one of the two benchmarks")
@@ -260,8 +232,8 @@ def main(argv: list[str] | None = None) -> int:
                                       args.lag_p99_ms, args.lag_max_ms, args.strict_p99_ms, args.retries))
     doc = {
         "benchmark": "sim",
-        "git_rev": _git_rev(),
-        "cpu_model": _cpu_model(),
+        "git_rev": git_revision(),
+        "cpu_model": cpu_model(),
         "cpu_pinned": cpu,
         "cpus_online": os.cpu_count(),
         "load_avg_1m_start": round(load_start, 2),

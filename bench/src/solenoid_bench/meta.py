@@ -5,6 +5,7 @@ sets its threading environment and imports numpy itself.
 """
 from __future__ import annotations
 
+import os
 import platform
 from pathlib import Path
 
@@ -40,3 +41,20 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def pin_to_one_core() -> int | None:
+    """Run on a single CPU so a figure is per core; returns the CPU (None where affinity is not supported).
+
+    Stays on the CPU the scheduler already chose (it picked a quiet one) rather than CPU 0.
+    """
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    try:
+        cpu = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[36])
+    except (OSError, IndexError, ValueError):
+        cpu = min(os.sched_getaffinity(0))
+    if cpu not in os.sched_getaffinity(0):
+        cpu = min(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpu})
+    return cpu
