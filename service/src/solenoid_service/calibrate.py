@@ -1530,34 +1530,22 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
+def _float_arg(accept: Callable[[float], bool], requirement: str) -> Callable[[str], float]:
+    """An argparse ``type`` for a float that must satisfy ``accept`` (NaN and inf never do)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (math.isfinite(v) and accept(v)):
+            raise argparse.ArgumentTypeError(f"must be {requirement}, got {text}")
+        return v
+    return parse
 
 
-def _non_negative_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return v
-
-
-def _finite_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
-    return v
+_positive_float = _float_arg(lambda v: v > 0, "> 0")
+_non_negative_float = _float_arg(lambda v: v >= 0, ">= 0")
+_finite_float = _float_arg(lambda v: True, "finite")
 
 
 def _steps(text: str) -> int:
