@@ -411,6 +411,16 @@ m.evaluate(lh[:3], i[:3]); m.evaluate(float(lh[0]), 0.1); m.position_m(lh[:3], i
 m.dl_dx_h_per_m(0.002, np.array([0.1, 0.2]))
 after = {f: len(getattr(c, f).signatures) for f in before}
 assert before == after and all(before.values()), (before, after)
+# the Kalman kernel too, with a surface calibration
+from solenoid_service import _kf_kernel as K
+from solenoid_service.observer import KalmanEstimator, update_batch
+K.warm_up()
+n_kf = len(K.kf_batch.signatures)
+cal = c.Calibration(m, alpha=4.55, spring_k_n_per_m=50.0, mass_kg=0.0048, x0_m=0.003, r_nominal_ohm=20.0,
+                    r_reference_c=20.0, stroke_min_m=0.0, stroke_max_m=0.005, cal_frequency_hz=1000.0)
+t = np.arange(1, 5) * 1e-3
+update_batch(KalmanEstimator(cal), t, np.full(4, 0.002), np.full(4, 0.1), np.ones(4, bool), t + 1e-3)
+assert len(K.kf_batch.signatures) == n_kf, (n_kf, len(K.kf_batch.signatures))
 """
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]

@@ -391,7 +391,8 @@ class KalmanEstimator:
             if isinstance(pos, SurfaceCalibration):
                 p[K.P_MODEL] = K.MODEL_SURFACE
                 p[K.P_XC], p[K.P_XS], p[K.P_IS], p[K.P_IMAX] = pos.x_center_m, pos.x_scale_m, pos.i_scale_a, pos.i_max_a
-                self._kcoef = np.ascontiguousarray(pos.inductance_coef, dtype=np.float64)
+                # a writable copy: the model's array is read-only, which numba would compile for anew
+                self._kcoef = np.array(pos.inductance_coef, dtype=np.float64)
             else:
                 p[K.P_MODEL] = K.MODEL_QUADRATIC
                 p[K.P_A], p[K.P_B], p[K.P_C] = pos.a_m_per_h2, pos.b_m_per_h, pos.c_m
