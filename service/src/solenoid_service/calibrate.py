@@ -988,31 +988,29 @@ class EstimateCollector:
             self.newest_ns = states[-1].t_ns
             self._cond.notify_all()
 
-    def window(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """``(L, I, V)`` of the good estimates with ``t0_ns <= t_ns < t1_ns``, and whether any
+    def _good(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray, bool]:
+        """``(t_ns, [[L, I, V], ...])`` of the good estimates with ``t0_ns <= t_ns < t1_ns``, and whether any
         estimate in that window carried BOARD_FAULT (the drive may have been cut meanwhile)."""
         with self._cond:
             rows = [r for r in self._buf if t0_ns <= r[0] < t1_ns]
         if not rows:
-            return np.zeros(0), np.zeros(0), np.zeros(0), False
-        arr = np.array([r[:4] for r in rows], dtype=np.float64)
-        flags = np.array([r[4] for r in rows], dtype=np.int64)
-        good = ((flags & int(BAD_FLAGS)) == 0) & np.isfinite(arr[:, 1]) & np.isfinite(arr[:, 2])
-        fault = bool(np.any(flags & int(StateFlags.BOARD_FAULT)))
-        return arr[good, 1], arr[good, 2], arr[good, 3], fault
-
-    def series(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """``(t_ns, L, I)`` of the good estimates with ``t0_ns <= t_ns < t1_ns``, and the fault flag."""
-        with self._cond:
-            rows = [r for r in self._buf if t0_ns <= r[0] < t1_ns]
-        if not rows:
-            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0), False
+            return np.zeros(0, np.int64), np.zeros((0, 3)), False
         t = np.array([r[0] for r in rows], dtype=np.int64)
         arr = np.array([r[1:4] for r in rows], dtype=np.float64)
         flags = np.array([r[4] for r in rows], dtype=np.int64)
         good = ((flags & int(BAD_FLAGS)) == 0) & np.isfinite(arr[:, 0]) & np.isfinite(arr[:, 1])
         fault = bool(np.any(flags & int(StateFlags.BOARD_FAULT)))
-        return t[good], arr[good, 0], arr[good, 1], fault
+        return t[good], arr[good], fault
+
+    def window(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """``(L, I, V)`` of the good estimates in ``[t0_ns, t1_ns)``, and the BOARD_FAULT flag."""
+        _, arr, fault = self._good(t0_ns, t1_ns)
+        return arr[:, 0], arr[:, 1], arr[:, 2], fault
+
+    def series(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """``(t_ns, L, I)`` of the good estimates in ``[t0_ns, t1_ns)``, and the BOARD_FAULT flag."""
+        t, arr, fault = self._good(t0_ns, t1_ns)
+        return t, arr[:, 0], arr[:, 1], fault
 
 
 class ReferenceSubscriber:
