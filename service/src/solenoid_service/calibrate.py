@@ -1050,23 +1050,17 @@ class ReferenceSubscriber:
             self._cond.notify_all()
 
     def window(self, t0_ns: int, t1_ns: int) -> np.ndarray:
-        """Finite reference positions (m) with ``t0_ns <= t < t1_ns``."""
-        with self._cond:
-            parts = [p[(t >= t0_ns) & (t < t1_ns)] for t, p in self._blocks if t[-1] >= t0_ns and t[0] < t1_ns]
-        if not parts:
-            return np.zeros(0)
-        v = np.concatenate(parts)
-        return v[np.isfinite(v)]
+        """Finite reference positions (m) with ``t0_ns <= t < t1_ns``, in time order."""
+        return self.series(t0_ns, t1_ns)[1]
 
     def series(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """``(t_ns, position_m)`` of the finite reference samples with ``t0_ns <= t < t1_ns``, in time order."""
         with self._cond:
-            parts = [(t[(t >= t0_ns) & (t < t1_ns)], p[(t >= t0_ns) & (t < t1_ns)])
-                     for t, p in self._blocks if t[-1] >= t0_ns and t[0] < t1_ns]
-        if not parts:
+            blocks = [(t, p, (t >= t0_ns) & (t < t1_ns)) for t, p in self._blocks if t[-1] >= t0_ns and t[0] < t1_ns]
+        if not blocks:
             return np.zeros(0, np.int64), np.zeros(0)
-        t = np.concatenate([a for a, _ in parts]).astype(np.int64)
-        x = np.concatenate([b for _, b in parts])
+        t = np.concatenate([a[m] for a, _, m in blocks]).astype(np.int64)
+        x = np.concatenate([b[m] for _, b, m in blocks])
         order = np.argsort(t, kind="stable")
         t, x = t[order], x[order]
         ok = np.isfinite(x)
