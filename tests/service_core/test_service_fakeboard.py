@@ -165,7 +165,8 @@ def test_samples_without_heartbeat_are_flagged_stale(rig):
     sess = next(iter(svc.sessions.values()))
     # Heartbeats stop while samples keep coming: make the last heartbeat look 1 s old.
     sess.status_ns -= 1_000_000_000
-    board.frames(40)
-    assert wait_for(lambda: len(states) >= 30)
+    # Frames keep coming in small bursts, as from a board: one burst of 40 published at once may
+    # be shed in part by congestion control (DROP) or precede the subscriber's declaration.
+    assert wait_for(lambda: len(states) >= 30, step=lambda: board.frames(5))
     assert all(s.flags & pl.StateFlags.STALE and not s.valid for s in states[-10:])
     sub.undeclare()
