@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from solenoid_protocol import payloads as pl
+from solenoid_sim.truth import window_mean
 
 from .rig import BusAddr, CanSniffer, Proc, Rig, ServiceSpec
 
@@ -118,10 +119,10 @@ class RunData:
         carrier's own ripple (e.g. a weight riding on the mover feels the 1 kHz force of the
         excitation: several mN at the sample the estimates are phase-locked to).
         """
-        f = self.truth[name]
-        k = np.ones(n) / n
-        smooth = np.convolve(f, k, mode="same")
-        return np.interp(np.asarray(index, dtype=np.float64), self.truth["sample_index"].astype(np.float64), smooth)
+        # The samples [index - n//2, index - n//2 + n), as np.convolve(mode="same") centred them;
+        # shared with examples/demo.py (solenoid_sim.truth.window_mean).
+        first = np.round(np.asarray(index, dtype=np.float64)) - n // 2
+        return window_mean(self.truth["sample_index"], self.truth[name], first, n)
 
     def truth_at_ns(self, t_ns: np.ndarray, name: str, shift_s: float = 0.0) -> np.ndarray:
         """Truth field ``name`` at host times ``t_ns - shift_s`` (interpolated)."""

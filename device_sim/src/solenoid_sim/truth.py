@@ -23,7 +23,7 @@ from solenoid_protocol.payloads import TRUTH_FIELDS, TruthBlock
 log = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_ZENOH_LISTEN", "zenoh_config", "TruthSink", "MemoryTruthSink", "NpzTruthRecorder",
-           "ZenohTruthPublisher", "TeeTruthSink", "concat_blocks", "load_truth_file"]
+           "ZenohTruthPublisher", "TeeTruthSink", "concat_blocks", "load_truth_file", "window_mean"]
 
 #: The simulator listens here by default; subscribers (tests, benchmarks) connect to it.
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7448"
@@ -79,6 +79,55 @@ def concat_blocks(blocks: Iterable[TruthBlock]) -> dict[str, np.ndarray]:
     }
     for f in blocks[0].data:
         out[f] = np.concatenate([np.asarray(b.data[f]) for b in blocks])
+    return out
+
+
+def window_mean(sample_index: np.ndarray, values: np.ndarray, first_index, n_samples: int, *,
+                full: bool = False) -> np.ndarray:
+    """Mean of a truth series over the sample windows ``[first, first + n_samples)``, one per ``first``.
+
+    An estimate describes its demodulation window (whole carrier cycles), not an instant: the
+    truth at one sample carries the carrier's own ripple (a weight riding on the mover feels
+    the 1 kHz force of the excitation, several mN), and estimates phase-locked to the carrier
+    sample it at the same phase every time, which turns the ripple into an offset. Comparing
+    with the truth averaged over the estimate's own window removes it.
+
+    Parameters
+    ----------
+    sample_index : ndarray of int, shape (n,)
+        The truth's board sample indices, ascending (gaps allowed).
+    values : ndarray, shape (n,)
+        The truth field at those indices (SI).
+    first_index : array_like of int
+        First sample index of each window (fractional values are rounded).
+    n_samples : int
+        Window length (samples).
+    full : bool
+        Require every sample of a window to be in the truth (else NaN); by default a window
+        partly outside the truth is averaged over the samples it has (NaN only if none).
+
+    Returns
+    -------
+    ndarray of float, shape of ``first_index``
+    """
+    if n_samples < 1:
+        raise ValueError(f"window_mean: n_samples must be >= 1, got {n_samples}")
+    idx = np.asarray(sample_index)
+    v = np.asarray(values, dtype=np.float64)
+    if idx.shape != v.shape or idx.ndim != 1:
+        raise ValueError(f"window_mean: sample_index {idx.shape} and values {v.shape} must be equal 1-d shapes")
+    first = np.round(np.asarray(first_index, dtype=np.float64)).astype(np.int64)
+    lo = np.searchsorted(idx, first, "left")
+    hi = np.searchsorted(idx, first + int(n_samples), "left")
+    bad = ~np.isfinite(v)
+    # Cumulative sums make every window O(1); a non-finite sample is counted apart so that it
+    # spoils only the windows that contain it, not every later one.
+    csum = np.concatenate([[0.0], np.cumsum(np.where(bad, 0.0, v))])
+    nbad = np.concatenate([[0], np.cumsum(bad)])
+    count = hi - lo
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = (csum[hi] - csum[lo]) / count
+    out[(count < (int(n_samples) if full else 1)) | (nbad[hi] > nbad[lo])] = np.nan
     return out
 
 
