@@ -1,28 +1,62 @@
 """``make demo``: a simulated board, the service and a live view, in one process, loopback only.
 
-The simulated DS-05A board (``solenoid_sim``) and the service (``solenoid_service``)
-share an in-process python-can ``virtual`` bus; the service publishes on a Zenoh
-session listening on 127.0.0.1 only (multicast scouting off), and this script
-subscribes to it like any downstream controller would. The scenario is the
-paper's Sect. 6.4/7.4 test: a 4.00 g weight (39.2 mN) placed on the mover and
-removed periodically while a DC current holds it. The board's ground truth
-(which the service never sees) is used only here, to print the errors.
+The simulated DS-05A board (``solenoid_sim``, profile ``ds05a``, serial 100001) and the service
+(``solenoid_service``) share an in-process python-can ``virtual`` bus; the service publishes on a
+Zenoh session listening on 127.0.0.1 only (multicast scouting off), and this script subscribes to
+it like any downstream controller would. The scenario is the paper's Sect. 6.4/7.4 test: a 4.00 g
+weight (39.2 mN) placed on the mover and removed every 2 s while a DC current holds it. The
+board's ground truth (which the service never sees) is used only here, to print the errors.
 
-Runs ~15 s (``--duration``) or until Ctrl-C, prints estimated vs true position
-and force, and writes ``out/demo.png``.
+Two calibrations, side by side. The service runs live with the board's own calibration file,
+``examples/calibration/demo-board.toml`` (made by ``solenoid-calibrate``, see
+``examples/calibration/make_demo_calibration.py``), and records the raw CAN traffic (``[service]
+record``). Afterwards the same recording goes through the service's replay path
+(:func:`solenoid_service.replay.replay_file`) with the plug-and-play INFO calibration. Replaying
+rather than running a second live pipeline keeps both columns on identical samples and costs no
+CPU while the simulator must keep up with the wall clock.
+
+Comparison with the truth. Each estimate describes its demodulation window (two carrier cycles:
+ending at ``sample_index`` for the Kalman observer, which predicts to the window's newest sample,
+centred on it for the direct estimator); the truth is averaged over that same window
+(:func:`solenoid_sim.truth.window_mean`, which the bench uses too). The truth at a single sample
+would carry the carrier's force ripple at the same phase every cycle, an offset of several mN.
+
+Honest degradation. The measurement starts at the first valid estimate (printed as ``ready``) and
+lasts ``--duration`` seconds of *board* time, so a slow machine gets the same data later, within
+``--max-wall-s``. The script says when the simulator falls behind the wall clock, and prints how
+many estimates were expected (one per carrier cycle) and received, and the VALID share. Plots are
+drawn against board time (sample index), sorted, so no line runs backwards; the plotted series are
+also written beside the PNG (``.npz``).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import logging
-import math
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
+
+HERE = Path(__file__).resolve().parent
+#: The demo board (``examples/calibration/make_demo_calibration.py`` calibrates the same one).
+NODE = 1
+PROFILE = "ds05a"
+SERIAL = 100001
+FS_HZ = 20000.0
+F_CARRIER_HZ = 1000.0
+CALIBRATION = HERE / "calibration" / "demo-board.toml"
+WEIGHT_N = 4.00e-3 * 9.80665
+#: After the weight lands or lifts the mover rings (~0.2 s time constant) and the true F_ext
+#: includes the weight's inertia; the plateau figures leave this much out after each change.
+SETTLE_S = 0.8
+#: The simulator further behind the wall clock than this is reported (the board's watchdog,
+#: the service's staleness checks and every latency assume real time).
+LAG_REPORT_S = 0.1
+STATE_FLAG_OFFSET = 2  # STATE v1: u16 flags at byte 2 (payloads.py / PROTOCOL.md)
 
 
 def zenoh_cfg(listen=(), connect=()):
@@ -36,92 +70,206 @@ def zenoh_cfg(listen=(), connect=()):
     return c
 
 
+def service_config(channel: str, args, *, port: int | None, calibration: Path | None, record: Path | None):
+    from solenoid_service.config import parse_config
+
+    svc: dict = {"name": "demo"}
+    if record is not None:
+        svc["record"] = str(record)
+    data = {
+        "service": svc,
+        "can": [{"interface": "virtual", "channel": channel}],
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"] if port else [], "connect": [], "multicast_scouting": False},
+        "estimation": {"inductance_method": args.method, "force_estimator": args.estimator},
+        "keepalive": {"mode": "controller"},
+    }
+    if calibration is not None:
+        data["board"] = [{"serial": SERIAL, "calibration_file": str(calibration)}]
+    return parse_config(data)
+
+
+# ----------------------------------------------------------------------------- analysis (pure)
+def window_samples() -> int:
+    """Samples in one demodulation window, as the service's pipeline builds it."""
+    from solenoid_service.dsp import StreamingDemodulator
+
+    return StreamingDemodulator(fs_hz=FS_HZ, f_carrier_hz=F_CARRIER_HZ).window_samples
+
+
+def compare(states: np.ndarray, truth: dict, lo: int, hi: int, w: int) -> dict | None:
+    """Estimates with ``lo <= sample_index <= hi`` against the truth averaged over their windows.
+
+    Returns the series (sorted by sample index, duplicates dropped) and the figures, or None
+    when there is no estimate in the range.
+    """
+    from solenoid_protocol import payloads as pl
+    from solenoid_sim.truth import window_mean
+
+    if states.size == 0 or truth["sample_index"].size == 0:
+        return None
+    idx = states["sample_index"].astype(np.int64)
+    st = states[(idx >= lo) & (idx <= hi)]
+    if st.size == 0:
+        return None
+    st = st[np.argsort(st["sample_index"], kind="stable")]
+    keep = np.concatenate([[True], np.diff(st["sample_index"].astype(np.int64)) > 0])
+    st = st[keep]
+    k = st["sample_index"].astype(np.int64)
+    flags = st["flags"].astype(np.int64)
+    predicted = (flags & int(pl.StateFlags.PREDICTED)) != 0
+    first = np.where(predicted, k - (w - 1), k - w // 2)
+    x_true = window_mean(truth["sample_index"], truth["position_m"], first, w, full=True)
+    f_true = window_mean(truth["sample_index"], truth["force_ext_n"], first, w, full=True)
+    x_est = st["position_m"].astype(np.float64)
+    f_est = st["force_ext_n"].astype(np.float64)
+    valid = ((flags & int(pl.StateFlags.VALID)) != 0) & np.isfinite(x_true) & np.isfinite(f_true)
+    # plateaus: the weight fully on or off (from the truth), SETTLE_S after each change left out
+    on = f_true > 0.5 * WEIGHT_N
+    edges = k[1:][np.diff(on.astype(np.int8)) != 0]
+    last_edge = np.full(k.size, np.iinfo(np.int64).min // 2)
+    if edges.size:
+        pos = np.searchsorted(edges, k, "right") - 1
+        last_edge = np.where(pos >= 0, edges[np.maximum(pos, 0)], last_edge)
+    plateau = valid & (k - last_edge > SETTLE_S * FS_HZ)
+    hop = int(round(FS_HZ / F_CARRIER_HZ))
+
+    def rms(a) -> float:
+        return float(np.sqrt(np.mean(np.square(a)))) if np.size(a) else float("nan")
+
+    def mean(a) -> float:
+        return float(np.mean(a)) if np.size(a) else float("nan")
+
+    return {
+        "sample_index": k, "valid": valid, "x_est": x_est, "x_true": x_true, "f_est": f_est, "f_true": f_true,
+        "received": int(st.size), "expected": int((hi - lo) // hop + 1),
+        "valid_share": float(valid.mean()),
+        "x_rms_m": rms(x_est[valid] - x_true[valid]),
+        "f_rms_n": rms(f_est[valid] - f_true[valid]),
+        "f_rms_plateau_n": rms(f_est[plateau] - f_true[plateau]),
+        "f_on_est_n": mean(f_est[plateau & on]), "f_on_true_n": mean(f_true[plateau & on]),
+        "f_off_est_n": mean(f_est[plateau & ~on]), "f_off_true_n": mean(f_true[plateau & ~on]),
+    }
+
+
+# ----------------------------------------------------------------------------- run
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=15.0, help="seconds to run (default %(default)s)")
+    ap.add_argument("--duration", type=float, default=15.0,
+                    help="seconds of board time to measure after the first valid estimate (default %(default)s)")
+    ap.add_argument("--max-wall-s", type=float, default=300.0,
+                    help="give up after this many wall-clock seconds in all (default %(default)s)")
     ap.add_argument("--current-a", type=float, default=0.06, help="DC current setpoint (default %(default)s A)")
     ap.add_argument("--port", type=int, default=7457, help="loopback Zenoh port for the service")
-    ap.add_argument("--out", default="out/demo.png", help="PNG plot path (default %(default)s)")
+    ap.add_argument("--out", default="out/demo.png", help="PNG plot path (default %(default)s; series in .npz beside)")
+    ap.add_argument("--calibration", type=Path, default=CALIBRATION,
+                    help="the board's calibration file for the live service (default %(default)s)")
     ap.add_argument("--plain", action="store_true", help="plain text lines instead of a live table")
     ap.add_argument("--estimator", choices=("kalman", "direct"), default="kalman")
     ap.add_argument("--method", choices=("impedance", "eq18"), default="impedance")
     args = ap.parse_args(argv)
-    if not args.duration > 0:
-        print("demo: --duration must be > 0", file=sys.stderr)
+    if not args.duration > 0 or not args.max_wall_s > 0:
+        print("demo: --duration and --max-wall-s must be > 0", file=sys.stderr)
+        return 2
+    if not args.calibration.is_file():
+        print(f"demo: no calibration file {args.calibration}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    with tempfile.TemporaryDirectory(prefix="solenoid-demo-") as tmp:
+        return run(args, Path(tmp) / "frames.blf")
 
+
+def run(args, recording: Path) -> int:
     import can
     import zenoh
 
     from solenoid_protocol import payloads as pl
-    from solenoid_service.config import parse_config
     from solenoid_service.daemon import Service
+    from solenoid_service.replay import replay_file
     from solenoid_sim.runner import BoardConfig, SimRunner
     from solenoid_sim.truth import MemoryTruthSink
 
+    t_wall0 = time.monotonic()
+    w = window_samples()
     print("starting simulated board (compiling the plant kernel on first run) ...", flush=True)
     chan = "solenoid-demo"
     sim_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     truth = MemoryTruthSink()
-    runner = SimRunner(sim_bus, [BoardConfig(node_id=1, scenario="weight", seed=1)], realtime=True, truth=truth)
-    board = runner.board_name(1)
-
-    cfg = parse_config({
-        "service": {"name": "demo"},
-        "can": [{"interface": "virtual", "channel": chan}],
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{args.port}"]},
-        "estimation": {"inductance_method": args.method, "force_estimator": args.estimator},
-        "keepalive": {"mode": "controller"},
-    })
+    runner = SimRunner(sim_bus, [BoardConfig(node_id=NODE, profile=PROFILE, scenario="weight", seed=1,
+                                             serial_number=SERIAL)], realtime=True, truth=truth)
+    board = runner.board_name(NODE)
+    cfg = service_config(chan, args, port=args.port, calibration=args.calibration, record=recording)
     svc = Service(cfg, buses=[svc_bus])
     runner.start()
     svc.start()
     client = zenoh.open(zenoh_cfg(connect=[f"tcp/127.0.0.1:{args.port}"]))
-    states: list = []
+    payloads: list[bytes] = []
     lock = threading.Lock()
+    ready: dict = {}
+    valid_bit = int(pl.StateFlags.VALID)
 
     def on_state(sample):
-        s = pl.decode_state(sample.payload.to_bytes())
+        b = sample.payload.to_bytes()
         with lock:
-            states.append(s)
+            payloads.append(b)
+            if not ready and int.from_bytes(b[STATE_FLAG_OFFSET:STATE_FLAG_OFFSET + 2], "little") & valid_bit:
+                ready["index"] = pl.decode_state(b).sample_index
+                ready["wall_s"] = time.monotonic() - t_wall0
 
     sub = client.declare_subscriber(pl.state_key(board), on_state)
-    t_start = time.monotonic()
-    commanded = False
-    rows_printed = 0
+    commanded = 0.0
+    reason = "done"
+    announced = False
+    lag_reported = 0.0
+    live = None
     try:
-        live = None
         if not args.plain and sys.stdout.isatty():
             from rich.live import Live
 
             live = Live(refresh_per_second=4)
             live.start()
         next_print = time.monotonic() + 1.0
-        while time.monotonic() - t_start < args.duration:
+        while True:
             time.sleep(0.05)
-            if not commanded or time.monotonic() - commanded > 0.2:
+            now = time.monotonic()
+            if now - t_wall0 > args.max_wall_s:
+                reason = "wall-clock limit"
+                break
+            if not commanded or now - commanded > 0.2:
                 # A controller: re-send the setpoint at 5 Hz; the service forwards it and keeps the
                 # board's watchdog fed while commands keep coming.
                 replies = list(client.get(pl.cmd_key(board, "current"),
                                           payload=json.dumps({"current_a": args.current_a}), timeout=1.0))
                 if replies and replies[0].ok is not None:
                     commanded = time.monotonic()
-            if time.monotonic() >= next_print:
-                next_print += 1.0
-                row = summary_row(states, lock, truth.arrays(board))
-                if row is None:
-                    continue
-                if live is not None:
-                    live.update(render(row))
-                else:
-                    print(text(row), flush=True)
-                    rows_printed += 1
+            lag = runner.stats.lag_s
+            if lag > LAG_REPORT_S and now - lag_reported > 5.0:
+                lag_reported = now
+                say(live, f"simulator {lag:.2f} s behind the wall clock (this machine is too busy to simulate in "
+                          f"real time; {runner.stats.late_ticks} late ticks so far): data arrive late and slowly")
+            with lock:
+                r = dict(ready)
+                last = pl.decode_state(payloads[-1]).sample_index if payloads else None
+            if r and not announced:
+                announced = True
+                say(live, f"ready: first valid estimate after {r['wall_s']:.1f} s (board time "
+                          f"{r['index'] / FS_HZ:.2f} s); measuring {args.duration:g} s of board time")
+            if r and last is not None and last - r["index"] >= args.duration * FS_HZ:
+                break
+            if r and now >= next_print:
+                next_print = now + 1.0
+                with lock:
+                    recent = pl.decode_states(payloads[-300:])
+                m = compare(recent, truth.arrays(board), r["index"], int(recent["sample_index"].max()), w)
+                if m is not None and m["valid"].any():
+                    if live is not None:
+                        live.update(render(m))
+                    else:
+                        print(text(m), flush=True)
         if live is not None:
             live.stop()
     except KeyboardInterrupt:
-        pass
+        reason = "interrupted"
     finally:
         sub.undeclare()
         client.close()
@@ -129,95 +277,125 @@ def main(argv=None) -> int:
         runner.stop()
         sim_bus.shutdown()
         svc_bus.shutdown()
+    wall_s = time.monotonic() - t_wall0
     with lock:
-        est = list(states)
-    report(est, truth.arrays(board), Path(args.out))
+        live_states = pl.decode_states(payloads)
+    tr = truth.arrays(board)
+    stats = runner.stats
+    verdict = ("kept up with the wall clock" if stats.lag_max_s <= LAG_REPORT_S else
+               f"FELL BEHIND the wall clock by up to {stats.lag_max_s:.2f} s")
+    print(f"\nsimulator {verdict}: {runner.t_s:.1f} s of board time in {stats.wall_s:.1f} s of wall time, "
+          f"{stats.late_ticks} of {stats.ticks} ticks late by more than {runner.lag_warn_s * 1e3:.0f} ms")
+    if not ready:
+        print(f"demo: no valid estimate within {wall_s:.0f} s ({reason}); {live_states.size} estimates received",
+              file=sys.stderr)
+        return 1
+    lo = int(ready["index"])
+    hi = int(live_states["sample_index"].max())
+    if reason != "done":
+        print(f"demo: stopped early ({reason}) after {(hi - lo) / FS_HZ:.1f} of {args.duration:g} s of board time")
+    info_cfg = service_config("solenoid-demo-replay", args, port=None, calibration=None, record=None)
+    replayed = replay_file(info_cfg, recording).get(board, np.zeros(0, dtype=pl.STATE_DTYPE))
+    cols = {"calibrated (live)": compare(live_states, tr, lo, hi, w),
+            "INFO (replayed)": compare(replayed, tr, lo, hi, w)}
+    print(table(cols, args, (hi - lo) / FS_HZ))
+    report_png(cols, lo, Path(args.out))
     return 0
 
 
-def match(est, tr):
-    """Estimated and true values at the estimates' instants (truth interpolated on host time)."""
-    if not est or tr["t_ns"].size < 2:
-        return None
-    t = np.array([s.t_ns for s in est], dtype=np.int64)
-    ok = (t >= tr["t_ns"][0]) & (t <= tr["t_ns"][-1])
-    if not ok.any():
-        return None
-    t0 = tr["t_ns"][0]
-    tt = (t[ok] - t0) / 1e9
-    ttr = (tr["t_ns"] - t0) / 1e9
-    e = [s for s, k in zip(est, ok) if k]
-    return {
-        "t_s": tt,
-        "valid": np.array([s.valid for s in e]),
-        "x_est": np.array([s.position_m for s in e]), "x_true": np.interp(tt, ttr, tr["position_m"]),
-        "f_est": np.array([s.force_ext_n for s in e]), "f_true": np.interp(tt, ttr, tr["force_ext_n"]),
-    }
+def say(live, line: str) -> None:
+    if live is not None:
+        live.console.print(line)
+    else:
+        print(line, flush=True)
 
 
-def summary_row(states, lock, tr):
-    with lock:
-        recent = states[-300:]
-    m = match(recent, tr)
-    if m is None or not m["valid"].any():
-        return None
-    v = m["valid"]
-    k = np.flatnonzero(v)[-1]
-    return {"t_s": m["t_s"][k], "x_est_mm": m["x_est"][k] * 1e3, "x_true_mm": m["x_true"][k] * 1e3,
-            "x_rms_um": float(np.sqrt(np.mean((m["x_est"][v] - m["x_true"][v]) ** 2)) * 1e6),
-            "f_est_mn": m["f_est"][k] * 1e3, "f_true_mn": m["f_true"][k] * 1e3,
-            "f_rms_mn": float(np.sqrt(np.mean((m["f_est"][v] - m["f_true"][v]) ** 2)) * 1e3),
-            "valid_pct": 100.0 * v.mean()}
+def text(m) -> str:
+    k = np.flatnonzero(m["valid"])[-1]
+    return (f"t={m['sample_index'][k] / FS_HZ:6.2f}s  x est {m['x_est'][k] * 1e3:.4f} mm  true "
+            f"{m['x_true'][k] * 1e3:.4f} mm  (rms err {m['x_rms_m'] * 1e6:.1f} um)   F_ext est {m['f_est'][k] * 1e3:6.2f} mN"
+            f"  true {m['f_true'][k] * 1e3:6.2f} mN  (rms err {m['f_rms_n'] * 1e3:.2f} mN)  "
+            f"valid {100 * m['valid_share']:.0f}%")
 
 
-def text(r) -> str:
-    return (f"t={r['t_s']:6.2f}s  x est {r['x_est_mm']:.4f} mm  true {r['x_true_mm']:.4f} mm  "
-            f"(rms err {r['x_rms_um']:.1f} um)   F_ext est {r['f_est_mn']:6.2f} mN  true {r['f_true_mn']:6.2f} mN  "
-            f"(rms err {r['f_rms_mn']:.2f} mN)  valid {r['valid_pct']:.0f}%")
-
-
-def render(r):
+def render(m):
     from rich.table import Table
 
-    t = Table(title=f"solenoid demo — weight scenario, t = {r['t_s']:.1f} s")
-    for c in ("", "estimated", "true", "RMS error (last 0.3 s)"):
+    k = np.flatnonzero(m["valid"])[-1]
+    t = Table(title=f"solenoid demo — weight scenario, board time {m['sample_index'][k] / FS_HZ:.1f} s "
+                    f"(calibrated, live)")
+    for c in ("", "estimated", "true (window mean)", "RMS error (last 0.3 s)"):
         t.add_column(c, justify="right")
-    t.add_row("position", f"{r['x_est_mm']:.4f} mm", f"{r['x_true_mm']:.4f} mm", f"{r['x_rms_um']:.1f} µm")
-    t.add_row("external force", f"{r['f_est_mn']:.2f} mN", f"{r['f_true_mn']:.2f} mN", f"{r['f_rms_mn']:.2f} mN")
+    t.add_row("position", f"{m['x_est'][k] * 1e3:.4f} mm", f"{m['x_true'][k] * 1e3:.4f} mm", f"{m['x_rms_m'] * 1e6:.1f} µm")
+    t.add_row("external force", f"{m['f_est'][k] * 1e3:.2f} mN", f"{m['f_true'][k] * 1e3:.2f} mN",
+              f"{m['f_rms_n'] * 1e3:.2f} mN")
     return t
 
 
-def report(est, tr, out: Path) -> None:
-    m = match(est, tr)
-    if m is None or not m["valid"].any():
-        print("demo: no valid estimates were received", file=sys.stderr)
-        return
-    v = m["valid"]
-    xe = (m["x_est"][v] - m["x_true"][v]) * 1e6
-    fe = (m["f_est"][v] - m["f_true"][v]) * 1e3
-    print(f"\n{len(est)} estimates, {100 * v.mean():.1f}% valid; position RMS error {np.sqrt(np.mean(xe ** 2)):.1f} µm, "
-          f"external force RMS error {np.sqrt(np.mean(fe ** 2)):.2f} mN")
+def table(cols: dict, args, measured_s: float) -> str:
+    """The side-by-side printout (the test parses the ``position RMS error`` and ``force`` rows)."""
+    names = list(cols)
+    rows = [
+        ("estimates expected / received", lambda m: f"{m['expected']} / {m['received']}"),
+        ("VALID share", lambda m: f"{100 * m['valid_share']:.1f} %"),
+        ("position RMS error", lambda m: f"{m['x_rms_m'] * 1e6:.1f} um"),
+        ("force RMS error", lambda m: f"{m['f_rms_n'] * 1e3:.2f} mN"),
+        ("force RMS error, plateaus", lambda m: f"{m['f_rms_plateau_n'] * 1e3:.2f} mN"),
+        ("force, weight on (true)", lambda m: f"{m['f_on_est_n'] * 1e3:.2f} ({m['f_on_true_n'] * 1e3:.2f}) mN"),
+        ("force, weight off (true)", lambda m: f"{m['f_off_est_n'] * 1e3:.2f} ({m['f_off_true_n'] * 1e3:.2f}) mN"),
+    ]
+    width = 30
+    out = [f"\n{measured_s:.1f} s of board time from the first valid estimate; {args.method} inductance, "
+           f"{args.estimator} estimator; truth averaged over each estimate's window; plateaus leave out "
+           f"{SETTLE_S:g} s after each change of the weight",
+           f"{'':{width}}" + "".join(f"{n:>24}" for n in names)]
+    for label, fmt in rows:
+        out.append(f"{label:{width}}" + "".join(f"{fmt(cols[n]) if cols[n] else 'no estimates':>24}" for n in names))
+    return "\n".join(out)
+
+
+def report_png(cols: dict, lo: int, out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    ax[0].plot(m["t_s"], m["x_true"] * 1e3, "k-", lw=1.2, label="true (simulator)")
-    ax[0].plot(m["t_s"][v], m["x_est"][v] * 1e3, "C1--", lw=1.0, label="estimated (service)")
+    fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    series: dict = {}
+    drawn_truth = False
+    for n, (name, m) in enumerate(cols.items()):
+        if m is None:
+            continue
+        t = (m["sample_index"] - lo) / FS_HZ  # board time: sorted, never runs backwards
+        v = m["valid"]
+        key = "calibrated" if name.startswith("calibrated") else "info"
+        series.update({f"{key}_t_s": t[v], f"{key}_position_m": m["x_est"][v], f"{key}_force_ext_n": m["f_est"][v]})
+        if not drawn_truth:
+            drawn_truth = True
+            series.update({"truth_t_s": t, "truth_position_m": m["x_true"], "truth_force_ext_n": m["f_true"]})
+            # drawn over the estimates (zorder), which would otherwise hide it
+            ax[0].plot(t, m["x_true"] * 1e3, "k-", lw=1.2, zorder=5, label="true (simulator, window mean)")
+            ax[1].plot(t, m["f_true"] * 1e3, "k-", lw=1.2, zorder=5, label="true (window mean)")
+        style = dict(color=f"C{n}", lw=0.9, ls="-" if n == 0 else "--")
+        # NaN (invalid estimates) breaks the line rather than joining across the gap.
+        x = np.where(v, m["x_est"], np.nan)
+        f = np.where(v, m["f_est"], np.nan)
+        ax[0].plot(t, x * 1e3, label=name, **style)
+        ax[1].plot(t, f * 1e3, label=name, **style)
+        ax[2].plot(t, (x - m["x_true"]) * 1e6, label=f"{name}: RMS {m['x_rms_m'] * 1e6:.1f} µm", **style)
     ax[0].set_ylabel("position x [mm]")
-    ax[0].legend(loc="best")
-    ax[1].plot(m["t_s"], m["f_true"] * 1e3, "k-", lw=1.2, label="true")
-    ax[1].plot(m["t_s"][v], m["f_est"][v] * 1e3, "C1--", lw=1.0, label="estimated")
-    ax[1].axhline(39.2, color="C2", ls=":", lw=0.8, label="4.00 g weight (39.2 mN)")
+    ax[1].axhline(WEIGHT_N * 1e3, color="C2", ls=":", lw=0.8, label="4.00 g weight (39.2 mN)")
     ax[1].set_ylabel("external force [mN]")
-    ax[1].set_xlabel("time [s]")
-    ax[1].legend(loc="best")
+    ax[2].set_ylabel("position error [µm]")
+    ax[2].set_xlabel("board time from the first valid estimate [s]")
+    for a in ax:
+        a.legend(loc="best", fontsize=8)
     fig.suptitle("Sensorless estimation, 4.00 g weight placed and removed (paper Sect. 6.4/7.4)")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    print(f"plot written to {out}")
+    np.savez_compressed(out.with_suffix(".npz"), **series)
+    print(f"plot written to {out} (series in {out.with_suffix('.npz')})")
 
 
 if __name__ == "__main__":
