@@ -139,8 +139,11 @@ def compare(states: np.ndarray, truth: dict, lo: int, hi: int, w: int) -> dict |
     def mean(a) -> float:
         return float(np.mean(a)) if np.size(a) else float("nan")
 
+    # why estimates are not VALID, by flag (share of all estimates in the range)
+    why = {f.name: float(np.mean((flags & int(f)) != 0)) for f in pl.StateFlags
+           if f & pl.INVALIDATING and np.any(flags & int(f))}
     return {
-        "sample_index": k, "valid": valid, "x_est": x_est, "x_true": x_true, "f_est": f_est, "f_true": f_true,
+        "sample_index": k, "valid": valid, "not_valid_by_flag": why, "x_est": x_est, "x_true": x_true, "f_est": f_est, "f_true": f_true,
         "received": int(st.size), "expected": int((hi - lo) // hop + 1),
         "valid_share": float(valid.mean()),
         "x_rms_m": rms(x_est[valid] - x_true[valid]),
@@ -351,6 +354,10 @@ def table(cols: dict, args, measured_s: float) -> str:
            f"{'':{width}}" + "".join(f"{n:>24}" for n in names)]
     for label, fmt in rows:
         out.append(f"{label:{width}}" + "".join(f"{fmt(cols[n]) if cols[n] else 'no estimates':>24}" for n in names))
+    for n in names:
+        why = (cols[n] or {}).get("not_valid_by_flag")
+        if why:
+            out.append(f"not VALID, {n}: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in why.items()))
     return "\n".join(out)
 
 
