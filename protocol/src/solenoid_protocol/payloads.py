@@ -90,6 +90,7 @@ class StateFlags(enum.IntFlag):
     BOARD_FAULT = 1 << 6       # board reports an active fault
     WARMUP = 1 << 7            # estimator not yet converged after start/reset
     PREDICTED = 1 << 8         # observer output extrapolated to the newest sample
+    DRIVE_WATCHDOG = 1 << 9    # board watchdog expired: DC drive forced to zero; sensing unaffected
 
 
 INVALIDATING = (StateFlags.OUT_OF_RANGE | StateFlags.ADC_SATURATED | StateFlags.AFTER_GAP

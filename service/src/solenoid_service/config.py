@@ -103,12 +103,29 @@ class LimitsConfig:
     excitation_v_max: float = 5.0
 
 
+#: Longest DC-drive ramp-down a protocol v1 board may take after a watchdog timeout (PROTOCOL.md 4.4).
+DRIVE_RAMP_MAX_S = 0.1
+
+
 @dataclass(frozen=True)
 class KeepaliveConfig:
     mode: str = "controller"         # controller: keep the board alive only while controllers command
     board_watchdog_ms: int = 500
     period_s: float = 0.1
     controller_timeout_s: float = 0.5
+
+    def drive_off_bound_s(self, ramp_s: float = DRIVE_RAMP_MAX_S) -> float | None:
+        """Worst-case time from a controller's last command to the DC drive at zero (PROTOCOL.md 4.6).
+
+        The service keeps a board alive for ``controller_timeout_s`` after a controller's last
+        command; its last keep-alive may leave up to one keep-alive ``period_s`` late (it is decided
+        at a housekeeping tick); the board's watchdog then expires ``board_watchdog_ms`` after it,
+        and the drive ramps down within ``ramp_s``. ``None`` where nothing bounds it: mode
+        ``always`` (the service keeps every board alive while it runs) or a disabled watchdog.
+        """
+        if self.mode == "always" or self.board_watchdog_ms == 0:
+            return None
+        return self.controller_timeout_s + self.period_s + self.board_watchdog_ms / 1000.0 + ramp_s
 
 
 @dataclass(frozen=True)

@@ -588,12 +588,18 @@ class Service:
                             log.warning("board %s silent for %.1f s; offline", sess.name,
                                         (now_ns - sess.last_frame_ns) / 1e9)
                     if now >= next_keepalive:
+                        # Keep-alives keep the DC drive on; sensing needs none. In mode "controller"
+                        # a board nobody commands is let go: its watchdog forces the drive to zero
+                        # and the stream and VALID estimates carry on (PROTOCOL.md 4.6).
                         next_keepalive = now + self.cfg.keepalive.period_s
+                        ka_ns = time.time_ns()  # after taking the lock: the decision is made now
                         for sess in self.sessions.values():
-                            if sess.info is None or sess.stale(now_ns):
+                            if sess.info is None or sess.stale(ka_ns):
+                                sess.keepalive_active = False
                                 continue
-                            active = now_ns - sess.controller_ns < self.cfg.keepalive.controller_timeout_s * 1e9
-                            if self.cfg.keepalive.mode == "always" or active:
+                            active = ka_ns - sess.controller_ns < self.cfg.keepalive.controller_timeout_s * 1e9
+                            sess.keepalive_active = self.cfg.keepalive.mode == "always" or active
+                            if sess.keepalive_active:
                                 sess.keepalive()
                 if ping_s and now >= next_ping:
                     next_ping = now + ping_s

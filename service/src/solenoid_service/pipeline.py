@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from solenoid_protocol import ADC_CODE_MAX, BoardInfo, Status, codes_to_si
+from solenoid_protocol import ADC_CODE_MAX, BoardInfo, FaultCode, Status, codes_to_si
 from solenoid_protocol.payloads import INVALIDATING, State, StateFlags
 
 from .calibration import Calibration, load_calibration
@@ -44,6 +44,7 @@ _SAT, _GAP, _IDC, _OOR = (int(StateFlags.ADC_SATURATED), int(StateFlags.AFTER_GA
 _FAULT, _STALE, _PRED, _WARM, _VALID = (int(StateFlags.BOARD_FAULT), int(StateFlags.STALE), int(StateFlags.PREDICTED),
                                         int(StateFlags.WARMUP), int(StateFlags.VALID))
 _INVALIDATING = int(INVALIDATING)
+_DRIVE_WD, _WD_BIT = int(StateFlags.DRIVE_WATCHDOG), int(FaultCode.WATCHDOG_TIMEOUT.bit)
 
 
 class BoardPipeline:
@@ -125,8 +126,13 @@ class BoardPipeline:
         lvalid = np.asarray(est.valid, dtype=bool)
         in_range = np.asarray(pos.in_range, dtype=bool)
         flags[lvalid & ~in_range] |= _OOR
-        if status is not None and status.fault_bits:
-            flags |= _FAULT
+        if status is not None:
+            # The watchdog only forces the DC drive to zero; the excitation and the stream go on, so
+            # it is reported (DRIVE_WATCHDOG) but never invalidates. Any other latched fault does.
+            if status.fault_bits & ~_WD_BIT:
+                flags |= _FAULT
+            if status.fault_bits & _WD_BIT:
+                flags |= _DRIVE_WD
         if stale:
             flags |= _STALE
         measured = lvalid & in_range & ~satw

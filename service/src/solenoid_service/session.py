@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 
 INFO_RETRY_S = 0.5
 _VALID = int(StateFlags.VALID)  # a plain int: IntFlag arithmetic goes through enum machinery
+_WD_BIT = FaultCode.WATCHDOG_TIMEOUT.bit
 
 
 @dataclass
@@ -47,6 +48,7 @@ class SessionCounters:
     commands_sent: int = 0
     commands_rejected: int = 0
     send_errors: int = 0
+    watchdog_events: int = 0        # times the board's command watchdog expired (seen in STATUS)
 
 
 @dataclass
@@ -66,6 +68,7 @@ class BoardSession:
     tracker: SampleTracker = field(default_factory=SampleTracker)
     clock: ClockMapper | None = None
     controller_ns: int = 0              # last controller command (keep-alive policy)
+    keepalive_active: bool = False      # the service is sending this board keep-alives (daemon sets it)
     _assembler: InfoAssembler = field(default_factory=InfoAssembler)
     _info_req_ns: int = 0
     _boot_id: int | None = None
@@ -117,6 +120,9 @@ class BoardSession:
             self.counters.fault_frames += 1
             what = FaultCode(msg.fault_code).name.lower() if msg.fault_code in iter(FaultCode) else str(msg.fault_code)
             level = logging.WARNING if msg.fault_event else logging.INFO
+            if msg.fault_code == FaultCode.WATCHDOG_TIMEOUT and not self.keepalive_active:
+                # Nobody was keeping the board alive: its drive is off by design, sensing goes on.
+                level = logging.INFO
             log.log(level, "board %s: fault %s %s (active: %s)", self.name, what,
                     "raised" if msg.fault_event else "cleared", ", ".join(fault_names(msg.fault_bits)) or "none")
         elif isinstance(msg, (InfoIdentity, InfoScaling, InfoCalibration)):
@@ -129,6 +135,10 @@ class BoardSession:
         prev = self.status
         self.status = st
         self.status_ns = arrival_ns
+        # STATUS, not FAULT, counts watchdog events: one STATUS stream is in order and repeats the
+        # latched bits, so each expiry is one rising edge here however the FAULT frames fared.
+        if st.fault_bits & _WD_BIT and not (prev is not None and prev.fault_bits & _WD_BIT):
+            self.counters.watchdog_events += 1
         if (self.info is not None and not self.needs_info and st.stream_rate_sps
                 and int(st.stream_rate_sps) != int(self.info.identity.info_stream_rate_sps)):
             # INFO (its latency, its rate) describes the stream as it was when INFO was sent.
@@ -288,9 +298,16 @@ class BoardSession:
             self._send(RequestInfo())
 
     def configure_board(self) -> None:
-        """Watchdog, excitation and (if configured) streaming, in that order."""
+        """Watchdog, excitation and (if configured) streaming, in that order.
+
+        A board found in ``watchdog_timeout`` (its last host went quiet) is cleared first: it would
+        refuse the excitation there, and leaving that state leaves the DC drive off (PROTOCOL.md 4.6).
+        """
         s = self.cfg.stream
-        ok = self._send(SetWatchdog(self.cfg.keepalive.board_watchdog_ms))
+        ok = True
+        if self.status is not None and self.status.state == BoardState.WATCHDOG_TIMEOUT:
+            ok &= self._send(ClearFaults(_WD_BIT))
+        ok &= self._send(SetWatchdog(self.cfg.keepalive.board_watchdog_ms))
         ok &= self._send(SetExcitation(s.excitation_amplitude_v, s.excitation_frequency_hz))
         if s.autostart:
             ok &= self._send(StreamControl(1, s.rate_sps))
@@ -331,6 +348,11 @@ class BoardSession:
             "online": self.online,
             "state": BoardState(st.state).name.lower() if st is not None and st.state in iter(BoardState) else None,
             "faults": fault_names(st.fault_bits) if st is not None else [],
+            # Any latched fault (the watchdog's included) holds the DC drive at zero until cleared.
+            "drive_forced_off": bool(st is not None and st.state in (BoardState.FAULT, BoardState.WATCHDOG_TIMEOUT)),
+            "watchdog": {"timeout_ms": st.watchdog_timeout_ms if st is not None else None,
+                         "expired": bool(st is not None and st.fault_bits & _WD_BIT),
+                         "events": c.watchdog_events, "keepalive": self.keepalive_active},
             "frames": {"samples": c.samples_frames, "status": c.status_frames, "fault": c.fault_frames,
                        "decode_errors": c.decode_errors, "classic_frames": c.classic_frames},
             "stream": {"gaps": t.gaps, "lost_frames": t.lost_frames, "duplicates": t.duplicates, "late": t.late,
