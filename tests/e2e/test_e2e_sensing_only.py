@@ -156,28 +156,33 @@ def test_sensing_without_controller_then_drive_watchdog(rig):
         on = (t_cyc > t_last_sent - 0.3e9) & (t_cyc < t_last_sent)
         assert on.sum() > 100 and np.all(np.abs(i_cyc[on] - CURRENT_A) < 0.02), \
             f"drive not at {CURRENT_A} A before the stop: {i_cyc[on][:5]} ... (n={on.sum()})"
-        # the drive falls to zero after the stop, within the documented bound
-        after = np.flatnonzero((t_cyc > t_last_sent) & (np.abs(i_cyc) < 0.005))
-        assert after.size, "the DC drive never fell to zero after the controller stopped"
-        t_zero = t_cyc[after[0]]
+        # the drive falls to zero after the stop, within the documented bound, and stays there: the
+        # moment it went off for good is the first off cycle after the last on cycle. (A service
+        # starved for over 0.5 s lets the watchdog cut the drive while the controller is still
+        # active, and the controller's next command brings it back: that is the watchdog working.)
+        is_on = np.abs(i_cyc) >= 0.005
+        since = np.flatnonzero(t_cyc > t_last_sent)
+        assert since.size and not is_on[since[-1]], "the DC drive never fell to zero after the controller stopped"
+        last_on = since[is_on[since]]
+        first_off = last_on[-1] + 1 if last_on.size else since[0]
+        t_zero = t_cyc[first_off]
+        assert (t_cyc[-1] - t_zero) / 1e9 > 2.0, "the truth does not reach 2 s past the drive going off"
+        cuts = int(np.sum(is_on[:-1] & ~is_on[1:] & (t_cyc[1:] > t_on - 0.5e9) & (t_cyc[1:] < t_zero)))
         delay_s = (t_zero - t_last_reply) / 1e9
         print(f"phase 2: drive at zero {(t_zero - t_last_sent) / 1e9:.3f} s after the last command "
               f"(documented bound {bound_s:.2f} s); truth arrives {np.median(lag) * 1e3:.0f} ms "
-              f"(max {lag.max() * 1e3:.0f} ms) after its stamps")
+              f"(max {lag.max() * 1e3:.0f} ms) after its stamps; {cuts} earlier cut(s) while commanding")
         # never before the board's own watchdog could have expired (the command restarts it) ...
         assert (t_zero - t_last_sent) / 1e9 > 0.3, f"drive off only {(t_zero - t_last_sent) / 1e9:.3f} s after"
         # ... and within the bound (the slack is for the busy box, not for the design)
         assert delay_s < bound_s + BUSY_SLACK_S, f"drive off {delay_s:.3f} s after the last command"
-        # ... and it stays off
-        later = (t_cyc > t_zero + 0.05e9) & (t_cyc < t_zero + 2e9)
-        back_on = np.flatnonzero(later & (np.abs(i_cyc) >= 0.005))
-        assert later.sum() > 1000 and not back_on.size, \
-            f"DC current back at {i_cyc[back_on][:3]} A, {(t_cyc[back_on][:3] - t_zero) / 1e9} s after it fell"
+        # ... and it stays off (checked above: no on cycle after t_zero, over more than 2 s of truth)
+        assert np.sum((t_cyc > t_zero) & (t_cyc < t_zero + 2e9)) > 1000, "truth missing after the drive went off"
 
         # VALID estimates carry on, flagged DRIVE_WATCHDOG once the board reports watchdog_timeout.
         # Estimates are matched to the truth by board sample index: the service's host-time mapping
         # (from arrival times) and the simulator's stamps (its board clock) part when it lags.
-        k_zero = int(k_cyc[after[0]])
+        k_zero = int(k_cyc[first_off])
         with col.cond:
             est = [s for _, _, s in col.states]
         tail = [s for s in est if k_zero <= s.sample_index < k_zero + 2 * FS]
