@@ -9,10 +9,10 @@ PYTEST_ARGS ?=
 
 venv: $(STAMP)
 
-$(STAMP): protocol/pyproject.toml device_sim/pyproject.toml service/pyproject.toml bench/pyproject.toml requirements-dev.txt
+$(STAMP): protocol/pyproject.toml device_sim/pyproject.toml service/pyproject.toml bench/pyproject.toml client/pyproject.toml requirements-dev.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ./protocol -e ./device_sim -e ./service -e ./bench -r requirements-dev.txt
+	$(PY) -m pip install --quiet -e ./protocol -e ./device_sim -e ./service -e ./bench -e ./client -r requirements-dev.txt
 	touch $@
 
 # The whole suite runs in a private network namespace (loopback only, multicast
