@@ -52,7 +52,7 @@ def zenoh_config(endpoint: str | Sequence[str] | None = None,
         _insert(conf, "mode", '"peer"')
         _insert(conf, "scouting/multicast/enabled", "false")
         _insert(conf, "listen/endpoints", "[]")
-        _insert(conf, "connect/endpoints", json.dumps(_endpoints(endpoint or DEFAULT_ENDPOINT)))
+        _insert(conf, "connect/endpoints", json.dumps(_endpoints(DEFAULT_ENDPOINT if endpoint is None else endpoint)))
         return conf
     if isinstance(config, zenoh.Config):
         conf = config
