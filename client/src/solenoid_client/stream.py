@@ -16,7 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Union
+from typing import Protocol, Union
 
 from solenoid_protocol import DecodeError
 from solenoid_protocol.payloads import State, decode_state
@@ -28,6 +28,14 @@ log = logging.getLogger(__name__)
 StateCallback = Callable[[State], None]
 ErrorCallback = Callable[[Exception], None]
 _Item = Union[State, DecodeError]
+
+
+class Sink(Protocol):
+    """What :class:`StateFanout` feeds: called from Zenoh's thread, must not block."""
+
+    def _push(self, item: _Item) -> None: ...
+
+    def _finish(self, end: ClientError | None) -> None: ...
 
 
 class StateStream:
@@ -152,7 +160,7 @@ class StateFanout:
     def __init__(self, board: str) -> None:
         self.board = board
         self._lock = threading.Lock()
-        self._streams: set[StateStream] = set()
+        self._streams: set[Sink] = set()
         self._callbacks: list[tuple[StateCallback, ErrorCallback | None]] = []
         self._latest: State | None = None
         self._latest_rx_ns = 0
@@ -170,14 +178,18 @@ class StateFanout:
         return self._latest_rx_ns
 
     def open_stream(self, timeout_s: float | None, maxlen: int) -> StateStream:
-        s = StateStream(self.board, timeout_s, maxlen, self._forget)
-        with self._lock:
-            self._streams.add(s)
+        s = StateStream(self.board, timeout_s, maxlen, self.detach)
+        self.attach(s)
         return s
 
-    def _forget(self, s: StateStream) -> None:
+    def attach(self, sink: Sink) -> None:
+        """Feed ``sink`` (a :class:`StateStream`, or the asyncio stream of :mod:`.aio`) from now on."""
         with self._lock:
-            self._streams.discard(s)
+            self._streams.add(sink)
+
+    def detach(self, sink: Sink) -> None:
+        with self._lock:
+            self._streams.discard(sink)
 
     def add_callback(self, callback: StateCallback, on_error: ErrorCallback | None) -> Subscription:
         entry = (callback, on_error)
