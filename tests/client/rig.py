@@ -14,7 +14,6 @@ import time
 
 import can
 import zenoh
-
 from solenoid_service.config import parse_config
 from solenoid_service.daemon import Service
 

@@ -2,11 +2,11 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import time
 
 import pytest
-
 import solenoid_client as sc
 from solenoid_client.aio import AsyncClient
 from solenoid_protocol import DriveMode, SetDrive
@@ -33,7 +33,7 @@ def test_async_stream_commands_drive_and_service_going_away(rig):
                     seqs.append(s.seq)
                     if len(seqs) == 30:
                         break
-            assert all(b > a for a, b in zip(seqs, seqs[1:]))
+            assert all(b > a for a, b in itertools.pairwise(seqs))
             r = await board.set_current(0.05)
             assert r.command == "current"
             with pytest.raises(sc.CommandRejected, match="outside"):

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from solenoid_protocol import DriveMode, SetDrive
 
 from .rig import Rig, wait_for
@@ -23,7 +22,7 @@ def rig(request):
 
 def run(rig: Rig, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(EXAMPLE), "--connect", rig.endpoint, *args],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=120, check=False)
 
 
 def test_quickstart_reads_holds_and_turns_off(rig):

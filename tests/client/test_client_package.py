@@ -21,6 +21,6 @@ def test_import_pulls_no_heavy_or_service_modules():
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
             "{'numba', 'scipy', 'matplotlib', 'solenoid_service', 'solenoid_sim'})\n"
             "print(','.join(bad))\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ""

@@ -6,9 +6,8 @@ import threading
 import time
 
 import pytest
-import zenoh
-
 import solenoid_client as sc
+import zenoh
 from solenoid_client.replies import command_body, parse_command_reply, parse_info_reply
 from solenoid_client.stream import StateFanout
 from solenoid_protocol import DecodeError, FrameLengthError, UnsupportedVersionError

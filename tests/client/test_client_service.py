@@ -1,15 +1,23 @@
 """solenoid_client against the real in-process service, fake boards on a virtual CAN bus, loopback Zenoh."""
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import threading
 import time
 
 import pytest
-
 import solenoid_client as sc
-from solenoid_protocol import ClearFaults, DriveMode, FrameLengthError, KeepAlive, SetDrive, UnsupportedVersionError
+from solenoid_protocol import (
+    ClearFaults,
+    DecodeError,
+    DriveMode,
+    FrameLengthError,
+    KeepAlive,
+    SetDrive,
+    UnsupportedVersionError,
+)
 from solenoid_protocol import payloads as pl
 
 from .rig import Rig, free_port, wait_for, zenoh_peer
@@ -101,7 +109,7 @@ def test_stream_by_iterator_and_latest(client):
                 break
     assert all(isinstance(s, sc.State) for s in got)
     seqs = [s.seq for s in got]
-    assert all(b > a for a, b in zip(seqs, seqs[1:]))
+    assert all(b > a for a, b in itertools.pairwise(seqs))
     valid = [s for s in got if s.valid]
     assert len(valid) >= 40
     assert sum(s.position_m for s in valid) / len(valid) == pytest.approx(X_TRUE_M, abs=5e-6)
@@ -168,9 +176,7 @@ def test_bad_state_payloads_raise_decode_errors_in_place(rig):
         while len(seen) < 2 and time.monotonic() < deadline:
             try:
                 stream.get()
-            except sc.ClientError:
-                raise
-            except Exception as err:  # the protocol's DecodeError subclass, in its place in the stream
+            except DecodeError as err:  # the protocol's DecodeError subclass, in its place in the stream
                 seen.append(type(err))
                 assert "received on solenoid/sn4242/state" in "".join(getattr(err, "__notes__", []))
         assert seen == [UnsupportedVersionError, FrameLengthError]
@@ -316,19 +322,17 @@ def test_held_drive_resends_and_is_turned_off_on_exit(client, rig):
 
 def test_held_drive_is_turned_off_on_an_exception(client, rig):
     board = client.board(BOARD)
-    with pytest.raises(RuntimeError, match="controller bug"):
-        with board.hold_voltage(1.0, period_s=0.05) as drive:
-            assert wait_for(lambda: drive.resends >= 2)
-            raise RuntimeError("controller bug")
+    with pytest.raises(RuntimeError, match="controller bug"), board.hold_voltage(1.0, period_s=0.05) as drive:
+        assert wait_for(lambda: drive.resends >= 2)
+        raise RuntimeError("controller bug")
     assert wait_for(lambda: rig.commands(4242, SetDrive)[-1].drive_mode == DriveMode.OFF)
 
 
 def test_held_drive_refused_or_misconfigured_raises_before_the_block(client, rig):
     board = client.board(BOARD)
     ran = []
-    with pytest.raises(sc.CommandRejected, match="outside"):
-        with board.hold_current(rig.cfg.limits.current_a_max * 2):
-            ran.append(1)
+    with pytest.raises(sc.CommandRejected, match="outside"), board.hold_current(rig.cfg.limits.current_a_max * 2):
+        ran.append(1)
     timeout_s = rig.cfg.keepalive.controller_timeout_s
     with pytest.raises(sc.InvalidArgument, match="controller_timeout_s"):
         with board.hold_current(0.01, period_s=timeout_s):
@@ -338,9 +342,8 @@ def test_held_drive_refused_or_misconfigured_raises_before_the_block(client, rig
 
 def test_held_drive_stops_when_the_board_goes_offline(client, rig):
     board = client.board(BOARD)
-    with pytest.raises(sc.BoardOffline):
-        with board.hold_current(0.05, period_s=0.05) as drive:
-            rig.set_active(4242, False)     # the board falls silent; the service withdraws its token
-            assert wait_for(lambda: drive.error is not None, timeout_s=15.0)
-            with pytest.raises(sc.BoardOffline):
-                drive.set(0.06)
+    with pytest.raises(sc.BoardOffline), board.hold_current(0.05, period_s=0.05) as drive:
+        rig.set_active(4242, False)     # the board falls silent; the service withdraws its token
+        assert wait_for(lambda: drive.error is not None, timeout_s=15.0)
+        with pytest.raises(sc.BoardOffline):
+            drive.set(0.06)

@@ -21,8 +21,18 @@ from solenoid_protocol.payloads import State, StateFlags
 from .client import Board, Client, PendingCommand, connect
 from .config import DEFAULT_ENDPOINT, zenoh_config
 from .drive import Drive
-from .errors import (BoardOffline, ClientConfigError, ClientError, ClientTimeoutError, CommandRejected,
-                     InvalidArgument, ServiceUnavailable, StateTimeout, StreamClosed, UnknownBoardError)
+from .errors import (
+    BoardOffline,
+    ClientConfigError,
+    ClientError,
+    ClientTimeoutError,
+    CommandRejected,
+    InvalidArgument,
+    ServiceUnavailable,
+    StateTimeout,
+    StreamClosed,
+    UnknownBoardError,
+)
 from .replies import BoardInfo, CommandReply
 from .stream import StateStream, Subscription
 
@@ -31,7 +41,29 @@ try:
 except PackageNotFoundError:  # pragma: no cover - running from a source tree without installing
     __version__ = "0.0.0+unknown"
 
-__all__ = ["Board", "BoardInfo", "BoardOffline", "Client", "ClientConfigError", "ClientError", "ClientTimeoutError",
-           "CommandRejected", "CommandReply", "DEFAULT_ENDPOINT", "Drive", "InvalidArgument", "PendingCommand",
-           "ServiceUnavailable", "State", "StateFlags", "StateStream", "StateTimeout", "StreamClosed", "Subscription",
-           "UnknownBoardError", "__version__", "connect", "zenoh_config"]
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "Board",
+    "BoardInfo",
+    "BoardOffline",
+    "Client",
+    "ClientConfigError",
+    "ClientError",
+    "ClientTimeoutError",
+    "CommandRejected",
+    "CommandReply",
+    "Drive",
+    "InvalidArgument",
+    "PendingCommand",
+    "ServiceUnavailable",
+    "State",
+    "StateFlags",
+    "StateStream",
+    "StateTimeout",
+    "StreamClosed",
+    "Subscription",
+    "UnknownBoardError",
+    "__version__",
+    "connect",
+    "zenoh_config",
+]

@@ -17,7 +17,8 @@ from __future__ import annotations
 import asyncio
 import collections
 from collections.abc import Mapping
-from typing import Any
+from types import TracebackType
+from typing import Any, Self
 
 from solenoid_protocol import DecodeError
 from solenoid_protocol.payloads import State
@@ -94,7 +95,7 @@ class AsyncStateStream:
             if self._closed:
                 raise StreamClosed(f"{self.board}: STATE stream closed")
             if self._end is not None:
-                raise self._end
+                raise self._end.with_traceback(None)
             self._wake.clear()
             remaining = None if deadline is None else deadline - self._loop.time()
             if remaining is not None and remaining <= 0:
@@ -117,7 +118,7 @@ class AsyncStateStream:
         self._fanout.detach(self)
         self._set_end(None)
 
-    async def __aenter__(self) -> AsyncStateStream:
+    async def __aenter__(self) -> Self:
         return self
 
     async def __aexit__(self, *exc: object) -> None:
@@ -134,8 +135,9 @@ class AsyncDrive:
         await asyncio.to_thread(self.drive.__enter__)
         return self.drive          # Drive.set does not wait for the network: call it directly
 
-    async def __aexit__(self, *exc: Any) -> None:
-        await asyncio.to_thread(self.drive.__exit__, *exc)
+    async def __aexit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                        tb: TracebackType | None) -> None:
+        await asyncio.to_thread(self.drive.__exit__, exc_type, exc, tb)
 
 
 class AsyncBoard:
@@ -196,7 +198,7 @@ class AsyncClient:
         self._args = (endpoint, kwargs)
         self.sync: Client | None = None
 
-    async def __aenter__(self) -> AsyncClient:
+    async def __aenter__(self) -> Self:
         endpoint, kwargs = self._args
         self.sync = await asyncio.to_thread(Client, endpoint, **kwargs)
         return self

@@ -19,10 +19,9 @@ import os
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, Self
 
 import zenoh
-
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.payloads import State
 
@@ -383,7 +382,7 @@ class Client:
         if self._owns:
             self.session.close()
 
-    def __enter__(self) -> Client:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

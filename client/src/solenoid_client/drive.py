@@ -16,7 +16,7 @@ import logging
 import math
 import threading
 from types import TracebackType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Self
 
 from .errors import BoardOffline, ClientError, InvalidArgument
 from .replies import CommandReply
@@ -62,7 +62,7 @@ class Drive:
         """The setpoint being held (A, N or V, by the verb)."""
         return self._value
 
-    def __enter__(self) -> Drive:
+    def __enter__(self) -> Self:
         # The first command waits for its verdict, so a refused setpoint raises here, before the block.
         self._check_period()
         self.reply = self.board.start_command(self.verb, {self.field: self._value}).result()
@@ -110,7 +110,7 @@ class Drive:
                 log.error("%s: holding %s stopped: %s", self.board.name, self.verb, err)
                 try:  # best effort; the board's watchdog drops the drive anyway once re-sends stop
                     self.board.off(reply=False)
-                except Exception:  # noqa: BLE001 - nothing more to do from this thread
+                except Exception:
                     log.debug("off after a failed re-send failed too", exc_info=True)
                 return
 
@@ -122,9 +122,9 @@ class Drive:
         try:
             self.board.off()
         except ClientError as err:
-            if exc_type is None:
+            if exc_type is None and self.error is None:
                 raise
+            # Another exception says what went wrong first; this one is only logged beside it.
             log.error("%s: off on leaving a held drive failed: %s", self.board.name, err)
-            return
         if self.error is not None and exc_type is None:
             raise self.error

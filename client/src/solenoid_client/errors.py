@@ -11,8 +11,18 @@ business, wherever they are met.
 """
 from __future__ import annotations
 
-__all__ = ["ClientError", "InvalidArgument", "ClientConfigError", "CommandRejected", "UnknownBoardError", "ServiceUnavailable",
-           "BoardOffline", "StreamClosed", "ClientTimeoutError", "StateTimeout"]
+__all__ = [
+    "BoardOffline",
+    "ClientConfigError",
+    "ClientError",
+    "ClientTimeoutError",
+    "CommandRejected",
+    "InvalidArgument",
+    "ServiceUnavailable",
+    "StateTimeout",
+    "StreamClosed",
+    "UnknownBoardError",
+]
 
 
 class ClientError(Exception):

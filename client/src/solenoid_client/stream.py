@@ -16,7 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Protocol, Union
+from typing import Protocol, Self, TypeAlias
 
 from solenoid_protocol import DecodeError
 from solenoid_protocol.payloads import State, decode_state
@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 
 StateCallback = Callable[[State], None]
 ErrorCallback = Callable[[Exception], None]
-_Item = Union[State, DecodeError]
+_Item: TypeAlias = State | DecodeError
 
 
 class Sink(Protocol):
@@ -105,7 +105,7 @@ class StateStream:
                 if self._closed:
                     raise StreamClosed(f"{self.board}: STATE stream closed")
                 if self._end is not None:
-                    raise self._end
+                    raise self._end.with_traceback(None)   # raised on every call: do not let tracebacks pile up
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
                     raise StateTimeout(self.board, t)  # type: ignore[arg-type]
@@ -129,7 +129,7 @@ class StateStream:
         self._finish(None)
         self._on_close(self)
 
-    def __enter__(self) -> StateStream:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -147,7 +147,7 @@ class Subscription:
         if cb is not None:
             cb()
 
-    def __enter__(self) -> Subscription:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
