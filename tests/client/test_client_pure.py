@@ -143,3 +143,22 @@ def test_callbacks_errors_and_a_faulty_consumer():
     sub.close()
     f.deliver(state(3), "k")
     assert len(got) == 1
+
+
+def test_a_borrowed_session_is_left_open_and_arguments_are_checked():
+    conf = zenoh.Config()
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("connect/endpoints", "[]")
+    with zenoh.open(conf) as session:    # talks to nobody: nothing leaves this process
+        with sc.Client(session=session) as c:
+            assert c.boards == () and c.session is session
+            with pytest.raises(sc.ServiceUnavailable, match="no service answered solenoid/sn1/info"):
+                c.board("sn1").info()
+        assert not session.is_closed()                  # the client did not close what it did not open
+        session.put("test/after", b"still open")
+        with pytest.raises(sc.InvalidArgument, match="either session or endpoint"):
+            sc.Client("tcp/127.0.0.1:7447", session=session)
+        for kwargs, why in [({"prefix": "sol/*"}, "prefix"), ({"query_timeout_s": 0}, "query_timeout_s")]:
+            with pytest.raises(sc.InvalidArgument, match=why):
+                sc.Client(session=session, **kwargs)
