@@ -201,6 +201,29 @@ def make_drainer(bus: can.BusABC) -> Drainer:
     return Drainer(bus)
 
 
+def echoes_own_sends(bus: can.BusABC) -> bool:
+    """Whether ``bus`` hands the frames this process sends back to this process's own reads.
+
+    python-can's ``udp_multicast`` always does (the one socket sends to the group it has joined,
+    with multicast loopback on); ``virtual`` and ``socketcan`` do when opened with
+    ``receive_own_messages=True``. A recorder on such a bus writes what it reads and nothing on
+    send, else every frame the host sends appears twice in the recording.
+    """
+    if type(bus).__name__ == "UdpMulticastBus":
+        return True
+    own = getattr(bus, "receive_own_messages", None)  # virtual keeps the flag
+    if isinstance(own, bool):
+        return own
+    sock = getattr(bus, "socket", None)  # socketcan keeps only the socket option
+    level, opt = getattr(socket, "SOL_CAN_RAW", None), getattr(socket, "CAN_RAW_RECV_OWN_MSGS", None)
+    if isinstance(sock, socket.socket) and level is not None and opt is not None:
+        try:
+            return bool(sock.getsockopt(level, opt))
+        except OSError:
+            return False
+    return False
+
+
 def make_message(arbitration_id: int, data: bytes) -> can.Message:
     """A protocol v1 frame: 11-bit id, CAN FD with bit-rate switch."""
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_fd=True,

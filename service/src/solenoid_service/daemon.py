@@ -41,7 +41,7 @@ from solenoid_protocol import DecodeError, encode
 from solenoid_protocol.payloads import decode_json, encode_state
 
 from . import __version__
-from .canbus import Drainer, make_drainer, make_message, open_bus, selectable_fd
+from .canbus import Drainer, echoes_own_sends, make_drainer, make_message, open_bus, selectable_fd
 from .commands import CommandContext, build_commands
 from .config import ServiceConfig
 from .errors import BusError, CommandRejected
@@ -59,6 +59,7 @@ POLL_S = 0.05              # longest wait in recv/select: how soon a stop or a n
 SWITCH_INTERVAL_S = 0.001  # GIL hand-over: a thread woken by its socket waits at most this long
 BUSY_TARGET = 0.85         # under saturation, keep the ingest thread busy about this fraction of the time
 MAX_LINGER_S = 0.005       # ... by waiting at most this long between passes
+MAX_PENDING_ECHOES = 4096  # distinct sent frames whose echo the recorder still expects, at most
 
 
 class IngestPacer:
@@ -188,6 +189,8 @@ class Service:
         self._last_ping_estimates = -1
         self._latency_ns: collections.deque = collections.deque(maxlen=5000)
         self._recorder = None
+        self._record_lock = threading.Lock()
+        self._echoes = [collections.Counter() for _ in cfg.can]  # frames sent, echo not yet read
         self._started_ns = 0
         self._selector: selectors.BaseSelector | None = None   # made in start()
         self._wake_r = self._wake_w = -1
@@ -278,7 +281,8 @@ class Service:
                     except Exception:  # shutting down: nothing more to report to
                         pass
         if self._recorder is not None:
-            self._recorder.stop()
+            with self._record_lock:
+                self._recorder.stop()
         self.notifier.close()
         log.info("solenoid-service stopped")
 
@@ -476,9 +480,7 @@ class Service:
 
     def _process(self, idx: int, batch: list[can.Message], arrival_ns: int) -> None:
         if self._recorder is not None:
-            for m in batch:
-                m.channel = idx  # so a multi-channel recording replays onto the right channel
-                self._recorder.on_message_received(m)
+            self._record_received(idx, batch)
         with self._lock:
             published = self.proc.process(idx, batch, arrival_ns)
         for sess, states in published:
@@ -495,6 +497,29 @@ class Service:
             self.notifier.ready(self._status_text())
             log.info("first estimates published; ready")
 
+    def _record_received(self, idx: int, batch: list[can.Message]) -> None:
+        """Write a received batch to the recording, less the echoes of frames we sent ourselves.
+
+        Every frame the host sends is recorded once, when sent (direction Tx); on a bus that hands
+        our sends back (``udp_multicast``, ``receive_own_messages``) the echo is recognised by its
+        identifier and data and skipped, so the file holds what any other logger on the bus sees.
+        A foreign frame identical to one of ours still in flight is taken for the echo and ours
+        for the foreign one: the recording's frames stay the same, only which copy is dropped moves.
+        """
+        rec = self._recorder
+        with self._record_lock:  # _send records from other threads
+            pending = self._echoes[idx]
+            for m in batch:
+                if pending:
+                    key = (m.arbitration_id, bytes(m.data))
+                    if key in pending:
+                        self._forget_echo(idx, key)
+                        continue
+                m.channel = idx  # so a multi-channel recording replays onto the right channel
+                rec.on_message_received(m)
+            if len(pending) > MAX_PENDING_ECHOES:  # echoes lost (never on loopback): do not grow
+                pending.clear()
+
     def _board_online(self, sess: BoardSession) -> None:
         if sess.info is None:
             return
@@ -509,17 +534,40 @@ class Service:
             return False
         arb, data = encode(msg, node)
         frame = make_message(arb, data)
+        echo = None
+        if self._recorder is not None:
+            frame.timestamp = time.time()
+            frame.channel = idx
+            frame.is_rx = False
+            if echoes_own_sends(bus):
+                # The bus will hand this frame back to our own reads: note it before sending (the
+                # ingest thread may read the echo before send() returns), so that it is skipped there.
+                echo = (arb, bytes(data))
+                with self._record_lock:
+                    self._echoes[idx][echo] += 1
         try:
             with self._bus_locks[idx]:
                 bus.send(frame, timeout=0.05)
         except (can.CanError, OSError) as err:
+            if echo is not None:
+                with self._record_lock:
+                    self._forget_echo(idx, echo)
             self.channel_stats[idx].errors += 1
             log.warning("CAN channel %s: send failed: %s", self.cfg.can[idx].label, err)
             return False
         if self._recorder is not None:
-            frame.timestamp = time.time()
-            self._recorder.on_message_received(frame)
+            with self._record_lock:
+                self._recorder.on_message_received(frame)
         return True
+
+    def _forget_echo(self, idx: int, key: tuple[int, bytes]) -> None:
+        """One expected echo of ``key`` on channel ``idx`` less (the caller holds the record lock)."""
+        pending = self._echoes[idx]
+        n = pending.get(key, 0)
+        if n > 1:
+            pending[key] = n - 1
+        elif n == 1:
+            del pending[key]
 
     # ================================================================ Zenoh in
     def _find(self, name: str) -> BoardSession | None:
