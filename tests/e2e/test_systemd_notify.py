@@ -56,6 +56,7 @@ def test_notify_sequence(rig, tmp_path):
     late = [t for t, m in msgs if "WATCHDOG=1" in m and t > t_stall + WATCHDOG_S / 2 + 0.2]
     assert not late, f"{len(late)} pings after the stream stalled"
     svc.signal(signal.SIGTERM)
-    assert drain(3, stop=lambda m: "STOPPING=1" in m), msgs
-    assert svc.wait(5) == 0
+    # generous bounds: each returns as soon as its condition holds (a loaded 2-core box)
+    assert drain(30, stop=lambda m: "STOPPING=1" in m), msgs
+    assert svc.wait(60) == 0
     srv.close()

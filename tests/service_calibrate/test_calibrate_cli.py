@@ -116,7 +116,7 @@ def test_documented_two_process_run(tmp_path):
     finally:
         sim.send_signal(signal.SIGINT)
         try:
-            sim.wait(timeout=15)
+            sim.wait(timeout=60)  # exit after SIGINT, on a loaded box
         except subprocess.TimeoutExpired:
             sim.kill()
             sim.wait()

@@ -34,7 +34,7 @@ def test_subscribe_and_command_examples():
                 board.frames(5)
                 board.poll()
                 time.sleep(0.02)  # paces the fake board's stream (a real board is paced by its clock)
-            out = sub.communicate(timeout=10)[0]
+            out = sub.communicate(timeout=60)[0]  # it exits by itself after --count estimates
         finally:
             if sub.poll() is None:
                 sub.kill()

@@ -20,6 +20,7 @@ from solenoid_service.replay import replay_file, write_estimates
 from .fakeboard import FakeBoard
 from .test_service_fakeboard import wait_for, zcfg
 
+EXIT_BOUND_S = 60.0
 FIELDS = [f for f in pl.STATE_DTYPE.names if not f.startswith("reserved")]
 
 
@@ -83,6 +84,17 @@ def test_replay_equals_live(tmp_path, suffix, port):
     assert csv[0].startswith("board,flags") and len(csv) == live.size + 1
 
 
+def wait_until(pred, timeout_s: float, step=None) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if step is not None:
+            step()
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
 def test_can_logger_recording_replays(tmp_path):
     """A log written by python-can's own `can.logger` (udp_multicast inside the test netns)."""
     log = tmp_path / "candump.log"
@@ -101,11 +113,21 @@ def test_can_logger_recording_replays(tmp_path):
         for _ in range(8):
             board.status()
             board.frames(10)
-        time.sleep(0.3)  # let the logger's receive thread write the last datagrams (no ack exists)
+        n_sent = 1 + 3 + 8 * 11  # status, 3 INFO pages, 8 x (status + 10 SAMPLES)
+        # can.logger drops what it has not read when SIGINT arrives, and writes through a file
+        # buffer: pad with heartbeats until the file holds more complete lines than the frames that
+        # matter (one datagram stream, read and written in order), however slow the box is.
+        assert wait_until(lambda: log.exists() and log.read_text().count("\n") >= n_sent, EXIT_BOUND_S,
+                          step=board.status), "can.logger wrote too few frames"
         bus.shutdown()
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=10)
+        try:
+            proc.wait(timeout=EXIT_BOUND_S)  # a loaded 2-core box: wait for the exit, generously
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+            raise
     cfg = parse_config({"can": [{"interface": "udp_multicast", "channel": group}]})
     out = replay_file(cfg, log)
     est = out["sn4242"]

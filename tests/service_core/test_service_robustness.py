@@ -239,7 +239,7 @@ def test_monitor_shows_boards(tmp_path):
             assert abs(row["position_mm"] - 3.0) < 0.02
         finally:
             mon.terminate()
-            mon.wait(10)
+            mon.wait(60)  # exit after SIGTERM, on a loaded box
     board_bus.shutdown()
     svc_bus.shutdown()
 

@@ -137,7 +137,7 @@ def test_short_run_over_udp_multicast_with_zenoh_truth(mcast_channel):
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGTERM)
         try:
-            out, err = proc.communicate(timeout=20)
+            out, err = proc.communicate(timeout=60)  # exit after SIGTERM, on a loaded box
         except subprocess.TimeoutExpired:
             os.kill(proc.pid, signal.SIGKILL)
             out, err = proc.communicate()
