@@ -1,6 +1,6 @@
 """Subscribe to every board's estimates: the whole glue a downstream program needs.
 
-    python examples/subscribe_state.py --connect tcp/127.0.0.1:7447 [--count 10]
+    .venv/bin/python examples/subscribe_state.py --connect tcp/127.0.0.1:7447 [--count 10]
 
 Each STATE v1 payload is 64 little-endian bytes (layout in protocol/PROTOCOL.md); any
 language can decode it with the offsets there. Here the protocol package does it.
@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import threading
+import time
 
 import zenoh
 
@@ -24,8 +26,10 @@ def main(connect: list[str], prefix: str, count: int) -> int:
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     done = threading.Event()
     seen = [0]
+    last = [0.0]  # monotonic time of the last estimate (0: none yet)
 
     def on_state(sample: zenoh.Sample) -> None:
+        last[0] = time.monotonic()
         s = pl.decode_state(sample.payload.to_bytes())
         print(f"{sample.key_expr}  t={s.t_ns}  x={s.position_m * 1e3:.4f} mm  F_ext={s.force_ext_n * 1e3:.2f} mN  "
               f"L={s.inductance_h * 1e3:.4f} mH  {'valid' if s.valid else 'INVALID'}", flush=True)
@@ -37,7 +41,18 @@ def main(connect: list[str], prefix: str, count: int) -> int:
         session.liveliness().declare_subscriber(f"{prefix}/*/alive",
                                                 lambda s: print(f"{s.key_expr}: {s.kind}", flush=True), history=True)
         session.declare_subscriber(f"{prefix}/*/state", on_state)
-        done.wait(None if not count else 30.0)
+        # Say what we wait for, at start and after every silence of 3 s: a silent wait looks like a hang.
+        waiting = f"waiting for {prefix}/*/state on {', '.join(connect)}\u2026"
+        said = False
+        deadline = None if not count else time.monotonic() + 30.0
+        while not done.is_set() and (deadline is None or time.monotonic() < deadline):
+            if time.monotonic() - last[0] >= 3.0:
+                if not said:
+                    print(waiting, file=sys.stderr, flush=True)
+                    said = True
+            else:
+                said = False
+            done.wait(0.2)
     return 0 if (not count or seen[0] >= count) else 1
 
 
