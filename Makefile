@@ -12,7 +12,7 @@ venv: $(STAMP)
 $(STAMP): protocol/pyproject.toml device_sim/pyproject.toml service/pyproject.toml bench/pyproject.toml client/pyproject.toml requirements-dev.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ./protocol -e ./device_sim -e ./service -e ./bench -e ./client -r requirements-dev.txt
+	$(PY) -m pip install --quiet -e ./protocol -e ./device_sim -e './service[monitor,plot]' -e ./bench -e ./client -r requirements-dev.txt
 	touch $@
 
 # The whole suite runs in a private network namespace (loopback only, multicast

@@ -138,3 +138,60 @@ def test_sdist_builds_and_carries_the_sources(tmp_path, name):
     expected = {f"src/{p}" for p in package_files(dist)} | {"pyproject.toml"}
     missing = sorted(expected - names)
     assert not missing, f"{name}: the sdist lacks {missing}"
+
+
+def wheel_metadata(wheel: Path):
+    from email.parser import Parser
+
+    with zipfile.ZipFile(wheel) as zf:
+        meta = next(n for n in zf.namelist() if n.endswith(".dist-info/METADATA"))
+        return Parser().parsestr(zf.read(meta).decode()), set(zf.namelist())
+
+
+def imports_of(dist, module: str) -> bool:
+    """Whether any source file of ``dist`` imports ``module`` (plain text search of import lines)."""
+    import re
+
+    pat = re.compile(rf"^\s*(import|from)\s+{re.escape(module)}\b", re.M)
+    return any(pat.search(p.read_text()) for p in (dist.path / "src").rglob("*.py"))
+
+
+@pytest.mark.parametrize("name", sorted(distributions()))
+def test_wheel_is_typed_versioned_and_lists_msgpack_only_where_imported(wheels, name):
+    dist = distributions()[name]
+    meta, names = wheel_metadata(wheels[name])
+    assert meta["Version"] == dist.version  # the one place: pyproject.toml
+    packages = [p.name for p in (dist.path / "src").iterdir() if p.is_dir() and (p / "__init__.py").exists()]
+    for pkg in packages:
+        assert f"{pkg}/py.typed" in names, f"{name}: {pkg}/py.typed missing from the wheel"
+        init = (dist.path / "src" / pkg / "__init__.py").read_text()
+        assert "__version__ = _version()" in init and 'version("' + dist.name + '")' in init, \
+            f"{pkg}.__version__ is not read from the {dist.name} metadata"
+    requires = meta.get_all("Requires-Dist") or []
+    runtime = [r for r in requires if "extra ==" not in r]
+    lists_msgpack = any(r.replace(" ", "").startswith("msgpack") for r in runtime)
+    assert lists_msgpack == imports_of(dist, "msgpack"), (name, runtime)
+
+
+def test_service_wheel_keeps_rich_and_matplotlib_in_extras(wheels):
+    meta, _ = wheel_metadata(wheels["solenoid-service"])
+    requires = meta.get_all("Requires-Dist") or []
+    for lib, extra in (("rich", "monitor"), ("matplotlib", "plot")):
+        mine = [r for r in requires if r.split(">")[0].split("=")[0].split(";")[0].strip() == lib]
+        assert mine and all("extra ==" in r for r in mine), (lib, requires)
+        assert any(f'extra == "{extra}"' in r for r in mine), (lib, mine)
+    assert set(meta.get_all("Provides-Extra")) >= {"monitor", "plot", "all"}
+
+
+def test_versions_come_from_the_installed_metadata(fresh_venv, tmp_path):
+    code = ("import importlib, importlib.metadata as m, sys\n"
+            "for pkg, dist in zip(sys.argv[1::2], sys.argv[2::2]):\n"
+            "    assert importlib.import_module(pkg).__version__ == m.version(dist), pkg\n")
+    args = []
+    for d in distributions().values():
+        for p in (d.path / "src").iterdir():
+            if p.is_dir() and (p / "__init__.py").exists():
+                args += [p.name, d.name]
+    proc = subprocess.run([str(fresh_venv / "bin" / "python"), "-c", code, *args], cwd=tmp_path,
+                          env=clean_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr

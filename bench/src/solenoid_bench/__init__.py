@@ -1,2 +1,14 @@
 """solenoid_bench: benchmarks through the real pipeline (simulator -> CAN -> service -> Zenoh -> subscriber)."""
-__version__ = "0.1.0"
+
+
+def _version() -> str:
+    # One place per package holds the version: its pyproject.toml, read back from the metadata.
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("solenoid-bench")
+    except PackageNotFoundError:  # sources on sys.path without an install
+        return "0+unknown"
+
+
+__version__ = _version()

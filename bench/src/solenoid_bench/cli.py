@@ -41,6 +41,8 @@ import time
 import traceback
 from pathlib import Path
 
+from . import __version__
+
 ACCURACY_ROWS = ("ep", "realtime", "bandwidth", "ef", "weight", "static", "noise", "robustness")
 SCALE_ROWS = ("latency", "scale")
 SUB_ROWS = ("kernel", "decode", "plant", "sim")
@@ -132,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="solenoid-bench", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     p.add_argument("--short", action="store_true", help="smoke mode: few frequencies, short dwell (CI)")
     p.add_argument("--rows", default=",".join(ALL_ROWS), help=f"rows to run (default all): {','.join(ALL_ROWS)}")
     p.add_argument("--skip", default="", help="rows to leave out")

@@ -23,3 +23,16 @@ __all__ = [
     "PlantState", "Profile", "ProfileError", "SolenoidSimError", "StoredCalibration", "available_profiles",
     "load_profile", "Scenario", "ScenarioError", "available_scenarios", "load_scenario",
 ]
+
+
+def _version() -> str:
+    # One place per package holds the version: its pyproject.toml, read back from the metadata.
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("solenoid-sim")
+    except PackageNotFoundError:  # sources on sys.path without an install
+        return "0+unknown"
+
+
+__version__ = _version()

@@ -48,12 +48,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _version() -> str:
-    try:
-        from importlib.metadata import version  # noqa: PLC0415
+    from . import __version__ as pkg  # noqa: PLC0415
 
-        pkg = version("solenoid-sim")
-    except Exception:  # pragma: no cover - not installed
-        pkg = "unknown"
     fw = ".".join(map(str, FIRMWARE_VERSION))
     return f"solenoid-sim {pkg} (firmware {fw}, protocol 1)"
 

@@ -7,4 +7,15 @@ from .codec import *  # noqa: F401,F403
 from .codec import __all__ as _codec_all  # type: ignore[attr-defined]  # noqa: F401
 from .errors import *  # noqa: F401,F403
 
-__version__ = "0.1.0"
+
+def _version() -> str:
+    # One place per package holds the version: its pyproject.toml, read back from the metadata.
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("solenoid-protocol")
+    except PackageNotFoundError:  # sources on sys.path without an install
+        return "0+unknown"
+
+
+__version__ = _version()

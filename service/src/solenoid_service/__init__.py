@@ -7,4 +7,15 @@ holds the force law; :mod:`.observer` estimates velocity and force. :mod:`.error
 the exception tree. The service never imports the simulator (``solenoid_sim``).
 """
 
-__version__ = "0.1.0"
+
+def _version() -> str:
+    # One place per package holds the version: its pyproject.toml, read back from the metadata.
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("solenoid-service")
+    except PackageNotFoundError:  # sources on sys.path without an install
+        return "0+unknown"
+
+
+__version__ = _version()

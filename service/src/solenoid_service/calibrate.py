@@ -88,6 +88,7 @@ import numpy as np
 from solenoid_protocol.payloads import StateFlags, board_name, truth_key
 
 from . import __version__
+from .extras import available, require
 from .calibration import (AlphaFit, Calibration, PositionModel, QuadraticCalibration, SaturationFit,
                           SurfaceFit, TableCalibration, fit_alpha, fit_quadratic,
                           fit_quadratic_saturating, fit_saturation, fit_surface, load_calibration,
@@ -1079,7 +1080,8 @@ class Display:
 
     def __init__(self, stream=None, live: bool | None = None) -> None:
         self.stream = stream if stream is not None else sys.stdout
-        self.live = bool(self.stream.isatty()) if live is None else live
+        # progress bars need rich (the [monitor] extra); without it, plain lines
+        self.live = (bool(self.stream.isatty()) and available("rich")) if live is None else live
         self._progress = None
         self._overall = None
         self._task = None
@@ -1722,6 +1724,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config)
         opts = options_from_args(args, cfg)
+        require("matplotlib", "the calibration PNG")  # before the run, not after it
     except ServiceError as err:
         print(f"{PROG}: {err}", file=sys.stderr)
         return 2

@@ -9,7 +9,7 @@ Driver errors are wrapped with ``raise BusError(...) from err``.
 """
 from __future__ import annotations
 
-__all__ = ["ServiceError", "ConfigError", "CalibrationError", "CommandRejected", "BusError"]
+__all__ = ["ServiceError", "ConfigError", "CalibrationError", "CommandRejected", "BusError", "MissingExtraError"]
 
 
 class ServiceError(Exception):
@@ -46,3 +46,7 @@ class CommandRejected(ServiceError, ValueError):
 
 class BusError(ServiceError, OSError):
     """The CAN bus (or its driver) failed; the driver's exception is chained as ``__cause__``."""
+
+
+class MissingExtraError(ServiceError, ImportError):
+    """An optional dependency a tool needs is not installed; the message names the extra to install."""

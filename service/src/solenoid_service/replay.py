@@ -19,6 +19,8 @@ import numpy as np
 
 from solenoid_protocol.payloads import STATE_DTYPE, decode_states, encode_state
 
+from .errors import ServiceError
+from .extras import require
 from .frames import FrameProcessor
 
 log = logging.getLogger("solenoid_service")
@@ -125,6 +127,12 @@ def plot_estimates(results: dict[str, np.ndarray], png: Path) -> None:
 
 
 def replay_main(cfg, args) -> int:
+    if args.out:
+        try:
+            require("matplotlib", "the PNG written with --out")  # before the replay, not after it
+        except ServiceError as err:
+            print(f"solenoid-service: {err}", file=sys.stderr)
+            return 2
     publish = None
     session = None
     if args.publish:
