@@ -1,45 +1,42 @@
 """A minimal controller: set a board's DC current (or force) and read the service's verdict.
 
-    python examples/command_current.py sn100001 0.08 [--connect tcp/127.0.0.1:7447] [--force]
+    .venv/bin/python examples/command_current.py sn100001 0.08 [--connect tcp/127.0.0.1:7447] [--force]
+                                                 [--hold SECONDS]
 
-Commands are Zenoh queries on ``<prefix>/<board>/cmd/<verb>`` with a JSON body; the reply says
-``{"ok": true, ...}`` or comes back as an error reply with ``{"ok": false, "error": "..."}``.
-A controller keeps re-sending its setpoint (here for --hold seconds, at 20 Hz): when commands
-stop, the service stops the keep-alives and the board's watchdog drops the drive.
+Built on ``solenoid_client``: a command is a Zenoh query on ``<prefix>/<board>/cmd/<verb>`` with a
+JSON body (PROTOCOL.md section 6 lists every verb); a refusal raises ``CommandRejected`` with the
+service's reason. Without ``--hold`` the command is sent once: the service keeps the board alive
+for ``[keepalive] controller_timeout_s`` and the board's watchdog then drops the drive. With
+``--hold`` the client re-sends the setpoint every 0.1 s for that long and turns the drive off at
+the end (also on Ctrl-C). Exit status: 0 accepted, 1 no service or no board, 2 refused.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
-import zenoh
-
-from solenoid_protocol import payloads as pl
+import solenoid_client as sc
 
 
 def main(board: str, value: float, force: bool, connect: list[str], hold_s: float) -> int:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    verb, body = ("force", {"force_n": value}) if force else ("current", {"current_a": value})
-    with zenoh.open(conf) as session:
-        end = time.monotonic() + hold_s
-        while True:
-            replies = list(session.get(pl.cmd_key(board, verb), payload=json.dumps(body), timeout=2.0))
-            if not replies:
-                print("no reply: is the service running and reachable?")
-                return 1
-            r = replies[0]
-            if r.err is not None:
-                print("rejected:", json.loads(r.err.payload.to_bytes())["error"])
-                return 2
-            if time.monotonic() >= end:
-                print("accepted:", json.loads(r.ok.payload.to_bytes()))
-                return 0
-            time.sleep(0.05)
+    with sc.connect(connect) as client:
+        b = client.board(board)
+        try:
+            if hold_s > 0:
+                hold = b.hold_force if force else b.hold_current
+                with hold(value) as drive:
+                    time.sleep(hold_s)
+                    reply = drive.reply
+            else:
+                reply = b.set_force(value) if force else b.set_current(value)
+        except sc.CommandRejected as err:  # includes UnknownBoardError
+            print("rejected:", err.reason)
+            return 2
+        except sc.ClientError as err:      # no service answered, the board went offline, ...
+            print("no reply:", err)
+            return 1
+        print("accepted:", dict(reply.raw) if reply is not None else {})
+    return 0
 
 
 if __name__ == "__main__":
@@ -48,6 +45,6 @@ if __name__ == "__main__":
     ap.add_argument("value", type=float, help="current in A (or force in N with --force)")
     ap.add_argument("--force", action="store_true", help="value is a magnetic force setpoint in N")
     ap.add_argument("--connect", action="append", default=None)
-    ap.add_argument("--hold", type=float, default=0.0, help="keep commanding for this many seconds")
+    ap.add_argument("--hold", type=float, default=0.0, help="keep commanding for this many seconds, then off")
     a = ap.parse_args()
-    raise SystemExit(main(a.board, a.value, a.force, a.connect or ["tcp/127.0.0.1:7447"], a.hold))
+    raise SystemExit(main(a.board, a.value, a.force, a.connect or [sc.DEFAULT_ENDPOINT], a.hold))

@@ -22,7 +22,8 @@ BOUND_S = 60.0  # a loaded 2-core box: every wait is on a condition, with this b
 
 
 class FakePublisher:
-    """STATE v1 payloads for a few boards on loopback Zenoh, ~200 per second each, once started."""
+    """STATE v1 payloads for a few boards on loopback Zenoh, ~200 per second each, once started; like
+    the service, each board's liveliness token is declared when its stream starts."""
 
     def __init__(self, port: int, boards: list[str]) -> None:
         self.session = zenoh.open(zcfg(listen=[f"tcp/127.0.0.1:{port}"]))
@@ -30,6 +31,7 @@ class FakePublisher:
         self.go = threading.Event()
         self.stop = threading.Event()
         self.sent = 0
+        self.tokens: list = []
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
@@ -38,6 +40,8 @@ class FakePublisher:
         while not self.stop.is_set():
             if not self.go.wait(0.05):
                 continue
+            if not self.tokens:
+                self.tokens = [self.session.liveliness().declare_token(pl.alive_key(b)) for b in self.pubs]
             t = time.time_ns()
             for j, pub in enumerate(self.pubs.values()):
                 x = 0.002 + 0.001 * j + 0.0005 * math.sin(k / 50)
