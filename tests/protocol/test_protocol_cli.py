@@ -59,7 +59,7 @@ def test_decode_text_and_json():
 @pytest.mark.parametrize("args, status, reason", [
     (("decode", "zz", "00"), 2, "not a hexadecimal identifier"),
     (("decode", "081", "0g"), 2, "not a hexadecimal payload"),
-    (("decode", "081"), 2, "required"),
+    (("decode", "081"), 2, "give both ID and HEX, or neither"),
     (("decode", "203", "0011"), 1, "expected 64 data bytes, got 2"),
     (("decode", "7ff", "00"), 1, "unknown arbitration id 0x7FF"),
     (("busload", "--max-load", "2"), 2, "must be in (0, 1]"),

@@ -38,7 +38,7 @@ from .errors import (
     UnsupportedVersionError,
 )
 
-__all__ = ['PROTOCOL_VERSION', 'SUPPORTED_VERSIONS', 'NODE_COUNT', 'load_dbc', 'dbc_path', 'MessageType', 'BoardState', 'DriveMode', 'FaultCode', 'fault_names', 'RejectCode', 'InfoPage', 'INFO_ALL_PAGES', 'CAL_MODEL_QUADRATIC', 'make_arbitration_id', 'split_arbitration_id', 'Fault', 'SetDrive', 'SetExcitation', 'StreamControl', 'SetWatchdog', 'KeepAlive', 'ClearFaults', 'RequestInfo', 'Status', 'InfoIdentity', 'InfoScaling', 'InfoCalibration', 'InfoPageMsg', 'SamplesFrame', 'Message', 'COMMAND_TYPES', 'encode_message', 'encode', 'decode', 'samples_layout', 'SAMPLES_PER_FRAME', 'SAMPLES_INDEX_MODULO', 'ADC_CODE_MAX', 'SamplesBatch', 'decode_samples_batch', 'decode_samples', 'encode_samples_batch', 'encode_samples', 'BoardInfo', 'InfoAssembler', 'codes_to_si']
+__all__ = ['PROTOCOL_VERSION', 'SUPPORTED_VERSIONS', 'NODE_COUNT', 'load_dbc', 'dbc_path', 'all_nodes_dbc_path', 'MessageType', 'BoardState', 'DriveMode', 'FaultCode', 'fault_names', 'RejectCode', 'InfoPage', 'INFO_ALL_PAGES', 'CAL_MODEL_QUADRATIC', 'make_arbitration_id', 'split_arbitration_id', 'Fault', 'SetDrive', 'SetExcitation', 'StreamControl', 'SetWatchdog', 'KeepAlive', 'ClearFaults', 'RequestInfo', 'Status', 'InfoIdentity', 'InfoScaling', 'InfoCalibration', 'InfoPageMsg', 'SamplesFrame', 'Message', 'COMMAND_TYPES', 'encode_message', 'encode', 'decode', 'samples_layout', 'SAMPLES_PER_FRAME', 'SAMPLES_INDEX_MODULO', 'ADC_CODE_MAX', 'SamplesBatch', 'decode_samples_batch', 'decode_samples', 'encode_samples_batch', 'encode_samples', 'BoardInfo', 'InfoAssembler', 'codes_to_si']
 
 PROTOCOL_VERSION = 1
 SUPPORTED_VERSIONS = (1,)
@@ -56,6 +56,15 @@ def load_dbc() -> cantools.database.can.Database:
 def dbc_path() -> str:
     """Filesystem path of the shipped DBC (for ``cantools``/firmware tooling)."""
     return str(resources.files(__package__) / "data" / "solenoid_v1.dbc")
+
+
+def all_nodes_dbc_path() -> str:
+    """Path of the derived DBC with every message at every node's identifier (``CMD_SET_DRIVE_N1`` = 0x081).
+
+    For tools that match identifiers exactly (``cantools decode``/``monitor``); generated from
+    :func:`dbc_path`'s file by ``protocol/tools/make_all_nodes_dbc.py``.
+    """
+    return str(resources.files(__package__) / "data" / "solenoid_v1_all_nodes.dbc")
 
 
 class MessageType(enum.IntEnum):

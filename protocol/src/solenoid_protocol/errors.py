@@ -8,7 +8,7 @@ these the ordinary way too.
 """
 from __future__ import annotations
 
-__all__ = ["ProtocolError", "DecodeError", "FrameLengthError", "UnknownFrameError", "UnsupportedVersionError", "FieldRangeError", "EncodeError", "EncodeRangeError"]
+__all__ = ["ProtocolError", "DecodeError", "FrameLengthError", "UnknownFrameError", "UnsupportedVersionError", "FieldRangeError", "CandumpFormatError", "EncodeError", "EncodeRangeError"]
 
 
 class ProtocolError(Exception):
@@ -59,6 +59,10 @@ class FieldRangeError(DecodeError):
         self.value = value
         self.minimum = minimum
         self.maximum = maximum
+
+
+class CandumpFormatError(DecodeError):
+    """A line of text is not a frame in either of candump's formats (:mod:`solenoid_protocol.candump`)."""
 
 
 class EncodeError(ProtocolError, ValueError):
