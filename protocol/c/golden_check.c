@@ -215,7 +215,7 @@ int main(int argc, char **argv)
         }
     }
     char line[512];
-    int line_no = 0, n_vectors = 0, n_values = 0, errors = 0, open = 0;
+    int line_no = 0, n_vectors = 0, n_values = 0, errors = 0, open = 0, skipping = 0;
     static struct vector v;
     while (fgets(line, sizeof line, fp) != NULL) {
         line_no++;
@@ -224,6 +224,15 @@ int main(int argc, char **argv)
             continue;
         }
         char name[128], value[160];
+        /* P ... E blocks are Zenoh payload vectors, for state_check.c. */
+        if (skipping) {
+            skipping = line[0] != 'E';
+            continue;
+        }
+        if (line[0] == 'P' && !open) {
+            skipping = 1;
+            continue;
+        }
         if (line[0] == 'V') {
             char hex[160];
             memset(&v, 0, sizeof v);
@@ -261,7 +270,7 @@ int main(int argc, char **argv)
         }
     }
     fclose(fp);
-    if (open || n_vectors == 0) {
+    if (open || skipping || n_vectors == 0) {
         fprintf(stderr, "%s: truncated or empty\n", argv[1]);
         return 2;
     }

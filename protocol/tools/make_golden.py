@@ -1,11 +1,13 @@
 #!/usr/bin/env python3
 """Write the golden test vectors of protocol v1 (JSON and a line-based text twin).
 
-Each vector is one frame: identifier, payload bytes, the decoded physical values
-and the raw field values. ``data/golden_vectors.json`` is for any language with a
+Each CAN vector is one frame: identifier, payload bytes, the decoded physical values
+and the raw field values. Each payload vector is one Zenoh STATE v1 or TRUTH v1
+payload (PROTOCOL.md section 6): its bytes, its values and their raw form. ``data/golden_vectors.json`` is for any language with a
 JSON parser; ``data/golden_vectors.txt`` carries the same vectors in a form a few
 lines of C can read (``protocol/c/golden_check.c`` checks them against the C code
-cantools generates from the DBC). Both are committed; ``tests/protocol`` checks
+cantools generates from the DBC; ``protocol/c/state_check.c`` checks the payload
+vectors against ``protocol/c/solenoid_state.h``). Both are committed; ``tests/protocol`` checks
 the Python codec reproduces them exactly and that this script would write them
 unchanged.
 
@@ -15,26 +17,30 @@ unchanged.
 
 Text format, one record per line, ``#`` starts a comment::
 
-    V <message> <arbitration id, hex> <data length> <payload, hex>
+    V <message> <arbitration id, hex> <data length> <payload, hex>    a CAN frame
+    P <STATE|TRUTH> <payload length> <payload, hex>                 a Zenoh payload
     S <field> <raw integer>              integer field
     F <field> <IEEE-754 bits, hex>       float field (f32)
+    A <field> <n> <bits> <bits> ...      TRUTH array of n f32, as bits
     E                                    end of vector
 
 The raw value of a float field is its bit pattern, so the C side compares bits
-and not decimal text.
+and not decimal text (and a NaN is a value like any other). In the JSON a
+physical value that is NaN is written ``null``.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
+import math
 import struct
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from solenoid_protocol import codec
+from solenoid_protocol import codec, payloads
 from solenoid_protocol.codec import (CAL_MODEL_QUADRATIC, INFO_ALL_PAGES, BoardState, ClearFaults, DriveMode,
                                      Fault, FaultCode, InfoCalibration, InfoIdentity, InfoPage, InfoScaling,
                                      KeepAlive, RejectCode, RequestInfo, SamplesFrame, SetDrive, SetExcitation,
@@ -97,6 +103,65 @@ VECTORS: list[tuple[str, int, codec.Message]] = [
 ]
 
 
+# STATE v1 / TRUTH v1 payloads (payloads.py). Flag values are plain bits so that the vectors
+# stay fixed whatever names payloads.StateFlags gains: VALID 0x001, OUT_OF_RANGE 0x002,
+# AFTER_GAP 0x008, WARMUP 0x080, PREDICTED 0x100, NO_ESTIMATE 0x400 (lead's decision, issue 10).
+_NAN = float("nan")
+STATE_VECTORS: list[tuple[str, payloads.State]] = [
+    # x = 1.9375 mm (the paper's check point, L = 15 mH), 4.00 g weight: F_ext = 4e-3 kg * 9.80665 = 39.2 mN
+    ("valid Kalman estimate, extrapolated (VALID | PREDICTED = 0x101)",
+     payloads.State(0x101, 42, 1_700_000_000_123_456_789, 1_000_000, 0.0019375, -0.0125, 0.0392266, 0.0613,
+                    0.015, 20.4, 30.1, 0.1, 2.04)),
+    ("no usable measurement: NaN estimate (NO_ESTIMATE | AFTER_GAP = 0x408), counters at their maxima",
+     payloads.State(0x408, 0xFFFFFFFF, -1, (1 << 64) - 1, _NAN, _NAN, _NAN, _NAN, 0.0106, 20.0, 25.0, 0.0, 0.0)),
+    ("outside the calibrated range during warm-up (OUT_OF_RANGE | WARMUP = 0x082), negative values",
+     payloads.State(0x082, 0, -(1 << 63), 0, -0.0001, -0.5, -0.0392266, -0.001, 0.0201, 15.25, -40.0, -0.1, -2.5)),
+]
+TRUTH_VECTORS: list[tuple[str, payloads.TruthBlock]] = [
+    # 3 samples at 20 kS/s: dt = 1e9 / 20000 = 50000 ns
+    ("three samples at 20 kS/s", payloads.TruthBlock(1_700_000_000_000_000_000, 50_000, 123_456, {
+        "position_m": [0.001, 0.0015, 0.002], "velocity_m_s": [0.05, 0.05, -0.025],
+        "force_ext_n": [0.0392266, 0.0, -0.01], "force_mag_n": [0.06, 0.0605, 0.061],
+        "current_a": [0.1, 0.1001, 0.0999], "inductance_h": [0.0185, 0.0177, 0.0169],
+        "temperature_c": [25.0, 25.0, 25.5]})),
+    ("empty block, index at its maximum", payloads.TruthBlock(0, 5_000, 0xFFFFFFFF,
+                                                               {f: [] for f in payloads.TRUTH_FIELDS})),
+]
+
+
+def _f32_bits(v: float) -> int:
+    return struct.unpack("<I", struct.pack("<f", v))[0]
+
+
+def _json_float(v: float) -> float | None:
+    return None if math.isnan(v) else float(v)
+
+
+def build_payload_vectors() -> list[dict]:
+    """STATE and TRUTH vectors: bytes, the values a receiver decodes, the raw fields."""
+    out = []
+    for description, state in STATE_VECTORS:
+        data = payloads.encode_state(state)
+        values = payloads.STATE_DTYPE.names
+        rec = np.frombuffer(data, dtype=payloads.STATE_DTYPE)[0]
+        raw = {n: (_f32_bits(float(rec[n])) if rec[n].dtype.kind == "f" else int(rec[n])) for n in values}
+        decoded = dataclasses.asdict(payloads.decode_state(data))
+        out.append({"payload": "STATE", "description": description, "data_hex": data.hex(),
+                    "values": {k: (_json_float(v) if isinstance(v, float) else v) for k, v in decoded.items()},
+                    "raw": raw})
+    for description, block in TRUTH_VECTORS:
+        data = payloads.encode_truth(block)
+        got = payloads.decode_truth(data)
+        n = len(got.data[payloads.TRUTH_FIELDS[0]])
+        header = {"version": payloads.TRUTH_VERSION, "n_fields": len(payloads.TRUTH_FIELDS), "n": n, "reserved": 0,
+                  "t0_ns": got.t0_ns, "dt_ns": got.dt_ns, "sample_index0": got.sample_index0}
+        out.append({"payload": "TRUTH", "description": description, "data_hex": data.hex(),
+                    "values": {"t0_ns": got.t0_ns, "dt_ns": got.dt_ns, "sample_index0": got.sample_index0,
+                               **{f: [_json_float(float(x)) for x in got.data[f]] for f in payloads.TRUTH_FIELDS}},
+                    "raw": {**header, **{f: [_f32_bits(float(x)) for x in got.data[f]] for f in payloads.TRUTH_FIELDS}}})
+    return out
+
+
 def _signals_of(dbc_msg, data: bytes):
     """The DBC signals present in this payload (the page's only, for a multiplexed message)."""
     if not dbc_msg.is_multiplexed():
@@ -142,20 +207,22 @@ def build_vectors() -> list[dict]:
     return out
 
 
-def render_json(vectors: list[dict]) -> str:
+def render_json(vectors: list[dict], payload_vectors: list[dict]) -> str:
     doc = {
         "generator": "protocol/tools/make_golden.py",
         "dbc": "solenoid_v1.dbc",
-        "note": "raw values of float (f32) fields are their IEEE-754 bit patterns",
+        "note": "raw values of float (f32) fields are their IEEE-754 bit patterns; a NaN value is null",
         "vectors": vectors,
+        "payloads": payload_vectors,
     }
     return json.dumps(doc, indent=1, allow_nan=False) + "\n"
 
 
-def render_txt(vectors: list[dict]) -> str:
+def render_txt(vectors: list[dict], payload_vectors: list[dict]) -> str:
     db = load_dbc()
     lines = ["# protocol v1 golden vectors; generated by protocol/tools/make_golden.py, do not edit",
-             "# V <message> <arbitration id> <length> <payload hex> / S <field> <raw> / F <field> <f32 bits> / E"]
+             "# V <message> <arbitration id> <length> <payload hex> / S <field> <raw> / F <field> <f32 bits> / E",
+             "# P <STATE|TRUTH> <length> <payload hex> / S / F / A <field> <n> <f32 bits>... / E (Zenoh payloads)"]
     for v in vectors:
         m = db.get_message_by_name(v["message"])
         floats = {s.name for s in m.signals if s.is_float}
@@ -164,6 +231,19 @@ def render_txt(vectors: list[dict]) -> str:
         lines.append(f"V {v['message']} 0x{v['arbitration_id']:03X} {len(data)} {v['data_hex']}")
         for name, raw in v["raw"].items():
             lines.append(f"F {name} 0x{raw:08X}" if name in floats else f"S {name} {raw}")
+        lines.append("E")
+    floats = {name for name, (dt, _off) in payloads.STATE_DTYPE.fields.items() if dt.kind == "f"}
+    for v in payload_vectors:
+        data = bytes.fromhex(v["data_hex"])
+        lines.append(f"# {v['payload']}: {v['description']}")
+        lines.append(f"P {v['payload']} {len(data)} {v['data_hex']}")
+        for name, raw in v["raw"].items():
+            if isinstance(raw, list):
+                lines.append(" ".join([f"A {name} {len(raw)}", *(f"0x{b:08X}" for b in raw)]))
+            elif v["payload"] == "STATE" and name in floats:
+                lines.append(f"F {name} 0x{raw:08X}")
+            else:
+                lines.append(f"S {name} {raw}")
         lines.append("E")
     return "\n".join(lines) + "\n"
 
@@ -204,8 +284,8 @@ def main(argv: list[str] | None = None) -> int:
         args.c_fields.mkdir(parents=True, exist_ok=True)
         (args.c_fields / "golden_fields.h").write_text(render_c_fields(), encoding="utf-8")
         return 0
-    vectors = build_vectors()
-    wanted = {JSON_PATH: render_json(vectors), TXT_PATH: render_txt(vectors)}
+    vectors, payload_vectors = build_vectors(), build_payload_vectors()
+    wanted = {JSON_PATH: render_json(vectors, payload_vectors), TXT_PATH: render_txt(vectors, payload_vectors)}
     stale = [p for p, text in wanted.items() if not p.exists() or p.read_text(encoding="utf-8") != text]
     if args.check:
         for p in stale:

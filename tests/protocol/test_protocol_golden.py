@@ -6,13 +6,16 @@ bytes in wire order, multi-byte fields little-endian.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
+import struct
 
 import numpy as np
 import pytest
 
 from proto_strategies import load_tool
-from solenoid_protocol import codec
+from solenoid_protocol import codec, payloads
 from solenoid_protocol.codec import (BoardState, ClearFaults, DriveMode, Fault, FaultCode, InfoCalibration,
                                      InfoIdentity, KeepAlive, RejectCode, RequestInfo, SamplesFrame, SetDrive,
                                      SetExcitation, SetWatchdog, Status, StreamControl)
@@ -93,10 +96,18 @@ def test_golden_bytes(msg, node, arb_id, payload_hex):
 
 
 # --------------------------------------------------------------------- committed vector files
-def _vectors():
+def _golden_json() -> dict:
     path = codec.dbc_path().replace("solenoid_v1.dbc", "golden_vectors.json")
     with open(path, encoding="utf-8") as fp:
-        return json.load(fp)["vectors"]
+        return json.load(fp)
+
+
+def _vectors():
+    return _golden_json()["vectors"]
+
+
+def _payload_vectors():
+    return _golden_json()["payloads"]
 
 
 def _message_from(vector) -> codec.Message:
@@ -140,4 +151,58 @@ def test_golden_text_twin_matches_json():
     make_golden = load_tool("make_golden")
     path = codec.dbc_path().replace("solenoid_v1.dbc", "golden_vectors.txt")
     with open(path, encoding="utf-8") as fp:
-        assert fp.read() == make_golden.render_txt(_vectors())
+        assert fp.read() == make_golden.render_txt(_vectors(), _payload_vectors())
+
+
+# --------------------------------------------------------------------- STATE v1 / TRUTH v1 payloads
+def _nan_is_none(v):
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
+def _same(a, b) -> bool:
+    # NaN == NaN for these comparisons: a NaN estimate is a golden value like any other.
+    return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+
+
+# numpy type of a STATE field -> struct format of its raw value (an f32's raw value is its bits)
+_RAW_FORMAT = {"|u1": "<B", "<u2": "<H", "<u4": "<I", "<u8": "<Q", "<i8": "<q", "<f4": "<I"}
+
+
+def test_payload_vectors_cover_state_and_truth():
+    kinds = [v["payload"] for v in _payload_vectors()]
+    assert kinds.count("STATE") >= 3 and kinds.count("TRUTH") >= 2
+    # at least one STATE vector with NaN numbers (no estimate) and one valid
+    states = [v for v in _payload_vectors() if v["payload"] == "STATE"]
+    assert any(v["values"]["position_m"] is None for v in states)
+    assert any(v["values"]["flags"] & payloads.StateFlags.VALID for v in states)
+
+
+@pytest.mark.parametrize("vector", [v for v in _payload_vectors() if v["payload"] == "STATE"],
+                         ids=lambda v: v["description"][:40])
+def test_state_golden_vector(vector):
+    data = bytes.fromhex(vector["data_hex"])
+    assert len(data) == payloads.STATE_SIZE
+    s = payloads.decode_state(data)
+    assert {k: _nan_is_none(v) for k, v in dataclasses.asdict(s).items()} == vector["values"]
+    values = {k: (float("nan") if v is None else v) for k, v in vector["values"].items()}
+    assert payloads.encode_state(payloads.State(**values)) == data
+    # raw: the integers as sent, floats as their IEEE-754 bits, at the documented offsets
+    for name, (dt, off) in payloads.STATE_DTYPE.fields.items():
+        raw = struct.unpack_from(_RAW_FORMAT[dt.str], data, off)[0]
+        assert raw == vector["raw"][name], name
+
+
+@pytest.mark.parametrize("vector", [v for v in _payload_vectors() if v["payload"] == "TRUTH"],
+                         ids=lambda v: v["description"][:40])
+def test_truth_golden_vector(vector):
+    data = bytes.fromhex(vector["data_hex"])
+    block = payloads.decode_truth(data)
+    v = vector["values"]
+    assert (block.t0_ns, block.dt_ns, block.sample_index0) == (v["t0_ns"], v["dt_ns"], v["sample_index0"])
+    for f in payloads.TRUTH_FIELDS:
+        assert all(_same(a, b) for a, b in zip(block.data[f].tolist(), v[f], strict=True)), f
+        assert [struct.unpack("<I", struct.pack("<f", x))[0] for x in block.data[f]] == vector["raw"][f]
+    n = vector["raw"]["n"]
+    assert len(data) == 24 + 4 * len(payloads.TRUTH_FIELDS) * n
+    assert payloads.encode_truth(payloads.TruthBlock(v["t0_ns"], v["dt_ns"], v["sample_index0"],
+                                                     {f: v[f] for f in payloads.TRUTH_FIELDS})) == data
