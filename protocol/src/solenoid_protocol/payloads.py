@@ -1,6 +1,7 @@
 """Zenoh key expressions and payload layouts, side by side (PROTOCOL.md mirrors this file).
 
-Keys (``<prefix>`` defaults to ``solenoid``; ``<board>`` is ``sn<serial>``):
+Keys (``<prefix>`` defaults to ``solenoid``; ``<board>`` is the ``name`` of the board's ``[[board]]``
+config table if it sets one, else ``sn<serial>``, see :func:`board_name`):
 
 ==================================  ==========  ==================================================
 key                                 encoding    payload
@@ -44,7 +45,11 @@ COMMAND_VERBS = ("current", "force", "voltage", "excitation", "stream", "clear_f
 
 
 def board_name(serial_number: int) -> str:
-    """The key segment naming a board: ``sn<serial>`` (decimal)."""
+    """The default key segment naming a board: ``sn<serial>`` (decimal).
+
+    A ``[[board]]`` table of the service configuration that matches the board and sets
+    ``name`` overrides it (PROTOCOL.md section 6, "Board names").
+    """
     return f"sn{int(serial_number)}"
 
 
