@@ -245,6 +245,10 @@ def render_txt(vectors: list[dict], payload_vectors: list[dict]) -> str:
             else:
                 lines.append(f"S {name} {raw}")
         lines.append("E")
+    # golden_check.c reads lines into a 512-byte buffer: a longer line would split into records.
+    too_long = [line[:40] for line in lines if len(line) >= 500]
+    if too_long:
+        raise SystemExit(f"golden vector lines too long for the C readers: {too_long}")
     return "\n".join(lines) + "\n"
 
 

@@ -23,7 +23,7 @@ from typing import NoReturn, Sequence
 import numpy as np
 
 from . import __version__, busload, codec
-from .candump import parse_candump_line
+from .candump import CandumpFrame, parse_candump_line
 from .errors import DecodeError
 
 PROG = "solenoid-protocol"
@@ -118,7 +118,7 @@ def cmd_decode(args: argparse.Namespace) -> int:
     return 0
 
 
-def _decode_line(line: str) -> tuple[object, int, codec.Message] | None:
+def _decode_line(line: str) -> tuple[CandumpFrame, int, codec.Message] | None:
     """(candump frame, node, message) of one line; ``None`` for a blank one; DecodeError otherwise."""
     frame = parse_candump_line(line)
     if frame is None:
