@@ -4,7 +4,7 @@ A :class:`Scenario` is a pure function of time: :meth:`Scenario.external` gives 
 :class:`~solenoid_sim.plant.ExternalInput` for any array of sample times (external force, contact
 object, prescribed motion) and :meth:`Scenario.drive_offset` the offset the firmware
 (:mod:`solenoid_sim.board`) adds to the commanded DC setpoint. Built-in kinds (``free``,
-``weight``, ``contact``, ``modulated``, ``shaker``, ``push``) are defined here with their default
+``weight``, ``contact``, ``modulated``, ``shaker``, ``push``, ``hand``) are defined here with their default
 parameters; a TOML file (``scenarios/<name>.toml`` or any path) picks a kind and overrides
 parameters, and :func:`load_scenario` takes further overrides as keywords. Each scenario also
 carries a suggested drive (:class:`DriveSuggestion`) the runner may apply at start.
@@ -31,6 +31,33 @@ push
     Human-like pushes: ``sin^2`` force pulses (toward x = 0) with amplitude in
     [``force_min_n``, ``force_max_n``], duration in [``duration_min_s``, ``duration_max_s``] and
     pauses in [``gap_min_s``, ``gap_max_s``], drawn from ``seed``; the first starts at ``start_s``.
+hand
+    An operator's hand holding the mover (the master of a bilateral pair): a mass-spring-damper
+    impedance (``mass_kg``, ``k_n_per_m``, ``d_n_s_per_m``) that pulls the mover toward an intended
+    gap ``x_d(t)``. The external force on the mover is that impedance's force,
+    ``F_ext = K_h*(x - x_d) + D_h*(v - v_d) + m_h*a`` (positive toward x = 0: a hand above its
+    intent pushes the mover down), the hand mass riding on the mover. ``trajectory`` picks x_d:
+
+    - ``"sine"``: ``center_m + amplitude_m*sin(2 pi f t)`` (f = ``frequency_hz``);
+    - ``"step"``: a square wave between ``center_m + amplitude_m`` and ``center_m - amplitude_m``,
+      period ``1/frequency_hz``, edges raised-cosine over ``ramp_s``;
+    - ``"press"``: at ``center_m`` until ``start_s``, then pressed down to ``center_m - amplitude_m``
+      (raised cosine over ``ramp_s``) and held ``hold_s``, released for ``release_s``, repeating.
+      Against an object the hand's force is about ``K_h * (x_contact - x_d)``.
+
+    Hand-like values (chosen, with their source): Hajian & Howe (1997, ASME J. Biomech. Eng.
+    119:109) identified fingertip impedances of a few grams of effective mass, a few N s/m of
+    damping and a few hundred N/m of stiffness at grip forces of 2-20 N, stiffness and damping
+    rising with grip force. The operator here touches a 4.8 g mover with tens of mN, two orders
+    below those grip forces, so the defaults take the light end: m_h = 5 g, K_h = 100 N/m
+    (30 mN of press for 0.3 mm of hand compression), D_h = 1 N s/m (damping ratio of hand plus
+    mover, 1/(2*sqrt((100 + 50)*0.0098)) = 0.41: a hand is well damped).
+
+    The plant integrates the impedance exactly, inside its ODE, rather than from the state at block
+    boundaries: the kernel's spring-damper object (:class:`~solenoid_sim.plant.Contact`) is linear
+    wherever ``x < x_e``, so a contact at a far anchor ``x_e = 0.1 m`` gives ``K_h*(x - x_e) + D_h*v``
+    over the whole stroke (its one-sided clamp would act only above v = K_h*(x_e - x)/D_h ~ 9 m/s),
+    and the applied force ``K_h*(x_e - x_d(t)) - D_h*v_d(t)`` moves the spring's rest point to x_d.
 """
 from __future__ import annotations
 
@@ -49,7 +76,7 @@ from .plant import Contact, ExternalInput
 from .profile import SolenoidSimError
 
 __all__ = ["ScenarioError", "DriveSuggestion", "Scenario", "load_scenario", "available_scenarios", "KINDS",
-           "STANDARD_GRAVITY_M_S2"]
+           "STANDARD_GRAVITY_M_S2", "HAND_TRAJECTORIES", "hand_target"]
 
 STANDARD_GRAVITY_M_S2 = 9.80665
 
@@ -264,6 +291,75 @@ def _push_external(sc: Scenario, t: np.ndarray) -> ExternalInput:
     return ExternalInput(f)
 
 
+#: The intended trajectories of the ``hand`` kind.
+HAND_TRAJECTORIES = ("sine", "step", "press")
+
+# Far anchor of the hand's spring (see the module docstring): beyond the stroke by ~20 times its
+# length, so the one-sided contact law is linear at any speed a mover reaches, and small enough that
+# the two cancelling forces (~10 N for K_h = 100 N/m) keep ~1e-15 N of float64 resolution.
+_HAND_ANCHOR_M = 0.1
+
+
+def _raised_edge(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """0..1 raised-cosine edge of u in [0, 1] (clipped) and its derivative d/du."""
+    uc = np.clip(u, 0.0, 1.0)
+    inside = (u > 0.0) & (u < 1.0)
+    return 0.5 * (1.0 - np.cos(np.pi * uc)), np.where(inside, 0.5 * np.pi * np.sin(np.pi * uc), 0.0)
+
+
+def hand_target(parameters: Mapping[str, Any], t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ``hand`` kind's intended gap x_d(t) (m) and its rate v_d(t) (m/s) at times ``t_s`` (s)."""
+    prm = parameters
+    t = np.asarray(t_s, dtype=np.float64)
+    c, a, traj = prm["center_m"], prm["amplitude_m"], prm["trajectory"]
+    if traj == "sine":
+        w = 2.0 * np.pi * prm["frequency_hz"]
+        return c + a * np.sin(w * t), a * w * np.cos(w * t)
+    ramp = prm["ramp_s"]
+    if traj == "step":
+        # Level +1 for the first half period, -1 for the second; each edge starts at the half period.
+        half = 0.5 / prm["frequency_hz"]
+        n = np.floor(t / half)
+        tau = t - n * half
+        level_from = np.where(np.mod(n, 2) == 0, -1.0, 1.0)  # the level before this edge
+        if ramp > 0:
+            e, de = _raised_edge(tau / ramp)
+            de = de / ramp
+        else:
+            e, de = np.ones_like(t), np.zeros_like(t)
+        # Before t = 0 there is no earlier half period: start on the first level, not on an edge.
+        e = np.where(t < half, 1.0, e)
+        de = np.where(t < half, 0.0, de)
+        level = level_from + (-2.0 * level_from) * e
+        return c + a * level, a * (-2.0 * level_from) * de
+    # press: down over ramp_s from each cycle start, held, up over ramp_s at the end of hold_s.
+    period = prm["hold_s"] + prm["release_s"]
+    tau = t - prm["start_s"]
+    phase = np.mod(tau, period)
+    if ramp > 0:
+        down, ddown = _raised_edge(phase / ramp)
+        up, dup = _raised_edge((phase - prm["hold_s"]) / ramp)
+        depth = np.where(tau < 0, 0.0, down - up)
+        rate = np.where(tau < 0, 0.0, (ddown - dup) / ramp)
+    else:
+        depth = np.where((tau >= 0) & (phase < prm["hold_s"]), 1.0, 0.0)
+        rate = np.zeros_like(t)
+    return c - a * depth, -a * rate
+
+
+def _hand_external(sc: Scenario, t: np.ndarray) -> ExternalInput:
+    prm = sc.parameters
+    x_d, v_d = hand_target(prm, t)
+    k_h, d_h = prm["k_n_per_m"], prm["d_n_s_per_m"]
+    f = k_h * (_HAND_ANCHOR_M - x_d) - d_h * v_d
+    mass = sc._cache.get(("hand_mass", t.shape[0]))
+    if mass is None and prm["mass_kg"] > 0:
+        mass = np.full(t.shape[0], prm["mass_kg"])
+        mass.flags.writeable = False
+        sc._cache[("hand_mass", t.shape[0])] = mass
+    return ExternalInput(f, contact=Contact(k_h, d_h, _HAND_ANCHOR_M), added_mass_kg=mass)
+
+
 def _require(prm: Mapping[str, Any], cond: bool, key: str, text: str) -> None:
     if not cond:
         raise ScenarioError(f"parameter {key} must be {text}, got {prm[key]!r}")
@@ -303,6 +399,17 @@ def _check_push(prm: Mapping[str, Any]) -> None:
     _require(prm, prm["duration_min_s"] + prm["gap_min_s"] > 0, "gap_min_s", "> 0 or duration_min_s > 0")
 
 
+def _check_hand(prm: Mapping[str, Any]) -> None:
+    _require(prm, prm["trajectory"] in HAND_TRAJECTORIES, "trajectory", f"one of {HAND_TRAJECTORIES}")
+    for key in ("mass_kg", "k_n_per_m", "d_n_s_per_m", "amplitude_m", "ramp_s"):
+        _require(prm, prm[key] >= 0, key, ">= 0")
+    _check_sine(prm)
+    _require(prm, prm["hold_s"] > 0, "hold_s", "> 0")
+    _require(prm, prm["release_s"] > 0, "release_s", "> 0")
+    _require(prm, prm["ramp_s"] <= min(prm["hold_s"], prm["release_s"], 0.5 / prm["frequency_hz"]), "ramp_s",
+             "<= min(hold_s, release_s, half the step period)")
+
+
 _SINE = {"frequency_hz": 1.0, "amplitude_a": 0.02, "amplitude_v": 0.4, "phase_rad": 0.0}
 
 #: The built-in scenario kinds.
@@ -318,6 +425,10 @@ KINDS: Mapping[str, _Kind] = MappingProxyType({
     "push": _Kind({"seed": 0, "start_s": 0.5, "force_min_n": 0.010, "force_max_n": 0.040, "duration_min_s": 0.15,
                    "duration_max_s": 0.6, "gap_min_s": 0.3, "gap_max_s": 1.5}, 30.0, _push_external, None,
                   _check_push),
+    "hand": _Kind({"trajectory": "sine", "center_m": 2.5e-3, "amplitude_m": 1.0e-3, "frequency_hz": 1.0,
+                   "ramp_s": 0.02, "start_s": 1.0, "hold_s": 3.0, "release_s": 2.0, "mass_kg": 5.0e-3,
+                   "k_n_per_m": 100.0, "d_n_s_per_m": 1.0}, 10.0, _hand_external, None, _check_hand,
+                  lambda prm: prm["center_m"]),
 })
 
 
