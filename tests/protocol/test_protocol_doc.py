@@ -106,7 +106,8 @@ def test_key_hierarchy_matches_payloads():
     board, prefix = "<board>", "<prefix>"
     keys = [payloads.state_key(board, prefix), payloads.health_key(board, prefix), payloads.info_key(board, prefix),
             payloads.cmd_key(board, "*", prefix).replace("*", "<verb>"), payloads.alive_key(board, prefix),
-            payloads.service_health_key("<name>", prefix), payloads.truth_key(board, "<truth_prefix>")]
+            payloads.service_health_key("<name>", prefix), payloads.bilateral_key("<name>", prefix),
+            payloads.truth_key(board, "<truth_prefix>")]
     rows = _table_rows(_section("## 6. Zenoh payloads"))
     assert [_plain(r[0]) for r in rows] == keys
     assert re.findall(r"`(\w+)`", rows[3][2]) == list(payloads.COMMAND_VERBS)

@@ -79,6 +79,11 @@ def service_health_key(name: str, prefix: str = DEFAULT_PREFIX) -> str:
     return f"{prefix}/service/{name}/health"
 
 
+def bilateral_key(name: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """Telemetry of the bilateral controller ``name`` (``solenoid-bilateral``): JSON, ~50 Hz."""
+    return f"{prefix}/bilateral/{name}/telemetry"
+
+
 def truth_key(board: str, prefix: str = DEFAULT_TRUTH_PREFIX) -> str:
     return f"{prefix}/{board}/truth"
 

@@ -1,0 +1,206 @@
+"""The bilateral controller's I/O: STATE in from :mod:`solenoid_client`, commands and telemetry out.
+
+Event-driven: every STATE callback (Zenoh's thread) runs :meth:`BilateralCore.on_state` under one
+lock and sends what it returns at once, as fire-and-forget puts (``reply=False``; a query round
+trip is ~8 ms under load, longer than the 1 ms period). A timer thread calls
+:meth:`BilateralCore.poll` every ``poll_period_s`` (the missing-state rule and the ``off`` re-sends)
+and publishes the telemetry every ``telemetry_period_s`` on
+:func:`solenoid_protocol.payloads.bilateral_key`. The control law, its bounds and its deadlines
+are in :mod:`solenoid_client.bilateral.core`; nothing here decides anything.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from typing import Any
+
+from solenoid_protocol import payloads as pl
+from solenoid_protocol.payloads import State
+
+from ..client import Board, Client
+from ..errors import BoardOffline, ClientError
+from .core import ROLES, ActuatorModel, BilateralCore, Command, Gains, SafetyConfig, StepResult
+
+log = logging.getLogger(__name__)
+
+__all__ = ["BilateralRuntime", "telemetry_payload"]
+
+
+def _quantiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    v = sorted(values)
+    return {"p50": v[len(v) // 2], "p99": v[min(len(v) - 1, int(0.99 * len(v)))], "max": v[-1]}
+
+
+def telemetry_payload(snapshot: dict[str, Any], window: dict[str, Any]) -> bytes:
+    """The telemetry JSON (PROTOCOL.md section 6): the core's snapshot plus the window's figures."""
+    return json.dumps({"version": 1, **snapshot, "window": window}, allow_nan=False).encode()
+
+
+class _Window:
+    """Figures over one telemetry period: tracking errors, loop timing, saturation."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.x_err_sq = 0.0
+        self.f_sum_sq = 0.0
+        self.n = 0
+        self.x_err_max = 0.0
+        self.loop_s: list[float] = []   # state arrival -> last command handed to Zenoh
+        self.age_s: list[float] = []    # physical instant of the state -> its arrival
+        self.saturated = {r: 0 for r in ROLES}
+
+    def add(self, core: BilateralCore, loop_s: float, age_s: float, sat_before: dict[str, int]) -> None:
+        if math.isfinite(core.x_error_m):
+            self.x_err_sq += core.x_error_m ** 2
+            self.f_sum_sq += core.f_sum_n ** 2
+            self.x_err_max = max(self.x_err_max, abs(core.x_error_m))
+            self.n += 1
+        self.loop_s.append(loop_s)
+        self.age_s.append(age_s)
+        for r in ROLES:
+            self.saturated[r] += core.ch[r].saturated - sat_before[r]
+
+    def figures(self) -> dict[str, Any]:
+        return {"steps": self.n,
+                "x_error_rms_m": math.sqrt(self.x_err_sq / self.n) if self.n else None,
+                "x_error_max_m": self.x_err_max if self.n else None,
+                "f_sum_rms_n": math.sqrt(self.f_sum_sq / self.n) if self.n else None,
+                "loop_s": _quantiles(self.loop_s), "state_age_s": _quantiles(self.age_s),
+                "saturated_steps": dict(self.saturated)}
+
+
+class BilateralRuntime:
+    """Runs a :class:`BilateralCore` between two boards of a :class:`solenoid_client.Client`.
+
+    Parameters
+    ----------
+    client : Client
+    master, slave : str
+        Board names (``sn<serial>``).
+    gains, safety : Gains, SafetyConfig
+    name : str
+        The controller's name in its telemetry key.
+    telemetry_period_s : float
+    """
+
+    def __init__(self, client: Client, master: str, slave: str, gains: Gains = Gains(),
+                 safety: SafetyConfig = SafetyConfig(), name: str = "default",
+                 telemetry_period_s: float = 0.02) -> None:
+        self.client = client
+        self.boards: dict[str, Board] = {"master": client.board(master), "slave": client.board(slave)}
+        self.gains, self.safety = gains, safety
+        self.name = name
+        self.telemetry_key = pl.bilateral_key(name, client.prefix)
+        self.telemetry_period_s = telemetry_period_s
+        self.core: BilateralCore | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._window = _Window()
+        self._send_errors = 0
+        self._subs: list[Any] = []
+
+    # ------------------------------------------------------------------ setup
+    def connect(self, timeout_s: float = 10.0) -> BilateralCore:
+        """Wait for both boards, read their calibrations, subscribe. Returns the core."""
+        models = {}
+        for role, board in self.boards.items():
+            self.client.wait_for_board(board.name, timeout_s=timeout_s)
+            models[role] = ActuatorModel.from_info(board.info())
+        self.core = BilateralCore(models["master"], models["slave"], self.gains, self.safety)
+        by_name = {b.name: r for r, b in self.boards.items()}
+        self._subs.append(self.client.on_board(lambda name, online: self._on_board(by_name.get(name), online)))
+        for role, board in self.boards.items():
+            self._subs.append(board.on_state(lambda s, role=role: self._on_state(role, s),
+                                             lambda err, role=role: self._on_bad_payload(role, err)))
+        return self.core
+
+    # ------------------------------------------------------------------ events
+    def _on_state(self, role: str, state: State) -> None:
+        t0 = time.monotonic()
+        wall = time.time_ns()
+        with self._lock:
+            core = self.core
+            if core is None:
+                return
+            sat = {r: core.ch[r].saturated for r in ROLES}
+            steps = core.steps
+            res = core.on_state(role, state, t0, wall)
+            self._send(res)
+            if core.steps != steps:
+                self._window.add(core, time.monotonic() - t0, (wall - state.t_ns) * 1e-9, sat)
+
+    def _on_bad_payload(self, role: str, err: Exception) -> None:
+        # A STATE of a wrong version or length is an invalid state, not a crash.
+        log.warning("%s: undecodable STATE: %s", role, err)
+
+    def _on_board(self, role: str | None, online: bool) -> None:
+        if role is None:
+            return
+        with self._lock:
+            if self.core is not None:
+                self._send(self.core.set_online(role, online, time.monotonic()))
+
+    def _send(self, res: StepResult) -> None:
+        for role, cmd in res.commands.items():
+            self._send_one(role, cmd)
+
+    def _send_one(self, role: str, cmd: Command) -> None:
+        board = self.boards[role]
+        try:
+            if cmd.verb == "off":
+                board.off(reply=False)
+            else:
+                board.command("force", {"force_n": cmd.force_n}, reply=False)
+        except BoardOffline:
+            pass  # the liveliness callback trips the core
+        except ClientError as err:
+            self._send_errors += 1
+            if self._send_errors in (1, 10, 100) or self._send_errors % 1000 == 0:
+                log.error("%s: command failed (%d so far): %s", role, self._send_errors, err)
+
+    # ------------------------------------------------------------------ the loop
+    def rearm(self) -> None:
+        with self._lock:
+            if self.core is not None:
+                self.core.rearm()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Poll and publish until :meth:`stop` (or ``duration_s``); both drives off on the way out."""
+        if self.core is None:
+            raise RuntimeError("BilateralRuntime.run before connect")
+        period = self.safety.poll_period_s
+        end = math.inf if duration_s is None else time.monotonic() + duration_s
+        next_tel = time.monotonic() + self.telemetry_period_s
+        pub = self.client.session.declare_publisher(self.telemetry_key, encoding=pl.JSON_ENCODING)
+        try:
+            while not self._stop.wait(period):
+                now = time.monotonic()
+                if now >= end:
+                    break
+                with self._lock:
+                    self._send(self.core.poll(now))
+                    if now >= next_tel:
+                        next_tel = now + self.telemetry_period_s
+                        body = telemetry_payload(self.core.snapshot(), self._window.figures())
+                        self._window.reset()
+                    else:
+                        body = None
+                if body is not None:
+                    pub.put(body)
+        finally:
+            for s in self._subs:
+                s.close()
+            self._subs.clear()
+            for role in ROLES:
+                self._send_one(role, Command("off"))
+            pub.undeclare()
