@@ -13,6 +13,7 @@ switch every drive off, flush the truth file and shut the bus down.
 Examples::
 
     solenoid-sim -i socketcan -c vcan0 --nodes 1,2 --scenario weight
+    solenoid-sim -i virtual --nodes 1,2 --node-scenario 1=hand_press --node-scenario 2=wall
     solenoid-sim -i udp_multicast -c 239.74.163.2 --bus-option hop_limit=0 --autostream --drive current:0.08
     solenoid-sim -i virtual --fast --duration 10 --no-truth --truth-file truth.npz
 """
@@ -103,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "or TOML path (default: no external input)")
     g.add_argument("--set", dest="overrides", action="append", default=[], type=canbus.parse_bus_option,
                    metavar="KEY=VALUE", help="scenario parameter override (repeatable), e.g. --set on_s=5")
+    g.add_argument("--node-scenario", dest="node_scenarios", action="append", default=[],
+                   type=canbus.parse_bus_option, metavar="NODE=SCENARIO",
+                   help="scenario of one board (repeatable), e.g. --node-scenario 1=hand_sine --node-scenario "
+                        "2=wall; replaces --scenario (and its --set overrides) for that node")
     g.add_argument("--scenario-drive", action="store_true",
                    help="apply the scenario's suggested drive and excitation at boot")
     g.add_argument("--seed", type=int, default=0, help="noise seed; board i uses seed + node id (default 0)")
@@ -165,6 +170,10 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
         p.error(f"--watchdog-ms must be in 0..60000, got {args.watchdog_ms}")
     if args.overrides and args.scenario is None:
         p.error("--set needs --scenario")
+    nodes = args.nodes or (list(range(1, args.boards + 1)) if args.boards else [1])
+    for key, _ in args.node_scenarios:
+        if not (key.isdigit() and int(key) in nodes):
+            p.error(f"--node-scenario: node {key!r} is not one of the boards {nodes}")
     if args.zenoh_config and (args.zenoh_listen or args.zenoh_connect):
         p.error("--zenoh-config replaces --zenoh-listen/--zenoh-connect; give one or the other")
 
@@ -179,8 +188,10 @@ def _board_configs(args: argparse.Namespace) -> list:
     else:
         nonideal = Nonidealities(**{n: not getattr(args, f"no_{n}") for n in _NONIDEALITIES
                                     if n in {f.name for f in dataclasses.fields(Nonidealities)}})
-    return [BoardConfig(node_id=n, profile=args.profile, scenario=args.scenario,
-                        scenario_overrides=dict(args.overrides), nonideal=nonideal, seed=args.seed + n,
+    per_node = {int(k): str(v) for k, v in args.node_scenarios}
+    return [BoardConfig(node_id=n, profile=args.profile, scenario=per_node.get(n, args.scenario),
+                        scenario_overrides={} if n in per_node else dict(args.overrides), nonideal=nonideal,
+                        seed=args.seed + n,
                         serial_number=args.serial_base + n, stream_rate_sps=args.stream_rate,
                         exc_amplitude_v=args.exc_amplitude, exc_frequency_hz=args.exc_frequency,
                         watchdog_timeout_ms=args.watchdog_ms, autostream=args.autostream,
