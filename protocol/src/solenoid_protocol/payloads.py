@@ -101,10 +101,13 @@ class StateFlags(enum.IntFlag):
     WARMUP = 1 << 7            # estimator not yet converged after start/reset
     PREDICTED = 1 << 8         # observer output extrapolated to the newest sample
     DRIVE_WATCHDOG = 1 << 9    # board watchdog expired: DC drive forced to zero; sensing unaffected
+    NO_ESTIMATE = 1 << 10      # a number of the estimate is not finite (with the specific reason if known)
+    CAL_UNUSABLE = 1 << 11     # the board's calibration cannot be used: position, velocity, forces NaN
 
 
 INVALIDATING = (StateFlags.OUT_OF_RANGE | StateFlags.ADC_SATURATED | StateFlags.AFTER_GAP
-                | StateFlags.STALE | StateFlags.IDC_TOO_SMALL | StateFlags.BOARD_FAULT | StateFlags.WARMUP)
+                | StateFlags.STALE | StateFlags.IDC_TOO_SMALL | StateFlags.BOARD_FAULT | StateFlags.WARMUP
+                | StateFlags.NO_ESTIMATE | StateFlags.CAL_UNUSABLE)
 
 
 # ---------------------------------------------------------------- STATE v1 (64 bytes)

@@ -85,6 +85,9 @@ class EstimationConfig:
     min_idc_a: float = 0.01          # method (a) needs |I_dc| above this
     measurement_noise_m: float = 10e-6
     stale_after_s: float = 0.5       # no SAMPLES/STATUS for this long -> STALE, board offline
+    # A reported position this far outside the calibration's stroke is OUT_OF_RANGE: ~3.5 sigma of
+    # the ~10 um per-cycle position noise, so a mover resting on a stop stays VALID (PROTOCOL.md §6).
+    stroke_tolerance_m: float = 25e-6
 
 
 @dataclass(frozen=True)
@@ -207,6 +210,10 @@ def _non_negative(v) -> str | None:
     return None if v >= 0 else "must be >= 0"
 
 
+def _finite_non_negative(v) -> str | None:
+    return None if 0 <= v < float("inf") else "must be finite and >= 0"
+
+
 def _unknown_keys(table: Mapping, allowed: set[str], where: str) -> None:
     extra = sorted(set(table) - allowed)
     if extra:
@@ -282,6 +289,7 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
         "min_idc_a": (float, {"check": _non_negative}),
         "measurement_noise_m": (float, {"check": _positive}),
         "stale_after_s": (float, {"check": _positive}),
+        "stroke_tolerance_m": (float, {"check": _finite_non_negative}),
     })
     stream = _dc_from(StreamConfig, _table(data, "stream"), "stream", {
         "autostart": (bool, {}),

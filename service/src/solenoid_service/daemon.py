@@ -607,7 +607,8 @@ class Service:
             return {
                 "board": sess.name, "channel": self.cfg.can[sess.channel].label, "node": sess.node,
                 "info": sess.info.to_dict(),
-                "calibration": pipe.calibration_dict() if pipe is not None else None,
+                # usable or not, with the reason (CAL_UNUSABLE); the build error if there is no pipeline
+                "calibration": pipe.calibration_dict() if pipe is not None else sess.calibration_status(),
                 "config": {"estimation": self.cfg.estimation.__dict__, "limits": self.cfg.limits.__dict__,
                            "stream": self.cfg.stream.__dict__, "keepalive": self.cfg.keepalive.__dict__,
                            "prefix": self.cfg.prefix},

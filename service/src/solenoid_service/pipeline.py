@@ -17,7 +17,15 @@ as a board sample index.
 Quality. Every estimate carries flags; VALID is set only when none of the
 invalidating ones is (see ``payloads.INVALIDATING``), so an estimate that
 cannot be trusted is published as such, with its numbers, never as a number
-that looks valid.
+that looks valid. Every non-finite number (including one beyond the ``f32``
+range of STATE v1) carries NO_ESTIMATE; a reported position outside the
+calibration's stroke by more than ``stroke_tolerance_m`` is OUT_OF_RANGE.
+
+A calibration the service cannot use (:class:`~.errors.CalibrationError` from
+INFO or the configured file) does not stop the board: :func:`make_pipeline`
+builds a pipeline without one, which publishes inductance, resistance,
+temperature, current and voltage with CAL_UNUSABLE and NaN position and forces,
+and carries the reason (``calibration_error``) to health and info.
 """
 from __future__ import annotations
 
@@ -30,9 +38,11 @@ from solenoid_protocol import ADC_CODE_MAX, BoardInfo, FaultCode, Status, codes_
 from solenoid_protocol.payloads import INVALIDATING, State, StateFlags
 
 from .calibration import Calibration, load_calibration
+from .config import EstimationConfig
 from .dsp import StreamingDemodulator
-from .estimation import estimate_inductance
-from .observer import make_estimator, update_batch
+from .errors import CalibrationError
+from .estimation import ALPHA_COPPER_PER_K, estimate_inductance, temperature_from_resistance
+from .observer import EstimateBatch, make_estimator, update_batch
 
 log = logging.getLogger(__name__)
 
@@ -43,29 +53,62 @@ _SAT, _GAP, _IDC, _OOR = (int(StateFlags.ADC_SATURATED), int(StateFlags.AFTER_GA
                           int(StateFlags.OUT_OF_RANGE))
 _FAULT, _STALE, _PRED, _WARM, _VALID = (int(StateFlags.BOARD_FAULT), int(StateFlags.STALE), int(StateFlags.PREDICTED),
                                         int(StateFlags.WARMUP), int(StateFlags.VALID))
+_NOEST, _CALBAD = int(StateFlags.NO_ESTIMATE), int(StateFlags.CAL_UNUSABLE)
 _INVALIDATING = int(INVALIDATING)
 _DRIVE_WD, _WD_BIT = int(StateFlags.DRIVE_WATCHDOG), int(FaultCode.WATCHDOG_TIMEOUT.bit)
+# STATE v1 carries f32: a larger finite float64 would be infinity on the wire (and struct refuses it).
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def _wire(x) -> np.ndarray:
+    """``x`` as float64 with every value beyond the f32 range made infinite (what STATE v1 can carry)."""
+    a = np.asarray(x, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        big = np.abs(a) > _F32_MAX
+    return np.where(big, np.copysign(np.inf, a), a) if big.any() else a
 
 
 class BoardPipeline:
     """The estimation chain of one board (not thread-safe; the daemon serialises calls)."""
 
-    def __init__(self, info: BoardInfo, calibration: Calibration, *, fs_hz: float, f_carrier_hz: float,
+    def __init__(self, info: BoardInfo, calibration: Calibration | None, *, fs_hz: float, f_carrier_hz: float,
                  inductance_method: str = "impedance", force_estimator: str = "kalman", min_idc_a: float = 0.01,
-                 measurement_noise_m: float = 10e-6, calibration_source: str = "INFO") -> None:
+                 measurement_noise_m: float = 10e-6, calibration_source: str = "INFO",
+                 stroke_tolerance_m: float = EstimationConfig.stroke_tolerance_m,
+                 calibration_error: str | None = None) -> None:
+        if (calibration is None) != (calibration_error is not None):
+            raise ValueError("give either a calibration or the reason there is none (calibration_error)")
+        tol = float(stroke_tolerance_m)
+        if not 0.0 <= tol < math.inf:
+            raise ValueError(f"stroke_tolerance_m must be finite and >= 0, got {stroke_tolerance_m!r}")
         self.info = info
         self.calibration = calibration
         self.calibration_source = calibration_source
+        self.calibration_error = calibration_error
+        self.stroke_tolerance_m = tol
         self.fs_hz = float(fs_hz)
         self.f_carrier_hz = float(f_carrier_hz)
         self.method = inductance_method
         self.min_idc_a = float(min_idc_a)
         self.demod = StreamingDemodulator(fs_hz=self.fs_hz, f_carrier_hz=self.f_carrier_hz)
         self.estimator_name = force_estimator
+        # (without a calibration nothing is predicted: L, R, ... describe the window's centre)
+        self.predicts = force_estimator == "kalman" and calibration is not None
+        if calibration is None:
+            # Without a calibration there is no position, hence nothing for an estimator to do; the
+            # coil's resistance and temperature still come from INFO's constants where they are usable.
+            self.estimator = None
+            self._temperature = _info_temperature(info)
+            self._r_nominal_ohm = _usable_positive(getattr(info.calibration, "r_nominal_ohm", math.nan))
+            self._stroke_m = (math.nan, math.nan)
+            self.reset()
+            return
         opts = {"position_noise_m": measurement_noise_m, "lookahead_s": self.demod.delay_s} \
             if force_estimator == "kalman" else {}
         self.estimator = make_estimator(force_estimator, calibration, **opts)
-        self.predicts = force_estimator == "kalman"
+        self._temperature = calibration.temperature_c
+        self._r_nominal_ohm = float(calibration.r_nominal_ohm)
+        self._stroke_m = (calibration.stroke_min_m - tol, calibration.stroke_max_m + tol)
         if abs(calibration.cal_frequency_hz - self.f_carrier_hz) > 1e-6 * self.f_carrier_hz:
             log.warning("board %d: calibration measured at %.0f Hz but the carrier is %.0f Hz; inductance differs "
                         "with frequency (eddy currents)", info.identity.serial_number, calibration.cal_frequency_hz,
@@ -75,10 +118,11 @@ class BoardPipeline:
     def reset(self) -> None:
         """Forget all stream state (board reset or stream restart)."""
         self.demod.reset()
-        self.estimator.reset()
-        self._r_last = float(self.calibration.r_nominal_ohm)
+        if self.estimator is not None:
+            self.estimator.reset()
+        self._r_last = self._r_nominal_ohm
         self._sat_indices = np.zeros(0, dtype=np.int64)  # recent saturated sample indices
-        self._used_total = 0
+        self._used_total = 0  # measurements used since the estimator last (re)started
         self._gap_flag_pending = False
         self._seq = 0
         self.last_valid_position_m: float | None = None
@@ -104,8 +148,7 @@ class BoardPipeline:
         r_last = est.last_resistance_ohm
         if math.isfinite(r_last):
             self._r_last = r_last
-        pos = self.calibration.position.evaluate(est.inductance_h, d.i_dc_a)
-        temp_c = self.calibration.temperature_c(est.resistance_ohm)
+        temp_c = self._temperature(est.resistance_ohm)
 
         start = d.start_index.astype(np.int64)
         end = d.end_index.astype(np.int64)
@@ -123,9 +166,6 @@ class BoardPipeline:
         flags[gap] |= _GAP
         if self.method == "eq18":
             flags[np.asarray(est.idc_too_small, dtype=bool)] |= _IDC
-        lvalid = np.asarray(est.valid, dtype=bool)
-        in_range = np.asarray(pos.in_range, dtype=bool)
-        flags[lvalid & ~in_range] |= _OOR
         if status is not None:
             # The watchdog only forces the DC drive to zero; the excitation and the stream go on, so
             # it is reported (DRIVE_WATCHDOG) but never invalidates. Any other latched fault does.
@@ -135,42 +175,77 @@ class BoardPipeline:
                 flags |= _DRIVE_WD
         if stale:
             flags |= _STALE
-        measured = lvalid & in_range & ~satw
-        t_meas = d.center_index / self.fs_hz
         if self.predicts:
             report_index = end.astype(np.float64)
             flags |= _PRED
         else:
             report_index = np.asarray(d.center_index, dtype=np.float64)
-        e = update_batch(self.estimator, t_meas, pos.position_m, d.i_dc_a, measured,
-                         report_index / self.fs_hz if self.predicts else None)
-        used = e.measurement_used
-        # WARMUP until WARMUP_ESTIMATES measurements have been used (counting earlier batches)
-        used_before = self._used_total + np.concatenate([[0], np.cumsum(used)[:-1]])
-        flags[used_before < WARMUP_ESTIMATES] |= _WARM
-        self._used_total += int(used.sum())
-        finite = np.isfinite(e.position_m) & np.isfinite(e.force_ext_n)
-        ok = ((flags & _INVALIDATING) == 0) & finite & (used | self.predicts)
+        if self.calibration is None:
+            e = _no_estimate(n)
+            flags |= _CALBAD
+        else:
+            e = self._estimate(d, est, satw, flags, report_index)
+        numbers = [_wire(c) for c in (e.position_m, e.velocity_m_s, e.force_ext_n, e.force_mag_n, est.inductance_h,
+                                      est.resistance_ohm, temp_c, d.i_dc_a, d.v_dc_v)]
+        finite = np.ones(n, dtype=bool)
+        for c in numbers:
+            finite &= np.isfinite(c)
+        flags[~finite] |= _NOEST
+        x = numbers[0]
+        if self.calibration is not None:
+            # The observer may predict (or a calibration's range reach) beyond the mechanical stops:
+            # a position the mover cannot have is not a valid one, however good the measurement.
+            with np.errstate(invalid="ignore"):
+                off_stroke = (x < self._stroke_m[0]) | (x > self._stroke_m[1])
+            flags[off_stroke] |= _OOR
+        ok = ((flags & _INVALIDATING) == 0) & finite & (e.measurement_used | self.predicts)
         flags[ok] |= _VALID
         if ok.any():
-            self.last_valid_position_m = float(e.position_m[np.flatnonzero(ok)[-1]])
+            self.last_valid_position_m = float(x[np.flatnonzero(ok)[-1]])
         t_ns = clock.to_host_ns(report_index)
         sidx = np.round(report_index).astype(np.int64)
         seq0 = self._seq
         self._seq = (self._seq + n) & 0xFFFFFFFF
-        cols = (flags.tolist(), t_ns.tolist(), sidx.tolist(), e.position_m.tolist(), e.velocity_m_s.tolist(),
-                e.force_ext_n.tolist(), e.force_mag_n.tolist(), np.asarray(est.inductance_h).tolist(),
-                np.asarray(est.resistance_ohm).tolist(), np.asarray(temp_c).tolist(),
-                np.asarray(d.i_dc_a).tolist(), np.asarray(d.v_dc_v).tolist())
+        cols = (flags.tolist(), t_ns.tolist(), sidx.tolist(), *(c.tolist() for c in numbers))
         return [State(fl, (seq0 + k) & 0xFFFFFFFF, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc)
                 for k, (fl, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc) in enumerate(zip(*cols))]
+
+    def _estimate(self, d, est, satw: np.ndarray, flags: np.ndarray, report_index: np.ndarray) -> EstimateBatch:
+        """Position from inductance, then the force/motion estimator; sets OUT_OF_RANGE and WARMUP."""
+        pos = self.calibration.position.evaluate(est.inductance_h, d.i_dc_a)
+        lvalid = np.asarray(est.valid, dtype=bool)
+        in_range = np.asarray(pos.in_range, dtype=bool)
+        flags[lvalid & ~in_range] |= _OOR
+        x_meas = np.asarray(pos.position_m, dtype=np.float64)
+        measured = lvalid & in_range & ~satw & np.isfinite(x_meas)
+        t_meas = d.center_index / self.fs_hz
+        e = update_batch(self.estimator, t_meas, x_meas, d.i_dc_a, measured,
+                         report_index / self.fs_hz if self.predicts else None)
+        used = np.asarray(e.measurement_used, dtype=bool)
+        # WARMUP until WARMUP_ESTIMATES measurements have been used since the estimator last started,
+        # counting earlier batches. A Kalman filter that has no state (not yet initialised, or reset
+        # after its state went non-finite) reports NaN: it starts again from the next measurement,
+        # so the count restarts there too (without this, such NaN records carried only PREDICTED).
+        count = np.cumsum(used)
+        used_before = self._used_total + np.concatenate([[0], count[:-1]])
+        if self.predicts:
+            lost = ~np.isfinite(e.position_m)
+            if lost.any():
+                last_lost = np.maximum.accumulate(np.where(lost, np.arange(len(used)), -1))
+                base = np.where(last_lost >= 0, count[np.maximum(last_lost, 0)], 0)
+                # windows after the newest loss count from it; windows up to it, from the batch start
+                used_before = np.where(last_lost >= 0, np.concatenate([[0], count[:-1]]) - base, used_before)
+                used_before[lost] = 0
+        flags[used_before < WARMUP_ESTIMATES] |= _WARM
+        self._used_total = int(used_before[-1]) + int(used[-1])
+        return e
 
     # ------------------------------------------------------------------ helpers for commands/info
     @property
     def force_to_current(self):
         """``f -> I`` with ``F_mag = (alpha/2)|dL/dx| I^2`` at the last valid position; None without one."""
         x = self.last_valid_position_m
-        if x is None:
+        if x is None or self.calibration is None:
             return None
         cal = self.calibration
 
@@ -183,9 +258,39 @@ class BoardPipeline:
     def calibration_dict(self) -> dict:
         from .calibration import dumps_calibration
 
-        return {"source": self.calibration_source, "toml": dumps_calibration(self.calibration),
+        usable = self.calibration is not None
+        return {"source": self.calibration_source, "usable": usable, "error": self.calibration_error,
+                "toml": dumps_calibration(self.calibration) if usable else None,
                 "inductance_method": self.method, "force_estimator": self.estimator_name,
-                "fs_hz": self.fs_hz, "f_carrier_hz": self.f_carrier_hz}
+                "fs_hz": self.fs_hz, "f_carrier_hz": self.f_carrier_hz,
+                "stroke_tolerance_m": self.stroke_tolerance_m}
+
+    @property
+    def calibration_status(self) -> dict:
+        """Where the calibration came from, whether it is usable, and why not (for health)."""
+        return {"source": self.calibration_source, "usable": self.calibration is not None,
+                "error": self.calibration_error}
+
+
+def _usable_positive(v) -> float:
+    v = float(v)
+    return v if math.isfinite(v) and v > 0 else math.nan
+
+
+def _info_temperature(info: BoardInfo):
+    """Coil temperature from INFO's resistance constants alone (no usable calibration); NaN if unusable."""
+    c = info.calibration
+    try:
+        r_ref, t_ref = float(c.r_nominal_ohm), float(c.r_reference_c)
+        temperature_from_resistance(1.0, r_ref, t_ref, ALPHA_COPPER_PER_K)  # validates the constants
+    except (TypeError, ValueError):
+        return lambda r_ohm: np.full(np.shape(r_ohm), np.nan)
+    return lambda r_ohm: temperature_from_resistance(r_ohm, r_ref, t_ref, ALPHA_COPPER_PER_K)
+
+
+def _no_estimate(n: int) -> EstimateBatch:
+    nan = np.full(n, np.nan)
+    return EstimateBatch(nan, nan, nan, nan, nan, nan, np.zeros(n, dtype=bool))
 
 
 def make_pipeline(session) -> BoardPipeline:
@@ -193,14 +298,24 @@ def make_pipeline(session) -> BoardPipeline:
     cfg = session.cfg
     info = session.info
     ov = cfg.board_override(session.serial, session.node, session.channel)
-    if ov is not None and ov.calibration_file:
-        cal = load_calibration(ov.calibration_file)
-        source = ov.calibration_file
-    else:
-        cal = Calibration.from_info(info.calibration)
-        source = "INFO"
+    cal: Calibration | None = None
+    error = None
+    try:
+        if ov is not None and ov.calibration_file:
+            source = str(ov.calibration_file)
+            cal = load_calibration(ov.calibration_file)
+        else:
+            source = "INFO"
+            cal = Calibration.from_info(info.calibration)
+    except CalibrationError as err:
+        # Not silence: the board still gives L, R, temperature, current and voltage (CAL_UNUSABLE),
+        # and health and info say why its position cannot be had.
+        error = str(err)
+        log.error("board %s: calibration (%s) unusable: %s; publishing inductance, resistance, temperature, "
+                  "current and voltage only, flagged CAL_UNUSABLE", session.name, source, error)
     return BoardPipeline(info, cal, fs_hz=float(session.stream_rate_sps),
                          f_carrier_hz=float(session.excitation_frequency_hz),
                          inductance_method=cfg.estimation.inductance_method,
                          force_estimator=cfg.estimation.force_estimator, min_idc_a=cfg.estimation.min_idc_a,
-                         measurement_noise_m=cfg.estimation.measurement_noise_m, calibration_source=source)
+                         measurement_noise_m=cfg.estimation.measurement_noise_m, calibration_source=source,
+                         stroke_tolerance_m=cfg.estimation.stroke_tolerance_m, calibration_error=error)

@@ -65,6 +65,7 @@ class BoardSession:
     info: BoardInfo | None = None
     online: bool = False
     pipeline: object | None = None
+    pipeline_error: str | None = None   # why the last pipeline could not be built (health, info)
     tracker: SampleTracker = field(default_factory=SampleTracker)
     clock: ClockMapper | None = None
     controller_ns: int = 0              # last controller command (keep-alive policy)
@@ -190,10 +191,14 @@ class BoardSession:
         self.clock = ClockMapper(fs_hz=float(self.stream_rate_sps),
                                  fixed_latency_ns=int(round((self.cfg.clock.fixed_latency_s + board_latency_s) * 1e9)))
         try:
+            # (An unusable calibration is not an error here: make_pipeline builds a pipeline without
+            # one, flagged CAL_UNUSABLE. What arrives here is unexpected; health and info show it.)
             self.pipeline = self.make_pipeline(self)
-        except Exception as err:  # a bad calibration must not take the service down
+            self.pipeline_error = None
+        except Exception as err:  # no failure to build a pipeline may take the service down
             log.error("board %s: cannot build its estimation pipeline: %s", self.name, err)
             self.pipeline = None
+            self.pipeline_error = f"{type(err).__name__}: {err}"
 
     def on_samples(self, datas: list[bytes], arrivals_ns: list[int]) -> list[State]:
         """A batch of SAMPLES payloads from this board, in arrival order."""
@@ -339,6 +344,15 @@ class BoardSession:
     def stale(self, now_ns: int) -> bool:
         return now_ns - self.last_frame_ns > self.cfg.estimation.stale_after_s * 1e9
 
+    def calibration_status(self) -> dict | None:
+        """``{"source", "usable", "error"}`` of this board's calibration; None before INFO."""
+        if self.pipeline is not None:
+            status = getattr(self.pipeline, "calibration_status", None)
+            return dict(status) if isinstance(status, dict) else None
+        if self.pipeline_error is not None:
+            return {"source": None, "usable": False, "error": self.pipeline_error}
+        return None
+
     def health(self) -> dict:
         c = self.counters
         t = self.tracker.counters
@@ -358,6 +372,7 @@ class BoardSession:
             "stream": {"gaps": t.gaps, "lost_frames": t.lost_frames, "duplicates": t.duplicates, "late": t.late,
                        "resets": t.resets, "seq_mismatch": t.seq_mismatch},
             "estimates": c.estimates, "invalid_estimates": c.invalid_estimates,
+            "calibration": self.calibration_status(),
             "commands": {"sent": c.commands_sent, "send_errors": c.send_errors, "rejected": c.commands_rejected,
                          "board_rejected": st.cmd_rejected if st is not None else 0,
                          "board_tx_overruns": st.tx_overruns if st is not None else 0},
