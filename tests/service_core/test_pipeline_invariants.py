@@ -59,7 +59,8 @@ def _as_f32(v: float) -> float:
 
 @st.composite
 def info_calibrations(draw) -> InfoCalibration:
-    mode = draw(st.sampled_from(["nominal", "perturbed", "one_wild", "random", "non_monotone", "inverted"]))
+    mode = draw(st.sampled_from(["nominal", "perturbed", "one_wild", "random", "non_monotone", "inverted",
+                                 "off_stroke"]))
     f = dict(NOMINAL)
     if mode == "perturbed":
         for k in FLOAT_FIELDS:
@@ -74,6 +75,9 @@ def info_calibrations(draw) -> InfoCalibration:
     elif mode == "non_monotone":
         # The parabola's vertex, L = -b / 2a = 23.3 mH, inside the valid L range (the issue's board).
         f["l_max_h"] = draw(st.floats(0.024, 0.05))
+    elif mode == "off_stroke":
+        # the same curve moved by a few mm: partly or wholly off the stroke
+        f["cal_c_m"] = NOMINAL["cal_c_m"] + draw(st.floats(-0.02, 0.02))
     elif mode == "inverted":
         f["l_min_h"], f["l_max_h"] = NOMINAL["l_max_h"], NOMINAL["l_min_h"]
         if draw(st.booleans()):
@@ -267,3 +271,25 @@ def test_a_non_monotone_quadratic_is_unusable_with_a_reason(l_max_h):
     assert all(abs(s.inductance_h - l_of_x(0.003)) < 1e-3 * l_of_x(0.003) for s in tail)
     assert all(abs(s.resistance_ohm - 20.0) < 0.5 and abs(s.temperature_c - 20.0) < 7.0 for s in tail)
     assert all(abs(s.current_dc_a - 0.1) < 2e-3 and abs(s.voltage_dc_v - 2.0) < 2e-2 for s in tail)
+
+
+def test_a_quadratic_whose_range_lies_off_the_stroke_is_unusable():
+    """Every estimate would be OUT_OF_RANGE: refused with the reason rather than run on."""
+    off = InfoCalibration(**{**NOMINAL, "cal_c_m": NOMINAL["cal_c_m"] + 0.006})  # x in [6, 11] mm
+    with pytest.raises(CalibrationError, match="outside the stroke"):
+        Calibration.from_info(off)
+    part = InfoCalibration(**{**NOMINAL, "cal_c_m": NOMINAL["cal_c_m"] + 0.004})  # x in [4, 9] mm: usable
+    assert Calibration.from_info(part).position.position_range_m()[0] == pytest.approx(0.004, abs=1e-6)
+
+
+def test_a_pipeline_that_cannot_be_built_is_reported_in_health():
+    """Anything else a factory raises (a bug, not a calibration) is shown, not only logged."""
+    def broken(_session):
+        raise RuntimeError("no pipeline today")
+
+    sess = BoardSession(channel=0, node=1, cfg=CFG["kalman"]["impedance"], send=lambda m: True, make_pipeline=broken)
+    assert sess.health()["calibration"] is None  # nothing known before INFO
+    for page in (IDENTITY, SCALING, InfoCalibration(**NOMINAL)):
+        sess.on_message(page, 10**18)
+    assert sess.health()["calibration"] == {"source": None, "usable": False,
+                                            "error": "RuntimeError: no pipeline today"}

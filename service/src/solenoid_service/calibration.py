@@ -716,6 +716,16 @@ class Calibration:
                                    f"{self.stroke_min_m!r} >= {self.stroke_max_m!r}", key="stroke_min_m")
         if not isinstance(self.description, str):
             raise CalibrationError("Calibration.description: expected a string", key="description")
+        if isinstance(self.position, QuadraticCalibration):
+            # A curve whose whole valid L range lies off the stroke could never give a position the
+            # mover can have: every estimate would be OUT_OF_RANGE. That is a calibration to refuse
+            # (with this reason), not one to run on.
+            lo, hi = self.position.position_range_m()
+            if not (lo < self.stroke_max_m and hi > self.stroke_min_m):
+                raise CalibrationError(
+                    f"Calibration.position: the inductance range [{self.position.l_min_h!r}, "
+                    f"{self.position.l_max_h!r}] H maps to x in [{lo!r}, {hi!r}] m, outside the stroke "
+                    f"[{self.stroke_min_m!r}, {self.stroke_max_m!r}] m", key="l_min_h")
 
     @classmethod
     def from_info(cls, info: InfoCalibration, description: str = "board INFO") -> "Calibration":
