@@ -293,3 +293,67 @@ def test_a_pipeline_that_cannot_be_built_is_reported_in_health():
         sess.on_message(page, 10**18)
     assert sess.health()["calibration"] == {"source": None, "usable": False,
                                             "error": "RuntimeError: no pipeline today"}
+
+
+# ------------------------------------------------------------------ the issue's cases, one by one
+def feed_frames(pipeline, kinds_frames, clock=None, k0=0):
+    """Feed (kind, n_frames, x_m) pieces back to back from sample ``k0``; returns records per piece."""
+    clock = clock or ClockMapper(fs_hz=FS)
+    k, out = k0, []
+    for kind, n_frames, x_m in kinds_frames:
+        n = SPF * n_frames
+        if kind == "coil":
+            w = 2 * math.pi * F_EXC
+            L = l_of_x(x_m)
+            ph = w * np.arange(k, k + n) / FS
+            v = 2.0 + 3.0 * np.sin(ph)
+            i = 0.1 + 3.0 / abs(complex(20.0, w * L)) * np.sin(ph - math.atan2(w * L, 20.0))
+            vc = np.clip(np.round(v / V_LSB + 2048), 0, 4095).astype(np.uint16)
+            ic = np.clip(np.round(i / I_LSB + 2048), 0, 4095).astype(np.uint16)
+        else:  # the carrier stops: constant codes, no inductance
+            vc, ic = np.full(n, 2400, np.uint16), np.full(n, 2148, np.uint16)
+        clock.observe(k + n - 1, 10**18 + int(k / FS * 1e9))
+        out.append(pipeline.feed(k, vc, ic, after_gap=False, status=None, clock=clock))
+        k += n
+    return out
+
+
+def nominal_pipeline(estimator="kalman", **cal):
+    info = BoardInfo(IDENTITY, SCALING, InfoCalibration(**{**NOMINAL, **cal}))
+    return make_pipeline(fake_session(info, CFG[estimator]["impedance"]))
+
+
+@pytest.mark.parametrize("estimator", ["kalman", "direct"])
+def test_no_carrier_after_warmup_is_out_of_range_and_nan_is_no_estimate(estimator):
+    """The carrier stops: the inductance is noise over noise, never a valid position."""
+    good, lost = feed_frames(nominal_pipeline(estimator), [("coil", 60, 0.003), ("none", 20, 0.0)])
+    assert all(s.valid for s in good[-10:])
+    assert all(s.flags & StateFlags.OUT_OF_RANGE and not s.valid for s in lost[2:])
+    if estimator == "direct":  # nothing to predict with: NaN, with the reason and NO_ESTIMATE
+        assert all(math.isnan(s.position_m) and s.flags & _NOEST for s in lost[2:])
+
+
+def test_a_filter_that_loses_its_state_warms_up_again():
+    """The issue's NaN records with only PREDICTED: a Kalman filter without state reports NaN."""
+    p = nominal_pipeline()
+    (good,) = feed_frames(p, [("coil", 60, 0.003)])
+    assert good[-1].valid
+    p.estimator.state[:] = np.nan  # as if it had diverged: the next step finds it non-finite and restarts
+    (after,) = feed_frames(p, [("coil", 60, 0.003)], k0=SPF * 60)
+    nan_records = [s for s in after if math.isnan(s.position_m)]
+    assert nan_records and all(s.flags & _NOEST and s.flags & StateFlags.WARMUP and not s.valid
+                               for s in nan_records)
+    first = after.index(nan_records[-1]) + 1  # the filter starts again here, from a measurement
+    assert all(s.flags & StateFlags.WARMUP and not s.valid for s in after[first:first + 20])
+    assert all(s.valid for s in after[first + 25:])
+
+
+def test_a_position_beyond_the_stops_is_out_of_range():
+    """The calibration's L range reaches 0.3 mm past the x = 0 stop: positions there are not VALID."""
+    p_of = lambda: nominal_pipeline(l_max_h=_as_f32(l_of_x(-0.3e-3)))  # noqa: E731 - a fresh pipeline each time
+    (inside,) = feed_frames(p_of(), [("coil", 60, -0.010e-3)])  # 10 um past the stop: within the tolerance
+    (beyond,) = feed_frames(p_of(), [("coil", 60, -0.200e-3)])  # 200 um past it: the mover cannot be there
+    assert all(s.valid for s in inside[-10:])
+    assert all(abs(s.position_m + 0.010e-3) < 5e-6 for s in inside[-10:])
+    assert all(s.flags & StateFlags.OUT_OF_RANGE and not s.valid for s in beyond[25:])
+    assert all(abs(s.position_m + 0.200e-3) < 5e-6 for s in beyond[-10:])  # the number is still given

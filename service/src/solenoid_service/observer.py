@@ -372,6 +372,8 @@ class KalmanEstimator:
         self.state: np.ndarray | None = None
         self.covariance: np.ndarray | None = None
         self._i_last = 0.0
+        # the force _predict falls back on where the model gives none (it was set only after a return: unset)
+        self._f_mag_last = 0.0
 
     # -- compiled batch path (quadratic and surface position models: their force laws have closed forms)
     @property
@@ -439,7 +441,6 @@ class KalmanEstimator:
                     meta[K.M_INIT] = 0.0
                 j += 1
         return EstimateBatch(t_rep.copy(), out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4], out[:, 5] > 0.5)
-        self._f_mag_last = 0.0
 
     def _predict(self, s: np.ndarray, p: np.ndarray, dt: float, i_dc_a: float,
                  process_noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
