@@ -60,11 +60,11 @@ _DRIVE_WD, _WD_BIT = int(StateFlags.DRIVE_WATCHDOG), int(FaultCode.WATCHDOG_TIME
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
-def _wire(x) -> np.ndarray:
-    """``x`` as float64 with every value beyond the f32 range made infinite (what STATE v1 can carry)."""
-    a = np.asarray(x, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        big = np.abs(a) > _F32_MAX
+def _wire(columns) -> np.ndarray:
+    """The numbers of a STATE as one (n_fields, n) float64 array, with every value beyond the f32
+    range made infinite (what STATE v1 carries of it)."""
+    a = np.vstack(columns).astype(np.float64, copy=False)
+    big = np.abs(a) > _F32_MAX  # (NaN compares False, without a warning)
     return np.where(big, np.copysign(np.inf, a), a) if big.any() else a
 
 
@@ -185,19 +185,15 @@ class BoardPipeline:
             flags |= _CALBAD
         else:
             e = self._estimate(d, est, satw, flags, report_index)
-        numbers = [_wire(c) for c in (e.position_m, e.velocity_m_s, e.force_ext_n, e.force_mag_n, est.inductance_h,
-                                      est.resistance_ohm, temp_c, d.i_dc_a, d.v_dc_v)]
-        finite = np.ones(n, dtype=bool)
-        for c in numbers:
-            finite &= np.isfinite(c)
+        numbers = _wire((e.position_m, e.velocity_m_s, e.force_ext_n, e.force_mag_n, est.inductance_h,
+                         est.resistance_ohm, temp_c, d.i_dc_a, d.v_dc_v))
+        finite = np.isfinite(numbers).all(axis=0)
         flags[~finite] |= _NOEST
         x = numbers[0]
         if self.calibration is not None:
             # The observer may predict (or a calibration's range reach) beyond the mechanical stops:
             # a position the mover cannot have is not a valid one, however good the measurement.
-            with np.errstate(invalid="ignore"):
-                off_stroke = (x < self._stroke_m[0]) | (x > self._stroke_m[1])
-            flags[off_stroke] |= _OOR
+            flags[(x < self._stroke_m[0]) | (x > self._stroke_m[1])] |= _OOR
         ok = ((flags & _INVALIDATING) == 0) & finite & (e.measurement_used | self.predicts)
         flags[ok] |= _VALID
         if ok.any():
@@ -206,7 +202,7 @@ class BoardPipeline:
         sidx = np.round(report_index).astype(np.int64)
         seq0 = self._seq
         self._seq = (self._seq + n) & 0xFFFFFFFF
-        cols = (flags.tolist(), t_ns.tolist(), sidx.tolist(), *(c.tolist() for c in numbers))
+        cols = (flags.tolist(), t_ns.tolist(), sidx.tolist(), *numbers.tolist())
         return [State(fl, (seq0 + k) & 0xFFFFFFFF, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc)
                 for k, (fl, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc) in enumerate(zip(*cols))]
 
