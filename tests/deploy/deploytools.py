@@ -26,7 +26,7 @@ DEPLOY = REPO / "deploy"
 SYSTEMD = DEPLOY / "systemd"
 # The venv the suite runs in: its bin/ holds the console scripts of the editable installs.
 VENV_BIN = Path(sys.executable).parent
-DISTRIBUTIONS = ("protocol", "device_sim", "service")
+DISTRIBUTIONS = ("protocol", "device_sim", "service", "client")
 
 
 # ------------------------------------------------------------------ pyproject.toml

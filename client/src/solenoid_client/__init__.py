@@ -14,8 +14,6 @@ Depends on ``solenoid-protocol`` (keys, STATE decoding, its exception tree) and
 ``eclipse-zenoh`` only. The wire contract is ``protocol/PROTOCOL.md``; a program in another
 language reads the same keys with the byte offsets given there.
 """
-from importlib.metadata import PackageNotFoundError, version
-
 from solenoid_protocol.payloads import State, StateFlags
 
 from .client import Board, Client, PendingCommand, connect
@@ -36,10 +34,18 @@ from .errors import (
 from .replies import BoardInfo, CommandReply
 from .stream import StateStream, Subscription
 
-try:
-    __version__ = version("solenoid-client")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree without installing
-    __version__ = "0.0.0+unknown"
+
+def _version() -> str:
+    # One place per package holds the version: its pyproject.toml, read back from the metadata.
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("solenoid-client")
+    except PackageNotFoundError:  # sources on sys.path without an install
+        return "0+unknown"
+
+
+__version__ = _version()
 
 __all__ = [
     "DEFAULT_ENDPOINT",
