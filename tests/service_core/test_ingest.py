@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from solenoid_service.ingest import DUPLICATE, FIRST, GAP, LATE, OK, RESET, ClockMapper, SampleTracker
+from solenoid_service.ingest import DUPLICATE, FIRST, GAP, IMPLAUSIBLE, LATE, OK, RESET, ClockMapper, SampleTracker
 
 M = 1 << 24  # SAMPLES.sample_index modulus
 
@@ -39,12 +39,15 @@ def test_duplicate_and_late_frames_are_dropped():
     assert (tr.counters.duplicates, tr.counters.late) == (1, 1)
 
 
-def test_backwards_jump_is_a_reset():
+def test_backwards_jump_is_a_reset_once_confirmed():
     tr = SampleTracker()
     feed(tr, [1_000_000, 1_000_020])
-    v, a = tr.classify(0, 0)
-    assert v == RESET and a == 0 and tr.counters.resets == 1
-    assert tr.classify(1, 20)[0] == OK
+    # One frame proves nothing (it may be corrupt); three consistent ones, with the old stream
+    # silent, are a restart (PROTOCOL.md 4.1, "Plausibility").
+    assert [tr.classify(k, 20 * k)[0] for k in range(2)] == [IMPLAUSIBLE, IMPLAUSIBLE]
+    v, a = tr.classify(2, 40)
+    assert v == RESET and a == 40 and tr.counters.resets == 1
+    assert tr.classify(3, 60)[0] == OK
 
 
 def test_status_sample_counter_places_first_frame_in_absolute_time():

@@ -585,6 +585,11 @@ class Service:
             sess = self._find(board)
             if sess is None:
                 return False, {"ok": False, "board": board, "command": verb, "error": f"unknown board {board!r}"}
+            if sess.conflict_active(time.time_ns()):
+                # Two boards would obey it: refuse until the conflict is gone (health says why).
+                sess.counters.commands_rejected += 1
+                return False, {"ok": False, "board": board, "command": verb,
+                               "error": f"node id conflict on node {sess.node}: command refused"}
             ctx = CommandContext(stream_rate_sps=sess.stream_rate_sps,
                                  excitation_frequency_hz=sess.excitation_frequency_hz,
                                  force_to_current=getattr(sess.pipeline, "force_to_current", None))
@@ -628,6 +633,7 @@ class Service:
             now_ns = time.time_ns()
             try:
                 with self._lock:
+                    self.proc.expire(now_ns)
                     for sess in list(self.sessions.values()):
                         if sess.info is None or sess.needs_info:
                             sess.request_info(now_ns)
@@ -686,6 +692,9 @@ class Service:
                "estimate_rate_hz": rate, "latency_ms": {"p50": pct(50), "p99": pct(99), "max": pct(100)},
                "cpu_fraction": cpu_fraction, "max_rss_kib": ru.ru_maxrss,
                "channels": [dict(label=c.label, **st.__dict__) for c, st in zip(self.cfg.can, self.channel_stats)],
+               "sessions": {"pending": self.proc.pending_sessions(),
+                            "expired": sum(st.expired_sessions for st in self.channel_stats),
+                            "unclaimed_frames": sum(st.unclaimed_frames for st in self.channel_stats)},
                "boards": boards}
         self.zio.publish_service_health(svc)
         self.notifier.status(self._status_text(rate))

@@ -27,6 +27,9 @@ from .session import BoardSession
 
 log = logging.getLogger("solenoid_service")
 
+PENDING_EXPIRY_S = 10.0      # a session that has not completed INFO by then is dropped ...
+MAX_PENDING_SESSIONS = 8     # ... and at most this many wait for INFO at once, per channel
+
 COMMAND_TYPES = {MessageType.CMD_SET_DRIVE, MessageType.CMD_SET_EXCITATION, MessageType.CMD_STREAM,
                  MessageType.CMD_WATCHDOG, MessageType.CMD_KEEPALIVE, MessageType.CMD_CLEAR_FAULTS,
                  MessageType.CMD_REQUEST_INFO}
@@ -40,6 +43,8 @@ class ChannelStats:
     error_frames: int = 0
     unknown_ids: int = 0
     foreign_commands: int = 0
+    unclaimed_frames: int = 0    # frames of a node id that has no session (pending limit, or retired)
+    expired_sessions: int = 0    # sessions dropped for never completing INFO
     last_error: str = ""
 
 
@@ -94,18 +99,49 @@ class FrameProcessor:
         self.sessions: dict[tuple[int, int], BoardSession] = {}
         self.channel_stats = [ChannelStats() for _ in cfg.can]
         self._ids: dict[int, tuple[MessageType, int]] = {}  # arbitration id -> (type, node), known ids only
+        # (channel, node) of expired sessions -> (not before ns, INFO back-off s): a node id that
+        # never answered is not asked again sooner than its back-off, however often it is seen.
+        self._retired: dict[tuple[int, int], tuple[int, float]] = {}
 
-    def session(self, idx: int, node: int, now_ns: int | None = None) -> BoardSession:
+    def session(self, idx: int, node: int, now_ns: int | None = None) -> BoardSession | None:
+        """The session of ``node`` on channel ``idx``, created on first sight; None while that node
+        id is retired (it never completed INFO) or the channel has its fill of pending sessions."""
         key = (idx, node)
         sess = self.sessions.get(key)
         if sess is None:
+            now_ns = time.time_ns() if now_ns is None else now_ns
+            retired = self._retired.get(key)
+            if retired is not None and now_ns < retired[0]:
+                return None
+            pending = sum(1 for (i, _), s in self.sessions.items() if i == idx and s.info is None)
+            if pending >= MAX_PENDING_SESSIONS:
+                return None
             sess = BoardSession(channel=idx, node=node, cfg=self.cfg,
                                 send=lambda msg, i=idx, n=node: self._send(i, n, msg),
-                                make_pipeline=self._pipeline_factory)
+                                make_pipeline=self._pipeline_factory, created_ns=now_ns)
+            if retired is not None:
+                sess.info_backoff_s = retired[1]  # the back-off survives expiry
+                del self._retired[key]
             self.sessions[key] = sess
             log.info("board discovered on %s, node %d", self.cfg.can[idx].label, node)
-            sess.request_info(time.time_ns() if now_ns is None else now_ns)
+            sess.request_info(now_ns)
         return sess
+
+    def expire(self, now_ns: int) -> list[BoardSession]:
+        """Drop sessions that have not completed INFO within ``PENDING_EXPIRY_S`` (random or
+        corrupt identifiers create them); returns those dropped."""
+        gone = []
+        for key, sess in list(self.sessions.items()):
+            if sess.info is None and now_ns - sess.created_ns > PENDING_EXPIRY_S * 1e9:
+                del self.sessions[key]
+                self._retired[key] = (now_ns + int(sess.info_backoff_s * 1e9), sess.info_backoff_s)
+                self.channel_stats[key[0]].expired_sessions += 1
+                log.info("node %d on %s never completed INFO; session dropped", key[1], self.cfg.can[key[0]].label)
+                gone.append(sess)
+        return gone
+
+    def pending_sessions(self) -> int:
+        return sum(1 for s in self.sessions.values() if s.info is None)
 
     def _online(self, sess: BoardSession) -> None:
         if self._on_online is not None:
@@ -128,6 +164,9 @@ class FrameProcessor:
             if not pending:
                 return
             sess = self.session(idx, node)
+            if sess is None:
+                st.unclaimed_frames += len(pending[0])
+                return
             states = sess.on_samples(*pending)
             if states:
                 if not sess.online:
@@ -157,6 +196,9 @@ class FrameProcessor:
                 continue
             t_ns = timestamp_us_ns(m.timestamp) if self._trust_timestamps else arrival_ns(m, arrival)
             sess = self.session(idx, node, t_ns)
+            if sess is None:
+                st.unclaimed_frames += 1
+                continue
             if not m.is_fd:
                 sess.counters.classic_frames += 1
                 log.error("board %s sends CAN 2.0 frames (id 0x%03X); protocol v1 needs CAN FD — check the "

@@ -3,15 +3,21 @@
 Pure logic, no I/O: :class:`SampleTracker` turns the 24-bit ``sample_index`` of
 each SAMPLES frame into an absolute (64-bit) index and classifies the frame:
 
-* ``ok``        -- the next expected frame;
-* ``gap``       -- frames were lost (the index jumped forward); counted, and the
-                   demodulator is told so that it resumes on the carrier phase
-                   (phase is a function of the absolute index, so it survives);
-* ``duplicate`` -- a frame seen before (same index); dropped;
-* ``late``      -- an older frame arriving out of order; dropped (the window it
-                   belonged to was already closed as a gap);
-* ``reset``     -- the board restarted (index went far back, or STATUS reported a
-                   new ``boot_id``); the pipeline restarts from this frame.
+* ``ok``          -- the next expected frame;
+* ``gap``         -- frames were lost (the index jumped forward by no more than the time since
+                     the last frame explains, and ``seq`` agrees); counted, and the demodulator
+                     is told so that it resumes on the carrier phase (phase is a function of the
+                     absolute index, so it survives);
+* ``duplicate``   -- a frame seen before (same index: repeated or replayed); dropped;
+* ``late``        -- an older frame arriving out of order; dropped (the window it belonged to
+                     was already closed as a gap);
+* ``implausible`` -- fits neither: held as a candidate and dropped until confirmed;
+* ``reset``       -- a run of consistent candidates confirmed while the stream was silent (the
+                     board restarted); the pipeline restarts from this frame;
+* ``conflict``    -- such a run confirmed while the stream went on: a second sender on the
+                     same identifier. The stream is kept; the caller flags its estimates.
+
+Counters count events: one corrupt frame moves each of them by at most one.
 
 :class:`ClockMapper` maps board sample indices onto the host clock with a
 minimum-delay filter: every frame's arrival time bounds the instant of its last
@@ -30,93 +36,190 @@ import numpy as np
 from solenoid_protocol import SAMPLES_INDEX_MODULO, SAMPLES_PER_FRAME
 
 OK, GAP, DUPLICATE, LATE, RESET, FIRST = "ok", "gap", "duplicate", "late", "reset", "first"
+IMPLAUSIBLE = "implausible"   # does not fit the stream; held as a candidate, dropped
+CONFLICT = "conflict"         # a second stream interleaves with this one on the same identifier
 
 
 @dataclass
 class TrackerCounters:
+    """Events, never index deltas: a single corrupt frame moves each counter by at most one."""
+
     frames: int = 0
-    lost_frames: int = 0
+    lost_frames: int = 0          # frames lost in confirmed gaps (bounded by elapsed time x frame rate)
     gaps: int = 0
-    duplicates: int = 0
+    duplicates: int = 0           # repeated frames (same index seen again)
     late: int = 0
-    resets: int = 0
+    resets: int = 0               # confirmed restarts of the stream
     seq_mismatch: int = 0
+    implausible_frames: int = 0   # frames that fitted neither the stream nor a confirmed jump
+    interleavings: int = 0        # a second consistent stream confirmed beside this one
+
+
+@dataclass
+class _Candidate:
+    """A run of mutually consistent frames that does not fit the stream (yet)."""
+
+    next_index24: int
+    next_seq: int
+    first_index24: int
+    count: int
+    accepted_at: int      # the stream's accepted-frame count when this run began
 
 
 @dataclass
 class SampleTracker:
-    """Unwraps 24-bit sample indices of one board's SAMPLES stream.
+    """Unwraps 24-bit sample indices of one board's SAMPLES stream, and refuses implausible ones.
+
+    A frame that fits the stream (the next index, a repeat, a late frame, or a forward gap that the
+    time since the last accepted frame can explain, with ``seq`` advanced to match) is classified at
+    once. Any other frame (a jump back, or forward further than time allows: what a corrupt or
+    foreign frame looks like) is held as a *candidate*: only ``confirm_frames`` consecutive mutually
+    consistent frames (index +20, seq +1) confirm a jump, and only if the stream itself fell silent
+    meanwhile; if the stream kept going, two streams interleave on this identifier and the run is
+    reported as a ``CONFLICT`` instead (the stream is kept). Unconfirmed candidates are dropped and
+    counted (``implausible_frames``). PROTOCOL.md 4.1, "Plausibility".
 
     Parameters
     ----------
     samples_per_frame : int
         Sample pairs per SAMPLES frame (20 in protocol v1).
     reset_threshold : int
-        A backwards jump of more than this many samples is a board reset, a
-        smaller one a late (reordered) frame.
+        Reorder window in samples: a frame further back than this is not a late frame.
+    fs_hz : float
+        Stream rate, for the largest gap the elapsed time can explain.
+    confirm_frames : int
+        Consecutive consistent frames that confirm a jump or a reset.
     """
 
     samples_per_frame: int = SAMPLES_PER_FRAME
     reset_threshold: int = 20_000 * 2
+    fs_hz: float = 20_000.0
+    confirm_frames: int = 3
+    max_candidates: int = 4
     next_index: int | None = None        # absolute index expected next
     last_seq: int | None = None
     counters: TrackerCounters = field(default_factory=TrackerCounters)
     _recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
+    _candidates: list = field(default_factory=list)
+    _accepted: int = 0                   # frames accepted into the stream since it (re)started
+    _last_arrival_ns: int | None = None  # arrival of the last accepted frame
+    _hint: int | None = None
 
     def seed_high_bits(self, sample_counter: int) -> None:
         """Use STATUS.sample_counter (32-bit) to place the first frame in absolute time."""
         if self.next_index is None:
             self._hint = int(sample_counter)
 
-    def classify(self, seq: int, index24: int) -> tuple[str, int]:
-        """(verdict, absolute index of the frame's first sample)."""
+    def classify(self, seq: int, index24: int, arrival_ns: int | None = None) -> tuple[str, int]:
+        """(verdict, absolute index of the frame's first sample).
+
+        ``arrival_ns`` (host time of arrival) bounds how far forward a gap may go; without it
+        any forward jump within half the index range counts as explainable (the old rule).
+        """
         c = self.counters
         c.frames += 1
+        seq &= 0xFF
+        index24 = int(index24)
         if self.next_index is None:
-            hint = getattr(self, "_hint", None)
-            absolute = self._unwrap_near(index24, hint) if hint is not None else int(index24)
-            self._accept(seq, absolute)
+            hint = self._hint
+            absolute = self._unwrap_near(index24, hint) if hint is not None else index24
+            if hint is not None and abs(absolute - hint) > self.reset_threshold:
+                # STATUS says where the stream is; a first frame far from it is not believed alone.
+                return self._candidate(seq, index24, arrival_ns)
+            self._accept(seq, absolute, arrival_ns)
             return FIRST, absolute
         absolute = self._unwrap_near(index24, self.next_index)
         delta = absolute - self.next_index
         if delta == 0:
             if self.last_seq is not None and seq != (self.last_seq + 1) & 0xFF:
                 c.seq_mismatch += 1
-            self._accept(seq, absolute)
+            self._accept(seq, absolute, arrival_ns)
             return OK, absolute
-        if delta > 0:
-            if delta > SAMPLES_INDEX_MODULO // 2 - self.reset_threshold:
-                return self._reset(seq, index24)
+        if delta < 0:
+            if absolute in self._recent:
+                c.duplicates += 1
+                return DUPLICATE, absolute
+            if -delta <= self.reset_threshold:
+                c.late += 1
+                return LATE, absolute
+        elif self._gap_plausible(seq, delta, arrival_ns):
             c.gaps += 1
-            c.lost_frames += max(1, delta // self.samples_per_frame)
-            self._accept(seq, absolute)
+            c.lost_frames += delta // self.samples_per_frame
+            self._accept(seq, absolute, arrival_ns)
             return GAP, absolute
-        # delta < 0: duplicate, late or reset
-        if absolute in self._recent:
-            c.duplicates += 1
-            return DUPLICATE, absolute
-        if -delta <= self.reset_threshold:
-            c.late += 1
-            return LATE, absolute
-        return self._reset(seq, index24)
+        return self._candidate(seq, index24, arrival_ns)
+
+    def _gap_plausible(self, seq: int, delta: int, arrival_ns: int | None) -> bool:
+        spf = self.samples_per_frame
+        if delta % spf:
+            return False          # inside one stream, frames are 20 samples apart
+        lost = delta // spf
+        if lost < 256 and self.last_seq is not None and seq != (self.last_seq + lost + 1) & 0xFF:
+            return False          # seq counts every frame produced, lost ones included
+        if arrival_ns is None or self._last_arrival_ns is None:
+            return delta <= SAMPLES_INDEX_MODULO // 2 - self.reset_threshold
+        # The board cannot have produced more samples than the time since the last accepted frame
+        # allows; arrivals jitter, so allow half as much again and 50 ms of transport delay.
+        elapsed_s = max(0.0, (arrival_ns - self._last_arrival_ns) * 1e-9)
+        return delta <= (1.5 * elapsed_s + 0.05) * self.fs_hz + spf
+
+    def _candidate(self, seq: int, index24: int, arrival_ns: int | None) -> tuple[str, int]:
+        c = self.counters
+        m = SAMPLES_INDEX_MODULO
+        spf = self.samples_per_frame
+        for cand in self._candidates:
+            if cand.next_index24 == index24 and cand.next_seq == seq:
+                cand.count += 1
+                cand.next_index24 = (index24 + spf) % m
+                cand.next_seq = (seq + 1) & 0xFF
+                if cand.count < self.confirm_frames:
+                    c.implausible_frames += 1
+                    return IMPLAUSIBLE, index24
+                self._candidates.remove(cand)
+                if self.next_index is None:  # no stream yet: the run starts it
+                    c.implausible_frames -= cand.count - 1
+                    hint = self._hint
+                    absolute = self._unwrap_near(index24, hint) if hint is not None else index24
+                    self._accept(seq, absolute, arrival_ns)
+                    return FIRST, absolute
+                if self._accepted > cand.accepted_at:
+                    # The stream went on while this run grew: two senders share the identifier.
+                    c.interleavings += 1
+                    c.implausible_frames += 1
+                    return CONFLICT, index24
+                # The stream fell silent and a consistent run took over: a restart. The run's
+                # earlier frames were counted implausible; they are the restart's, not noise.
+                c.implausible_frames -= cand.count - 1
+                return self._reset(seq, index24, arrival_ns)
+        if len(self._candidates) >= self.max_candidates:
+            self._candidates.pop(0)
+        self._candidates.append(_Candidate((index24 + spf) % m, (seq + 1) & 0xFF, index24, 1, self._accepted))
+        c.implausible_frames += 1
+        return IMPLAUSIBLE, index24
 
     def board_reset(self) -> None:
-        """A new boot_id was seen: the next frame starts a new stream."""
+        """A new boot_id was confirmed: the next frame starts a new stream."""
         self.next_index = None
         self.last_seq = None
         self._recent.clear()
-        self.__dict__.pop("_hint", None)
+        self._candidates.clear()
+        self._accepted = 0
+        self._last_arrival_ns = None
+        self._hint = None
 
-    def _reset(self, seq: int, index24: int) -> tuple[str, int]:
+    def _reset(self, seq: int, index24: int, arrival_ns: int | None) -> tuple[str, int]:
         self.counters.resets += 1
         self.board_reset()
-        self._accept(seq, int(index24))
-        return RESET, int(index24)
+        self._accept(seq, index24, arrival_ns)
+        return RESET, index24
 
-    def _accept(self, seq: int, absolute: int) -> None:
+    def _accept(self, seq: int, absolute: int, arrival_ns: int | None) -> None:
         self.next_index = absolute + self.samples_per_frame
         self.last_seq = seq
         self._recent.append(absolute)
+        self._accepted += 1
+        if arrival_ns is not None:
+            self._last_arrival_ns = int(arrival_ns)
 
     @staticmethod
     def _unwrap_near(index24: int, reference: int) -> int:

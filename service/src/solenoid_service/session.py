@@ -12,6 +12,7 @@ session itself does no Zenoh and no threading (the daemon holds its lock).
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -27,12 +28,17 @@ from solenoid_protocol import (BoardInfo, BoardState, ClearFaults, DecodeError, 
 from solenoid_protocol.payloads import State, StateFlags, board_name
 
 from .config import ServiceConfig
-from .ingest import DUPLICATE, FIRST, GAP, LATE, RESET, ClockMapper, SampleTracker, SegmentedClock
+from .ingest import CONFLICT, DUPLICATE, FIRST, GAP, IMPLAUSIBLE, LATE, RESET, ClockMapper, SampleTracker, SegmentedClock
 
 log = logging.getLogger(__name__)
 
-INFO_RETRY_S = 0.5
-_VALID = int(StateFlags.VALID)  # a plain int: IntFlag arithmetic goes through enum machinery
+DROPPED = (DUPLICATE, LATE, IMPLAUSIBLE)
+
+INFO_RETRY_S = 0.5        # first INFO retry; it doubles per unanswered request ...
+INFO_RETRY_MAX_S = 30.0   # ... up to this (a node id that never answers is asked rarely)
+CONFLICT_HOLD_S = 2.0     # a node id conflict lasts this long after its last evidence
+_VALID = int(StateFlags.VALID)
+_ID_CONFLICT = int(StateFlags.ID_CONFLICT)  # a plain int: IntFlag arithmetic goes through enum machinery
 _WD_BIT = FaultCode.WATCHDOG_TIMEOUT.bit
 
 
@@ -49,6 +55,31 @@ class SessionCounters:
     commands_rejected: int = 0
     send_errors: int = 0
     watchdog_events: int = 0        # times the board's command watchdog expired (seen in STATUS)
+    boot_id_flaps: int = 0          # STATUS with a new boot_id that was not (yet) confirmed
+    info_requests: int = 0
+
+
+@dataclass
+class _BootCandidate:
+    """A STATUS whose boot_id differs from the board's: a reset, or a frame to distrust."""
+
+    boot_id: int
+    sample_counter: int
+    arrival_ns: int
+    resets_at: int                  # the tracker's reset count when it was seen
+    current_seen: bool = False      # a STATUS with the confirmed boot_id arrived since
+
+
+@dataclass
+class NodeConflict:
+    """Evidence that two boards share this (channel, node): PROTOCOL.md 4.1, "Plausibility"."""
+
+    serials: set = field(default_factory=set)
+    boot_ids: set = field(default_factory=set)
+    events: int = 0
+    reasons: set = field(default_factory=set)
+    first_ns: int = 0
+    last_ns: int = 0
 
 
 @dataclass
@@ -71,8 +102,12 @@ class BoardSession:
     controller_ns: int = 0              # last controller command (keep-alive policy)
     keepalive_active: bool = False      # the service is sending this board keep-alives (daemon sets it)
     _assembler: InfoAssembler = field(default_factory=InfoAssembler)
-    _info_req_ns: int = 0
+    _info_next_ns: int = 0              # earliest time of the next INFO request
+    info_backoff_s: float = INFO_RETRY_S
+    created_ns: int = 0
     _boot_id: int | None = None
+    _boot_candidate: _BootCandidate | None = None
+    conflict: NodeConflict | None = None
     _configured: bool = False
     needs_info: bool = False            # the board reset: ask again, and configure it again
     _keepalive_counter: int = 0
@@ -128,11 +163,21 @@ class BoardSession:
                     "raised" if msg.fault_event else "cleared", ", ".join(fault_names(msg.fault_bits)) or "none")
         elif isinstance(msg, (InfoIdentity, InfoScaling, InfoCalibration)):
             info = self._assembler.add(msg)
-            if info is not None and (self.info is None or info != self.info or self.needs_info):
+            if info is None:
+                return
+            serial = int(info.identity.serial_number)
+            if self.info is not None and serial != self.serial and not self.needs_info:
+                # Two serials answer on one node id: keep the first (the session keeps its name)
+                # and flag every estimate until the evidence stops.
+                self._assembler.reset()
+                self.note_conflict("serials", arrival_ns, serials=(self.serial, serial))
+            elif self.info is None or info != self.info or self.needs_info:
                 self._on_info(info)
 
     def _on_status(self, st: Status, arrival_ns: int) -> None:
         self.counters.status_frames += 1
+        if not self._boot_plausible(st, arrival_ns):
+            return  # a STATUS of another boot (one frame proves nothing): not used
         prev = self.status
         self.status = st
         self.status_ns = arrival_ns
@@ -145,15 +190,16 @@ class BoardSession:
             # INFO (its latency, its rate) describes the stream as it was when INFO was sent.
             log.info("board %s: stream rate now %d S/s (INFO said %d); requesting INFO again", self.name,
                      st.stream_rate_sps, self.info.identity.info_stream_rate_sps)
-            self.needs_info = True
-            self._info_req_ns = 0
+            self._want_info()
         if self._boot_id is not None and st.boot_id != self._boot_id:
             log.warning("board %s reset (boot_id %d -> %d); restarting its pipeline", self.name, self._boot_id, st.boot_id)
+            cand = self._boot_candidate
+            if cand is None or self.tracker.counters.resets == cand.resets_at:
+                self.tracker.counters.resets += 1  # one reset, whether the index or the boot_id saw it first
             self.tracker.board_reset()
-            self.tracker.counters.resets += 1
+            self._boot_candidate = None
             self._configured = False
-            self.needs_info = True
-            self._info_req_ns = 0
+            self._want_info()
             self._assembler.reset()
             if self.clock is not None:
                 self.clock.reset()
@@ -167,9 +213,56 @@ class BoardSession:
             log.info("board %s: stream rate %d -> %d S/s", self.name, prev.stream_rate_sps, st.stream_rate_sps)
             self._rebuild_pipeline()
 
+    def _boot_plausible(self, st: Status, arrival_ns: int) -> bool:
+        """Whether ``st`` is the confirmed boot's STATUS, or the second consistent one of a new boot.
+
+        A new boot_id is confirmed by two STATUS frames carrying it whose ``sample_counter``
+        advances as the time between them allows, with no STATUS of the current boot between
+        them; with one between, two boards interleave (a node id conflict).
+        """
+        if self._boot_id is None or st.boot_id == self._boot_id:
+            if self._boot_candidate is not None:
+                self._boot_candidate.current_seen = True
+            return True
+        cand = self._boot_candidate
+        if cand is not None and cand.boot_id == st.boot_id:
+            d = (int(st.sample_counter) - cand.sample_counter) & 0xFFFFFFFF
+            elapsed_s = max(0.0, (arrival_ns - cand.arrival_ns) * 1e-9)
+            if d <= (1.5 * elapsed_s + 0.05) * self.stream_rate_sps + 20:
+                if not cand.current_seen:
+                    return True   # confirmed: _on_status restarts the board
+                self.note_conflict("boot_ids", arrival_ns, boot_ids=(self._boot_id, st.boot_id))
+                cand.sample_counter, cand.arrival_ns, cand.current_seen = int(st.sample_counter), arrival_ns, False
+                return False
+        self.counters.boot_id_flaps += 1
+        self._boot_candidate = _BootCandidate(int(st.boot_id), int(st.sample_counter), arrival_ns,
+                                              self.tracker.counters.resets)
+        return False
+
+    # ------------------------------------------------------------ node id conflict
+    def note_conflict(self, reason: str, now_ns: int, serials=(), boot_ids=()) -> None:
+        """Record evidence of a second board on this node id (estimates are flagged while it lasts)."""
+        c = self.conflict
+        if c is None or now_ns - c.last_ns > CONFLICT_HOLD_S * 1e9:
+            if c is None:
+                c = self.conflict = NodeConflict()
+            c.first_ns = now_ns
+            log.error("board %s: node id conflict on %s node %d (%s): estimates flagged ID_CONFLICT, commands "
+                      "refused", self.name, self.cfg.can[self.channel].label, self.node, reason)
+        c.events += 1
+        c.reasons.add(reason)
+        c.serials.update(s for s in serials if s is not None)
+        c.boot_ids.update(int(b) for b in boot_ids if b is not None)
+        c.last_ns = max(c.last_ns, now_ns)
+
+    def conflict_active(self, now_ns: int) -> bool:
+        c = self.conflict
+        return c is not None and now_ns - c.last_ns <= CONFLICT_HOLD_S * 1e9
+
     def _on_info(self, info: BoardInfo) -> None:
         first = self.info is None or self.needs_info
         self.needs_info = False
+        self.info_backoff_s = INFO_RETRY_S
         self.info = info
         log.info("board %s: INFO serial %d fw %d.%d.%d, %d S/s, excitation %.2f V %.0f Hz",
                  self.name, info.identity.serial_number, info.identity.fw_major, info.identity.fw_minor,
@@ -188,6 +281,7 @@ class BoardSession:
         if not (math.isfinite(board_latency_s) and 0.0 <= board_latency_s < 1.0):
             log.warning("board %s: INFO sample_latency_s = %r ignored", self.name, board_latency_s)
             board_latency_s = 0.0
+        self.tracker.fs_hz = float(self.stream_rate_sps)
         self.clock = ClockMapper(fs_hz=float(self.stream_rate_sps),
                                  fixed_latency_ns=int(round((self.cfg.clock.fixed_latency_s + board_latency_s) * 1e9)))
         try:
@@ -262,8 +356,11 @@ class BoardSession:
 
         seqs, indices = batch.seq.tolist(), batch.sample_index.tolist()
         for r in range(len(seqs)):
-            verdict, absolute = tracker.classify(seqs[r], indices[r])
-            if verdict in (DUPLICATE, LATE):
+            verdict, absolute = tracker.classify(seqs[r], indices[r], arrivals_ns[r])
+            if verdict == CONFLICT:
+                self.note_conflict("interleaved streams", arrivals_ns[r])
+                continue
+            if verdict in DROPPED:
                 continue
             if verdict == RESET:
                 flush()
@@ -290,6 +387,9 @@ class BoardSession:
                 self._pending_gap = False
             run_rows.append(r)
         flush()
+        if out and self.conflict_active(arrivals_ns[-1]):
+            # Which board these samples came from is not known for sure: never VALID.
+            out = [dataclasses.replace(s, flags=(s.flags & ~_VALID) | _ID_CONFLICT) for s in out]
         if out:
             self.counters.estimates += len(out)
             self.counters.invalid_estimates += sum(1 for s in out if not s.flags & _VALID)
@@ -298,9 +398,18 @@ class BoardSession:
 
     # ------------------------------------------------------------ frames out
     def request_info(self, now_ns: int) -> None:
-        if now_ns - self._info_req_ns >= INFO_RETRY_S * 1e9:
-            self._info_req_ns = now_ns
+        """Ask for INFO unless asked recently; each unanswered request doubles the wait."""
+        if now_ns >= self._info_next_ns:
+            self._info_next_ns = now_ns + int(self.info_backoff_s * 1e9)
+            self.info_backoff_s = min(2.0 * self.info_backoff_s, INFO_RETRY_MAX_S)
+            self.counters.info_requests += 1
             self._send(RequestInfo())
+
+    def _want_info(self) -> None:
+        """A real change (confirmed reset, new stream rate): ask for INFO at once, back-off restarted."""
+        self.needs_info = True
+        self._info_next_ns = 0
+        self.info_backoff_s = INFO_RETRY_S
 
     def configure_board(self) -> None:
         """Watchdog, excitation and (if configured) streaming, in that order.
@@ -357,11 +466,19 @@ class BoardSession:
         c = self.counters
         t = self.tracker.counters
         st = self.status
+        now_ns = self.last_frame_ns
+        conflict = self.conflict_active(now_ns)
+        cf = self.conflict
         return {
             "board": self.name, "channel": self.channel, "node": self.node, "serial": self.serial,
             "online": self.online,
             "state": BoardState(st.state).name.lower() if st is not None and st.state in iter(BoardState) else None,
-            "faults": fault_names(st.fault_bits) if st is not None else [],
+            "faults": (fault_names(st.fault_bits) if st is not None else []) + (["node_conflict"] if conflict else []),
+            "node_conflict": {"active": conflict, "events": cf.events if cf else 0,
+                              "reasons": sorted(cf.reasons) if cf else [],
+                              "serials": sorted(cf.serials) if cf else [],
+                              "boot_ids": sorted(cf.boot_ids) if cf else [],
+                              "since_ns": cf.first_ns if conflict else None},
             # Any latched fault (the watchdog's included) holds the DC drive at zero until cleared.
             "drive_forced_off": bool(st is not None and st.state in (BoardState.FAULT, BoardState.WATCHDOG_TIMEOUT)),
             "watchdog": {"timeout_ms": st.watchdog_timeout_ms if st is not None else None,
@@ -369,8 +486,13 @@ class BoardSession:
                          "events": c.watchdog_events, "keepalive": self.keepalive_active},
             "frames": {"samples": c.samples_frames, "status": c.status_frames, "fault": c.fault_frames,
                        "decode_errors": c.decode_errors, "classic_frames": c.classic_frames},
+            # duplicates/late are the older names of repeated_frames/late_frames, kept for readers.
             "stream": {"gaps": t.gaps, "lost_frames": t.lost_frames, "duplicates": t.duplicates, "late": t.late,
-                       "resets": t.resets, "seq_mismatch": t.seq_mismatch},
+                       "resets": t.resets, "seq_mismatch": t.seq_mismatch,
+                       "repeated_frames": t.duplicates, "late_frames": t.late,
+                       "implausible_frames": t.implausible_frames, "interleavings": t.interleavings,
+                       "boot_id_flaps": c.boot_id_flaps},
+            "info_requests": c.info_requests,
             "estimates": c.estimates, "invalid_estimates": c.invalid_estimates,
             "calibration": self.calibration_status(),
             "commands": {"sent": c.commands_sent, "send_errors": c.send_errors, "rejected": c.commands_rejected,
