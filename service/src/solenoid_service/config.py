@@ -104,6 +104,11 @@ class LimitsConfig:
     voltage_v_max: float = 10.0
     force_n_max: float = 0.3
     excitation_v_max: float = 5.0
+    # Controller commands reach each board's bus at most this often; a faster stream of drive
+    # setpoints is coalesced (the newest wins), so a flooding client cannot crowd out SAMPLES.
+    max_command_rate_hz: float = 200.0
+    # Longest command body accepted, checked before any parsing.
+    max_command_bytes: int = 4096
 
 
 #: Longest DC-drive ramp-down a protocol v1 board may take after a watchdog timeout (PROTOCOL.md 4.4).
@@ -305,6 +310,8 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
         "voltage_v_max": (float, {"check": _positive}),
         "force_n_max": (float, {"check": _positive}),
         "excitation_v_max": (float, {"check": _positive}),
+        "max_command_rate_hz": (float, {"check": _positive}),
+        "max_command_bytes": (int, {"check": _positive}),
     })
     if stream.excitation_amplitude_v > limits.excitation_v_max:
         raise ConfigError(f"stream.excitation_amplitude_v: above limits.excitation_v_max "

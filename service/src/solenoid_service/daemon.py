@@ -37,12 +37,13 @@ from typing import Callable
 
 import can
 
-from solenoid_protocol import DecodeError, encode
-from solenoid_protocol.payloads import decode_json, encode_state
+from solenoid_protocol import SetDrive, encode
+from solenoid_protocol.payloads import encode_state
 
 from . import __version__
 from .canbus import Drainer, echoes_own_sends, make_drainer, make_message, open_bus, selectable_fd
-from .commands import CommandContext, build_commands
+from .command_queue import CONFIG, DRIVE, CommandQueue
+from .commands import CommandContext, build_commands, parse_payload
 from .config import ServiceConfig
 from .errors import BusError, CommandRejected
 from .frames import FrameProcessor
@@ -200,6 +201,10 @@ class Service:
         self._handed: dict[int, _Channel] = {}   # idx -> channel handed over and not finished
         self._serving: dict[int, _Channel] = {}  # idx -> channel the ingest thread serves (its thread only)
         self.pacer = IngestPacer()
+        # Controller commands: validated on Zenoh's threads, sent by the queue's own thread.
+        self._commands = CommandQueue(self._send_command, cfg.limits.max_command_rate_hz)
+        self._commands_open = True
+        self._tx_closed = False   # set once every board got its drive-off: nothing may follow it
 
     # ================================================================ lifecycle
     def start(self) -> None:
@@ -249,13 +254,26 @@ class Service:
                  ", ".join(c.label for c in self.cfg.can), self.cfg.prefix)
 
     def stop(self, timeout_s: float = 0.8) -> None:
-        """Drive every board to zero, withdraw liveliness, close. Idempotent."""
+        """Stop taking commands, drive every board to zero, withdraw liveliness, close. Idempotent.
+
+        The order is the point: first the command keys go (and a callback already running is
+        refused), then the drive-off goes out under the command sender's lock, and from then on
+        the service sends nothing, so drive-off is the last frame every board receives.
+        """
         if self._stop.is_set():
             return
         self.notifier.stopping()
-        with self._lock:
-            for s in self.sessions.values():
-                s.drive_off()
+        self._commands_open = False
+        if self.zio is not None:
+            self.zio.close_commands()
+
+        def drive_off_last() -> None:
+            with self._lock:
+                for s in self.sessions.values():
+                    s.drive_off()
+                self._tx_closed = True
+
+        self._commands.close(drive_off_last)
         self._stop.set()
         self._wake()
         with self._chan_lock:
@@ -530,7 +548,7 @@ class Service:
     # ================================================================ CAN out
     def _send(self, idx: int, node: int, msg) -> bool:
         bus = self._buses[idx]
-        if bus is None:
+        if bus is None or self._tx_closed:
             return False
         arb, data = encode(msg, node)
         frame = make_message(arb, data)
@@ -577,31 +595,73 @@ class Service:
         return None
 
     def _command(self, board: str, verb: str, payload: bytes | None) -> tuple[bool, dict]:
+        """Validate one controller command and queue it; the reply (ok, body) for the caller.
+
+        Runs on Zenoh's threads and never raises: every input, however broken, gets a reply.
+        Never waits for the bus: the command queue's sender puts commands there.
+        """
         try:
-            obj = decode_json(payload) if payload else {}
-        except DecodeError as err:
-            return False, {"ok": False, "board": board, "command": verb, "error": str(err)}
-        with self._lock:
+            return self._command_checked(board, verb, payload)
+        except Exception as err:  # the boundary: a bug here must cost one command, not the reply
+            log.exception("internal error handling command %s for board %r", verb[:40], board[:40])
+            return False, {"ok": False, "board": board, "command": verb, "reason": "internal",
+                           "error": f"internal error: {type(err).__name__}"}
+
+    def _command_checked(self, board: str, verb: str, payload: bytes | None) -> tuple[bool, dict]:
+        def refused(reason: str, error: str) -> tuple[bool, dict]:
+            return False, {"ok": False, "board": board, "command": verb, "reason": reason, "error": error}
+
+        if not self._commands_open:
+            return refused("stopping", "the service is stopping; commands are no longer accepted")
+        try:
+            obj = parse_payload(payload, self.cfg.limits.max_command_bytes)
+        except CommandRejected as err:
+            obj, bad = None, err
+        else:
+            bad = None
+        with self._lock:  # held for a dictionary lookup and pure checks only: ingest takes it too
             sess = self._find(board)
             if sess is None:
-                return False, {"ok": False, "board": board, "command": verb, "error": f"unknown board {board!r}"}
+                return refused("unknown_board", f"unknown board {board!r}")
             if sess.conflict_active(time.time_ns()):
                 # Two boards would obey it: refuse until the conflict is gone (health says why).
                 sess.counters.commands_rejected += 1
-                return False, {"ok": False, "board": board, "command": verb,
-                               "error": f"node id conflict on node {sess.node}: command refused"}
-            ctx = CommandContext(stream_rate_sps=sess.stream_rate_sps,
-                                 excitation_frequency_hz=sess.excitation_frequency_hz,
-                                 force_to_current=getattr(sess.pipeline, "force_to_current", None))
+                return refused("node_conflict", f"node id conflict on node {sess.node}: command refused")
+            key = (sess.channel, sess.node)
+            self._commands.attach(key, sess.command_stats)
             try:
+                if bad is not None:
+                    raise bad
+                streaming, rate = sess.expected_stream()
+                scaling = sess.info.scaling
+                ctx = CommandContext(stream_rate_sps=rate, excitation_frequency_hz=sess.expected_excitation_hz(),
+                                     force_to_current=getattr(sess.pipeline, "force_to_current", None),
+                                     adc_rate_sps=int(sess.info.identity.adc_rate_sps) or None,
+                                     voltage_limit_v=float(scaling.voltage_limit_v),
+                                     current_limit_a=float(scaling.current_limit_a),
+                                     board_state=None if sess.status is None else int(sess.status.state),
+                                     streaming=streaming)
                 msgs = build_commands(verb, obj, self.cfg.limits, ctx)
             except CommandRejected as err:
                 sess.counters.commands_rejected += 1
-                return False, {"ok": False, "board": board, "command": verb, "error": str(err)}
-            sess.controller_ns = time.time_ns()
+                self._commands.refused(key, err.reason)
+                return refused(err.reason, str(err))
+            kind = DRIVE if all(isinstance(m, SetDrive) for m in msgs) else CONFIG
+            why = self._commands.submit(key, kind, msgs)
+            if why is not None:
+                sess.counters.commands_rejected += 1
+                return refused(why, "the service is stopping" if why == "stopping" else
+                               "too many configuration commands are waiting for the bus; retry later")
+            now_ns = time.time_ns()
+            sess.controller_ns = now_ns
+            sess.note_accepted(msgs, now_ns)
+        return True, {"ok": True, "board": board, "command": verb, "sent": [type(m).__name__ for m in msgs]}
+
+    def _send_command(self, key: tuple[int, int], msgs: list) -> None:
+        """The command queue's sender: one accepted command onto the board's bus."""
+        sess = self.proc.sessions.get(key)
+        if sess is not None:
             sess.send_commands(msgs)
-        return True, {"ok": True, "board": board, "command": verb,
-                      "sent": [type(m).__name__ for m in msgs]}
 
     def _info(self, board: str) -> dict | None:
         with self._lock:

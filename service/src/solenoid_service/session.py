@@ -27,6 +27,7 @@ from solenoid_protocol import (BoardInfo, BoardState, ClearFaults, DecodeError, 
                                StreamControl, decode_samples_batch, fault_names)
 from solenoid_protocol.payloads import State, StateFlags, board_name
 
+from .command_queue import CommandStats
 from .config import ServiceConfig
 from .ingest import CONFLICT, DUPLICATE, FIRST, GAP, IMPLAUSIBLE, LATE, RESET, ClockMapper, SampleTracker, SegmentedClock
 
@@ -40,6 +41,9 @@ CONFLICT_HOLD_S = 2.0     # a node id conflict lasts this long after its last ev
 _VALID = int(StateFlags.VALID)
 _ID_CONFLICT = int(StateFlags.ID_CONFLICT)  # a plain int: IntFlag arithmetic goes through enum machinery
 _WD_BIT = FaultCode.WATCHDOG_TIMEOUT.bit
+#: A stream or excitation command the service accepted describes the board better than a STATUS
+#: that arrived less than this after it (STATUS comes every 100 ms and may have been in flight).
+EXPECT_HOLD_NS = 300_000_000
 
 
 @dataclass
@@ -113,6 +117,9 @@ class BoardSession:
     _keepalive_counter: int = 0
     _pending_gap: bool = False
     last_estimate: State | None = None
+    command_stats: CommandStats = field(default_factory=CommandStats)   # the daemon's command queue fills it
+    _expect_stream: tuple[bool, int, int] | None = None     # (streaming, rate, accepted at ns)
+    _expect_exc_hz: tuple[int, int] | None = None           # (frequency, accepted at ns)
 
     # ------------------------------------------------------------ identity
     @property
@@ -434,6 +441,40 @@ class BoardSession:
     def drive_off(self) -> bool:
         return self._send(SetDrive(int(DriveMode.OFF), 0.0, 0.0))
 
+    # ------------------------------------------------------------ what the board will do
+    def _expect_fresh(self, accepted_ns: int) -> bool:
+        return self.status is None or self.status_ns < accepted_ns + EXPECT_HOLD_NS
+
+    def expected_stream(self) -> tuple[bool | None, int]:
+        """(streaming, stream rate) once the commands accepted so far are applied.
+
+        ``streaming`` is ``None`` where the last STATUS cannot say (fault, booting: STATUS then
+        reports the state, not whether the stream is on).
+        """
+        e = self._expect_stream
+        if e is not None and self._expect_fresh(e[2]):
+            return e[0], e[1]
+        st = self.status
+        streaming = None
+        if st is not None and st.state in (BoardState.IDLE, BoardState.STREAMING):
+            streaming = st.state == BoardState.STREAMING
+        return streaming, self.stream_rate_sps
+
+    def expected_excitation_hz(self) -> int:
+        e = self._expect_exc_hz
+        if e is not None and self._expect_fresh(e[1]):
+            return e[0]
+        return self.excitation_frequency_hz
+
+    def note_accepted(self, msgs: list, now_ns: int) -> None:
+        """A controller command was accepted: later commands are checked against its effect."""
+        for m in msgs:
+            if isinstance(m, StreamControl):
+                rate = int(m.stream_rate_sps) or self.expected_stream()[1]
+                self._expect_stream = (bool(m.stream_action), rate, now_ns)
+            elif isinstance(m, SetExcitation):
+                self._expect_exc_hz = (int(m.exc_frequency_hz), now_ns)
+
     def send_commands(self, msgs: list) -> None:
         """Forward validated controller commands; leaves the watchdog state first if needed."""
         if self.status is not None and self.status.state == BoardState.WATCHDOG_TIMEOUT:
@@ -497,5 +538,6 @@ class BoardSession:
             "calibration": self.calibration_status(),
             "commands": {"sent": c.commands_sent, "send_errors": c.send_errors, "rejected": c.commands_rejected,
                          "board_rejected": st.cmd_rejected if st is not None else 0,
+                         **self.command_stats.as_dict(),
                          "board_tx_overruns": st.tx_overruns if st is not None else 0},
         }

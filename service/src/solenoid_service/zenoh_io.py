@@ -8,11 +8,18 @@ is fire-and-forget; a query gets a reply saying whether the command was
 accepted and why not), a queryable on ``<prefix>/*/info``, and the service's
 own health. Key expressions and payload layouts come from
 :mod:`solenoid_protocol.payloads`.
+
+The command callbacks are the service's boundary with any client: each one
+hands the bytes to ``on_command`` (which validates and queues, never waits for
+the bus), answers every query exactly once whatever happens, and logs refused
+puts at a limited rate (a flooding client must not flood the log as well).
+:meth:`ZenohIO.close_commands` withdraws the command keys first on shutdown.
 """
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Callable
 
 import zenoh
@@ -23,6 +30,7 @@ log = logging.getLogger(__name__)
 
 STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(pl.STATE_SCHEMA)
 JSON = zenoh.Encoding.APPLICATION_JSON
+CMD_LOG_PERIOD_S = 1.0  # at most one log line per this long about refused puts
 
 
 class BoardChannel:
@@ -73,6 +81,9 @@ class ZenohIO:
         self._on_info = on_info
         self._lock = threading.Lock()
         self._boards: dict[str, BoardChannel] = {}
+        self._cmd_open = True
+        self._cmd_log_next = 0.0
+        self._cmd_log_quiet = 0
         cmd_keys = f"{prefix}/*/cmd/*"
         self._cmd_sub = session.declare_subscriber(cmd_keys, self._cmd_sample)
         self._cmd_q = session.declare_queryable(cmd_keys, self._cmd_query)
@@ -100,27 +111,53 @@ class ZenohIO:
             return None
         return parts[0], parts[2]
 
-    def _cmd_sample(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        target = self._split(str(sample.key_expr))
+    def _handle(self, key: str, payload: bytes | None) -> tuple[bool, dict]:
+        if not self._cmd_open:  # a callback already under way when the keys were withdrawn
+            return False, {"ok": False, "reason": "stopping", "error": "the service is stopping"}
+        target = self._split(key)
         if target is None:
+            return False, {"ok": False, "reason": "unknown_command", "error": f"not a command key: {key[:200]}"}
+        try:
+            return self._on_command(target[0], target[1], payload)
+        except Exception as err:  # on_command never raises; if it ever does, the client still gets a reply
+            log.exception("internal error in the command handler")
+            return False, {"ok": False, "reason": "internal", "error": f"internal error: {type(err).__name__}"}
+
+    def _log_refused(self, key: str, reply: dict) -> None:
+        now = time.monotonic()
+        if now < self._cmd_log_next:
+            self._cmd_log_quiet += 1
             return
-        ok, reply = self._on_command(target[0], target[1], sample.payload.to_bytes())
-        if not ok:
-            log.warning("command %s rejected: %s", sample.key_expr, reply.get("error"))
+        more = f" ({self._cmd_log_quiet} more refused since the last report)" if self._cmd_log_quiet else ""
+        self._cmd_log_next, self._cmd_log_quiet = now + CMD_LOG_PERIOD_S, 0
+        log.warning("command %s refused (%s): %s%s", key[:200], reply.get("reason"), str(reply.get("error"))[:300], more)
+
+    def _cmd_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            key = str(sample.key_expr)
+            ok, reply = self._handle(key, sample.payload.to_bytes())
+            if not ok:
+                self._log_refused(key, reply)
+        except Exception:  # noqa: BLE001 - a put has no one to answer; Zenoh's thread must survive it
+            log.exception("internal error handling a command put")
 
     def _cmd_query(self, query: zenoh.Query) -> None:
-        target = self._split(str(query.key_expr))
-        if target is None:
-            query.reply_err(pl.encode_json({"ok": False, "error": f"not a command key: {query.key_expr}"}))
-            return
-        payload = query.payload.to_bytes() if query.payload is not None else None
-        ok, reply = self._on_command(target[0], target[1], payload)
-        if ok:
-            query.reply(query.key_expr, pl.encode_json(reply), encoding=JSON)
-        else:
-            query.reply_err(pl.encode_json(reply), encoding=JSON)
+        try:
+            key = str(query.key_expr)
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            ok, reply = self._handle(key, payload)
+        except Exception as err:  # noqa: BLE001 - every query gets a reply
+            log.exception("internal error handling a command query")
+            ok, reply = False, {"ok": False, "reason": "internal", "error": f"internal error: {type(err).__name__}"}
+        try:
+            if ok:
+                query.reply(query.key_expr, pl.encode_json(reply), encoding=JSON)
+            else:
+                query.reply_err(pl.encode_json(reply), encoding=JSON)
+        except zenoh.ZError as err:  # the querier gave up, or the session is closing
+            log.debug("command reply not delivered: %s", err)
 
     def _info_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -133,13 +170,23 @@ class ZenohIO:
             elif "*" not in key:
                 query.reply_err(pl.encode_json({"ok": False, "error": f"unknown board {name!r}"}), encoding=JSON)
 
+    def close_commands(self) -> None:
+        """Withdraw the command subscriber and queryable; a callback still running is refused."""
+        self._cmd_open = False
+        for d in (self._cmd_sub, self._cmd_q):
+            try:
+                d.undeclare()
+            except zenoh.ZError:  # already undeclared, or the session is closing
+                pass
+
     def close(self) -> None:
+        self.close_commands()
         with self._lock:
             boards = list(self._boards.values())
             self._boards.clear()
         for b in boards:
             b.close()
-        for d in (self._cmd_sub, self._cmd_q, self._info_q, self._svc_health):
+        for d in (self._info_q, self._svc_health):
             try:
                 d.undeclare()
             except zenoh.ZError:
