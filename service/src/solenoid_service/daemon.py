@@ -613,12 +613,11 @@ class Service:
 
         if not self._commands_open:
             return refused("stopping", "the service is stopping; commands are no longer accepted")
+        bad: tuple[str, str] | None = None   # not the exception itself: its traceback would pin frames
         try:
             obj = parse_payload(payload, self.cfg.limits.max_command_bytes)
         except CommandRejected as err:
-            obj, bad = None, err
-        else:
-            bad = None
+            obj, bad = None, (err.reason, str(err))
         with self._lock:  # held for a dictionary lookup and pure checks only: ingest takes it too
             sess = self._find(board)
             if sess is None:
@@ -629,9 +628,11 @@ class Service:
                 return refused("node_conflict", f"node id conflict on node {sess.node}: command refused")
             key = (sess.channel, sess.node)
             self._commands.attach(key, sess.command_stats)
+            if bad is not None:
+                sess.counters.commands_rejected += 1
+                self._commands.refused(key, bad[0])
+                return refused(*bad)
             try:
-                if bad is not None:
-                    raise bad
                 streaming, rate = sess.expected_stream()
                 scaling = sess.info.scaling
                 ctx = CommandContext(stream_rate_sps=rate, excitation_frequency_hz=sess.expected_excitation_hz(),

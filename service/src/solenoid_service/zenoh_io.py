@@ -158,6 +158,11 @@ class ZenohIO:
                 query.reply_err(pl.encode_json(reply), encoding=JSON)
         except zenoh.ZError as err:  # the querier gave up, or the session is closing
             log.debug("command reply not delivered: %s", err)
+        finally:
+            # Finish the query now: Zenoh ends it when the object is released, and a reference
+            # kept alive a little longer (a traceback in a reference cycle) would leave the
+            # querier waiting for its timeout and then add a second, "Timeout", reply.
+            query.drop()
 
     def _info_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
