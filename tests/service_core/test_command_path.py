@@ -216,3 +216,13 @@ def test_close_makes_the_final_action_the_last_send():
     assert rec.sent[-1][2] == ["OFF"] and len(rec.sent) == n_at_close
     assert q.submit("b", DRIVE, drive(1)) == "stopping"
     assert q.stats("b")["refused"]["stopping"] >= 1
+
+
+def test_protocol_doc_lists_every_reason():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "protocol" / "PROTOCOL.md").read_text()
+    section = doc[doc.index("#### Command handling in the service"):doc.index("### 4.6 ")]
+    listed = [line.split("|")[1].strip().strip("`") for line in section.splitlines()
+              if line.startswith("| `")]
+    assert listed == list(REASONS)
