@@ -118,6 +118,14 @@ class CommandQueue:
             elif slot.stats is not stats:
                 slot.stats = stats
 
+    def coalesced(self, key: Hashable, n: int) -> None:
+        """Count ``n`` drive commands superseded before they reached the queue."""
+        with self._cond:
+            slot = self._slots.get(key)
+            if slot is None:
+                slot = self._slots[key] = _Slot()
+            slot.stats.coalesced += n
+
     def refused(self, key: Hashable, reason: str) -> None:
         """Count a command refused before it reached the queue (validation)."""
         with self._cond:

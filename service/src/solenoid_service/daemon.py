@@ -229,7 +229,8 @@ class Service:
         self._cpu_mark = (ru.ru_utime + ru.ru_stime, time.monotonic())
         owns = self._zenoh_session is None
         session = self._zenoh_session or zenoh.open(self.cfg.zenoh.to_zenoh())
-        self.zio = ZenohIO(session, self.cfg.prefix, self.cfg.name, self._command, self._info, owns_session=owns)
+        self.zio = ZenohIO(session, self.cfg.prefix, self.cfg.name, self._command, self._info, owns_session=owns,
+                           on_coalesced=self._commands_coalesced)
         if self.cfg.record:
             self._recorder = can.Logger(self.cfg.record)
         limit_blas_threads(1)
@@ -657,6 +658,14 @@ class Service:
             sess.controller_ns = now_ns
             sess.note_accepted(msgs, now_ns)
         return True, {"ok": True, "board": board, "command": verb, "sent": [type(m).__name__ for m in msgs]}
+
+    def _commands_coalesced(self, board: str, n: int) -> None:
+        """``n`` drive puts for ``board`` were superseded before they were parsed."""
+        with self._lock:
+            sess = self._find(board)
+            key = None if sess is None else (sess.channel, sess.node)
+        if key is not None:
+            self._commands.coalesced(key, n)
 
     def _send_command(self, key: tuple[int, int], msgs: list) -> None:
         """The command queue's sender: one accepted command onto the board's bus."""

@@ -9,11 +9,16 @@ accepted and why not), a queryable on ``<prefix>/*/info``, and the service's
 own health. Key expressions and payload layouts come from
 :mod:`solenoid_protocol.payloads`.
 
-The command callbacks are the service's boundary with any client: each one
-hands the bytes to ``on_command`` (which validates and queues, never waits for
-the bus), answers every query exactly once whatever happens, and logs refused
-puts at a limited rate (a flooding client must not flood the log as well).
-:meth:`ZenohIO.close_commands` withdraws the command keys first on shutdown.
+The command handlers are the service's boundary with any client. Puts land in
+a Zenoh ring buffer (:data:`PUT_RING`, the newest kept), which costs Python
+nothing per put: one thread drains it every :data:`PUT_POLL_S`, drops a drive
+setpoint a later one in the same pass supersedes (counted through
+``on_coalesced``), and hands the rest to ``on_command`` (which validates and
+queues, never waits for the bus). So a client flooding puts cannot take the
+interpreter away from ingest. Each query is handled in its callback and answered
+exactly once whatever happens. Refused puts are logged at a limited rate (a
+flooding client must not flood the log as well). :meth:`ZenohIO.close_commands`
+withdraws the command keys first on shutdown.
 """
 from __future__ import annotations
 
@@ -31,6 +36,9 @@ log = logging.getLogger(__name__)
 STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(pl.STATE_SCHEMA)
 JSON = zenoh.Encoding.APPLICATION_JSON
 CMD_LOG_PERIOD_S = 1.0  # at most one log line per this long about refused puts
+PUT_RING = 1024         # command puts buffered between drains; under a flood the oldest go
+PUT_POLL_S = 0.005      # how often the put thread drains the ring
+DRIVE_VERBS = frozenset({"current", "force", "voltage", "off"})   # one setpoint: the newest wins
 
 
 class BoardChannel:
@@ -73,19 +81,23 @@ class ZenohIO:
 
     def __init__(self, session: zenoh.Session, prefix: str, service_name: str,
                  on_command: Callable[[str, str, bytes | None], tuple[bool, dict]],
-                 on_info: Callable[[str], dict | None], owns_session: bool) -> None:
+                 on_info: Callable[[str], dict | None], owns_session: bool,
+                 on_coalesced: Callable[[str, int], None] | None = None) -> None:
         self.session = session
         self.prefix = prefix
         self._owns = owns_session
         self._on_command = on_command
         self._on_info = on_info
+        self._on_coalesced = on_coalesced
         self._lock = threading.Lock()
         self._boards: dict[str, BoardChannel] = {}
         self._cmd_open = True
         self._cmd_log_next = 0.0
         self._cmd_log_quiet = 0
         cmd_keys = f"{prefix}/*/cmd/*"
-        self._cmd_sub = session.declare_subscriber(cmd_keys, self._cmd_sample)
+        self._cmd_sub = session.declare_subscriber(cmd_keys, zenoh.handlers.RingChannel(PUT_RING))
+        self._put_thread = threading.Thread(target=self._drain_puts, name="command-puts", daemon=True)
+        self._put_thread.start()
         self._cmd_q = session.declare_queryable(cmd_keys, self._cmd_query)
         self._info_q = session.declare_queryable(f"{prefix}/*/info", self._info_query)
         self._svc_health = session.declare_publisher(pl.service_health_key(service_name, prefix), encoding=JSON)
@@ -132,16 +144,43 @@ class ZenohIO:
         self._cmd_log_next, self._cmd_log_quiet = now + CMD_LOG_PERIOD_S, 0
         log.warning("command %s refused (%s): %s%s", key[:200], reply.get("reason"), str(reply.get("error"))[:300], more)
 
-    def _cmd_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            if sample.kind != zenoh.SampleKind.PUT:
-                return
-            key = str(sample.key_expr)
-            ok, reply = self._handle(key, sample.payload.to_bytes())
-            if not ok:
-                self._log_refused(key, reply)
-        except Exception:  # noqa: BLE001 - a put has no one to answer; Zenoh's thread must survive it
-            log.exception("internal error handling a command put")
+    def _drain_puts(self) -> None:
+        sub = self._cmd_sub
+        while self._cmd_open:
+            try:
+                batch = []
+                while len(batch) < PUT_RING and (smp := sub.try_recv()) is not None:
+                    batch.append(smp)
+                if not batch:
+                    time.sleep(PUT_POLL_S)
+                    continue
+                # Newest last: keep a drive verb's put only where no later one of the same key follows.
+                keep, seen, dropped = [], set(), {}
+                for smp in reversed(batch):
+                    if smp.kind != zenoh.SampleKind.PUT:
+                        continue
+                    key = str(smp.key_expr)
+                    if key.rsplit("/", 1)[-1] in DRIVE_VERBS:
+                        if key in seen:
+                            target = self._split(key)
+                            if target is not None:
+                                dropped[target[0]] = dropped.get(target[0], 0) + 1
+                            continue
+                        seen.add(key)
+                    keep.append((key, smp))
+                if dropped and self._on_coalesced is not None:
+                    for board, n in dropped.items():
+                        self._on_coalesced(board, n)
+                for key, smp in reversed(keep):
+                    if not self._cmd_open:
+                        return
+                    ok, reply = self._handle(key, smp.payload.to_bytes())
+                    if not ok:
+                        self._log_refused(key, reply)
+                time.sleep(PUT_POLL_S)  # let the ring fill: a flood is then coalesced, not parsed
+            except Exception:  # noqa: BLE001 - a put has no one to answer; this thread must survive it
+                log.exception("internal error handling a command put")
+                time.sleep(PUT_POLL_S)
 
     def _cmd_query(self, query: zenoh.Query) -> None:
         try:
@@ -183,6 +222,8 @@ class ZenohIO:
                 d.undeclare()
             except zenoh.ZError:  # already undeclared, or the session is closing
                 pass
+        if self._put_thread is not threading.current_thread():
+            self._put_thread.join(0.2)   # a put being handled now is refused (stopping)
 
     def close(self) -> None:
         self.close_commands()
