@@ -74,12 +74,12 @@ def test_documented_replies():
     blocks = [json.loads(b) for b in re.findall(r"```json\n(.*?)```", SECTION, re.S)]
     ok, err = blocks
     assert ok["ok"] is True and set(ok) == {"ok", "board", "command", "sent"}
-    assert err["ok"] is False and set(err) == {"ok", "board", "command", "error"}
+    assert err["ok"] is False and set(err) == {"ok", "board", "command", "reason", "error"}
     # the error text is the parser's, for the body it implies
     value = float(re.search(r"current_a: ([\d.]+) outside", err["error"]).group(1))
     with pytest.raises(errors.CommandRejected) as info:
         commands.build_commands(err["command"], {"current_a": value}, LIMITS, CTX)
-    assert str(info.value) == err["error"]
+    assert str(info.value) == err["error"] and info.value.reason == err["reason"]
     # and the accepted example's frame list is what the parser returns for that verb
     assert [type(m).__name__ for m in commands.build_commands(ok["command"], {"current_a": 0.1}, LIMITS, CTX)] \
         == ok["sent"]

@@ -123,11 +123,12 @@ def test_keys_use_the_configured_name_else_sn_serial(rig):
     r = list(client.get(pl.cmd_key("sn4242", "current"), payload=json.dumps({"current_a": 0.1}), timeout=2.0))
     assert r[0].err is not None
     assert json.loads(r[0].err.payload.to_bytes()) == {"ok": False, "board": "sn4242", "command": "current",
-                                                       "error": "unknown board 'sn4242'"}
+                                                       "reason": "unknown_board", "error": "unknown board 'sn4242'"}
     # the error reply PROTOCOL.md shows, for the default [limits] current_a_max = 0.4 A
     r = list(client.get(pl.cmd_key("sn5151", "current"), payload=json.dumps({"current_a": 0.9}), timeout=2.0))
     assert json.loads(r[0].err.payload.to_bytes()) == {"ok": False, "board": "sn5151", "command": "current",
-                                                       "error": "current_a: 0.9 outside [-0.4, 0.4]"}
+                                                       "reason": "out_of_range",
+                                                       "error": "current_a: 0.9 outside [-0.4, 0.4] (limits.current_a_max)"}
     # the service's health lists each board by the same name
     assert sorted(s.name for s in svc.sessions.values()) == sorted(names)
     sub.undeclare()
