@@ -51,13 +51,14 @@ SOLENOID_STATIC_ASSERT(sizeof(float) == 4, "float must be IEEE-754 binary32");
 #define SOLENOID_STATE_FLAG_DRIVE_WATCHDOG (1u << 9) /* board watchdog expired, drive forced off (not invalidating) */
 #define SOLENOID_STATE_FLAG_NO_ESTIMATE (1u << 10)   /* a number of the estimate is not finite */
 #define SOLENOID_STATE_FLAG_CAL_UNUSABLE (1u << 11)  /* calibration unusable: position/force/velocity NaN */
+#define SOLENOID_STATE_FLAG_LOW_CARRIER (1u << 12)   /* carrier too small or too noisy for the position bound */
 #define SOLENOID_STATE_FLAG_ID_CONFLICT (1u << 13)   /* two boards answer on this node id */
 
 #define SOLENOID_STATE_FLAGS_INVALIDATING                                                              \
     (SOLENOID_STATE_FLAG_OUT_OF_RANGE | SOLENOID_STATE_FLAG_ADC_SATURATED | SOLENOID_STATE_FLAG_AFTER_GAP \
      | SOLENOID_STATE_FLAG_STALE | SOLENOID_STATE_FLAG_IDC_TOO_SMALL | SOLENOID_STATE_FLAG_BOARD_FAULT     \
      | SOLENOID_STATE_FLAG_WARMUP | SOLENOID_STATE_FLAG_NO_ESTIMATE | SOLENOID_STATE_FLAG_CAL_UNUSABLE   \
-     | SOLENOID_STATE_FLAG_ID_CONFLICT)
+     | SOLENOID_STATE_FLAG_LOW_CARRIER | SOLENOID_STATE_FLAG_ID_CONFLICT)
 
 /* One estimate of one board. SI units; NaN where a number could not be estimated. */
 struct solenoid_state_v1 {

@@ -103,12 +103,13 @@ class StateFlags(enum.IntFlag):
     DRIVE_WATCHDOG = 1 << 9    # board watchdog expired: DC drive forced to zero; sensing unaffected
     NO_ESTIMATE = 1 << 10      # a number of the estimate is not finite (with the specific reason if known)
     CAL_UNUSABLE = 1 << 11     # the board's calibration cannot be used: position, velocity, forces NaN
+    LOW_CARRIER = 1 << 12      # carrier current too small or too noisy for the position bound
     ID_CONFLICT = 1 << 13      # two boards answer on this node id: which one the samples are from is unknown
 
 
 INVALIDATING = (StateFlags.OUT_OF_RANGE | StateFlags.ADC_SATURATED | StateFlags.AFTER_GAP
                 | StateFlags.STALE | StateFlags.IDC_TOO_SMALL | StateFlags.BOARD_FAULT | StateFlags.WARMUP
-                | StateFlags.NO_ESTIMATE | StateFlags.CAL_UNUSABLE | StateFlags.ID_CONFLICT)
+                | StateFlags.NO_ESTIMATE | StateFlags.CAL_UNUSABLE | StateFlags.LOW_CARRIER | StateFlags.ID_CONFLICT)
 
 
 # ---------------------------------------------------------------- STATE v1 (64 bytes)

@@ -251,6 +251,10 @@ def build_commands(verb: str, payload: Any, limits: LimitsConfig, ctx: CommandCo
         _only(payload, {"amplitude_v", "frequency_hz"})
         hi, where = _bound(limits.excitation_v_max, "excitation_v_max", ctx.voltage_limit_v, "voltage_limit_v")
         a = _number(payload, "amplitude_v", 0.0, hi, bound=where)
+        if a < limits.min_excitation_v:
+            # A smaller carrier makes every estimate LOW_CARRIER (PROTOCOL.md §6): refuse it here.
+            raise _refuse(f"amplitude_v: {a} below limits.min_excitation_v {limits.min_excitation_v} "
+                          f"(a smaller carrier cannot meet the position noise bound)", "out_of_range")
         f = int(_number(payload, "frequency_hz", 1, 10000, integer=True, bound="CMD_SET_EXCITATION range")) \
             if "frequency_hz" in payload else ctx.excitation_frequency_hz
         _check_pair(ctx.stream_rate_sps, f, "frequency_hz")

@@ -88,6 +88,10 @@ class EstimationConfig:
     # A reported position this far outside the calibration's stroke is OUT_OF_RANGE: ~3.5 sigma of
     # the ~10 um per-cycle position noise, so a mover resting on a stop stays VALID (PROTOCOL.md §6).
     stroke_tolerance_m: float = 25e-6
+    # LOW_CARRIER (PROTOCOL.md §6): a carrier current below this many LSB of the board's current
+    # ADC, or a predicted per-window position noise above this, is not a measurement.
+    min_carrier_current_lsb: float = 16.0
+    max_position_std_m: float = 50e-6 / 3.0
 
 
 @dataclass(frozen=True)
@@ -109,6 +113,9 @@ class LimitsConfig:
     max_command_rate_hz: float = 200.0
     # Longest command body accepted, checked before any parsing.
     max_command_bytes: int = 4096
+    # Below this the carrier is too small for the position bound of [estimation] on the DS-05A
+    # (every estimate would be LOW_CARRIER): PROTOCOL.md §6, README. 0 disables the check.
+    min_excitation_v: float = 1.5
 
 
 #: Longest DC-drive ramp-down a protocol v1 board may take after a watchdog timeout (PROTOCOL.md 4.4).
@@ -295,6 +302,8 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
         "measurement_noise_m": (float, {"check": _positive}),
         "stale_after_s": (float, {"check": _positive}),
         "stroke_tolerance_m": (float, {"check": _finite_non_negative}),
+        "min_carrier_current_lsb": (float, {"check": _finite_non_negative}),
+        "max_position_std_m": (float, {"check": _positive}),
     })
     stream = _dc_from(StreamConfig, _table(data, "stream"), "stream", {
         "autostart": (bool, {}),
@@ -312,7 +321,14 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
         "excitation_v_max": (float, {"check": _positive}),
         "max_command_rate_hz": (float, {"check": _positive}),
         "max_command_bytes": (int, {"check": _positive}),
+        "min_excitation_v": (float, {"check": _finite_non_negative}),
     })
+    if limits.min_excitation_v > limits.excitation_v_max:
+        raise ConfigError(f"limits.min_excitation_v: above limits.excitation_v_max ({limits.excitation_v_max}), "
+                          f"got {limits.min_excitation_v}")
+    if stream.excitation_amplitude_v < limits.min_excitation_v:
+        raise ConfigError(f"stream.excitation_amplitude_v: below limits.min_excitation_v "
+                          f"({limits.min_excitation_v}), got {stream.excitation_amplitude_v}")
     if stream.excitation_amplitude_v > limits.excitation_v_max:
         raise ConfigError(f"stream.excitation_amplitude_v: above limits.excitation_v_max "
                           f"({limits.excitation_v_max}), got {stream.excitation_amplitude_v}")

@@ -30,6 +30,40 @@ copper temperature. Method (b) removes the inductive part of a DC ramp,
 because ``d(Psi)/dt = (dPsi/di) di/dt + (dPsi/dx) dx/dt`` and ``dPsi/di`` is what the
 carrier measures; the motional term ``I dL/dx dx/dt`` remains (small at the speeds
 involved). Where ``|I_dc|`` is too small the last good value is carried.
+
+Noise of the inductance (carrier quality)
+-----------------------------------------
+A small carrier gives an inductance that is mostly noise, and a position that looks as
+good as any other. :func:`inductance_std_h` predicts each window's inductance standard
+deviation from the noise the fit itself measures, so that the pipeline can refuse such a
+window (flag LOW_CARRIER, PROTOCOL.md section 6) instead of publishing it as VALID.
+
+*Phasor noise.* The carrier phasor is ``Y = c_a - j c_b`` with ``c = A^+ y``
+(:func:`~.dsp.projection_matrix`). For white noise of variance ``sigma**2`` per sample,
+``var(c_a) = sigma**2 ||A^+_a||**2`` and likewise for ``c_b``, so
+``E|dY|**2 = k2 sigma**2`` with ``k2 = ||A^+_a||**2 + ||A^+_b||**2``; for the plain DFT
+of ``W`` samples ``k2 = 2 (2/W)`` (each quadrature ``sigma sqrt(2/W)``), for the default
+fit (2 cycles of 20 samples, trend order 2, harmonics 3) ``k2 = 2.26 (2/W)``. The noise
+``sigma`` is the fit's residual RMS (``v_resid_rms_v``, ``i_resid_rms_a``: unbiased, with
+``W - p`` = 30 degrees of freedom, so it is itself good to ~13 %). We treat ``dY`` as
+circular (both quadratures ``sigma sqrt(k2/2)``; the true ones differ by <= 9 %).
+
+*Impedance.* ``Z = V/I``, so to first order ``dZ = Z e`` with ``e = dV/V - dI/I``. With
+independent voltage and current noise ``e`` is circular with per-quadrature variance
+``s_e**2 = (k2/2) (sigma_v**2/|V|**2 + sigma_i**2/|I|**2)``, and multiplying by ``Z``
+only rotates it and scales it by ``|Z|``:
+
+* method (b), ``L = Im(Z)/w``: ``sigma_L = |Z| s_e / w``;
+* method (a), ``L = sqrt(|Z|**2 - R**2)/w`` with ``d|Z| = |Z| Re(e')`` (``e'`` ``e``
+  rotated, same statistics): ``dL = |Z| d|Z| / (w**2 L)``, ``sigma_L = (|Z|/(w L)) |Z| s_e / w``
+  (the DC resistance's own noise is negligible: ``I_dc`` is averaged over ``W`` samples).
+
+*Position.* ``sigma_x = sigma_L / |dL/dx|`` with the calibration's slope at the estimate.
+Since ``|V|/|I| = |Z|`` is fixed by the coil, both terms scale as ``1/A`` for an excitation
+amplitude ``A``: at 3 V the DS-05A simulator gives ``|I|`` ~ 30 mA (~130 LSB of 0.24 mA)
+and ``sigma_x`` of a few um; at 0.05 V it is ~50 times more, and ``|I|`` is 2 LSB, where
+quantisation (not white, correlated with the signal) makes even ``sigma`` meaningless:
+hence also an absolute floor on ``|I|`` in LSB of the board's INFO scaling.
 """
 from __future__ import annotations
 
@@ -38,7 +72,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dsp import Demodulated
+from .dsp import (DEFAULT_N_HARMONICS, DEFAULT_TREND_ORDER, Demodulated, projection_matrix,
+                  samples_per_cycle)
 
 __all__ = [
     "ALPHA_COPPER_PER_K",
@@ -49,6 +84,8 @@ __all__ = [
     "temperature_from_resistance",
     "InductanceEstimate",
     "estimate_inductance",
+    "phasor_noise_gain",
+    "inductance_std_h",
 ]
 
 ALPHA_COPPER_PER_K = 0.00393  # temperature coefficient of copper resistance near 20 degC (1/K)
@@ -304,3 +341,56 @@ def estimate_inductance(demod: Demodulated, f_carrier_hz: float | None = None, m
     return InductanceEstimate(inductance_h=inductance, resistance_ohm=filled, resistance_dc_ohm=r_dc,
                               resistance_ac_ohm=r_ac, idc_too_small=too_small, resistance_carried=carried,
                               valid=valid, method=method)
+
+
+def phasor_noise_gain(n_per_cycle: int, n_cycles: int, trend_order: int = DEFAULT_TREND_ORDER,
+                      n_harmonics: int = DEFAULT_N_HARMONICS) -> float:
+    """``k2 = E|dY|**2 / sigma**2`` of the carrier phasor of :func:`~.dsp.demodulate` (dimensionless).
+
+    For white noise of variance ``sigma**2`` per sample; ``2 (2/W)`` for a plain DFT of ``W``
+    samples (see the module docstring).
+    """
+    _, pinv = projection_matrix(n_per_cycle, n_cycles, trend_order, n_harmonics)
+    p = int(trend_order)
+    return float(np.sum(pinv[p + 1] ** 2) + np.sum(pinv[p + 2] ** 2))
+
+
+def inductance_std_h(demod: Demodulated, inductance_h=None, method: str = "impedance",
+                     trend_order: int = DEFAULT_TREND_ORDER, n_harmonics: int = DEFAULT_N_HARMONICS) -> np.ndarray:
+    """Predicted standard deviation (H) of each window's inductance, from the fit's own residual.
+
+    ``sigma_L = (|Z|/w) sqrt(k2/2) sqrt(sigma_v**2/|V|**2 + sigma_i**2/|I|**2)`` for method (b),
+    times ``|Z|/(w L)`` for method (a) (derivation in the module docstring).
+
+    Parameters
+    ----------
+    demod : Demodulated
+        Phasors and residual RMS per window.
+    inductance_h : array_like, optional
+        The windows' inductance (H); needed for method (a) only.
+    method : {"impedance", "eq18"}, optional
+    trend_order, n_harmonics : int, optional
+        The demodulator's configuration (the noise gain depends on it).
+
+    Returns
+    -------
+    ndarray
+        ``sigma_L`` (H); infinite where ``|I| == 0`` or ``|V| == 0``, NaN where an input is NaN.
+    """
+    n_per_cycle = samples_per_cycle(demod.fs_hz, demod.f_carrier_hz)
+    k2 = phasor_noise_gain(n_per_cycle, demod.window_samples // n_per_cycle, trend_order, n_harmonics)
+    w = 2.0 * np.pi * demod.f_carrier_hz
+    va = np.abs(np.asarray(demod.v_ac_v))
+    ia = np.abs(np.asarray(demod.i_ac_a))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zmag = va / ia
+        rel2 = (np.asarray(demod.v_resid_rms_v) / va) ** 2 + (np.asarray(demod.i_resid_rms_a) / ia) ** 2
+        sigma = zmag / w * np.sqrt(0.5 * k2 * rel2)
+        if method == "eq18":
+            if inductance_h is None:
+                raise ValueError("method 'eq18' needs inductance_h for its noise")
+            sigma = sigma * zmag / (w * np.asarray(inductance_h, dtype=np.float64))
+        elif method != "impedance":
+            raise ValueError(f"method must be 'impedance' or 'eq18', got {method!r}")
+    # 0/0 (no carrier at all, noiseless) is NaN; nothing measured is as bad as infinite noise
+    return np.where((ia == 0) | (va == 0), np.inf, sigma)

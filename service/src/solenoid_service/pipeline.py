@@ -41,7 +41,7 @@ from .calibration import Calibration, load_calibration
 from .config import EstimationConfig
 from .dsp import StreamingDemodulator
 from .errors import CalibrationError
-from .estimation import ALPHA_COPPER_PER_K, estimate_inductance, temperature_from_resistance
+from .estimation import ALPHA_COPPER_PER_K, estimate_inductance, inductance_std_h, temperature_from_resistance
 from .observer import EstimateBatch, make_estimator, update_batch
 
 log = logging.getLogger(__name__)
@@ -53,7 +53,7 @@ _SAT, _GAP, _IDC, _OOR = (int(StateFlags.ADC_SATURATED), int(StateFlags.AFTER_GA
                           int(StateFlags.OUT_OF_RANGE))
 _FAULT, _STALE, _PRED, _WARM, _VALID = (int(StateFlags.BOARD_FAULT), int(StateFlags.STALE), int(StateFlags.PREDICTED),
                                         int(StateFlags.WARMUP), int(StateFlags.VALID))
-_NOEST, _CALBAD = int(StateFlags.NO_ESTIMATE), int(StateFlags.CAL_UNUSABLE)
+_NOEST, _CALBAD, _LOWC = int(StateFlags.NO_ESTIMATE), int(StateFlags.CAL_UNUSABLE), int(StateFlags.LOW_CARRIER)
 _INVALIDATING = int(INVALIDATING)
 _DRIVE_WD, _WD_BIT = int(StateFlags.DRIVE_WATCHDOG), int(FaultCode.WATCHDOG_TIMEOUT.bit)
 # STATE v1 carries f32: a larger finite float64 would be infinity on the wire (and struct refuses it).
@@ -75,7 +75,9 @@ class BoardPipeline:
                  inductance_method: str = "impedance", force_estimator: str = "kalman", min_idc_a: float = 0.01,
                  measurement_noise_m: float = 10e-6, calibration_source: str = "INFO",
                  stroke_tolerance_m: float = EstimationConfig.stroke_tolerance_m,
-                 calibration_error: str | None = None) -> None:
+                 calibration_error: str | None = None,
+                 min_carrier_current_lsb: float = EstimationConfig.min_carrier_current_lsb,
+                 max_position_std_m: float = EstimationConfig.max_position_std_m) -> None:
         if (calibration is None) != (calibration_error is not None):
             raise ValueError("give either a calibration or the reason there is none (calibration_error)")
         tol = float(stroke_tolerance_m)
@@ -86,6 +88,15 @@ class BoardPipeline:
         self.calibration_source = calibration_source
         self.calibration_error = calibration_error
         self.stroke_tolerance_m = tol
+        floor_lsb, max_std = float(min_carrier_current_lsb), float(max_position_std_m)
+        if not 0.0 <= floor_lsb < math.inf:
+            raise ValueError(f"min_carrier_current_lsb must be finite and >= 0, got {min_carrier_current_lsb!r}")
+        if not 0.0 < max_std <= math.inf:
+            raise ValueError(f"max_position_std_m must be > 0, got {max_position_std_m!r}")
+        self.max_position_std_m = max_std
+        # The floor in amperes, from the board's own ADC scaling (INFO page 1): a few LSB of
+        # carrier is quantisation, not a measurement, whatever the residual says.
+        self.min_carrier_current_a = floor_lsb * abs(float(info.scaling.current_scale_a_per_lsb))
         self.fs_hz = float(fs_hz)
         self.f_carrier_hz = float(f_carrier_hz)
         self.method = inductance_method
@@ -126,6 +137,7 @@ class BoardPipeline:
         self._gap_flag_pending = False
         self._seq = 0
         self.last_valid_position_m: float | None = None
+        self.last_position_std_m = np.zeros(0)  # predicted sigma_x of the last batch (m), for tools
 
     # ------------------------------------------------------------------ main path
     def feed(self, first_index: int, v_codes: np.ndarray, i_codes: np.ndarray, *, after_gap: bool,
@@ -149,6 +161,10 @@ class BoardPipeline:
         if math.isfinite(r_last):
             self._r_last = r_last
         temp_c = self._temperature(est.resistance_ohm)
+        sigma_l = inductance_std_h(d, est.inductance_h, method=self.method, trend_order=self.demod.trend_order,
+                                   n_harmonics=self.demod.n_harmonics)
+        # not (>=): a NaN amplitude is no carrier either
+        low_carrier = ~(np.abs(d.i_ac_a) >= self.min_carrier_current_a)
 
         start = d.start_index.astype(np.int64)
         end = d.end_index.astype(np.int64)
@@ -183,8 +199,10 @@ class BoardPipeline:
         if self.calibration is None:
             e = _no_estimate(n)
             flags |= _CALBAD
+            self.last_position_std_m = np.full(n, np.nan)
         else:
-            e = self._estimate(d, est, satw, flags, report_index)
+            e = self._estimate(d, est, satw, flags, report_index, sigma_l, low_carrier)
+        flags[low_carrier] |= _LOWC
         numbers = _wire((e.position_m, e.velocity_m_s, e.force_ext_n, e.force_mag_n, est.inductance_h,
                          est.resistance_ohm, temp_c, d.i_dc_a, d.v_dc_v))
         finite = np.isfinite(numbers).all(axis=0)
@@ -206,14 +224,23 @@ class BoardPipeline:
         return [State(fl, (seq0 + k) & 0xFFFFFFFF, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc)
                 for k, (fl, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc) in enumerate(zip(*cols))]
 
-    def _estimate(self, d, est, satw: np.ndarray, flags: np.ndarray, report_index: np.ndarray) -> EstimateBatch:
-        """Position from inductance, then the force/motion estimator; sets OUT_OF_RANGE and WARMUP."""
+    def _estimate(self, d, est, satw: np.ndarray, flags: np.ndarray, report_index: np.ndarray,
+                  sigma_l: np.ndarray, low_carrier: np.ndarray) -> EstimateBatch:
+        """Position from inductance, then the force/motion estimator; sets OUT_OF_RANGE and WARMUP,
+        and adds to ``low_carrier`` (in place) the windows whose predicted position noise is too large."""
         pos = self.calibration.position.evaluate(est.inductance_h, d.i_dc_a)
         lvalid = np.asarray(est.valid, dtype=bool)
         in_range = np.asarray(pos.in_range, dtype=bool)
         flags[lvalid & ~in_range] |= _OOR
         x_meas = np.asarray(pos.position_m, dtype=np.float64)
-        measured = lvalid & in_range & ~satw & np.isfinite(x_meas)
+        # sigma_x = sigma_L / |dL/dx| (estimation module docstring). Only where the position is
+        # in range: elsewhere the slope is NaN and OUT_OF_RANGE already says why.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sigma_x = np.asarray(sigma_l, dtype=np.float64) / np.abs(np.asarray(pos.dl_dx_h_per_m, dtype=np.float64))
+        self.last_position_std_m = sigma_x
+        low_carrier |= in_range & ~(sigma_x <= self.max_position_std_m)
+        # A noisy window is kept out of the observer too: it would drag the state by the noise.
+        measured = lvalid & in_range & ~satw & np.isfinite(x_meas) & ~low_carrier
         t_meas = d.center_index / self.fs_hz
         e = update_batch(self.estimator, t_meas, x_meas, d.i_dc_a, measured,
                          report_index / self.fs_hz if self.predicts else None)
@@ -314,4 +341,6 @@ def make_pipeline(session) -> BoardPipeline:
                          inductance_method=cfg.estimation.inductance_method,
                          force_estimator=cfg.estimation.force_estimator, min_idc_a=cfg.estimation.min_idc_a,
                          measurement_noise_m=cfg.estimation.measurement_noise_m, calibration_source=source,
-                         stroke_tolerance_m=cfg.estimation.stroke_tolerance_m, calibration_error=error)
+                         stroke_tolerance_m=cfg.estimation.stroke_tolerance_m, calibration_error=error,
+                         min_carrier_current_lsb=cfg.estimation.min_carrier_current_lsb,
+                         max_position_std_m=cfg.estimation.max_position_std_m)
