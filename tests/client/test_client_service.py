@@ -260,7 +260,7 @@ def test_rejection_raises_with_the_services_reason(client, rig):
     assert err.reason == f"current_a: {lim + 0.5} outside [{-lim}, {lim}]"
     assert (err.board, err.command, err.reply["ok"]) == (BOARD, "current", False)
     with pytest.raises(sc.CommandRejected, match="stream rate"):
-        board.command("excitation", {"amplitude_v": 1.0, "frequency_hz": 3})
+        board.command("excitation", {"amplitude_v": 2.0, "frequency_hz": 3})
     n = len(rig.commands(4242, SetDrive))
     with pytest.raises(sc.InvalidArgument, match="must be finite"):   # refused before anything is sent
         board.set_current(float("nan"))

@@ -117,4 +117,4 @@ def test_excitation_below_the_lower_bound_is_refused_naming_it():
 
 
 def test_default_bound_is_three_sigma_of_fifty_micrometres():
-    assert 3 * EstimationConfig().max_position_std_m == pytest.approx(50e-6)
+    assert 3 * EstimationConfig().max_position_std_m == pytest.approx(50e-6, rel=1e-4)

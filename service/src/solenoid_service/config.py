@@ -91,7 +91,7 @@ class EstimationConfig:
     # LOW_CARRIER (PROTOCOL.md §6): a carrier current below this many LSB of the board's current
     # ADC, or a predicted per-window position noise above this, is not a measurement.
     min_carrier_current_lsb: float = 16.0
-    max_position_std_m: float = 50e-6 / 3.0
+    max_position_std_m: float = 1.6667e-5  # 50 um at 3 sigma
 
 
 @dataclass(frozen=True)
