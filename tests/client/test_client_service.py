@@ -257,7 +257,8 @@ def test_rejection_raises_with_the_services_reason(client, rig):
         board.set_current(lim + 0.5)
     err = ei.value
     assert not isinstance(err, sc.UnknownBoardError) and isinstance(err, ValueError)
-    assert err.reason == f"current_a: {lim + 0.5} outside [{-lim}, {lim}]"
+    assert err.reason == f"current_a: {lim + 0.5} outside [{-lim}, {lim}] (limits.current_a_max)"
+    assert err.code == "out_of_range"
     assert (err.board, err.command, err.reply["ok"]) == (BOARD, "current", False)
     with pytest.raises(sc.CommandRejected, match="stream rate"):
         board.command("excitation", {"amplitude_v": 2.0, "frequency_hz": 3})

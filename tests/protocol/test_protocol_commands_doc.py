@@ -60,10 +60,12 @@ def test_documented_example_body_is_accepted(verb):
 
 def test_quoted_defaults_are_the_configs():
     lim, keep = config.LimitsConfig(), config.KeepaliveConfig()
-    for name, unit in (("current_a_max", "A"), ("force_n_max", "N"), ("voltage_v_max", "V"),
-                       ("excitation_v_max", "V")):
+    for name, unit in (("current_a_max", "A"), ("force_n_max", "N"), ("voltage_v_max", "V")):
         text = f"{name}]` (`[limits]`, {getattr(lim, name):g} {unit})"
         assert text in SECTION, text
+    text = (f"`[min_excitation_v, excitation_v_max]` (`[limits]`, {lim.min_excitation_v:g} V and "
+            f"{lim.excitation_v_max:g} V")
+    assert text in SECTION, text
     assert f"board_watchdog_ms`, {keep.board_watchdog_ms} ms" in SECTION
     assert f"every `period_s` ({keep.period_s:g} s)" in SECTION
     assert f"`controller_timeout_s` ({keep.controller_timeout_s:g} s)" in SECTION

@@ -119,7 +119,7 @@ def test_board_limits_tighter_than_the_config_apply():
 def test_state_rules():
     fault = CommandContext(**{**BOARD.__dict__, "board_state": int(BoardState.FAULT)})
     assert rejected("current", {"current_a": 0.1}, fault).reason == "not_allowed_in_state"
-    assert rejected("excitation", {"amplitude_v": 1.0}, fault).reason == "not_allowed_in_state"
+    assert rejected("excitation", {"amplitude_v": 2.0}, fault).reason == "not_allowed_in_state"
     assert build_commands("off", {}, LIM, fault) == [SetDrive(int(DriveMode.OFF), 0.0, 0.0)]
     booting = CommandContext(**{**BOARD.__dict__, "board_state": int(BoardState.BOOTING)})
     assert rejected("off", {}, booting).reason == "not_allowed_in_state"

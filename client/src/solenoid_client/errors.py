@@ -47,7 +47,11 @@ class CommandRejected(ClientError, ValueError):
     command : str
         The command verb, e.g. ``"current"``.
     reason : str
-        The service's ``error`` text, verbatim (e.g. ``"current_a: 0.9 outside [-0.4, 0.4]"``).
+        The service's ``error`` text, verbatim (e.g. ``"current_a: 0.9 outside [-0.4, 0.4]
+        (limits.current_a_max)"``): for people.
+    code : str or None
+        The service's machine-readable ``reason`` code (e.g. ``"out_of_range"``; PROTOCOL.md 4.5,
+        "Command handling in the service"): for programs. None from a service too old to send one.
     reply : dict
         The service's whole JSON reply.
     """
@@ -58,6 +62,8 @@ class CommandRejected(ClientError, ValueError):
         self.command = command
         self.reason = reason
         self.reply = reply if reply is not None else {}
+        code = self.reply.get("reason")
+        self.code: str | None = code if isinstance(code, str) and code else None
 
 
 class UnknownBoardError(CommandRejected, LookupError):

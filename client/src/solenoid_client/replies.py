@@ -18,8 +18,10 @@ from solenoid_protocol.payloads import COMMAND_VERBS, decode_json, encode_json
 
 from .errors import CommandRejected, InvalidArgument, UnknownBoardError
 
-# The service says so in exactly these words (daemon.py, _command and _info); it is the one reason
-# a caller wants to tell apart from the others, so it gets its own exception.
+# The one refusal a caller wants to tell apart from the others gets its own exception. The service
+# names it by its reason code; a service from before reason codes only in these words (its _info
+# reply still has no code).
+UNKNOWN_BOARD_CODE = "unknown_board"
 UNKNOWN_BOARD_PREFIX = "unknown board"
 
 
@@ -61,7 +63,9 @@ def rejection(board: str, verb: str, obj: Mapping[str, Any]) -> CommandRejected:
     reason = obj.get("error")
     if not isinstance(reason, str) or not reason:
         reason = f"rejected without a reason: {dict(obj)}"
-    cls = UnknownBoardError if reason.startswith(UNKNOWN_BOARD_PREFIX) else CommandRejected
+    code = obj.get("reason")
+    unknown = code == UNKNOWN_BOARD_CODE if isinstance(code, str) else reason.startswith(UNKNOWN_BOARD_PREFIX)
+    cls = UnknownBoardError if unknown else CommandRejected
     return cls(board, verb, reason, dict(obj))
 
 
