@@ -19,7 +19,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from ._jit import njit
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(6)
 GL_NODES = 0.5 * (_GL_X + 1.0)

@@ -43,12 +43,12 @@ from pathlib import Path
 from typing import Any, Union
 
 import numpy as np
-from numba import njit
 from scipy.optimize import least_squares
 from scipy.spatial import Delaunay
 
 from solenoid_protocol.codec import CAL_MODEL_QUADRATIC, InfoCalibration
 
+from ._jit import compiled_ready, njit
 from .errors import CalibrationError
 from .estimation import ALPHA_COPPER_PER_K
 
@@ -471,10 +471,25 @@ def warm_up() -> None:
     _surface_evaluate(c, c, np.zeros(1), np.zeros(1), k, np.empty(1), np.empty(1, dtype=np.bool_), np.empty(1))
 
 
+def _horner2_np(coef: np.ndarray, s: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """:func:`_horner2` on arrays, in the same order of operations (so equal to it to rounding): the
+    path used while the service's kernels compile in the background (:mod:`._jit`)."""
+    n_p, n_q = coef.shape
+    acc = np.zeros(np.broadcast_shapes(np.shape(s), np.shape(u)))
+    for p in range(n_p - 1, -1, -1):
+        col = np.zeros_like(acc)
+        for q in range(n_q - 1, -1, -1):
+            col = col * u + coef[p, q]
+        acc = acc * s + col
+    return acc
+
+
 def _poly2(coef: np.ndarray, s, u) -> np.ndarray:
     """``sum_{p, q} coef[p, q] s**p u**q`` for broadcastable ``s``, ``u`` (compiled: the pipeline calls
     this once per frame, where numpy's per-operation overhead would dominate a handful of values)."""
     sb, ub = np.broadcast_arrays(np.asarray(s, dtype=np.float64), np.asarray(u, dtype=np.float64))
+    if not compiled_ready():
+        return _horner2_np(coef, sb, ub)
     out = np.empty(sb.shape)
     # copies: writable and contiguous whatever came in (one compiled specialisation)
     _poly2_flat(coef, np.array(sb, dtype=np.float64).ravel(), np.array(ub, dtype=np.float64).ravel(), out.reshape(-1))
@@ -637,14 +652,28 @@ class SurfaceCalibration:
         return np.where(self._inside(position_m, i_dc_a), d, np.nan)
 
     def evaluate(self, inductance_h, i_dc_a=None) -> PositionEstimate:
-        """Position, range flag and ``dL/dx`` from inductance and current in one call (compiled)."""
+        """Position, range flag and ``dL/dx`` from inductance and current in one call (compiled, or numpy
+        while the service's kernels are not ready)."""
         lh, cur = np.broadcast_arrays(np.asarray(inductance_h, dtype=np.float64),
                                       np.asarray(0.0 if i_dc_a is None else i_dc_a, dtype=np.float64))
         shape = lh.shape
         lh, cur = np.array(lh, dtype=np.float64).ravel(), np.array(cur, dtype=np.float64).ravel()
-        x, ok, d = np.empty(lh.size), np.empty(lh.size, dtype=np.bool_), np.empty(lh.size)
-        _surface_evaluate(self.position_coef, self._dl1, lh, cur, self._consts, x, ok, d)
+        if compiled_ready():
+            x, ok, d = np.empty(lh.size), np.empty(lh.size, dtype=np.bool_), np.empty(lh.size)
+            _surface_evaluate(self.position_coef, self._dl1, lh, cur, self._consts, x, ok, d)
+        else:
+            x, ok, d = self._evaluate_np(lh, cur)
         return PositionEstimate(x.reshape(shape), ok.reshape(shape), d.reshape(shape))
+
+    def _evaluate_np(self, lh: np.ndarray, cur: np.ndarray):
+        """:func:`_surface_evaluate` in numpy, operation for operation (while the kernels compile)."""
+        k = self._consts
+        u = (cur / k[4]) ** 2
+        x = _horner2_np(self.position_coef, (lh - k[0]) / k[1], u)
+        with np.errstate(invalid="ignore"):
+            ok = (k[6] <= x) & (x <= k[7]) & (np.abs(cur) <= k[5])  # False for NaN
+            d = _horner2_np(self._dl1, (x - k[2]) / k[3], u) / k[3]
+        return np.where(ok, x, np.nan), ok, np.where(ok, d, np.nan)
 
 
 PositionModel = Union[QuadraticCalibration, TableCalibration, SurfaceCalibration]

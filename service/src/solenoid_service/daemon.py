@@ -40,7 +40,7 @@ import can
 from solenoid_protocol import SetDrive, encode
 from solenoid_protocol.payloads import encode_state
 
-from . import __version__
+from . import __version__, _jit
 from .canbus import Drainer, echoes_own_sends, make_drainer, make_message, open_bus, selectable_fd
 from .command_queue import CONFIG, DRIVE, CommandQueue
 from .commands import CommandContext, build_commands, parse_payload
@@ -212,18 +212,11 @@ class Service:
 
         import zenoh
 
-        # Compile (first run) or load the compiled kernels before any frame can wait on them: the
-        # observer's, and the surface position model's (any board may have a surface calibration file).
-        from .calibration import warm_up as warm_up_calibration
-
-        t0 = time.monotonic()
-        warm_up_calibration()
-        if self.cfg.estimation.force_estimator == "kalman":
-            from ._kf_kernel import warm_up
-
-            warm_up()
-        if time.monotonic() - t0 > 1.0:
-            log.info("estimator kernels compiled in %.1f s (cached for later starts)", time.monotonic() - t0)
+        # No compile on the critical path: estimates come from the Python reference code until the
+        # kernels (the observer's, the surface model's) are compiled or loaded in the background;
+        # then every board switches to them. A cold compile takes ~12 s idle, a minute on a busy
+        # host; a read-only file system may leave no place to cache them at all (see _jit).
+        _jit.start_background(kalman=self.cfg.estimation.force_estimator == "kalman")
         self._started_ns = time.time_ns()
         ru = resource.getrusage(resource.RUSAGE_SELF)
         self._cpu_mark = (ru.ru_utime + ru.ru_stime, time.monotonic())
@@ -765,6 +758,7 @@ class Service:
                "sessions": {"pending": self.proc.pending_sessions(),
                             "expired": sum(st.expired_sessions for st in self.channel_stats),
                             "unclaimed_frames": sum(st.unclaimed_frames for st in self.channel_stats)},
+               "kernels": _jit.kernel_state(),
                "boards": boards}
         self.zio.publish_service_health(svc)
         self.notifier.status(self._status_text(rate))

@@ -27,6 +27,7 @@ from typing import Protocol
 import numpy as np
 from scipy.linalg import expm
 
+from ._jit import compiled_ready
 from .calibration import Calibration, QuadraticCalibration, SurfaceCalibration
 from .errors import ConfigError
 
@@ -561,12 +562,15 @@ class EstimateBatch:
 def update_batch(estimator, t_s, x_meas_m, i_dc_a, valid, t_report_s=None) -> EstimateBatch:
     """``estimator.update`` for each element, as arrays; the Kalman filter's compiled path when it can.
 
-    Same results as calling ``update`` in a loop (the compiled loop is tested against it).
+    Same results as calling ``update`` in a loop (the compiled loop is tested against it), which is
+    also the path taken while the service's kernels are still compiling.
     """
     t_s = np.asarray(t_s, dtype=np.float64)
     n = t_s.shape[0]
     t_rep = None if t_report_s is None else np.asarray(t_report_s, dtype=np.float64)
-    if isinstance(estimator, KalmanEstimator) and estimator.compiled_ok:
+    # compiled_ready(): False only while the daemon's kernels compile in the background (._jit); the
+    # estimator's state lives in Python either way, so a board switches paths between two batches.
+    if isinstance(estimator, KalmanEstimator) and estimator.compiled_ok and compiled_ready():
         return estimator._update_batch_compiled(t_s, np.asarray(x_meas_m, dtype=np.float64),
                                                 np.asarray(i_dc_a, dtype=np.float64),
                                                 np.asarray(valid, dtype=np.bool_),

@@ -1,0 +1,343 @@
+"""Where numba may cache, and when the service switches to its compiled kernels.
+
+The service's numba kernels (:mod:`._kf_kernel`, the surface model in :mod:`.calibration`) take
+their decorator from here, so that one decision is made once, before numba compiles anything:
+
+* **The cache directory** (:func:`cache_status`), the first writable one of ``NUMBA_CACHE_DIR``,
+  systemd's ``$CACHE_DIRECTORY`` (``CacheDirectory=``), ``$XDG_CACHE_HOME`` or
+  ``~/.cache``/``solenoid-service/numba``, and a private directory under the temp dir (owned by
+  this user, mode 0700: a cache another user could write to would be code they run as us). None
+  writable (a read-only tree, ``HOME=/nonexistent``): caching is off, and one WARNING says so and
+  what it costs, instead of numba's ``RuntimeError: cannot cache function ...: no locator
+  available`` at import (numba tests every locator for writability and raises when none is).
+  numba reads the directory from ``numba.core.config.CACHE_DIR`` when each decorator runs, so it
+  is set there before the kernels' modules define them.
+* **A seed** (``SOLENOID_NUMBA_SEED_DIR``, read-only): a cache made ahead of time, e.g. when an
+  image is built, copied into the writable cache directory when that holds no index yet. numba
+  keys a cache entry on the source file's directory (the sub-folder name), its content hash and
+  the function's line, signature and target CPU, so a seed made from the same installed files on
+  the same kind of machine loads as is.
+* **No compile on the critical path** (:func:`start_background`): the daemon starts estimating at
+  once on the Python reference implementations (equal to the kernels to ~1e-9, tested) and each
+  call site switches to a kernel once :func:`compiled_ready` says so. Compiling is done
+  preferably in a *subprocess* that fills the writable cache, after which this process only
+  loads it (~0.2 s): compiling holds the GIL for tens of seconds of CPU on a busy host, which in
+  a thread would stall the ingest thread's every pass, while a (niced) subprocess runs on the
+  other core and leaves this interpreter alone. Without a writable cache a subprocess's work is
+  lost, so a background *thread* compiles in process instead (the switch interval the daemon
+  sets keeps the ingest thread's waits at about a millisecond).
+
+Library users (tests, the calibration tool, benchmarks) never call :func:`start_background`:
+for them the kernels compile on first use, as before.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import stat
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+log = logging.getLogger("solenoid_service")
+
+__all__ = ["njit", "cache_status", "CacheStatus", "compiled_ready", "kernel_state", "start_background",
+           "stop_background", "warm_up_all", "SEED_ENV"]
+
+SEED_ENV = "SOLENOID_NUMBA_SEED_DIR"
+APP_SUBDIR = Path("solenoid-service") / "numba"
+
+# Kernel states reported in health: "python" (reference paths, nothing compiling), "compiling",
+# "compiled". "failed" when the compile raised (the Python paths stay; the error is logged).
+PYTHON, COMPILING, COMPILED, FAILED = "python", "compiling", "compiled", "failed"
+
+
+@dataclass(frozen=True)
+class CacheStatus:
+    """The decision :func:`cache_status` made (once per process)."""
+
+    cache_dir: str | None   # None: caching off
+    source: str             # which candidate won ("NUMBA_CACHE_DIR", "CACHE_DIRECTORY", ...), or "none"
+    seeded_from: str | None  # the seed copied in at start, if any
+    rejected: tuple[str, ...]  # candidates tried and why they were refused (for the log line)
+
+    @property
+    def enabled(self) -> bool:
+        return self.cache_dir is not None
+
+
+def _writable_dir(path: Path, *, private: bool = False) -> str | None:
+    """Why ``path`` cannot hold the cache (None: it can; made if missing)."""
+    try:
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = path.lstat()
+        if not stat.S_ISDIR(st.st_mode):
+            return "not a directory"
+        if private and (st.st_uid != os.geteuid() or st.st_mode & 0o022):
+            return "not owned by this user or writable by others"
+        # The same probe numba's locators make: creating a file, not os.access (which ignores a
+        # read-only mount for root and ACLs for everyone).
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError as err:
+        return err.strerror or str(err)
+    return None
+
+
+def _candidates(env: dict) -> list[tuple[str, Path, bool]]:
+    out: list[tuple[str, Path, bool]] = []
+    if env.get("NUMBA_CACHE_DIR"):
+        out.append(("NUMBA_CACHE_DIR", Path(env["NUMBA_CACHE_DIR"]), False))
+    if env.get("CACHE_DIRECTORY"):  # systemd: CacheDirectory= (the first if several, ':'-separated)
+        out.append(("CACHE_DIRECTORY", Path(env["CACHE_DIRECTORY"].split(":")[0]) / "numba", False))
+    xdg = env.get("XDG_CACHE_HOME")
+    if xdg and os.path.isabs(xdg):
+        out.append(("XDG_CACHE_HOME", Path(xdg) / APP_SUBDIR, False))
+    home = env.get("HOME")
+    if home and os.path.isabs(home):
+        out.append(("HOME", Path(home) / ".cache" / APP_SUBDIR, False))
+    tmp = env.get("TMPDIR") or tempfile.gettempdir()
+    out.append(("temp dir", Path(tmp) / f"solenoid-service-numba-{os.geteuid()}", True))
+    return out
+
+
+def _has_index(path: Path) -> bool:
+    return any(path.rglob("*.nbi"))
+
+
+def _seed(cache_dir: Path, seed: Path) -> bool:
+    """Copy a seed cache into an empty cache dir; False (and a log line) when it cannot."""
+    if not seed.is_dir() or _has_index(cache_dir):
+        return False
+    try:
+        shutil.copytree(seed, cache_dir, dirs_exist_ok=True)
+    except (OSError, shutil.Error) as err:
+        log.warning("numba seed cache %s not copied to %s: %s", seed, cache_dir, err)
+        return False
+    return True
+
+
+def decide(env: dict | None = None) -> CacheStatus:
+    """Pick the cache directory from ``env`` (default ``os.environ``) and copy a seed into it.
+
+    Pure apart from the file system probes; :func:`cache_status` calls it once and applies it.
+    """
+    env = os.environ if env is None else env
+    rejected = []
+    for source, path, private in _candidates(env):
+        why = _writable_dir(path, private=private)
+        if why is None:
+            seed = env.get(SEED_ENV)
+            seeded = seed if seed and _seed(path, Path(seed)) else None
+            return CacheStatus(str(path), source, seeded, tuple(rejected))
+        rejected.append(f"{source}={path}: {why}")
+    return CacheStatus(None, "none", None, tuple(rejected))
+
+
+_status: CacheStatus | None = None
+_status_lock = threading.Lock()
+
+
+def cache_status() -> CacheStatus:
+    """The process's cache decision, made (and handed to numba) on the first call."""
+    global _status
+    with _status_lock:
+        if _status is None:
+            st = decide()
+            from numba.core import config
+
+            if st.enabled:
+                # Read by numba's UserProvidedCacheLocator when each @njit(cache=True) runs.
+                config.CACHE_DIR = st.cache_dir
+                log.debug("numba cache: %s (%s)%s", st.cache_dir, st.source,
+                          f", seeded from {st.seeded_from}" if st.seeded_from else "")
+            else:
+                log.warning("numba cache disabled: no writable cache directory (%s); every start compiles "
+                            "the estimator kernels again (~10-60 s of CPU; estimates meanwhile come from the "
+                            "slower Python reference code). Set NUMBA_CACHE_DIR to a writable directory.",
+                            "; ".join(st.rejected))
+            _status = st
+        return _status
+
+
+def njit(*args, **kwargs):
+    """``numba.njit`` with ``cache=`` honoured only where :func:`cache_status` found a writable place."""
+    import numba
+
+    if kwargs.get("cache"):
+        kwargs["cache"] = cache_status().enabled
+    return numba.njit(*args, **kwargs)
+
+
+# ----------------------------------------------------------------------------- the switch
+_state = PYTHON
+_deferred = False          # True once the daemon asked for background compilation
+_state_lock = threading.Lock()
+_worker: threading.Thread | None = None
+_child: subprocess.Popen | None = None
+_stop = threading.Event()
+_detail: dict = {}
+
+
+def compiled_ready() -> bool:
+    """May a call site use the compiled kernels now? Always, unless the daemon deferred them.
+
+    Read on every call, without a lock: a plain attribute read is atomic and the flag only ever
+    goes from False to True.
+    """
+    return not _deferred or _state == COMPILED
+
+
+def kernel_state() -> dict:
+    """For the service's health: ``{"state", "cache_dir", ...}``."""
+    st = cache_status()
+    with _state_lock:
+        return {"state": _state if _deferred else (COMPILED if _state == COMPILED else PYTHON),
+                "cache_dir": st.cache_dir, **_detail}
+
+
+def warm_up_all(kalman: bool = True) -> None:
+    """Compile (or load from the cache) every kernel the service uses, in this process."""
+    from . import calibration
+
+    calibration.warm_up()
+    if kalman:
+        from . import _kf_kernel
+
+        _kf_kernel.warm_up()
+
+
+def _set(state: str, **detail) -> None:
+    global _state
+    with _state_lock:
+        _state = state
+        _detail.update(detail)
+
+
+def _child_env(cache_dir: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
+    env["NUMBA_CACHE_DIR"] = cache_dir
+    env["_SOLENOID_JIT_CHILD"] = "1"  # exit when this process goes (see _watch_parent)
+    # The child must import the very files this process runs (numba's cache keys on their path).
+    pkg_root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join([pkg_root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
+def _compile_in_child(cache_dir: str, kalman: bool) -> bool:
+    global _child
+    args = [sys.executable, "-m", "solenoid_service._jit", "--warm"] + ([] if kalman else ["--no-kalman"])
+    try:
+        with _state_lock:
+            if _stop.is_set():
+                return False
+            _child = subprocess.Popen(args, env=_child_env(cache_dir), stdin=subprocess.PIPE,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        _, err = _child.communicate()
+    except OSError as exc:
+        log.warning("could not start the kernel compiler process (%s); compiling in a thread", exc)
+        return False
+    rc = _child.returncode
+    if rc != 0 and not _stop.is_set():
+        tail = err.decode(errors="replace").strip().splitlines()[-1:] or ["?"]
+        log.warning("kernel compiler process exited with %s (%s); compiling in a thread", rc, tail[0])
+    return rc == 0
+
+
+def _background(kalman: bool, on_done: Callable[[str], None] | None) -> None:
+    t0 = time.monotonic()
+    st = cache_status()
+    try:
+        how = "thread"
+        if st.enabled and _compile_in_child(st.cache_dir, kalman):
+            how = "subprocess"
+        if _stop.is_set():
+            return
+        t1 = time.monotonic()
+        warm_up_all(kalman)  # after the child: a cache load; else the compile itself
+        _set(COMPILED, compiled_in=how, ready_after_s=round(time.monotonic() - t0, 3),
+             loaded_in_s=round(time.monotonic() - t1, 3))
+        log.info("estimator kernels ready after %.1f s (%s%s); boards switch to them now",
+                 time.monotonic() - t0, "compiled in a subprocess, " if how == "subprocess" else "compiled in process, ",
+                 f"cached in {st.cache_dir}" if st.enabled else "not cached")
+    except Exception as err:  # noqa: BLE001 - the Python paths keep working; say why the kernels did not come
+        _set(FAILED, error=f"{type(err).__name__}: {err}")
+        log.exception("estimator kernels failed to compile; staying on the Python reference code")
+    if on_done is not None:
+        on_done(_state)
+
+
+def start_background(*, kalman: bool = True, on_done: Callable[[str], None] | None = None) -> None:
+    """Use the Python paths from now on until the kernels are ready, compiled in the background.
+
+    Idempotent: a second call (a second service in one process) shares the first's work.
+    """
+    global _deferred, _worker, _state
+    cache_status()
+    with _state_lock:
+        if _worker is not None or _state == COMPILED:
+            return
+        _deferred = True
+        _stop.clear()
+        _state = COMPILING
+        _worker = threading.Thread(target=_background, args=(kalman, on_done), name="kernel-compile", daemon=True)
+    _worker.start()
+
+
+def stop_background(timeout_s: float = 0.5) -> None:
+    """Stop a compiler subprocess this process started (the in-process thread is a daemon)."""
+    _stop.set()
+    with _state_lock:
+        child = _child
+    if child is not None and child.poll() is None:
+        child.terminate()
+        try:
+            child.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            child.kill()
+
+
+def _watch_parent() -> None:
+    """In the compiler child: exit when the parent goes (its end of our stdin closes)."""
+    try:
+        sys.stdin.buffer.read()
+    except (OSError, ValueError):
+        pass
+    os._exit(3)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m solenoid_service._jit --warm``: fill the cache (the service's child; image builds)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m solenoid_service._jit", description=main.__doc__)
+    ap.add_argument("--warm", action="store_true", help="compile every kernel into the cache, then exit")
+    ap.add_argument("--no-kalman", action="store_true", help="not the Kalman filter's kernel")
+    ns = ap.parse_args(argv)
+    if not ns.warm:
+        ap.print_help()
+        return 2
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    if not sys.stdin.isatty() and os.environ.get("_SOLENOID_JIT_CHILD") == "1":
+        threading.Thread(target=_watch_parent, daemon=True).start()
+    try:
+        os.nice(10)  # leave the CPU to the service that is estimating meanwhile
+    except OSError:  # refused (systemd's SystemCallFilter=~@resources): compile at normal priority
+        pass
+    st = cache_status()
+    t0 = time.monotonic()
+    warm_up_all(not ns.no_kalman)
+    print(f"kernels ready in {time.monotonic() - t0:.1f} s; cache {st.cache_dir or 'disabled'}", file=sys.stderr)
+    return 0 if st.enabled else 1
+
+
+if __name__ == "__main__":
+    # Through the package's module, not this __main__ copy: one cache decision per process.
+    from solenoid_service._jit import main as _main
+
+    sys.exit(_main())
