@@ -43,15 +43,25 @@ def _blocked(tmp_path: Path) -> Path:
     return f / "sub"
 
 
-def test_no_writable_place_turns_caching_off_and_says_why(tmp_path):
+@pytest.fixture(autouse=True)
+def _no_shm(tmp_path, monkeypatch):
+    """This host's /dev/shm is writable: the decision tests do without it (a missing dir is skipped)."""
+    monkeypatch.setattr(_jit, "SHM_DIR", str(tmp_path / "no-shm"))
+
+
+def test_no_writable_place_turns_caching_off_and_says_why(tmp_path, monkeypatch):
     b = _blocked(tmp_path)
+    shm = tmp_path / "shm"
+    shm.mkdir()
+    (shm / f"solenoid-service-numba-{os.geteuid()}").write_text("")  # the name taken by a file
+    monkeypatch.setattr(_jit, "SHM_DIR", str(shm))
     env = {"NUMBA_CACHE_DIR": str(b / "n"), "CACHE_DIRECTORY": str(b / "c"), "XDG_CACHE_HOME": str(b / "x"),
            "HOME": str(b / "h"), "TMPDIR": str(b / "t")}
     st = _jit.decide(env)
     assert not st.enabled and st.cache_dir is None
     assert [r.split("=")[0] for r in st.rejected] == ["NUMBA_CACHE_DIR", "CACHE_DIRECTORY", "XDG_CACHE_HOME",
-                                                      "HOME", "temp dir"]
-    assert all("Not a directory" in r for r in st.rejected), st.rejected
+                                                      "HOME", "temp dir", "/dev/shm"]
+    assert all("Not a directory" in r for r in st.rejected[:-1]) and "File exists" in st.rejected[-1], st.rejected
 
 
 def test_candidates_in_order(tmp_path):
@@ -185,14 +195,17 @@ def test_seed_made_from_the_same_files_loads_without_compiling(tmp_path):
 # ------------------------------------------------------------------ the real service, read-only
 def _read_only_mounts(root: Path, writable: Path | None) -> list[str]:
     """A command prefix: a private mount namespace where ``root`` is a read-only bind of itself
-    (EROFS for root too, which writes through any permission bit) and ``writable``, if given, is
+    (EROFS for root too, which writes through any permission bit), /dev/shm a fresh tmpfs, and
+    ``writable``, if given, is
     bound onto ``<root>/var/cache/solenoid-service`` the way systemd provides ``CacheDirectory=``.
     The mounts vanish with the process; nothing is mounted outside it. Needs CAP_SYS_ADMIN in the
     test's namespace, which tools/in-netns gives (root, or a user namespace mapped to root)."""
     unshare = shutil.which("unshare")
     if unshare is None:
         pytest.skip("unshare (util-linux) not found")
-    script = 'set -e; mount --bind "$R" "$R"; mount -o remount,bind,ro "$R" "$R"; '
+    # A private /dev/shm (Zenoh needs it writable) where the cache's last fallback name is taken.
+    script = ('set -e; mount --bind "$R" "$R"; mount -o remount,bind,ro "$R" "$R"; '
+              'mount -t tmpfs -o size=64m,mode=1777 tmpfs /dev/shm; : > "/dev/shm/solenoid-service-numba-$(id -u)"; ')
     if writable is not None:
         script += 'mount --bind "$W" "$R/var/cache/solenoid-service"; '
     script += 'exec "$@"'
@@ -280,7 +293,8 @@ def test_read_only_without_any_cache_estimates_within_10_s(scratch_root, tmp_pat
         assert col.wait(lambda c: sum(1 for _, _, s in c.states if s.valid) > 100, 30), out
         assert col.wait(lambda c: bool(health), 10), out
         k = health[-1]["kernels"]
-        assert k["cache_dir"] is None and k["state"] in ("compiling", "compiled"), k
+        # nothing to cache in: no compile at all (one in process would stall the service)
+        assert k["cache_dir"] is None and k["state"] == "python", k
         assert svc.p.poll() is None, out
         out = svc.output()
         lines = [ln for ln in out.splitlines() if "numba cache disabled" in ln]

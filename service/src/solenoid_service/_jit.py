@@ -5,8 +5,9 @@ their decorator from here, so that one decision is made once, before numba compi
 
 * **The cache directory** (:func:`cache_status`), the first writable one of ``NUMBA_CACHE_DIR``,
   systemd's ``$CACHE_DIRECTORY`` (``CacheDirectory=``), ``$XDG_CACHE_HOME`` or
-  ``~/.cache``/``solenoid-service/numba``, and a private directory under the temp dir (owned by
-  this user, mode 0700: a cache another user could write to would be code they run as us). None
+  ``~/.cache``/``solenoid-service/numba``, and a private directory under the temp dir, then under
+  ``/dev/shm`` (owned by this user, mode 0700: a cache another user could write to would be code
+  they run as us). None
   writable (a read-only tree, ``HOME=/nonexistent``): caching is off, and one WARNING says so and
   what it costs, instead of numba's ``RuntimeError: cannot cache function ...: no locator
   available`` at import (numba tests every locator for writability and raises when none is).
@@ -22,10 +23,13 @@ their decorator from here, so that one decision is made once, before numba compi
   call site switches to a kernel once :func:`compiled_ready` says so. Compiling is done
   preferably in a *subprocess* that fills the writable cache, after which this process only
   loads it (~0.2 s): compiling holds the GIL for tens of seconds of CPU on a busy host, which in
-  a thread would stall the ingest thread's every pass, while a (niced) subprocess runs on the
-  other core and leaves this interpreter alone. Without a writable cache a subprocess's work is
-  lost, so a background *thread* compiles in process instead (the switch interval the daemon
-  sets keeps the ingest thread's waits at about a millisecond).
+  a thread starves the service's own threads, while a (niced) subprocess runs on the other core
+  and leaves this interpreter alone. Without a writable cache a subprocess's work is lost, and a
+  background thread was tried and measured: on the 2-core CI box the board went offline again
+  and again and its drive watchdog tripped (keep-alives late) for the ~40 s the compile took. So
+  with no writable cache the service stays on the Python reference paths for that run (health
+  says ``"python"``), and so it does when the compiler subprocess fails (logged with its last
+  line of stderr).
 
 Library users (tests, the calibration tool, benchmarks) never call :func:`start_background`:
 for them the kernels compile on first use, as before.
@@ -52,6 +56,7 @@ __all__ = ["njit", "cache_status", "CacheStatus", "compiled_ready", "kernel_stat
 
 SEED_ENV = "SOLENOID_NUMBA_SEED_DIR"
 APP_SUBDIR = Path("solenoid-service") / "numba"
+SHM_DIR = "/dev/shm"
 
 # Kernel states reported in health: "python" (reference paths, nothing compiling), "compiling",
 # "compiled". "failed" when the compile raised (the Python paths stay; the error is logged).
@@ -103,6 +108,10 @@ def _candidates(env: dict) -> list[tuple[str, Path, bool]]:
         out.append(("HOME", Path(home) / ".cache" / APP_SUBDIR, False))
     tmp = env.get("TMPDIR") or tempfile.gettempdir()
     out.append(("temp dir", Path(tmp) / f"solenoid-service-numba-{os.geteuid()}", True))
+    # A read-only root (docker's read_only: true, no tmpfs) usually still has this tmpfs.
+    shm = Path(SHM_DIR)
+    if shm.is_dir():
+        out.append(("/dev/shm", shm / f"solenoid-service-numba-{os.geteuid()}", True))
     return out
 
 
@@ -157,10 +166,10 @@ def cache_status() -> CacheStatus:
                 log.debug("numba cache: %s (%s)%s", st.cache_dir, st.source,
                           f", seeded from {st.seeded_from}" if st.seeded_from else "")
             else:
-                log.warning("numba cache disabled: no writable cache directory (%s); every start compiles "
-                            "the estimator kernels again (~10-60 s of CPU; estimates meanwhile come from the "
-                            "slower Python reference code). Set NUMBA_CACHE_DIR to a writable directory.",
-                            "; ".join(st.rejected))
+                log.warning("numba cache disabled: no writable cache directory (%s); the service runs on its "
+                            "Python reference code (same estimates, ~30 us more CPU per estimate per board) "
+                            "rather than stall ~10-60 s compiling on every start. Set NUMBA_CACHE_DIR to a "
+                            "writable directory.", "; ".join(st.rejected))
             _status = st
         return _status
 
@@ -238,33 +247,42 @@ def _compile_in_child(cache_dir: str, kalman: bool) -> bool:
                 return False
             _child = subprocess.Popen(args, env=_child_env(cache_dir), stdin=subprocess.PIPE,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        _, err = _child.communicate()
+        # Not communicate(): it would close the child's stdin, its sign that this process is gone.
+        err = _child.stderr.read()
+        _child.wait()
+        _child.stdin.close()
     except OSError as exc:
-        log.warning("could not start the kernel compiler process (%s); compiling in a thread", exc)
+        log.warning("could not start the kernel compiler process (%s); staying on the Python reference code", exc)
         return False
     rc = _child.returncode
     if rc != 0 and not _stop.is_set():
         tail = err.decode(errors="replace").strip().splitlines()[-1:] or ["?"]
-        log.warning("kernel compiler process exited with %s (%s); compiling in a thread", rc, tail[0])
+        log.warning("kernel compiler process exited with %s (%s); staying on the Python reference code", rc,
+                    tail[0])
     return rc == 0
 
 
 def _background(kalman: bool, on_done: Callable[[str], None] | None) -> None:
     t0 = time.monotonic()
     st = cache_status()
+    if not st.enabled:
+        # Nowhere to cache: a subprocess's work would be lost, and compiling here stalls the
+        # service (see the module docstring). The Python reference paths stay for this run.
+        _set(PYTHON, reason="no writable cache directory")
+        if on_done is not None:
+            on_done(_state)
+        return
     try:
-        how = "thread"
-        if st.enabled and _compile_in_child(st.cache_dir, kalman):
-            how = "subprocess"
-        if _stop.is_set():
+        if not _compile_in_child(st.cache_dir, kalman):
+            if not _stop.is_set():
+                _set(PYTHON, reason="the kernel compiler process failed (see the log)")
             return
         t1 = time.monotonic()
-        warm_up_all(kalman)  # after the child: a cache load; else the compile itself
-        _set(COMPILED, compiled_in=how, ready_after_s=round(time.monotonic() - t0, 3),
+        warm_up_all(kalman)  # a cache load (~0.2 s), the child has compiled
+        _set(COMPILED, compiled_in="subprocess", ready_after_s=round(time.monotonic() - t0, 3),
              loaded_in_s=round(time.monotonic() - t1, 3))
-        log.info("estimator kernels ready after %.1f s (%s%s); boards switch to them now",
-                 time.monotonic() - t0, "compiled in a subprocess, " if how == "subprocess" else "compiled in process, ",
-                 f"cached in {st.cache_dir}" if st.enabled else "not cached")
+        log.info("estimator kernels ready after %.1f s (compiled in a subprocess, cached in %s); boards "
+                 "switch to them now", time.monotonic() - t0, st.cache_dir)
     except Exception as err:  # noqa: BLE001 - the Python paths keep working; say why the kernels did not come
         _set(FAILED, error=f"{type(err).__name__}: {err}")
         log.exception("estimator kernels failed to compile; staying on the Python reference code")
@@ -304,9 +322,10 @@ def stop_background(timeout_s: float = 0.5) -> None:
 
 def _watch_parent() -> None:
     """In the compiler child: exit when the parent goes (its end of our stdin closes)."""
-    try:
-        sys.stdin.buffer.read()
-    except (OSError, ValueError):
+    try:  # the raw descriptor: a buffered reader's lock would abort the interpreter's shutdown
+        while os.read(0, 4096):
+            pass
+    except OSError:
         pass
     os._exit(3)
 
@@ -323,7 +342,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.print_help()
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
-    if not sys.stdin.isatty() and os.environ.get("_SOLENOID_JIT_CHILD") == "1":
+    child = os.environ.get("_SOLENOID_JIT_CHILD") == "1"
+    if child:
         threading.Thread(target=_watch_parent, daemon=True).start()
     try:
         os.nice(10)  # leave the CPU to the service that is estimating meanwhile
@@ -333,7 +353,11 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     warm_up_all(not ns.no_kalman)
     print(f"kernels ready in {time.monotonic() - t0:.1f} s; cache {st.cache_dir or 'disabled'}", file=sys.stderr)
-    return 0 if st.enabled else 1
+    rc = 0 if st.enabled else 1
+    if child:  # the watcher thread is still reading: leave without the interpreter's teardown
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
 
 
 if __name__ == "__main__":
