@@ -49,13 +49,21 @@ RUN --mount=type=bind,from=builder,source=/wheelhouse,target=/wheelhouse \
     python -m pip --python /opt/solenoid/venv/bin/python install --no-cache-dir --no-index \
         --find-links /wheelhouse /wheelhouse/solenoid_service-*.whl
 COPY docker/service.toml /etc/solenoid/service.toml
+RUN install -d -o 10001 -g 10001 -m 0755 /opt/solenoid/numba-seed
 # The health key must be the one the service publishes: prefix and name of [service] in
 # docker/service.toml. matplotlib (plots of solenoid-calibrate/-monitor) wants a writable config
-# dir and the user has no home.
+# dir and the user has no home. numba caches the estimator kernels in NUMBA_CACHE_DIR (a tmpfs
+# under compose's read_only: true); at start the service fills it from the seed warmed below.
 ENV SOLENOID_ZENOH_CONNECT=tcp/127.0.0.1:7447 \
     SOLENOID_HEALTH_KEY=solenoid/service/docker/health \
-    MPLCONFIGDIR=/tmp/matplotlib
+    MPLCONFIGDIR=/tmp/matplotlib \
+    NUMBA_CACHE_DIR=/tmp/numba-cache \
+    SOLENOID_NUMBA_SEED_DIR=/opt/solenoid/numba-seed
 USER 10001:10001
+# Compile the kernels now, as the runtime user and from the installed files: numba keys its cache
+# on the source files' path and content, so this seed is a hit at run time (a cold compile is
+# ~12 s idle, a minute on a busy host; the service estimates meanwhile on its Python code).
+RUN NUMBA_CACHE_DIR=/opt/solenoid/numba-seed python -m solenoid_service._jit --warm
 HEALTHCHECK --interval=10s --timeout=6s --start-period=20s --retries=3 \
     CMD ["python", "/opt/solenoid/healthcheck.py", "--timeout-s", "4", "zenoh"]
 ENTRYPOINT ["solenoid-service"]

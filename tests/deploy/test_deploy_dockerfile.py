@@ -169,3 +169,34 @@ def test_health_probe_key_is_the_one_the_service_publishes():
                 assert installed_distribution(stage).name == "solenoid-service"
                 return
     pytest.fail("no final stage sets SOLENOID_HEALTH_KEY for its health probe")
+
+
+def _env_of(stage) -> dict[str, str]:
+    env: dict[str, str] = {}
+    for instr in stage.all("ENV"):
+        for m in re.finditer(r"(\w+)=(\S+)", instr.args.replace("\\\n", " ")):
+            env[m.group(1)] = m.group(2)
+    return env
+
+
+def test_service_image_caches_numba_in_a_writable_place_and_ships_a_warm_seed():
+    """uid 10001, HOME=/nonexistent, read-only root: numba's cache must be set, writable at run time,
+    and a seed warmed at build time by the runtime user from the installed files."""
+    from deploytools import compose, compose_stage
+
+    stage = compose_stage("service")
+    env = _env_of(stage)
+    cache, seed = env.get("NUMBA_CACHE_DIR"), env.get("SOLENOID_NUMBA_SEED_DIR")
+    assert cache and seed, env
+    tmpfs = compose()["services"]["service"].get("tmpfs", [])
+    assert compose()["services"]["service"].get("read_only") is True
+    assert any(cache == t or cache.startswith(t.rstrip("/") + "/") for t in tmpfs), \
+        f"NUMBA_CACHE_DIR={cache} is not on the service's tmpfs {tmpfs} (its root is read-only)"
+    warm = [i for i in stage.all("RUN") if "solenoid_service._jit --warm" in i.args]
+    assert len(warm) == 1, "no RUN step warms the kernels' cache"
+    assert f"NUMBA_CACHE_DIR={seed} " in warm[0].args, warm[0].args
+    users = [i for i in stage.all("USER") if i.line < warm[0].line]
+    assert users and users[-1].args.split(":")[0] == stage.last("USER").args.split(":")[0] != "0", \
+        "the seed must be warmed as the runtime user"
+    install = [i for i in stage.all("RUN") if "pip" in i.args and "install" in i.args]
+    assert install and install[-1].line < warm[0].line, "warm the installed files, after the install"

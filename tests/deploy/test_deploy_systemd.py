@@ -182,3 +182,22 @@ def test_vcan_setup_commands_make_a_can_fd_interface():
         assert link["mtu"] == 72 and "UP" in link["flags"], link
     finally:
         subprocess.run(stop, capture_output=True)
+
+
+def test_service_unit_gives_numba_a_cache_directory(tmp_path):
+    """ProtectSystem=strict and a home-less DynamicUser leave numba nowhere to cache by itself; the
+    unit's CacheDirectory= is the place, and the service's cache decision must pick exactly it."""
+    from solenoid_service import _jit
+
+    unit = read_unit(SERVICE_UNIT)
+    cache = unit_value(unit, "Service", "CacheDirectory")
+    assert cache == "solenoid-service"
+    env = dict(kv.split("=", 1) for v in unit_values(unit, "Service", "Environment") for kv in v.split())
+    assert env.get("NUMBA_CACHE_DIR") in (f"%C/{cache}", f"/var/cache/{cache}"), env
+    # systemd's environment for the service, with %C (/var/cache for a system unit) under tmp_path
+    var_cache = tmp_path / "var" / "cache"
+    value = env["NUMBA_CACHE_DIR"]
+    resolved = str(var_cache) + value.removeprefix("%C").removeprefix("/var/cache")
+    (var_cache / cache).mkdir(parents=True)
+    st = _jit.decide({"NUMBA_CACHE_DIR": resolved, "CACHE_DIRECTORY": str(var_cache / cache)})
+    assert st.cache_dir == str(var_cache / cache) and st.source == "NUMBA_CACHE_DIR", st
