@@ -23,8 +23,10 @@ their decorator from here, so that one decision is made once, before numba compi
   call site switches to a kernel once :func:`compiled_ready` says so. Compiling is done
   preferably in a *subprocess* that fills the writable cache, after which this process only
   loads it (~0.2 s): compiling holds the GIL for tens of seconds of CPU on a busy host, which in
-  a thread starves the service's own threads, while a (niced) subprocess runs on the other core
-  and leaves this interpreter alone. Without a writable cache a subprocess's work is lost, and a
+  a thread starves the service's own threads, while a subprocess runs on the other core and
+  leaves this interpreter alone. It is not niced: at nice 10 on the loaded 2-core CI box it got
+  ~1 % of a CPU and had not finished after 300 s. When the cache already holds every kernel
+  (every start but the first) no subprocess is started; this process loads them. Without a writable cache a subprocess's work is lost, and a
   background thread was tried and measured: on the 2-core CI box the board went offline again
   and again and its drive watchdog tripped (keep-alives late) for the ~40 s the compile took. So
   with no writable cache the service stays on the Python reference paths for that run (health
@@ -47,12 +49,11 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 log = logging.getLogger("solenoid_service")
 
-__all__ = ["njit", "cache_status", "CacheStatus", "compiled_ready", "kernel_state", "start_background",
-           "stop_background", "warm_up_all", "SEED_ENV"]
+__all__ = ["njit", "decide", "cache_status", "CacheStatus", "compiled_ready", "kernel_state", "start_background",
+           "warm_up_all", "SEED_ENV"]
 
 SEED_ENV = "SOLENOID_NUMBA_SEED_DIR"
 APP_SUBDIR = Path("solenoid-service") / "numba"
@@ -188,8 +189,6 @@ _state = PYTHON
 _deferred = False          # True once the daemon asked for background compilation
 _state_lock = threading.Lock()
 _worker: threading.Thread | None = None
-_child: subprocess.Popen | None = None
-_stop = threading.Event()
 _detail: dict = {}
 
 
@@ -239,58 +238,70 @@ def _child_env(cache_dir: str) -> dict:
 
 
 def _compile_in_child(cache_dir: str, kalman: bool) -> bool:
-    global _child
+    """Run ``python -m solenoid_service._jit --warm`` into ``cache_dir``; True when it succeeded.
+
+    The child exits by itself when this process goes (its stdin closes), so a stopped or killed
+    service leaves no compiler behind.
+    """
     args = [sys.executable, "-m", "solenoid_service._jit", "--warm"] + ([] if kalman else ["--no-kalman"])
     try:
-        with _state_lock:
-            if _stop.is_set():
-                return False
-            _child = subprocess.Popen(args, env=_child_env(cache_dir), stdin=subprocess.PIPE,
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        child = subprocess.Popen(args, env=_child_env(cache_dir), stdin=subprocess.PIPE,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         # Not communicate(): it would close the child's stdin, its sign that this process is gone.
-        err = _child.stderr.read()
-        _child.wait()
-        _child.stdin.close()
+        err = child.stderr.read()
+        child.wait()
+        child.stdin.close()
     except OSError as exc:
         log.warning("could not start the kernel compiler process (%s); staying on the Python reference code", exc)
         return False
-    rc = _child.returncode
-    if rc != 0 and not _stop.is_set():
+    if child.returncode != 0:
         tail = err.decode(errors="replace").strip().splitlines()[-1:] or ["?"]
-        log.warning("kernel compiler process exited with %s (%s); staying on the Python reference code", rc,
-                    tail[0])
-    return rc == 0
+        log.warning("kernel compiler process exited with %s (%s); staying on the Python reference code",
+                    child.returncode, tail[0])
+    return child.returncode == 0
 
 
-def _background(kalman: bool, on_done: Callable[[str], None] | None) -> None:
+def _cached_in_full(kalman: bool) -> bool:
+    """Does the cache hold a fresh entry for every kernel the service calls? Then this process loads
+    them itself (~0.2 s) and no compiler process is started (its interpreter and imports alone
+    cost seconds of CPU). Reads numba's index through private names: any surprise means "no"."""
+    try:
+        from . import _kf_kernel, calibration
+
+        kernels = [calibration._poly2_flat, calibration._surface_evaluate] + ([_kf_kernel.kf_batch] if kalman else [])
+        # _load_index(): {} when the index is missing, of another numba version, or stale (source changed)
+        return all(bool(k._cache._cache_file._load_index()) for k in kernels)
+    except Exception:  # noqa: BLE001 - another numba's internals: let the child decide
+        return False
+
+
+def _background(kalman: bool) -> None:
     t0 = time.monotonic()
     st = cache_status()
     if not st.enabled:
         # Nowhere to cache: a subprocess's work would be lost, and compiling here stalls the
         # service (see the module docstring). The Python reference paths stay for this run.
         _set(PYTHON, reason="no writable cache directory")
-        if on_done is not None:
-            on_done(_state)
         return
     try:
-        if not _compile_in_child(st.cache_dir, kalman):
-            if not _stop.is_set():
+        how = "cache"
+        if not _cached_in_full(kalman):
+            how = "subprocess"
+            if not _compile_in_child(st.cache_dir, kalman):
                 _set(PYTHON, reason="the kernel compiler process failed (see the log)")
-            return
+                return
         t1 = time.monotonic()
-        warm_up_all(kalman)  # a cache load (~0.2 s), the child has compiled
-        _set(COMPILED, compiled_in="subprocess", ready_after_s=round(time.monotonic() - t0, 3),
+        warm_up_all(kalman)  # a cache load (~0.2 s): found fresh, or the child has just compiled it
+        _set(COMPILED, compiled_in=how, ready_after_s=round(time.monotonic() - t0, 3),
              loaded_in_s=round(time.monotonic() - t1, 3))
-        log.info("estimator kernels ready after %.1f s (compiled in a subprocess, cached in %s); boards "
-                 "switch to them now", time.monotonic() - t0, st.cache_dir)
+        log.info("estimator kernels ready after %.1f s (%s %s); boards switch to them now", time.monotonic() - t0,
+                 "compiled in a subprocess into" if how == "subprocess" else "loaded from", st.cache_dir)
     except Exception as err:  # noqa: BLE001 - the Python paths keep working; say why the kernels did not come
         _set(FAILED, error=f"{type(err).__name__}: {err}")
-        log.exception("estimator kernels failed to compile; staying on the Python reference code")
-    if on_done is not None:
-        on_done(_state)
+        log.exception("estimator kernels failed to load; staying on the Python reference code")
 
 
-def start_background(*, kalman: bool = True, on_done: Callable[[str], None] | None = None) -> None:
+def start_background(*, kalman: bool = True) -> None:
     """Use the Python paths from now on until the kernels are ready, compiled in the background.
 
     Idempotent: a second call (a second service in one process) shares the first's work.
@@ -301,23 +312,9 @@ def start_background(*, kalman: bool = True, on_done: Callable[[str], None] | No
         if _worker is not None or _state == COMPILED:
             return
         _deferred = True
-        _stop.clear()
         _state = COMPILING
-        _worker = threading.Thread(target=_background, args=(kalman, on_done), name="kernel-compile", daemon=True)
+        _worker = threading.Thread(target=_background, args=(kalman,), name="kernel-compile", daemon=True)
     _worker.start()
-
-
-def stop_background(timeout_s: float = 0.5) -> None:
-    """Stop a compiler subprocess this process started (the in-process thread is a daemon)."""
-    _stop.set()
-    with _state_lock:
-        child = _child
-    if child is not None and child.poll() is None:
-        child.terminate()
-        try:
-            child.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            child.kill()
 
 
 def _watch_parent() -> None:
@@ -345,10 +342,6 @@ def main(argv: list[str] | None = None) -> int:
     child = os.environ.get("_SOLENOID_JIT_CHILD") == "1"
     if child:
         threading.Thread(target=_watch_parent, daemon=True).start()
-    try:
-        os.nice(10)  # leave the CPU to the service that is estimating meanwhile
-    except OSError:  # refused (systemd's SystemCallFilter=~@resources): compile at normal priority
-        pass
     st = cache_status()
     t0 = time.monotonic()
     warm_up_all(not ns.no_kalman)
