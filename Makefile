@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: test demo bench venv clean
+.PHONY: test demo bench venv clean certs
 
 venv: $(STAMP)
 
@@ -34,6 +34,12 @@ BENCH_ARGS ?=
 bench: $(STAMP)
 	tools/in-netns $(VENV)/bin/solenoid-bench $(BENCH_ARGS)
 	test ! -f bench/results/summary.json || $(PY) bench/make_readme_results.py
+
+# A test CA and the certificates of the secured Zenoh deployment (deploy/zenoh/, deploy/README.md
+# "Securing a deployment"): router, service, controller, viewer, rogue, and a wrong-CA impostor.
+CERTS_DIR ?= out/certs
+certs: $(STAMP)
+	$(PY) tools/make_certs.py $(CERTS_DIR)
 
 clean:
 	rm -rf $(VENV) .pytest_cache
