@@ -46,6 +46,7 @@ from .command_queue import CONFIG, DRIVE, CommandQueue
 from .commands import CommandContext, build_commands, parse_payload
 from .config import ServiceConfig
 from .errors import BusError, CommandRejected
+from .exposure import warn_if_exposed
 from .frames import FrameProcessor
 from .notify import Notifier
 from .session import BoardSession
@@ -221,7 +222,7 @@ class Service:
         ru = resource.getrusage(resource.RUSAGE_SELF)
         self._cpu_mark = (ru.ru_utime + ru.ru_stime, time.monotonic())
         owns = self._zenoh_session is None
-        session = self._zenoh_session or zenoh.open(self.cfg.zenoh.to_zenoh())
+        session = self._zenoh_session or zenoh.open(warn_if_exposed(self.cfg.zenoh.to_zenoh()))
         self.zio = ZenohIO(session, self.cfg.prefix, self.cfg.name, self._command, self._info, owns_session=owns,
                            on_coalesced=self._commands_coalesced)
         if self.cfg.record:
