@@ -10,7 +10,8 @@ one directory (default ``out/certs``, git-ignored):
 - ``router.pem``, ``router.key``: the router, valid for ``localhost``, ``127.0.0.1`` and ``::1``
   (add the names clients use to reach it with ``--router-name``/``--router-ip``);
 - ``service``, ``controller``, ``viewer``, ``rogue``: client certificates (CN = the identity)
-  signed by the CA. ``rogue`` is a valid certificate of an identity the policy grants nothing:
+  signed by the CA; ``service``'s is also a server certificate with the router's names, for a
+  service that is itself the meeting point (``deploy/zenoh/service-peer-secure.json5``). ``rogue`` is a valid certificate of an identity the policy grants nothing:
   the tests use it as a compromised or unknown machine that can authenticate;
 - ``other-ca.pem`` and ``impostor.pem``/``.key``: a certificate that claims CN ``service`` but
   is signed by another CA (the wrong-credential case: the router must refuse it).
@@ -36,6 +37,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 CLIENT_IDENTITIES = ("service", "controller", "viewer", "rogue")
+LISTENING_IDENTITIES = ("service",)
 ROUTER_NAMES = ("localhost",)
 ROUTER_IPS = ("127.0.0.1", "::1")
 
@@ -118,7 +120,11 @@ def make_all(out: Path, *, days: int = 365, identities: tuple[str, ...] = CLIENT
     cert, key = make_leaf("router", ca_cert, ca_key, days, server=True, dns_names=router_names, ips=router_ips)
     _write(out, "router", cert, key)
     for ident in identities:
-        cert, key = make_leaf(ident, ca_cert, ca_key, days, server=False)
+        # The service may itself be the meeting point (deploy/zenoh/service-peer-secure.json5):
+        # it then needs a server certificate with the names clients connect to, as the router.
+        listens = ident in LISTENING_IDENTITIES
+        cert, key = make_leaf(ident, ca_cert, ca_key, days, server=listens,
+                              dns_names=router_names if listens else (), ips=router_ips if listens else ())
         _write(out, ident, cert, key)
     # The wrong-credential case: the right name from the wrong authority.
     other_cert, other_key = make_ca("some other CA", days)

@@ -1,5 +1,9 @@
-"""The secured topology, as processes: a Zenoh router with the shipped secure config, the real
-solenoid-service as its authenticated client, and a simulated board on udp_multicast CAN.
+"""The secured topologies, as processes, with a simulated board on udp_multicast CAN:
+
+- "router": a Zenoh router with deploy/zenoh/router-secure.json5 and the real solenoid-service
+  as its authenticated client (service-secure.json5), as docker/compose.yaml lays it out;
+- "peer": the service as the meeting point itself (service-peer-secure.json5), clients
+  connecting to it directly.
 
 Everything is on 127.0.0.1 inside the private network namespace of ``make test`` (CAN hop limit
 0, Zenoh multicast scouting off); ports are free ones chosen by the kernel. The shipped files in
@@ -162,7 +166,8 @@ class SecureRig:
     certs: Path
     port: int
     truth_port: int
-    router: Proc
+    topology: str
+    router: Proc | None
     sim: Proc
     service: Proc
     watches: list = field(default_factory=list)
@@ -187,7 +192,8 @@ class SecureRig:
         return w
 
     def logs(self) -> str:
-        return "\n".join(f"--- {p.log_path.name}\n{p.output()[-3000:]}" for p in (self.router, self.sim, self.service))
+        return "\n".join(f"--- {p.log_path.name}\n{p.output()[-3000:]}"
+                         for p in (self.router, self.sim, self.service) if p is not None)
 
 
 @pytest.fixture(scope="session")
@@ -195,18 +201,22 @@ def certs(tmp_path_factory) -> Path:
     return make_all(tmp_path_factory.mktemp("certs"), days=2)
 
 
-@pytest.fixture(scope="module")
-def secure_rig(tmp_path_factory, certs):
-    """Router (secure config) <- service (its client, by certificate) <- board (udp_multicast)."""
-    tmp = tmp_path_factory.mktemp("secure")
+@pytest.fixture(scope="module", params=["router", "peer"])
+def secure_rig(request, tmp_path_factory, certs):
+    """Clients reach the service through a secured router, or the secured service directly."""
+    topology = request.param
+    tmp = tmp_path_factory.mktemp(f"secure-{topology}")
     port, truth_port, group = free_port(), free_port(), new_group()
     procs: list[Proc] = []
     rig = None
     try:
-        router = Proc([sys.executable, str(Path(__file__).with_name("zenoh_router.py")),
-                       str(secure_config("router", certs, port, tmp))], tmp / "router.log")
-        procs.append(router)
-        assert router.wait_for("ready", 30), router.output()
+        router = None
+        if topology == "router":
+            router = Proc([sys.executable, str(Path(__file__).with_name("zenoh_router.py")),
+                           str(secure_config("router", certs, port, tmp))], tmp / "router.log")
+            procs.append(router)
+            assert router.wait_for("ready", 30), router.output()
+        service_zenoh = secure_config("service" if topology == "router" else "service-peer", certs, port, tmp)
         sim = Proc([str(BIN / "solenoid-sim"), "-i", "udp_multicast", "-c", group, "--bus-option", "hop_limit=0",
                     "--nodes", "1", "--scenario", "free", "--zenoh-listen", f"tcp/127.0.0.1:{truth_port}",
                     "--log-level", "WARNING"], tmp / "sim.log")
@@ -215,12 +225,15 @@ def secure_rig(tmp_path_factory, certs):
         svc_toml.write_text("\n".join([
             '[service]', 'name = "secure"',
             '[[can]]', 'interface = "udp_multicast"', f'channel = "{group}"', '[can.options]', 'hop_limit = 0',
-            '[zenoh]', f'config_file = "{secure_config("service", certs, port, tmp)}"',
+            '[zenoh]', f'config_file = "{service_zenoh}"',
             # a drive set by a command stays until the next one: an effect of a command is then visible
             '[keepalive]', 'mode = "always"', ""]))
         service = Proc([str(BIN / "solenoid-service"), "--config", str(svc_toml)], tmp / "service.log")
         procs.append(service)
-        rig = SecureRig(tmp, certs, port, truth_port, router, sim, service)
+        # In the peer layout the service is what clients connect to: it listens once it logs
+        # "started" (after compiling its estimator kernels on a first run).
+        assert service.wait_for(" started: ", 180), service.output()
+        rig = SecureRig(tmp, certs, port, truth_port, topology, router, sim, service)
         yield rig
     finally:
         for w in (rig.watches if rig else []):

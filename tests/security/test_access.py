@@ -1,7 +1,8 @@
 """The secured deployment holds: only authenticated nodes connect, and each may do only its part.
 
-One rig per module (conftest.py): a router with deploy/zenoh/router-secure.json5, the real
-solenoid-service connected to it with deploy/zenoh/service-secure.json5, and a simulated board.
+One rig per topology (conftest.py): a router with deploy/zenoh/router-secure.json5 and the real
+solenoid-service connected to it with deploy/zenoh/service-secure.json5; or the service alone
+with deploy/zenoh/service-peer-secure.json5; each with a simulated board.
 Clients use the shipped controller/viewer files; the rogue is a viewer file carrying the rogue's
 certificate (a valid certificate of an identity the policy does not name), the impostor one
 claiming CN "service" from another CA. A command's effect is judged from the simulator's ground
@@ -85,7 +86,8 @@ def test_a_certificate_from_another_ca_cannot_connect(rig):
     # The impostor's certificate claims CN "service", signed by a CA the router does not trust.
     with pytest.raises(zenoh.ZError):
         zenoh.open(client_config("service", rig.certs, rig.port, rig.tmp, identity="impostor")).close()
-    assert rig.router.wait_for("UnknownIssuer", 10), rig.router.output()[-2000:]
+    if rig.router is not None:  # the service's own session does not log Zenoh's link errors
+        assert rig.router.wait_for("UnknownIssuer", 10), rig.router.output()[-2000:]
 
 
 # ------------------------------------------------------------------ what each identity may do

@@ -80,7 +80,7 @@ def test_mutual_tls_or_usrpwd_is_authenticated(tmp_path):
     assert exposure(json5_config(usrpwd)) == []
 
 
-@pytest.mark.parametrize("name", ["router", "service", "controller", "viewer"])
+@pytest.mark.parametrize("name", ["router", "service", "service-peer", "controller", "viewer"])
 def test_the_shipped_secure_configs_are_not_exposed(name):
     assert exposure(zenoh.Config.from_file(str(SECURE / f"{name}-secure.json5"))) == []
 
