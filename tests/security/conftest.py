@@ -107,7 +107,7 @@ class Proc:
         return self.p.returncode
 
 
-@dataclass
+@dataclass(repr=False)
 class Watch:
     """What one session receives: STATE, board health, liveliness, and (truth session) ground truth."""
 
@@ -154,13 +154,18 @@ class Watch:
         with self.cond:
             return self.cond.wait_for(lambda: pred(self), timeout_s)
 
+    def __repr__(self) -> str:
+        # pytest prints a failing test's arguments: the whole record lists would take minutes
+        return (f"Watch({len(self.states)} states, {len(self.health)} health, {len(self.alive)} alive, "
+                f"{len(self.truth)} truth blocks)")
+
     def close(self) -> None:
         for s in getattr(self, "_subs", []):
             s.undeclare()
         self.session.close()
 
 
-@dataclass
+@dataclass(repr=False)
 class SecureRig:
     tmp: Path
     certs: Path
@@ -190,6 +195,9 @@ class SecureRig:
         w = Watch(zenoh.open(c)).subscribe_truth()
         self.watches.append(w)
         return w
+
+    def __repr__(self) -> str:
+        return f"SecureRig({self.topology}, port {self.port}, {len(self.watches)} watches)"
 
     def logs(self) -> str:
         return "\n".join(f"--- {p.log_path.name}\n{p.output()[-3000:]}"
