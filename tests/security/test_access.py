@@ -160,7 +160,10 @@ def test_fake_state_and_liveliness_do_not_reach_subscribers(rig, identity):
     fake = rig.open("viewer", identity=None if identity == "viewer" else identity)
     try:
         fake_board = "sn999"
-        token = fake.liveliness().declare_token(pl.alive_key(fake_board))
+        # a board that does not exist, and a second token for the real one (it would keep the
+        # board "online" after the service withdrew its own; Zenoh shows subscribers one token
+        # per key, so only the sn999 one can be checked while the service's is up)
+        tokens = [fake.liveliness().declare_token(pl.alive_key(b)) for b in (fake_board, BOARD)]
         record = pl.State(flags=int(pl.StateFlags.VALID), seq=4242, t_ns=time.time_ns(), sample_index=MARK,
                                 position_m=0.00123, velocity_m_s=0.0, force_ext_n=0.0, force_mag_n=0.0,
                                 inductance_h=0.1, resistance_ohm=20.0, temperature_c=25.0, current_dc_a=0.0,
@@ -172,7 +175,8 @@ def test_fake_state_and_liveliness_do_not_reach_subscribers(rig, identity):
         n = len(sub.states)
         assert sub.wait(lambda w: len(w.states) > n + 300, 30), rig.logs()
         live = [str(r.ok.key_expr) for r in sub.session.liveliness().get("solenoid/*/alive", timeout=5.0) if r.ok]
-        token.undeclare()
+        for t in tokens:
+            t.undeclare()
     finally:
         fake.close()
     fakes = [s for k, s in sub.states if s is None or s.sample_index == MARK or k == pl.state_key(fake_board)]
