@@ -174,14 +174,25 @@ def test_fake_state_and_liveliness_do_not_reach_subscribers(rig, identity):
         # The service's estimates (1 kHz) go on: wait for plenty sent after the last fake.
         n = len(sub.states)
         assert sub.wait(lambda w: len(w.states) > n + 300, 30), rig.logs()
-        live = [str(r.ok.key_expr) for r in sub.session.liveliness().get("solenoid/*/alive", timeout=5.0) if r.ok]
+        # Ask for the live tokens until the service's is among them (on a loaded machine the
+        # board can go stale for a moment, and the service then withdraws its token): every
+        # answer must leave the fake one out.
+        deadline = time.monotonic() + 30
+        answers = []
+        while time.monotonic() < deadline:
+            answers.append([str(r.ok.key_expr) for r in sub.session.liveliness().get("solenoid/*/alive", timeout=5.0)
+                            if r.ok])
+            if ALIVE in answers[-1]:
+                break
+            time.sleep(0.2)  # the next question; the token's return has no event to wait on here
         for t in tokens:
             t.undeclare()
     finally:
         fake.close()
     fakes = [s for k, s in sub.states if s is None or s.sample_index == MARK or k == pl.state_key(fake_board)]
     assert not fakes, f"{len(fakes)} fake STATE records from {identity} reached a subscriber"
-    assert ALIVE in live and pl.alive_key(fake_board) not in live, live
+    assert ALIVE in answers[-1], (answers, rig.logs())
+    assert not [a for a in answers if pl.alive_key(fake_board) in a], answers
     assert (pl.alive_key(fake_board), PUT) not in sub.alive
 
 
