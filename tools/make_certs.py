@@ -11,8 +11,9 @@ one directory (default ``out/certs``, git-ignored):
   (add the names clients use to reach it with ``--router-name``/``--router-ip``);
 - ``service``, ``controller``, ``viewer``, ``rogue``: client certificates (CN = the identity)
   signed by the CA; ``service``'s is also a server certificate with the router's names, for a
-  service that is itself the meeting point (``deploy/zenoh/service-peer-secure.json5``). ``rogue`` is a valid certificate of an identity the policy grants nothing:
-  the tests use it as a compromised or unknown machine that can authenticate;
+  service that is itself the meeting point (``deploy/zenoh/service-peer-secure.json5``).
+  ``rogue`` is a valid certificate of an identity the policy grants nothing: the tests use it
+  as a compromised or unknown machine that can authenticate;
 - ``other-ca.pem`` and ``impostor.pem``/``.key``: a certificate that claims CN ``service`` but
   is signed by another CA (the wrong-credential case: the router must refuse it).
 

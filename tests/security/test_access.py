@@ -19,7 +19,7 @@ import zenoh
 
 from solenoid_protocol import payloads as pl
 
-from .conftest import BOARD, client_config, secure_config
+from .conftest import BOARD, client_config
 
 pytestmark = pytest.mark.slow
 
@@ -93,7 +93,8 @@ def test_a_certificate_from_another_ca_cannot_connect(rig):
 # ------------------------------------------------------------------ what each identity may do
 def test_viewer_gets_state_health_and_info(rig):
     w = rig.watch("viewer")
-    assert w.wait(lambda w: sum(1 for k, s in w.states if k == pl.state_key(BOARD) and s is not None) > 50, 30), rig.logs()
+    ours = pl.state_key(BOARD)
+    assert w.wait(lambda w: sum(1 for k, s in w.states if k == ours and s is not None) > 50, 30), rig.logs()
     assert w.wait(lambda w: commands_rejected(w), 10), "no board health reached the viewer"
     assert (ALIVE, PUT) in w.alive
     replies, _ = query(w.session, pl.info_key(BOARD), {})
