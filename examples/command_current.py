@@ -18,10 +18,11 @@ import time
 import solenoid_client as sc
 
 
-def main(board: str, value: float, force: bool, connect: list[str], hold_s: float) -> int:
+def main(board: str, value: float, force: bool, connect: list[str], hold_s: float, wait_s: float = 10.0) -> int:
     with sc.connect(connect) as client:
-        b = client.board(board)
         try:
+            # Liveliness can take a moment to arrive after connecting; a controller waits for it.
+            b = client.wait_for_board(board, timeout_s=wait_s)
             if hold_s > 0:
                 hold = b.hold_force if force else b.hold_current
                 with hold(value) as drive:
@@ -46,5 +47,6 @@ if __name__ == "__main__":
     ap.add_argument("--force", action="store_true", help="value is a magnetic force setpoint in N")
     ap.add_argument("--connect", action="append", default=None)
     ap.add_argument("--hold", type=float, default=0.0, help="keep commanding for this many seconds, then off")
+    ap.add_argument("--wait", type=float, default=10.0, help="how long to wait for the board to be online, s")
     a = ap.parse_args()
-    raise SystemExit(main(a.board, a.value, a.force, a.connect or [sc.DEFAULT_ENDPOINT], a.hold))
+    raise SystemExit(main(a.board, a.value, a.force, a.connect or [sc.DEFAULT_ENDPOINT], a.hold, a.wait))

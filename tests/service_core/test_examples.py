@@ -40,11 +40,31 @@ def test_subscribe_and_command_examples():
                 sub.kill()
         assert sub.returncode == 0, out
         assert "solenoid/sn4242/state" in out and "x=3.00" in out
-        ok = subprocess.run([sys.executable, str(EXAMPLES / "command_current.py"), "sn4242", "0.05", "--connect",
-                             "tcp/127.0.0.1:17497"], capture_output=True, text=True, timeout=30)
+        def run_pumping(args: list[str]) -> subprocess.CompletedProcess:
+            """Run an example while the fake board keeps streaming (a real board never stops; a silent
+            one goes offline after 1 s, and a controller waits for it to be online)."""
+            p = subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            try:
+                deadline = time.monotonic() + 60
+                while p.poll() is None and time.monotonic() < deadline:
+                    board.status()
+                    board.frames(5)
+                    board.poll()
+                    time.sleep(0.02)
+                out, err = p.communicate(timeout=60)
+            finally:
+                if p.poll() is None:
+                    p.kill()
+            return subprocess.CompletedProcess(p.args, p.returncode, out, err)
+
+        ok = run_pumping([str(EXAMPLES / "command_current.py"), "sn4242", "0.05", "--connect", "tcp/127.0.0.1:17497"])
         assert ok.returncode == 0 and "accepted" in ok.stdout, ok.stdout + ok.stderr
-        bad = subprocess.run([sys.executable, str(EXAMPLES / "command_current.py"), "sn4242", "3.0", "--connect",
-                              "tcp/127.0.0.1:17497"], capture_output=True, text=True, timeout=30)
+        bad = run_pumping([str(EXAMPLES / "command_current.py"), "sn4242", "3.0", "--connect", "tcp/127.0.0.1:17497"])
         assert bad.returncode == 2 and "rejected" in bad.stdout and "outside" in bad.stdout
+        held = run_pumping([str(EXAMPLES / "command_current.py"), "sn4242", "0.05", "--hold", "0.5", "--connect",
+                            "tcp/127.0.0.1:17497"])
+        assert held.returncode == 0 and "accepted" in held.stdout, held.stdout + held.stderr
+        drives = [c for c in board.commands if type(c).__name__ == "SetDrive"]
+        assert drives and drives[-1].drive_mode == 0, drives[-3:]   # --hold ends with the drive off
     board_bus.shutdown()
     svc_bus.shutdown()

@@ -1,13 +1,26 @@
 """The compiled Kalman batch path equals the Python reference step by step."""
 import math
+import time
 
 import numpy as np
 import pytest
 
+from solenoid_service import _jit
 from solenoid_service.calibration import Calibration, QuadraticCalibration, SurfaceCalibration, fit_surface
 from solenoid_service.observer import KalmanEstimator, update_batch
 
 A, B, C = 33.5, -1.56, 0.0178  # paper Table 1 in SI
+
+
+@pytest.fixture(autouse=True)
+def compiled_path_in_use():
+    """An in-process Service started earlier in this pytest process defers the kernels until its
+    background compile is done; until then every call site takes the Python path, and these tests
+    would compare Python with Python. Wait for the kernels (a condition, generously bounded)."""
+    deadline = time.monotonic() + 600.0
+    while not _jit.compiled_ready():
+        assert time.monotonic() < deadline, f"compiled kernels never became ready: {_jit.kernel_state()}"
+        time.sleep(0.1)
 
 
 def _quadratic():

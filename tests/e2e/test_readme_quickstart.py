@@ -1,0 +1,64 @@
+"""The README's vcan-free quick start, run as written (a documented command no test runs is broken).
+
+The shell block under "Without vcan" is taken from README.md itself and run with bash. Two lines
+are dropped because the test already stands where they lead: ``make venv`` (the suite runs from
+the venv) and ``tools/in-netns bash`` (the suite already runs inside that namespace). Everything
+else, sim, service config, service, monitor, controller and the final ``kill``, runs verbatim, from
+the repository root, so a README edit that breaks a command breaks this test.
+"""
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+README = REPO / "README.md"
+SKIPPED = ("make venv", "tools/in-netns bash")
+
+
+def quickstart_block() -> str:
+    text = README.read_text()
+    head = text.index("### Without vcan")
+    m = re.search(r"```sh\n(.*?)```", text[head:], flags=re.S)
+    assert m, "README: no sh block under 'Without vcan'"
+    return m.group(1)
+
+
+def test_block_is_what_the_test_expects():
+    block = quickstart_block()
+    for needle in ("solenoid-sim -i udp_multicast", "hop_limit", "solenoid-service --config",
+                   "solenoid-monitor", "examples/command_current.py", "kill "):
+        assert needle in block, f"README quick start lost {needle!r}: update this test with it"
+
+
+@pytest.mark.slow
+def test_vcan_free_quick_start_runs_as_written(tmp_path):
+    lines = [ln for ln in quickstart_block().splitlines() if not ln.strip().startswith(SKIPPED)]
+    script = tmp_path / "quickstart.sh"
+    # No `set -e`: a failing step must not skip the block's final kill and leave its background jobs
+    # running; `wait` then lets the script end only when both jobs have exited.
+    script.write_text("\n".join(lines) + "\nwait\n")
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen(["bash", str(script)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True, env=env, start_new_session=True)
+    try:
+        # the block's own durations: monitor 40 s, controller 10 s; the rest is start-up on a busy box
+        out, _ = p.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)  # the session is ours alone (start_new_session)
+        out, _ = p.communicate()
+        pytest.fail("quick start did not finish within 240 s:\n" + out[-4000:])
+    assert p.returncode == 0, out[-4000:]
+    assert "sn100001" in out, out[-4000:]                 # the monitor saw the board
+    # The controller's command went through: accepted and held to the end, or accepted and then
+    # stopped because the board went offline (a starved simulator on a loaded 2-core box falls
+    # seconds behind and the service reports the silence honestly; the drive then stops, by design).
+    held = re.search(r"^accepted:", out, flags=re.M)
+    lost = re.search(r"holding current stopped: board sn100001 is not online", out)
+    assert held or lost, out[-4000:]
+    assert "Traceback" not in out, out[-4000:]
