@@ -43,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--name", default="default", help="the controller's name in its telemetry key")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--wait", type=float, default=10.0, help="how long to wait for the boards, s (default 10)")
+    p.add_argument("--inject-delay-ms", type=float, default=0.0, metavar="MS",
+                   help="extra one-way delay on every command, ms (a delay-margin test; default 0)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -58,6 +60,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--master and --slave must be two boards, got {args.master} twice")
     if args.duration is not None and not args.duration > 0:
         p.error(f"--duration must be > 0, got {args.duration}")
+    if not (0.0 <= args.inject_delay_ms <= 1000.0):
+        p.error(f"--inject-delay-ms must be in 0..1000, got {args.inject_delay_ms}")
     for opt in ("master", "slave"):
         v = getattr(args, opt)
         if not v or any(c in v for c in "/*$?# "):
@@ -72,7 +76,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ClientError as err:
         p.error(str(err))
     with client:
-        rt = BilateralRuntime(client, args.master, args.slave, gains, safety, name=args.name)
+        rt = BilateralRuntime(client, args.master, args.slave, gains, safety, name=args.name,
+                              inject_delay_s=args.inject_delay_ms / 1000.0)
         try:
             rt.connect(timeout_s=args.wait)
         except ClientError as err:

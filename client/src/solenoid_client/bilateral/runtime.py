@@ -10,6 +10,7 @@ are in :mod:`solenoid_client.bilateral.core`; nothing here decides anything.
 """
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import math
@@ -88,11 +89,17 @@ class BilateralRuntime:
     name : str
         The controller's name in its telemetry key.
     telemetry_period_s : float
+    inject_delay_s : float
+        Extra one-way delay added to every command on its way out (a test of the loop's delay
+        margin, the bench's ``bilateral`` row): a sender thread puts each command ``inject_delay_s``
+        after the law produced it, in order. 0 (the default) sends from the STATE callback at once.
     """
 
     def __init__(self, client: Client, master: str, slave: str, gains: Gains = Gains(),
                  safety: SafetyConfig = SafetyConfig(), name: str = "default",
-                 telemetry_period_s: float = 0.02) -> None:
+                 telemetry_period_s: float = 0.02, inject_delay_s: float = 0.0) -> None:
+        if not (math.isfinite(inject_delay_s) and 0.0 <= inject_delay_s <= 1.0):
+            raise ValueError(f"inject_delay_s must be in [0, 1] s, got {inject_delay_s!r}")
         self.client = client
         self.boards: dict[str, Board] = {"master": client.board(master), "slave": client.board(slave)}
         self.gains, self.safety = gains, safety
@@ -105,6 +112,11 @@ class BilateralRuntime:
         self._window = _Window()
         self._send_errors = 0
         self._subs: list[Any] = []
+        self.inject_delay_s = inject_delay_s
+        # (due monotonic time, role, command), FIFO: a constant delay keeps them in order
+        self._delayed: collections.deque[tuple[float, str, Command]] = collections.deque()
+        self._delayed_cond = threading.Condition()
+        self._sender: threading.Thread | None = None
 
     # ------------------------------------------------------------------ setup
     def connect(self, timeout_s: float = 10.0) -> BilateralCore:
@@ -148,7 +160,28 @@ class BilateralRuntime:
                 self._send(self.core.set_online(role, online, time.monotonic()))
 
     def _send(self, res: StepResult) -> None:
+        if self.inject_delay_s > 0 and res.commands:
+            due = time.monotonic() + self.inject_delay_s
+            with self._delayed_cond:
+                self._delayed.extend((due, role, cmd) for role, cmd in res.commands.items())
+                self._delayed_cond.notify()
+            return
         for role, cmd in res.commands.items():
+            self._send_one(role, cmd)
+
+    def _delayed_sender(self) -> None:
+        while True:
+            with self._delayed_cond:
+                while not self._delayed and not self._stop.is_set():
+                    self._delayed_cond.wait(0.1)
+                if not self._delayed:
+                    return  # stopped, queue drained
+                due, role, cmd = self._delayed[0]
+                wait = due - time.monotonic()
+                if wait > 0:
+                    self._delayed_cond.wait(wait)
+                    continue
+                self._delayed.popleft()
             self._send_one(role, cmd)
 
     def _send_one(self, role: str, cmd: Command) -> None:
@@ -182,6 +215,9 @@ class BilateralRuntime:
         end = math.inf if duration_s is None else time.monotonic() + duration_s
         next_tel = time.monotonic() + self.telemetry_period_s
         pub = self.client.session.declare_publisher(self.telemetry_key, encoding=pl.JSON_ENCODING)
+        if self.inject_delay_s > 0:
+            self._sender = threading.Thread(target=self._delayed_sender, name="bilateral-delay", daemon=True)
+            self._sender.start()
         try:
             while not self._stop.wait(period):
                 now = time.monotonic()
@@ -201,6 +237,12 @@ class BilateralRuntime:
             for s in self._subs:
                 s.close()
             self._subs.clear()
+            self._stop.set()
+            if self._sender is not None:
+                with self._delayed_cond:
+                    self._delayed.clear()  # the final off below supersedes whatever is queued
+                    self._delayed_cond.notify()
+                self._sender.join(2.0)
             for role in ROLES:
                 self._send_one(role, Command("off"))
             pub.undeclare()
