@@ -57,12 +57,6 @@ def on_grid(a, b, field, t0, t1):
     return np.interp(t, a["t_ns"], a[field]), np.interp(t, b["t_ns"], b[field])
 
 
-def truth_of(col, board):
-    with col.cond:
-        blocks = [b for b in col.truth if b.board == board] if hasattr(col.truth[0], "board") else None
-    return blocks
-
-
 def test_bilateral_free_contact_and_service_killed(rig):
     sess_truth = {}
 

@@ -76,9 +76,22 @@ class RunResult:
     logs: str = ""
 
 
-def start_controller(rig: Rig, *extra: str, name: str = "bilateral") -> Proc:
+def start_service(rig: Rig, spec: ServiceSpec, port: int) -> Proc:
+    """The rig's service, but also listening on ``port``: the controller connects to the service
+    itself (Zenoh peers do not route between two other peers, so through the hub it would see
+    nothing); the hub stays the recorder."""
+    cfg = rig.service_config(spec)
+    text = cfg.read_text().replace("listen = []", f'listen = ["tcp/127.0.0.1:{port}"]', 1)
+    cfg.write_text(text)
+    p = Proc([str(BIN / "solenoid-service"), "--config", str(cfg)], rig.workdir / f"{spec.name}.log",
+             name=spec.name)
+    rig.procs.append(p)
+    return p
+
+
+def start_controller(rig: Rig, endpoint: str, *extra: str, name: str = "bilateral") -> Proc:
     args = [str(BIN / "solenoid-bilateral"), "--master", MASTER, "--slave", SLAVE,
-            "--connect", rig.hub.endpoint, "--log-level", "WARNING", *extra]
+            "--connect", endpoint, "--wait", "120", "--log-level", "WARNING", *extra]
     p = Proc(args, rig.workdir / f"{name}.log", name=name)
     rig.procs.append(p)
     return p
@@ -98,11 +111,11 @@ def run_case(workdir: Path, name: str, master_scenario: Sequence[str], slave_sce
         try:
             rig.start_sim(bus, "--node-scenario", f"1={master_scenario[0]}", "--node-scenario", f"2={slave_scenario}",
                           *sim_args, nodes=(1, 2), name="sim")
-            rig.start_service(ServiceSpec("svc", PREFIX, [bus]))
+            start_service(rig, ServiceSpec("svc", PREFIX, [bus]), hub_port + 1)
             ok = rig.hub.wait(lambda: rig.hub.alive(PREFIX, MASTER) and rig.hub.alive(PREFIX, SLAVE), 240.0)
             if not ok:
                 raise RuntimeError(f"{name}: boards not online\n{rig.logs()}")
-            start_controller(rig, *controller_args)
+            start_controller(rig, f"tcp/127.0.0.1:{hub_port + 1}", *controller_args)
             ok = rig.hub.wait(lambda: any(r.get("mode") == "active" for r in tel.since(0)), 60.0)
             if not ok:
                 raise RuntimeError(f"{name}: controller never active\n{rig.logs()}")

@@ -111,6 +111,7 @@ class BilateralRuntime:
         self._stop = threading.Event()
         self._window = _Window()
         self._send_errors = 0
+        self._bad_payloads = 0
         self._subs: list[Any] = []
         self.inject_delay_s = inject_delay_s
         # (due monotonic time, role, command), FIFO: a constant delay keeps them in order
@@ -149,8 +150,17 @@ class BilateralRuntime:
                 self._window.add(core, time.monotonic() - t0, (wall - state.t_ns) * 1e-9, sat)
 
     def _on_bad_payload(self, role: str, err: Exception) -> None:
-        # A STATE of a wrong version or length is an invalid state, not a crash.
-        log.warning("%s: undecodable STATE: %s", role, err)
+        if isinstance(err, BoardOffline):
+            # the stream's view of the token going; on_board trips the core on the same event
+            with self._lock:
+                if self.core is not None:
+                    self._send(self.core.set_online(role, False, time.monotonic()))
+            return
+        # A STATE of a wrong version or length carries no number to act on: the missing-state
+        # rule trips if no good state follows. Rate-limited: it may come at 1 kHz.
+        self._bad_payloads += 1
+        if self._bad_payloads in (1, 10, 100) or self._bad_payloads % 1000 == 0:
+            log.warning("%s: undecodable STATE (%d so far): %s", role, self._bad_payloads, err)
 
     def _on_board(self, role: str | None, online: bool) -> None:
         if role is None:
