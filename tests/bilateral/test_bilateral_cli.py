@@ -26,6 +26,8 @@ def test_help_and_version():
     (("--master", "sn1", "--slave", "a/b"), "board name"),
     (("--master", "sn1", "--slave", "sn2", "--duration", "-1"), "--duration"),
     (("--master", "sn1", "--slave", "sn2", "--gains", "/nonexistent/g.toml"), "cannot read gains file"),
+    (("--master", "sn1", "--slave", "sn2", "--inject-delay-ms", "nan"), "--inject-delay-ms"),
+    (("--master", "sn1", "--slave", "sn2", "--inject-delay-ms", "-2"), "--inject-delay-ms"),
 ])
 def test_bad_arguments_exit_non_zero_with_one_line(args, words):
     r = _run(*args)

@@ -153,3 +153,166 @@ def on_grid(res: RunResult, fields: Sequence[str], step_s: float = 1e-3) -> dict
 
 def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else math.nan
+
+
+HAND_SOFT_TOML = """# written by solenoid_bench.bilateral: operator hand, a sine of intent pressing into the soft object
+kind = "hand"
+description = "operator hand, sine {f} Hz around 1.8 mm (soft object at 2.0 mm)"
+duration_s = 60.0
+
+[parameters]
+trajectory = "sine"
+center_m = 1.8e-3
+amplitude_m = 0.2e-3
+frequency_hz = {f}
+mass_kg = 5.0e-3
+k_n_per_m = 100.0
+d_n_s_per_m = 1.0
+
+[drive]
+mode = "current"
+current_setpoint_a = 0.08
+exc_amplitude_v = 3.0
+exc_frequency_hz = 1000.0
+"""
+
+
+def sine_fit(t_s: np.ndarray, y: np.ndarray, f_hz: float) -> complex:
+    """Complex amplitude of ``y`` at ``f_hz`` (least squares with a constant): a e^{j phi}."""
+    w = 2 * np.pi * f_hz * t_s
+    a = np.column_stack([np.cos(w), np.sin(w), np.ones_like(t_s)])
+    c, s, _ = np.linalg.lstsq(a, y, rcond=None)[0]
+    return complex(c, -s)
+
+
+def band_rms(x: np.ndarray, fs_hz: float, f_lo_hz: float) -> float:
+    """RMS of ``x`` above ``f_lo_hz`` (FFT mask): the oscillation left once the 1 Hz motion is out."""
+    spec = np.fft.rfft(x - x.mean())
+    f = np.fft.rfftfreq(x.size, 1 / fs_hz)
+    spec[f < f_lo_hz] = 0
+    return rms(np.fft.irfft(spec, x.size))
+
+
+def _window_quantiles(tel: list, key: str) -> dict:
+    vals = [r["window"][key] for r in tel if r.get("mode") == "active" and r["window"]["steps"]]
+    out = {}
+    for qn in ("p50", "p99", "max"):
+        v = [w[qn] for w in vals if w[qn] is not None]
+        # p50: the median of the windows' medians; p99/max: the worst window's
+        out[qn] = (float(np.median(v)) if qn == "p50" else float(np.max(v))) if v else None
+    return out
+
+
+def row(out_dir: Path, workdir: Path, short: bool, log=print):
+    """The ``bilateral`` row: runs, figures, goals, PNGs; returns the :class:`Result`."""
+    from . import plots
+    from .report import Result
+
+    res = Result("bilateral", "bilateral loop through the whole real pipeline (truth-based errors)",
+                 mode="short" if short else "full")
+    dur = 4.0 if short else 8.0
+    port = [18760]
+    bus_k = [60]
+
+    def case(name, master, slave, ctrl=(), duration=dur):
+        port[0] += 2
+        bus_k[0] += 1
+        log(f"bilateral: {name}")
+        return run_case(workdir, name, [master], slave, duration, port[0], BusAddr.number(bus_k[0]),
+                        controller_args=ctrl)
+
+    runs: dict[str, Any] = {}
+    free = runs["free"] = case("free", "hand_sine", "free")
+    g = on_grid(free, ["position_m", "force_ext_n"])
+    e = g["position_m_m"] - g["position_m_s"]
+    x_free = rms(e)
+    res.add("free_x_error_rms", x_free, "m", "free motion, hand 1 mm at 1 Hz: RMS true x_m - x_s")
+    res.goal("free motion: RMS true x_m - x_s", x_free * 1e6, "um", "<= 20 um", x_free <= 20e-6, limit=20.0)
+    _plot_run(plots, free, g, out_dir / "fig_bilateral_free.png", "free motion (hand_sine / free air)")
+    res.pngs.append("fig_bilateral_free.png")
+
+    con = runs["contact"] = case("contact", "hand_press", "wall")
+    g = on_grid(con, ["position_m", "force_ext_n"])
+    m = g["force_ext_n_s"] < -5e-3   # in contact: the wall pushes the slave up (F_ext < 0)
+    f_sum = rms((g["force_ext_n_m"] + g["force_ext_n_s"])[m])
+    x_con = rms((g["position_m_m"] - g["position_m_s"])[m])
+    res.add("contact_samples", int(m.sum()), "ms", "time in contact with the wall")
+    res.goal("contact (2000 N/m wall): RMS true F_m + F_s", f_sum * 1e3, "mN", "<= 3 mN", f_sum <= 3e-3, limit=3.0)
+    res.goal("contact: RMS true x_m - x_s", x_con * 1e6, "um", "<= 30 um", x_con <= 30e-6, limit=30.0)
+    _plot_run(plots, con, g, out_dir / "fig_bilateral_contact.png", "contact (hand_press / 2000 N/m wall)")
+    res.pngs.append("fig_bilateral_contact.png")
+
+    fails_at = None
+    for d_ms in (0, 2, 5, 10):
+        r = free if d_ms == 0 else case(f"delay_{d_ms}", "hand_sine", "free", ("--inject-delay-ms", str(d_ms)))
+        gd = on_grid(r, ["position_m"])
+        osc = band_rms(gd["position_m_m"] - gd["position_m_s"], 1000.0, 3.0)
+        trips = max((t.get("trips", 0) for t in r.telemetry), default=0)
+        res.add("delay_oscillation_rms", osc, "m", "RMS of true x_m - x_s above 3 Hz", delay_ms=d_ms, trips=trips)
+        if fails_at is None and (osc > 10e-6 or trips):
+            fails_at = d_ms
+    res.goal("stability with 0/2/5/10 ms injected one-way delay", fails_at, "ms",
+             "no sustained oscillation above 10 um; the delay at which it fails", fails_at is None)
+
+    for stage, key in (("state instant -> arrival at the controller", "state_age_s"),
+                       ("state arrival -> command handed to Zenoh", "loop_s")):
+        qs = _window_quantiles(free.telemetry, key)
+        res.add(f"timing_{key}", qs, "s", stage)
+    res.note("loop timing: the CAN and coil-current stages (command on CAN, current changing at the board) "
+             "are not measured yet")
+
+    freqs = (1.0, 5.0) if short else (0.5, 1.0, 2.0, 5.0, 10.0, 20.0)
+    ratio, phase = [], []
+    for f in freqs:
+        toml = workdir / f"hand_soft_{f:g}.toml"
+        workdir.mkdir(parents=True, exist_ok=True)
+        toml.write_text(HAND_SOFT_TOML.format(f=f))
+        r = case(f"soft_{f:g}", str(toml), "soft", duration=max(dur, 4.0 / f))
+        gs = on_grid(r, ["force_ext_n"])
+        fm = sine_fit(gs["t_s"], gs["force_ext_n_m"], f)
+        fs = sine_fit(gs["t_s"], -gs["force_ext_n_s"], f)
+        h = fs / fm if abs(fm) > 0 else complex("nan")
+        ratio.append(abs(h))
+        phase.append(float(np.degrees(np.angle(h))))
+        res.add("soft_force_transfer", {"ratio": abs(h), "phase_deg": phase[-1]}, "", "-F_s / F_m (true)",
+                frequency_hz=f)
+    res.series["soft_force_transfer"] = {"frequency_hz": list(freqs), "ratio": ratio, "phase_deg": phase}
+    _plot_transfer(plots, freqs, ratio, phase, out_dir / "fig_bilateral_soft.png")
+    res.pngs.append("fig_bilateral_soft.png")
+    return res
+
+
+def _plot_run(plots, r: RunResult, g: dict, path: Path, title: str) -> None:
+    fig, (ax1, ax2) = plots.new(2, 1, figsize=(7.5, 6.0), sharex=True)
+    ax1.plot(g["t_s"], g["position_m_m"] * 1e3, label="x_m true")
+    ax1.plot(g["t_s"], g["position_m_s"] * 1e3, label="x_s true")
+    ax2.plot(g["t_s"], g["force_ext_n_m"] * 1e3, label="F_m true")
+    ax2.plot(g["t_s"], -g["force_ext_n_s"] * 1e3, label="-F_s true")
+    t_lo = r.truth["master"]["t_ns"][0]
+    for role, suf in (("master", "m"), ("slave", "s")):
+        st = r.states[role]
+        ok = (st["t_ns"] >= t_lo) & (st["t_ns"] <= t_lo + int(g["t_s"][-1] * 1e9))
+        ts = (st["t_ns"][ok] - t_lo) / 1e9
+        ax1.plot(ts, st["position_m"][ok] * 1e3, lw=0.6, alpha=0.6, label=f"x_{suf} estimate")
+        sign = 1 if role == "master" else -1
+        ax2.plot(ts, sign * st["force_ext_n"][ok] * 1e3, lw=0.6, alpha=0.6,
+                 label=f"{'F_m' if role == 'master' else '-F_s'} estimate")
+    ax1.set_ylabel("gap (mm)")
+    ax2.set_ylabel("external force (mN)")
+    ax2.set_xlabel("time (s)")
+    ax1.set_title(title)
+    ax1.legend(fontsize=7, ncol=2)
+    ax2.legend(fontsize=7, ncol=2)
+    plots.save(fig, path, "solenoid-bench --rows bilateral")
+
+
+def _plot_transfer(plots, freqs, ratio, phase, path: Path) -> None:
+    fig, (ax1, ax2) = plots.new(2, 1, figsize=(7.5, 5.5), sharex=True)
+    ax1.semilogx(freqs, ratio, "o-")
+    ax1.axhline(1.0, color="0.6", lw=0.8)
+    ax1.set_ylabel("|-F_s / F_m|")
+    ax2.semilogx(freqs, phase, "o-")
+    ax2.set_ylabel("phase (deg)")
+    ax2.set_xlabel("operator force frequency (Hz)")
+    ax1.set_title("force tracking on the soft object (200 N/m), true forces")
+    plots.save(fig, path, "solenoid-bench --rows bilateral")

@@ -17,6 +17,7 @@ noise          per-cycle position noise vs the Cramér-Rao bound
 robustness     hot coil (+40 K) and I_dc = 0
 latency        real-time characteristic and latency with one service and one board
 scale          service CPU and memory per board, boards per core, latency vs boards
+bilateral      bilateral controller through the whole pipeline vs the truth (:mod:`solenoid_bench.bilateral`)
 =============  ===============================================================================
 
 The accuracy rows (ep ... robustness) calibrate the board first (the paper's Sect. 5, through the
@@ -45,8 +46,9 @@ from . import __version__
 
 ACCURACY_ROWS = ("ep", "realtime", "bandwidth", "ef", "weight", "static", "noise", "robustness")
 SCALE_ROWS = ("latency", "scale")
+LOOP_ROWS = ("bilateral",)
 SUB_ROWS = ("kernel", "decode", "plant", "sim")
-ALL_ROWS = SUB_ROWS + ACCURACY_ROWS + SCALE_ROWS
+ALL_ROWS = SUB_ROWS + ACCURACY_ROWS + SCALE_ROWS + LOOP_ROWS
 
 #: "Non-idealities off": every simulator switch except two. Viscous damping stays on: it is the
 #: model's only mechanical damping, and without it the mover rings at its natural frequency for
@@ -175,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = (args.out_dir or RESULTS_DIR).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     mode = "short" if args.short else "full"
-    needs_netns = bool(rows & (set(ACCURACY_ROWS) | set(SCALE_ROWS)))
+    needs_netns = bool(rows & (set(ACCURACY_ROWS) | set(SCALE_ROWS) | set(LOOP_ROWS)))
     if needs_netns:
         from .rig import require_private_netns
 
@@ -243,6 +245,14 @@ def _run_all(rows, tags, short, mode, out_dir, workdir, prog, written, errors, p
         _accuracy_reports(acc_rows, by_row, mode, out_dir, prog, written, errors)
     if rows & set(SCALE_ROWS):
         _scale(rows, short, mode, out_dir, workdir, prog, written, errors)
+    if "bilateral" in rows:
+        from . import bilateral
+
+        prog.stage("bilateral (solenoid_bench.bilateral)")
+        r = _guard("bilateral", errors, prog, bilateral.row, out_dir, workdir / "bilateral", short, prog.log)
+        prog.advance()
+        if r is not None:
+            written.append(r.write(out_dir))
 
 
 def _reuse_calibration(out_dir: Path, tag: str):
