@@ -169,6 +169,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plain", action="store_true", help="plain text lines instead of a live table")
     ap.add_argument("--estimator", choices=("kalman", "direct"), default="kalman")
     ap.add_argument("--method", choices=("impedance", "eq18"), default="impedance")
+    ap.add_argument("--bilateral", action="store_true",
+                    help="two boards and solenoid-bilateral's controller instead (see run_bilateral)")
     args = ap.parse_args(argv)
     if not args.duration > 0 or not args.max_wall_s > 0:
         print("demo: --duration and --max-wall-s must be > 0", file=sys.stderr)
@@ -177,6 +179,8 @@ def main(argv=None) -> int:
         print(f"demo: no calibration file {args.calibration}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.bilateral:
+        return run_bilateral(args)
     with tempfile.TemporaryDirectory(prefix="solenoid-demo-") as tmp:
         return run(args, Path(tmp) / "frames.blf")
 
@@ -403,6 +407,117 @@ def report_png(cols: dict, lo: int, out: Path) -> None:
     fig.savefig(out, dpi=110)
     np.savez_compressed(out.with_suffix(".npz"), **series)
     print(f"plot written to {out} (series in {out.with_suffix('.npz')})")
+
+
+# ----------------------------------------------------------------------------- --bilateral
+#: The bilateral pair: node 1 the master (an operator's hand, 1 mm at 1 Hz around 2.5 mm), node 2
+#: the slave above the soft object (200 N/m at 2.0 mm), so each cycle has free motion (slave above
+#: 2.0 mm) and contact (slave pressing the object).
+BILATERAL = {"master": (1, SERIAL, "hand_sine"), "slave": (2, SERIAL + 1, "soft")}
+X_OBJECT_M = 2.0e-3
+
+
+def run_bilateral(args) -> int:
+    """Both boards, the service and the bilateral controller in this process, ``--duration`` s.
+
+    The controller (:class:`solenoid_client.bilateral.BilateralRuntime`) runs over Zenoh against
+    the service exactly as ``solenoid-bilateral`` does; its errors here are the truth's: RMS of the
+    true x_m - x_s while the slave is in free air, and of the true F_m + F_s while it presses the
+    object. Both boards run plug-and-play from INFO (the controller's actuator model too).
+    """
+    import can
+
+    from solenoid_client import Client
+    from solenoid_client.bilateral.runtime import BilateralRuntime
+    from solenoid_service.config import parse_config
+    from solenoid_service.daemon import Service
+    from solenoid_sim.runner import BoardConfig, SimRunner
+    from solenoid_sim.truth import MemoryTruthSink
+
+    print("starting two simulated boards, the service and the bilateral controller ...", flush=True)
+    chan = "solenoid-demo-bilateral"
+    sim_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
+    svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
+    truth = MemoryTruthSink()
+    runner = SimRunner(sim_bus, [BoardConfig(node_id=n, profile=PROFILE, scenario=sc, seed=n, serial_number=sn)
+                                 for n, sn, sc in BILATERAL.values()], realtime=True, truth=truth)
+    names = {role: runner.board_name(n) for role, (n, _, _) in BILATERAL.items()}
+    cfg = parse_config({"service": {"name": "demo-bilateral"},
+                        "can": [{"interface": "virtual", "channel": chan}],
+                        "zenoh": {"listen": [f"tcp/127.0.0.1:{args.port}"], "connect": [],
+                                  "multicast_scouting": False},
+                        "keepalive": {"mode": "controller"}})
+    svc = Service(cfg, buses=[svc_bus])
+    runner.start()
+    svc.start()
+    rt = None
+    try:
+        with Client(f"tcp/127.0.0.1:{args.port}") as client:
+            rt = BilateralRuntime(client, names["master"], names["slave"], name="demo")
+            rt.connect(timeout_s=min(args.max_wall_s, 120.0))
+            print(f"ready: controller {names['master']} -> {names['slave']} connected; running "
+                  f"{args.duration:g} s", flush=True)
+            t_start = time.time_ns()
+            rt.run(args.duration)
+            t_end = time.time_ns()
+            snap = rt.core.snapshot()
+    finally:
+        svc.stop()
+        runner.stop()
+        sim_bus.shutdown()
+        svc_bus.shutdown()
+    stats = runner.stats
+    verdict = ("kept up with the wall clock" if stats.lag_max_s <= LAG_REPORT_S else
+               f"FELL BEHIND the wall clock by up to {stats.lag_max_s:.2f} s")
+    print(f"simulator {verdict}")
+    print(f"controller: mode {snap['mode']}, {snap['steps']} steps, {snap['trips']} trips"
+          + (f" (last reason: {snap['reason']})" if snap["reason"] else ""))
+    tm, ts = truth.arrays(names["master"]), truth.arrays(names["slave"])
+    # the settle period of the controller's first start, then its active stretch
+    t = np.arange(max(t_start + 1_500_000_000, tm["t_ns"][0], ts["t_ns"][0]), min(t_end, tm["t_ns"][-1],
+                  ts["t_ns"][-1]), 1_000_000, dtype=np.int64)
+    if t.size < 1000:
+        print("demo: less than 1 s of truth recorded for both boards", file=sys.stderr)
+        return 1
+    g = {f"{f}_{r}": np.interp(t, tr["t_ns"], tr[f]) for r, tr in (("m", tm), ("s", ts))
+         for f in ("position_m", "force_ext_n")}
+    free = g["position_m_s"] > X_OBJECT_M + 0.05e-3
+    contact = g["force_ext_n_s"] < -5e-3
+    x_err = g["position_m_m"] - g["position_m_s"]
+    f_sum = g["force_ext_n_m"] + g["force_ext_n_s"]
+
+    def rms(a):
+        return float(np.sqrt(np.mean(a ** 2))) if a.size else float("nan")
+
+    print(f"tracking vs the truth over {t.size / 1000:.1f} s: "
+          f"free air ({free.mean() * 100:.0f} % of the time): RMS x_m - x_s {rms(x_err[free]) * 1e6:.1f} um; "
+          f"contact ({contact.mean() * 100:.0f} %): RMS F_m + F_s {rms(f_sum[contact]) * 1e3:.2f} mN, "
+          f"RMS x_m - x_s {rms(x_err[contact]) * 1e6:.1f} um")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ts_s = (t - t[0]) / 1e9
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    ax[0].plot(ts_s, g["position_m_m"] * 1e3, label="x_m (master, true)")
+    ax[0].plot(ts_s, g["position_m_s"] * 1e3, label="x_s (slave, true)")
+    ax[0].axhline(X_OBJECT_M * 1e3, color="0.5", ls=":", lw=0.8, label="object surface")
+    ax[1].plot(ts_s, g["force_ext_n_m"] * 1e3, label="F_m (true)")
+    ax[1].plot(ts_s, -g["force_ext_n_s"] * 1e3, label="-F_s (true)")
+    ax[0].set_ylabel("gap [mm]")
+    ax[1].set_ylabel("external force [mN]")
+    ax[1].set_xlabel("time [s]")
+    for a in ax:
+        a.legend(loc="best", fontsize=8)
+    fig.suptitle("Bilateral control, hand on the master, soft object (200 N/m) under the slave")
+    fig.tight_layout()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    np.savez_compressed(out.with_suffix(".npz"), t_s=ts_s, **g)
+    print(f"plot written to {out} (series in {out.with_suffix('.npz')})")
+    return 0
 
 
 if __name__ == "__main__":

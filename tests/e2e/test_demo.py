@@ -126,3 +126,35 @@ def test_demo_calibration_is_the_demo_boards():
     assert f"board sn{demo.SERIAL}" in text and "solenoid-calibrate" in text
     cal = load_calibration(cal_file)
     assert cal.position.kind == "surface"
+
+
+def test_demo_bilateral_short_run(tmp_path):
+    """``make demo DEMO_ARGS=--bilateral``: two boards, the service and the controller in one process."""
+    png = tmp_path / "bilateral.png"
+    cmd = [sys.executable, str(DEMO), "--bilateral", "--duration", "6", "--plain", "--out", str(png),
+           "--port", str(free_port())]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    try:
+        out = Lines(proc)
+        assert out.wait_for("ready:", 240.0) is not None, out.text()
+        proc.wait(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    text = out.text()
+    assert proc.returncode == 0, text
+    assert re.search(r"^simulator (kept up|FELL BEHIND)", text, re.M), text
+    m = re.search(r"^controller: mode (\w+), (\d+) steps, (\d+) trips", text, re.M)
+    assert m, text
+    # 6 s at the 1 kHz estimate rate, less the 1 s settle: thousands of steps, never a trip
+    assert int(m.group(2)) > 2000 and int(m.group(3)) == 0, text
+    free_pct, x_free, contact_pct, f_sum, x_contact = (float(v) for v in re.search(
+        r"free air \((\d+) %.*RMS x_m - x_s (\S+) um; contact \((\d+) %\): RMS F_m \+ F_s (\S+) mN, "
+        r"RMS x_m - x_s (\S+) um", text).groups())
+    assert free_pct > 10 and contact_pct > 10, text   # the 1 mm sine crosses the object's surface
+    # loose (3x the issue's goals, as the cross-process e2e test): the bench holds the tight figures
+    assert x_free < 60 and f_sum < 9 and x_contact < 90, text
+    assert png.stat().st_size > 20_000
+    with np.load(png.with_suffix(".npz")) as z:
+        assert np.all(np.diff(z["t_s"]) > 0)
