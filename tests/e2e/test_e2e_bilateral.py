@@ -1,14 +1,17 @@
 """The bilateral loop through the whole real pipeline, as separate processes, against the truth.
 
-One simulator process with four boards on one udp_multicast bus: node 1 (an operator's hand,
-1 mm at 1 Hz) paired with node 2 (free air), node 3 (the hand pressing about 30 mN) paired with
-node 4 (the 2000 N/m wall at 2.0 mm). One solenoid-service, two solenoid-bilateral processes (one
-per pair). One start-up for both pairs: on a loaded 2-core machine each process start costs tens
-of seconds. Every error is computed from the simulator's truth on Zenoh, never from the
-estimates. The goals are asserted at 3x the issue's figures (the bench holds the tight ones).
+solenoid-sim (two boards on one udp_multicast bus) -> solenoid-service -> Zenoh ->
+solenoid-bilateral -> Zenoh -> service -> CAN -> boards. Two phases with one service and one
+controller: first node 1 with an operator's hand (1 mm at 1 Hz) and node 2 in free air; then the
+simulator is restarted with the hand pressing about 30 mN and node 2 on the 2000 N/m wall at
+2.0 mm (the service sees a board reset, the controller trips on the silence and re-arms after
+its settle period). Two boards at a time, not four: on a loaded 2-core machine a four-board
+simulator did not keep up with the wall clock. Every error is computed from the simulator's
+truth on Zenoh, never from the estimates; the goals are asserted at 3x the issue's figures (the
+bench holds the tight ones).
 
 Then the service is killed (SIGKILL, no orderly stop): no command can reach the boards any
-more, and every board's true coil current must fall to zero within the bound the controller's
+more, and both boards' true coil current must fall to zero within the bound the controller's
 docstring states for that case: the service's last keep-alive (at most ``keepalive.period_s``
 = 0.1 s before the kill) + the board's command watchdog (0.5 s) + the drive ramp (0.1 s at most).
 That bound is measured on the boards' own time axis (the truth's stamps), so a simulator that
@@ -24,12 +27,12 @@ import zenoh
 
 from solenoid_protocol import payloads as pl
 
-from .conftest import BIN, Proc
+from .conftest import BIN, Proc, free_port
 
 pytestmark = pytest.mark.slow
 
-PAIRS = {"free": ("sn100001", "sn100002"), "contact": ("sn100003", "sn100004")}
-SCENARIOS = ("1=hand_sine", "2=free", "3=hand_press", "4=wall")
+MASTER, SLAVE = "sn100001", "sn100002"
+BOARDS = (MASTER, SLAVE)
 # the service's last keep-alive can precede the kill by one period; watchdog; ramp (PROTOCOL.md 4.6)
 OFF_BOUND_S = 0.1 + 0.5 + 0.1
 
@@ -44,97 +47,133 @@ class Telemetry:
         rec["rx_ns"] = time.time_ns()
         self.records.append(rec)
 
-    def active_since(self):
-        """rx time of the first record of the current active stretch (None: not active)."""
-        t = None
-        for r in self.records:
-            t = (t or r["rx_ns"]) if r["mode"] == "active" else None
-        return t
-
 
 def on_grid(a, b, field, t0, t1):
     t = np.arange(t0, t1, 1_000_000, dtype=np.int64)  # 1 ms grid on the shared CLOCK_REALTIME axis
     return np.interp(t, a["t_ns"], a[field]), np.interp(t, b["t_ns"], b[field])
 
 
-def test_bilateral_free_contact_and_service_killed(rig):
-    sess_truth = {}
+class Truth:
+    def __init__(self, session):
+        self.raw = {}
+        self._sub = session.declare_subscriber(f"{pl.DEFAULT_TRUTH_PREFIX}/*/truth", self._on)
 
-    def on_truth(s):
-        board = str(s.key_expr).split("/")[-2]
-        sess_truth.setdefault(board, []).append(s.payload.to_bytes())
+    def _on(self, s):
+        self.raw.setdefault(str(s.key_expr).split("/")[-2], []).append(s.payload.to_bytes())
 
-    rig.start_sim("--nodes", "1,2,3,4", *[a for sc in SCENARIOS for a in ("--node-scenario", sc)])
-    cfg = rig.service_config()  # keepalive mode "controller", board watchdog 500 ms: the defaults
-    svc = rig.start_service(cfg)
-    col = rig.collector()
-    tsub = col.session.declare_subscriber(f"{pl.DEFAULT_TRUTH_PREFIX}/*/truth", on_truth)
-    boards = [b for pair in PAIRS.values() for b in pair]
-    alive = lambda c: all((f"solenoid/{b}/alive", zenoh.SampleKind.PUT) in c.alive for b in boards)  # noqa: E731
-    assert col.wait(alive, 240), rig.logs()
+    def last_ns(self, board):
+        raw = self.raw.get(board)
+        return int(pl.decode_truth(raw[-1]).t_ns[-1]) if raw else 0
 
-    tel = {}
-    for name, (m, s) in PAIRS.items():
-        p = Proc([str(BIN / "solenoid-bilateral"), "--master", m, "--slave", s, "--name", name,
-                  "--connect", f"tcp/127.0.0.1:{rig.svc_port}", "--wait", "120", "--log-level", "WARNING"],
-                 rig.tmp / f"bilateral-{name}.log")
-        rig.procs.append(p)
-        tel[name] = Telemetry(col.session, name)
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline and not all(t.active_since() for t in tel.values()):
+    def until(self, t_end_ns, timeout_s):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and min(self.last_ns(b) for b in BOARDS) < t_end_ns:
+            time.sleep(0.2)
+        return min(self.last_ns(b) for b in BOARDS) >= t_end_ns
+
+    def close(self):
+        self._sub.undeclare()
+
+    def arrays(self, board, since_ns=0):
+        tr = _truth(self.raw[board])
+        keep = tr["t_ns"] >= since_ns
+        return {k: v[keep] for k, v in tr.items()}
+
+
+def wait_active(tel, since_ns, timeout_s):
+    """rx time of the first telemetry record in mode active after ``since_ns`` (None: not within)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        t = next((r["rx_ns"] for r in list(tel.records) if r["rx_ns"] >= since_ns and r["mode"] == "active"), None)
+        if t is not None:
+            return t
         time.sleep(0.1)
-    assert all(t.active_since() for t in tel.values()), rig.logs()
+    return None
 
-    # free: 4 s of the 1 Hz sine after 1 s to settle; contact: the first press plateau of
-    # hand_press (press from board time 1.0 s over 0.2 s, hold 3 s), taken in board time
-    t_act = max(t.active_since() for t in tel.values())
+
+def lag_note(truth):
+    return f"(simulator {(time.time_ns() - truth.last_ns(MASTER)) / 1e9:.1f} s behind the wall clock at the end)"
+
+
+def test_bilateral_free_contact_and_service_killed(rig, request):
+    # The truth's own session listens and every simulator connects to it, so a restarted
+    # simulator is heard again without anyone reconnecting.
+    truth_port = free_port()
+    tsess = zenoh.open(_listen_cfg(truth_port))
+    request.addfinalizer(tsess.close)
+    truth = Truth(tsess)
+    to_truth = ("--zenoh-connect", f"tcp/127.0.0.1:{truth_port}")
+    sim = rig.start_sim("--nodes", "1,2", "--node-scenario", "1=hand_sine", "--node-scenario", "2=free", *to_truth)
+    svc = rig.start_service(rig.service_config())  # keepalive "controller", watchdog 500 ms: defaults
+    col = rig.collector()
+    alive = lambda c: all((f"solenoid/{b}/alive", zenoh.SampleKind.PUT) in c.alive for b in BOARDS)  # noqa: E731
+    assert col.wait(alive, 240), rig.logs()
+    tel = Telemetry(col.session, "e2e")
+    rig.procs.append(Proc([str(BIN / "solenoid-bilateral"), "--master", MASTER, "--slave", SLAVE, "--name", "e2e",
+                           "--connect", f"tcp/127.0.0.1:{rig.svc_port}", "--wait", "120", "--log-level", "INFO"],
+                          rig.tmp / "bilateral.log"))
+
+    # free motion: 4 s of the 1 Hz sine, from 1 s after the controller went active
+    t_act = wait_active(tel, 0, 180)
+    assert t_act, rig.logs()
     t0, t1 = t_act + 1_000_000_000, t_act + 5_000_000_000
-
-    def got_until(t_end):
-        return all(sess_truth.get(b) and pl.decode_truth(sess_truth[b][-1]).t_ns[-1] >= t_end for b in boards)
-
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not got_until(t1 + 3_000_000_000):
-        time.sleep(0.2)
-    assert got_until(t1), rig.logs()
-    truth = {b: _truth(sess_truth[b]) for b in boards}
-
-    xm, xs = on_grid(truth["sn100001"], truth["sn100002"], "position_m", t0, t1)
+    assert truth.until(t1, 120), rig.logs()
+    tm, ts = truth.arrays(MASTER), truth.arrays(SLAVE)
+    xm, xs = on_grid(tm, ts, "position_m", t0, t1)
     x_rms = float(np.sqrt(np.mean((xm - xs) ** 2)))
+    trips = [r["reason"] for r in tel.records if r["mode"] == "safe"]
     assert np.ptp(xm) > 1.0e-3, f"the hand did not move the master: {np.ptp(xm) * 1e3:.2f} mm p-p"
-    assert x_rms < 3 * 20e-6, f"free motion: RMS x_m - x_s {x_rms * 1e6:.1f} um (goal 20 um)\n{rig.logs()}"
+    assert x_rms < 3 * 20e-6, (f"free motion: RMS x_m - x_s {x_rms * 1e6:.1f} um (goal 20 um) "
+                               f"{lag_note(truth)}; trips: {sorted(set(trips))[:3]}\n{rig.logs()}")
 
-    # contact: wherever the slave is on the wall (true x_s below the wall at 2.0 mm) for 1 s or more
-    tm, ts = truth["sn100003"], truth["sn100004"]
-    lo, hi = max(tm["t_ns"][0], ts["t_ns"][0], t_act), min(tm["t_ns"][-1], ts["t_ns"][-1])
-    xm, xs = on_grid(tm, ts, "position_m", lo, hi)
-    fm, fs = on_grid(tm, ts, "force_ext_n", lo, hi)
+    # contact: a new simulator process, the hand pressing, the slave above the wall
+    sim.stop()
+    rig.procs.remove(sim)
+    t_restart = time.time_ns()
+    rig.start_sim("--nodes", "1,2", "--node-scenario", "1=hand_press", "--node-scenario", "2=wall", *to_truth,
+                  name="sim2")
+    t_act = wait_active(tel, t_restart, 180)   # re-armed after its settle period
+    assert t_act, rig.logs()
+    # hand_press: press from 1.0 s of board time, 0.2 s ramp, held 3 s: the first plateau
+    t0, t1 = t_act, t_act + 5_000_000_000
+    assert truth.until(t1, 120), rig.logs()
+    tm, ts = truth.arrays(MASTER, t_restart), truth.arrays(SLAVE, t_restart)
+    xm, xs = on_grid(tm, ts, "position_m", t0, t1)
+    fm, fs = on_grid(tm, ts, "force_ext_n", t0, t1)
     in_contact = fs < -5e-3   # the wall pushes the slave up: F_ext < 0 (DESIGN.md signs)
     assert in_contact.sum() > 1000, f"the slave never pressed the wall: min F_s {fs.min() * 1e3:.1f} mN"
     f_rms = float(np.sqrt(np.mean((fm + fs)[in_contact] ** 2)))
     xc_rms = float(np.sqrt(np.mean((xm - xs)[in_contact] ** 2)))
-    assert f_rms < 3 * 3e-3, f"contact: RMS F_m + F_s {f_rms * 1e3:.2f} mN (goal 3 mN)"
-    assert xc_rms < 3 * 30e-6, f"contact: RMS x_m - x_s {xc_rms * 1e6:.1f} um (goal 30 um)"
+    assert f_rms < 3 * 3e-3, f"contact: RMS F_m + F_s {f_rms * 1e3:.2f} mN (goal 3 mN) {lag_note(truth)}"
+    assert xc_rms < 3 * 30e-6, f"contact: RMS x_m - x_s {xc_rms * 1e6:.1f} um (goal 30 um) {lag_note(truth)}"
 
-    # the service dies: every board's true current reaches zero within the bound
+    # the service dies: both boards' true current reaches zero within the bound
     t_kill = time.time_ns()
     svc.signal(signal.SIGKILL)
     svc.wait(10)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not got_until(t_kill + int(2 * OFF_BOUND_S * 1e9)):
-        time.sleep(0.2)
-    for b in boards:
-        tr = _truth(sess_truth[b])
-        after = tr["t_ns"] >= t_kill
-        assert after.sum() > 0, b
-        i = np.abs(tr["current_a"][after])
-        t = tr["t_ns"][after]
+    assert truth.until(t_kill + int(2 * OFF_BOUND_S * 1e9), 60), rig.logs()
+    for b in BOARDS:
+        tr = truth.arrays(b, t_kill)
+        i = np.abs(tr["current_a"])
         on = np.nonzero(i > 1e-3)[0]
-        t_off = t[on[-1]] if on.size else t_kill
+        t_off = tr["t_ns"][on[-1]] if on.size else t_kill
         assert (t_off - t_kill) / 1e9 < OFF_BOUND_S, f"{b}: current {i[-1] * 1e3:.1f} mA still flowing " \
             f"{(t_off - t_kill) / 1e9:.3f} s after the kill (bound {OFF_BOUND_S} s)"
-        assert t[-1] - t_off > 0.2e9, f"{b}: no stretch of zero current recorded after the drive went off"
-    tsub.undeclare()
+        assert tr["t_ns"][-1] - t_off > 0.2e9, f"{b}: no stretch of zero current recorded after the drive went off"
+    # and the controller says so: it went safe on the service's loss
+    assert wait_active(tel, t_kill, 0) is None
+    assert any(r["mode"] == "safe" and r["rx_ns"] >= t_kill for r in tel.records) or \
+        "offline" in (rig.tmp / "bilateral.log").read_text(), rig.logs()
+    truth.close()
+
+
+def _listen_cfg(port):
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    c.insert_json5("connect/endpoints", "[]")
+    return c
 
 
 def _truth(raw):
