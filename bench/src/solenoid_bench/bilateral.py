@@ -74,6 +74,18 @@ class RunResult:
     telemetry: list
     t_active_ns: int          # first telemetry record in mode active
     logs: str = ""
+    sim_lag_s: float = 0.0    # largest lag of the simulator behind the wall clock over the run
+
+    def limits(self) -> str:
+        """What the run's figures are limited by, in numbers (for a goal that is not met)."""
+        trips = sorted({r.get("reason", "") for r in self.telemetry if r.get("mode") == "safe"})
+        age = _window_quantiles(self.telemetry, "state_age_s")
+        parts = [f"simulator up to {self.sim_lag_s:.2f} s behind the wall clock"]
+        if age["p50"] is not None:
+            parts.append(f"state age at the controller p50 {age['p50'] * 1e3:.1f} ms, max {age['max'] * 1e3:.1f} ms")
+        if trips:
+            parts.append(f"{len(trips)} distinct trip reasons, e.g. {trips[0]!r}")
+        return "; ".join(parts)
 
 
 def start_service(rig: Rig, spec: ServiceSpec, port: int) -> Proc:
@@ -127,9 +139,10 @@ def run_case(workdir: Path, name: str, master_scenario: Sequence[str], slave_sce
             truth = {r: _cut(rig.hub.truth(b), t0, t_end) for r, b in (("master", MASTER), ("slave", SLAVE))}
             states = {r: rig.hub.states(PREFIX, b) for r, b in (("master", MASTER), ("slave", SLAVE))}
             logs = rig.logs()
+            lag = max(rig.hub.truth_lag_s(MASTER, t0), rig.hub.truth_lag_s(SLAVE, t0))
         finally:
             sub.undeclare()
-    return RunResult(name, truth, states, tel.since(0), t_active, logs)
+    return RunResult(name, truth, states, tel.since(0), t_active, logs, lag)
 
 
 def _cut(tr: dict[str, np.ndarray], t0: int, t1: int) -> dict[str, np.ndarray]:
@@ -227,7 +240,8 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
     e = g["position_m_m"] - g["position_m_s"]
     x_free = rms(e)
     res.add("free_x_error_rms", x_free, "m", "free motion, hand 1 mm at 1 Hz: RMS true x_m - x_s")
-    res.goal("free motion: RMS true x_m - x_s", x_free * 1e6, "um", "<= 20 um", x_free <= 20e-6, limit=20.0)
+    res.goal("free motion: RMS true x_m - x_s", x_free * 1e6, "um", "<= 20 um", x_free <= 20e-6, limit=20.0,
+             limited_by="" if x_free <= 20e-6 else free.limits())
     _plot_run(plots, free, g, out_dir / "fig_bilateral_free.png", "free motion (hand_sine / free air)")
     res.pngs.append("fig_bilateral_free.png")
 
@@ -237,8 +251,10 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
     f_sum = rms((g["force_ext_n_m"] + g["force_ext_n_s"])[m])
     x_con = rms((g["position_m_m"] - g["position_m_s"])[m])
     res.add("contact_samples", int(m.sum()), "ms", "time in contact with the wall")
-    res.goal("contact (2000 N/m wall): RMS true F_m + F_s", f_sum * 1e3, "mN", "<= 3 mN", f_sum <= 3e-3, limit=3.0)
-    res.goal("contact: RMS true x_m - x_s", x_con * 1e6, "um", "<= 30 um", x_con <= 30e-6, limit=30.0)
+    res.goal("contact (2000 N/m wall): RMS true F_m + F_s", f_sum * 1e3, "mN", "<= 3 mN", f_sum <= 3e-3, limit=3.0,
+             limited_by="" if f_sum <= 3e-3 else con.limits())
+    res.goal("contact: RMS true x_m - x_s", x_con * 1e6, "um", "<= 30 um", x_con <= 30e-6, limit=30.0,
+             limited_by="" if x_con <= 30e-6 else con.limits())
     _plot_run(plots, con, g, out_dir / "fig_bilateral_contact.png", "contact (hand_press / 2000 N/m wall)")
     res.pngs.append("fig_bilateral_contact.png")
 
@@ -248,11 +264,13 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
         gd = on_grid(r, ["position_m"])
         osc = band_rms(gd["position_m_m"] - gd["position_m_s"], 1000.0, 3.0)
         trips = max((t.get("trips", 0) for t in r.telemetry), default=0)
-        res.add("delay_oscillation_rms", osc, "m", "RMS of true x_m - x_s above 3 Hz", delay_ms=d_ms, trips=trips)
+        res.add("delay_oscillation_rms", osc, "m", "RMS of true x_m - x_s above 3 Hz", delay_ms=d_ms, trips=trips,
+                sim_lag_s=r.sim_lag_s)
         if fails_at is None and (osc > 10e-6 or trips):
             fails_at = d_ms
     res.goal("stability with 0/2/5/10 ms injected one-way delay", fails_at, "ms",
-             "no sustained oscillation above 10 um; the delay at which it fails", fails_at is None)
+             "no sustained oscillation above 10 um; the delay at which it fails", fails_at is None,
+             limited_by="" if fails_at is None else free.limits())
 
     for stage, key in (("state instant -> arrival at the controller", "state_age_s"),
                        ("state arrival -> command handed to Zenoh", "loop_s")):

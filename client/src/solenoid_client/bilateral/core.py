@@ -44,6 +44,16 @@ operator's hand on the master and free air, the soft object or the wall on the s
 command acting, a 2 ms lag of F^_ext and a +-10 % error of the magnet's force. At 5 ms the wall
 case is unstable with any gains of that search: latency, not gains, bounds the contact loop.
 
+On the live pipeline (issue 13, sim -> udp_multicast -> service -> Zenoh -> controller, separate
+processes; ``solenoid_bench.bilateral``): the controller's own stage, state arrival -> both
+commands handed to Zenoh, is ~1.0 ms p50 (Python, the lock, two puts). The age of a state on
+arrival (its instant -> the controller) was ~23 ms p50 in the one run that went active on the
+loaded 2-core development box, most of it the simulator lagging the wall clock; that is close to
+``max_age_s`` (30 ms), which then trips the controller to ``safe`` (correctly: a 1 kHz loop cannot
+act on 100 ms old states). The gains are not re-tuned from live figures yet: the box never ran
+the simulator in real time long enough (two boards with truth take ~0.3 core, the service ~0.5,
+the controller ~0.25, against a load average of 7-19 from other jobs).
+
 Actuator bounds and saturation
 ------------------------------
 At a gap x the magnet can pull ``0 <= F_mag <= F_max(x) = (alpha/2) |dL/dx(x)| I_max^2`` (the
