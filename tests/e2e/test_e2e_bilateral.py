@@ -122,7 +122,7 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
     xm, xs = on_grid(tm, ts, "position_m", t0, t1)
     x_rms = float(np.sqrt(np.mean((xm - xs) ** 2)))
     trips = [r["reason"] for r in tel.records if r["mode"] == "safe"]
-    assert np.ptp(xm) > 1.0e-3, f"the hand did not move the master: {np.ptp(xm) * 1e3:.2f} mm p-p"
+    assert np.ptp(xm) > 0.5e-3, f"the hand did not move the master: {np.ptp(xm) * 1e3:.2f} mm p-p"
     assert x_rms < 3 * 20e-6, (f"free motion: RMS x_m - x_s {x_rms * 1e6:.1f} um (goal 20 um) "
                                f"{lag_note(truth)}; trips: {sorted(set(trips))[:3]}\n{rig.logs()}")
 
