@@ -129,6 +129,7 @@ def _estimate_runs(rows: set[str], tags: list[str], short: bool) -> int:
     if "scale" in rows:
         n += len(scale.board_steps(short))
     n += len(rows & set(SUB_ROWS))
+    n += len(rows & set(LOOP_ROWS))
     return max(n, 1)
 
 
