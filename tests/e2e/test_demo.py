@@ -7,6 +7,7 @@ on what a user reads: the side-by-side table (the shipped calibration clearly be
 one on position; the weight reads 39.2 mN against the window-averaged truth), the counts, and
 the PNG's series (time never runs backwards).
 """
+import os
 import re
 import socket
 import subprocess
@@ -16,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "examples" / "demo.py"
@@ -128,6 +130,8 @@ def test_demo_calibration_is_the_demo_boards():
     assert cal.position.kind == "surface"
 
 
+@pytest.mark.skipif(os.environ.get("SOLENOID_REALTIME_TESTS") != "1",
+                    reason="the bilateral loop needs ~1.2 idle cores in real time: SOLENOID_REALTIME_TESTS=1")
 def test_demo_bilateral_short_run(tmp_path):
     """``make demo DEMO_ARGS=--bilateral``: two boards, the service and the controller in one process."""
     png = tmp_path / "bilateral.png"

@@ -18,6 +18,7 @@ That bound is measured on the boards' own time axis (the truth's stamps), so a s
 lags the wall clock under load does not eat into it.
 """
 import json
+import os
 import signal
 import time
 
@@ -29,7 +30,13 @@ from solenoid_protocol import payloads as pl
 
 from .conftest import BIN, Proc, free_port
 
-pytestmark = pytest.mark.slow
+# The loop needs about 1.2 cores in real time (simulator with truth ~0.5, service ~0.5, controller
+# ~0.25). On the shared 2-core CI box the simulator fell 3-124 s behind the wall clock in every run,
+# the service reported the boards offline and the controller tripped to safe, as designed, so the
+# goals could not be measured. Run it where the loop has its cores: SOLENOID_REALTIME_TESTS=1.
+REALTIME = os.environ.get("SOLENOID_REALTIME_TESTS") == "1"
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(not REALTIME, reason="needs ~1.2 idle cores in real time: SOLENOID_REALTIME_TESTS=1")]
 
 MASTER, SLAVE = "sn100001", "sn100002"
 BOARDS = (MASTER, SLAVE)
