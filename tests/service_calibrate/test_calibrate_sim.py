@@ -73,8 +73,12 @@ class Rig:
 
     def calibrate(self, *args: str) -> tuple[int, str, str]:
         out, err = io.StringIO(), io.StringIO()
+        # The tool's default 10 s for the board to come online is a user's patience on an idle host;
+        # late in a full suite on a busy 2-core box the in-process rig needed longer (seen: no board
+        # within 10 s), so the tests wait for the condition with a generous bound.
+        wait = [] if "--online-timeout-s" in args else ["--online-timeout-s", "60"]
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            rc = calibrate.main(["--reference-connect", f"tcp/127.0.0.1:{self.truth_port}", *args])
+            rc = calibrate.main(["--reference-connect", f"tcp/127.0.0.1:{self.truth_port}", *wait, *args])
         return rc, out.getvalue(), err.getvalue()
 
     def truth_newer_than(self, t_ns: int, timeout_s: float) -> bool:
