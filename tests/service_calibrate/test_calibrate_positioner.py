@@ -73,7 +73,7 @@ def binned_errors(stage, cal_path, current_a: float, periods: int = 2):
     return out
 
 
-@pytest.mark.xfail(strict=False, reason="known open problem (session 3 close): the positioner surface varies 1-30 um RMS between runs (1.3 um in session 2), and the tool sometimes refuses its own fit as not inverse; not yet bisected to a change of this session")
+@pytest.mark.xfail(strict=False, reason="known open problem: the positioner surface varies 1-30 um RMS between runs (1.3 um reported in session 2) and the tool sometimes refuses its own fit as not inverse; the previous landing (a0a195f) fails the same way with the current venv on this machine, so it predates session 3")
 def test_positioner_writes_a_surface_over_the_stroke(positioner_run):
     assert positioner_run["rc"] == 0, positioner_run["stderr"] + positioner_run["stdout"]
     cal = load_calibration(positioner_run["out"])
@@ -85,7 +85,7 @@ def test_positioner_writes_a_surface_over_the_stroke(positioner_run):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.xfail(strict=False, reason="known open problem (session 3 close): the positioner surface varies 1-30 um RMS between runs (1.3 um in session 2), and the tool sometimes refuses its own fit as not inverse; not yet bisected to a change of this session")
+@pytest.mark.xfail(strict=False, reason="known open problem: the positioner surface varies 1-30 um RMS between runs (1.3 um reported in session 2) and the tool sometimes refuses its own fit as not inverse; the previous landing (a0a195f) fails the same way with the current venv on this machine, so it predates session 3")
 def test_surface_beats_info_across_the_stroke_at_an_unseen_current(stage, positioner_run):
     assert positioner_run["rc"] == 0, positioner_run["stderr"]
     e = binned_errors(stage, positioner_run["out"], 0.15)
