@@ -4,10 +4,10 @@ A benchmark, not a test. It synthesises ``--duration-s`` of one board's stream (
 1 kHz carrier, a coil whose inductance follows a 5 Hz mover, ADC-like noise), then
 times, on one core:
 
-* ``demodulate_batch``: :func:`solenoid_service.dsp.demodulate` on the whole record;
-* ``chain_batch``: demodulate + :func:`~solenoid_service.estimation.estimate_inductance` +
+* ``demodulate_batch``: :func:`solenoid_service.estimate.dsp.demodulate` on the whole record;
+* ``chain_batch``: demodulate + :func:`~solenoid_service.estimate.inductance.estimate_inductance` +
   position + temperature (vectorised) + the observer, one ``update`` per window;
-* ``chain_stream``: the same through :class:`~solenoid_service.dsp.StreamingDemodulator`
+* ``chain_stream``: the same through :class:`~solenoid_service.estimate.dsp.StreamingDemodulator`
   fed one SAMPLES frame (20 sample pairs) at a time, as the service does
   (``chain_stream_x10``: ten frames per feed, the per-call overhead shared);
 * ``observer_only``: the observer's ``update`` alone (updates per second).
@@ -43,10 +43,10 @@ try:
 except ImportError:  # running from a checkout without the package installed
     sys.path.insert(0, str(REPO / "service" / "src"))
 
-from solenoid_service.calibration import Calibration, QuadraticCalibration  # noqa: E402
-from solenoid_service.dsp import StreamingDemodulator, demodulate  # noqa: E402
-from solenoid_service.estimation import estimate_inductance  # noqa: E402
-from solenoid_service.observer import make_estimator  # noqa: E402
+from solenoid_service.estimate.calibration import Calibration, QuadraticCalibration  # noqa: E402
+from solenoid_service.estimate.dsp import StreamingDemodulator, demodulate  # noqa: E402
+from solenoid_service.estimate.inductance import estimate_inductance  # noqa: E402
+from solenoid_service.estimate.observer import make_estimator  # noqa: E402
 
 # One definition for every benchmark: the bench package's.
 from solenoid_bench.meta import cpu_model, git_revision, pin_to_one_core  # noqa: E402
@@ -123,11 +123,11 @@ def chain_stream(v, i, estimator_name: str, frames_per_feed: int = 1) -> int:
 
 
 def pipeline_stream(v, i, estimator_name: str, frames_per_feed: int = 1) -> int:
-    """The service's own per-board chain (:class:`solenoid_service.pipeline.BoardPipeline`): codes in,
+    """The service's own per-board chain (:class:`solenoid_service.runtime.pipeline.BoardPipeline`): codes in,
     STATE records out, with the compiled Kalman batch kernel -- what the daemon runs per board."""
     from solenoid_protocol import BoardInfo, InfoIdentity, InfoScaling, InfoCalibration
-    from solenoid_service.ingest import ClockMapper
-    from solenoid_service.pipeline import BoardPipeline
+    from solenoid_service.estimate.stream import ClockMapper
+    from solenoid_service.runtime.pipeline import BoardPipeline
 
     pos = CALIBRATION.position
     info = BoardInfo(InfoIdentity(3, 1, 1, 0, 0, 12, FRAME, 1, 200000, int(FS_HZ), 3.0, F_CARRIER_HZ),
@@ -177,7 +177,7 @@ def main(duration_s: float = 10.0, estimator: str = "kalman", repeat: int = 3,
     add("chain_stream", n / t, "sample_pairs/s", f"streaming, one {FRAME}-pair frame per feed, {estimator} observer")
     t, _ = best_time(lambda: chain_stream(v, i, estimator, 10), repeat)
     add("chain_stream_x10", n / t, "sample_pairs/s", f"streaming, 10 frames per feed, {estimator} observer")
-    from solenoid_service._kf_kernel import warm_up
+    from solenoid_service.estimate._kf_kernel import warm_up
 
     warm_up()
     for fpf in (1, 10):

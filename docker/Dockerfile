@@ -63,7 +63,7 @@ USER 10001:10001
 # Compile the kernels now, as the runtime user and from the installed files: numba keys its cache
 # on the source files' path and content, so this seed is a hit at run time (a cold compile is
 # ~12 s idle, a minute on a busy host; the service estimates meanwhile on its Python code).
-RUN NUMBA_CACHE_DIR=/opt/solenoid/numba-seed python -m solenoid_service._jit --warm
+RUN NUMBA_CACHE_DIR=/opt/solenoid/numba-seed python -m solenoid_service.runtime.kernels --warm
 HEALTHCHECK --interval=10s --timeout=6s --start-period=20s --retries=3 \
     CMD ["python", "/opt/solenoid/healthcheck.py", "--timeout-s", "4", "zenoh"]
 ENTRYPOINT ["solenoid-service"]

@@ -11,7 +11,7 @@ Two calibrations, side by side. The service runs live with the board's own calib
 ``examples/calibration/demo-board.toml`` (made by ``solenoid-calibrate``, see
 ``examples/calibration/make_demo_calibration.py``), and records the raw CAN traffic (``[service]
 record``). Afterwards the same recording goes through the service's replay path
-(:func:`solenoid_service.replay.replay_file`) with the plug-and-play INFO calibration. Replaying
+(:func:`solenoid_service.tools.replay.replay_file`) with the plug-and-play INFO calibration. Replaying
 rather than running a second live pipeline keeps both columns on identical samples and costs no
 CPU while the simulator must keep up with the wall clock.
 
@@ -91,7 +91,7 @@ def service_config(channel: str, args, *, port: int | None, calibration: Path | 
 # ----------------------------------------------------------------------------- analysis (pure)
 def window_samples() -> int:
     """Samples in one demodulation window, as the service's pipeline builds it."""
-    from solenoid_service.dsp import StreamingDemodulator
+    from solenoid_service.estimate.dsp import StreamingDemodulator
 
     return StreamingDemodulator(fs_hz=FS_HZ, f_carrier_hz=F_CARRIER_HZ).window_samples
 
@@ -190,8 +190,8 @@ def run(args, recording: Path) -> int:
     import zenoh
 
     from solenoid_protocol import payloads as pl
-    from solenoid_service.daemon import Service
-    from solenoid_service.replay import replay_file
+    from solenoid_service.runtime.service import Service
+    from solenoid_service.tools.replay import replay_file
     from solenoid_sim.runner import BoardConfig, SimRunner
     from solenoid_sim.truth import MemoryTruthSink
 
@@ -430,7 +430,7 @@ def run_bilateral(args) -> int:
     from solenoid_client import Client
     from solenoid_client.bilateral.runtime import BilateralRuntime
     from solenoid_service.config import parse_config
-    from solenoid_service.daemon import Service
+    from solenoid_service.runtime.service import Service
     from solenoid_sim.runner import BoardConfig, SimRunner
     from solenoid_sim.truth import MemoryTruthSink
 

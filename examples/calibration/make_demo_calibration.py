@@ -66,7 +66,7 @@ def run_tool(work: Path, scenario: str | None, overrides: dict, args: list[str])
     """One tool run against a fresh (cold) simulated demo board; the tool's exit status."""
     import can
 
-    from solenoid_service import calibrate
+    from solenoid_service.tools import calibrate
     from solenoid_sim.runner import BoardConfig, SimRunner
     from solenoid_sim.truth import ZenohTruthPublisher, zenoh_config
 

@@ -15,7 +15,7 @@ import time
 import can
 import zenoh
 from solenoid_service.config import parse_config
-from solenoid_service.daemon import Service
+from solenoid_service.runtime.service import Service
 
 from ..service_core.fakeboard import FakeBoard
 

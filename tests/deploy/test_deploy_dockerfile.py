@@ -192,7 +192,7 @@ def test_service_image_caches_numba_in_a_writable_place_and_ships_a_warm_seed():
     assert compose()["services"]["service"].get("read_only") is True
     assert any(cache == t or cache.startswith(t.rstrip("/") + "/") for t in tmpfs), \
         f"NUMBA_CACHE_DIR={cache} is not on the service's tmpfs {tmpfs} (its root is read-only)"
-    warm = [i for i in stage.all("RUN") if "solenoid_service._jit --warm" in i.args]
+    warm = [i for i in stage.all("RUN") if "solenoid_service.runtime.kernels --warm" in i.args]
     assert len(warm) == 1, "no RUN step warms the kernels' cache"
     assert f"NUMBA_CACHE_DIR={seed} " in warm[0].args, warm[0].args
     users = [i for i in stage.all("USER") if i.line < warm[0].line]

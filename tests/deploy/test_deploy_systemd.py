@@ -187,7 +187,7 @@ def test_vcan_setup_commands_make_a_can_fd_interface():
 def test_service_unit_gives_numba_a_cache_directory(tmp_path):
     """ProtectSystem=strict and a home-less DynamicUser leave numba nowhere to cache by itself; the
     unit's CacheDirectory= is the place, and the service's cache decision must pick exactly it."""
-    from solenoid_service import _jit
+    from solenoid_service.estimate import _jit
 
     unit = read_unit(SERVICE_UNIT)
     cache = unit_value(unit, "Service", "CacheDirectory")

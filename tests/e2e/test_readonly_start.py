@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from solenoid_service import _jit
-from solenoid_service.calibration import Calibration, SurfaceCalibration, fit_surface
-from solenoid_service.observer import KalmanEstimator, update_batch
+from solenoid_service.estimate import _jit
+from solenoid_service.estimate.calibration import Calibration, SurfaceCalibration, fit_surface
+from solenoid_service.estimate.observer import KalmanEstimator, update_batch
 
 from .conftest import BIN, Collector, Proc, free_port, new_group
 
@@ -160,8 +160,9 @@ def test_switch_to_the_kernel_mid_stream_keeps_the_results(deferred):
 # ------------------------------------------------------------------ a seed made at build time
 _STATS = """
 import json, sys
-from solenoid_service import _jit, _kf_kernel as K, calibration as c
-_jit.warm_up_all()
+from solenoid_service.estimate import _jit, _kf_kernel as K, calibration as c
+from solenoid_service.runtime import kernels
+kernels.warm_up_all()
 st = _jit.cache_status()
 out = {"cache_dir": st.cache_dir, "seeded_from": st.seeded_from}
 for name, f in (("kf_batch", K.kf_batch), ("_poly2_flat", c._poly2_flat), ("_surface_evaluate", c._surface_evaluate)):

@@ -1,7 +1,7 @@
 """PROTOCOL.md's controller commands (section 6, "Commands") are what the service parses.
 
 Every verb of payloads.COMMAND_VERBS has a row; each row's example body is accepted by the
-service's pure command parser (solenoid_service.commands.build_commands, no bus) and gives
+service's pure command parser (solenoid_service.runtime.commands.build_commands, no bus) and gives
 the frame the row names; the defaults the text quotes are the config's; the error example
 is the parser's own message. The reply shapes are checked on a live service in
 tests/service_core/test_board_naming.py.
@@ -16,7 +16,7 @@ import pytest
 from proto_strategies import PROTOCOL_DIR
 from solenoid_protocol import codec, payloads
 
-commands = pytest.importorskip("solenoid_service.commands")
+commands = pytest.importorskip("solenoid_service.runtime.commands")
 config = pytest.importorskip("solenoid_service.config")
 errors = pytest.importorskip("solenoid_service.errors")
 

@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from solenoid_service.config import ZenohConfig
-from solenoid_service.exposure import exposure, is_loopback_endpoint, warn_if_exposed
+from solenoid_service.runtime.exposure import exposure, is_loopback_endpoint, warn_if_exposed
 
 REPO = Path(__file__).resolve().parents[2]
 SECURE = REPO / "deploy" / "zenoh"

@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 
 from solenoid_service import __version__, calibrate
-from solenoid_service.calibration import QuadraticCalibration, load_calibration
+from solenoid_service.estimate.calibration import QuadraticCalibration, load_calibration
 
-CALIBRATE = [sys.executable, "-m", "solenoid_service.calibrate"]
+CALIBRATE = [sys.executable, "-m", "solenoid_service.tools.calibrate"]
 SIM = [sys.executable, "-m", "solenoid_sim"]
 
 

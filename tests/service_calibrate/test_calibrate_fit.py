@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from solenoid_service.calibrate import (BoardConstants, CalPoint, detect_end_stop, equilibrium_curve, fit_points,
+from solenoid_service.tools.calibrate import (BoardConstants, CalPoint, detect_end_stop, equilibrium_curve, fit_points,
                                         predicted_pull_in, residual_grows_with_current, sweep_plan)
-from solenoid_service.calibration import (Calibration, QuadraticCalibration, fit_quadratic_saturating,
+from solenoid_service.estimate.calibration import (Calibration, QuadraticCalibration, fit_quadratic_saturating,
                                           fit_saturation, saturation_table)
 from solenoid_service.errors import CalibrationError
 
@@ -196,7 +196,7 @@ def test_fit_points_refuses_a_sweep_that_did_not_move_the_mover():
 
 
 def test_first_drive_starts_eq18_above_its_current_threshold():
-    from solenoid_service.calibrate import first_drive
+    from solenoid_service.tools.calibrate import first_drive
     from solenoid_service.config import parse_config
 
     imp = parse_config({"estimation": {"inductance_method": "impedance"}})
@@ -208,7 +208,7 @@ def test_first_drive_starts_eq18_above_its_current_threshold():
 
 def test_positioner_fit_finds_the_clock_lag_and_the_surface():
     """Synthetic positioner data: a stage sine, estimates stamped 1.7 ms late, three held currents."""
-    from solenoid_service.calibrate import PositionerLevel, fit_positioner
+    from solenoid_service.tools.calibrate import PositionerLevel, fit_positioner
 
     a, b, c = 33.5, -1.56, 0.0178
 

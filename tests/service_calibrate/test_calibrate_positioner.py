@@ -14,8 +14,8 @@ import time
 import numpy as np
 import pytest
 
-from solenoid_service.calibration import Calibration, SurfaceCalibration, load_calibration
-from solenoid_service.commands import CommandContext, build_commands
+from solenoid_service.estimate.calibration import Calibration, SurfaceCalibration, load_calibration
+from solenoid_service.runtime.commands import CommandContext, build_commands
 from .test_calibrate_sim import BOARD, Rig, VerifyService
 
 STAGE = {"center_m": 2.5e-3, "amplitude_m": 2.2e-3, "frequency_hz": 0.5}

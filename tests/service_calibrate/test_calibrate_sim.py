@@ -26,12 +26,12 @@ import can
 import numpy as np
 import pytest
 
-from solenoid_service import calibrate
-from solenoid_service.calibration import (Calibration, QuadraticCalibration, TableCalibration,
+from solenoid_service.tools import calibrate
+from solenoid_service.estimate.calibration import (Calibration, QuadraticCalibration, TableCalibration,
                                           load_calibration)
-from solenoid_service.commands import CommandContext, build_commands
+from solenoid_service.runtime.commands import CommandContext, build_commands
 from solenoid_service.config import parse_config
-from solenoid_service.daemon import Service
+from solenoid_service.runtime.service import Service
 from solenoid_sim.runner import BoardConfig, SimRunner
 from solenoid_sim.truth import MemoryTruthSink, TeeTruthSink, ZenohTruthPublisher, zenoh_config
 
@@ -306,7 +306,7 @@ def test_a_level_cut_by_the_watchdog_is_measured_again(rig, monkeypatch):
     # Fault injection: no keep-alives for 0.9 s from the start of the third level, as when a
     # loaded host stalls; the board's 500 ms watchdog ramps the drive to zero, the tool sees
     # it in STATUS, and measures the level again (the next command clears the watchdog).
-    from solenoid_service import session as session_mod
+    from solenoid_service.runtime import session as session_mod
 
     started = {}
     step_begin = calibrate.Display.step_begin

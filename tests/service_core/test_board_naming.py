@@ -15,7 +15,7 @@ import zenoh
 
 from solenoid_protocol import payloads as pl
 from solenoid_service.config import parse_config
-from solenoid_service.daemon import Service
+from solenoid_service.runtime.service import Service
 
 from .fakeboard import FakeBoard
 

@@ -2,10 +2,10 @@
 
 The simulated DS-05A (``solenoid_sim`` in this process, stepped as fast as it computes: no
 wall clock, so a loaded machine only makes it slower) streams SAMPLES; the service's
-:class:`~solenoid_service.pipeline.BoardPipeline` learns the board from its INFO pages and
+:class:`~solenoid_service.runtime.pipeline.BoardPipeline` learns the board from its INFO pages and
 its calibration from the example calibration file (a solenoid-calibrate run, not the
 simulator's model). The amplitude is changed as the service would change it: the
-``excitation`` command built by :func:`~solenoid_service.commands.build_commands` (with the
+``excitation`` command built by :func:`~solenoid_service.runtime.commands.build_commands` (with the
 lower bound of ``[limits]`` lowered to 0 for the sweep), encoded and handed to the board's
 firmware as CMD_SET_EXCITATION.
 
@@ -23,12 +23,12 @@ import pytest
 
 from solenoid_protocol import DriveMode, InfoAssembler, encode
 from solenoid_protocol.payloads import StateFlags
-from solenoid_service.calibration import load_calibration
-from solenoid_service.commands import CommandContext, build_commands
+from solenoid_service.estimate.calibration import load_calibration
+from solenoid_service.runtime.commands import CommandContext, build_commands
 from solenoid_service.config import EstimationConfig, LimitsConfig
 from solenoid_service.errors import CommandRejected
-from solenoid_service.ingest import ClockMapper
-from solenoid_service.pipeline import BoardPipeline
+from solenoid_service.estimate.stream import ClockMapper
+from solenoid_service.runtime.pipeline import BoardPipeline
 from solenoid_sim.runner import BoardConfig, build_board
 from solenoid_sim.truth import window_mean
 

@@ -11,9 +11,9 @@ from hypothesis import strategies as st
 
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.payloads import COMMAND_VERBS
-from solenoid_service.commands import REASONS
+from solenoid_service.runtime.commands import REASONS
 from solenoid_service.config import parse_config
-from solenoid_service.daemon import Service
+from solenoid_service.runtime.service import Service
 
 from .fakeboard import FakeBoard
 from .test_service_fakeboard import wait_for, zcfg

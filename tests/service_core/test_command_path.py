@@ -5,8 +5,8 @@ import time
 import pytest
 
 from solenoid_protocol import BoardState, DriveMode, SetDrive, SetExcitation, StreamControl
-from solenoid_service.command_queue import CONFIG, CONFIG_QUEUE_MAX, DRIVE, CommandQueue
-from solenoid_service.commands import REASONS, CommandContext, build_commands, parse_payload
+from solenoid_service.runtime.command_queue import CONFIG, CONFIG_QUEUE_MAX, DRIVE, CommandQueue
+from solenoid_service.runtime.commands import REASONS, CommandContext, build_commands, parse_payload
 from solenoid_service.config import LimitsConfig
 from solenoid_service.errors import CommandRejected
 

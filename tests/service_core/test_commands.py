@@ -4,7 +4,7 @@ import math
 import pytest
 
 from solenoid_protocol import ClearFaults, DriveMode, SetDrive, SetExcitation, StreamControl, encode
-from solenoid_service.commands import CommandContext, build_commands
+from solenoid_service.runtime.commands import CommandContext, build_commands
 from solenoid_service.config import LimitsConfig
 from solenoid_service.errors import CommandRejected
 

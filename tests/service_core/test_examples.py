@@ -7,7 +7,7 @@ from pathlib import Path
 import can
 
 from solenoid_service.config import parse_config
-from solenoid_service.daemon import Service
+from solenoid_service.runtime.service import Service
 
 from .fakeboard import FakeBoard
 from .test_service_fakeboard import wait_for

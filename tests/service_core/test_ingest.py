@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from solenoid_service.ingest import DUPLICATE, FIRST, GAP, IMPLAUSIBLE, LATE, OK, RESET, ClockMapper, SampleTracker
+from solenoid_service.estimate.stream import DUPLICATE, FIRST, GAP, IMPLAUSIBLE, LATE, OK, RESET, ClockMapper, SampleTracker
 
 M = 1 << 24  # SAMPLES.sample_index modulus
 

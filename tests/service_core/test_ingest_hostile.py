@@ -17,11 +17,11 @@ import pytest
 
 from solenoid_protocol import Status, BoardState, encode
 from solenoid_protocol.payloads import StateFlags
-from solenoid_service import frames as frames_mod
+from solenoid_service.runtime import frames as frames_mod
 from solenoid_service.config import parse_config
-from solenoid_service.frames import FrameProcessor
-from solenoid_service.ingest import CONFLICT, GAP, IMPLAUSIBLE, OK, RESET, SampleTracker
-from solenoid_service.pipeline import make_pipeline
+from solenoid_service.runtime.frames import FrameProcessor
+from solenoid_service.estimate.stream import CONFLICT, GAP, IMPLAUSIBLE, OK, RESET, SampleTracker
+from solenoid_service.runtime.pipeline import make_pipeline
 
 from .fakeboard import FakeBoard
 

@@ -54,9 +54,9 @@ def test_the_blocker_blocks(env):
 
 def test_daemon_entry_points_import_without_rich_and_matplotlib(env):
     code = ("import sys\n"
-            "import solenoid_service, solenoid_service.cli, solenoid_service.daemon, solenoid_service.pipeline\n"
-            "import solenoid_service.replay, solenoid_service.monitor, solenoid_service.calibrate\n"
-            "import solenoid_service.zenoh_io, solenoid_service.canbus, solenoid_service.session\n"
+            "import solenoid_service, solenoid_service.cli, solenoid_service.runtime.service, solenoid_service.runtime.pipeline\n"
+            "import solenoid_service.tools.replay, solenoid_service.tools.monitor, solenoid_service.tools.calibrate\n"
+            "import solenoid_service.runtime.zenoh_io, solenoid_service.runtime.canbus, solenoid_service.runtime.session\n"
             "bad = [m for m in sys.modules if m.split('.')[0] in ('rich', 'matplotlib')]\n"
             "assert not bad, bad\n")
     p = run([sys.executable, "-c", code], env)

@@ -4,9 +4,9 @@ import pytest
 
 from solenoid_protocol import BoardInfo, InfoCalibration, InfoIdentity, InfoScaling
 from solenoid_protocol.payloads import StateFlags
-from solenoid_service.calibration import Calibration
-from solenoid_service.ingest import ClockMapper
-from solenoid_service.pipeline import BoardPipeline
+from solenoid_service.estimate.calibration import Calibration
+from solenoid_service.estimate.stream import ClockMapper
+from solenoid_service.runtime.pipeline import BoardPipeline
 
 from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, FakeBoard, l_of_x
 

@@ -26,12 +26,12 @@ from hypothesis import strategies as st
 from solenoid_protocol import (BoardInfo, BoardState, InfoCalibration, InfoIdentity, InfoScaling, Status,
                                encode_samples_batch)
 from solenoid_protocol.payloads import INVALIDATING, StateFlags, decode_state, encode_state
-from solenoid_service.calibration import Calibration
+from solenoid_service.estimate.calibration import Calibration
 from solenoid_service.config import parse_config
 from solenoid_service.errors import CalibrationError
-from solenoid_service.ingest import ClockMapper
-from solenoid_service.pipeline import make_pipeline
-from solenoid_service.session import BoardSession
+from solenoid_service.estimate.stream import ClockMapper
+from solenoid_service.runtime.pipeline import make_pipeline
+from solenoid_service.runtime.session import BoardSession
 
 from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, l_of_x
 

@@ -19,7 +19,7 @@ import can
 import pytest
 
 from solenoid_protocol import MessageType, StreamControl, split_arbitration_id
-from solenoid_service.frames import COMMAND_TYPES
+from solenoid_service.runtime.frames import COMMAND_TYPES
 
 from .fakeboard import FakeBoard
 

@@ -14,8 +14,8 @@ import zenoh
 
 from solenoid_protocol import payloads as pl
 from solenoid_service.config import parse_config
-from solenoid_service.daemon import Service
-from solenoid_service.replay import replay_file, write_estimates
+from solenoid_service.runtime.service import Service
+from solenoid_service.tools.replay import replay_file, write_estimates
 
 from .fakeboard import FakeBoard
 from .test_service_fakeboard import wait_for, zcfg

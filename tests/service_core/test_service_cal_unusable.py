@@ -17,7 +17,7 @@ import zenoh
 from solenoid_protocol import InfoCalibration, InfoIdentity, InfoScaling
 from solenoid_protocol import payloads as pl
 from solenoid_service.config import parse_config
-from solenoid_service.daemon import Service
+from solenoid_service.runtime.service import Service
 
 from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, FakeBoard, l_of_x
 from .test_service_fakeboard import wait_for, zcfg

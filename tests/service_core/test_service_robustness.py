@@ -13,9 +13,10 @@ import zenoh
 
 from solenoid_protocol import KeepAlive, SetDrive
 from solenoid_protocol import payloads as pl
-from solenoid_service import canbus, daemon
+from solenoid_service.runtime import canbus
+from solenoid_service.runtime import service as daemon
 from solenoid_service.config import parse_config
-from solenoid_service.daemon import Service
+from solenoid_service.runtime.service import Service
 from solenoid_service.errors import BusError
 from solenoid_service.logsetup import JournalFormatter, RateLimitFilter, setup_logging
 
@@ -219,7 +220,7 @@ def test_monitor_shows_boards(tmp_path):
         board = FakeBoard(board_bus)
         board.status()
         assert wait_for(lambda: svc.sessions and next(iter(svc.sessions.values())).ready, step=board.poll)
-        mon = subprocess.Popen([sys.executable, "-m", "solenoid_service.monitor", "--json", "--period", "0.3",
+        mon = subprocess.Popen([sys.executable, "-m", "solenoid_service.tools.monitor", "--json", "--period", "0.3",
                                 "--duration", "60", "--zenoh-connect", "tcp/127.0.0.1:17495"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
@@ -246,7 +247,7 @@ def test_monitor_shows_boards(tmp_path):
 
 def test_default_config_opens_its_virtual_channel():
     """The built-in default (python-can `virtual`) must pass the CAN FD check."""
-    from solenoid_service.canbus import open_bus
+    from solenoid_service.runtime.canbus import open_bus
     from solenoid_service.config import ServiceConfig
 
     bus = open_bus(ServiceConfig().can[0])
@@ -257,7 +258,7 @@ def test_default_config_opens_its_virtual_channel():
 
 
 def test_classic_only_interface_is_refused_loudly():
-    from solenoid_service.canbus import open_bus
+    from solenoid_service.runtime.canbus import open_bus
     from solenoid_service.config import CanChannelConfig
 
     with pytest.raises(BusError, match="classical CAN 2.0 only"):

@@ -4,7 +4,7 @@ import dataclasses
 
 from solenoid_protocol.codec import BoardInfo, InfoCalibration, InfoIdentity, InfoScaling, Status
 from solenoid_service.config import parse_config
-from solenoid_service.session import BoardSession
+from solenoid_service.runtime.session import BoardSession
 
 
 def _info(latency_s: float, rate_sps: int = 20000) -> BoardInfo:

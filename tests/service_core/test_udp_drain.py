@@ -10,7 +10,7 @@ import socket
 import can
 import pytest
 
-from solenoid_service.canbus import Drainer, UdpMulticastDrainer, make_drainer, open_bus, selectable_fd
+from solenoid_service.runtime.canbus import Drainer, UdpMulticastDrainer, make_drainer, open_bus, selectable_fd
 from solenoid_service.config import CanChannelConfig
 
 GROUP, PORT = "239.74.163.30", 43190

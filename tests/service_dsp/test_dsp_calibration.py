@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from solenoid_protocol.codec import InfoCalibration
-from solenoid_service.calibration import (
+from solenoid_service.estimate.calibration import (
     Calibration,
     QuadraticCalibration,
     TableCalibration,
@@ -337,7 +337,7 @@ def _surface_points(rng, n_per_level=400, levels=(0.0, 0.05, 0.1, 0.15, 0.2, 0.2
 
 
 def test_fit_surface_recovers_saturating_coil_over_the_stroke():
-    from solenoid_service.calibration import fit_surface
+    from solenoid_service.estimate.calibration import fit_surface
 
     rng = np.random.default_rng(5)
     lh, i, x = _surface_points(rng, noise_h=2e-6)  # ~1 um of noise per point
@@ -358,7 +358,7 @@ def test_fit_surface_recovers_saturating_coil_over_the_stroke():
 
 
 def test_surface_is_nan_outside_its_box_and_round_trips_through_toml(tmp_path):
-    from solenoid_service.calibration import SurfaceCalibration, fit_surface
+    from solenoid_service.estimate.calibration import SurfaceCalibration, fit_surface
 
     lh, i, x = _surface_points(np.random.default_rng(6))
     m = fit_surface(lh, i, x).model
@@ -375,7 +375,7 @@ def test_surface_is_nan_outside_its_box_and_round_trips_through_toml(tmp_path):
 
 
 def test_surface_refuses_a_pair_that_is_not_mutually_inverse():
-    from solenoid_service.calibration import SurfaceCalibration, fit_surface
+    from solenoid_service.estimate.calibration import SurfaceCalibration, fit_surface
 
     lh, i, x = _surface_points(np.random.default_rng(7))
     m = fit_surface(lh, i, x).model
@@ -399,7 +399,7 @@ def test_warm_up_compiles_the_specialisations_live_calls_use():
 
     code = """
 import numpy as np
-from solenoid_service import calibration as c
+from solenoid_service.estimate import calibration as c
 c.warm_up()
 before = {f: len(getattr(c, f).signatures) for f in ("_poly2_flat", "_surface_evaluate")}
 rng = np.random.default_rng(8)
@@ -412,8 +412,8 @@ m.dl_dx_h_per_m(0.002, np.array([0.1, 0.2]))
 after = {f: len(getattr(c, f).signatures) for f in before}
 assert before == after and all(before.values()), (before, after)
 # the Kalman kernel too, with a surface calibration
-from solenoid_service import _kf_kernel as K
-from solenoid_service.observer import KalmanEstimator, update_batch
+from solenoid_service.estimate import _kf_kernel as K
+from solenoid_service.estimate.observer import KalmanEstimator, update_batch
 K.warm_up()
 n_kf = len(K.kf_batch.signatures)
 cal = c.Calibration(m, alpha=4.55, spring_k_n_per_m=50.0, mass_kg=0.0048, x0_m=0.003, r_nominal_ohm=20.0,

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from solenoid_service.dsp import Demodulated, StreamingDemodulator, demodulate, projection_matrix, samples_per_cycle
+from solenoid_service.estimate.dsp import Demodulated, StreamingDemodulator, demodulate, projection_matrix, samples_per_cycle
 
 FS = 20_000.0
 FC = 1_000.0

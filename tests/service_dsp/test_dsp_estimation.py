@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from solenoid_service.dsp import demodulate
-from solenoid_service.estimation import (
+from solenoid_service.estimate.dsp import demodulate
+from solenoid_service.estimate.inductance import (
     estimate_inductance,
     inductance_eq18,
     inductance_impedance,

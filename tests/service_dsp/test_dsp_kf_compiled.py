@@ -5,9 +5,10 @@ import time
 import numpy as np
 import pytest
 
-from solenoid_service import _jit
-from solenoid_service.calibration import Calibration, QuadraticCalibration, SurfaceCalibration, fit_surface
-from solenoid_service.observer import KalmanEstimator, update_batch
+from solenoid_service.estimate import _jit
+from solenoid_service.runtime import kernels
+from solenoid_service.estimate.calibration import Calibration, QuadraticCalibration, SurfaceCalibration, fit_surface
+from solenoid_service.estimate.observer import KalmanEstimator, update_batch
 
 A, B, C = 33.5, -1.56, 0.0178  # paper Table 1 in SI
 
@@ -19,7 +20,7 @@ def compiled_path_in_use():
     would compare Python with Python. Wait for the kernels (a condition, generously bounded)."""
     deadline = time.monotonic() + 600.0
     while not _jit.compiled_ready():
-        assert time.monotonic() < deadline, f"compiled kernels never became ready: {_jit.kernel_state()}"
+        assert time.monotonic() < deadline, f"compiled kernels never became ready: {kernels.kernel_state()}"
         time.sleep(0.1)
 
 

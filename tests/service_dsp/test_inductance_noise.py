@@ -7,8 +7,8 @@ added to both channels, many independent windows.
 import numpy as np
 import pytest
 
-from solenoid_service.dsp import demodulate
-from solenoid_service.estimation import estimate_inductance, inductance_std_h, phasor_noise_gain
+from solenoid_service.estimate.dsp import demodulate
+from solenoid_service.estimate.inductance import estimate_inductance, inductance_std_h, phasor_noise_gain
 
 FS, FC, N = 20000.0, 1000.0, 20
 R, L = 20.0, 0.015

@@ -24,7 +24,7 @@ import numpy as np
 from solenoid_protocol import SAMPLES_PER_FRAME, decode_samples_batch
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.codec import MessageType, make_arbitration_id
-from solenoid_service.calibration import load_calibration
+from solenoid_service.estimate.calibration import load_calibration
 
 from . import plots
 from .analysis import crb_position, crossing_db, delay_scan, error_ratio_db, fit_sine, percentiles, rms, stream_noise
@@ -876,7 +876,7 @@ def report_static(by_tag: dict, mode: str, out_dir: Path) -> Result:
 
 
 def report_noise(by_tag: dict, mode: str, out_dir: Path) -> Result:
-    from solenoid_service.dsp import DEFAULT_N_CYCLES
+    from solenoid_service.estimate.dsp import DEFAULT_N_CYCLES
 
     res = Result(name="noise", title="Noise efficiency: per-cycle position noise vs the Cramér-Rao bound",
                  paper="(not in the paper)", mode=mode)

@@ -56,14 +56,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     setup_logging(cfg.log_level)
     if args.command == "replay":
-        from .replay import replay_main
+        from .tools.replay import replay_main
 
         return replay_main(cfg, args)
     return run(cfg)
 
 
 def run(cfg) -> int:
-    from .daemon import Service
+    from .runtime.service import Service
 
     stop = threading.Event()
 

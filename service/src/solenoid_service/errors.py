@@ -9,7 +9,8 @@ Driver errors are wrapped with ``raise BusError(...) from err``.
 """
 from __future__ import annotations
 
-__all__ = ["ServiceError", "ConfigError", "CalibrationError", "CommandRejected", "BusError", "MissingExtraError"]
+__all__ = ["ServiceError", "ConfigError", "CalibrationError", "CommandRejected", "BusError", "BoardNotFound",
+           "MissingExtraError"]
 
 
 class ServiceError(Exception):
@@ -46,6 +47,10 @@ class CommandRejected(ServiceError, ValueError):
 
 class BusError(ServiceError, OSError):
     """The CAN bus (or its driver) failed; the driver's exception is chained as ``__cause__``."""
+
+
+class BoardNotFound(ServiceError, LookupError):
+    """No board of that name is online (with its INFO) within the time allowed."""
 
 
 class MissingExtraError(ServiceError, ImportError):

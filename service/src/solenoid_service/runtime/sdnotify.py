@@ -13,7 +13,7 @@ import os
 import socket
 
 
-class Notifier:
+class SystemdNotifier:
     def __init__(self, env: dict[str, str] | None = None) -> None:
         env = os.environ if env is None else env
         self._addr = env.get("NOTIFY_SOCKET") or None

@@ -22,7 +22,7 @@ from solenoid_protocol import DecodeError, MessageType, decode, split_arbitratio
 from solenoid_protocol.errors import UnknownFrameError
 from solenoid_protocol.payloads import State
 
-from .config import ServiceConfig
+from ..config import ServiceConfig
 from .session import BoardSession
 
 log = logging.getLogger("solenoid_service")

@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 
 from solenoid_protocol import payloads as pl
 
-from . import __version__
-from .errors import MissingExtraError
-from .extras import available, require
+from .. import __version__
+from ..errors import MissingExtraError
+from ..extras import available, require
 
 #: STATE fields --plot can draw (SI units, as in the payload)
 PLOT_FIELDS = tuple(f for f in pl.STATE_DTYPE.names

@@ -2,7 +2,7 @@
 
 Any format python-can's :class:`can.LogReader` reads by suffix (``.blf``, ``.asc``,
 candump ``.log``, ``.csv``, ``.trc`` ...) is replayed as fast as possible through the
-same :class:`~solenoid_service.frames.FrameProcessor` the daemon uses, with the
+same :class:`~solenoid_service.runtime.frames.FrameProcessor` the daemon uses, with the
 recorded timestamps standing in for arrival times. The estimates are written as
 NumPy ``.npz`` (fields of ``payloads.STATE_DTYPE`` per board, prefixed
 ``<board>/``) or CSV (one row per estimate with a ``board`` column), with a PNG
@@ -19,9 +19,9 @@ import numpy as np
 
 from solenoid_protocol.payloads import STATE_DTYPE, decode_states, encode_state
 
-from .errors import ServiceError
-from .extras import require
-from .frames import FrameProcessor
+from ..errors import ServiceError
+from ..extras import require
+from ..runtime.frames import FrameProcessor
 
 log = logging.getLogger("solenoid_service")
 
@@ -39,7 +39,7 @@ def _channel_index(msg: can.Message, n_channels: int) -> int:
 
 def replay_file(cfg, path: str | Path, on_states=None) -> dict[str, np.ndarray]:
     """Run the pipeline on a recording; returns ``{board: structured array of STATE v1}``."""
-    from .pipeline import make_pipeline
+    from ..runtime.pipeline import make_pipeline
 
     proc = FrameProcessor(cfg, lambda idx, node, msg: False, make_pipeline, trust_timestamps=True)
     per_board: dict[str, list[bytes]] = {}
@@ -138,7 +138,7 @@ def replay_main(cfg, args) -> int:
     if args.publish:
         import zenoh
 
-        from .zenoh_io import BoardChannel
+        from ..runtime.zenoh_io import BoardChannel
 
         session = zenoh.open(cfg.zenoh.to_zenoh())
         channels: dict[str, BoardChannel] = {}

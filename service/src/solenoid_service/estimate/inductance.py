@@ -1,6 +1,6 @@
 """Inductance, resistance and coil temperature from demodulated phasors.
 
-Input is :class:`~solenoid_service.dsp.Demodulated` (per-window carrier phasors and DC
+Input is :class:`~solenoid_service.estimate.dsp.Demodulated` (per-window carrier phasors and DC
 levels from :mod:`.dsp`); output is per-window inductance (H) and resistance (ohm), which
 :mod:`.calibration` maps to position. Two inductance methods:
 
@@ -298,7 +298,7 @@ def estimate_inductance(demod: Demodulated, f_carrier_hz: float | None = None, m
     Parameters
     ----------
     demod : Demodulated
-        Output of :func:`~solenoid_service.dsp.demodulate` or the streaming demodulator.
+        Output of :func:`~solenoid_service.estimate.dsp.demodulate` or the streaming demodulator.
     f_carrier_hz : float, optional
         Carrier frequency (Hz); default ``demod.f_carrier_hz``.
     method : {"impedance", "eq18"}, optional

@@ -45,15 +45,14 @@ import stat
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 log = logging.getLogger("solenoid_service")
 
-__all__ = ["njit", "decide", "cache_status", "CacheStatus", "compiled_ready", "kernel_state", "start_background",
-           "warm_up_all", "SEED_ENV"]
+__all__ = ["njit", "decide", "cache_status", "CacheStatus", "compiled_ready", "defer", "set_state", "state",
+           "SEED_ENV"]
 
 SEED_ENV = "SOLENOID_NUMBA_SEED_DIR"
 APP_SUBDIR = Path("solenoid-service") / "numba"
@@ -150,13 +149,14 @@ def decide(env: dict | None = None) -> CacheStatus:
 
 
 _status: CacheStatus | None = None
-_status_lock = threading.Lock()
 
 
 def cache_status() -> CacheStatus:
     """The process's cache decision, made (and handed to numba) on the first call."""
     global _status
-    with _status_lock:
+    # No lock: the first call comes from the kernels' decorators, at import, under the import lock;
+    # a racing second decision would be the same one.
+    if True:
         if _status is None:
             st = decide()
             from numba.core import config
@@ -185,10 +185,10 @@ def njit(*args, **kwargs):
 
 
 # ----------------------------------------------------------------------------- the switch
+# Written by :mod:`solenoid_service.runtime.kernels` (which compiles in the background), read on
+# every estimator call through :func:`compiled_ready`.
 _state = PYTHON
 _deferred = False          # True once the daemon asked for background compilation
-_state_lock = threading.Lock()
-_worker: threading.Thread | None = None
 _detail: dict = {}
 
 
@@ -201,160 +201,18 @@ def compiled_ready() -> bool:
     return not _deferred or _state == COMPILED
 
 
-def kernel_state() -> dict:
-    """For the service's health: ``{"state", "cache_dir", ...}``."""
-    st = cache_status()
-    with _state_lock:
-        return {"state": _state if _deferred else (COMPILED if _state == COMPILED else PYTHON),
-                "cache_dir": st.cache_dir, **_detail}
+def defer() -> None:
+    """From now on the call sites use the Python paths until :func:`set_state` says COMPILED."""
+    global _deferred
+    _deferred = True
 
 
-def warm_up_all(kalman: bool = True) -> None:
-    """Compile (or load from the cache) every kernel the service uses, in this process."""
-    from . import calibration
-
-    calibration.warm_up()
-    if kalman:
-        from . import _kf_kernel
-
-        _kf_kernel.warm_up()
-
-
-def _set(state: str, **detail) -> None:
+def set_state(new_state: str, **detail) -> None:
     global _state
-    with _state_lock:
-        _state = state
-        _detail.update(detail)
+    _detail.update(detail)
+    _state = new_state  # last: a reader that sees COMPILED sees the detail too
 
 
-def _child_env(cache_dir: str) -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
-    env["NUMBA_CACHE_DIR"] = cache_dir
-    env["_SOLENOID_JIT_CHILD"] = "1"  # exit when this process goes (see _watch_parent)
-    # The child must import the very files this process runs (numba's cache keys on their path).
-    pkg_root = str(Path(__file__).resolve().parent.parent)
-    env["PYTHONPATH"] = os.pathsep.join([pkg_root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    return env
-
-
-def _compile_in_child(cache_dir: str, kalman: bool) -> bool:
-    """Run ``python -m solenoid_service._jit --warm`` into ``cache_dir``; True when it succeeded.
-
-    The child exits by itself when this process goes (its stdin closes), so a stopped or killed
-    service leaves no compiler behind.
-    """
-    args = [sys.executable, "-m", "solenoid_service._jit", "--warm"] + ([] if kalman else ["--no-kalman"])
-    try:
-        child = subprocess.Popen(args, env=_child_env(cache_dir), stdin=subprocess.PIPE,
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        # Not communicate(): it would close the child's stdin, its sign that this process is gone.
-        err = child.stderr.read()
-        child.wait()
-        child.stdin.close()
-    except OSError as exc:
-        log.warning("could not start the kernel compiler process (%s); staying on the Python reference code", exc)
-        return False
-    if child.returncode != 0:
-        tail = err.decode(errors="replace").strip().splitlines()[-1:] or ["?"]
-        log.warning("kernel compiler process exited with %s (%s); staying on the Python reference code",
-                    child.returncode, tail[0])
-    return child.returncode == 0
-
-
-def _cached_in_full(kalman: bool) -> bool:
-    """Does the cache hold a fresh entry for every kernel the service calls? Then this process loads
-    them itself (~0.2 s) and no compiler process is started (its interpreter and imports alone
-    cost seconds of CPU). Reads numba's index through private names: any surprise means "no"."""
-    try:
-        from . import _kf_kernel, calibration
-
-        kernels = [calibration._poly2_flat, calibration._surface_evaluate] + ([_kf_kernel.kf_batch] if kalman else [])
-        # _load_index(): {} when the index is missing, of another numba version, or stale (source changed)
-        return all(bool(k._cache._cache_file._load_index()) for k in kernels)
-    except Exception:  # noqa: BLE001 - another numba's internals: let the child decide
-        return False
-
-
-def _background(kalman: bool) -> None:
-    t0 = time.monotonic()
-    st = cache_status()
-    if not st.enabled:
-        # Nowhere to cache: a subprocess's work would be lost, and compiling here stalls the
-        # service (see the module docstring). The Python reference paths stay for this run.
-        _set(PYTHON, reason="no writable cache directory")
-        return
-    try:
-        how = "cache"
-        if not _cached_in_full(kalman):
-            how = "subprocess"
-            if not _compile_in_child(st.cache_dir, kalman):
-                _set(PYTHON, reason="the kernel compiler process failed (see the log)")
-                return
-        t1 = time.monotonic()
-        warm_up_all(kalman)  # a cache load (~0.2 s): found fresh, or the child has just compiled it
-        _set(COMPILED, compiled_in=how, ready_after_s=round(time.monotonic() - t0, 3),
-             loaded_in_s=round(time.monotonic() - t1, 3))
-        log.info("estimator kernels ready after %.1f s (%s %s); boards switch to them now", time.monotonic() - t0,
-                 "compiled in a subprocess into" if how == "subprocess" else "loaded from", st.cache_dir)
-    except Exception as err:  # noqa: BLE001 - the Python paths keep working; say why the kernels did not come
-        _set(FAILED, error=f"{type(err).__name__}: {err}")
-        log.exception("estimator kernels failed to load; staying on the Python reference code")
-
-
-def start_background(*, kalman: bool = True) -> None:
-    """Use the Python paths from now on until the kernels are ready, compiled in the background.
-
-    Idempotent: a second call (a second service in one process) shares the first's work.
-    """
-    global _deferred, _worker, _state
-    cache_status()
-    with _state_lock:
-        if _worker is not None or _state == COMPILED:
-            return
-        _deferred = True
-        _state = COMPILING
-        _worker = threading.Thread(target=_background, args=(kalman,), name="kernel-compile", daemon=True)
-    _worker.start()
-
-
-def _watch_parent() -> None:
-    """In the compiler child: exit when the parent goes (its end of our stdin closes)."""
-    try:  # the raw descriptor: a buffered reader's lock would abort the interpreter's shutdown
-        while os.read(0, 4096):
-            pass
-    except OSError:
-        pass
-    os._exit(3)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m solenoid_service._jit --warm``: fill the cache (the service's child; image builds)."""
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m solenoid_service._jit", description=main.__doc__)
-    ap.add_argument("--warm", action="store_true", help="compile every kernel into the cache, then exit")
-    ap.add_argument("--no-kalman", action="store_true", help="not the Kalman filter's kernel")
-    ns = ap.parse_args(argv)
-    if not ns.warm:
-        ap.print_help()
-        return 2
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
-    child = os.environ.get("_SOLENOID_JIT_CHILD") == "1"
-    if child:
-        threading.Thread(target=_watch_parent, daemon=True).start()
-    st = cache_status()
-    t0 = time.monotonic()
-    warm_up_all(not ns.no_kalman)
-    print(f"kernels ready in {time.monotonic() - t0:.1f} s; cache {st.cache_dir or 'disabled'}", file=sys.stderr)
-    rc = 0 if st.enabled else 1
-    if child:  # the watcher thread is still reading: leave without the interpreter's teardown
-        sys.stderr.flush()
-        os._exit(rc)
-    return rc
-
-
-if __name__ == "__main__":
-    # Through the package's module, not this __main__ copy: one cache decision per process.
-    from solenoid_service._jit import main as _main
-
-    sys.exit(_main())
+def state() -> tuple[str, bool, dict]:
+    """``(state, deferred, detail)`` for the service's health."""
+    return _state, _deferred, dict(_detail)

@@ -2,7 +2,7 @@
 import os
 import socket
 
-from solenoid_service.notify import Notifier
+from solenoid_service.runtime.sdnotify import SystemdNotifier
 
 
 def test_notify_messages_reach_the_socket(tmp_path):
@@ -10,7 +10,7 @@ def test_notify_messages_reach_the_socket(tmp_path):
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     srv.bind(path)
     srv.settimeout(2)
-    n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())})
+    n = SystemdNotifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())})
     assert n.enabled and n.watchdog_interval_s() == 1.0
     n.ready("1 board")
     assert srv.recv(4096) == b"READY=1\nSTATUS=1 board"
@@ -22,11 +22,11 @@ def test_notify_messages_reach_the_socket(tmp_path):
 
 
 def test_without_socket_everything_is_a_noop():
-    n = Notifier({})
+    n = SystemdNotifier({})
     assert not n.enabled and n.watchdog_interval_s() is None
     assert n.ready() is False
 
 
 def test_watchdog_for_another_pid_is_ignored():
-    n = Notifier({"WATCHDOG_USEC": "1000000", "WATCHDOG_PID": "1"})
+    n = SystemdNotifier({"WATCHDOG_USEC": "1000000", "WATCHDOG_PID": "1"})
     assert n.watchdog_interval_s() is None

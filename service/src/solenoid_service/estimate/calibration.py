@@ -49,8 +49,8 @@ from scipy.spatial import Delaunay
 from solenoid_protocol.codec import CAL_MODEL_QUADRATIC, InfoCalibration
 
 from ._jit import compiled_ready, njit
-from .errors import CalibrationError
-from .estimation import ALPHA_COPPER_PER_K
+from ..errors import CalibrationError
+from .inductance import ALPHA_COPPER_PER_K
 
 __all__ = [
     "PositionEstimate",
@@ -844,7 +844,7 @@ class Calibration:
 
     def temperature_c(self, r_ohm) -> np.ndarray:
         """Coil temperature (degC) from its DC resistance (ohm)."""
-        from .estimation import temperature_from_resistance
+        from .inductance import temperature_from_resistance
         return temperature_from_resistance(r_ohm, self.r_nominal_ohm, self.r_reference_c,
                                            self.temp_coefficient_per_k)
 

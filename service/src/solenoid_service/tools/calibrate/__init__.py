@@ -87,16 +87,16 @@ import numpy as np
 
 from solenoid_protocol.payloads import StateFlags, board_name, truth_key
 
-from . import __version__
-from .extras import available, require
-from .calibration import (AlphaFit, Calibration, PositionModel, QuadraticCalibration, SaturationFit,
+from ... import __version__
+from ...extras import available, require
+from ...estimate.calibration import (AlphaFit, Calibration, PositionModel, QuadraticCalibration, SaturationFit,
                           SurfaceFit, TableCalibration, fit_alpha, fit_quadratic,
                           fit_quadratic_saturating, fit_saturation, fit_surface, load_calibration,
                           save_calibration, saturation_table)
-from .config import ServiceConfig, load_config
-from .errors import CalibrationError, CommandRejected, ConfigError, ServiceError
+from ...config import ServiceConfig, load_config
+from ...errors import CalibrationError, CommandRejected, ConfigError, ServiceError
 
-log = logging.getLogger("solenoid_service.calibrate")
+log = logging.getLogger("solenoid_service.tools.calibrate")
 
 PROG = "solenoid-calibrate"
 DEFAULT_REFERENCE_CONNECT = "tcp/127.0.0.1:7448"
@@ -696,7 +696,7 @@ def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants,
     lags = np.arange(-lag_search_s, lag_search_s + 0.5 * lag_step_s, lag_step_s)
     lc, ls = 0.5 * (np.nanmax(lh) + np.nanmin(lh)), 0.5 * (np.nanmax(lh) - np.nanmin(lh))
     i_s = max(float(np.nanmax(np.abs(cur))), 1e-9)
-    from .calibration import _surface_design
+    from ...estimate.calibration import _surface_design
     design = _surface_design((lh - lc) / max(ls, 1e-12), (cur / i_s) ** 2, 5, 2)
     rms = np.full(lags.size, np.inf)
     for j, lag in enumerate(lags):
@@ -1179,7 +1179,7 @@ class Calibrator:
     def open(self) -> None:
         import zenoh
 
-        from .daemon import Service
+        from ...runtime.service import Service
 
         zconf = zenoh_config(self.cfg, self.opts.reference_connect)
         try:
@@ -1289,7 +1289,7 @@ class Calibrator:
 
     def command(self, verb: str, payload: dict) -> None:
         """Build (validated against the configured limits) and send one command to the board."""
-        from .commands import CommandContext, build_commands
+        from ...runtime.commands import CommandContext, build_commands
 
         sess = self.sess
         with self.svc._lock:

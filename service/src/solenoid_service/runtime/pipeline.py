@@ -37,12 +37,12 @@ import numpy as np
 from solenoid_protocol import ADC_CODE_MAX, BoardInfo, FaultCode, Status, codes_to_si
 from solenoid_protocol.payloads import INVALIDATING, State, StateFlags
 
-from .calibration import Calibration, load_calibration
-from .config import EstimationConfig
-from .dsp import StreamingDemodulator
-from .errors import CalibrationError
-from .estimation import ALPHA_COPPER_PER_K, estimate_inductance, inductance_std_h, temperature_from_resistance
-from .observer import EstimateBatch, make_estimator, update_batch
+from ..estimate.calibration import Calibration, load_calibration
+from ..config import EstimationConfig
+from ..estimate.dsp import StreamingDemodulator
+from ..errors import CalibrationError
+from ..estimate.inductance import ALPHA_COPPER_PER_K, estimate_inductance, inductance_std_h, temperature_from_resistance
+from ..estimate.observer import EstimateBatch, make_estimator, update_batch
 
 log = logging.getLogger(__name__)
 
@@ -279,7 +279,7 @@ class BoardPipeline:
         return convert
 
     def calibration_dict(self) -> dict:
-        from .calibration import dumps_calibration
+        from ..estimate.calibration import dumps_calibration
 
         usable = self.calibration is not None
         return {"source": self.calibration_source, "usable": usable, "error": self.calibration_error,

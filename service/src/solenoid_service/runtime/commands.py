@@ -34,8 +34,8 @@ from typing import Any, Callable
 from solenoid_protocol import BoardState, ClearFaults, DriveMode, SetDrive, SetExcitation, StreamControl
 from solenoid_protocol.payloads import COMMAND_VERBS
 
-from .config import LimitsConfig
-from .errors import CommandRejected
+from ..config import LimitsConfig
+from ..errors import CommandRejected
 
 #: Deepest JSON nesting a command body may have (a command is a flat object: depth 1).
 MAX_JSON_DEPTH = 8

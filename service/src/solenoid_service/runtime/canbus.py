@@ -25,8 +25,8 @@ import struct
 
 import can
 
-from .config import CanChannelConfig
-from .errors import BusError
+from ..config import CanChannelConfig
+from ..errors import BusError
 
 log = logging.getLogger(__name__)
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import collections
 import ctypes
+import json
 import logging
 import os
 import resource
@@ -37,18 +38,19 @@ from typing import Callable
 
 import can
 
-from solenoid_protocol import SetDrive, encode
+from solenoid_protocol import SetDrive, Status, encode
 from solenoid_protocol.payloads import encode_state
 
-from . import __version__, _jit
+from .. import __version__
+from . import kernels
 from .canbus import Drainer, echoes_own_sends, make_drainer, make_message, open_bus, selectable_fd
 from .command_queue import CONFIG, DRIVE, CommandQueue
 from .commands import CommandContext, build_commands, parse_payload
-from .config import ServiceConfig
-from .errors import BusError, CommandRejected
+from ..config import ServiceConfig
+from ..errors import BoardNotFound, BusError, CommandRejected
 from .exposure import warn_if_exposed
 from .frames import FrameProcessor
-from .notify import Notifier
+from .sdnotify import SystemdNotifier
 from .session import BoardSession
 
 log = logging.getLogger("solenoid_service")
@@ -147,6 +149,29 @@ def limit_blas_threads(n: int = 1) -> int:
     return changed
 
 
+@dataclass(frozen=True)
+class BoardView:
+    """A snapshot of one board session, for :meth:`Service.boards` and :meth:`Service.board`."""
+
+    name: str
+    channel: int
+    node: int
+    online: bool
+    ready: bool                  # INFO complete and the estimation pipeline built
+    info_pending: bool
+    status: Status | None
+    status_ns: int
+    stream_rate_sps: float | None
+    excitation_frequency_hz: float | None
+
+    @classmethod
+    def of(cls, sess: BoardSession) -> BoardView:
+        return cls(name=sess.name, channel=sess.channel, node=sess.node, online=bool(sess.online),
+                   ready=bool(sess.online and sess.pipeline is not None), info_pending=sess.info is None,
+                   status=sess.status, status_ns=int(sess.status_ns), stream_rate_sps=sess.stream_rate_sps,
+                   excitation_frequency_hz=sess.excitation_frequency_hz)
+
+
 class Service:
     """The running service.
 
@@ -158,14 +183,14 @@ class Service:
         in-process ``virtual`` buses). Buses given here are not closed by the service.
     zenoh_session : zenoh.Session, optional
         An open session to use instead of opening one from ``cfg.zenoh``.
-    notifier : Notifier, optional
+    notifier : SystemdNotifier, optional
         systemd notify; default reads ``NOTIFY_SOCKET`` from the environment.
     pipeline_factory : callable(BoardSession) -> pipeline, optional
         Builds a board's estimation pipeline (default: :func:`pipeline.make_pipeline`).
     """
 
     def __init__(self, cfg: ServiceConfig, *, buses: list[can.BusABC] | None = None, zenoh_session=None,
-                 notifier: Notifier | None = None, pipeline_factory: Callable | None = None,
+                 notifier: SystemdNotifier | None = None, pipeline_factory: Callable | None = None,
                  on_states: Callable | None = None) -> None:
         self.cfg = cfg
         self._given_buses = buses
@@ -174,7 +199,7 @@ class Service:
         self._buses: list[can.BusABC | None] = list(buses) if buses is not None else [None] * len(cfg.can)
         self._bus_locks = [threading.Lock() for _ in cfg.can]
         self._zenoh_session = zenoh_session
-        self.notifier = notifier or Notifier()
+        self.notifier = notifier or SystemdNotifier()
         if pipeline_factory is None:
             from .pipeline import make_pipeline as pipeline_factory  # noqa: N813 - deferred: heavy imports
         self._pipeline_factory = pipeline_factory
@@ -217,7 +242,7 @@ class Service:
         # kernels (the observer's, the surface model's) are compiled or loaded in the background;
         # then every board switches to them. A cold compile takes ~12 s idle, a minute on a busy
         # host; a read-only file system may leave no place to cache them at all (see _jit).
-        _jit.start_background(kalman=self.cfg.estimation.force_estimator == "kalman")
+        kernels.start_background(kalman=self.cfg.estimation.force_estimator == "kalman")
         self._started_ns = time.time_ns()
         ru = resource.getrusage(resource.RUSAGE_SELF)
         self._cpu_mark = (ru.ru_utime + ru.ru_stime, time.monotonic())
@@ -582,6 +607,63 @@ class Service:
         elif n == 1:
             del pending[key]
 
+    # ================================================================ public API
+    # What a program embedding the service (the calibration tool, the demo, tests) may use. Each
+    # call takes the service's lock for a snapshot and returns plain values, so a caller never
+    # holds a session object that ingest is changing.
+    def boards(self) -> list[BoardView]:
+        """A snapshot of every board session the service knows (INFO complete or not)."""
+        with self._lock:
+            return [BoardView.of(s) for s in self.sessions.values()]
+
+    def board(self, name: str) -> BoardView | None:
+        """The board named ``name`` (INFO complete), or None."""
+        with self._lock:
+            sess = self._find(name)
+            return None if sess is None else BoardView.of(sess)
+
+    def wait_for_board(self, name: str, timeout_s: float, *, poll_s: float = 0.05) -> BoardView:
+        """Block until board ``name`` is online with its pipeline built; :class:`BoardNotFound` after
+        ``timeout_s``, naming the boards seen and the buses' last errors."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            view = self.board(name)
+            if view is not None and view.ready:
+                return view
+            if time.monotonic() >= deadline:
+                seen = ", ".join(sorted(b.name for b in self.boards())) or "none"
+                errs = "; ".join(self.bus_errors())
+                raise BoardNotFound(f"no board {name} online within {timeout_s:.0f} s (boards seen: {seen})"
+                                    + (f"; CAN: {errs}" if errs else ""))
+            self._stop.wait(poll_s)
+
+    def bus_errors(self) -> list[str]:
+        """The last error of each CAN channel that has one."""
+        return [st.last_error for st in self.channel_stats if st.last_error]
+
+    def command(self, board: str, verb: str, payload: dict | bytes | None = None) -> dict:
+        """Send one command exactly as a controller's ``cmd/<verb>`` query would: the same parsing,
+        limits, board-rule checks and queue. Returns the reply body; raises
+        :class:`~..errors.CommandRejected` (with the reply's ``reason``) when refused."""
+        raw = payload if isinstance(payload, (bytes, type(None))) else json.dumps(payload).encode()
+        ok, body = self._command(board, verb, raw)
+        if not ok:
+            raise CommandRejected(f"command {verb} for {board} refused: {body.get('error')}",
+                                  reason=str(body.get("reason", "rejected")))
+        return body
+
+    def keep_alive(self, board: str) -> None:
+        """Count as a live controller of ``board`` (the service then keeps its watchdog fed), as any
+        accepted command does."""
+        with self._lock:
+            sess = self._find(board)
+            if sess is not None:
+                sess.controller_ns = time.time_ns()
+
+    def info(self, board: str) -> dict | None:
+        """The board's info record, as published on ``solenoid/<board>/info``."""
+        return self._info(board)
+
     # ================================================================ Zenoh in
     def _find(self, name: str) -> BoardSession | None:
         for s in self.sessions.values():
@@ -759,7 +841,7 @@ class Service:
                "sessions": {"pending": self.proc.pending_sessions(),
                             "expired": sum(st.expired_sessions for st in self.channel_stats),
                             "unclaimed_frames": sum(st.unclaimed_frames for st in self.channel_stats)},
-               "kernels": _jit.kernel_state(),
+               "kernels": kernels.kernel_state(),
                "boards": boards}
         self.zio.publish_service_health(svc)
         self.notifier.status(self._status_text(rate))

@@ -3,7 +3,7 @@
 A :class:`BoardSession` is created when a board's first frame arrives (normally its
 heartbeat). It asks for the INFO record, configures the board (watchdog,
 excitation, streaming) once INFO is complete, and from then on turns SAMPLES
-frames into estimates through a :class:`~solenoid_service.pipeline.BoardPipeline`.
+frames into estimates through a :class:`~solenoid_service.runtime.pipeline.BoardPipeline`.
 It never raises on bad input from the bus: every problem is counted and logged
 (rate-limited), and frames already accepted are kept.
 
@@ -28,8 +28,8 @@ from solenoid_protocol import (BoardInfo, BoardState, ClearFaults, DecodeError, 
 from solenoid_protocol.payloads import State, StateFlags, board_name
 
 from .command_queue import CommandStats
-from .config import ServiceConfig
-from .ingest import CONFLICT, DUPLICATE, FIRST, GAP, IMPLAUSIBLE, LATE, RESET, ClockMapper, SampleTracker, SegmentedClock
+from ..config import ServiceConfig
+from ..estimate.stream import CONFLICT, DUPLICATE, FIRST, GAP, IMPLAUSIBLE, LATE, RESET, ClockMapper, SampleTracker, SegmentedClock
 
 log = logging.getLogger(__name__)
 
