@@ -18,7 +18,7 @@ their decorator from here, so that one decision is made once, before numba compi
   keys a cache entry on the source file's directory (the sub-folder name), its content hash and
   the function's line, signature and target CPU, so a seed made from the same installed files on
   the same kind of machine loads as is.
-* **No compile on the critical path** (:func:`start_background`): the daemon starts estimating at
+* **No compile on the critical path** (:func:`solenoid_service.runtime.kernels.start_background`): the daemon starts estimating at
   once on the Python reference implementations (equal to the kernels to ~1e-9, tested) and each
   call site switches to a kernel once :func:`compiled_ready` says so. Compiling is done
   preferably in a *subprocess* that fills the writable cache, after which this process only
@@ -33,7 +33,7 @@ their decorator from here, so that one decision is made once, before numba compi
   says ``"python"``), and so it does when the compiler subprocess fails (logged with its last
   line of stderr).
 
-Library users (tests, the calibration tool, benchmarks) never call :func:`start_background`:
+Library users (tests, the calibration tool, benchmarks) never call :func:`~solenoid_service.runtime.kernels.start_background`:
 for them the kernels compile on first use, as before.
 """
 from __future__ import annotations
@@ -42,10 +42,7 @@ import logging
 import os
 import shutil
 import stat
-import subprocess
-import sys
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 

@@ -33,7 +33,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from solenoid_protocol import SAMPLES_INDEX_MODULO, SAMPLES_PER_FRAME
+# The SAMPLES layout comes from the DBC (solenoid_protocol.SAMPLES_PER_FRAME, SAMPLES_INDEX_MODULO);
+# this pure module does not load the codec (cantools pulls in python-can), so the runtime passes
+# the DBC's values in (runtime/session.py) and tests/architecture checks these defaults equal them.
+V1_SAMPLES_PER_FRAME = 20
+V1_INDEX_MODULO = 1 << 24
 
 OK, GAP, DUPLICATE, LATE, RESET, FIRST = "ok", "gap", "duplicate", "late", "reset", "first"
 IMPLAUSIBLE = "implausible"   # does not fit the stream; held as a candidate, dropped
@@ -91,7 +95,8 @@ class SampleTracker:
         Consecutive consistent frames that confirm a jump or a reset.
     """
 
-    samples_per_frame: int = SAMPLES_PER_FRAME
+    samples_per_frame: int = V1_SAMPLES_PER_FRAME
+    index_modulo: int = V1_INDEX_MODULO
     reset_threshold: int = 20_000 * 2
     fs_hz: float = 20_000.0
     confirm_frames: int = 3
@@ -157,7 +162,7 @@ class SampleTracker:
         if lost < 256 and self.last_seq is not None and seq != (self.last_seq + lost + 1) & 0xFF:
             return False          # seq counts every frame produced, lost ones included
         if arrival_ns is None or self._last_arrival_ns is None:
-            return delta <= SAMPLES_INDEX_MODULO // 2 - self.reset_threshold
+            return delta <= self.index_modulo // 2 - self.reset_threshold
         # The board cannot have produced more samples than the time since the last accepted frame
         # allows; arrivals jitter, so allow half as much again and 50 ms of transport delay.
         elapsed_s = max(0.0, (arrival_ns - self._last_arrival_ns) * 1e-9)
@@ -165,7 +170,7 @@ class SampleTracker:
 
     def _candidate(self, seq: int, index24: int, arrival_ns: int | None) -> tuple[str, int]:
         c = self.counters
-        m = SAMPLES_INDEX_MODULO
+        m = self.index_modulo
         spf = self.samples_per_frame
         for cand in self._candidates:
             if cand.next_index24 == index24 and cand.next_seq == seq:
@@ -221,10 +226,9 @@ class SampleTracker:
         if arrival_ns is not None:
             self._last_arrival_ns = int(arrival_ns)
 
-    @staticmethod
-    def _unwrap_near(index24: int, reference: int) -> int:
+    def _unwrap_near(self, index24: int, reference: int) -> int:
         """The absolute index congruent to ``index24`` (mod 2^24) nearest to ``reference``."""
-        m = SAMPLES_INDEX_MODULO
+        m = self.index_modulo
         base = reference - (reference % m)
         cand = base + int(index24)
         if cand - reference > m // 2:

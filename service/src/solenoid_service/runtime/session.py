@@ -23,7 +23,7 @@ import numpy as np
 
 from solenoid_protocol import (BoardInfo, BoardState, ClearFaults, DecodeError, DriveMode, Fault, FaultCode,
                                InfoAssembler, InfoCalibration, InfoIdentity, InfoScaling, KeepAlive,
-                               RequestInfo, SamplesBatch, SetDrive, SetExcitation, SetWatchdog, Status,
+                               RequestInfo, SAMPLES_INDEX_MODULO, SAMPLES_PER_FRAME, SamplesBatch, SetDrive, SetExcitation, SetWatchdog, Status,
                                StreamControl, decode_samples_batch, fault_names)
 from solenoid_protocol.payloads import State, StateFlags, board_name
 
@@ -101,7 +101,8 @@ class BoardSession:
     online: bool = False
     pipeline: object | None = None
     pipeline_error: str | None = None   # why the last pipeline could not be built (health, info)
-    tracker: SampleTracker = field(default_factory=SampleTracker)
+    tracker: SampleTracker = field(default_factory=lambda: SampleTracker(samples_per_frame=SAMPLES_PER_FRAME,
+                                                                       index_modulo=SAMPLES_INDEX_MODULO))
     clock: ClockMapper | None = None
     controller_ns: int = 0              # last controller command (keep-alive policy)
     keepalive_active: bool = False      # the service is sending this board keep-alives (daemon sets it)

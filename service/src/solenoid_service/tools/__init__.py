@@ -1,0 +1,1 @@
+"""Programs built on the estimation core and the runtime: calibration, monitor, replay."""
