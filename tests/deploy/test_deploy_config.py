@@ -30,7 +30,8 @@ def sections() -> dict[str, object]:
     default = cfg.ServiceConfig()
     return {"service": default, "can": cfg.CanChannelConfig(), "zenoh": default.zenoh,
             "estimation": default.estimation, "stream": default.stream, "limits": default.limits,
-            "keepalive": default.keepalive, "clock": default.clock, "board": cfg.BoardOverride()}
+            "keepalive": default.keepalive, "clock": default.clock, "board": cfg.BoardOverride(),
+            "realtime": default.realtime}
 
 
 def section_keys(section: str) -> set[str]:

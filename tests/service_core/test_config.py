@@ -1,4 +1,6 @@
 """The config loader: defaults are loopback-only; every error names its key."""
+import re
+
 import pytest
 
 from solenoid_service.config import load_config, parse_config
@@ -93,3 +95,25 @@ def test_zenoh_config_sources(tmp_path):
     bad.write_text("{ this is not json5")
     with pytest.raises(ConfigError, match="ZENOH_CONFIG"):
         cfg.zenoh.to_zenoh(env={zenoh.Config.DEFAULT_CONFIG_PATH_ENV: str(bad)})
+
+
+@pytest.mark.parametrize("table, key", [
+    ({"cpu_affinity": [-1]}, "realtime.cpu_affinity"),
+    ({"cpu_affinity": [0, 0]}, "realtime.cpu_affinity"),
+    ({"cpu_affinity": "0"}, "realtime.cpu_affinity"),
+    ({"scheduling_policy": "deadline"}, "realtime.scheduling_policy"),
+    ({"scheduling_policy": "fifo", "scheduling_priority": 0}, "realtime.scheduling_priority"),
+    ({"scheduling_policy": "rr", "scheduling_priority": 100}, "realtime.scheduling_priority"),
+    ({"scheduling_priority": 5}, "realtime.scheduling_priority"),
+    ({"lock_memory": 1}, "realtime.lock_memory"),
+    ({"lock": True}, "realtime"),
+])
+def test_realtime_table_is_validated(table, key):
+    with pytest.raises(ConfigError, match=re.escape(key)):
+        parse_config({"realtime": table})
+
+
+def test_realtime_defaults_and_fifo_priority():
+    assert parse_config({}).realtime == parse_config({"realtime": {}}).realtime
+    rt = parse_config({"realtime": {"scheduling_policy": "fifo"}}).realtime
+    assert (rt.scheduling_policy, rt.scheduling_priority, rt.cpu_affinity, rt.lock_memory) == ("fifo", 1, (), False)

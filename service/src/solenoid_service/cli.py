@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(cfg) -> int:
-    from .runtime.service import Service
+    from .runtime.realtime import apply_realtime
 
     stop = threading.Event()
 
@@ -74,6 +74,14 @@ def run(cfg) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
+        # Before any thread exists, and so before numpy is imported (OpenBLAS starts its thread
+        # pool at import): every thread the service, its libraries and Zenoh start inherits it.
+        rt = apply_realtime(cfg.realtime)
+        if cfg.realtime != type(cfg.realtime)():
+            log.info("realtime: CPUs %s, policy %s priority %d, locked %s KiB", rt["cpu_affinity"],
+                     rt["scheduling_policy"], rt["scheduling_priority"], rt["locked_memory_kib"])
+        from .runtime.service import Service
+
         svc = Service(cfg)
         svc.start()
     except ServiceError as err:

@@ -26,6 +26,7 @@ INDUCTANCE_METHODS = ("impedance", "eq18")
 FORCE_ESTIMATORS = ("kalman", "direct")
 KEEPALIVE_MODES = ("controller", "always")
 LOG_LEVELS = ("debug", "info", "warning", "error")
+SCHED_POLICIES = ("other", "batch", "idle", "fifo", "rr")
 
 
 @dataclass(frozen=True)
@@ -159,6 +160,16 @@ class ClockConfig:
 
 
 @dataclass(frozen=True)
+class RealtimeConfig:
+    """``[realtime]``: what a real-time host gives the service (runtime/realtime.py). All off by default."""
+
+    cpu_affinity: tuple[int, ...] = ()   # CPUs the service's threads may run on; () = all
+    scheduling_policy: str = "other"     # one of SCHED_POLICIES
+    scheduling_priority: int = 0         # 1..99 for fifo/rr, 0 otherwise
+    lock_memory: bool = False            # mlockall(MCL_CURRENT | MCL_FUTURE)
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     name: str = "solenoid-service"
     log_level: str = "info"
@@ -171,6 +182,7 @@ class ServiceConfig:
     keepalive: KeepaliveConfig = KeepaliveConfig()
     clock: ClockConfig = ClockConfig()
     boards: tuple[BoardOverride, ...] = ()
+    realtime: RealtimeConfig = RealtimeConfig()
     record: str | None = None         # write raw CAN traffic to this file (python-can Logger by suffix)
 
     def board_override(self, serial: int | None, node: int, channel: int) -> BoardOverride | None:
@@ -251,7 +263,7 @@ def _dc_from(cls, table: Mapping, where: str, spec: dict[str, tuple]) -> Any:
 def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
     """Validate a parsed TOML mapping into a :class:`ServiceConfig`."""
     _unknown_keys(data, {"service", "can", "zenoh", "estimation", "stream", "limits", "keepalive",
-                         "clock", "board"}, "")
+                         "clock", "board", "realtime"}, "")
     svc = _table(data, "service")
     _unknown_keys(svc, {"name", "log_level", "prefix", "record"}, "service")
     name = _take(svc, "name", "service", str, "solenoid-service", check=lambda v: None if v else "must not be empty")
@@ -368,9 +380,25 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
             raise ConfigError(f"{where}.calibration_file: no such file {b.calibration_file!r}")
         boards.append(b)
 
+    realtime = _realtime(_table(data, "realtime"))
     return ServiceConfig(name=name, log_level=log_level, prefix=prefix, can=tuple(channels), zenoh=zenoh_cfg,
                          estimation=est, stream=stream, limits=limits, keepalive=keep, clock=clock,
-                         boards=tuple(boards), record=record)
+                         boards=tuple(boards), realtime=realtime, record=record)
+
+
+def _realtime(t: Mapping) -> RealtimeConfig:
+    _unknown_keys(t, {"cpu_affinity", "scheduling_policy", "scheduling_priority", "lock_memory"}, "realtime")
+    cpus = t.get("cpu_affinity", [])
+    if (not isinstance(cpus, list) or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus)
+            or len(set(cpus)) != len(cpus)):
+        raise ConfigError(f"realtime.cpu_affinity: expected a list of distinct CPU numbers >= 0, got {cpus!r}")
+    policy = _take(t, "scheduling_policy", "realtime", str, "other", choices=SCHED_POLICIES)
+    lo, hi = (1, 99) if policy in ("fifo", "rr") else (0, 0)
+    prio = _take(t, "scheduling_priority", "realtime", int, lo,
+                 check=lambda v: None if lo <= v <= hi else f"must be in {lo}..{hi} for policy {policy!r}")
+    lock = _take(t, "lock_memory", "realtime", bool, False)
+    return RealtimeConfig(cpu_affinity=tuple(cpus), scheduling_policy=policy, scheduling_priority=prio,
+                          lock_memory=lock)
 
 
 def load_config(path: str | Path | None) -> ServiceConfig:
