@@ -43,7 +43,7 @@ try:
 except ImportError:  # running from a checkout without the package installed
     sys.path.insert(0, str(REPO / "service" / "src"))
 
-from solenoid_service.estimate.calibration import Calibration, QuadraticCalibration  # noqa: E402
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration  # noqa: E402
 from solenoid_service.estimate.dsp import StreamingDemodulator, demodulate  # noqa: E402
 from solenoid_service.estimate.inductance import estimate_inductance  # noqa: E402
 from solenoid_service.estimate.observer import make_estimator  # noqa: E402

@@ -115,7 +115,7 @@ def test_demo_short_run(tmp_path):
 
 def test_demo_calibration_is_the_demo_boards():
     """The shipped file is the tool's output for the demo's board (serial 100001), loadable as is."""
-    from solenoid_service.estimate.calibration import load_calibration
+    from solenoid_service.estimate.calfile import load_calibration
 
     sys.path.insert(0, str(ROOT / "examples"))
     try:

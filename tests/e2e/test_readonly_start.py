@@ -24,7 +24,8 @@ import pytest
 import zenoh
 
 from solenoid_service.estimate import _jit
-from solenoid_service.estimate.calibration import Calibration, SurfaceCalibration, fit_surface
+from solenoid_service.estimate.models import Calibration, SurfaceCalibration
+from solenoid_service.estimate.fit import fit_surface
 from solenoid_service.estimate.observer import KalmanEstimator, update_batch
 
 from .conftest import BIN, Collector, Proc, free_port, new_group
@@ -160,7 +161,7 @@ def test_switch_to_the_kernel_mid_stream_keeps_the_results(deferred):
 # ------------------------------------------------------------------ a seed made at build time
 _STATS = """
 import json, sys
-from solenoid_service.estimate import _jit, _kf_kernel as K, calibration as c
+from solenoid_service.estimate import _jit, _kf_kernel as K, models as c
 from solenoid_service.runtime import kernels
 kernels.warm_up_all()
 st = _jit.cache_status()

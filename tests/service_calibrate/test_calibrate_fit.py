@@ -13,8 +13,8 @@ import pytest
 
 from solenoid_service.tools.calibrate import (BoardConstants, CalPoint, detect_end_stop, equilibrium_curve, fit_points,
                                         predicted_pull_in, residual_grows_with_current, sweep_plan)
-from solenoid_service.estimate.calibration import (Calibration, QuadraticCalibration, fit_quadratic_saturating,
-                                          fit_saturation, saturation_table)
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration
+from solenoid_service.estimate.fit import fit_quadratic_saturating, fit_saturation, saturation_table
 from solenoid_service.errors import CalibrationError
 
 A, B, C = 33.5, -1.56, 0.0178

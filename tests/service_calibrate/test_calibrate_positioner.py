@@ -14,7 +14,8 @@ import time
 import numpy as np
 import pytest
 
-from solenoid_service.estimate.calibration import Calibration, SurfaceCalibration, load_calibration
+from solenoid_service.estimate.models import Calibration, SurfaceCalibration
+from solenoid_service.estimate.calfile import load_calibration
 from solenoid_service.runtime.commands import CommandContext, build_commands
 from .test_calibrate_sim import BOARD, Rig, VerifyService
 

@@ -27,8 +27,8 @@ import numpy as np
 import pytest
 
 from solenoid_service.tools import calibrate
-from solenoid_service.estimate.calibration import (Calibration, QuadraticCalibration, TableCalibration,
-                                          load_calibration)
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration, TableCalibration
+from solenoid_service.estimate.calfile import load_calibration
 from solenoid_service.runtime.commands import CommandContext, build_commands
 from solenoid_service.config import parse_config
 from solenoid_service.runtime.service import Service

@@ -23,7 +23,7 @@ import pytest
 
 from solenoid_protocol import DriveMode, InfoAssembler, encode
 from solenoid_protocol.payloads import StateFlags
-from solenoid_service.estimate.calibration import load_calibration
+from solenoid_service.estimate.calfile import load_calibration
 from solenoid_service.runtime.commands import CommandContext, build_commands
 from solenoid_service.config import EstimationConfig, LimitsConfig
 from solenoid_service.errors import CommandRejected

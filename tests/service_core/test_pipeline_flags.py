@@ -4,7 +4,7 @@ import pytest
 
 from solenoid_protocol import BoardInfo, InfoCalibration, InfoIdentity, InfoScaling
 from solenoid_protocol.payloads import StateFlags
-from solenoid_service.estimate.calibration import Calibration
+from solenoid_service.estimate.models import Calibration
 from solenoid_service.estimate.stream import ClockMapper
 from solenoid_service.runtime.pipeline import BoardPipeline
 

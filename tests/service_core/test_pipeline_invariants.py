@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 from solenoid_protocol import (BoardInfo, BoardState, InfoCalibration, InfoIdentity, InfoScaling, Status,
                                encode_samples_batch)
 from solenoid_protocol.payloads import INVALIDATING, StateFlags, decode_state, encode_state
-from solenoid_service.estimate.calibration import Calibration
+from solenoid_service.estimate.models import Calibration
 from solenoid_service.config import parse_config
 from solenoid_service.errors import CalibrationError
 from solenoid_service.estimate.stream import ClockMapper

@@ -10,7 +10,7 @@ import pytest
 from solenoid_protocol import (BoardInfo, BoardState, ClearFaults, DriveMode, FaultCode, InfoCalibration,
                                InfoIdentity, InfoScaling, SetExcitation, SetWatchdog, Status, StreamControl)
 from solenoid_protocol.payloads import StateFlags
-from solenoid_service.estimate.calibration import Calibration
+from solenoid_service.estimate.models import Calibration
 from solenoid_service.config import KeepaliveConfig, ServiceConfig
 from solenoid_service.estimate.stream import ClockMapper
 from solenoid_service.runtime.pipeline import BoardPipeline

@@ -14,18 +14,10 @@ import numpy as np
 import pytest
 
 from solenoid_protocol.codec import InfoCalibration
-from solenoid_service.estimate.calibration import (
-    Calibration,
-    QuadraticCalibration,
-    TableCalibration,
-    dumps_calibration,
-    fit_alpha,
-    fit_quadratic,
-    fit_table,
-    load_calibration,
-    loads_calibration,
-    save_calibration,
-)
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration, TableCalibration
+from solenoid_service.estimate.calfile import (dumps_calibration, load_calibration, loads_calibration,
+                                               save_calibration)
+from solenoid_service.estimate.fit import fit_alpha, fit_quadratic, fit_table
 from solenoid_service.errors import CalibrationError, ServiceError
 
 A, B, C = 33.5, -1.56, 0.0178
@@ -337,7 +329,7 @@ def _surface_points(rng, n_per_level=400, levels=(0.0, 0.05, 0.1, 0.15, 0.2, 0.2
 
 
 def test_fit_surface_recovers_saturating_coil_over_the_stroke():
-    from solenoid_service.estimate.calibration import fit_surface
+    from solenoid_service.estimate.fit import fit_surface
 
     rng = np.random.default_rng(5)
     lh, i, x = _surface_points(rng, noise_h=2e-6)  # ~1 um of noise per point
@@ -358,7 +350,8 @@ def test_fit_surface_recovers_saturating_coil_over_the_stroke():
 
 
 def test_surface_is_nan_outside_its_box_and_round_trips_through_toml(tmp_path):
-    from solenoid_service.estimate.calibration import SurfaceCalibration, fit_surface
+    from solenoid_service.estimate.models import SurfaceCalibration
+    from solenoid_service.estimate.fit import fit_surface
 
     lh, i, x = _surface_points(np.random.default_rng(6))
     m = fit_surface(lh, i, x).model
@@ -375,7 +368,8 @@ def test_surface_is_nan_outside_its_box_and_round_trips_through_toml(tmp_path):
 
 
 def test_surface_refuses_a_pair_that_is_not_mutually_inverse():
-    from solenoid_service.estimate.calibration import SurfaceCalibration, fit_surface
+    from solenoid_service.estimate.models import SurfaceCalibration
+    from solenoid_service.estimate.fit import fit_surface
 
     lh, i, x = _surface_points(np.random.default_rng(7))
     m = fit_surface(lh, i, x).model
@@ -399,14 +393,15 @@ def test_warm_up_compiles_the_specialisations_live_calls_use():
 
     code = """
 import numpy as np
-from solenoid_service.estimate import calibration as c
+from solenoid_service.estimate import models as c
+from solenoid_service.estimate.fit import fit_surface
 c.warm_up()
 before = {f: len(getattr(c, f).signatures) for f in ("_poly2_flat", "_surface_evaluate")}
 rng = np.random.default_rng(8)
 x = np.tile(np.linspace(0.0002, 0.0048, 200), 3)
 i = np.repeat([0.0, 0.1, 0.2], 200)
 lh = 0.02 - 1.9 * x - 1e-3 * (i / 0.2) ** 2  # a falling L(x) that saturates with I
-m = c.fit_surface(lh, i, x).model
+m = fit_surface(lh, i, x).model
 m.evaluate(lh[:3], i[:3]); m.evaluate(float(lh[0]), 0.1); m.position_m(lh[:3], i[:3])
 m.dl_dx_h_per_m(0.002, np.array([0.1, 0.2]))
 after = {f: len(getattr(c, f).signatures) for f in before}

@@ -7,7 +7,8 @@ import pytest
 
 from solenoid_service.estimate import _jit
 from solenoid_service.runtime import kernels
-from solenoid_service.estimate.calibration import Calibration, QuadraticCalibration, SurfaceCalibration, fit_surface
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration, SurfaceCalibration
+from solenoid_service.estimate.fit import fit_surface
 from solenoid_service.estimate.observer import KalmanEstimator, update_batch
 
 A, B, C = 33.5, -1.56, 0.0178  # paper Table 1 in SI

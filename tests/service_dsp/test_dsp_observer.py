@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from solenoid_service.estimate.calibration import Calibration, QuadraticCalibration
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration
 from solenoid_service.errors import ConfigError
 from solenoid_service.estimate.observer import (
     DirectEstimator,
@@ -275,7 +275,7 @@ def test_time_and_option_checks():
 def test_kalman_with_table_survives_current_beyond_the_grid():
     # A table calibrated up to 0.3 A knows no force law at 0.5 A: the filter keeps the last
     # usable magnetic force instead of turning its state into NaN.
-    from solenoid_service.estimate.calibration import TableCalibration
+    from solenoid_service.estimate.models import TableCalibration
 
     lg = np.linspace(0.0107, 0.0199, 30)
     q = CAL.position

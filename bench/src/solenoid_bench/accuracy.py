@@ -24,7 +24,7 @@ import numpy as np
 from solenoid_protocol import SAMPLES_PER_FRAME, decode_samples_batch
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.codec import MessageType, make_arbitration_id
-from solenoid_service.estimate.calibration import load_calibration
+from solenoid_service.estimate.calfile import load_calibration
 
 from . import plots
 from .analysis import crb_position, crossing_db, delay_scan, error_ratio_db, fit_sine, percentiles, rms, stream_noise

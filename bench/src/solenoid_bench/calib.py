@@ -12,7 +12,7 @@ simulator. The tool writes the quadratic (Eq. 20) or, when its residual grows wi
 table ``x(L, I_dc)``; the bench records which.
 
 ``procedure="bench"`` is the bench's own procedure with the service's public fitting helpers
-(:func:`solenoid_service.estimate.calibration.fit_table`, :func:`~solenoid_service.estimate.calibration.fit_alpha`),
+(:func:`solenoid_service.estimate.fit.fit_table`, :func:`~solenoid_service.estimate.fit.fit_alpha`),
 used when the tool is missing (and selectable with ``--calibration bench``):
 
 1. Position sweep (the paper's LCR-meter curve, Fig. 4, but live and at several DC currents):
@@ -37,7 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from solenoid_protocol import payloads as pl
-from solenoid_service.estimate.calibration import Calibration, fit_alpha, fit_table, save_calibration
+from solenoid_service.estimate.models import Calibration
+from solenoid_service.estimate.calfile import save_calibration
+from solenoid_service.estimate.fit import fit_alpha, fit_table
 
 from . import plots
 from .analysis import rms
@@ -262,7 +264,7 @@ def run_tool(rig, group, sim_flags, tag: str, short: bool, out_dir: Path, log=pr
     """
     import time as _time
 
-    from solenoid_service.estimate.calibration import load_calibration
+    from solenoid_service.estimate.calfile import load_calibration
 
     from .rig import can_table
 
@@ -345,7 +347,7 @@ def run_tool(rig, group, sim_flags, tag: str, short: bool, out_dir: Path, log=pr
 def rest_points(path: Path, currents_a=np.linspace(0.04, 0.14, 11)) -> dict:
     """Static equilibria ``k (x0 - x) = F_mag(x, I)`` predicted by a calibration file (the stable
     branch, from the rest gap downwards): the bench's guide for choosing drive amplitudes."""
-    from solenoid_service.estimate.calibration import load_calibration
+    from solenoid_service.estimate.calfile import load_calibration
 
     cal = load_calibration(path)
     xs = np.linspace(cal.x0_m, 0.2e-3, 400)

@@ -2,7 +2,7 @@
 
 Signal chain (pure, testable without a bus): :mod:`.dsp` demodulates the streamed coil
 voltage and current into carrier phasors and DC levels; :mod:`.estimation` turns them
-into inductance and resistance; :mod:`.calibration` maps inductance to position and
+into inductance and resistance; :mod:`.estimate.models` maps inductance to position and
 holds the force law; :mod:`.observer` estimates velocity and force. :mod:`.errors` is
 the exception tree. The service never imports the simulator (``solenoid_sim``).
 """

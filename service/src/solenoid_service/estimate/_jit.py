@@ -1,6 +1,6 @@
 """Where numba may cache, and when the service switches to its compiled kernels.
 
-The service's numba kernels (:mod:`._kf_kernel`, the surface model in :mod:`.calibration`) take
+The service's numba kernels (:mod:`._kf_kernel`, the surface model in :mod:`.models`) take
 their decorator from here, so that one decision is made once, before numba compiles anything:
 
 * **The cache directory** (:func:`cache_status`), the first writable one of ``NUMBA_CACHE_DIR``,

@@ -4,7 +4,7 @@ The board drives the coil with a DC level plus an AC excitation at ``f_carrier_h
 streams voltage ``v`` and current ``i`` at ``fs_hz`` with an absolute sample index ``k``
 (instant ``k / fs_hz``). This module turns those samples into one complex phasor per
 window for each signal (the carrier) plus the DC level and DC slope under it.
-:mod:`.estimation` turns phasors into inductance and resistance; :mod:`.calibration`
+:mod:`.estimation` turns phasors into inductance and resistance; :mod:`.models`
 turns inductance into position. Everything here is pure array code, shaped like
 :mod:`scipy.signal` (``axis=-1``, ``fs_hz``); the only state is the small
 :class:`StreamingDemodulator` dataclass that carries a partial window between calls.

@@ -2,7 +2,7 @@
 
 Input is :class:`~solenoid_service.estimate.dsp.Demodulated` (per-window carrier phasors and DC
 levels from :mod:`.dsp`); output is per-window inductance (H) and resistance (ohm), which
-:mod:`.calibration` maps to position. Two inductance methods:
+:mod:`.models` maps to position. Two inductance methods:
 
 (a) The paper's Eq. 18 (Nagai et al. 2016). With ``v_ac = (V_dc/I_dc) i_ac + L di_ac/dt``
     (their Eq. 14, where ``V_dc/I_dc = R + dL/dt`` by Eq. 13), a sinusoidal ``i_ac`` gives

@@ -1,10 +1,10 @@
 """Force and motion estimators over the per-cycle position measurements.
 
-Input, once per carrier cycle: the position measured from inductance (:mod:`.calibration`
+Input, once per carrier cycle: the position measured from inductance (:mod:`.models`
 applied to :mod:`.estimation`), the instant it describes (the demodulation window's
 centre), the DC current, and whether the measurement is usable. Output: position,
 velocity, external force and magnetic force (:class:`Estimate`). The force law comes
-from :class:`~solenoid_service.estimate.calibration.Calibration` (the paper's Eqs. 2-4, with this
+from :class:`~solenoid_service.estimate.models.Calibration` (the paper's Eqs. 2-4, with this
 project's sign convention: ``F_ext`` positive toward ``x = 0``)::
 
     m ddx = k (x0 - x) - F_mag(x, I) - F_ext,      F_mag = (alpha/2) |dL/dx| I**2
@@ -28,7 +28,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from ._jit import compiled_ready
-from .calibration import Calibration, QuadraticCalibration, SurfaceCalibration
+from .models import Calibration, QuadraticCalibration, SurfaceCalibration
 from ..errors import ConfigError
 
 __all__ = ["Estimate", "EstimateBatch", "update_batch", "Estimator", "DirectEstimator", "KalmanEstimator", "ESTIMATORS", "make_estimator",

@@ -38,9 +38,9 @@ def kernel_state() -> dict:
 
 def warm_up_all(kalman: bool = True) -> None:
     """Compile (or load from the cache) every kernel the service uses, in this process."""
-    from ..estimate import calibration
+    from ..estimate import models
 
-    calibration.warm_up()
+    models.warm_up()
     if kalman:
         from ..estimate import _kf_kernel
 
@@ -91,9 +91,9 @@ def _cached_in_full(kalman: bool) -> bool:
     them itself (~0.2 s) and no compiler process is started (its interpreter and imports alone
     cost seconds of CPU). Reads numba's index through private names: any surprise means "no"."""
     try:
-        from ..estimate import _kf_kernel, calibration
+        from ..estimate import _kf_kernel, models
 
-        kernels = [calibration._poly2_flat, calibration._surface_evaluate] + ([_kf_kernel.kf_batch] if kalman else [])
+        kernels = [models._poly2_flat, models._surface_evaluate] + ([_kf_kernel.kf_batch] if kalman else [])
         # _load_index(): {} when the index is missing, of another numba version, or stale (source changed)
         return all(bool(k._cache._cache_file._load_index()) for k in kernels)
     except Exception:  # noqa: BLE001 - another numba's internals: let the child decide

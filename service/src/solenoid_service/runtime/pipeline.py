@@ -5,7 +5,7 @@ first one, raw codes) and returns one :class:`~solenoid_protocol.payloads.State`
 per completed demodulation window (one per carrier cycle). It chains the pure
 pieces: :func:`solenoid_protocol.codes_to_si` with the board's INFO scaling,
 :class:`~.dsp.StreamingDemodulator`, :func:`~.estimation.estimate_inductance`,
-the board's :class:`~.calibration.Calibration` and a force/motion estimator
+the board's :class:`~..estimate.models.Calibration` and a force/motion estimator
 from :mod:`.observer`.
 
 Timing. A window describes its centre instant; the direct estimator reports
@@ -37,7 +37,8 @@ import numpy as np
 from solenoid_protocol import ADC_CODE_MAX, BoardInfo, FaultCode, Status, codes_to_si
 from solenoid_protocol.payloads import INVALIDATING, State, StateFlags
 
-from ..estimate.calibration import Calibration, load_calibration
+from ..estimate.models import Calibration
+from ..estimate.calfile import load_calibration
 from ..config import EstimationConfig
 from ..estimate.dsp import StreamingDemodulator
 from ..errors import CalibrationError
@@ -279,7 +280,7 @@ class BoardPipeline:
         return convert
 
     def calibration_dict(self) -> dict:
-        from ..estimate.calibration import dumps_calibration
+        from ..estimate.calfile import dumps_calibration
 
         usable = self.calibration is not None
         return {"source": self.calibration_source, "usable": usable, "error": self.calibration_error,

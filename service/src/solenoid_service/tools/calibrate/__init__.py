@@ -89,10 +89,10 @@ from solenoid_protocol.payloads import StateFlags, board_name, truth_key
 
 from ... import __version__
 from ...extras import available, require
-from ...estimate.calibration import (AlphaFit, Calibration, PositionModel, QuadraticCalibration, SaturationFit,
-                          SurfaceFit, TableCalibration, fit_alpha, fit_quadratic,
-                          fit_quadratic_saturating, fit_saturation, fit_surface, load_calibration,
-                          save_calibration, saturation_table)
+from ...estimate.models import Calibration, PositionModel, QuadraticCalibration, TableCalibration
+from ...estimate.calfile import load_calibration, save_calibration
+from ...estimate.fit import (AlphaFit, SaturationFit, SurfaceFit, fit_alpha, fit_quadratic,
+                             fit_quadratic_saturating, fit_saturation, fit_surface, saturation_table)
 from ...config import ServiceConfig, load_config
 from ...errors import CalibrationError, CommandRejected, ConfigError, ServiceError
 
@@ -696,8 +696,8 @@ def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants,
     lags = np.arange(-lag_search_s, lag_search_s + 0.5 * lag_step_s, lag_step_s)
     lc, ls = 0.5 * (np.nanmax(lh) + np.nanmin(lh)), 0.5 * (np.nanmax(lh) - np.nanmin(lh))
     i_s = max(float(np.nanmax(np.abs(cur))), 1e-9)
-    from ...estimate.calibration import _surface_design
-    design = _surface_design((lh - lc) / max(ls, 1e-12), (cur / i_s) ** 2, 5, 2)
+    from ...estimate.fit import surface_design
+    design = surface_design((lh - lc) / max(ls, 1e-12), (cur / i_s) ** 2, 5, 2)
     rms = np.full(lags.size, np.inf)
     for j, lag in enumerate(lags):
         x = paired(lag * 1e9)
