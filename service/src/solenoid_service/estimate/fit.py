@@ -43,6 +43,13 @@ __all__ = [
     "fit_saturation",
     "fit_quadratic_saturating",
     "saturation_table",
+    "position_residual_m",
+    "inductance_margin_h",
+    "sweep_noise_m",
+    "SweepSaturation",
+    "fit_sweep_saturation",
+    "static_balance_residual_n",
+    "dc_resistance_ohm",
 ]
 
 
@@ -501,3 +508,190 @@ def saturation_table(quadratic: QuadraticCalibration, saturation_per_a2: float, 
     return TableCalibration(lgrid, igrid, table)
 
 
+
+# ----------------------------------------------------------------------------- a DC sweep's pieces
+# The steps of the calibration tool's sweep fit (:func:`..tools.calibrate.fit_points`), each a pure
+# function of the points' arrays so that it can be tested against an analytic answer on its own. The
+# tool keeps what is a decision about the procedure (which points are on the end stop, which model to
+# write, messages that name its options); the arithmetic is here.
+def _rms(a) -> float:
+    """RMS of the finite values of ``a`` (NaN when there are none)."""
+    a = np.asarray(a, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(np.sqrt(np.mean(a * a))) if a.size else float("nan")
+
+
+def position_residual_m(model, inductance_h, i_dc_a, position_m) -> np.ndarray:
+    """``r = x_ref - x_model(L, I)`` (m) at each point.
+
+    A :class:`~.models.QuadraticCalibration` is extrapolated beyond its inductance range (its
+    curve is defined everywhere, and a residual there is what a comparison wants to see); the
+    other models give NaN outside their calibrated region.
+    """
+    x = np.asarray(position_m, dtype=np.float64)
+    if isinstance(model, QuadraticCalibration):
+        return x - model.position_m(inductance_h, i_dc_a, extrapolate=True)
+    return x - model.position_m(inductance_h, i_dc_a)
+
+
+def inductance_margin_h(inductance_sd_h, n_sd: float) -> float:
+    """``m = n_sd * median(sd_L)`` (H): how far a fitted range extends beyond the extreme points.
+
+    Single estimates at the extreme levels scatter by ``sd_L`` around their mean; without the
+    margin about half of them would fall outside the calibrated range. 0 when the median is not
+    finite (a point without a standard deviation).
+    """
+    sd = np.asarray(inductance_sd_h, dtype=np.float64)
+    if not np.any(np.isfinite(sd)):
+        return 0.0
+    m = float(n_sd) * float(np.median(sd))
+    return m if math.isfinite(m) else 0.0
+
+
+def sweep_noise_m(quadratic: QuadraticCalibration, inductance_h, inductance_sd_h, n_estimates, position_sd_m,
+                  n_reference, *, floor_m: float = 0.5e-6) -> tuple[float, float]:
+    """The points' position noise and a single window's position scatter (m), through Eq. 20.
+
+    A window's inductance scatter ``sd_L`` maps to position through ``|dx/dL| = |2 a L + b|``:
+    ``sd_w = |2 a L + b| sd_L``. A point averages ``n_e`` windows and ``n_r`` reference samples,
+    so its standard error is ``se = sqrt((sd_w / sqrt(n_e))**2 + (sd_x / sqrt(n_r))**2)``
+    (reference samples are correlated, so this is a lower bound; hence ``floor_m``).
+
+    Returns
+    -------
+    noise_m : float
+        ``max(sqrt(mean(se**2)), floor_m)`` over the points whose ``se`` is finite.
+    window_sd_m : float
+        ``median(sd_w)``: what a user of the calibration sees of one estimate anyway.
+    """
+    lh = np.asarray(inductance_h, dtype=np.float64)
+    lsd = np.asarray(inductance_sd_h, dtype=np.float64)
+    n_e = np.maximum(np.asarray(n_estimates, dtype=np.float64), 1.0)
+    n_r = np.maximum(np.asarray(n_reference, dtype=np.float64), 1.0)
+    sd_w = np.abs(2 * quadratic.a_m_per_h2 * lh + quadratic.b_m_per_h) * lsd
+    se = np.sqrt((sd_w / np.sqrt(n_e)) ** 2 + (np.asarray(position_sd_m, dtype=np.float64) / np.sqrt(n_r)) ** 2)
+    noise = max(float(np.sqrt(np.nanmean(se ** 2))), floor_m)  # stays NaN if no se is finite
+    return noise, float(np.median(sd_w))
+
+
+@dataclass(frozen=True)
+class SweepSaturation:
+    """Result of :func:`fit_sweep_saturation`.
+
+    Attributes
+    ----------
+    table : TableCalibration or None
+        ``x(L, |I|)`` from :func:`saturation_table`; None when it could not be built (``note`` says why).
+    quadratic : QuadraticCalibration or None
+        ``x`` in the de-saturated inductance ``L (1 + kappa I**2)``.
+    saturation : SaturationFit or None
+        ``kappa`` as measured (at the end stop, or jointly along the path); may be set with no table.
+    residual_m : ndarray or None
+        ``x_ref - table(L, I)`` at every point (m).
+    rms_m : float
+        RMS of ``residual_m`` over the points off the stop (NaN without a table).
+    note : str
+        Why ``kappa`` was changed or no table was built ("" when neither).
+    """
+
+    table: TableCalibration | None
+    quadratic: QuadraticCalibration | None
+    saturation: SaturationFit | None
+    residual_m: np.ndarray | None
+    rms_m: float
+    note: str
+
+
+def fit_sweep_saturation(inductance_h, i_dc_a, position_m, at_stop, *, l_margin_h: float,
+                         min_current_span_a: float, current_margin: float = 1.05) -> SweepSaturation:
+    """The saturation table of a DC sweep: ``x(L, |I|) = q(L (1 + kappa I**2))``.
+
+    ``kappa`` (``L_inc = L0 / (1 + kappa I**2)``) is measured where the position is fixed: at the
+    end stop (``at_stop``) when it holds two or more points spanning ``min_current_span_a``
+    (:func:`fit_saturation`), and then ``q`` is fitted to the free points with that ``kappa``.
+    Otherwise ``kappa`` is fitted jointly with ``q`` along the sweep path
+    (:func:`fit_quadratic_saturating`; weakly determined there, its standard error says how
+    weakly); a negative ``kappa`` is unphysical (an iron circuit does not gain inductance with
+    current) and is replaced by 0. The table (:func:`saturation_table`) covers
+    ``|I| <= current_margin * max |I|`` (estimates at the top level scatter around it), and must
+    cover every free point.
+
+    A failure is not raised but reported: ``table`` is None and ``note`` says why, since the
+    caller may not need the table (the quadratic alone may do).
+
+    Parameters
+    ----------
+    inductance_h, i_dc_a, position_m : array_like
+        All the sweep's points: incremental inductance (H), DC current (A), reference position (m).
+    at_stop : array_like of bool
+        Points on the end stop (not used for ``q``, only for ``kappa``).
+    l_margin_h : float
+        Widening of ``q``'s range each side (H), see :func:`inductance_margin_h`.
+    min_current_span_a : float
+        Current span (A) the stop points need to measure ``kappa``.
+    current_margin : float, optional
+        The table's top current over the largest measured ``|I|``.
+    """
+    lh = np.asarray(inductance_h, dtype=np.float64)
+    cur = np.asarray(i_dc_a, dtype=np.float64)
+    x = np.asarray(position_m, dtype=np.float64)
+    finite = np.isfinite(lh) & np.isfinite(cur) & np.isfinite(x)
+    stop = np.asarray(at_stop, dtype=bool) & finite
+    used = finite & ~stop
+    sat = None
+    note = ""
+    try:
+        if stop.sum() >= 2 and np.ptp(np.abs(cur[stop])) >= min_current_span_a:
+            sat = fit_saturation(cur[stop], lh[stop], source="end stop (fixed position)")
+            kappa = max(sat.saturation_per_a2, 0.0)
+            quad, _ = fit_quadratic_saturating(lh[used], cur[used], x[used], saturation_per_a2=kappa,
+                                               l_margin_h=l_margin_h)
+        else:
+            quad, sat = fit_quadratic_saturating(lh[used], cur[used], x[used], l_margin_h=l_margin_h)
+            kappa = sat.saturation_per_a2
+            if kappa < 0:
+                note = f"joint fit gave kappa = {kappa:.3g} 1/A^2 < 0; table built with kappa = 0"
+                kappa = 0.0
+                quad, _ = fit_quadratic_saturating(lh[used], cur[used], x[used], saturation_per_a2=0.0,
+                                                   l_margin_h=l_margin_h)
+        i_top = float(np.max(np.abs(cur[finite])))
+        table = saturation_table(quad, kappa, current_margin * i_top)
+        res = x - table.position_m(lh, cur)
+        missing = int(np.sum(~np.isfinite(res[used])))
+        if missing:
+            raise CalibrationError(f"the table does not cover {missing} of the calibration points")
+    except CalibrationError as err:
+        return SweepSaturation(None, None, sat, None, float("nan"), f"no table: {err}")
+    return SweepSaturation(table, quad, sat, res, _rms(res[used]), note)
+
+
+def static_balance_residual_n(model, i_dc_a, position_m, alpha: float, x0_m: float,
+                              spring_k_n_per_m: float) -> np.ndarray:
+    """``r = k (x0 - x) - (alpha/2) |dL/dx| I**2`` (N): the static balance's misfit at each point.
+
+    Zero at a mover at rest under DC current ``I`` with no external force (Eqs. 2, 3 with
+    ``m ddx = 0``); what :func:`fit_alpha` minimises. NaN where ``model`` gives no ``dL/dx``.
+    ``model`` is a position model (or a :class:`~.models.Calibration`, whose model is used).
+    """
+    pos_model = model.position if isinstance(model, Calibration) else model
+    i = np.asarray(i_dc_a, dtype=np.float64)
+    x = np.asarray(position_m, dtype=np.float64)
+    g = 0.5 * np.abs(pos_model.dl_dx_h_per_m(x, i)) * i * i
+    return float(spring_k_n_per_m) * (float(x0_m) - x) - float(alpha) * g
+
+
+def dc_resistance_ohm(current_a, voltage_v, valid, *, min_current_a: float) -> tuple[float, int] | None:
+    """``R = V_dc / I_dc`` (ohm) at the first valid point with ``|I_dc| >= min_current_a``, and its index.
+
+    The first such level of a sweep is taken because the coil is then still at the temperature it
+    started at (the calibration states that temperature beside ``R``); below ``min_current_a`` the
+    ratio is dominated by offsets. None when no point qualifies (or its voltage is not finite).
+    """
+    i = np.asarray(current_a, dtype=np.float64)
+    v = np.asarray(voltage_v, dtype=np.float64)
+    ok = np.asarray(valid, dtype=bool) & (np.abs(i) >= min_current_a) & np.isfinite(v)
+    idx = np.flatnonzero(ok)
+    if not idx.size:
+        return None
+    j = int(idx[0])
+    return float(v[j] / i[j]), j
