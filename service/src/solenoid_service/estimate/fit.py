@@ -266,7 +266,7 @@ def fit_alpha(i_dc_a, position_m, model, spring_k_n_per_m: float, x0_m: float, *
     ----------
     i_dc_a, position_m : array_like
         DC current (A) and measured rest position (m) of each point.
-    model : QuadraticCalibration, TableCalibration or Calibration
+    model : QuadraticCalibration, TableCalibration, SurfaceCalibration or Calibration
         Supplies ``dL/dx`` (H/m).
     spring_k_n_per_m : float
         Spring constant (N/m).

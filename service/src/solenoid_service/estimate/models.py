@@ -663,7 +663,7 @@ class Calibration:
 
     Parameters
     ----------
-    position : QuadraticCalibration or TableCalibration
+    position : QuadraticCalibration, TableCalibration or SurfaceCalibration
         Inductance -> position model.
     alpha : float
         The paper's adjustment coefficient in ``F_mag = (alpha/2) |dL/dx| I**2`` (Eq. 2).
