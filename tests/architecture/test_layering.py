@@ -47,7 +47,13 @@ def _imports(path: Path, text: str | None = None) -> list[tuple[int, str]]:
     name = _module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     out = []
-    for node in ast.walk(ast.parse(path.read_text() if text is None else text, str(path))):
+    tree = ast.parse(path.read_text() if text is None else text, str(path))
+    # `if TYPE_CHECKING:` bodies are for the type checker only: never executed, they load nothing.
+    type_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If) and _is_type_checking(node.test)
+                 for stmt in node.body for n in ast.walk(stmt)}
+    for node in ast.walk(tree):
+        if id(node) in type_only:
+            continue
         if isinstance(node, ast.Import):
             out += [(node.lineno, a.name) for a in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -60,6 +66,11 @@ def _imports(path: Path, text: str | None = None) -> list[tuple[int, str]]:
             out.append((node.lineno, mod))
             out += [(node.lineno, f"{mod}.{a.name}") for a in node.names]  # `from pkg import submodule`
     return out
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or \
+        (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
 
 
 def _layer(path: Path) -> str:
@@ -122,3 +133,10 @@ def test_stream_defaults_are_the_dbc_layout():
     fields = BoardSession.__dataclass_fields__["tracker"]
     made = fields.default_factory()
     assert (made.samples_per_frame, made.index_modulo) == (SAMPLES_PER_FRAME, SAMPLES_INDEX_MODULO)
+
+
+def test_info_model_number_is_the_codecs():
+    from solenoid_protocol import codec
+    from solenoid_service.estimate import models
+
+    assert models.CAL_MODEL_QUADRATIC == codec.CAL_MODEL_QUADRATIC

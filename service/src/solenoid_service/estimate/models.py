@@ -37,15 +37,20 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, fields
-from typing import Any, Union
+from typing import TYPE_CHECKING, Any, Union
 
 import numpy as np
 
-from solenoid_protocol.codec import CAL_MODEL_QUADRATIC, InfoCalibration
-
-from ._jit import compiled_ready, njit
 from ..errors import CalibrationError
+from ._jit import compiled_ready, njit
 from .inductance import ALPHA_COPPER_PER_K
+
+if TYPE_CHECKING:  # the record's type only: the codec (cantools, python-can) is the runtime's
+    from solenoid_protocol.codec import InfoCalibration
+
+# INFO page CALIBRATION's cal_model for the quadratic (PROTOCOL.md); tests/architecture holds it
+# equal to solenoid_protocol.codec.CAL_MODEL_QUADRATIC, so the DBC side stays the source.
+CAL_MODEL_QUADRATIC = 1
 
 __all__ = [
     "PositionEstimate",
