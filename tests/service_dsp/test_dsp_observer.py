@@ -19,7 +19,9 @@ from solenoid_service.estimate.observer import (
     DirectEstimator,
     KalmanEstimator,
     _spring_mass_discretize,
+    direct_delay_noise,
     discretize,
+    kalman_delay_noise,
     make_estimator,
 )
 
@@ -103,8 +105,8 @@ def test_static_force_converges(name):
     assert e.force_mag_n == pytest.approx(CAL.force_mag_n(2.5e-3, 0.15), rel=1e-9)
 
 
-@pytest.mark.parametrize("name,noise_mn", [("direct", 2.5), ("kalman", 3.5)])
-def test_static_force_with_noise(name, noise_mn):
+@pytest.mark.parametrize("name", ["direct", "kalman"])
+def test_static_force_with_noise(name):
     est = make_estimator(name, CAL)
     rng = np.random.default_rng(11)
     expected = 50.0 * 1.5e-3 - CAL.force_mag_n(2.5e-3, 0.15)
@@ -112,11 +114,17 @@ def test_static_force_with_noise(name, noise_mn):
     for n in range(3000):
         f.append(est.update(n * DT, 2.5e-3 + SIGMA * rng.standard_normal(), 0.15, True).force_ext_n)
     f = np.array(f[500:])
-    # unbiased: the mean of 2500 correlated estimates is within 0.3 mN; the spread matches the
-    # design figures (direct: k sigma = 0.5 mN plus m x'' through the 30 Hz filter, ~2 mN;
-    # Kalman: 2.8 mN at the default q_F).
+    # unbiased: the mean of 2500 correlated estimates is within 0.3 mN; the spread is the
+    # steady-state figure of the default setting (observer "Delay against noise") on the
+    # linearised plant: k' = k + dF_mag/dx at 2.5 mm, 0.15 A (direct ~2 mN, Kalman ~4 mN).
+    # (It was a fixed 3.5 mN bound for the Kalman filter; the default q_F rose from 0.1 to 0.15.)
+    stiffness = 50.0 + CAL.force_mag_and_stiffness(2.5e-3, 0.15)[1]
+    if name == "kalman":
+        figure = kalman_delay_noise(CAL.mass_kg, stiffness, SIGMA, math.sqrt(est._q_f), lookahead_s=0.0)
+    else:
+        figure = direct_delay_noise(CAL.mass_kg, stiffness, SIGMA, est.cutoff_hz)
     assert abs(np.mean(f) - expected) < 0.3e-3
-    assert np.std(f) < noise_mn * 1e-3
+    assert np.std(f) == pytest.approx(figure.force_noise_n, rel=0.12)
 
 
 def test_kalman_step_response_at_zero_current():

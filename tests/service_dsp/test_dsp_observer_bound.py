@@ -1,0 +1,113 @@
+"""The delay-noise analysis of the observers (observer docstring, "Delay against noise").
+
+Checked three ways: the delay measure against a pure delay (analytic), the Riccati-based
+frontier against the closed form of its inertia limit (the third-order Butterworth), and the
+published figures of each estimator against Monte Carlo runs of the estimator itself.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from solenoid_service.estimate.calibration import Calibration, QuadraticCalibration
+from solenoid_service.estimate.observer import (
+    DirectEstimator,
+    KalmanEstimator,
+    _figures,
+    delay_noise_frontier,
+    direct_delay_noise,
+    estimator_figures,
+    inertia_noise_bound,
+    kalman_delay_noise,
+)
+
+M_KG = 4.8e-3
+CAL = Calibration(QuadraticCalibration(33.5, -1.56, 0.0178, 0.0107, 0.0199), alpha=4.55, spring_k_n_per_m=50.0,
+                  mass_kg=M_KG, x0_m=0.004, r_nominal_ohm=20.0, r_reference_c=25.0, stroke_min_m=0.0,
+                  stroke_max_m=0.005, cal_frequency_hz=1000.0)
+DT = 1e-3
+DELAY = 39 / 2 / 20_000  # window centre to newest sample, 2-cycle window at 20 kS/s
+SIGMA = 10e-6
+
+
+def test_random_walk_delay_of_a_pure_delay_is_that_delay():
+    # S = exp(-jwd): Delta = int 4 sin^2(wd/2) / w^2 dw / 2pi = d, and the best fit is d too.
+    dt, d = 1e-5, 2e-3
+    w = np.linspace(math.pi / dt / 200000, math.pi / dt, 200000)
+    ones = np.ones_like(w, dtype=complex)
+    _, delta, best, _, _ = _figures(w, np.exp(-1j * w * d), ones, ones, 1e-6, dt, 0.0, 0.2)
+    # the beyond-Nyquist tail is taken as |1 - S| = 1 (its mean square is 2 for a delay): <= dt/pi^2
+    assert delta == pytest.approx(d, abs=dt / math.pi ** 2 + 2e-6)
+    assert best == pytest.approx(d, abs=1e-6)
+
+
+def test_inertia_limit_is_the_third_order_butterworth():
+    # No spring, no window, no report latency, estimates at 10 kHz: the continuous triple integrator.
+    # w_c = (q / (m^2 r))^(1/6), Delta = 5 / (3 w_c), N^2 = m^2 r w_c^5 / 3 (docstring).
+    dt, sigma, w_c = 1e-4, 10e-6, 400.0
+    r = sigma ** 2 * dt
+    q = w_c ** 6 * M_KG ** 2 * r
+    f = kalman_delay_noise(M_KG, 0.0, sigma, math.sqrt(q), dt_s=dt, lookahead_s=0.0, window_s=0.0,
+                           damping_ratio=0.0, n_freq=32768)
+    assert f.delay_s == pytest.approx(5 / (3 * w_c), rel=0.03)
+    assert f.force_noise_n == pytest.approx(math.sqrt(M_KG ** 2 * r * w_c ** 5 / 3), rel=0.03)
+    assert f.force_noise_n == pytest.approx(float(inertia_noise_bound(f.delay_s, M_KG, r)), rel=0.06)
+
+
+def test_frontier_is_a_lower_envelope():
+    # Estimators outside the family (a white acceleration noise in the model; the direct method)
+    # must not beat the frontier at their own random-walk delay. A small plant damping keeps the
+    # direct method's resonance error finite; the frontier's filters are then optimal to ~1 %.
+    kw = dict(dt_s=DT, lookahead_s=DELAY, window_s=2e-3, damping_ratio=0.01)
+    q_grid = np.geomspace(1e-5, 30.0, 48)
+    front = delay_noise_frontier(M_KG, 45.0, SIGMA, q_grid, **kw)
+    assert np.all(np.diff(front.delay_s) < 0) and np.all(np.diff(front.force_noise_n) > 0)
+
+    def bound_at(delta):
+        return math.exp(np.interp(math.log(delta), np.log(front.delay_s[::-1]), np.log(front.force_noise_n[::-1])))
+
+    others = [kalman_delay_noise(M_KG, 45.0, SIGMA, q_f, accel_noise_m_per_s2_per_sqrt_s=q_a, **kw)
+              for q_f, q_a in ((0.1, 0.05), (0.3, 0.2), (0.03, 0.01))]
+    others += [direct_delay_noise(M_KG, 45.0, SIGMA, fc, dt_s=DT, window_s=2e-3, damping_ratio=0.01)
+               for fc in (15.0, 30.0, 60.0, 120.0)]
+    inside = [o for o in others if front.delay_s[-1] < o.delay_s < front.delay_s[0]]
+    # (the direct method at a low cutoff is slower than the whole frontier: its resonance error)
+    assert len(inside) >= 6
+    for o in inside:
+        assert o.force_noise_n >= 0.98 * bound_at(o.delay_s), o
+
+
+def _rest_noise(est, n=20000, seed=1):
+    rng = np.random.default_rng(seed)
+    x_rest = CAL.x0_m  # no current: the spring's rest gap
+    t = 0.5 + DT * np.arange(n)
+    z = x_rest + SIGMA * rng.standard_normal(n)
+    f = np.array([est.update(tt, zz, 0.0, True, t_report_s=tt + DELAY).force_ext_n for tt, zz in zip(t, z)])
+    return float(np.std(f[500:]))
+
+
+@pytest.mark.parametrize("q_f", [0.05, 0.3])
+def test_published_kalman_noise_is_the_estimators(q_f):
+    est = KalmanEstimator(CAL, position_noise_m=SIGMA, force_rate_noise_n_per_sqrt_s=q_f, lookahead_s=DELAY)
+    figures = estimator_figures(est, position_noise_m=SIGMA, dt_s=DT, lookahead_s=DELAY)
+    # 19500 samples of a process correlated over ~10 ms: the std is good to ~3 %
+    assert _rest_noise(est) == pytest.approx(figures["force_noise_n"], rel=0.06)
+    assert figures["force_delay_s"] > figures["position_delay_s"] >= 0.0
+
+
+@pytest.mark.parametrize("cutoff_hz", [20.0, 60.0])
+def test_published_direct_noise_is_the_estimators(cutoff_hz):
+    est = DirectEstimator(CAL, cutoff_hz=cutoff_hz)
+    figures = estimator_figures(est, position_noise_m=SIGMA, dt_s=DT)
+    assert _rest_noise(est) == pytest.approx(figures["force_noise_n"], rel=0.06)
+    assert figures["position_noise_m"] == pytest.approx(SIGMA)  # the measurement itself
+
+
+def test_faster_settings_are_fresher_and_noisier():
+    slow, fast = (estimator_figures(KalmanEstimator(CAL, force_rate_noise_n_per_sqrt_s=q), position_noise_m=SIGMA)
+                  for q in (0.1, 0.3))
+    assert fast["force_delay_s"] < slow["force_delay_s"] and fast["force_noise_n"] > slow["force_noise_n"]
+    slow, fast = (estimator_figures(DirectEstimator(CAL, cutoff_hz=fc), position_noise_m=SIGMA) for fc in (30.0, 60.0))
+    assert fast["force_noise_n"] > slow["force_noise_n"]
