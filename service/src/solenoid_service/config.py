@@ -85,6 +85,11 @@ class EstimationConfig:
     force_estimator: str = "kalman"
     min_idc_a: float = 0.01          # method (a) needs |I_dc| above this
     measurement_noise_m: float = 10e-6
+    # How fast each estimator's force follows (observer docstring, "Delay against noise"): the
+    # direct method's derivative low-pass corner, and the Kalman filter's random-walk intensity
+    # sqrt(q_F). Faster means fresher and noisier; the board's info publishes both figures.
+    direct_cutoff_hz: float = 30.0
+    kalman_force_rate_noise_n_per_sqrt_s: float = 0.15
     stale_after_s: float = 0.5       # no SAMPLES/STATUS for this long -> STALE, board offline
     # A reported position this far outside the calibration's stroke is OUT_OF_RANGE: ~3.5 sigma of
     # the ~10 um per-cycle position noise, so a mover resting on a stop stays VALID (PROTOCOL.md §6).
@@ -312,6 +317,8 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
         "force_estimator": (str, {"choices": FORCE_ESTIMATORS}),
         "min_idc_a": (float, {"check": _non_negative}),
         "measurement_noise_m": (float, {"check": _positive}),
+        "direct_cutoff_hz": (float, {"check": _positive}),
+        "kalman_force_rate_noise_n_per_sqrt_s": (float, {"check": _positive}),
         "stale_after_s": (float, {"check": _positive}),
         "stroke_tolerance_m": (float, {"check": _finite_non_negative}),
         "min_carrier_current_lsb": (float, {"check": _finite_non_negative}),

@@ -43,7 +43,7 @@ from ..config import EstimationConfig
 from ..estimate.dsp import StreamingDemodulator
 from ..errors import CalibrationError
 from ..estimate.inductance import ALPHA_COPPER_PER_K, estimate_inductance, inductance_std_h, temperature_from_resistance
-from ..estimate.observer import EstimateBatch, make_estimator, update_batch
+from ..estimate.observer import EstimateBatch, estimator_figures, make_estimator, update_batch
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,8 @@ class BoardPipeline:
                  stroke_tolerance_m: float = EstimationConfig.stroke_tolerance_m,
                  calibration_error: str | None = None,
                  min_carrier_current_lsb: float = EstimationConfig.min_carrier_current_lsb,
-                 max_position_std_m: float = EstimationConfig.max_position_std_m) -> None:
+                 max_position_std_m: float = EstimationConfig.max_position_std_m,
+                 estimator_options: dict | None = None) -> None:
         if (calibration is None) != (calibration_error is not None):
             raise ValueError("give either a calibration or the reason there is none (calibration_error)")
         tol = float(stroke_tolerance_m)
@@ -117,7 +118,9 @@ class BoardPipeline:
             return
         opts = {"position_noise_m": measurement_noise_m, "lookahead_s": self.demod.delay_s} \
             if force_estimator == "kalman" else {}
+        opts.update(estimator_options or {})
         self.estimator = make_estimator(force_estimator, calibration, **opts)
+        self.measurement_noise_m = float(measurement_noise_m)
         self._temperature = calibration.temperature_c
         self._r_nominal_ohm = float(calibration.r_nominal_ohm)
         self._stroke_m = (calibration.stroke_min_m - tol, calibration.stroke_max_m + tol)
@@ -287,7 +290,35 @@ class BoardPipeline:
                 "toml": dumps_calibration(self.calibration) if usable else None,
                 "inductance_method": self.method, "force_estimator": self.estimator_name,
                 "fs_hz": self.fs_hz, "f_carrier_hz": self.f_carrier_hz,
-                "stroke_tolerance_m": self.stroke_tolerance_m}
+                "stroke_tolerance_m": self.stroke_tolerance_m, "estimator": self.estimator_dict()}
+
+    def estimator_dict(self) -> dict:
+        """The force/motion estimator, its setting and its steady-state delay and noise (PROTOCOL.md, info).
+
+        Computed once per pipeline (a few hundred ms of numpy: the first info request pays it) from
+        the calibration's mass and spring, the configured position noise and the window timing;
+        ``None`` figures without a calibration.
+        """
+        cached = self.__dict__.get("_estimator_dict")
+        if cached is not None:
+            return cached
+        if self.estimator is None:
+            d = {"name": self.estimator_name, "force_delay_s": None, "force_rw_delay_s": None, "force_noise_n": None,
+                 "position_delay_s": None, "position_noise_m": None}
+        else:
+            try:
+                d = estimator_figures(self.estimator, position_noise_m=self.measurement_noise_m,
+                                      dt_s=self.demod.hop / self.fs_hz,
+                                      lookahead_s=self.demod.delay_s if self.predicts else 0.0,
+                                      window_s=self.demod.window_samples / self.fs_hz)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
+                # A calibration the estimator runs with but the steady-state analysis cannot (e.g. a
+                # negative stiffness): the figures are unknown, never made up.
+                log.warning("board %d: estimator figures unavailable: %s", self.info.identity.serial_number, err)
+                d = {"name": self.estimator_name, "force_delay_s": None, "force_rw_delay_s": None,
+                     "force_noise_n": None, "position_delay_s": None, "position_noise_m": None}
+        self._estimator_dict = d
+        return d
 
     @property
     def calibration_status(self) -> dict:
@@ -344,4 +375,12 @@ def make_pipeline(session) -> BoardPipeline:
                          measurement_noise_m=cfg.estimation.measurement_noise_m, calibration_source=source,
                          stroke_tolerance_m=cfg.estimation.stroke_tolerance_m, calibration_error=error,
                          min_carrier_current_lsb=cfg.estimation.min_carrier_current_lsb,
-                         max_position_std_m=cfg.estimation.max_position_std_m)
+                         max_position_std_m=cfg.estimation.max_position_std_m,
+                         estimator_options=estimator_options(cfg.estimation))
+
+
+def estimator_options(est: EstimationConfig) -> dict:
+    """The [estimation] options of the configured force estimator, as its keyword arguments."""
+    if est.force_estimator == "direct":
+        return {"cutoff_hz": est.direct_cutoff_hz}
+    return {"force_rate_noise_n_per_sqrt_s": est.kalman_force_rate_noise_n_per_sqrt_s}
