@@ -47,7 +47,7 @@ from . import __version__
 ACCURACY_ROWS = ("ep", "realtime", "bandwidth", "ef", "weight", "static", "noise", "robustness")
 SCALE_ROWS = ("latency", "scale")
 LOOP_ROWS = ("bilateral",)
-SUB_ROWS = ("kernel", "decode", "plant", "sim")
+SUB_ROWS = ("kernel", "decode", "plant", "sim", "force_delay")
 ALL_ROWS = SUB_ROWS + ACCURACY_ROWS + SCALE_ROWS + LOOP_ROWS
 
 #: "Non-idealities off": every simulator switch except two. Viscous damping stays on: it is the
@@ -231,7 +231,7 @@ def _run_all(rows, tags, short, mode, out_dir, workdir, prog, written, errors, p
     from . import subbench
 
     for name, fn in (("kernel", subbench.kernel), ("decode", subbench.decode), ("plant", subbench.plant),
-                     ("sim", subbench.sim)):
+                     ("sim", subbench.sim), ("force_delay", subbench.force_delay)):
         if name in rows:
             prog.stage(f"{name} (bench/bench_{name}.py)")
             r = _guard(name, errors, prog, fn, out_dir, short, prog.log)
