@@ -99,6 +99,7 @@ larger mean-square error (``Delta`` of 10-30 ms against 4-7 ms).
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -740,8 +741,8 @@ def _figures(w: np.ndarray, hz_f: np.ndarray, hz_x: np.ndarray, plant: np.ndarra
     # (|1 - T| = 1), which adds 2 / (2 pi w_N) = dt / pi**2.
     delta = float(np.sum(np.abs(1.0 - t_f) ** 2 / w ** 2) * dw / math.pi + dt_s / math.pi ** 2)
     s_ou = 1.0 / (1.0 + (w * ou_tau_s) ** 2)
-    # best-fit shift: the maximum of c(d) = sum S Re(T e^{jwd}), on a 0.25 ms grid, then Newton
-    ds = np.arange(-0.01, 0.04, 2.5e-4)
+    # best-fit shift: the maximum of c(d) = sum S Re(T e^{jwd}), on a 0.5 ms grid, then Newton
+    ds = np.arange(-0.01, 0.04, 5e-4)
     corr = np.real(np.exp(1j * np.outer(ds, w)) @ (t_f * s_ou))
     d_best = float(ds[int(np.argmax(corr))])
     for _ in range(4):
@@ -861,6 +862,19 @@ def inertia_noise_bound(delay_s, mass_kg: float, position_noise_density_m2_s: fl
     return math.sqrt(3125.0 / 729.0) * mass_kg * math.sqrt(position_noise_density_m2_s) * d ** -2.5
 
 
+@functools.lru_cache(maxsize=64)
+def _cached_figures(kind: str, setting: tuple, mass_kg: float, stiffness_n_per_m: float, position_noise_m: float,
+                    dt_s: float, lookahead_s: float, window_s: float) -> DelayNoise:
+    # boards with one calibration and config share the figures (tens of ms of numpy each)
+    if kind == "kalman":
+        q_f, q_a = setting
+        return kalman_delay_noise(mass_kg, stiffness_n_per_m, position_noise_m, q_f, accel_noise_m_per_s2_per_sqrt_s=q_a,
+                                  dt_s=dt_s, lookahead_s=lookahead_s, window_s=window_s)
+    cutoff_hz, inertia = setting
+    return direct_delay_noise(mass_kg, stiffness_n_per_m, position_noise_m, cutoff_hz, include_inertia=inertia,
+                              dt_s=dt_s, window_s=window_s)
+
+
 def estimator_figures(estimator, *, position_noise_m: float, dt_s: float = 1e-3, lookahead_s: float = 0.975e-3,
                       window_s: float = 2e-3) -> dict:
     """Delay and noise of ``estimator`` at rest on its own calibration's spring, for the board's info.
@@ -872,13 +886,12 @@ def estimator_figures(estimator, *, position_noise_m: float, dt_s: float = 1e-3,
     cal = estimator.calibration
     m, k = float(cal.mass_kg), float(cal.spring_k_n_per_m)
     if isinstance(estimator, KalmanEstimator):
-        f = kalman_delay_noise(m, k, position_noise_m, math.sqrt(estimator._q_f),
-                               accel_noise_m_per_s2_per_sqrt_s=math.sqrt(estimator._q_a), dt_s=dt_s,
-                               lookahead_s=lookahead_s, window_s=window_s)
-        setting = {"force_rate_noise_n_per_sqrt_s": math.sqrt(estimator._q_f)}
+        q_f, q_a = math.sqrt(estimator._q_f), math.sqrt(estimator._q_a)
+        f = _cached_figures("kalman", (q_f, q_a), m, k, float(position_noise_m), dt_s, lookahead_s, window_s)
+        setting = {"force_rate_noise_n_per_sqrt_s": q_f}
     else:
-        f = direct_delay_noise(m, k, position_noise_m, estimator.cutoff_hz, include_inertia=estimator.include_inertia,
-                               dt_s=dt_s, window_s=window_s)
+        f = _cached_figures("direct", (estimator.cutoff_hz, estimator.include_inertia), m, k, float(position_noise_m),
+                            dt_s, 0.0, window_s)
         setting = {"cutoff_hz": estimator.cutoff_hz}
     return {"name": estimator.name, **setting, "force_delay_s": float(f.best_fit_delay_s),
             "force_rw_delay_s": float(f.delay_s), "force_noise_n": float(f.force_noise_n),
