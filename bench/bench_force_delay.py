@@ -238,7 +238,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.plot_only:
         out_dir = Path(args.output_dir)
-        plot(json.loads((out_dir / "force_delay.json").read_text()), out_dir / "fig_force_delay.png")
+        result = json.loads((out_dir / "force_delay.json").read_text())
+        result["figures"] = summary(result)
+        (out_dir / "force_delay.json").write_text(json.dumps(result, indent=1))
+        plot(result, out_dir / "fig_force_delay.png")
         return 0
     dur_ou = 6.0 if args.short else 20.0
     dur_rest = 2.0 if args.short else 5.0
@@ -249,7 +252,7 @@ def main(argv=None) -> int:
         for v in vals.split(","):
             key = "force_rate_noise_n_per_sqrt_s" if name == "kalman" else "cutoff_hz"
             settings.append((name, {key: float(v)}))
-    from solenoid_service.estimate.observer import KalmanEstimator, DirectEstimator  # noqa: F401
+    from solenoid_service.estimate.observer import DirectEstimator, KalmanEstimator
     default_kf = KalmanEstimator.__init__.__kwdefaults__["force_rate_noise_n_per_sqrt_s"]
     default_direct = DirectEstimator.__init__.__kwdefaults__["cutoff_hz"]
     rows = []
@@ -317,11 +320,40 @@ def main(argv=None) -> int:
                            "position_std_per_estimate_m": sigma_x,
                            "bound_stiffness_n_per_m": stiff, "bound_mass_kg": cal.mass_kg},
               "rows": rows, "bound": bound}
+    result["figures"] = summary(result)
     (out_dir / "force_delay.json").write_text(json.dumps(result, indent=1))
     plot(result, out_dir / "fig_force_delay.png")
     print(f"position noise: {sigma_x * 1e6:.2f} um per estimate, {math.sqrt(r_density * 1e3) * 1e6:.2f} um "
           f"white-equivalent at 1 kHz; wrote {out_dir / 'force_delay.json'}")
     return 0
+
+
+def summary(result: dict) -> list[dict]:
+    """The issue's figures for the default and the former default, in the bench's result schema."""
+    out = []
+    for r in result["rows"]:
+        if not (r["default"] or r["before_default"]):
+            continue
+        tag = f"{r['estimator']} {list(r['options'].values())[0]:g}" + (" (default)" if r["default"] else " (before)")
+        sines = r["sines"]
+        out += [
+            {"name": "force_delay", "value": r["force_delay_s"] * 1e3, "unit": "ms", "setting": tag,
+             "description": "best-fit delay of F_hat by t_ns, OU force 30 mN / 0.2 s", "goal": "<= 4 ms"},
+            {"name": "force_noise_rest", "value": r["force_noise_rest_n"] * 1e3, "unit": "mN", "setting": tag,
+             "description": "RMS of F_hat at rest", "goal": "<= 3 mN"},
+            {"name": "force_rw_delay", "value": r["force_rw_delay_s"] * 1e3, "unit": "ms", "setting": tag,
+             "description": "random-walk delay (MSE - N^2) / q, the bound's delay"},
+            {"name": "noise_over_bound", "value": r["noise_over_bound_rw"], "unit": "1", "setting": tag,
+             "description": "force noise / bound at the measured random-walk delay", "goal": "<= 1.5"},
+            {"name": "noise_over_kalman_family", "value": r["noise_over_kalman_family"], "unit": "1",
+             "setting": tag, "description": "force noise / exact-model Kalman family at the best-fit delay"},
+            {"name": "force_phase_max_to_10hz", "value": max(abs(sines[f]["phase_deg"]) for f in sines
+                                                             if float(f) <= 10), "unit": "deg", "setting": tag,
+             "description": "largest |phase| of F_hat - F at 1, 5, 10 Hz", "goal": "<= 15 deg"},
+            {"name": "force_ef_max_to_20hz", "value": max(abs(s["ef_db"]) for s in sines.values()), "unit": "dB",
+             "setting": tag, "description": "largest |Ef| at 1, 5, 10, 20 Hz", "goal": "<= 0.5 dB"},
+        ]
+    return out
 
 
 def plot(result: dict, path: Path) -> None:
