@@ -42,7 +42,7 @@ facts make it the right measure: for a pure delay ``S = exp(-jwd)``,
 intensity ``q`` (``E[(F(t + h) - F(t))**2] = q h``, spectrum ``q / w**2``) the signal part of
 the error is ``E[(F_hat - F)**2] = q Delta``. The bench's best-fit delay on an OU force
 (sigma 30 mN, tau 0.2 s, nearly a random walk above 1 Hz) is the shift ``d`` minimising
-``E[(F_hat(t) - F(t - d))**2]``; it is 1.1-1.3 ``Delta`` on the filters below.
+``E[(F_hat(t) - F(t - d))**2]``; it is about 1.25 ``Delta`` on the Kalman filters below.
 
 *Bound.* ``N**2`` and ``Delta`` are both convex quadratics in ``H``, so the least ``N`` with
 ``Delta <= Delta_0`` is found by minimising ``N**2 + q Delta`` for the multiplier ``q``. That sum
@@ -90,8 +90,10 @@ kalman 0.3             7.0 mN       3.4 ms         4.2 ms
 kalman 1               18.9 mN      2.5 ms         3.1 ms
 =====================  ===========  =============  =================
 
-In these terms 3 mN at 4 ms is below the bound: it would need about 4 um per 1 kHz estimate
-(white-equivalent), where the Cramer-Rao bound of one 3 V carrier cycle is 9 um. The best-fit
+At a given ``Delta`` the bound is proportional to ``sigma``. So 3 mN at ``Delta`` = 4 ms needs at
+most 7 um per 1 kHz estimate (white-equivalent; the Cramer-Rao bound of one 3 V carrier cycle is
+9 um, the bench's board shows 8.8 um, where the bound at 4 ms is 3.7 mN), and 3 mN at a
+best-fit delay of 4 ms would need about 4 um from the Kalman family. The best-fit
 delay is not bounded the same way: an estimator whose error sits near the resonance (the
 direct method, whose unfiltered spring term and low-passed inertia term disagree there) can
 reach a shorter best-fit delay at a given noise than the Kalman family, at the price of a far
