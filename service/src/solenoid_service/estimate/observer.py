@@ -404,8 +404,9 @@ class KalmanEstimator:
     (e.g. a wrong mass).
 
     The default ``sqrt(q_F) = 0.15`` is the fastest setting whose force noise at rest stays near
-    3 mN on the bench's unseen board (8.5 um white-equivalent position noise): best-fit delay
-    about 5.5 ms there, against 6.3 ms for the former 0.1. Each setting is the optimal filter of
+    3 mN on the bench's unseen board (8.8 um white-equivalent position noise): 3.1 mN and a
+    best-fit delay of 5.4 ms there, against 2.2 mN and 5.7 ms for the former 0.1, 5.2 mN and
+    4.5 ms for 0.3 (``bench/results/force_delay.json``). Each setting is the optimal filter of
     its model, i.e. on the delay-noise bound (module docstring) when the model is right; on an
     unseen board the unmodelled damping and friction, and its stiffness error, add a delay near
     the mover's resonance (the 10 Hz phase) that no ``q_F`` removes.
