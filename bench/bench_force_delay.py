@@ -48,7 +48,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from solenoid_protocol import DriveMode, InfoAssembler  # noqa: E402
-from solenoid_service.estimate.calibration import Calibration  # noqa: E402
+from solenoid_service.estimate.models import Calibration  # noqa: E402
 from solenoid_service.estimate.observer import delay_noise_frontier  # noqa: E402
 from solenoid_service.runtime.pipeline import BoardPipeline  # noqa: E402
 from solenoid_sim.board import Board  # noqa: E402

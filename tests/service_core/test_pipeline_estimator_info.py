@@ -6,7 +6,7 @@ import pytest
 from solenoid_protocol import BoardInfo, InfoCalibration, InfoIdentity, InfoScaling
 from solenoid_service.config import parse_config
 from solenoid_service.errors import ConfigError
-from solenoid_service.estimate.calibration import Calibration
+from solenoid_service.estimate.models import Calibration
 from solenoid_service.runtime.pipeline import BoardPipeline, estimator_options
 
 from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, l_of_x

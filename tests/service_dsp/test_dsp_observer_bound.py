@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from solenoid_service.estimate.calibration import Calibration, QuadraticCalibration
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration
 from solenoid_service.estimate.observer import (
     DirectEstimator,
     KalmanEstimator,
