@@ -11,9 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from solenoid_service import __version__, calibrate
-from solenoid_service.estimate.models import QuadraticCalibration
+from solenoid_service import __version__
 from solenoid_service.estimate.calfile import load_calibration
+from solenoid_service.estimate.models import QuadraticCalibration
+from solenoid_service.tools import calibrate
 
 CALIBRATE = [sys.executable, "-m", "solenoid_service.tools.calibrate"]
 SIM = [sys.executable, "-m", "solenoid_sim"]
