@@ -11,10 +11,10 @@ step is tested against analytic answers (tests/service_calibrate/test_calibrate_
   (:func:`detect_end_stop`; there the stop, not the spring, balances the magnet); at the stop the
   position is fixed, so those points still measure the coil's saturation (incremental inductance
   falling with current).
-* :func:`fit_points` fits Eq. 20 (:func:`~...estimate.calibration.fit_quadratic`), a table
+* :func:`fit_points` fits Eq. 20 (:func:`~...estimate.fit.fit_quadratic`), a table
   ``x(L, I_dc)`` built from the quadratic in the de-saturated inductance
-  (:func:`~...estimate.calibration.saturation_table`), and ``alpha`` with ``x0``
-  (:func:`~...estimate.calibration.fit_alpha`).
+  (:func:`~...estimate.fit.saturation_table`), and ``alpha`` with ``x0``
+  (:func:`~...estimate.fit.fit_alpha`).
 * ``x0`` is fitted together with ``alpha``: the reference sensor measures the rest position
   directly (the zero-current points at both ends of the sweep), in its own frame, which is the
   frame of the fitted ``x(L)``; the INFO ``x0`` is a nominal value in the manufacturer's frame.
@@ -34,7 +34,7 @@ step is tested against analytic answers (tests/service_calibrate/test_calibrate_
   calls for this form of the test). Both residuals are reported.
 * Positioner calibration (:func:`fit_positioner`): every per-cycle estimate is paired with the
   reference position at its instant (the clock lag between the two is found as the one that
-  minimises the fit residual) and :class:`~...estimate.calibration.SurfaceCalibration` is fitted,
+  minimises the fit residual) and :class:`~...estimate.models.SurfaceCalibration` is fitted,
   valid over the whole stroke and current range.
 """
 from __future__ import annotations
@@ -47,9 +47,10 @@ import numpy as np
 
 from ...config import ServiceConfig
 from ...errors import CalibrationError
-from ...estimate.calibration import (AlphaFit, Calibration, PositionModel, QuadraticCalibration, SaturationFit,
-                                     SurfaceFit, TableCalibration, fit_alpha, fit_quadratic,
-                                     fit_quadratic_saturating, fit_saturation, fit_surface, saturation_table)
+from ...estimate.fit import (AlphaFit, SaturationFit, SurfaceFit, dc_resistance_ohm, fit_alpha, fit_quadratic,
+                             fit_surface, fit_sweep_saturation, inductance_margin_h, position_residual_m,
+                             static_balance_residual_n, sweep_noise_m)
+from ...estimate.models import Calibration, PositionModel, QuadraticCalibration, TableCalibration
 
 #: Current above which V_dc / I_dc is a usable resistance (the estimator's own threshold).
 R_MIN_CURRENT_A = 0.01
@@ -368,6 +369,11 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
                position_model_source: str = "") -> FitReport:
     """Fit Eq. 20, the saturation table and ``alpha`` to the sweep's points (pure).
 
+    The arithmetic is in :mod:`...estimate.fit`, one function per step with its equation
+    (:func:`~...estimate.fit.sweep_noise_m`, :func:`~...estimate.fit.fit_sweep_saturation`,
+    :func:`~...estimate.fit.static_balance_residual_n`, ...); this function picks the points
+    (end stop, enough spread), chooses the model and assembles the report.
+
     Parameters
     ----------
     points : sequence of CalPoint
@@ -419,56 +425,19 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
                                f"raise --max-current-a / --max-voltage-v")
 
     # Quadratic (Eq. 20); its range is the data's, widened by the estimates' own scatter.
-    margin_h = RANGE_MARGIN_SD * float(np.median(lsd[used])) if np.any(np.isfinite(lsd[used])) else 0.0
-    margin_h = margin_h if math.isfinite(margin_h) else 0.0
+    margin_h = inductance_margin_h(lsd[used], RANGE_MARGIN_SD)
     quad = fit_quadratic(lh[used], x[used], float(lh[used].min()) - margin_h, float(lh[used].max()) + margin_h)
-    res_q = x - quad.position_m(lh, extrapolate=True)
+    res_q = position_residual_m(quad, lh, cur, x)
     q_rms = _rms(res_q[used])
-
-    # Per-point standard error of x: the inductance mean through dx/dL, and the reference mean
-    # (samples of a reference are correlated, so this is a lower bound; hence the floor).
-    dxdl = np.abs(2 * quad.a_m_per_h2 * lh + quad.b_m_per_h)
-    se = np.sqrt((dxdl * lsd / np.sqrt(n_est)) ** 2 + (xsd / np.sqrt(n_ref)) ** 2)
-    noise = max(float(np.sqrt(np.nanmean(se[used] ** 2))), 0.5e-6)
+    noise, window_sd_m = sweep_noise_m(quad, lh[used], lsd[used], n_est[used], xsd[used], n_ref[used])
 
     # Saturation: measured where the position is fixed (end stop) if possible, else jointly
     # with the quadratic along the sweep path (weakly determined there; its error bar says so).
-    table = table_quad = sat = None
-    res_t = None
-    t_rms = float("nan")
-    note = ""
-    try:
-        stop_pts = at_stop & finite
-        if stop_pts.sum() >= 2 and np.ptp(np.abs(cur[stop_pts])) >= min_current_span_a:
-            sat = fit_saturation(cur[stop_pts], lh[stop_pts], source="end stop (fixed position)")
-            kappa = max(sat.saturation_per_a2, 0.0)
-            table_quad, _ = fit_quadratic_saturating(lh[used], cur[used], x[used], saturation_per_a2=kappa,
-                                                     l_margin_h=margin_h)
-        else:
-            table_quad, sat = fit_quadratic_saturating(lh[used], cur[used], x[used], l_margin_h=margin_h)
-            kappa = sat.saturation_per_a2
-            if kappa < 0:  # unphysical: an iron circuit does not gain inductance with current
-                note = f"joint fit gave kappa = {kappa:.3g} 1/A^2 < 0; table built with kappa = 0"
-                kappa = 0.0
-                table_quad, _ = fit_quadratic_saturating(lh[used], cur[used], x[used], saturation_per_a2=0.0,
-                                                         l_margin_h=margin_h)
-        i_top = float(np.max(np.abs(cur[finite])))
-        # 5 % beyond the largest current measured: estimates at the top level scatter around it.
-        table = saturation_table(table_quad, kappa, 1.05 * i_top)
-        res_t = x - table.position_m(lh, cur)
-        missing = int(np.sum(~np.isfinite(res_t[used])))
-        if missing:
-            raise CalibrationError(f"the table does not cover {missing} of the calibration points")
-        t_rms = _rms(res_t[used])
-    except CalibrationError as err:
-        table = table_quad = None
-        res_t = None
-        note = f"no table: {err}"
+    st = fit_sweep_saturation(lh, cur, x, at_stop, l_margin_h=margin_h, min_current_span_a=min_current_span_a)
+    table, table_quad, sat, res_t, t_rms, note = st.table, st.quadratic, st.saturation, st.residual_m, st.rms_m, st.note
 
     joint = sat is not None and not sat.source.startswith("end stop")
-    # Scatter of a single estimate's position (one carrier cycle): what a user of the
-    # calibration sees anyway; a systematic misfit well below it does not call for a table.
-    window_sd_m = float(np.median((dxdl * lsd)[used]))
+    # A systematic misfit well below a single estimate's scatter does not call for a table.
     floor = 0.5 * window_sd_m if math.isfinite(window_sd_m) else 0.0
     grows = residual_grows_with_current(cur[used], res_q[used], noise, None if res_t is None else res_t[used],
                                         table_extra_params=1 if joint else 0, floor_m=floor)
@@ -493,25 +462,19 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
     k = constants.spring_k_n_per_m
     a_fit = fit_alpha(cur[used], x[used], model, k, constants.x0_m, fit_x0=True)
     a_info_x0 = fit_alpha(cur[used], x[used], model, k, constants.x0_m, fit_x0=False)
-    g = 0.5 * np.abs(model.dl_dx_h_per_m(x, cur)) * cur * cur
-    a_res = k * (a_fit.x0_m - x) - a_fit.alpha * g
+    a_res = static_balance_residual_n(model, cur, x, a_fit.alpha, a_fit.x0_m, k)
 
     # R_nom from the first level with enough current, coil still cold.
     r_nom, r_src = constants.r_nominal_ohm, "INFO (no level with |I_dc| >= 10 mA)"
-    for p_ in pts:
-        if p_.usable and abs(p_.current_a) >= R_MIN_CURRENT_A and math.isfinite(p_.voltage_v):
-            r_nom = p_.voltage_v / p_.current_a
-            r_src = f"V_dc/I_dc at step {p_.index + 1} ({p_.current_a * 1e3:.1f} mA)"
-            break
+    first = dc_resistance_ohm(cur, column(pts, "voltage_v"), finite, min_current_a=R_MIN_CURRENT_A)
+    if first is not None:
+        r_nom, j = first
+        r_src = f"V_dc/I_dc at step {pts[j].index + 1} ({pts[j].current_a * 1e3:.1f} mA)"
     if not (math.isfinite(r_nom) and r_nom > 0):
         r_nom, r_src = constants.r_nominal_ohm, "INFO (measured V_dc/I_dc not positive)"
     t_ref = constants.r_reference_c if coil_temperature_c is None else float(coil_temperature_c)
 
-    info_rms = float("nan")
-    if info is not None:
-        info_rms = _rms((x - info.position.position_m(lh, cur, extrapolate=True)
-                         if isinstance(info.position, QuadraticCalibration)
-                         else x - info.position.position_m(lh, cur))[used])
+    info_rms = float("nan") if info is None else _rms(position_residual_m(info.position, lh, cur, x)[used])
 
     cal = Calibration(position=model, alpha=a_fit.alpha, spring_k_n_per_m=k, mass_kg=constants.mass_kg,
                       x0_m=a_fit.x0_m, r_nominal_ohm=r_nom, r_reference_c=t_ref,
@@ -585,7 +548,7 @@ def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants,
                    info: Calibration | None = None, force_law: Calibration | None = None,
                    force_law_source: str = "INFO", coil_temperature_c: float | None = None,
                    lag_search_s: float = 0.005, lag_step_s: float = 1e-4, description: str = "") -> PositionerReport:
-    """Fit :class:`~...estimate.calibration.SurfaceCalibration` to a positioner calibration (pure).
+    """Fit :class:`~...estimate.models.SurfaceCalibration` to a positioner calibration (pure).
 
     Every per-cycle estimate ``(L, I_dc)`` is paired with the reference position at its instant.
     The two clocks can be offset by a fixed lag (the service places an estimate at the instant its
@@ -612,8 +575,8 @@ def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants,
     lags = np.arange(-lag_search_s, lag_search_s + 0.5 * lag_step_s, lag_step_s)
     lc, ls = 0.5 * (np.nanmax(lh) + np.nanmin(lh)), 0.5 * (np.nanmax(lh) - np.nanmin(lh))
     i_s = max(float(np.nanmax(np.abs(cur))), 1e-9)
-    from ...estimate.calibration import _surface_design
-    design = _surface_design((lh - lc) / max(ls, 1e-12), (cur / i_s) ** 2, 5, 2)
+    from ...estimate.fit import surface_design
+    design = surface_design((lh - lc) / max(ls, 1e-12), (cur / i_s) ** 2, 5, 2)
     rms = np.full(lags.size, np.inf)
     for j, lag in enumerate(lags):
         x = paired(lag * 1e9)

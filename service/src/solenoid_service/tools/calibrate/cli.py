@@ -23,7 +23,8 @@ from typing import Callable
 from ... import __version__
 from ...config import ServiceConfig, load_config
 from ...errors import CalibrationError, ServiceError
-from ...estimate.calibration import Calibration, load_calibration, save_calibration
+from ...estimate.calfile import load_calibration, save_calibration
+from ...estimate.models import Calibration
 from ...extras import available, require
 from . import plots
 from .analysis import (BoardConstants, first_drive, fit_points, fit_positioner, positioner_summary_lines,

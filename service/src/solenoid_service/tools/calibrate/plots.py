@@ -16,7 +16,7 @@ import numpy as np
 
 from ...extras import require
 from .analysis import FitReport, PositionerReport, column, equilibrium_curve
-from ...estimate.calibration import QuadraticCalibration
+from ...estimate.models import QuadraticCalibration
 
 PURPOSE = "the calibration PNG"
 
