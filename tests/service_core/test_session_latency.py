@@ -1,9 +1,14 @@
-"""BoardSession: the host-time mapping subtracts the board's INFO sample_latency_s, and a stream
-rate that no longer matches INFO makes the session ask for INFO again."""
+"""BoardSession: the host-time mapping subtracts the board's INFO sample_latency_s and spans
+``[clock] window_s``, and a stream rate that no longer matches INFO makes the session ask for INFO
+again."""
 import dataclasses
+
+import pytest
 
 from solenoid_protocol.codec import BoardInfo, InfoCalibration, InfoIdentity, InfoScaling, Status
 from solenoid_service.config import parse_config
+from solenoid_service.errors import ConfigError
+from solenoid_service.estimate.stream import ClockMapper
 from solenoid_service.runtime.session import BoardSession
 
 
@@ -51,3 +56,39 @@ def test_stream_rate_change_requests_info_again():
     assert not s.needs_info
     s._on_status(dataclasses.replace(st, stream_rate_sps=10000), 2)
     assert s.needs_info
+
+
+def _delay_after_step_ns(window_s: float) -> int:
+    """Mapped host time minus the true instant, 3 s into a stream whose transport delay was 1 ms for
+    its first 0.5 s and 4 ms from then on (a congested bus, say): the window decides how long the
+    mapping keeps trusting the old, smaller delay."""
+    s = _session(parse_config({"clock": {"window_s": window_s}}))
+    s._on_info(_info(0.0))
+    fs, t0_ns = 20000, 1_000_000_000
+    for k in range(3 * fs // 20):  # one frame per 20 samples, 3 s
+        last = 20 * k + 19
+        delay_ns = 1_000_000 if last < fs // 2 else 4_000_000
+        s.clock.observe(last, t0_ns + last * 50_000 + delay_ns)
+    last = 3 * fs - 1
+    return int(s.clock.to_host_ns(last)) - (t0_ns + last * 50_000)
+
+
+def test_clock_window_s_sets_how_long_an_old_minimum_is_kept():
+    # With a 1 s window the 1 ms minima have left it 3 s in: the mapping sits on the 4 ms delay.
+    # A 4 s window still holds them: its line through the slot minima (two at 1 ms, ten at 4 ms)
+    # is pulled below the 4 ms ones, so the mapping stays early by a good part of a millisecond.
+    short = _delay_after_step_ns(1.0)
+    long = _delay_after_step_ns(4.0)
+    assert abs(short - 4_000_000) < 50_000
+    assert long < 3_600_000
+    s = _session(parse_config({"clock": {"window_s": 4.0}}))
+    s._on_info(_info(0.0))
+    assert s.clock.n_slots == 16  # 4 s of 0.25 s slots
+
+
+def test_clock_window_too_short_for_a_drift_fit_is_a_config_error():
+    with pytest.raises(ConfigError, match=r"clock\.window_s.*0\.75"):
+        parse_config({"clock": {"window_s": 0.5}})
+    parse_config({"clock": {"window_s": 0.75}})  # three slots: the shortest that fits a drift
+    with pytest.raises(ValueError, match="0.75"):
+        ClockMapper.for_window(fs_hz=20000.0, window_s=0.5)

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from .errors import ConfigError
+from .estimate.stream import CLOCK_MIN_SLOTS, CLOCK_MIN_WINDOW_S, CLOCK_SLOT_S
 
 DEFAULT_ZENOH_LISTEN = ("tcp/127.0.0.1:7447",)
 INDUCTANCE_METHODS = ("impedance", "eq18")
@@ -161,7 +162,7 @@ class BoardOverride:
 @dataclass(frozen=True)
 class ClockConfig:
     fixed_latency_s: float = 0.0     # subtracted from the min-delay mapping (known transport delay)
-    window_s: float = 2.0
+    window_s: float = 2.0            # span of the arrival minima the mapping is fitted to (ClockMapper.for_window)
 
 
 @dataclass(frozen=True)
@@ -362,7 +363,9 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
                           f"({keep.board_watchdog_ms} ms), got {keep.period_s}")
     clock = _dc_from(ClockConfig, _table(data, "clock"), "clock", {
         "fixed_latency_s": (float, {"check": _non_negative}),
-        "window_s": (float, {"check": _positive}),
+        "window_s": (float, {"check": lambda v: None if math.isfinite(v) and v >= CLOCK_MIN_WINDOW_S else
+                             f"must be >= {CLOCK_MIN_WINDOW_S} (a drift needs {CLOCK_MIN_SLOTS} slots of "
+                             f"{CLOCK_SLOT_S} s)"}),
     })
 
     boards = []

@@ -24,11 +24,13 @@ minimum-delay filter: every frame's arrival time bounds the instant of its last
 sample from above, so the lower envelope of ``arrival - index * dt`` is the
 offset plus the smallest transport delay. The envelope is kept per time slot
 (so it follows drift between the board's crystal and the host clock) and a
-line fitted through the slot minima gives offset and rate.
+line fitted through the slot minima gives offset and rate. The slots kept span the mapping's
+window (``[clock] window_s``, :meth:`ClockMapper.for_window`).
 """
 from __future__ import annotations
 
 import collections
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +42,11 @@ V1_SAMPLES_PER_FRAME = 20
 V1_INDEX_MODULO = 1 << 24
 
 OK, GAP, DUPLICATE, LATE, RESET, FIRST = "ok", "gap", "duplicate", "late", "reset", "first"
+#: ClockMapper: one minimum per slot; a drift needs a line through at least three of them.
+CLOCK_SLOT_S = 0.25
+CLOCK_MIN_SLOTS = 3
+CLOCK_MIN_WINDOW_S = CLOCK_MIN_SLOTS * CLOCK_SLOT_S
+
 IMPLAUSIBLE = "implausible"   # does not fit the stream; held as a candidate, dropped
 CONFLICT = "conflict"         # a second stream interleaves with this one on the same identifier
 
@@ -257,7 +264,7 @@ class ClockMapper:
 
     fs_hz: float
     fixed_latency_ns: int = 0
-    slot_s: float = 0.25
+    slot_s: float = CLOCK_SLOT_S
     n_slots: int = 8
     _slots: collections.deque = field(default_factory=lambda: collections.deque(maxlen=8))
     _cur_slot: int | None = None
@@ -268,6 +275,20 @@ class ClockMapper:
         self._slots = collections.deque(maxlen=self.n_slots)
         self._dt_ns = 1e9 / self.fs_hz
         self._epoch_ns: int | None = None
+
+    @classmethod
+    def for_window(cls, fs_hz: float, window_s: float, fixed_latency_ns: int = 0) -> "ClockMapper":
+        """A mapper whose minima span ``window_s`` (whole slots of :data:`CLOCK_SLOT_S`).
+
+        A longer window averages the drift over more minima but follows a change of the transport
+        delay more slowly; 2 s (8 slots) is the default. Fewer than :data:`CLOCK_MIN_SLOTS` slots
+        could not fit a drift, so a window shorter than :data:`CLOCK_MIN_WINDOW_S` is refused.
+        """
+        n_slots = round(float(window_s) / CLOCK_SLOT_S)
+        if not math.isfinite(window_s) or n_slots < CLOCK_MIN_SLOTS:
+            raise ValueError(f"clock window must be >= {CLOCK_MIN_WINDOW_S} s "
+                             f"({CLOCK_MIN_SLOTS} slots of {CLOCK_SLOT_S} s), got {window_s}")
+        return cls(fs_hz=fs_hz, fixed_latency_ns=fixed_latency_ns, slot_s=CLOCK_SLOT_S, n_slots=n_slots)
 
     def reset(self) -> None:
         self._slots.clear()

@@ -290,8 +290,9 @@ class BoardSession:
             log.warning("board %s: INFO sample_latency_s = %r ignored", self.name, board_latency_s)
             board_latency_s = 0.0
         self.tracker.fs_hz = float(self.stream_rate_sps)
-        self.clock = ClockMapper(fs_hz=float(self.stream_rate_sps),
-                                 fixed_latency_ns=int(round((self.cfg.clock.fixed_latency_s + board_latency_s) * 1e9)))
+        self.clock = ClockMapper.for_window(
+            fs_hz=float(self.stream_rate_sps), window_s=self.cfg.clock.window_s,
+            fixed_latency_ns=int(round((self.cfg.clock.fixed_latency_s + board_latency_s) * 1e9)))
         try:
             # (An unusable calibration is not an error here: make_pipeline builds a pipeline without
             # one, flagged CAL_UNUSABLE. What arrives here is unexpected; health and info show it.)
