@@ -14,7 +14,7 @@ from typing import Callable, Optional
 import numpy as np
 import scipy.signal
 
-from solenoid_sim.board import BoardSpec
+from solenoid_sim.spec import BoardSpec
 
 ADC_RATE = 200_000
 OVS = 4

@@ -168,7 +168,7 @@ def test_stream_start_stop_sequence_and_index():
 
 def test_sequence_and_index_wrap():
     b, _ = booted()
-    b._seq = 250
+    b.tx.seq = 250
     cmd(b, codec.StreamControl(1, 0))
     b.advance(b.tick + ms(20))
     seq = [f.seq for f in of_type(decoded(b), codec.SamplesFrame)]
@@ -282,7 +282,7 @@ def test_random_bytes_on_every_command_id_never_crash():
             b.handle_frame(arb, rng.integers(0, 256, length, dtype=np.uint8).tobytes())
             n_sent += 1
         b.advance(b.tick + ms(1))
-    assert b.cmd_accepted + b.cmd_rejected + b._n_keepalives == n_sent
+    assert b.cmd_accepted + b.cmd_rejected + b.firmware.n_keepalives == n_sent
     assert b.cmd_rejected > 0 and b.last_reject_code in set(RejectCode)
     b.advance(b.tick + ms(150))  # and it keeps running and reporting
     assert of_type(decoded(b), codec.Status)
@@ -325,7 +325,7 @@ def test_current_loop_anti_windup_at_supply_limit():
     rec.v.clear()
     b.advance(b.tick + ms(100))
     # The loop sits at its limit (rail - excitation - headroom) and never makes the amplifier clip.
-    assert b._loop.saturated and b._loop_v == pytest.approx(11.7 - 3.0 - 0.2)
+    assert b.firmware.current_loop.saturated and b.firmware.loop_output_v == pytest.approx(11.7 - 3.0 - 0.2)
     assert np.abs(np.concatenate(rec.v)).max() < 11.7
     assert b.fault_bits == 0 and b.state is BoardState.IDLE
     cmd(b, codec.SetDrive(DriveMode.CURRENT, 0.0, 0.1))

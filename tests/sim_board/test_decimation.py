@@ -11,8 +11,9 @@ import scipy.signal
 from fakes import FakeHardware
 
 from solenoid_protocol import codec
-from solenoid_sim.board import (PASSBAND_FRACTION, Board, Decimator, allowed_stream_rates, check_stream_rate,
-                                design_decimation_filter)
+from solenoid_sim.board import Board
+from solenoid_sim.stream import (PASSBAND_FRACTION, Decimator, allowed_stream_rates, check_stream_rate,
+                                 design_decimation_filter)
 
 FS_ADC = 200_000
 

@@ -100,7 +100,7 @@ def test_random_bytes_on_the_bus_are_counted_not_fatal(buses, host):
     run_until(runner, lambda: runner.stats.rx_commands >= n)
     runner.run_for(0.2)
     snap = runner.snapshot(4)
-    n_keepalive = runner.boards[4]._n_keepalives  # valid keep-alives are not counted
+    n_keepalive = runner.boards[4].firmware.n_keepalives  # valid keep-alives are not counted
     assert snap.cmd_accepted + snap.cmd_rejected + n_keepalive == n
     assert snap.cmd_rejected > 0
     assert not runner.errors
@@ -123,7 +123,7 @@ def test_paced_stream_continuity_and_frame_timing(buses, host):
     rate = (len(t_rx) - 1) / (t_rx[-1] - t_rx[0])
     assert rate == pytest.approx(1000, rel=0.05)
     # A frame is final when tick (k + 19) * 10 + half has been produced; latency after that instant.
-    half = runner.boards[1]._decimator.half
+    half = runner.boards[1].firmware.decimator.half
     final_ns = runner.t0_ns + ((idx + 19) * 10 + half + 1) * 5000
     latency_s = t_rx - final_ns / 1e9
     # Typically ~1 ms (the 1 ms tick). On a loaded machine another process can stall this one for

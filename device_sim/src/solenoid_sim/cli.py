@@ -31,7 +31,7 @@ from typing import Any, Optional, Sequence
 from solenoid_protocol import payloads
 
 from . import canbus
-from .board import DEFAULT_SERIAL_BASE, FIRMWARE_VERSION
+from .spec import DEFAULT_SERIAL_BASE, FIRMWARE_VERSION
 
 log = logging.getLogger("solenoid_sim")
 
@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    from .board import check_stream_rate  # noqa: PLC0415
+    from .stream import check_stream_rate  # noqa: PLC0415
 
     if args.boards is not None and not 1 <= args.boards <= 32:
         p.error(f"--boards must be in 1..32, got {args.boards}")

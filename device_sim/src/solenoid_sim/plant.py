@@ -6,7 +6,7 @@ amplifier clipped by the ±12 V supply, and two 12-bit ADCs at 200 kS/s sampling
 current with white noise. :meth:`Hardware.step` takes one block of DAC values in volts and an
 :class:`ExternalInput` (external force, contact object, or prescribed motion from
 :mod:`solenoid_sim.scenarios`) and returns a :class:`HardwareBlock`: raw ADC codes for the
-firmware (:mod:`solenoid_sim.board`) and ground truth at the ADC rate. The integration itself is
+firmware (:mod:`solenoid_sim.firmware`) and ground truth at the ADC rate. The integration itself is
 the numba kernel in :mod:`solenoid_sim._kernel`; its equations are listed there and in
 :class:`~solenoid_sim.profile.Magnetics`. Every non-ideality can be switched off through
 :class:`Nonidealities`.

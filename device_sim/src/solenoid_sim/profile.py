@@ -5,7 +5,7 @@ A profile is one TOML file in SI units (``profiles/<name>.toml``) read into a fr
 :mod:`solenoid_sim.plant` integrates (mechanics, the reluctance-model inductance, saturation, eddy
 branch, resistance and thermal model, board converters) and, apart from it, the
 ``[stored_calibration]`` a manufacturer would burn into the board and the firmware
-(:mod:`solenoid_sim.board`) reports in INFO: the paper's nominal quadratic, never the true curve.
+(:mod:`solenoid_sim.spec`, :mod:`solenoid_sim.stream`) reports in INFO: the paper's nominal quadratic, never the true curve.
 The analytic helpers here (:meth:`Profile.inductance_h`, :meth:`Profile.impedance_ohm`,
 :meth:`StoredCalibration.inductance_h`, ...) are the closed forms the tests and figures compare
 the simulation with.

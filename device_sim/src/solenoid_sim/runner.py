@@ -33,8 +33,9 @@ from solenoid_protocol import codec, payloads
 from solenoid_protocol.codec import DriveMode
 from solenoid_protocol.payloads import TruthBlock
 
-from .board import Board, BoardSnapshot, SamplesOut, TruthChunk
+from .board import Board, BoardSnapshot
 from .canbus import FrameSender, install_command_filters
+from .stream import SamplesOut, TruthChunk
 from .truth import TruthSink
 
 log = logging.getLogger(__name__)

@@ -3,7 +3,7 @@
 A :class:`Scenario` is a pure function of time: :meth:`Scenario.external` gives the
 :class:`~solenoid_sim.plant.ExternalInput` for any array of sample times (external force, contact
 object, prescribed motion) and :meth:`Scenario.drive_offset` the offset the firmware
-(:mod:`solenoid_sim.board`) adds to the commanded DC setpoint. Built-in kinds (``free``,
+(:mod:`solenoid_sim.firmware`) adds to the commanded DC setpoint. Built-in kinds (``free``,
 ``weight``, ``contact``, ``modulated``, ``shaker``, ``push``, ``hand``) are defined here with their default
 parameters; a TOML file (``scenarios/<name>.toml`` or any path) picks a kind and overrides
 parameters, and :func:`load_scenario` takes further overrides as keywords. Each scenario also
