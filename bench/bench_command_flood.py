@@ -24,6 +24,8 @@ from pathlib import Path
 
 import zenoh
 
+from solenoid_protocol.zenoh_config import loopback_config
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from tests.e2e.test_e2e_command_flood import FLOOD, SET_DRIVE, Listener, PumpedBoard  # noqa: E402
@@ -45,10 +47,7 @@ def main(rate: float = 16000.0, seconds: float = 3.0, max_command_rate_hz: float
     log = open(tmp / "service.log", "w")
     svc = subprocess.Popen([str(Path(sys.executable).parent / "solenoid-service"), "--config", str(cfg)],
                            stdout=log, stderr=subprocess.STDOUT)
-    zc = zenoh.Config()
-    zc.insert_json5("scouting/multicast/enabled", "false")
-    zc.insert_json5("listen/endpoints", "[]")
-    zc.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{PORT}"]))
+    zc = loopback_config(connect=[f"tcp/127.0.0.1:{PORT}"])
     health: list[tuple[float, dict]] = []
     result: dict = {"flood_rate_puts_s": rate, "max_command_rate_hz": max_command_rate_hz}
     lis = None

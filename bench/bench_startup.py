@@ -53,12 +53,9 @@ def git_revision() -> str:
 def _zenoh_session():
     import zenoh
 
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{COL_PORT}"]))
-    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{SIM_PORT}"]))
-    return zenoh.open(c)
+    from solenoid_protocol.zenoh_config import loopback_config
+
+    return zenoh.open(loopback_config(listen=[f"tcp/127.0.0.1:{COL_PORT}"], connect=[f"tcp/127.0.0.1:{SIM_PORT}"]))
 
 
 class Watch:

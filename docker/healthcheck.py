@@ -8,7 +8,7 @@ Each probe waits for that evidence for at most ``--timeout-s`` and exits 0 (heal
 ``solenoid_protocol.payloads``) arrives, by subscription or as a query reply. The router and
 key come from ``SOLENOID_ZENOH_CONNECT`` and ``SOLENOID_HEALTH_KEY`` (set in the image, so the
 exec-form ``HEALTHCHECK`` needs no shell). The session is a client of that router only, with
-multicast scouting off.
+scouting off (``solenoid_protocol.zenoh_config``; both images install ``solenoid_protocol``).
 
 ``can``: a frame that ``solenoid_protocol`` decodes as board-to-host (SAMPLES, STATUS, INFO,
 FAULT) arrives. The bus comes from python-can's own layered config (``CAN_INTERFACE``,
@@ -19,7 +19,6 @@ Run by Docker as the image's user, with the image's venv first on ``PATH``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import threading
@@ -32,11 +31,15 @@ DEFAULT_HEALTH_KEY = "solenoid/service/docker/health"
 def probe_zenoh(connect: str, key: str, timeout_s: float) -> int:
     import zenoh
 
+    from solenoid_protocol.zenoh_config import loopback_config
+
     zenoh.init_log_from_env_or("error")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+    try:
+        # The router may be another host's (SOLENOID_ZENOH_CONNECT): only the endpoint's form is checked.
+        conf = loopback_config(mode="client", connect=[connect], allow_non_loopback=True)
+    except ValueError as err:
+        print(f"unhealthy: {err}", file=sys.stderr)
+        return 1
     deadline = time.monotonic() + timeout_s
     try:
         session = zenoh.open(conf)

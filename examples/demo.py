@@ -59,17 +59,6 @@ LAG_REPORT_S = 0.1
 STATE_FLAG_OFFSET = 2  # STATE v1: u16 flags at byte 2 (payloads.py / PROTOCOL.md)
 
 
-def zenoh_cfg(listen=(), connect=()):
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return c
-
-
 def service_config(channel: str, args, *, port: int | None, calibration: Path | None, record: Path | None):
     from solenoid_service.config import parse_config
 
@@ -190,6 +179,7 @@ def run(args, recording: Path) -> int:
     import zenoh
 
     from solenoid_protocol import payloads as pl
+    from solenoid_protocol.zenoh_config import loopback_config
     from solenoid_service.runtime.service import Service
     from solenoid_service.tools.replay import replay_file
     from solenoid_sim.runner import BoardConfig, SimRunner
@@ -209,7 +199,7 @@ def run(args, recording: Path) -> int:
     svc = Service(cfg, buses=[svc_bus])
     runner.start()
     svc.start()
-    client = zenoh.open(zenoh_cfg(connect=[f"tcp/127.0.0.1:{args.port}"]))
+    client = zenoh.open(loopback_config(connect=[f"tcp/127.0.0.1:{args.port}"]))
     payloads: list[bytes] = []
     lock = threading.Lock()
     ready: dict = {}

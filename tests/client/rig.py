@@ -7,13 +7,13 @@ can be paused (it falls silent: the service takes it offline) and resumed.
 """
 from __future__ import annotations
 
-import json
 import socket
 import threading
 import time
 
 import can
 import zenoh
+from solenoid_protocol.zenoh_config import loopback_config
 from solenoid_service.config import parse_config
 from solenoid_service.runtime.service import Service
 
@@ -35,11 +35,7 @@ def zenoh_peer(listen: str) -> zenoh.Session:
     It listens on ``listen`` and the client under test connects to it as well as to the service:
     peers do not forward one another's traffic, so it must be a direct neighbour of the client.
     """
-    c = zenoh.Config()
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps([listen]))
-    c.insert_json5("connect/endpoints", "[]")
-    return zenoh.open(c)
+    return zenoh.open(loopback_config(listen=[listen]))
 
 
 def wait_for(pred, timeout_s: float = 10.0) -> bool:

@@ -12,6 +12,7 @@ from solenoid_client.replies import command_body, parse_command_reply, parse_inf
 from solenoid_client.stream import StateFanout
 from solenoid_protocol import DecodeError, FrameLengthError, UnsupportedVersionError
 from solenoid_protocol import payloads as pl
+from solenoid_protocol.zenoh_config import loopback_config
 
 
 def state(seq: int) -> bytes:
@@ -146,10 +147,7 @@ def test_callbacks_errors_and_a_faulty_consumer():
 
 
 def test_a_borrowed_session_is_left_open_and_arguments_are_checked():
-    conf = zenoh.Config()
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/endpoints", "[]")
+    conf = loopback_config()  # no endpoints at all
     with zenoh.open(conf) as session:    # talks to nobody: nothing leaves this process
         with sc.Client(session=session) as c:
             assert c.boards == () and c.session is session

@@ -22,6 +22,7 @@ import pytest
 import zenoh
 
 from solenoid_protocol import payloads as pl
+from solenoid_protocol.zenoh_config import loopback_config
 
 BIN = Path(sys.executable).parent
 _next_port = [17600]
@@ -39,12 +40,7 @@ def new_group() -> str:
 
 
 def zcfg(connect: list[str]):
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", "[]")
-    c.insert_json5("connect/endpoints", json.dumps(connect))
-    return c
+    return loopback_config(connect=connect)
 
 
 class Proc:

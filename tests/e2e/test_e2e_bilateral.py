@@ -27,6 +27,7 @@ import pytest
 import zenoh
 
 from solenoid_protocol import payloads as pl
+from solenoid_protocol.zenoh_config import loopback_config
 
 from .conftest import BIN, Proc, free_port
 
@@ -175,12 +176,7 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
 
 
 def _listen_cfg(port):
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    c.insert_json5("connect/endpoints", "[]")
-    return c
+    return loopback_config(listen=[f"tcp/127.0.0.1:{port}"])
 
 
 def _truth(raw):

@@ -31,12 +31,9 @@ RATE_HZ = 100.0   # [limits] max_command_rate_hz for these tests
 # The flooder is its own process, so its puts do not compete with this process's listeners for the GIL.
 FLOOD = r"""
 import json, sys, time, zenoh
+from solenoid_protocol.zenoh_config import loopback_config
 endpoint, key, n, rate = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
-c = zenoh.Config()
-c.insert_json5("scouting/multicast/enabled", "false")
-c.insert_json5("listen/endpoints", "[]")
-c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-with zenoh.open(c) as s:
+with zenoh.open(loopback_config(connect=[endpoint])) as s:
     pub = s.declare_publisher(key)
     t0 = time.monotonic()
     for i in range(n):

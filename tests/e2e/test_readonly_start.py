@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from solenoid_protocol.zenoh_config import loopback_config
 from solenoid_service.estimate import _jit
 from solenoid_service.estimate.models import Calibration, SurfaceCalibration
 from solenoid_service.estimate.fit import fit_surface
@@ -249,11 +250,7 @@ def _start(root: Path, *, cache_directory: Path | None, log: Path):
                 "--zenoh-listen", f"tcp/127.0.0.1:{sim_port}", "--log-level", "WARNING", "--nodes", "1",
                 "--scenario", "free"], log.with_name("sim.log"))
     _wait_for_board(group, sim)  # the clock below is the service's start-up, not the simulator's
-    zc = zenoh.Config()
-    zc.insert_json5("mode", '"peer"')
-    zc.insert_json5("scouting/multicast/enabled", "false")
-    zc.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{col_port}"]))
-    zc.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{sim_port}"]))
+    zc = loopback_config(listen=[f"tcp/127.0.0.1:{col_port}"], connect=[f"tcp/127.0.0.1:{sim_port}"])
     col = Collector(zenoh.open(zc)).start()
     health: list[dict] = []
     hsub = col.session.declare_subscriber("solenoid/service/ro/health",

@@ -16,7 +16,6 @@ topology. Every process is stopped by the fixture that started it, by PID.
 """
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -31,6 +30,7 @@ import pytest
 import zenoh
 
 from solenoid_protocol import payloads as pl
+from solenoid_protocol.zenoh_config import loopback_config
 
 REPO = Path(__file__).resolve().parents[2]
 SECURE = REPO / "deploy" / "zenoh"
@@ -187,12 +187,7 @@ class SecureRig:
         return w
 
     def truth(self) -> Watch:
-        c = zenoh.Config()
-        c.insert_json5("mode", '"peer"')
-        c.insert_json5("scouting/multicast/enabled", "false")
-        c.insert_json5("listen/endpoints", "[]")
-        c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{self.truth_port}"]))
-        w = Watch(zenoh.open(c)).subscribe_truth()
+        w = Watch(zenoh.open(loopback_config(connect=[f"tcp/127.0.0.1:{self.truth_port}"]))).subscribe_truth()
         self.watches.append(w)
         return w
 

@@ -14,6 +14,7 @@ import pytest
 import zenoh
 
 from solenoid_protocol import payloads as pl
+from solenoid_protocol.zenoh_config import loopback_config
 from solenoid_service.config import parse_config
 from solenoid_service.runtime.service import Service
 
@@ -28,11 +29,7 @@ BOARDS = [  # (node, serial, expected board name)
 
 
 def zcfg(connect):
-    c = zenoh.Config()
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", "[]")
-    c.insert_json5("connect/endpoints", json.dumps(connect))
-    return c
+    return loopback_config(connect=connect)
 
 
 def wait_for(pred, timeout, step=None):

@@ -10,6 +10,7 @@ import zenoh
 
 from solenoid_protocol import DriveMode, SetDrive, StreamControl, SetWatchdog, SetExcitation
 from solenoid_protocol import payloads as pl
+from solenoid_protocol.zenoh_config import loopback_config
 from solenoid_service.config import parse_config
 from solenoid_service.runtime.service import Service
 
@@ -19,11 +20,7 @@ PORT = 17461
 
 
 def zcfg(listen=None, connect=None):
-    c = zenoh.Config()
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps(listen or []))
-    c.insert_json5("connect/endpoints", json.dumps(connect or []))
-    return c
+    return loopback_config(listen=listen or [], connect=connect or [])
 
 
 @pytest.fixture

@@ -55,6 +55,8 @@ def test_help_and_version():
     (["--scenario", "nonexistent", "--fast", "--duration", "1", "-i", "virtual", "--no-truth"], "unknown scenario"),
     (["--set", "a=1"], "--set needs --scenario"),
     (["-i", "no_such_backend", "-c", "x", "--no-truth", "--fast", "--duration", "1"], "no_such_backend"),
+    (["--zenoh-listen", "tcp/0.0.0.0:7448"], "'tcp/0.0.0.0:7448' is not on the loopback"),  # every interface
+    (["--zenoh-connect", "tcp/192.168.1.5:7447"], "beyond loopback needs --zenoh-config"),
 ])
 def test_bad_arguments_exit_nonzero_with_one_line(args, needle, capsys):
     from solenoid_sim.cli import main
@@ -153,6 +155,9 @@ def test_zenoh_config_file_and_explicit_endpoints(tmp_path):
     doc = json.loads(conf.get_json("listen/endpoints"))
     assert doc == [f"tcp/127.0.0.1:{port}"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+    with pytest.raises(ValueError, match="not on the loopback"):
+        zenoh_config(listen=["tcp/0.0.0.0:7448"])  # beyond loopback only with a config file
     path = tmp_path / "zenoh.json5"
     path.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{free_port()}"]},
                                 "scouting": {"multicast": {"enabled": False}}}))

@@ -30,6 +30,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from solenoid_protocol import payloads as pl
+from solenoid_protocol.zenoh_config import loopback_config
 
 BIN = Path(sys.executable).parent
 HUB_PORT_BASE = 18700          # the tests use 176xx; a separate range avoids any overlap
@@ -75,18 +76,6 @@ def require_private_netns() -> None:
             "the end-to-end benchmarks use udp_multicast CAN and must run in a private network namespace "
             f"(interfaces here: {', '.join(ifaces)}); run them as `make bench` or "
             "`tools/in-netns .venv/bin/solenoid-bench ...`")
-
-
-def zenoh_config(listen: Sequence[str] = (), connect: Sequence[str] = ()):
-    """A peer config with explicit loopback endpoints and multicast scouting off."""
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return c
 
 
 class Proc:
@@ -148,7 +137,7 @@ class Hub:
 
         self.port = port
         self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.session = zenoh.open(zenoh_config(listen=[self.endpoint]))
+        self.session = zenoh.open(loopback_config(listen=[self.endpoint]))
         self._lock = threading.Lock()
         self._states: dict[tuple[str, str], list] = {}
         self._truth: dict[str, list] = {}

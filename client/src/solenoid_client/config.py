@@ -2,7 +2,9 @@
 
 Pure set-up, no session: :func:`zenoh_config` returns the ``zenoh.Config`` that
 :class:`~solenoid_client.Client` opens. Zenoh settings are handed to Zenoh as Zenoh spells them
-(``insert_json5``, ``Config.from_json5``, ``Config.from_file``); nothing here re-invents them.
+(``insert_json5``, ``Config.from_json5``, ``Config.from_file``); nothing here re-invents them. The
+default (endpoints only) is :func:`solenoid_protocol.zenoh_config.explicit_json5`, the block every
+package shares.
 """
 from __future__ import annotations
 
@@ -12,6 +14,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import zenoh
+
+from solenoid_protocol.zenoh_config import explicit_json5
 
 from .errors import ClientConfigError
 
@@ -48,12 +52,14 @@ def zenoh_config(endpoint: str | Sequence[str] | None = None,
     Neither given: connect to :data:`DEFAULT_ENDPOINT`.
     """
     if config is None:
-        conf = zenoh.Config()
-        _insert(conf, "mode", '"peer"')
-        _insert(conf, "scouting/multicast/enabled", "false")
-        _insert(conf, "listen/endpoints", "[]")
-        _insert(conf, "connect/endpoints", json.dumps(_endpoints(DEFAULT_ENDPOINT if endpoint is None else endpoint)))
-        return conf
+        # The service may be another host's: the endpoints are the user's, checked for form only.
+        # Gossip stays at Zenoh's default, as it always was here.
+        text = explicit_json5(mode="peer", connect=_endpoints(DEFAULT_ENDPOINT if endpoint is None else endpoint),
+                              multicast_scouting=False, allow_non_loopback=True)
+        try:
+            return zenoh.Config.from_json5(text)
+        except zenoh.ZError as err:
+            raise ClientConfigError(f"endpoint: {err}") from err
     if isinstance(config, zenoh.Config):
         conf = config
     elif isinstance(config, str) and config.lstrip().startswith("{"):

@@ -139,9 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-truth", dest="truth", action="store_false", help="do not publish truth on Zenoh")
     g.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file (replaces the endpoints below)")
     g.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7448)")
+                   help="loopback endpoint to listen on (repeatable; default tcp/127.0.0.1:7448)")
     g.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
-                   help="endpoint to connect to (repeatable; with only --zenoh-connect nothing is listened on)")
+                   help="loopback endpoint to connect to (repeatable; with only --zenoh-connect nothing is listened on)")
     g.add_argument("--truth-prefix", default=payloads.DEFAULT_TRUTH_PREFIX,
                    help=f"key prefix (default {payloads.DEFAULT_TRUTH_PREFIX})")
     g.add_argument("--truth-file", metavar="PATH", help="also record truth to this .npz file (written at exit)")
@@ -176,6 +176,13 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             p.error(f"--node-scenario: node {key!r} is not one of the boards {nodes}")
     if args.zenoh_config and (args.zenoh_listen or args.zenoh_connect):
         p.error("--zenoh-config replaces --zenoh-listen/--zenoh-connect; give one or the other")
+    from solenoid_protocol.zenoh_config import check_endpoints  # noqa: PLC0415
+
+    for what, eps in (("listen", args.zenoh_listen), ("connect", args.zenoh_connect)):
+        try:
+            check_endpoints(eps or (), what)
+        except ValueError as err:  # truth stays on this host unless a config file says otherwise
+            p.error(f"--zenoh-{what}: {err} (a session beyond loopback needs --zenoh-config)")
 
 
 def _board_configs(args: argparse.Namespace) -> list:

@@ -5,7 +5,7 @@ The boards produce truth at the stream rate (sample ``k`` is the physical state 
 hands :class:`~solenoid_protocol.payloads.TruthBlock`\\ s to a :class:`TruthSink`. Truth never goes on
 the CAN bus and the service never reads it; tests and benchmarks compare the service's estimates with
 it. The Zenoh session is loopback-only unless the user hands a config file of their own:
-:func:`zenoh_config` builds one with explicit ``tcp/127.0.0.1`` endpoints and multicast scouting off.
+:func:`zenoh_config` builds one with explicit ``tcp/127.0.0.1`` endpoints and scouting off.
 """
 from __future__ import annotations
 
@@ -31,23 +31,19 @@ DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7448"
 
 def zenoh_config(listen: Sequence[str] | None = (DEFAULT_ZENOH_LISTEN,), connect: Sequence[str] = (),
                  config_file: str | os.PathLike | None = None) -> Any:
-    """A ``zenoh.Config``: a standard JSON5 file as is, or explicit endpoints, no multicast scouting.
+    """A ``zenoh.Config``: a standard JSON5 file as is, or explicit loopback endpoints, no scouting.
 
     With explicit endpoints both lists are always written (an unset ``listen`` would make a peer
-    listen on every interface).
+    listen on every interface); an endpoint off the loopback interface is a ``ValueError``
+    (:func:`solenoid_protocol.zenoh_config.loopback_config`): beyond loopback, hand a config file.
     """
-    import json
-
     import zenoh
+
+    from solenoid_protocol.zenoh_config import loopback_config
 
     if config_file is not None:
         return zenoh.Config.from_file(os.fspath(config_file))
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen or ())))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect or ())))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
+    return loopback_config(listen=list(listen or ()), connect=list(connect or ()))
 
 
 class TruthSink:

@@ -4,15 +4,15 @@
 :class:`ServiceConfig`; every problem is reported as a :class:`ConfigError`
 naming the key (``can[0].channel: expected a string, got 3``). Zenoh settings
 are not re-invented: either a standard Zenoh JSON5 file (``zenoh.config_file``)
-or a few endpoints that are inserted into a ``zenoh.Config`` with
-``insert_json5``; the default is loopback only with multicast scouting off.
+or a few endpoints written as standard Zenoh JSON5
+(``solenoid_protocol.zenoh_config.explicit_json5``); the default is loopback only with multicast
+scouting off.
 python-can settings left out of a ``[[can]]`` table are filled by python-can
 itself (its config files and ``CAN_*`` environment variables).
 """
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -64,6 +64,8 @@ class ZenohConfig:
 
         import zenoh
 
+        from solenoid_protocol.zenoh_config import explicit_json5
+
         env = os.environ if env is None else env
         path = self.config_file or env.get(zenoh.Config.DEFAULT_CONFIG_PATH_ENV)
         if path:
@@ -72,12 +74,14 @@ class ZenohConfig:
             except Exception as err:  # zenoh raises ZError with the parser's message
                 key = "zenoh.config_file" if self.config_file else zenoh.Config.DEFAULT_CONFIG_PATH_ENV
                 raise ConfigError(f"{key}: {path}: {err}") from err
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", json.dumps(self.mode))
-        cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
-        cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        return cfg
+        # A deployment may listen or connect beyond loopback: the operator's endpoints, as given.
+        # Gossip stays at Zenoh's default (the [zenoh] table does not name it).
+        try:
+            text = explicit_json5(mode=self.mode, listen=self.listen, connect=self.connect,
+                                  multicast_scouting=self.multicast_scouting, allow_non_loopback=True)
+        except ValueError as err:
+            raise ConfigError(f"zenoh: {err}") from err
+        return zenoh.Config.from_json5(text)
 
 
 @dataclass(frozen=True)

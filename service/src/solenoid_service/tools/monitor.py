@@ -22,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 
 from solenoid_protocol import payloads as pl
+from solenoid_protocol.zenoh_config import explicit_json5
 
 from .. import __version__
 from ..errors import MissingExtraError
@@ -57,12 +58,9 @@ def zenoh_config(args):
     path = args.zenoh_config or (None if args.zenoh_connect_given else os.environ.get(zenoh.Config.DEFAULT_CONFIG_PATH_ENV))
     if path:
         return zenoh.Config.from_file(path)
-    cfg = zenoh.Config()
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("mode", json.dumps("peer"))
-    cfg.insert_json5("connect/endpoints", json.dumps(args.zenoh_connect))
-    cfg.insert_json5("listen/endpoints", json.dumps([]))
-    return cfg
+    # The service watched may be another host's: the user's endpoints, checked for form only.
+    return zenoh.Config.from_json5(explicit_json5(mode="peer", connect=args.zenoh_connect,
+                                                  multicast_scouting=False, allow_non_loopback=True))
 
 
 class Monitor:
