@@ -377,79 +377,12 @@ def _fill_filter(ly, ld, ua, ramp, npts, dt, lpf_on, supply, vlim, p, base, yh, 
 
 
 @njit(**_JIT)
-def run_block(st, p, dac_v, fext, madd, contact, xp, vp, ap, rng, scratch, out, codes, counters):
-    """Advance ``len(fext)`` ADC ticks (``len(dac_v)`` DAC updates) in place.
+def _adc_noise(rng, out, n, noise):
+    """The block's ADC noise (``noise`` LSB RMS) into rows ``R_VADC``, ``R_IADC`` of ``out``.
 
-    Tick ``j`` of the block (time ``t_j``) is described by column ``j`` of ``out``/``codes``; the
-    DAC value ``m`` is output from tick ``m*P_OVS`` on. See the module docstring for the scheme.
-
-    Parameters
-    ----------
-    st : float64[N_STATE]          state, updated
-    p : float64[N_PARAMS]          parameters
-    dac_v : float64[n_dac]         requested DAC output (V)
-    fext : float64[n]              applied external force at t_j (N, + toward x = 0)
-    madd : float64[n] or [0]       mass riding on the mover at t_j (kg), empty for none
-    contact : float64[4]           (on, K_e, D_e, x_e)
-    xp : float64[n + 1] or [0]     prescribed gap at t_0..t_n, empty for free motion
-    vp, ap : float64[n] or [0]     prescribed velocity and acceleration at t_j
-    rng : uint64[4]                xoshiro256+ state of the ADC noise, updated
-    scratch : float64[2, >= 2*P_OVS/P_NSUB + 1]   work space
-    out : float64[N_ROWS, n]       truth rows (``R_*``)
-    codes : uint16[2, n]           voltage and current ADC codes
-    counters : int64[N_COUNTERS]   incremented (``C_*``); ``C_BAD_INPUT`` set (and nothing done)
-                                   if an input value is not finite
+    Generated first, in a tight loop of its own; the ADC pass adds it and overwrites the rows.
+    ``rng`` (xoshiro256+ state) is advanced in place.
     """
-    if _has_nonfinite(dac_v) or _has_nonfinite(fext) or _has_nonfinite(madd) or _has_nonfinite(xp):
-        counters[C_BAD_INPUT] = 1
-        return
-    n = fext.shape[0]
-    n_dac = dac_v.shape[0]
-    ovs = int64(p[P_OVS])
-    nsub = int64(p[P_NSUB])
-    tps = ovs // nsub               # ticks per integration step
-    h = p[P_H]
-    hstep = tps * h
-    lpf_on = p[P_LPF] > 0.0
-    stair = p[P_STAIR] > 0.0
-    supply = p[P_SUPPLY] > 0.0
-    vlim = p[P_VLIM]
-    coulomb = p[P_COULOMB] > 0.0
-    fc = p[P_FC]
-    fs = p[P_FS]
-    cvisc = p[P_C]
-    kspr = p[P_K]
-    x0 = p[P_X0]
-    xmin = p[P_XMIN]
-    xmax = p[P_XMAX]
-    rest = p[P_REST]
-    vrest = p[P_VREST]
-    mass = p[P_M]
-    isinv2 = p[P_ISINV2]
-    vlsb = p[P_VLSB]
-    ilsb = p[P_ILSB]
-    inv_vlsb = 1.0 / vlsb
-    inv_ilsb = 1.0 / ilsb
-    off = p[P_ADC_OFF]
-    cmax = p[P_ADC_MAX]
-    quant = p[P_QUANT] > 0.0
-    noise = p[P_NOISE]
-    dlsb = p[P_DAC_LSB]
-    inv_dlsb = 1.0 / dlsb
-    dcmin = p[P_DAC_CMIN]
-    dcmax = p[P_DAC_CMAX]
-    tdac = p[P_DAC_T]
-    c_on = contact[0]
-    ke = contact[1]
-    de = contact[2]
-    xe = contact[3]
-    presc = xp.shape[0] > 0
-    has_madd = madd.shape[0] > 0
-    # Filter points per tick: 1 when the step midpoint is a tick, else 2 (half ticks).
-    res0 = 1 if tps % 2 == 0 else 2
-    yh = scratch[0]                 # coil voltage (before clipping) at the step's filter points
-    wh = scratch[1]                 # its integral from the step start
-
     s0 = rng[0]
     s1 = rng[1]
     s2 = rng[2]
@@ -485,6 +418,131 @@ def run_block(st, p, dac_v, fext, madd, contact, xp, vp, ap, rng, scratch, out, 
     rng[1] = s1
     rng[2] = s2
     rng[3] = s3
+
+
+@njit(**_JIT)
+def _adc_pass(out, codes, n, p, counters):
+    """Quantise the analog readings of ``out`` into ``codes``; the readings become the ADC's view.
+
+    Adds the noise :func:`_adc_noise` left in rows ``R_VADC``, ``R_IADC``, rounds half up, clips
+    to the code range (counted in ``C_SAT_V``, ``C_SAT_I``) and writes back what the converter
+    reports: the quantised code in volts and amperes, or the unquantised value when
+    quantisation is off.
+    """
+    vlsb = p[P_VLSB]
+    ilsb = p[P_ILSB]
+    inv_vlsb = 1.0 / vlsb
+    inv_ilsb = 1.0 / ilsb
+    off = p[P_ADC_OFF]
+    cmax = p[P_ADC_MAX]
+    quant = p[P_QUANT] > 0.0
+    noise = p[P_NOISE]
+    # Vectorisable: analog value in LSB plus the pre-generated noise, round half up, clip.
+    nsv = 0
+    nsi = 0
+    for j in range(n):
+        av = out[R_VOLT, j] * inv_vlsb
+        ai = out[R_CUR, j] * inv_ilsb
+        if noise > 0.0:
+            av += out[R_VADC, j]
+            ai += out[R_IADC, j]
+        cv = np.floor(av + 0.5) + off
+        ci = np.floor(ai + 0.5) + off
+        nsv += (cv < 0.0) | (cv > cmax)
+        nsi += (ci < 0.0) | (ci > cmax)
+        cv = min(max(cv, 0.0), cmax)
+        ci = min(max(ci, 0.0), cmax)
+        codes[0, j] = np.uint16(cv)
+        codes[1, j] = np.uint16(ci)
+        if quant:
+            out[R_VADC, j] = (cv - off) * vlsb
+            out[R_IADC, j] = (ci - off) * ilsb
+        else:
+            out[R_VADC, j] = min(max(av, -off), cmax - off) * vlsb
+            out[R_IADC, j] = min(max(ai, -off), cmax - off) * ilsb
+    counters[C_SAT_V] += nsv
+    counters[C_SAT_I] += nsi
+
+
+@njit(**_JIT)
+def run_block(st, p, dac_v, fext, madd, contact, xp, vp, ap, rng, scratch, out, codes, counters):
+    """Advance ``len(fext)`` ADC ticks (``len(dac_v)`` DAC updates) in place.
+
+    Tick ``j`` of the block (time ``t_j``) is described by column ``j`` of ``out``/``codes``; the
+    DAC value ``m`` is output from tick ``m*P_OVS`` on. See the module docstring for the scheme.
+
+    Parameters
+    ----------
+    st : float64[N_STATE]          state, updated
+    p : float64[N_PARAMS]          parameters
+    dac_v : float64[n_dac]         requested DAC output (V)
+    fext : float64[n]              applied external force at t_j (N, + toward x = 0)
+    madd : float64[n] or [0]       mass riding on the mover at t_j (kg), empty for none
+    contact : float64[4]           (on, K_e, D_e, x_e)
+    xp : float64[n + 1] or [0]     prescribed gap at t_0..t_n, empty for free motion
+    vp, ap : float64[n] or [0]     prescribed velocity and acceleration at t_j
+    rng : uint64[4]                xoshiro256+ state of the ADC noise, updated
+    scratch : float64[2, >= 2*P_OVS/P_NSUB + 1]   work space
+    out : float64[N_ROWS, n]       truth rows (``R_*``)
+    codes : uint16[2, n]           voltage and current ADC codes
+    counters : int64[N_COUNTERS]   incremented (``C_*``); ``C_BAD_INPUT`` set (and nothing done)
+                                   if an input value is not finite
+
+    Notes
+    -----
+    The time-stepping loop (DAC update, integration steps, the ticks' outputs) stays one kernel
+    on purpose, because splitting it costs speed. Its ~40 loop-carried scalars stay in registers
+    and its counters in locals only while it is one function. Measured on identical 10 ms blocks
+    (DS-05A, every non-ideality, DC + 3 V carrier), minimum CPU time of 300 calls: moving the
+    ticks' output loop into an ``@njit`` function of its own (45 arguments) took 63-68 ns per ADC
+    tick to 76-82 ns (+20-25 %), and numba cannot inline it (``inline="always"`` fails: "Calling
+    a closure with *args is unsupported"). The two block-wide passes that share none of that
+    state, the ADC noise (:func:`_adc_noise`) and the quantisation (:func:`_adc_pass`), are
+    separate at no measurable cost (62-64 ns per tick) and bit-identical results.
+    """
+    if _has_nonfinite(dac_v) or _has_nonfinite(fext) or _has_nonfinite(madd) or _has_nonfinite(xp):
+        counters[C_BAD_INPUT] = 1
+        return
+    n = fext.shape[0]
+    n_dac = dac_v.shape[0]
+    ovs = int64(p[P_OVS])
+    nsub = int64(p[P_NSUB])
+    tps = ovs // nsub               # ticks per integration step
+    h = p[P_H]
+    hstep = tps * h
+    lpf_on = p[P_LPF] > 0.0
+    stair = p[P_STAIR] > 0.0
+    supply = p[P_SUPPLY] > 0.0
+    vlim = p[P_VLIM]
+    coulomb = p[P_COULOMB] > 0.0
+    fc = p[P_FC]
+    fs = p[P_FS]
+    cvisc = p[P_C]
+    kspr = p[P_K]
+    x0 = p[P_X0]
+    xmin = p[P_XMIN]
+    xmax = p[P_XMAX]
+    rest = p[P_REST]
+    vrest = p[P_VREST]
+    mass = p[P_M]
+    isinv2 = p[P_ISINV2]
+    dlsb = p[P_DAC_LSB]
+    inv_dlsb = 1.0 / dlsb
+    dcmin = p[P_DAC_CMIN]
+    dcmax = p[P_DAC_CMAX]
+    tdac = p[P_DAC_T]
+    c_on = contact[0]
+    ke = contact[1]
+    de = contact[2]
+    xe = contact[3]
+    presc = xp.shape[0] > 0
+    has_madd = madd.shape[0] > 0
+    # Filter points per tick: 1 when the step midpoint is a tick, else 2 (half ticks).
+    res0 = 1 if tps % 2 == 0 else 2
+    yh = scratch[0]                 # coil voltage (before clipping) at the step's filter points
+    wh = scratch[1]                 # its integral from the step start
+
+    _adc_noise(rng, out, n, p[P_NOISE])
 
     # Counters stay in locals: stores to arrays inside the loop would force reloads of everything
     # the compiler cannot prove they do not alias (this alone halves the loop's time).
@@ -703,31 +761,7 @@ def run_block(st, p, dac_v, fext, madd, contact, xp, vp, ap, rng, scratch, out, 
                         _fill_filter(ly0, ld0, ua0, ramp, tps * 2, 0.5 * h, lpf_on, supply, vlim, p, P_LPF_HALF,
                                      yh, wh)
 
-    # ADC pass (vectorisable): analog value in LSB plus the pre-generated noise, round half up, clip.
-    nsv = 0
-    nsi = 0
-    for j in range(n):
-        av = out[R_VOLT, j] * inv_vlsb
-        ai = out[R_CUR, j] * inv_ilsb
-        if noise > 0.0:
-            av += out[R_VADC, j]
-            ai += out[R_IADC, j]
-        cv = np.floor(av + 0.5) + off
-        ci = np.floor(ai + 0.5) + off
-        nsv += (cv < 0.0) | (cv > cmax)
-        nsi += (ci < 0.0) | (ci > cmax)
-        cv = min(max(cv, 0.0), cmax)
-        ci = min(max(ci, 0.0), cmax)
-        codes[0, j] = np.uint16(cv)
-        codes[1, j] = np.uint16(ci)
-        if quant:
-            out[R_VADC, j] = (cv - off) * vlsb
-            out[R_IADC, j] = (ci - off) * ilsb
-        else:
-            out[R_VADC, j] = min(max(av, -off), cmax - off) * vlsb
-            out[R_IADC, j] = min(max(ai, -off), cmax - off) * ilsb
-    counters[C_SAT_V] += nsv
-    counters[C_SAT_I] += nsi
+    _adc_pass(out, codes, n, p, counters)
     counters[C_SUPPLY] += n_supply
     counters[C_IMPACT] += n_impact
 
