@@ -11,6 +11,7 @@ for that path is > 50,000 frames/s (50 boards' worth at 20 kS/s, 1000 frames/s e
 
 ``tests/protocol`` runs the tiny form so the script keeps working; it asserts no timing.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,9 @@ def make_frames(n: int, seed: int = 1) -> np.ndarray:
     rng = np.random.default_rng(seed)
     v = rng.integers(0, codec.ADC_CODE_MAX + 1, (n, codec.SAMPLES_PER_FRAME))
     i = rng.integers(0, codec.ADC_CODE_MAX + 1, (n, codec.SAMPLES_PER_FRAME))
-    return codec.encode_samples_batch(np.arange(n) % 256, (np.arange(n) * codec.SAMPLES_PER_FRAME)
-                                      % codec.SAMPLES_INDEX_MODULO, v, i)
+    return codec.encode_samples_batch(
+        np.arange(n) % 256, (np.arange(n) * codec.SAMPLES_PER_FRAME) % codec.SAMPLES_INDEX_MODULO, v, i
+    )
 
 
 def rate(fn, frames_per_call: int, min_time_s: float, repeats: int = 5) -> float:
@@ -76,13 +78,22 @@ def run(frames: int, min_time_s: float) -> dict:
             dbc_msg.decode(p)
 
     results = [
-        ("batch", f"decode_samples_batch, {frames} frames per call",
-         rate(lambda: codec.decode_samples_batch(arr), frames, min_time_s)),
-        ("batch_bytes", f"decode_samples_batch of one bytes object, {frames} frames",
-         rate(lambda: codec.decode_samples_batch(b"".join(payloads)), frames, min_time_s)),
+        (
+            "batch",
+            f"decode_samples_batch, {frames} frames per call",
+            rate(lambda: codec.decode_samples_batch(arr), frames, min_time_s),
+        ),
+        (
+            "batch_bytes",
+            f"decode_samples_batch of one bytes object, {frames} frames",
+            rate(lambda: codec.decode_samples_batch(b"".join(payloads)), frames, min_time_s),
+        ),
         ("per_frame", "codec.decode, one frame per call", rate(per_frame, per_frame_n, min_time_s)),
-        ("per_frame_cantools", "cantools Message.decode, one frame per call",
-         rate(per_frame_cantools, cantools_n, min_time_s)),
+        (
+            "per_frame_cantools",
+            "cantools Message.decode, one frame per call",
+            rate(per_frame_cantools, cantools_n, min_time_s),
+        ),
     ]
     return {
         "benchmark": "samples_decode",
@@ -95,8 +106,7 @@ def run(frames: int, min_time_s: float) -> dict:
         "frames": frames,
         "min_time_s": min_time_s,
         "target": {"name": "batch", "value": BATCH_TARGET_FRAMES_PER_S, "unit": "frames/s"},
-        "results": [{"name": n, "description": d, "value": round(v, 1), "unit": "frames/s"}
-                    for n, d, v in results],
+        "results": [{"name": n, "description": d, "value": round(v, 1), "unit": "frames/s"} for n, d, v in results],
     }
 
 

@@ -17,6 +17,7 @@ Usage::
     python bench/bench_plant.py --figures            # speed and docs/figures/fig4,fig5
     python bench/bench_plant.py --figures --no-bench --out-dir /tmp/figs
 """
+
 from __future__ import annotations
 
 import argparse
@@ -60,15 +61,25 @@ def bench_speed(seconds: float, block_ms: float, repeat: int) -> dict:
     ticks = n_blocks * n_dac * hw.dac_oversample
     # Wall time is the figure asked for; CPU time is what this process used (the difference is
     # other load on the machine).
-    return {"block_ms": block_ms, "simulated_s": sim_s, "wall_s": best, "realtime_factor": sim_s / best,
-            "ns_per_adc_tick": best / ticks * 1e9, "cpu_s": best_cpu, "realtime_factor_cpu": sim_s / best_cpu}
+    return {
+        "block_ms": block_ms,
+        "simulated_s": sim_s,
+        "wall_s": best,
+        "realtime_factor": sim_s / best,
+        "ns_per_adc_tick": best / ticks * 1e9,
+        "cpu_s": best_cpu,
+        "realtime_factor_cpu": sim_s / best_cpu,
+    }
 
 
 def first_call_s() -> float:
     """Import plus first step in a fresh interpreter: the numba cache load (or compile, if cold)."""
     import subprocess
-    code = ("import time; t=time.perf_counter(); import numpy as np; from solenoid_sim import Hardware; "
-            "Hardware('ds05a').step(np.zeros(10)); print(time.perf_counter()-t)")
+
+    code = (
+        "import time; t=time.perf_counter(); import numpy as np; from solenoid_sim import Hardware; "
+        "Hardware('ds05a').step(np.zeros(10)); print(time.perf_counter()-t)"
+    )
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "device_sim" / "src"), env.get("PYTHONPATH", "")])
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
@@ -81,9 +92,14 @@ def fig4_data(profile) -> dict:
     z = np.array([measure_impedance(profile, xi, f_hz=1000.0, amplitude_v=3.0) for xi in x])
     l_sim = z.imag / w
     l_quad = profile.stored_calibration.inductance_h(x)
-    return {"position_m": x.tolist(), "l_lcr_h": l_sim.tolist(), "r_lcr_ohm": z.real.tolist(),
-            "l_quadratic_h": l_quad.tolist(), "l_dc_true_h": profile.inductance_h(x).tolist(),
-            "max_abs_deviation": float(np.max(np.abs(l_sim / l_quad - 1.0)))}
+    return {
+        "position_m": x.tolist(),
+        "l_lcr_h": l_sim.tolist(),
+        "r_lcr_ohm": z.real.tolist(),
+        "l_quadratic_h": l_quad.tolist(),
+        "l_dc_true_h": profile.inductance_h(x).tolist(),
+        "max_abs_deviation": float(np.max(np.abs(l_sim / l_quad - 1.0))),
+    }
 
 
 def _paper_force(profile, i_a: np.ndarray) -> np.ndarray:
@@ -107,8 +123,10 @@ def fig5_data(profile) -> dict:
     res = {}
     for label, ni in (("default", Nonidealities()), ("no_friction", Nonidealities().replace(coulomb_friction=False))):
         pts = [measure_equilibrium(profile, i * r20, nonideal=ni) for i in currents]
-        res[label] = {"current_a": [p[0] for p in pts],
-                      "elastic_force_n": [me.spring_k_n_per_m * (me.x0_m - p[1]) for p in pts]}
+        res[label] = {
+            "current_a": [p[0] for p in pts],
+            "elastic_force_n": [me.spring_k_n_per_m * (me.x0_m - p[1]) for p in pts],
+        }
     i_line = np.linspace(0.0, 0.132, 100)
     res["paper"] = {"current_a": i_line.tolist(), "elastic_force_n": _paper_force(profile, i_line).tolist()}
     return res
@@ -116,6 +134,7 @@ def fig5_data(profile) -> dict:
 
 def make_figures(out_dir: Path) -> dict:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -125,8 +144,12 @@ def make_figures(out_dir: Path) -> dict:
     x_mm = np.array(d4["position_m"]) * 1e3
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(6.4, 6.0), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
     xq = np.linspace(0, 5e-3, 200)
-    ax.plot(xq * 1e3, profile.stored_calibration.inductance_h(xq) * 1e3, "k-",
-            label="paper: x = aL² + bL + c (Eq. 20, Table 1)")
+    ax.plot(
+        xq * 1e3,
+        profile.stored_calibration.inductance_h(xq) * 1e3,
+        "k-",
+        label="paper: x = aL² + bL + c (Eq. 20, Table 1)",
+    )
     ax.plot(x_mm, np.array(d4["l_lcr_h"]) * 1e3, "o", mfc="none", label="simulator: LCR meter, 3 V, 1 kHz")
     ax.plot(xq * 1e3, profile.inductance_h(xq) * 1e3, "--", color="0.5", label="simulator: true DC L(x)")
     ax.set_ylabel("inductance (mH)")
@@ -144,12 +167,25 @@ def make_figures(out_dir: Path) -> dict:
 
     d5 = fig5_data(profile)
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
-    ax.plot(np.array(d5["paper"]["current_a"]), np.array(d5["paper"]["elastic_force_n"]) * 1e3, "k-",
-            label="paper: F = (α/2)|dL/dx| i² (Eq. 2, 21), α = 4.55")
-    ax.plot(d5["default"]["current_a"], np.array(d5["default"]["elastic_force_n"]) * 1e3, "s", mfc="none",
-            label="simulator: equilibria (static friction on)")
-    ax.plot(d5["no_friction"]["current_a"], np.array(d5["no_friction"]["elastic_force_n"]) * 1e3, "x",
-            label="simulator: equilibria (friction off)")
+    ax.plot(
+        np.array(d5["paper"]["current_a"]),
+        np.array(d5["paper"]["elastic_force_n"]) * 1e3,
+        "k-",
+        label="paper: F = (α/2)|dL/dx| i² (Eq. 2, 21), α = 4.55",
+    )
+    ax.plot(
+        d5["default"]["current_a"],
+        np.array(d5["default"]["elastic_force_n"]) * 1e3,
+        "s",
+        mfc="none",
+        label="simulator: equilibria (static friction on)",
+    )
+    ax.plot(
+        d5["no_friction"]["current_a"],
+        np.array(d5["no_friction"]["elastic_force_n"]) * 1e3,
+        "x",
+        label="simulator: equilibria (friction off)",
+    )
     ax.set_xlabel("DC current (A)")
     ax.set_ylabel("elastic force k(x0 - x) (mN)")
     ax.set_title("Fig. 5: magnetic force characteristics (no load)")
@@ -176,25 +212,38 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_bench:
         runs = [bench_speed(args.seconds, ms, args.repeat) for ms in (1.0, 10.0)]
         import numba
+
         result = {
-            "benchmark": "plant", "command": "python bench/bench_plant.py" + (" " + " ".join(argv) if argv else ""),
-            "runs": runs, "first_call_s": first_call_s(),
-            "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                        "cpus": os.cpu_count(), "loadavg_1min": os.getloadavg()[0]},
+            "benchmark": "plant",
+            "command": "python bench/bench_plant.py" + (" " + " ".join(argv) if argv else ""),
+            "runs": runs,
+            "first_call_s": first_call_s(),
+            "machine": {
+                "platform": platform.platform(),
+                "processor": platform.processor() or platform.machine(),
+                "cpus": os.cpu_count(),
+                "loadavg_1min": os.getloadavg()[0],
+            },
             "versions": {"python": platform.python_version(), "numpy": np.__version__, "numba": numba.__version__},
         }
         for r in runs:
-            print(f"plant, {r['block_ms']:g} ms blocks: {r['simulated_s']:.1f} s simulated in {r['wall_s']:.3f} s "
-                  f"-> {r['realtime_factor']:.0f}x real time ({r['ns_per_adc_tick']:.0f} ns per ADC tick; "
-                  f"{r['realtime_factor_cpu']:.0f}x by CPU time)")
-        print(f"first call (import + cached kernel): {result['first_call_s']:.2f} s; "
-              f"load average {result['machine']['loadavg_1min']:.2f} on {os.cpu_count()} CPUs")
+            print(
+                f"plant, {r['block_ms']:g} ms blocks: {r['simulated_s']:.1f} s simulated in {r['wall_s']:.3f} s "
+                f"-> {r['realtime_factor']:.0f}x real time ({r['ns_per_adc_tick']:.0f} ns per ADC tick; "
+                f"{r['realtime_factor_cpu']:.0f}x by CPU time)"
+            )
+        print(
+            f"first call (import + cached kernel): {result['first_call_s']:.2f} s; "
+            f"load average {result['machine']['loadavg_1min']:.2f} on {os.cpu_count()} CPUs"
+        )
         args.results.parent.mkdir(parents=True, exist_ok=True)
         args.results.write_text(json.dumps(result, indent=1) + "\n")
     if args.figures:
         data = make_figures(args.out_dir)
-        print(f"figures in {args.out_dir}: fig4 max |L_lcr/L_quadratic - 1| = "
-              f"{100 * data['fig4']['max_abs_deviation']:.2f} %")
+        print(
+            f"figures in {args.out_dir}: fig4 max |L_lcr/L_quadratic - 1| = "
+            f"{100 * data['fig4']['max_abs_deviation']:.2f} %"
+        )
     return 0
 
 

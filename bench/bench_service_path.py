@@ -22,6 +22,7 @@ udp_multicast with hop limit 0 inside ``tools/in-netns`` only:
 
 It prints and (``--output``) writes JSON; it asserts nothing and keeps no fixed figures.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,11 +39,11 @@ from pathlib import Path
 import numpy as np
 import psutil
 
-from solenoid_protocol import MessageType, codec, payloads as pl
-from solenoid_protocol.codec import BoardState, DriveMode
-
 from solenoid_bench.analysis import percentiles
 from solenoid_bench.rig import BIN, BusAddr, Proc, Rig, ServiceSpec, require_private_netns
+from solenoid_protocol import MessageType, codec
+from solenoid_protocol import payloads as pl
+from solenoid_protocol.codec import BoardState, DriveMode
 
 PREFIX = "bench-svcpath"
 SERVICE = "svc-path"
@@ -57,11 +58,11 @@ SPF = codec.SAMPLES_PER_FRAME
 # ---------------------------------------------------------------------------------- template
 @dataclasses.dataclass
 class Template:
-    info: list            # InfoIdentity, InfoScaling, InfoCalibration of the recorded board
+    info: list  # InfoIdentity, InfoScaling, InfoCalibration of the recorded board
     status: codec.Status
-    v_codes: np.ndarray   # (frames, 20): steady-state stream, whole carrier cycles per frame
+    v_codes: np.ndarray  # (frames, 20): steady-state stream, whole carrier cycles per frame
     i_codes: np.ndarray
-    index_residue: int    # first sample index mod 20: the carrier phase is locked to the index
+    index_residue: int  # first sample index mod 20: the carrier phase is locked to the index
 
 
 def make_template(seconds: float = 3.0, keep_s: float = 1.0) -> Template:
@@ -75,8 +76,13 @@ def make_template(seconds: float = 3.0, keep_s: float = 1.0) -> Template:
     chan = f"svcpath-template-{os.getpid()}"
     tx = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     rx = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    cfg = BoardConfig(node_id=1, nonideal=Nonidealities.all_off(), autostream=True, watchdog_timeout_ms=0,
-                      initial_drive=(int(DriveMode.CURRENT), 0.08))
+    cfg = BoardConfig(
+        node_id=1,
+        nonideal=Nonidealities.all_off(),
+        autostream=True,
+        watchdog_timeout_ms=0,
+        initial_drive=(int(DriveMode.CURRENT), 0.08),
+    )
     runner = SimRunner(tx, [cfg], realtime=False)
     rows, status = [], None
     info = None
@@ -100,8 +106,13 @@ def make_template(seconds: float = 3.0, keep_s: float = 1.0) -> Template:
         raise RuntimeError("template run produced no STATUS or no SAMPLES")
     keep = int(keep_s * FS / SPF)
     batch = codec.decode_samples_batch(np.frombuffer(b"".join(rows[-keep:]), np.uint8).reshape(-1, 64))
-    return Template(info=info, status=status, v_codes=np.asarray(batch.v_codes), i_codes=np.asarray(batch.i_codes),
-                    index_residue=int(batch.sample_index[0]) % SPF)
+    return Template(
+        info=info,
+        status=status,
+        v_codes=np.asarray(batch.v_codes),
+        i_codes=np.asarray(batch.i_codes),
+        index_residue=int(batch.sample_index[0]) % SPF,
+    )
 
 
 # ---------------------------------------------------------------------------------- player
@@ -109,10 +120,22 @@ def _pack(arb: int, data: bytes) -> bytes:
     """The datagram python-can's udp_multicast bus sends for one CAN FD frame (msgpack)."""
     import msgpack
 
-    return msgpack.packb({"timestamp": 0.0, "arbitration_id": arb, "is_extended_id": False,
-                          "is_remote_frame": False, "is_error_frame": False, "channel": None,
-                          "dlc": len(data), "data": data, "is_fd": True, "bitrate_switch": True,
-                          "error_state_indicator": False}, use_bin_type=True)
+    return msgpack.packb(
+        {
+            "timestamp": 0.0,
+            "arbitration_id": arb,
+            "is_extended_id": False,
+            "is_remote_frame": False,
+            "is_error_frame": False,
+            "channel": None,
+            "dlc": len(data),
+            "data": data,
+            "is_fd": True,
+            "bitrate_switch": True,
+            "error_state_indicator": False,
+        },
+        use_bin_type=True,
+    )
 
 
 class PlayerBoard:
@@ -120,9 +143,10 @@ class PlayerBoard:
         self.node, self.serial = node, serial
         ident = dataclasses.replace(tpl.info[0], serial_number=serial)
         self.info_dgrams = [_pack(*codec.encode(m, node)) for m in (ident, *tpl.info[1:])]
-        self.status_tpl = dataclasses.replace(tpl.status, boot_id=boot_id, state=int(BoardState.STREAMING),
-                                              watchdog_timeout_ms=0)
-        self.k = k0            # index of the next frame's first sample
+        self.status_tpl = dataclasses.replace(
+            tpl.status, boot_id=boot_id, state=int(BoardState.STREAMING), watchdog_timeout_ms=0
+        )
+        self.k = k0  # index of the next frame's first sample
         self.seq = 0
         self.hb = 0
         self.row = (node * 97) % tpl.v_codes.shape[0]
@@ -165,10 +189,19 @@ class Player:
         k0 = int(now * FS) // SPF * SPF + self.tpl.index_residue  # index ~ wall clock, same carrier phase
         boot = (serial_base // 100) & 0xFF
         boards = [PlayerBoard(self.tpl, n, serial_base + n, k0, boot) for n in nodes]
-        tick = min(0.02, max(0.001, 0.0005 * len(nodes)))   # the simulator's default tick
-        bus = {"addr": addr, "sock": sock, "boards": boards, "tick": tick, "t0": time.monotonic(), "k0": k0,
-               "next": time.monotonic() + tick, "next_status": time.monotonic(), "next_info": time.monotonic(),
-               "info_period": 0.25}
+        tick = min(0.02, max(0.001, 0.0005 * len(nodes)))  # the simulator's default tick
+        bus = {
+            "addr": addr,
+            "sock": sock,
+            "boards": boards,
+            "tick": tick,
+            "t0": time.monotonic(),
+            "k0": k0,
+            "next": time.monotonic() + tick,
+            "next_status": time.monotonic(),
+            "next_info": time.monotonic(),
+            "info_period": 0.25,
+        }
         with self._lock:
             self.buses.append(bus)
 
@@ -244,7 +277,7 @@ def thread_cpu(pid: int) -> dict[str, float]:
             raw = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
         except OSError:
             continue
-        name = "main" if int(tid) == pid else raw[raw.index("(") + 1:raw.rindex(")")]
+        name = "main" if int(tid) == pid else raw[raw.index("(") + 1 : raw.rindex(")")]
         f = raw.rsplit(")", 1)[1].split()
         out[f"{tid}:{name}"] = (int(f[11]) + int(f[12])) / tck
     return out
@@ -271,12 +304,17 @@ def main(argv=None) -> int:
     ap.add_argument("--boards", default="1,4,8,12,16", help="board counts, ascending (default 1,4,8,12,16)")
     ap.add_argument("--dwell", type=float, default=10.0, help="seconds measured per step")
     ap.add_argument("--settle", type=float, default=2.0, help="seconds after all boards are online")
-    ap.add_argument("--service-cmd", default=str(BIN / "solenoid-service"),
-                    help="the service command (its --config is appended)")
+    ap.add_argument(
+        "--service-cmd", default=str(BIN / "solenoid-service"), help="the service command (its --config is appended)"
+    )
     ap.add_argument("--threads", action="store_true", help="CPU per OS thread of the service")
-    ap.add_argument("--during", default=None, metavar="CMD",
-                    help="run CMD ({pid}: the service's PID, {boards}: the step) during each step's dwell, "
-                         "e.g. 'py-spy record -p {pid} -d 8 -o /tmp/spy-{boards}.txt -f raw'")
+    ap.add_argument(
+        "--during",
+        default=None,
+        metavar="CMD",
+        help="run CMD ({pid}: the service's PID, {boards}: the step) during each step's dwell, "
+        "e.g. 'py-spy record -p {pid} -d 8 -o /tmp/spy-{boards}.txt -f raw'",
+    )
     ap.add_argument("--workdir", default=None, help="process logs and config (default: a temporary dir)")
     ap.add_argument("--output", default=None, help="write the steps as JSON here")
     args = ap.parse_args(argv)
@@ -307,8 +345,11 @@ def main(argv=None) -> int:
                 for k, cnt in enumerate(nodes_on_bus):
                     if cnt:
                         player.add_bus(GROUPS[k], list(range(1, cnt + 1)), SERIAL_BASE + 100 * k)
-                names = {pl.board_name(SERIAL_BASE + 100 * k + j) for k, c in enumerate(nodes_on_bus)
-                         for j in range(1, c + 1)}
+                names = {
+                    pl.board_name(SERIAL_BASE + 100 * k + j)
+                    for k, c in enumerate(nodes_on_bus)
+                    for j in range(1, c + 1)
+                }
                 t_wait = time.monotonic()
                 while True:
                     h = health(rig)
@@ -339,28 +380,45 @@ def main(argv=None) -> int:
                 st = st[st["rx_ns"] < t1_ns]
                 lat = (st["rx_ns"] - st["t_ns"]) / 1e6
                 cores = (c1 - c0) / (w1 - w0)
-                step = {"boards": n, "service_cpu_cores": cores, "service_cpu_per_board": cores / n,
-                        "lost_frames": s1["lost_frames"] - s0["lost_frames"], "gaps": s1["gaps"] - s0["gaps"],
-                        "duplicates": s1["duplicates"] - s0["duplicates"], "late": s1["late"] - s0["late"],
-                        "estimate_rate_hz": (s1["estimates"] - s0["estimates"]) / (w1 - w0),
-                        "expected_rate_hz": 1000.0 * n,
-                        "latency_ms": percentiles(lat, (50, 90, 99, 100)) if lat.size else None,
-                        "latency_samples": int(lat.size), "service_latency_ms": (h1 or {}).get("latency_ms"),
-                        "player_cpu_cores": (pc1 - pc0) / (w1 - w0), "player_late_ms_max": player.late_s_max * 1e3,
-                        "loadavg_1": psutil.getloadavg()[0]}
+                step = {
+                    "boards": n,
+                    "service_cpu_cores": cores,
+                    "service_cpu_per_board": cores / n,
+                    "lost_frames": s1["lost_frames"] - s0["lost_frames"],
+                    "gaps": s1["gaps"] - s0["gaps"],
+                    "duplicates": s1["duplicates"] - s0["duplicates"],
+                    "late": s1["late"] - s0["late"],
+                    "estimate_rate_hz": (s1["estimates"] - s0["estimates"]) / (w1 - w0),
+                    "expected_rate_hz": 1000.0 * n,
+                    "latency_ms": percentiles(lat, (50, 90, 99, 100)) if lat.size else None,
+                    "latency_samples": int(lat.size),
+                    "service_latency_ms": (h1 or {}).get("latency_ms"),
+                    "player_cpu_cores": (pc1 - pc0) / (w1 - w0),
+                    "player_late_ms_max": player.late_s_max * 1e3,
+                    "loadavg_1": psutil.getloadavg()[0],
+                }
                 if args.threads:
-                    step["threads_cpu_cores"] = sorted(((tid, (th1[tid] - th0.get(tid, 0.0)) / (w1 - w0))
-                                                        for tid in th1), key=lambda x: -x[1])[:6]
+                    step["threads_cpu_cores"] = sorted(
+                        ((tid, (th1[tid] - th0.get(tid, 0.0)) / (w1 - w0)) for tid in th1), key=lambda x: -x[1]
+                    )[:6]
                 player.late_s_max = 0.0
                 results.append(step)
-                lat_s = (f"{step['latency_ms']['p50']:.2f}/{step['latency_ms']['p99']:.2f}/"
-                         f"{step['latency_ms']['max']:.1f}" if step["latency_ms"] else "-")
-                print(f"{n:2d} boards: service {cores * 100:5.1f} % of a core ({cores / n * 100:5.1f} % per board, "
-                      f"{1 / max(cores / n, 1e-9):5.1f} boards/core), lost {step['lost_frames']}, estimates "
-                      f"{step['estimate_rate_hz']:.0f}/{step['expected_rate_hz']:.0f} /s, latency p50/p99/max "
-                      f"{lat_s} ms, player {step['player_cpu_cores'] * 100:.0f} %", flush=True)
+                lat_s = (
+                    f"{step['latency_ms']['p50']:.2f}/{step['latency_ms']['p99']:.2f}/{step['latency_ms']['max']:.1f}"
+                    if step["latency_ms"]
+                    else "-"
+                )
+                print(
+                    f"{n:2d} boards: service {cores * 100:5.1f} % of a core ({cores / n * 100:5.1f} % per board, "
+                    f"{1 / max(cores / n, 1e-9):5.1f} boards/core), lost {step['lost_frames']}, estimates "
+                    f"{step['estimate_rate_hz']:.0f}/{step['expected_rate_hz']:.0f} /s, latency p50/p99/max "
+                    f"{lat_s} ms, player {step['player_cpu_cores'] * 100:.0f} %",
+                    flush=True,
+                )
                 if args.threads:
-                    print("    threads (tid, cores): " + ", ".join(f"{t}:{c:.3f}" for t, c in step["threads_cpu_cores"]))
+                    print(
+                        "    threads (tid, cores): " + ", ".join(f"{t}:{c:.3f}" for t, c in step["threads_cpu_cores"])
+                    )
         finally:
             player.stop()
             rig.stop(svc)

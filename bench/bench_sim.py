@@ -7,8 +7,9 @@ every 1 ms carrier cycle), 3 V / 1 kHz excitation, streaming at 20 kS/s (1000 SA
 board), STATUS at 10 Hz, ground truth off (``--truth`` adds an in-memory truth sink). As in the
 CLI's real-time mode, the runner freezes the garbage collector's generations at start.
 
-1. ``speed``: one board, ``realtime=False``, 20 ms ticks (the runner's default in fast mode): simulated seconds per wall second (goal >= 20),
-   best of ``--repeat``; also with a bus that discards the frames (``_no_bus``: the simulator's own cost).
+1. ``speed``: one board, ``realtime=False``, 20 ms ticks (the runner's default in fast mode):
+   simulated seconds per wall second (goal >= 20), best of ``--repeat``; also with a bus that
+   discards the frames (``_no_bus``: the simulator's own cost).
 2. ``capacity``: the process pinned to one CPU (``os.sched_setaffinity``), N boards paced to the wall
    clock for ``--seconds``. The lag of a tick is the wall time after its frames are sent minus the
    instant of its newest sample. N is kept in real time if, in one of ``1 + --retries`` attempts
@@ -27,6 +28,7 @@ Usage::
     python bench/bench_sim.py --only speed
     python bench/bench_sim.py --only capacity --start 12 --step 2 --seconds 4
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,12 +50,10 @@ except ImportError:  # pragma: no cover - running from a source tree without the
 import can  # noqa: E402
 import numpy as np  # noqa: E402
 
+from solenoid_bench.meta import cpu_model, git_revision  # noqa: E402  (one definition for every benchmark)
 from solenoid_protocol.codec import DriveMode  # noqa: E402
 from solenoid_sim.runner import BoardConfig, SimRunner, default_tick_s  # noqa: E402
 from solenoid_sim.truth import MemoryTruthSink  # noqa: E402
-
-from solenoid_bench.meta import cpu_model, git_revision  # noqa: E402  (one definition for every benchmark)
-
 
 SPEED_TICK_S = 0.02  # the runner's default in fast mode
 
@@ -68,8 +68,18 @@ class Drain(can.Listener):
 
 
 def _configs(n: int) -> list[BoardConfig]:
-    return [BoardConfig(node_id=k + 1, profile="ds05a", scenario="free", seed=k, autostream=True,
-                        initial_drive=(DriveMode.CURRENT, 0.08), watchdog_timeout_ms=0) for k in range(n)]
+    return [
+        BoardConfig(
+            node_id=k + 1,
+            profile="ds05a",
+            scenario="free",
+            seed=k,
+            autostream=True,
+            initial_drive=(DriveMode.CURRENT, 0.08),
+            watchdog_timeout_ms=0,
+        )
+        for k in range(n)
+    ]
 
 
 def _bus_pair() -> tuple[can.BusABC, can.BusABC]:
@@ -97,8 +107,9 @@ def bench_speed(seconds: float, truth: bool, null_bus: bool = False) -> dict:
         sim_bus, rx_bus = _bus_pair()
         notifier = can.Notifier(rx_bus, [Drain()], timeout=0.05)
     try:
-        runner = SimRunner(sim_bus, _configs(1), realtime=False, tick_s=SPEED_TICK_S,
-                           truth=MemoryTruthSink() if truth else None)
+        runner = SimRunner(
+            sim_bus, _configs(1), realtime=False, tick_s=SPEED_TICK_S, truth=MemoryTruthSink() if truth else None
+        )
         runner.run_for(0.2)  # boot, JIT and caches warm
         t0, c0 = time.perf_counter(), time.process_time()
         runner.run_for(seconds)
@@ -110,11 +121,18 @@ def bench_speed(seconds: float, truth: bool, null_bus: bool = False) -> dict:
             rx_bus.shutdown()
         sim_bus.shutdown()
     name = "speed_one_board_unpaced" + ("_no_bus" if null_bus else "")
-    return {"name": name, "value": round(seconds / wall, 2), "unit": "simulated s / wall s",
-            "goal": 20 if not null_bus else None,
-            "bus": "none (frames discarded)" if null_bus else "virtual + drain listener",
-            "simulated_s": seconds, "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
-            "frames_sent": runner.stats.frames_sent, "truth": truth}
+    return {
+        "name": name,
+        "value": round(seconds / wall, 2),
+        "unit": "simulated s / wall s",
+        "goal": 20 if not null_bus else None,
+        "bus": "none (frames discarded)" if null_bus else "virtual + drain listener",
+        "simulated_s": seconds,
+        "wall_s": round(wall, 3),
+        "cpu_s": round(cpu, 3),
+        "frames_sent": runner.stats.frames_sent,
+        "truth": truth,
+    }
 
 
 def run_paced(n: int, seconds: float, truth: bool, tick_s: float | None) -> dict:
@@ -122,8 +140,14 @@ def run_paced(n: int, seconds: float, truth: bool, tick_s: float | None) -> dict
     drain = Drain()
     notifier = can.Notifier(rx_bus, [drain], timeout=0.05)
     try:
-        runner = SimRunner(sim_bus, _configs(n), realtime=True, tick_s=tick_s,
-                           truth=MemoryTruthSink() if truth else None, freeze_gc=True)
+        runner = SimRunner(
+            sim_bus,
+            _configs(n),
+            realtime=True,
+            tick_s=tick_s,
+            truth=MemoryTruthSink() if truth else None,
+            freeze_gc=True,
+        )
         warm = 0.3
         runner.start()
         assert runner.wait_for_board_time(warm, 30), "runner did not start"
@@ -145,22 +169,43 @@ def run_paced(n: int, seconds: float, truth: bool, tick_s: float | None) -> dict
         sim_bus.shutdown()
         rx_bus.shutdown()
     expected = n * sim_s * (1000 + 10)  # SAMPLES + STATUS per board-second
-    return {"boards": n, "tick_ms": round(runner.tick_s * 1e3, 2), "simulated_s": round(sim_s, 3),
-            "wall_s": round(wall, 3), "cpu_fraction": round(cpu / wall, 3), "busy_fraction": round(busy / wall, 3),
-            "lag_p50_ms": round(float(np.percentile(lags, 50)) * 1e3, 2) if lags.size else None,
-            "lag_p99_ms": round(float(np.percentile(lags, 99)) * 1e3, 2) if lags.size else None,
-            "lag_max_ms": round(float(lags.max()) * 1e3, 2) if lags.size else None,
-            "frames_received": frames, "frames_expected": int(expected),
-            "frame_ratio": round(frames / expected, 4) if expected else 0.0}
+    return {
+        "boards": n,
+        "tick_ms": round(runner.tick_s * 1e3, 2),
+        "simulated_s": round(sim_s, 3),
+        "wall_s": round(wall, 3),
+        "cpu_fraction": round(cpu / wall, 3),
+        "busy_fraction": round(busy / wall, 3),
+        "lag_p50_ms": round(float(np.percentile(lags, 50)) * 1e3, 2) if lags.size else None,
+        "lag_p99_ms": round(float(np.percentile(lags, 99)) * 1e3, 2) if lags.size else None,
+        "lag_max_ms": round(float(lags.max()) * 1e3, 2) if lags.size else None,
+        "frames_received": frames,
+        "frames_expected": int(expected),
+        "frame_ratio": round(frames / expected, 4) if expected else 0.0,
+    }
 
 
 def _passes(r: dict, lag_p99_ms: float, lag_max_ms: float) -> bool:
-    return bool(r["lag_p99_ms"] is not None and r["lag_p99_ms"] < lag_p99_ms and r["lag_max_ms"] < lag_max_ms
-                and r["frame_ratio"] >= 0.99)
+    return bool(
+        r["lag_p99_ms"] is not None
+        and r["lag_p99_ms"] < lag_p99_ms
+        and r["lag_max_ms"] < lag_max_ms
+        and r["frame_ratio"] >= 0.99
+    )
 
 
-def bench_capacity(seconds: float, start: int, step: int, max_boards: int, truth: bool, tick_s: float | None,
-                   lag_p99_ms: float, lag_max_ms: float, strict_p99_ms: float, retries: int) -> list[dict]:
+def bench_capacity(
+    seconds: float,
+    start: int,
+    step: int,
+    max_boards: int,
+    truth: bool,
+    tick_s: float | None,
+    lag_p99_ms: float,
+    lag_max_ms: float,
+    strict_p99_ms: float,
+    retries: int,
+) -> list[dict]:
     """Largest N kept in real time, by the bounded-lag criterion and by the strict one."""
     runs = []
     best = best_strict = 0
@@ -186,13 +231,29 @@ def bench_capacity(seconds: float, start: int, step: int, max_boards: int, truth
         n += step
     common = {"unit": "boards", "goal": 16, "truth": truth, "seconds": seconds, "attempts_per_n": 1 + retries}
     return [
-        {"name": "boards_realtime_one_core", "value": best, **common,
-         "criteria": {"lag_p99_ms": lag_p99_ms, "lag_max_ms": lag_max_ms, "frame_ratio": 0.99,
-                      "meaning": "lag bounded: never more than a few ticks behind, every frame sent"},
-         "runs": runs},
-        {"name": "boards_realtime_one_core_strict", "value": best_strict, **common,
-         "criteria": {"lag_p99_ms": strict_p99_ms, "lag_max_ms": lag_max_ms, "frame_ratio": 0.99,
-                      "meaning": "as above, and 99 % of ticks within 15 ms of the wall clock"}},
+        {
+            "name": "boards_realtime_one_core",
+            "value": best,
+            **common,
+            "criteria": {
+                "lag_p99_ms": lag_p99_ms,
+                "lag_max_ms": lag_max_ms,
+                "frame_ratio": 0.99,
+                "meaning": "lag bounded: never more than a few ticks behind, every frame sent",
+            },
+            "runs": runs,
+        },
+        {
+            "name": "boards_realtime_one_core_strict",
+            "value": best_strict,
+            **common,
+            "criteria": {
+                "lag_p99_ms": strict_p99_ms,
+                "lag_max_ms": lag_max_ms,
+                "frame_ratio": 0.99,
+                "meaning": "as above, and 99 % of ticks within 15 ms of the wall clock",
+            },
+        },
     ]
 
 
@@ -223,13 +284,27 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     if args.only in (None, "speed"):
         for null_bus in (False, True):
-            r = max((bench_speed(args.speed_seconds, args.truth, null_bus) for _ in range(args.repeat)),
-                    key=lambda x: x["value"])
+            r = max(
+                (bench_speed(args.speed_seconds, args.truth, null_bus) for _ in range(args.repeat)),
+                key=lambda x: x["value"],
+            )
             print(json.dumps(r), flush=True)
             results.append(r)
     if args.only in (None, "capacity"):
-        results.extend(bench_capacity(args.seconds, args.start, args.step, args.max_boards, args.truth, tick_s,
-                                      args.lag_p99_ms, args.lag_max_ms, args.strict_p99_ms, args.retries))
+        results.extend(
+            bench_capacity(
+                args.seconds,
+                args.start,
+                args.step,
+                args.max_boards,
+                args.truth,
+                tick_s,
+                args.lag_p99_ms,
+                args.lag_max_ms,
+                args.strict_p99_ms,
+                args.retries,
+            )
+        )
     doc = {
         "benchmark": "sim",
         "git_rev": git_revision(),
@@ -248,8 +323,9 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=1) + "\n")
-    summary = {r["name"]: f'{r["value"]} {r["unit"]}' + (f' (goal {r["goal"]})' if r.get("goal") else "")
-               for r in results}
+    summary = {
+        r["name"]: f"{r['value']} {r['unit']}" + (f" (goal {r['goal']})" if r.get("goal") else "") for r in results
+    }
     print(json.dumps(summary))
     return 0
 

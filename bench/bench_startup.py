@@ -19,6 +19,7 @@ namespace the no-cache case needs)::
 
 It prints and writes JSON (``--output``, default bench/results/startup.json); it asserts nothing.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,8 +45,12 @@ SIM_PORT, COL_PORT = 18861, 18862
 
 def git_revision() -> str:
     try:
-        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=10).stdout.strip() or "unknown"
+        return (
+            subprocess.run(
+                ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+            or "unknown"
+        )
     except OSError:
         return "unknown"
 
@@ -66,8 +71,10 @@ class Watch:
         self.first_state_ns: int | None = None
         self.compiled_ns: int | None = None
         self.kernels: dict | None = None
-        self._subs = [session.declare_subscriber(f"solenoid/{BOARD}/state", self._state),
-                      session.declare_subscriber(f"solenoid/service/{name}/health", self._health)]
+        self._subs = [
+            session.declare_subscriber(f"solenoid/{BOARD}/state", self._state),
+            session.declare_subscriber(f"solenoid/service/{name}/health", self._health),
+        ]
 
     def _state(self, _s) -> None:
         with self.cond:
@@ -94,9 +101,11 @@ class Watch:
 
 def read_only_prefix(root: Path) -> list[str]:
     """A private mount namespace: ``root`` read-only, a fresh /dev/shm with the cache's name taken."""
-    script = ('set -e; mount --bind "$R" "$R"; mount -o remount,bind,ro "$R" "$R"; '
-              'mount -t tmpfs -o size=64m,mode=1777 tmpfs /dev/shm; : > "/dev/shm/solenoid-service-numba-$(id -u)"; '
-              'exec "$@"')
+    script = (
+        'set -e; mount --bind "$R" "$R"; mount -o remount,bind,ro "$R" "$R"; '
+        'mount -t tmpfs -o size=64m,mode=1777 tmpfs /dev/shm; : > "/dev/shm/solenoid-service-numba-$(id -u)"; '
+        'exec "$@"'
+    )
     return ["unshare", "--mount", "--propagation", "private", "--", "env", f"R={root}", "sh", "-c", script, "sh"]
 
 
@@ -108,8 +117,14 @@ def one_run(case: str, cache: Path, ro_root: Path, timeout_s: float) -> dict:
     prefix: list[str] = []
     if case == "no_cache":
         blocked = ro_root / "nonexistent"
-        env.update(HOME=str(blocked), XDG_CACHE_HOME=str(blocked), NUMBA_CACHE_DIR=str(blocked),
-                   TMPDIR=str(ro_root / "tmp"), PYTHONPATH=str(ro_root / "src"), PYTHONDONTWRITEBYTECODE="1")
+        env.update(
+            HOME=str(blocked),
+            XDG_CACHE_HOME=str(blocked),
+            NUMBA_CACHE_DIR=str(blocked),
+            TMPDIR=str(ro_root / "tmp"),
+            PYTHONPATH=str(ro_root / "src"),
+            PYTHONDONTWRITEBYTECODE="1",
+        )
         prefix = read_only_prefix(ro_root)
     else:
         env["NUMBA_CACHE_DIR"] = str(cache)
@@ -117,8 +132,9 @@ def one_run(case: str, cache: Path, ro_root: Path, timeout_s: float) -> dict:
     watch = Watch(session, name)
     log = open(ro_root.parent / f"{name}.log", "a")
     t0 = time.time_ns()
-    p = subprocess.Popen([*prefix, str(BIN / "solenoid-service"), "--config", str(cfg)], env=env,
-                         stdout=log, stderr=subprocess.STDOUT)
+    p = subprocess.Popen(
+        [*prefix, str(BIN / "solenoid-service"), "--config", str(cfg)], env=env, stdout=log, stderr=subprocess.STDOUT
+    )
     try:
         watch.wait(lambda: watch.first_state_ns is not None, timeout_s)
         if case != "no_cache":
@@ -136,8 +152,11 @@ def one_run(case: str, cache: Path, ro_root: Path, timeout_s: float) -> dict:
         session.close()
         log.close()
     s = lambda ns: None if ns is None else round((ns - t0) / 1e9, 3)  # noqa: E731 - a unit conversion
-    return {"first_estimate_s": s(watch.first_state_ns), "kernels_compiled_s": s(watch.compiled_ns),
-            "kernels": watch.kernels}
+    return {
+        "first_estimate_s": s(watch.first_state_ns),
+        "kernels_compiled_s": s(watch.compiled_ns),
+        "kernels": watch.kernels,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,19 +175,54 @@ def main(argv: list[str] | None = None) -> int:
 
     work = Path(tempfile.mkdtemp(prefix="bench-startup-"))
     ro_root = work / "root"
-    shutil.copytree(ROOT / "service" / "src", ro_root / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    shutil.copytree(
+        ROOT / "service" / "src", ro_root / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info")
+    )
     (ro_root / "etc").mkdir()
     (ro_root / "tmp").mkdir()
     cases = args.cases.split(",")
     for case in cases:
-        (ro_root / "etc" / f"startup-{case}.toml").write_text("\n".join([
-            "[service]", f'name = "startup-{case}"', "[keepalive]", 'mode = "always"',
-            "[[can]]", 'interface = "udp_multicast"', f'channel = "{GROUP}"', "[can.options]", "hop_limit = 0",
-            "[zenoh]", "listen = []", f'connect = ["tcp/127.0.0.1:{COL_PORT}"]']) + "\n")
+        (ro_root / "etc" / f"startup-{case}.toml").write_text(
+            "\n".join(
+                [
+                    "[service]",
+                    f'name = "startup-{case}"',
+                    "[keepalive]",
+                    'mode = "always"',
+                    "[[can]]",
+                    'interface = "udp_multicast"',
+                    f'channel = "{GROUP}"',
+                    "[can.options]",
+                    "hop_limit = 0",
+                    "[zenoh]",
+                    "listen = []",
+                    f'connect = ["tcp/127.0.0.1:{COL_PORT}"]',
+                ]
+            )
+            + "\n"
+        )
     sim_log = open(work / "sim.log", "w")
-    sim = subprocess.Popen([str(BIN / "solenoid-sim"), "-i", "udp_multicast", "-c", GROUP, "--bus-option",
-                            "hop_limit=0", "--zenoh-listen", f"tcp/127.0.0.1:{SIM_PORT}", "--log-level", "WARNING",
-                            "--nodes", "1", "--scenario", "free"], stdout=sim_log, stderr=subprocess.STDOUT)
+    sim = subprocess.Popen(
+        [
+            str(BIN / "solenoid-sim"),
+            "-i",
+            "udp_multicast",
+            "-c",
+            GROUP,
+            "--bus-option",
+            "hop_limit=0",
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{SIM_PORT}",
+            "--log-level",
+            "WARNING",
+            "--nodes",
+            "1",
+            "--scenario",
+            "free",
+        ],
+        stdout=sim_log,
+        stderr=subprocess.STDOUT,
+    )
     results: dict[str, list] = {c: [] for c in cases}
     load_before = os.getloadavg()[0]
     try:
@@ -186,8 +240,11 @@ def main(argv: list[str] | None = None) -> int:
                     shutil.rmtree(cache, ignore_errors=True)
                 r = one_run(case, cache, ro_root, args.timeout_s)
                 results[case].append(r)
-                print(f"{case} #{k + 1}: first estimate {r['first_estimate_s']} s, kernels compiled "
-                      f"{r['kernels_compiled_s']} s ({(r['kernels'] or {}).get('state')})", flush=True)
+                print(
+                    f"{case} #{k + 1}: first estimate {r['first_estimate_s']} s, kernels compiled "
+                    f"{r['kernels_compiled_s']} s ({(r['kernels'] or {}).get('state')})",
+                    flush=True,
+                )
     finally:
         sim.send_signal(signal.SIGTERM)
         try:
@@ -199,14 +256,24 @@ def main(argv: list[str] | None = None) -> int:
     for case, runs in results.items():
         firsts = [r["first_estimate_s"] for r in runs if r["first_estimate_s"] is not None]
         comp = [r["kernels_compiled_s"] for r in runs if r["kernels_compiled_s"] is not None]
-        summary[case] = {"first_estimate_s_median": statistics.median(firsts) if firsts else None,
-                         "first_estimate_s_max": max(firsts) if firsts else None,
-                         "kernels_compiled_s_median": statistics.median(comp) if comp else None}
-    out = {"benchmark": "startup", "command": "tools/in-netns .venv/bin/python bench/bench_startup.py "
-                                              + " ".join(argv if argv is not None else sys.argv[1:]),
-           "git_rev": git_revision(), "cpu_model": cpu_model(), "cpus": os.cpu_count(),
-           "loadavg_1min_before": load_before, "loadavg_1min_after": os.getloadavg()[0],
-           "python": platform.python_version(), "summary": summary, "runs": results}
+        summary[case] = {
+            "first_estimate_s_median": statistics.median(firsts) if firsts else None,
+            "first_estimate_s_max": max(firsts) if firsts else None,
+            "kernels_compiled_s_median": statistics.median(comp) if comp else None,
+        }
+    out = {
+        "benchmark": "startup",
+        "command": "tools/in-netns .venv/bin/python bench/bench_startup.py "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
+        "git_rev": git_revision(),
+        "cpu_model": cpu_model(),
+        "cpus": os.cpu_count(),
+        "loadavg_1min_before": load_before,
+        "loadavg_1min_after": os.getloadavg()[0],
+        "python": platform.python_version(),
+        "summary": summary,
+        "runs": results,
+    }
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(out, indent=1) + "\n")
     print(json.dumps(summary, indent=1))

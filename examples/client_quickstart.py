@@ -8,6 +8,7 @@ its INFO identity and ``--count`` estimates, then holds ``--current`` A for ``--
 client re-sends it every 0.1 s and turns the drive off on leaving the block, even on Ctrl-C).
 Exit status: 0 done, 1 no board or no service, 2 the service refused the command.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,8 +17,9 @@ import time
 import solenoid_client as sc
 
 
-def main(connect: list[str], board_name: str | None, count: int, current_a: float, hold_s: float,
-         wait_s: float = 10.0) -> int:
+def main(
+    connect: list[str], board_name: str | None, count: int, current_a: float, hold_s: float, wait_s: float = 10.0
+) -> int:
     with sc.connect(connect) as client:
         try:
             board = client.wait_for_board(board_name, timeout_s=wait_s)
@@ -26,21 +28,28 @@ def main(connect: list[str], board_name: str | None, count: int, current_a: floa
             print("no board:", err)
             return 1
         ident = info.identity
-        print(f"{board.name}: serial {info.serial_number}, node {info.node} on {info.channel}, "
-              f"stream {ident['info_stream_rate_sps']} S/s, calibration from {(info.calibration or {}).get('source')}")
+        print(
+            f"{board.name}: serial {info.serial_number}, node {info.node} on {info.channel}, "
+            f"stream {ident['info_stream_rate_sps']} S/s, calibration from {(info.calibration or {}).get('source')}"
+        )
         with board.states(timeout_s=2.0) as stream:
             for _, s in zip(range(count), stream):
-                print(f"  seq={s.seq}  x={s.position_m * 1e3:.4f} mm  F_ext={s.force_ext_n * 1e3:.2f} mN  "
-                      f"L={s.inductance_h * 1e3:.4f} mH  {'valid' if s.valid else 'INVALID ' + repr(sc.StateFlags(s.flags))}")
+                print(
+                    f"  seq={s.seq}  x={s.position_m * 1e3:.4f} mm  F_ext={s.force_ext_n * 1e3:.2f} mN  "
+                    f"L={s.inductance_h * 1e3:.4f} mH  "
+                    f"{'valid' if s.valid else 'INVALID ' + repr(sc.StateFlags(s.flags))}"
+                )
         try:
             with board.hold_current(current_a) as drive:
                 end = time.monotonic() + hold_s
                 with board.states(timeout_s=2.0) as stream:
-                    for s in stream:          # the loop a controller runs: one step per estimate
+                    for s in stream:  # noqa: B007 - the loop a controller runs, one step per estimate; s is read below
                         if time.monotonic() >= end:
                             break
-                print(f"held {current_a} A for {hold_s:g} s: {drive.resends} re-sends accepted, "
-                      f"I_dc now {s.current_dc_a:.4f} A")
+                print(
+                    f"held {current_a} A for {hold_s:g} s: {drive.resends} re-sends accepted, "
+                    f"I_dc now {s.current_dc_a:.4f} A"
+                )
         except sc.CommandRejected as err:
             print("rejected:", err.reason)
             return 2

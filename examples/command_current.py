@@ -10,6 +10,7 @@ for ``[keepalive] controller_timeout_s`` and the board's watchdog then drops the
 ``--hold`` the client re-sends the setpoint every 0.1 s for that long and turns the drive off at
 the end (also on Ctrl-C). Exit status: 0 accepted, 1 no service or no board, 2 refused.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,7 +34,7 @@ def main(board: str, value: float, force: bool, connect: list[str], hold_s: floa
         except sc.CommandRejected as err:  # includes UnknownBoardError
             print("rejected:", err.reason)
             return 2
-        except sc.ClientError as err:      # no service answered, the board went offline, ...
+        except sc.ClientError as err:  # no service answered, the board went offline, ...
             print("no reply:", err)
             return 1
         print("accepted:", dict(reply.raw) if reply is not None else {})

@@ -28,6 +28,7 @@ many estimates were expected (one per carrier cycle) and received, and the VALID
 drawn against board time (sample index), sorted, so no line runs backwards; the plotted series are
 also written beside the PNG (``.npz``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -129,37 +130,64 @@ def compare(states: np.ndarray, truth: dict, lo: int, hi: int, w: int) -> dict |
         return float(np.mean(a)) if np.size(a) else float("nan")
 
     # why estimates are not VALID, by flag (share of all estimates in the range)
-    why = {f.name: float(np.mean((flags & int(f)) != 0)) for f in pl.StateFlags
-           if f & pl.INVALIDATING and np.any(flags & int(f))}
+    why = {
+        f.name: float(np.mean((flags & int(f)) != 0))
+        for f in pl.StateFlags
+        if f & pl.INVALIDATING and np.any(flags & int(f))
+    }
     return {
-        "sample_index": k, "valid": valid, "not_valid_by_flag": why, "x_est": x_est, "x_true": x_true, "f_est": f_est, "f_true": f_true,
-        "received": int(st.size), "expected": int((hi - lo) // hop + 1),
+        "sample_index": k,
+        "valid": valid,
+        "not_valid_by_flag": why,
+        "x_est": x_est,
+        "x_true": x_true,
+        "f_est": f_est,
+        "f_true": f_true,
+        "received": int(st.size),
+        "expected": int((hi - lo) // hop + 1),
         "valid_share": float(valid.mean()),
         "x_rms_m": rms(x_est[valid] - x_true[valid]),
         "f_rms_n": rms(f_est[valid] - f_true[valid]),
         "f_rms_plateau_n": rms(f_est[plateau] - f_true[plateau]),
-        "f_on_est_n": mean(f_est[plateau & on]), "f_on_true_n": mean(f_true[plateau & on]),
-        "f_off_est_n": mean(f_est[plateau & ~on]), "f_off_true_n": mean(f_true[plateau & ~on]),
+        "f_on_est_n": mean(f_est[plateau & on]),
+        "f_on_true_n": mean(f_true[plateau & on]),
+        "f_off_est_n": mean(f_est[plateau & ~on]),
+        "f_off_true_n": mean(f_true[plateau & ~on]),
     }
 
 
 # ----------------------------------------------------------------------------- run
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=15.0,
-                    help="seconds of board time to measure after the first valid estimate (default %(default)s)")
-    ap.add_argument("--max-wall-s", type=float, default=300.0,
-                    help="give up after this many wall-clock seconds in all (default %(default)s)")
+    ap.add_argument(
+        "--duration",
+        type=float,
+        default=15.0,
+        help="seconds of board time to measure after the first valid estimate (default %(default)s)",
+    )
+    ap.add_argument(
+        "--max-wall-s",
+        type=float,
+        default=300.0,
+        help="give up after this many wall-clock seconds in all (default %(default)s)",
+    )
     ap.add_argument("--current-a", type=float, default=0.06, help="DC current setpoint (default %(default)s A)")
     ap.add_argument("--port", type=int, default=7457, help="loopback Zenoh port for the service")
     ap.add_argument("--out", default="out/demo.png", help="PNG plot path (default %(default)s; series in .npz beside)")
-    ap.add_argument("--calibration", type=Path, default=CALIBRATION,
-                    help="the board's calibration file for the live service (default %(default)s)")
+    ap.add_argument(
+        "--calibration",
+        type=Path,
+        default=CALIBRATION,
+        help="the board's calibration file for the live service (default %(default)s)",
+    )
     ap.add_argument("--plain", action="store_true", help="plain text lines instead of a live table")
     ap.add_argument("--estimator", choices=("kalman", "direct"), default="kalman")
     ap.add_argument("--method", choices=("impedance", "eq18"), default="impedance")
-    ap.add_argument("--bilateral", action="store_true",
-                    help="two boards and solenoid-bilateral's controller instead (see run_bilateral)")
+    ap.add_argument(
+        "--bilateral",
+        action="store_true",
+        help="two boards and solenoid-bilateral's controller instead (see run_bilateral)",
+    )
     args = ap.parse_args(argv)
     if not args.duration > 0 or not args.max_wall_s > 0:
         print("demo: --duration and --max-wall-s must be > 0", file=sys.stderr)
@@ -192,8 +220,12 @@ def run(args, recording: Path) -> int:
     sim_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     truth = MemoryTruthSink()
-    runner = SimRunner(sim_bus, [BoardConfig(node_id=NODE, profile=PROFILE, scenario="weight", seed=1,
-                                             serial_number=SERIAL)], realtime=True, truth=truth)
+    runner = SimRunner(
+        sim_bus,
+        [BoardConfig(node_id=NODE, profile=PROFILE, scenario="weight", seed=1, serial_number=SERIAL)],
+        realtime=True,
+        truth=truth,
+    )
     board = runner.board_name(NODE)
     cfg = service_config(chan, args, port=args.port, calibration=args.calibration, record=recording)
     svc = Service(cfg, buses=[svc_bus])
@@ -209,7 +241,7 @@ def run(args, recording: Path) -> int:
         b = sample.payload.to_bytes()
         with lock:
             payloads.append(b)
-            if not ready and int.from_bytes(b[STATE_FLAG_OFFSET:STATE_FLAG_OFFSET + 2], "little") & valid_bit:
+            if not ready and int.from_bytes(b[STATE_FLAG_OFFSET : STATE_FLAG_OFFSET + 2], "little") & valid_bit:
                 ready["index"] = pl.decode_state(b).sample_index
                 ready["wall_s"] = time.monotonic() - t_wall0
 
@@ -235,22 +267,31 @@ def run(args, recording: Path) -> int:
             if not commanded or now - commanded > 0.2:
                 # A controller: re-send the setpoint at 5 Hz; the service forwards it and keeps the
                 # board's watchdog fed while commands keep coming.
-                replies = list(client.get(pl.cmd_key(board, "current"),
-                                          payload=json.dumps({"current_a": args.current_a}), timeout=1.0))
+                replies = list(
+                    client.get(
+                        pl.cmd_key(board, "current"), payload=json.dumps({"current_a": args.current_a}), timeout=1.0
+                    )
+                )
                 if replies and replies[0].ok is not None:
                     commanded = time.monotonic()
             lag = runner.stats.lag_s
             if lag > LAG_REPORT_S and now - lag_reported > 5.0:
                 lag_reported = now
-                say(live, f"simulator {lag:.2f} s behind the wall clock (this machine is too busy to simulate in "
-                          f"real time; {runner.stats.late_ticks} late ticks so far): data arrive late and slowly")
+                say(
+                    live,
+                    f"simulator {lag:.2f} s behind the wall clock (this machine is too busy to simulate in "
+                    f"real time; {runner.stats.late_ticks} late ticks so far): data arrive late and slowly",
+                )
             with lock:
                 r = dict(ready)
                 last = pl.decode_state(payloads[-1]).sample_index if payloads else None
             if r and not announced:
                 announced = True
-                say(live, f"ready: first valid estimate after {r['wall_s']:.1f} s (board time "
-                          f"{r['index'] / FS_HZ:.2f} s); measuring {args.duration:g} s of board time")
+                say(
+                    live,
+                    f"ready: first valid estimate after {r['wall_s']:.1f} s (board time "
+                    f"{r['index'] / FS_HZ:.2f} s); measuring {args.duration:g} s of board time",
+                )
             if r and last is not None and last - r["index"] >= args.duration * FS_HZ:
                 break
             if r and now >= next_print:
@@ -279,13 +320,20 @@ def run(args, recording: Path) -> int:
         live_states = pl.decode_states(payloads)
     tr = truth.arrays(board)
     stats = runner.stats
-    verdict = ("kept up with the wall clock" if stats.lag_max_s <= LAG_REPORT_S else
-               f"FELL BEHIND the wall clock by up to {stats.lag_max_s:.2f} s")
-    print(f"\nsimulator {verdict}: {runner.t_s:.1f} s of board time in {stats.wall_s:.1f} s of wall time, "
-          f"{stats.late_ticks} of {stats.ticks} ticks late by more than {runner.lag_warn_s * 1e3:.0f} ms")
+    verdict = (
+        "kept up with the wall clock"
+        if stats.lag_max_s <= LAG_REPORT_S
+        else f"FELL BEHIND the wall clock by up to {stats.lag_max_s:.2f} s"
+    )
+    print(
+        f"\nsimulator {verdict}: {runner.t_s:.1f} s of board time in {stats.wall_s:.1f} s of wall time, "
+        f"{stats.late_ticks} of {stats.ticks} ticks late by more than {runner.lag_warn_s * 1e3:.0f} ms"
+    )
     if not ready:
-        print(f"demo: no valid estimate within {wall_s:.0f} s ({reason}); {live_states.size} estimates received",
-              file=sys.stderr)
+        print(
+            f"demo: no valid estimate within {wall_s:.0f} s ({reason}); {live_states.size} estimates received",
+            file=sys.stderr,
+        )
         return 1
     lo = int(ready["index"])
     hi = int(live_states["sample_index"].max())
@@ -293,8 +341,10 @@ def run(args, recording: Path) -> int:
         print(f"demo: stopped early ({reason}) after {(hi - lo) / FS_HZ:.1f} of {args.duration:g} s of board time")
     info_cfg = service_config("solenoid-demo-replay", args, port=None, calibration=None, record=None)
     replayed = replay_file(info_cfg, recording).get(board, np.zeros(0, dtype=pl.STATE_DTYPE))
-    cols = {"calibrated (live)": compare(live_states, tr, lo, hi, w),
-            "INFO (replayed)": compare(replayed, tr, lo, hi, w)}
+    cols = {
+        "calibrated (live)": compare(live_states, tr, lo, hi, w),
+        "INFO (replayed)": compare(replayed, tr, lo, hi, w),
+    }
     print(table(cols, args, (hi - lo) / FS_HZ))
     report_png(cols, lo, Path(args.out))
     return 0
@@ -309,23 +359,33 @@ def say(live, line: str) -> None:
 
 def text(m) -> str:
     k = np.flatnonzero(m["valid"])[-1]
-    return (f"t={m['sample_index'][k] / FS_HZ:6.2f}s  x est {m['x_est'][k] * 1e3:.4f} mm  true "
-            f"{m['x_true'][k] * 1e3:.4f} mm  (rms err {m['x_rms_m'] * 1e6:.1f} um)   F_ext est {m['f_est'][k] * 1e3:6.2f} mN"
-            f"  true {m['f_true'][k] * 1e3:6.2f} mN  (rms err {m['f_rms_n'] * 1e3:.2f} mN)  "
-            f"valid {100 * m['valid_share']:.0f}%")
+    return (
+        f"t={m['sample_index'][k] / FS_HZ:6.2f}s  x est {m['x_est'][k] * 1e3:.4f} mm  true "
+        f"{m['x_true'][k] * 1e3:.4f} mm  (rms err {m['x_rms_m'] * 1e6:.1f} um)   "
+        f"F_ext est {m['f_est'][k] * 1e3:6.2f} mN"
+        f"  true {m['f_true'][k] * 1e3:6.2f} mN  (rms err {m['f_rms_n'] * 1e3:.2f} mN)  "
+        f"valid {100 * m['valid_share']:.0f}%"
+    )
 
 
 def render(m):
     from rich.table import Table
 
     k = np.flatnonzero(m["valid"])[-1]
-    t = Table(title=f"solenoid demo — weight scenario, board time {m['sample_index'][k] / FS_HZ:.1f} s "
-                    f"(calibrated, live)")
+    t = Table(
+        title=f"solenoid demo — weight scenario, board time {m['sample_index'][k] / FS_HZ:.1f} s (calibrated, live)"
+    )
     for c in ("", "estimated", "true (window mean)", "RMS error (last 0.3 s)"):
         t.add_column(c, justify="right")
-    t.add_row("position", f"{m['x_est'][k] * 1e3:.4f} mm", f"{m['x_true'][k] * 1e3:.4f} mm", f"{m['x_rms_m'] * 1e6:.1f} µm")
-    t.add_row("external force", f"{m['f_est'][k] * 1e3:.2f} mN", f"{m['f_true'][k] * 1e3:.2f} mN",
-              f"{m['f_rms_n'] * 1e3:.2f} mN")
+    t.add_row(
+        "position", f"{m['x_est'][k] * 1e3:.4f} mm", f"{m['x_true'][k] * 1e3:.4f} mm", f"{m['x_rms_m'] * 1e6:.1f} µm"
+    )
+    t.add_row(
+        "external force",
+        f"{m['f_est'][k] * 1e3:.2f} mN",
+        f"{m['f_true'][k] * 1e3:.2f} mN",
+        f"{m['f_rms_n'] * 1e3:.2f} mN",
+    )
     return t
 
 
@@ -342,10 +402,12 @@ def table(cols: dict, args, measured_s: float) -> str:
         ("force, weight off (true)", lambda m: f"{m['f_off_est_n'] * 1e3:.2f} ({m['f_off_true_n'] * 1e3:.2f}) mN"),
     ]
     width = 30
-    out = [f"\n{measured_s:.1f} s of board time from the first valid estimate; {args.method} inductance, "
-           f"{args.estimator} estimator; truth averaged over each estimate's window; plateaus leave out "
-           f"{SETTLE_S:g} s after each change of the weight",
-           f"{'':{width}}" + "".join(f"{n:>24}" for n in names)]
+    out = [
+        f"\n{measured_s:.1f} s of board time from the first valid estimate; {args.method} inductance, "
+        f"{args.estimator} estimator; truth averaged over each estimate's window; plateaus leave out "
+        f"{SETTLE_S:g} s after each change of the weight",
+        f"{'':{width}}" + "".join(f"{n:>24}" for n in names),
+    ]
     for label, fmt in rows:
         out.append(f"{label:{width}}" + "".join(f"{fmt(cols[n]) if cols[n] else 'no estimates':>24}" for n in names))
     for n in names:
@@ -429,14 +491,24 @@ def run_bilateral(args) -> int:
     sim_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     truth = MemoryTruthSink()
-    runner = SimRunner(sim_bus, [BoardConfig(node_id=n, profile=PROFILE, scenario=sc, seed=n, serial_number=sn)
-                                 for n, sn, sc in BILATERAL.values()], realtime=True, truth=truth)
+    runner = SimRunner(
+        sim_bus,
+        [
+            BoardConfig(node_id=n, profile=PROFILE, scenario=sc, seed=n, serial_number=sn)
+            for n, sn, sc in BILATERAL.values()
+        ],
+        realtime=True,
+        truth=truth,
+    )
     names = {role: runner.board_name(n) for role, (n, _, _) in BILATERAL.items()}
-    cfg = parse_config({"service": {"name": "demo-bilateral"},
-                        "can": [{"interface": "virtual", "channel": chan}],
-                        "zenoh": {"listen": [f"tcp/127.0.0.1:{args.port}"], "connect": [],
-                                  "multicast_scouting": False},
-                        "keepalive": {"mode": "controller"}})
+    cfg = parse_config(
+        {
+            "service": {"name": "demo-bilateral"},
+            "can": [{"interface": "virtual", "channel": chan}],
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{args.port}"], "connect": [], "multicast_scouting": False},
+            "keepalive": {"mode": "controller"},
+        }
+    )
     svc = Service(cfg, buses=[svc_bus])
     runner.start()
     svc.start()
@@ -445,8 +517,10 @@ def run_bilateral(args) -> int:
         with Client(f"tcp/127.0.0.1:{args.port}") as client:
             rt = BilateralRuntime(client, names["master"], names["slave"], name="demo")
             rt.connect(timeout_s=min(args.max_wall_s, 120.0))
-            print(f"ready: controller {names['master']} -> {names['slave']} connected; running "
-                  f"{args.duration:g} s", flush=True)
+            print(
+                f"ready: controller {names['master']} -> {names['slave']} connected; running {args.duration:g} s",
+                flush=True,
+            )
             t_start = time.time_ns()
             rt.run(args.duration)
             t_end = time.time_ns()
@@ -457,32 +531,46 @@ def run_bilateral(args) -> int:
         sim_bus.shutdown()
         svc_bus.shutdown()
     stats = runner.stats
-    verdict = ("kept up with the wall clock" if stats.lag_max_s <= LAG_REPORT_S else
-               f"FELL BEHIND the wall clock by up to {stats.lag_max_s:.2f} s")
+    verdict = (
+        "kept up with the wall clock"
+        if stats.lag_max_s <= LAG_REPORT_S
+        else f"FELL BEHIND the wall clock by up to {stats.lag_max_s:.2f} s"
+    )
     print(f"simulator {verdict}")
-    print(f"controller: mode {snap['mode']}, {snap['steps']} steps, {snap['trips']} trips"
-          + (f" (last reason: {snap['reason']})" if snap["reason"] else ""))
+    print(
+        f"controller: mode {snap['mode']}, {snap['steps']} steps, {snap['trips']} trips"
+        + (f" (last reason: {snap['reason']})" if snap["reason"] else "")
+    )
     tm, ts = truth.arrays(names["master"]), truth.arrays(names["slave"])
     # the settle period of the controller's first start, then its active stretch
-    t = np.arange(max(t_start + 1_500_000_000, tm["t_ns"][0], ts["t_ns"][0]), min(t_end, tm["t_ns"][-1],
-                  ts["t_ns"][-1]), 1_000_000, dtype=np.int64)
+    t = np.arange(
+        max(t_start + 1_500_000_000, tm["t_ns"][0], ts["t_ns"][0]),
+        min(t_end, tm["t_ns"][-1], ts["t_ns"][-1]),
+        1_000_000,
+        dtype=np.int64,
+    )
     if t.size < 1000:
         print("demo: less than 1 s of truth recorded for both boards", file=sys.stderr)
         return 1
-    g = {f"{f}_{r}": np.interp(t, tr["t_ns"], tr[f]) for r, tr in (("m", tm), ("s", ts))
-         for f in ("position_m", "force_ext_n")}
+    g = {
+        f"{f}_{r}": np.interp(t, tr["t_ns"], tr[f])
+        for r, tr in (("m", tm), ("s", ts))
+        for f in ("position_m", "force_ext_n")
+    }
     free = g["position_m_s"] > X_OBJECT_M + 0.05e-3
     contact = g["force_ext_n_s"] < -5e-3
     x_err = g["position_m_m"] - g["position_m_s"]
     f_sum = g["force_ext_n_m"] + g["force_ext_n_s"]
 
     def rms(a):
-        return float(np.sqrt(np.mean(a ** 2))) if a.size else float("nan")
+        return float(np.sqrt(np.mean(a**2))) if a.size else float("nan")
 
-    print(f"tracking vs the truth over {t.size / 1000:.1f} s: "
-          f"free air ({free.mean() * 100:.0f} % of the time): RMS x_m - x_s {rms(x_err[free]) * 1e6:.1f} um; "
-          f"contact ({contact.mean() * 100:.0f} %): RMS F_m + F_s {rms(f_sum[contact]) * 1e3:.2f} mN, "
-          f"RMS x_m - x_s {rms(x_err[contact]) * 1e6:.1f} um")
+    print(
+        f"tracking vs the truth over {t.size / 1000:.1f} s: "
+        f"free air ({free.mean() * 100:.0f} % of the time): RMS x_m - x_s {rms(x_err[free]) * 1e6:.1f} um; "
+        f"contact ({contact.mean() * 100:.0f} %): RMS F_m + F_s {rms(f_sum[contact]) * 1e3:.2f} mN, "
+        f"RMS x_m - x_s {rms(x_err[contact]) * 1e6:.1f} um"
+    )
     import matplotlib
 
     matplotlib.use("Agg")

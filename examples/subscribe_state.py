@@ -6,6 +6,7 @@ Built on ``solenoid_client``: boards are found through their liveliness tokens a
 and each one's STATE v1 stream arrives decoded. A program in another language reads the same
 64-byte little-endian payload with the offsets in protocol/PROTOCOL.md (section 6).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,6 +26,7 @@ def main(connect: list[str], prefix: str, count: int) -> int:
     subscribed: set[str] = set()
 
     with sc.connect(connect, prefix=prefix) as client:
+
         def show(name: str, s: sc.State) -> None:
             with lock:
                 last[0] = time.monotonic()
@@ -33,9 +35,12 @@ def main(connect: list[str], prefix: str, count: int) -> int:
                     return
                 if count and seen[0] >= count:
                     done.set()
-            print(f"{pl.state_key(name, prefix)}  t={s.t_ns}  x={s.position_m * 1e3:.4f} mm  "
-                  f"F_ext={s.force_ext_n * 1e3:.2f} mN  L={s.inductance_h * 1e3:.4f} mH  "
-                  f"{'valid' if s.valid else 'INVALID'}", flush=True)
+            print(
+                f"{pl.state_key(name, prefix)}  t={s.t_ns}  x={s.position_m * 1e3:.4f} mm  "
+                f"F_ext={s.force_ext_n * 1e3:.2f} mN  L={s.inductance_h * 1e3:.4f} mH  "
+                f"{'valid' if s.valid else 'INVALID'}",
+                flush=True,
+            )
 
         def on_board(name: str, online: bool) -> None:
             print(f"{pl.alive_key(name, prefix)}: {'online' if online else 'offline'}", flush=True)

@@ -20,6 +20,7 @@ idle machine. Usage::
 
     .venv/bin/python examples/calibration/make_demo_calibration.py [--out examples/calibration/demo-board.toml]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,12 +54,29 @@ def tool_config(path: Path, channel: str) -> Path:
     the service refuses a channel that cannot carry FD frames. The tolerant staleness and board
     watchdog let a briefly stalled process (a busy machine) cost a re-measured level, not the run.
     """
-    path.write_text("\n".join([
-        "[service]", 'name = "demo-calibration"', 'log_level = "warning"',
-        "[[can]]", 'interface = "virtual"', f'channel = "{channel}"', 'options = { protocol = "CAN_FD" }',
-        "[zenoh]", f'listen = ["tcp/127.0.0.1:{free_port()}"]', "connect = []", "multicast_scouting = false",
-        "[estimation]", f'inductance_method = "{INDUCTANCE_METHOD}"', "stale_after_s = 3.0",
-        "[keepalive]", "board_watchdog_ms = 5000"]) + "\n")
+    path.write_text(
+        "\n".join(
+            [
+                "[service]",
+                'name = "demo-calibration"',
+                'log_level = "warning"',
+                "[[can]]",
+                'interface = "virtual"',
+                f'channel = "{channel}"',
+                'options = { protocol = "CAN_FD" }',
+                "[zenoh]",
+                f'listen = ["tcp/127.0.0.1:{free_port()}"]',
+                "connect = []",
+                "multicast_scouting = false",
+                "[estimation]",
+                f'inductance_method = "{INDUCTANCE_METHOD}"',
+                "stale_after_s = 3.0",
+                "[keepalive]",
+                "board_watchdog_ms = 5000",
+            ]
+        )
+        + "\n"
+    )
     return path
 
 
@@ -79,8 +97,19 @@ def run_tool(work: Path, scenario: str | None, overrides: dict, args: list[str])
     cfg = tool_config(work / f"calibrate-{uuid.uuid4().hex[:6]}.toml", channel)
     runner.start()
     try:
-        return calibrate.main(["--config", str(cfg), "--board", BOARD, "--reference-connect",
-                               f"tcp/127.0.0.1:{port}", "--online-timeout-s", "30", *args])
+        return calibrate.main(
+            [
+                "--config",
+                str(cfg),
+                "--board",
+                BOARD,
+                "--reference-connect",
+                f"tcp/127.0.0.1:{port}",
+                "--online-timeout-s",
+                "30",
+                *args,
+            ]
+        )
     finally:
         runner.stop()
         publisher.close()
@@ -90,8 +119,12 @@ def run_tool(work: Path, scenario: str | None, overrides: dict, args: list[str])
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=HERE / "demo-board.toml", help="calibration file (default %(default)s)")
-    ap.add_argument("--plot-dir", type=Path, default=None,
-                    help="where the tool's PNGs go (default: a temporary directory, discarded)")
+    ap.add_argument(
+        "--plot-dir",
+        type=Path,
+        default=None,
+        help="where the tool's PNGs go (default: a temporary directory, discarded)",
+    )
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="demo-calibration-") as tmp:
         work = Path(tmp)
@@ -100,14 +133,22 @@ def main(argv: list[str] | None = None) -> int:
         surface = work / "demo-board-surface.toml"
         stage = [a for key, val in STAGE.items() for a in ("--set", f"{key}={val}")]
         print(f"1/2 solenoid-calibrate {' '.join(POSITIONER_ARGS)} on the shaker stage ({' '.join(stage)})", flush=True)
-        rc = run_tool(work, "shaker", STAGE, [*POSITIONER_ARGS, "--out", str(surface),
-                                              "--plot", str(plots / "demo-board-surface.png")])
+        rc = run_tool(
+            work,
+            "shaker",
+            STAGE,
+            [*POSITIONER_ARGS, "--out", str(surface), "--plot", str(plots / "demo-board-surface.png")],
+        )
         if rc != 0:
             print(f"make_demo_calibration: the positioner run failed (exit {rc})", file=sys.stderr)
             return rc
         print("2/2 solenoid-calibrate --position-model <surface> on the free mover", flush=True)
-        rc = run_tool(work, None, {}, ["--position-model", str(surface), "--out", str(args.out),
-                                       "--plot", str(plots / "demo-board.png")])
+        rc = run_tool(
+            work,
+            None,
+            {},
+            ["--position-model", str(surface), "--out", str(args.out), "--plot", str(plots / "demo-board.png")],
+        )
         if rc != 0:
             print(f"make_demo_calibration: the force-law sweep failed (exit {rc})", file=sys.stderr)
             return rc

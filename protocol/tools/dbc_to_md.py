@@ -10,6 +10,7 @@ in ``tests/protocol`` regenerates every section and compares.
     python protocol/tools/dbc_to_md.py           # rewrite PROTOCOL.md in place
     python protocol/tools/dbc_to_md.py --check   # exit 1 if PROTOCOL.md is stale
 """
+
 from __future__ import annotations
 
 import argparse
@@ -61,8 +62,10 @@ def _description(sig) -> str:
 
 
 def _field_table(signals, length_bytes: int) -> list[str]:
-    rows = ["| bytes.bits | field | type | scale | offset | min | max | unit | description |",
-            "|---|---|---|---:|---:|---:|---:|---|---|"]
+    rows = [
+        "| bytes.bits | field | type | scale | offset | min | max | unit | description |",
+        "|---|---|---|---:|---:|---:|---:|---|---|",
+    ]
     used = [False] * (8 * length_bytes)
     entries = []
     for s in signals:
@@ -70,9 +73,14 @@ def _field_table(signals, length_bytes: int) -> list[str]:
             raise SystemExit(f"{s.name}: big-endian signals are not expected in protocol v1")
         for b in range(s.start, s.start + s.length):
             used[b] = True
-        entries.append((s.start, f"| {_bits(s.start, s.length)} | `{s.name}` | {_type(s)} | {_num(s.scale)} "
-                                 f"| {_num(s.offset)} | {_num(s.minimum)} | {_num(s.maximum)} "
-                                 f"| {s.unit or ''} | {_description(s)} |"))
+        entries.append(
+            (
+                s.start,
+                f"| {_bits(s.start, s.length)} | `{s.name}` | {_type(s)} | {_num(s.scale)} "
+                f"| {_num(s.offset)} | {_num(s.minimum)} | {_num(s.maximum)} "
+                f"| {s.unit or ''} | {_description(s)} |",
+            )
+        )
     # Unused bits are listed too, so every bit of the frame is accounted for.
     b = 0
     while b < len(used):
@@ -89,15 +97,16 @@ def _field_table(signals, length_bytes: int) -> list[str]:
 
 def render_summary() -> str:
     db = load_dbc()
-    lines = ["| priority | message | id base | ids | data bytes | sender | frame |",
-             "|---:|---|---|---|---:|---|---|"]
+    lines = ["| priority | message | id base | ids | data bytes | sender | frame |", "|---:|---|---|---|---:|---|---|"]
     for rank, m in enumerate(sorted(db.messages, key=lambda m: m.frame_id), start=1):
         fmt = ("CAN FD" if m.is_fd else "classical") + (", 29-bit id" if m.is_extended_frame else ", 11-bit id")
         brs = m.dbc.attributes.get("CANFD_BRS")
         if brs is not None and int(brs.value) == 1:
             fmt += ", BRS"
-        lines.append(f"| {rank} | [{m.name}](#{m.name.lower()}) | 0x{m.frame_id:03X} | 0x{m.frame_id:03X}–"
-                     f"0x{m.frame_id + NODE_COUNT - 1:03X} | {m.length} | {', '.join(m.senders)} | {fmt} |")
+        lines.append(
+            f"| {rank} | [{m.name}](#{m.name.lower()}) | 0x{m.frame_id:03X} | 0x{m.frame_id:03X}–"
+            f"0x{m.frame_id + NODE_COUNT - 1:03X} | {m.length} | {', '.join(m.senders)} | {fmt} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -107,8 +116,10 @@ def render_messages() -> str:
     for m in sorted(db.messages, key=lambda m: m.frame_id):
         out.append(f"### {m.name}")
         out.append("")
-        out.append(f"Identifier `0x{m.frame_id:03X} | node_id`, {m.length} data bytes, "
-                   f"sent by {', '.join(m.senders)}. {(m.comment or '').strip()}")
+        out.append(
+            f"Identifier `0x{m.frame_id:03X} | node_id`, {m.length} data bytes, "
+            f"sent by {', '.join(m.senders)}. {(m.comment or '').strip()}"
+        )
         out.append("")
         if m.is_multiplexed():
             mux = [s for s in m.signals if s.is_multiplexer]
@@ -144,7 +155,7 @@ def regenerate(text: str) -> str:
         if not pattern.search(text):
             raise SystemExit(f"PROTOCOL.md lacks the markers of section {name!r}:\n{begin}\n{end}")
         body = render().rstrip("\n")
-        text = pattern.sub(lambda _m: f"{begin}\n{body}\n{end}", text)
+        text = pattern.sub(lambda _m: f"{begin}\n{body}\n{end}", text)  # noqa: B023 - applied in this iteration
     return text
 
 

@@ -17,6 +17,7 @@ not text, so another cantools version's formatting does not matter).
     python protocol/tools/make_all_nodes_dbc.py          # rewrite the file
     python protocol/tools/make_all_nodes_dbc.py --check  # exit 1 if it is stale
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,9 +47,14 @@ def build_database() -> cantools.database.can.Database:
             c.frame_id = codec.make_arbitration_id(m.frame_id, node)
             c.name = node_message_name(m.name, node)
             messages.append(c)
-    return cantools.database.can.Database(messages=messages, nodes=copy.deepcopy(src.nodes),
-                                          buses=copy.deepcopy(src.buses), version=src.version,
-                                          dbc_specifics=copy.deepcopy(src.dbc), strict=True)
+    return cantools.database.can.Database(
+        messages=messages,
+        nodes=copy.deepcopy(src.nodes),
+        buses=copy.deepcopy(src.buses),
+        version=src.version,
+        dbc_specifics=copy.deepcopy(src.dbc),
+        strict=True,
+    )
 
 
 def render() -> str:
@@ -57,16 +63,40 @@ def render() -> str:
 
 
 def _signal_key(s) -> tuple:
-    return (s.name, s.start, s.length, s.byte_order, s.is_signed, s.is_float, s.scale, s.offset, s.minimum,
-            s.maximum, s.unit, s.comment, s.is_multiplexer, s.multiplexer_ids, s.multiplexer_signal,
-            tuple(sorted((int(k), str(v)) for k, v in (s.choices or {}).items())))
+    return (
+        s.name,
+        s.start,
+        s.length,
+        s.byte_order,
+        s.is_signed,
+        s.is_float,
+        s.scale,
+        s.offset,
+        s.minimum,
+        s.maximum,
+        s.unit,
+        s.comment,
+        s.is_multiplexer,
+        s.multiplexer_ids,
+        s.multiplexer_signal,
+        tuple(sorted((int(k), str(v)) for k, v in (s.choices or {}).items())),
+    )
 
 
 def message_key(m) -> tuple:
     """Everything a decoder uses about a message (and its documentation), for comparing two databases."""
     attrs = {k: a.value for k, a in m.dbc.attributes.items()} if m.dbc is not None else {}
-    return (m.name, m.frame_id, m.length, m.is_extended_frame, m.is_fd, tuple(m.senders), m.comment,
-            tuple(sorted(attrs.items())), tuple(_signal_key(s) for s in m.signals))
+    return (
+        m.name,
+        m.frame_id,
+        m.length,
+        m.is_extended_frame,
+        m.is_fd,
+        tuple(m.senders),
+        m.comment,
+        tuple(sorted(attrs.items())),
+        tuple(_signal_key(s) for s in m.signals),
+    )
 
 
 def is_up_to_date(path: Path = OUT_PATH) -> bool:
@@ -74,8 +104,9 @@ def is_up_to_date(path: Path = OUT_PATH) -> bool:
         return False
     shipped = cantools.database.load_file(str(path), strict=True)
     want = build_database()
-    return ([message_key(m) for m in shipped.messages] == [message_key(m) for m in want.messages]
-            and shipped.version == want.version)
+    return [message_key(m) for m in shipped.messages] == [
+        message_key(m) for m in want.messages
+    ] and shipped.version == want.version
 
 
 def main(argv: list[str] | None = None) -> int:

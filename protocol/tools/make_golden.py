@@ -3,13 +3,13 @@
 
 Each CAN vector is one frame: identifier, payload bytes, the decoded physical values
 and the raw field values. Each payload vector is one Zenoh STATE v1 or TRUTH v1
-payload (PROTOCOL.md section 6): its bytes, its values and their raw form. ``data/golden_vectors.json`` is for any language with a
-JSON parser; ``data/golden_vectors.txt`` carries the same vectors in a form a few
-lines of C can read (``protocol/c/golden_check.c`` checks them against the C code
-cantools generates from the DBC; ``protocol/c/state_check.c`` checks the payload
-vectors against ``protocol/c/solenoid_state.h``). Both are committed; ``tests/protocol`` checks
-the Python codec reproduces them exactly and that this script would write them
-unchanged.
+payload (PROTOCOL.md section 6): its bytes, its values and their raw form.
+``data/golden_vectors.json`` is for any language with a JSON parser;
+``data/golden_vectors.txt`` carries the same vectors in a form a few lines of C can read
+(``protocol/c/golden_check.c`` checks them against the C code cantools generates from the
+DBC; ``protocol/c/state_check.c`` checks the payload vectors against
+``protocol/c/solenoid_state.h``). Both are committed; ``tests/protocol`` checks the Python
+codec reproduces them exactly and that this script would write them unchanged.
 
     python protocol/tools/make_golden.py                 # rewrite both files
     python protocol/tools/make_golden.py --check         # exit 1 if they are stale
@@ -28,6 +28,7 @@ The raw value of a float field is its bit pattern, so the C side compares bits
 and not decimal text (and a NaN is a value like any other). In the JSON a
 physical value that is NaN is written ``null``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,10 +42,29 @@ from pathlib import Path
 import numpy as np
 
 from solenoid_protocol import codec, payloads
-from solenoid_protocol.codec import (CAL_MODEL_QUADRATIC, INFO_ALL_PAGES, BoardState, ClearFaults, DriveMode,
-                                     Fault, FaultCode, InfoCalibration, InfoIdentity, InfoPage, InfoScaling,
-                                     KeepAlive, RejectCode, RequestInfo, SamplesFrame, SetDrive, SetExcitation,
-                                     SetWatchdog, Status, StreamControl, load_dbc)
+from solenoid_protocol.codec import (
+    CAL_MODEL_QUADRATIC,
+    INFO_ALL_PAGES,
+    BoardState,
+    ClearFaults,
+    DriveMode,
+    Fault,
+    FaultCode,
+    InfoCalibration,
+    InfoIdentity,
+    InfoPage,
+    InfoScaling,
+    KeepAlive,
+    RejectCode,
+    RequestInfo,
+    SamplesFrame,
+    SetDrive,
+    SetExcitation,
+    SetWatchdog,
+    Status,
+    StreamControl,
+    load_dbc,
+)
 
 DATA_DIR = Path(codec.__file__).resolve().parent / "data"
 JSON_PATH = DATA_DIR / "golden_vectors.json"
@@ -59,8 +79,7 @@ _RANDOM_I = _rng.integers(0, 4096, 20)
 # of each range, and negative values where a field is signed.
 VECTORS: list[tuple[str, int, codec.Message]] = [
     ("over-current raised", 0, Fault(FaultCode.OVER_CURRENT, 1, FaultCode.OVER_CURRENT.bit, 123456)),
-    ("watchdog timeout cleared, counter at its maximum", 31,
-     Fault(FaultCode.WATCHDOG_TIMEOUT, 0, 0, 0xFFFFFFFF)),
+    ("watchdog timeout cleared, counter at its maximum", 31, Fault(FaultCode.WATCHDOG_TIMEOUT, 0, 0, 0xFFFFFFFF)),
     ("current mode, +0.1 A", 1, SetDrive(DriveMode.CURRENT, 0.0, 0.1)),
     ("voltage mode, -12 V (lower bound)", 2, SetDrive(DriveMode.VOLTAGE, -12.0, 0.0)),
     ("current mode, -0.5 A (lower bound)", 3, SetDrive(DriveMode.CURRENT, 0.0, -0.5)),
@@ -80,26 +99,91 @@ VECTORS: list[tuple[str, int, codec.Message]] = [
     ("request all INFO pages", 1, RequestInfo(INFO_ALL_PAGES)),
     ("request calibration page", 9, RequestInfo(InfoPage.CALIBRATION)),
     ("ramp of codes", 1, SamplesFrame(7, 0x123456, np.arange(20) * 200, 4095 - np.arange(20) * 200)),
-    ("all ones, index and seq at their maxima", 31,
-     SamplesFrame(255, (1 << 24) - 1, np.full(20, 4095), np.full(20, 4095))),
+    (
+        "all ones, index and seq at their maxima",
+        31,
+        SamplesFrame(255, (1 << 24) - 1, np.full(20, 4095), np.full(20, 4095)),
+    ),
     ("seeded random codes", 12, SamplesFrame(0, 0, _RANDOM_V, _RANDOM_I)),
-    ("streaming in current mode", 1,
-     Status(1, BoardState.STREAMING, DriveMode.CURRENT, 0, 0.0, 0.1, 3.0, 1000, 20000, 31.25, 0, 12, 1,
-            RejectCode.OUT_OF_RANGE, 0xA5, 987654321, 500, 42)),
-    ("negative setpoints and temperature, counters at their maxima", 2,
-     Status(1, BoardState.WATCHDOG_TIMEOUT, DriveMode.VOLTAGE, FaultCode.WATCHDOG_TIMEOUT.bit, -32.768, -0.65536,
-            65.535, 65535, 655350, -40.0, 65535, 65535, 65535, RejectCode.UNSUPPORTED, 255, 0xFFFFFFFF, 65535,
-            255)),
+    (
+        "streaming in current mode",
+        1,
+        Status(
+            1,
+            BoardState.STREAMING,
+            DriveMode.CURRENT,
+            0,
+            0.0,
+            0.1,
+            3.0,
+            1000,
+            20000,
+            31.25,
+            0,
+            12,
+            1,
+            RejectCode.OUT_OF_RANGE,
+            0xA5,
+            987654321,
+            500,
+            42,
+        ),
+    ),
+    (
+        "negative setpoints and temperature, counters at their maxima",
+        2,
+        Status(
+            1,
+            BoardState.WATCHDOG_TIMEOUT,
+            DriveMode.VOLTAGE,
+            FaultCode.WATCHDOG_TIMEOUT.bit,
+            -32.768,
+            -0.65536,
+            65.535,
+            65535,
+            655350,
+            -40.0,
+            65535,
+            65535,
+            65535,
+            RejectCode.UNSUPPORTED,
+            255,
+            0xFFFFFFFF,
+            65535,
+            255,
+        ),
+    ),
     ("booting", 0, Status(1, BoardState.BOOTING, DriveMode.OFF, 0, 0.0, 0.0, 0.0, 0, 0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0)),
     ("identity", 1, InfoIdentity(3, 1, 1, 2, 3, 12, 20, 1001, 200000, 20000, 3.0, 1000.0)),
-    ("ADC scaling of a 12-bit front end", 1, InfoScaling(0.0064453125, 2048.0, 0.000244140625, 2048.0, 12.0, 0.5, 2e-05,
-                                                                  0.00038)),
+    (
+        "ADC scaling of a 12-bit front end",
+        1,
+        InfoScaling(0.0064453125, 2048.0, 0.000244140625, 2048.0, 12.0, 0.5, 2e-05, 0.00038),
+    ),
     # Table 1 of Nagai et al. (2016) in SI: a = 0.0335 mm/mH^2 = 33.5 m/H^2,
     # b = -1.56 mm/mH = -1.56 m/H, c = 17.8 mm = 0.0178 m; alpha = 4.55; k = 50 N/m;
     # m = 4.80 g; R = 20 ohm. Stroke 0..5 mm is L = 20.0..10.6 mH on that curve.
-    ("paper's Table 1 calibration", 1,
-     InfoCalibration(CAL_MODEL_QUADRATIC, 33.5, -1.56, 0.0178, 4.55, 50.0, 0.0048, 0.003, 20.0, 25.0, 0.0, 0.005,
-                     0.0106, 0.0200, 1000.0)),
+    (
+        "paper's Table 1 calibration",
+        1,
+        InfoCalibration(
+            CAL_MODEL_QUADRATIC,
+            33.5,
+            -1.56,
+            0.0178,
+            4.55,
+            50.0,
+            0.0048,
+            0.003,
+            20.0,
+            25.0,
+            0.0,
+            0.005,
+            0.0106,
+            0.0200,
+            1000.0,
+        ),
+    ),
 ]
 
 
@@ -109,23 +193,56 @@ VECTORS: list[tuple[str, int, codec.Message]] = [
 _NAN = float("nan")
 STATE_VECTORS: list[tuple[str, payloads.State]] = [
     # x = 1.9375 mm (the paper's check point, L = 15 mH), 4.00 g weight: F_ext = 4e-3 kg * 9.80665 = 39.2 mN
-    ("valid Kalman estimate, extrapolated (VALID | PREDICTED = 0x101)",
-     payloads.State(0x101, 42, 1_700_000_000_123_456_789, 1_000_000, 0.0019375, -0.0125, 0.0392266, 0.0613,
-                    0.015, 20.4, 30.1, 0.1, 2.04)),
-    ("no usable measurement: NaN estimate (NO_ESTIMATE | AFTER_GAP = 0x408), counters at their maxima",
-     payloads.State(0x408, 0xFFFFFFFF, -1, (1 << 64) - 1, _NAN, _NAN, _NAN, _NAN, 0.0106, 20.0, 25.0, 0.0, 0.0)),
-    ("outside the calibrated range during warm-up (OUT_OF_RANGE | WARMUP = 0x082), negative values",
-     payloads.State(0x082, 0, -(1 << 63), 0, -0.0001, -0.5, -0.0392266, -0.001, 0.0201, 15.25, -40.0, -0.1, -2.5)),
+    (
+        "valid Kalman estimate, extrapolated (VALID | PREDICTED = 0x101)",
+        payloads.State(
+            0x101,
+            42,
+            1_700_000_000_123_456_789,
+            1_000_000,
+            0.0019375,
+            -0.0125,
+            0.0392266,
+            0.0613,
+            0.015,
+            20.4,
+            30.1,
+            0.1,
+            2.04,
+        ),
+    ),
+    (
+        "no usable measurement: NaN estimate (NO_ESTIMATE | AFTER_GAP = 0x408), counters at their maxima",
+        payloads.State(0x408, 0xFFFFFFFF, -1, (1 << 64) - 1, _NAN, _NAN, _NAN, _NAN, 0.0106, 20.0, 25.0, 0.0, 0.0),
+    ),
+    (
+        "outside the calibrated range during warm-up (OUT_OF_RANGE | WARMUP = 0x082), negative values",
+        payloads.State(0x082, 0, -(1 << 63), 0, -0.0001, -0.5, -0.0392266, -0.001, 0.0201, 15.25, -40.0, -0.1, -2.5),
+    ),
 ]
 TRUTH_VECTORS: list[tuple[str, payloads.TruthBlock]] = [
     # 3 samples at 20 kS/s: dt = 1e9 / 20000 = 50000 ns
-    ("three samples at 20 kS/s", payloads.TruthBlock(1_700_000_000_000_000_000, 50_000, 123_456, {
-        "position_m": [0.001, 0.0015, 0.002], "velocity_m_s": [0.05, 0.05, -0.025],
-        "force_ext_n": [0.0392266, 0.0, -0.01], "force_mag_n": [0.06, 0.0605, 0.061],
-        "current_a": [0.1, 0.1001, 0.0999], "inductance_h": [0.0185, 0.0177, 0.0169],
-        "temperature_c": [25.0, 25.0, 25.5]})),
-    ("empty block, index at its maximum", payloads.TruthBlock(0, 5_000, 0xFFFFFFFF,
-                                                               {f: [] for f in payloads.TRUTH_FIELDS})),
+    (
+        "three samples at 20 kS/s",
+        payloads.TruthBlock(
+            1_700_000_000_000_000_000,
+            50_000,
+            123_456,
+            {
+                "position_m": [0.001, 0.0015, 0.002],
+                "velocity_m_s": [0.05, 0.05, -0.025],
+                "force_ext_n": [0.0392266, 0.0, -0.01],
+                "force_mag_n": [0.06, 0.0605, 0.061],
+                "current_a": [0.1, 0.1001, 0.0999],
+                "inductance_h": [0.0185, 0.0177, 0.0169],
+                "temperature_c": [25.0, 25.0, 25.5],
+            },
+        ),
+    ),
+    (
+        "empty block, index at its maximum",
+        payloads.TruthBlock(0, 5_000, 0xFFFFFFFF, {f: [] for f in payloads.TRUTH_FIELDS}),
+    ),
 ]
 
 
@@ -146,19 +263,42 @@ def build_payload_vectors() -> list[dict]:
         rec = np.frombuffer(data, dtype=payloads.STATE_DTYPE)[0]
         raw = {n: (_f32_bits(float(rec[n])) if rec[n].dtype.kind == "f" else int(rec[n])) for n in values}
         decoded = dataclasses.asdict(payloads.decode_state(data))
-        out.append({"payload": "STATE", "description": description, "data_hex": data.hex(),
-                    "values": {k: (_json_float(v) if isinstance(v, float) else v) for k, v in decoded.items()},
-                    "raw": raw})
+        out.append(
+            {
+                "payload": "STATE",
+                "description": description,
+                "data_hex": data.hex(),
+                "values": {k: (_json_float(v) if isinstance(v, float) else v) for k, v in decoded.items()},
+                "raw": raw,
+            }
+        )
     for description, block in TRUTH_VECTORS:
         data = payloads.encode_truth(block)
         got = payloads.decode_truth(data)
         n = len(got.data[payloads.TRUTH_FIELDS[0]])
-        header = {"version": payloads.TRUTH_VERSION, "n_fields": len(payloads.TRUTH_FIELDS), "n": n, "reserved": 0,
-                  "t0_ns": got.t0_ns, "dt_ns": got.dt_ns, "sample_index0": got.sample_index0}
-        out.append({"payload": "TRUTH", "description": description, "data_hex": data.hex(),
-                    "values": {"t0_ns": got.t0_ns, "dt_ns": got.dt_ns, "sample_index0": got.sample_index0,
-                               **{f: [_json_float(float(x)) for x in got.data[f]] for f in payloads.TRUTH_FIELDS}},
-                    "raw": {**header, **{f: [_f32_bits(float(x)) for x in got.data[f]] for f in payloads.TRUTH_FIELDS}}})
+        header = {
+            "version": payloads.TRUTH_VERSION,
+            "n_fields": len(payloads.TRUTH_FIELDS),
+            "n": n,
+            "reserved": 0,
+            "t0_ns": got.t0_ns,
+            "dt_ns": got.dt_ns,
+            "sample_index0": got.sample_index0,
+        }
+        out.append(
+            {
+                "payload": "TRUTH",
+                "description": description,
+                "data_hex": data.hex(),
+                "values": {
+                    "t0_ns": got.t0_ns,
+                    "dt_ns": got.dt_ns,
+                    "sample_index0": got.sample_index0,
+                    **{f: [_json_float(float(x)) for x in got.data[f]] for f in payloads.TRUTH_FIELDS},
+                },
+                "raw": {**header, **{f: [_f32_bits(float(x)) for x in got.data[f]] for f in payloads.TRUTH_FIELDS}},
+            }
+        )
     return out
 
 
@@ -183,8 +323,12 @@ def raw_values(name: str, data: bytes) -> dict[str, int]:
 
 def physical_values(msg: codec.Message) -> dict:
     if isinstance(msg, SamplesFrame):
-        return {"seq": msg.seq, "sample_index": msg.sample_index,
-                "v_codes": [int(x) for x in msg.v_codes], "i_codes": [int(x) for x in msg.i_codes]}
+        return {
+            "seq": msg.seq,
+            "sample_index": msg.sample_index,
+            "v_codes": [int(x) for x in msg.v_codes],
+            "i_codes": [int(x) for x in msg.i_codes],
+        }
     return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
 
 
@@ -194,16 +338,18 @@ def build_vectors() -> list[dict]:
         arb_id, data = codec.encode(msg, node)
         # Decoding the bytes gives the values as a receiver sees them (quantised to the field's LSB).
         _, decoded = codec.decode(arb_id, data)
-        out.append({
-            "message": msg.DBC_NAME,
-            "page": int(msg.PAGE) if hasattr(msg, "PAGE") else None,
-            "description": description,
-            "node_id": node,
-            "arbitration_id": arb_id,
-            "data_hex": data.hex(),
-            "physical": physical_values(decoded),
-            "raw": raw_values(msg.DBC_NAME, data),
-        })
+        out.append(
+            {
+                "message": msg.DBC_NAME,
+                "page": int(msg.PAGE) if hasattr(msg, "PAGE") else None,
+                "description": description,
+                "node_id": node,
+                "arbitration_id": arb_id,
+                "data_hex": data.hex(),
+                "physical": physical_values(decoded),
+                "raw": raw_values(msg.DBC_NAME, data),
+            }
+        )
     return out
 
 
@@ -220,9 +366,11 @@ def render_json(vectors: list[dict], payload_vectors: list[dict]) -> str:
 
 def render_txt(vectors: list[dict], payload_vectors: list[dict]) -> str:
     db = load_dbc()
-    lines = ["# protocol v1 golden vectors; generated by protocol/tools/make_golden.py, do not edit",
-             "# V <message> <arbitration id> <length> <payload hex> / S <field> <raw> / F <field> <f32 bits> / E",
-             "# P <STATE|TRUTH> <length> <payload hex> / S / F / A <field> <n> <f32 bits>... / E (Zenoh payloads)"]
+    lines = [
+        "# protocol v1 golden vectors; generated by protocol/tools/make_golden.py, do not edit",
+        "# V <message> <arbitration id> <length> <payload hex> / S <field> <raw> / F <field> <f32 bits> / E",
+        "# P <STATE|TRUTH> <length> <payload hex> / S / F / A <field> <n> <f32 bits>... / E (Zenoh payloads)",
+    ]
     for v in vectors:
         m = db.get_message_by_name(v["message"])
         floats = {s.name for s in m.signals if s.is_float}
@@ -261,9 +409,14 @@ def render_c_fields() -> str:
     """
     db = load_dbc()
     ident = C_DATABASE_NAME.upper()
-    lines = ["/* generated by protocol/tools/make_golden.py --c-fields; do not edit */",
-             "#ifndef GOLDEN_FIELDS_H", "#define GOLDEN_FIELDS_H", "",
-             "/* X(c name, DBC name, frame id, length) */", "#define GOLDEN_MESSAGES(X) \\"]
+    lines = [
+        "/* generated by protocol/tools/make_golden.py --c-fields; do not edit */",
+        "#ifndef GOLDEN_FIELDS_H",
+        "#define GOLDEN_FIELDS_H",
+        "",
+        "/* X(c name, DBC name, frame id, length) */",
+        "#define GOLDEN_MESSAGES(X) \\",
+    ]
     msgs = sorted(db.messages, key=lambda m: m.frame_id)
     for m in msgs:
         c = m.name.lower()

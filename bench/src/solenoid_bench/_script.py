@@ -6,6 +6,7 @@ its ``git_revision``/``_git_rev`` helper (if it has one) at :func:`solenoid_benc
 passed as ``argv``, an object as keyword arguments. The scripts are used as they are; the bench runs
 each in its own interpreter so that CPU pinning and thread settings stay theirs.
 """
+
 from __future__ import annotations
 
 import os

@@ -6,6 +6,7 @@ formula is testable on analytic signals: sinusoid amplitude by least squares ove
 the -3 dB crossing of a measured frequency response, and the Cramér-Rao bound of the per-window
 position estimate (:func:`crb_position`).
 """
+
 from __future__ import annotations
 
 import math
@@ -13,8 +14,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SineFit", "fit_sine", "whole_periods", "error_ratio_db", "delay_scan", "crossing_db",
-           "stream_noise", "StreamNoise", "crb_position", "CrbResult", "rms", "percentiles"]
+__all__ = [
+    "SineFit",
+    "fit_sine",
+    "whole_periods",
+    "error_ratio_db",
+    "delay_scan",
+    "crossing_db",
+    "stream_noise",
+    "StreamNoise",
+    "crb_position",
+    "CrbResult",
+    "rms",
+    "percentiles",
+]
 
 
 @dataclass(frozen=True)
@@ -72,9 +85,14 @@ def fit_sine(t_s, y, f_hz: float, *, trend: bool = True, periods: bool = True) -
     coef, *_ = np.linalg.lstsq(a, yy, rcond=None)
     res = yy - a @ coef
     s, c = coef[1], coef[2]
-    return SineFit(amplitude=float(math.hypot(s, c)), phase_rad=float(math.atan2(c, s)), offset=float(coef[0]),
-                   slope=float(coef[3]) if trend else 0.0, residual_rms=float(np.sqrt(np.mean(res * res))),
-                   n=int(t.size))
+    return SineFit(
+        amplitude=float(math.hypot(s, c)),
+        phase_rad=float(math.atan2(c, s)),
+        offset=float(coef[0]),
+        slope=float(coef[3]) if trend else 0.0,
+        residual_rms=float(np.sqrt(np.mean(res * res))),
+        n=int(t.size),
+    )
 
 
 def error_ratio_db(true_amplitude: float, est_amplitude: float) -> dict:
@@ -185,7 +203,7 @@ def stream_noise(codes, n_per_cycle: int, fs_hz: float, cycles_per_segment: int 
     n_seg = y.size // seg
     if n_seg < 1:
         raise ValueError(f"stream_noise: need at least {seg} samples, got {y.size}")
-    y = y[:n_seg * seg].reshape(n_seg, cycles_per_segment, n_per_cycle)
+    y = y[: n_seg * seg].reshape(n_seg, cycles_per_segment, n_per_cycle)
     periodic = y.mean(axis=1, keepdims=True)
     res = (y - periodic).ravel()
     k = cycles_per_segment
@@ -196,8 +214,9 @@ def stream_noise(codes, n_per_cycle: int, fs_hz: float, cycles_per_segment: int 
     psd_c = float(np.median(p[band])) * k / (k - 1)
     phase = np.exp(-2j * np.pi * np.arange(n_per_cycle) / n_per_cycle)
     ph = complex(2.0 / n_per_cycle * np.sum(periodic.mean(axis=0).ravel() * phase))
-    return StreamNoise(rms_lsb=math.sqrt(var), at_carrier_lsb=math.sqrt(psd_c * fs_hz / 2.0), phasor=ph,
-                       n_samples=int(res.size))
+    return StreamNoise(
+        rms_lsb=math.sqrt(var), at_carrier_lsb=math.sqrt(psd_c * fs_hz / 2.0), phasor=ph, n_samples=int(res.size)
+    )
 
 
 @dataclass(frozen=True)
@@ -210,8 +229,15 @@ class CrbResult:
     impedance_ohm: complex
 
 
-def crb_position(sigma_v_v: float, sigma_i_a: float, v_phasor_v: complex, i_phasor_a: complex,
-                 f_carrier_hz: float, window_samples: int, dx_dl_m_per_h: float) -> CrbResult:
+def crb_position(
+    sigma_v_v: float,
+    sigma_i_a: float,
+    v_phasor_v: complex,
+    i_phasor_a: complex,
+    f_carrier_hz: float,
+    window_samples: int,
+    dx_dl_m_per_h: float,
+) -> CrbResult:
     """Cramér-Rao bound of the position from one demodulation window.
 
     Derivation. In a window of ``W`` samples (whole carrier cycles) each channel is
@@ -246,11 +272,12 @@ def crb_position(sigma_v_v: float, sigma_i_a: float, v_phasor_v: complex, i_phas
     """
     if window_samples < 3:
         raise ValueError(f"crb_position: window_samples must be >= 3, got {window_samples}")
-    s_v2 = 2.0 * sigma_v_v ** 2 / window_samples
-    s_i2 = 2.0 * sigma_i_a ** 2 / window_samples
+    s_v2 = 2.0 * sigma_v_v**2 / window_samples
+    s_i2 = 2.0 * sigma_i_a**2 / window_samples
     z = complex(v_phasor_v) / complex(i_phasor_a)
     s_z2 = (s_v2 + abs(z) ** 2 * s_i2) / abs(i_phasor_a) ** 2
     w = 2.0 * math.pi * f_carrier_hz
     sd_l = math.sqrt(s_z2) / w
-    return CrbResult(window_samples=int(window_samples), inductance_h=sd_l, position_m=abs(dx_dl_m_per_h) * sd_l,
-                     impedance_ohm=z)
+    return CrbResult(
+        window_samples=int(window_samples), inductance_h=sd_l, position_m=abs(dx_dl_m_per_h) * sd_l, impedance_ohm=z
+    )

@@ -22,15 +22,17 @@ handed to Zenoh; state instant -> arrival), a CAN sniffer on the bus (command ar
 matched to the controller's by time), and the truth (the first change of the true coil current
 after a command frame).
 """
+
 from __future__ import annotations
 
 import json
 import math
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -72,9 +74,9 @@ class RunResult:
     truth: dict[str, dict[str, np.ndarray]]
     states: dict[str, np.ndarray]
     telemetry: list
-    t_active_ns: int          # first telemetry record in mode active
+    t_active_ns: int  # first telemetry record in mode active
     logs: str = ""
-    sim_lag_s: float = 0.0    # largest lag of the simulator behind the wall clock over the run
+    sim_lag_s: float = 0.0  # largest lag of the simulator behind the wall clock over the run
 
     def limits(self) -> str:
         """What the run's figures are limited by, in numbers (for a goal that is not met)."""
@@ -95,23 +97,43 @@ def start_service(rig: Rig, spec: ServiceSpec, port: int) -> Proc:
     cfg = rig.service_config(spec)
     text = cfg.read_text().replace("listen = []", f'listen = ["tcp/127.0.0.1:{port}"]', 1)
     cfg.write_text(text)
-    p = Proc([str(BIN / "solenoid-service"), "--config", str(cfg)], rig.workdir / f"{spec.name}.log",
-             name=spec.name)
+    p = Proc([str(BIN / "solenoid-service"), "--config", str(cfg)], rig.workdir / f"{spec.name}.log", name=spec.name)
     rig.procs.append(p)
     return p
 
 
 def start_controller(rig: Rig, endpoint: str, *extra: str, name: str = "bilateral") -> Proc:
-    args = [str(BIN / "solenoid-bilateral"), "--master", MASTER, "--slave", SLAVE,
-            "--connect", endpoint, "--wait", "120", "--log-level", "WARNING", *extra]
+    args = [
+        str(BIN / "solenoid-bilateral"),
+        "--master",
+        MASTER,
+        "--slave",
+        SLAVE,
+        "--connect",
+        endpoint,
+        "--wait",
+        "120",
+        "--log-level",
+        "WARNING",
+        *extra,
+    ]
     p = Proc(args, rig.workdir / f"{name}.log", name=name)
     rig.procs.append(p)
     return p
 
 
-def run_case(workdir: Path, name: str, master_scenario: Sequence[str], slave_scenario: str,
-             duration_s: float, hub_port: int, bus: BusAddr, controller_args: Sequence[str] = (),
-             sim_args: Sequence[str] = (), settle_s: float = 1.5) -> RunResult:
+def run_case(
+    workdir: Path,
+    name: str,
+    master_scenario: Sequence[str],
+    slave_scenario: str,
+    duration_s: float,
+    hub_port: int,
+    bus: BusAddr,
+    controller_args: Sequence[str] = (),
+    sim_args: Sequence[str] = (),
+    settle_s: float = 1.5,
+) -> RunResult:
     """Start sim (two boards), service, controller; record ``duration_s`` after the loop is active.
 
     ``master_scenario``: the master's ``--node-scenario`` value plus any ``--set`` arguments for it
@@ -121,8 +143,16 @@ def run_case(workdir: Path, name: str, master_scenario: Sequence[str], slave_sce
     with Rig(workdir / name, hub_port=hub_port, board_watchdog_ms=500) as rig:
         sub = rig.hub.session.declare_subscriber(pl.bilateral_key("default", PREFIX), tel)
         try:
-            rig.start_sim(bus, "--node-scenario", f"1={master_scenario[0]}", "--node-scenario", f"2={slave_scenario}",
-                          *sim_args, nodes=(1, 2), name="sim")
+            rig.start_sim(
+                bus,
+                "--node-scenario",
+                f"1={master_scenario[0]}",
+                "--node-scenario",
+                f"2={slave_scenario}",
+                *sim_args,
+                nodes=(1, 2),
+                name="sim",
+            )
             start_service(rig, ServiceSpec("svc", PREFIX, [bus]), hub_port + 1)
             ok = rig.hub.wait(lambda: rig.hub.alive(PREFIX, MASTER) and rig.hub.alive(PREFIX, SLAVE), 240.0)
             if not ok:
@@ -134,8 +164,11 @@ def run_case(workdir: Path, name: str, master_scenario: Sequence[str], slave_sce
             t_active = next(r["rx_ns"] for r in tel.since(0) if r.get("mode") == "active")
             t0 = t_active + int(settle_s * 1e9)
             t_end = t0 + int(duration_s * 1e9)
-            rig.hub.wait(lambda: min(rig.hub.truth_last_ns(MASTER), rig.hub.truth_last_ns(SLAVE)) >= t_end,
-                         duration_s * 6 + 60.0, poll_s=0.2)
+            rig.hub.wait(
+                lambda: min(rig.hub.truth_last_ns(MASTER), rig.hub.truth_last_ns(SLAVE)) >= t_end,
+                duration_s * 6 + 60.0,
+                poll_s=0.2,
+            )
             truth = {r: _cut(rig.hub.truth(b), t0, t_end) for r, b in (("master", MASTER), ("slave", SLAVE))}
             states = {r: rig.hub.states(PREFIX, b) for r, b in (("master", MASTER), ("slave", SLAVE))}
             logs = rig.logs()
@@ -221,8 +254,11 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
     from . import plots
     from .report import Result
 
-    res = Result("bilateral", "bilateral loop through the whole real pipeline (truth-based errors)",
-                 mode="short" if short else "full")
+    res = Result(
+        "bilateral",
+        "bilateral loop through the whole real pipeline (truth-based errors)",
+        mode="short" if short else "full",
+    )
     dur = 4.0 if short else 8.0
     port = [18760]
     bus_k = [60]
@@ -231,8 +267,9 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
         port[0] += 2
         bus_k[0] += 1
         log(f"bilateral: {name}")
-        return run_case(workdir, name, [master], slave, duration, port[0], BusAddr.number(bus_k[0]),
-                        controller_args=ctrl)
+        return run_case(
+            workdir, name, [master], slave, duration, port[0], BusAddr.number(bus_k[0]), controller_args=ctrl
+        )
 
     runs: dict[str, Any] = {}
     free = runs["free"] = case("free", "hand_sine", "free")
@@ -240,21 +277,42 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
     e = g["position_m_m"] - g["position_m_s"]
     x_free = rms(e)
     res.add("free_x_error_rms", x_free, "m", "free motion, hand 1 mm at 1 Hz: RMS true x_m - x_s")
-    res.goal("free motion: RMS true x_m - x_s", x_free * 1e6, "um", "<= 20 um", x_free <= 20e-6, limit=20.0,
-             limited_by="" if x_free <= 20e-6 else free.limits())
+    res.goal(
+        "free motion: RMS true x_m - x_s",
+        x_free * 1e6,
+        "um",
+        "<= 20 um",
+        x_free <= 20e-6,
+        limit=20.0,
+        limited_by="" if x_free <= 20e-6 else free.limits(),
+    )
     _plot_run(plots, free, g, out_dir / "fig_bilateral_free.png", "free motion (hand_sine / free air)")
     res.pngs.append("fig_bilateral_free.png")
 
     con = runs["contact"] = case("contact", "hand_press", "wall")
     g = on_grid(con, ["position_m", "force_ext_n"])
-    m = g["force_ext_n_s"] < -5e-3   # in contact: the wall pushes the slave up (F_ext < 0)
+    m = g["force_ext_n_s"] < -5e-3  # in contact: the wall pushes the slave up (F_ext < 0)
     f_sum = rms((g["force_ext_n_m"] + g["force_ext_n_s"])[m])
     x_con = rms((g["position_m_m"] - g["position_m_s"])[m])
     res.add("contact_samples", int(m.sum()), "ms", "time in contact with the wall")
-    res.goal("contact (2000 N/m wall): RMS true F_m + F_s", f_sum * 1e3, "mN", "<= 3 mN", f_sum <= 3e-3, limit=3.0,
-             limited_by="" if f_sum <= 3e-3 else con.limits())
-    res.goal("contact: RMS true x_m - x_s", x_con * 1e6, "um", "<= 30 um", x_con <= 30e-6, limit=30.0,
-             limited_by="" if x_con <= 30e-6 else con.limits())
+    res.goal(
+        "contact (2000 N/m wall): RMS true F_m + F_s",
+        f_sum * 1e3,
+        "mN",
+        "<= 3 mN",
+        f_sum <= 3e-3,
+        limit=3.0,
+        limited_by="" if f_sum <= 3e-3 else con.limits(),
+    )
+    res.goal(
+        "contact: RMS true x_m - x_s",
+        x_con * 1e6,
+        "um",
+        "<= 30 um",
+        x_con <= 30e-6,
+        limit=30.0,
+        limited_by="" if x_con <= 30e-6 else con.limits(),
+    )
     _plot_run(plots, con, g, out_dir / "fig_bilateral_contact.png", "contact (hand_press / 2000 N/m wall)")
     res.pngs.append("fig_bilateral_contact.png")
 
@@ -264,20 +322,36 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
         gd = on_grid(r, ["position_m"])
         osc = band_rms(gd["position_m_m"] - gd["position_m_s"], 1000.0, 3.0)
         trips = max((t.get("trips", 0) for t in r.telemetry), default=0)
-        res.add("delay_oscillation_rms", osc, "m", "RMS of true x_m - x_s above 3 Hz", delay_ms=d_ms, trips=trips,
-                sim_lag_s=r.sim_lag_s)
+        res.add(
+            "delay_oscillation_rms",
+            osc,
+            "m",
+            "RMS of true x_m - x_s above 3 Hz",
+            delay_ms=d_ms,
+            trips=trips,
+            sim_lag_s=r.sim_lag_s,
+        )
         if fails_at is None and (osc > 10e-6 or trips):
             fails_at = d_ms
-    res.goal("stability with 0/2/5/10 ms injected one-way delay", fails_at, "ms",
-             "no sustained oscillation above 10 um; the delay at which it fails", fails_at is None,
-             limited_by="" if fails_at is None else free.limits())
+    res.goal(
+        "stability with 0/2/5/10 ms injected one-way delay",
+        fails_at,
+        "ms",
+        "no sustained oscillation above 10 um; the delay at which it fails",
+        fails_at is None,
+        limited_by="" if fails_at is None else free.limits(),
+    )
 
-    for stage, key in (("state instant -> arrival at the controller", "state_age_s"),
-                       ("state arrival -> command handed to Zenoh", "loop_s")):
+    for stage, key in (
+        ("state instant -> arrival at the controller", "state_age_s"),
+        ("state arrival -> command handed to Zenoh", "loop_s"),
+    ):
         qs = _window_quantiles(free.telemetry, key)
         res.add(f"timing_{key}", qs, "s", stage)
-    res.note("loop timing: the CAN and coil-current stages (command on CAN, current changing at the board) "
-             "are not measured yet")
+    res.note(
+        "loop timing: the CAN and coil-current stages (command on CAN, current changing at the board) "
+        "are not measured yet"
+    )
 
     freqs = (1.0, 5.0) if short else (0.5, 1.0, 2.0, 5.0, 10.0, 20.0)
     ratio, phase = [], []
@@ -292,8 +366,9 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
         h = fs / fm if abs(fm) > 0 else complex("nan")
         ratio.append(abs(h))
         phase.append(float(np.degrees(np.angle(h))))
-        res.add("soft_force_transfer", {"ratio": abs(h), "phase_deg": phase[-1]}, "", "-F_s / F_m (true)",
-                frequency_hz=f)
+        res.add(
+            "soft_force_transfer", {"ratio": abs(h), "phase_deg": phase[-1]}, "", "-F_s / F_m (true)", frequency_hz=f
+        )
     res.series["soft_force_transfer"] = {"frequency_hz": list(freqs), "ratio": ratio, "phase_deg": phase}
     _plot_transfer(plots, freqs, ratio, phase, out_dir / "fig_bilateral_soft.png")
     res.pngs.append("fig_bilateral_soft.png")
@@ -313,8 +388,13 @@ def _plot_run(plots, r: RunResult, g: dict, path: Path, title: str) -> None:
         ts = (st["t_ns"][ok] - t_lo) / 1e9
         ax1.plot(ts, st["position_m"][ok] * 1e3, lw=0.6, alpha=0.6, label=f"x_{suf} estimate")
         sign = 1 if role == "master" else -1
-        ax2.plot(ts, sign * st["force_ext_n"][ok] * 1e3, lw=0.6, alpha=0.6,
-                 label=f"{'F_m' if role == 'master' else '-F_s'} estimate")
+        ax2.plot(
+            ts,
+            sign * st["force_ext_n"][ok] * 1e3,
+            lw=0.6,
+            alpha=0.6,
+            label=f"{'F_m' if role == 'master' else '-F_s'} estimate",
+        )
     ax1.set_ylabel("gap (mm)")
     ax2.set_ylabel("external force (mN)")
     ax2.set_xlabel("time (s)")

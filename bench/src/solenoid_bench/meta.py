@@ -3,6 +3,7 @@
 Kept free of numpy so that :mod:`solenoid_bench._script` can use it before a benchmark script
 sets its threading environment and imports numpy itself.
 """
+
 from __future__ import annotations
 
 import os

@@ -4,6 +4,7 @@ Where the paper gives a value, it is drawn in grey and labelled "paper (approx.)
 plots are not available as data, so only the values its text states are drawn (e.g. Fig. 12's
 "more than -2 dB up to 10 Hz", Fig. 7's minimum of 0.12 um at 0.328 ms).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
 PAPER_STYLE = dict(color="0.45", linestyle="--", linewidth=1.5)
 GOAL_STYLE = dict(color="tab:green", alpha=0.12)

@@ -4,6 +4,7 @@ A benchmark row builds a :class:`Result`, adds figures (``add``) and goal checks
 and :meth:`Result.write` puts ``bench/results/<name>.json`` next to its PNGs. The git revision
 is read from ``.git`` directly (no git process), as ``bench/bench_decode.py`` does.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,10 +30,15 @@ def machine() -> dict:
         load = list(os.getloadavg())
     except OSError:
         load = None
-    return {"cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
-            "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-            "platform": platform.platform(), "python": platform.python_version(), "numpy": np.__version__,
-            "loadavg_1_5_15": load}
+    return {
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "loadavg_1_5_15": load,
+    }
 
 
 def _clean(obj: Any) -> Any:
@@ -83,11 +89,31 @@ class Result:
         self.figures.append(rec)
         return rec
 
-    def goal(self, row: str, measured: Any, unit: str, goal: str, met: bool | None, *, limit: float | None = None,
-             paper: str = "", limited_by: str = "", **tags: Any) -> dict:
+    def goal(
+        self,
+        row: str,
+        measured: Any,
+        unit: str,
+        goal: str,
+        met: bool | None,
+        *,
+        limit: float | None = None,
+        paper: str = "",
+        limited_by: str = "",
+        **tags: Any,
+    ) -> dict:
         """A goal check: measured value (with unit) against the goal text; ``met`` None = not measurable."""
-        rec = {"row": row, "measured": measured, "unit": unit, "goal": goal, "limit": limit,
-               "met": None if met is None else bool(met), "paper": paper, "limited_by": limited_by, **tags}
+        rec = {
+            "row": row,
+            "measured": measured,
+            "unit": unit,
+            "goal": goal,
+            "limit": limit,
+            "met": None if met is None else bool(met),
+            "paper": paper,
+            "limited_by": limited_by,
+            **tags,
+        }
         self.goals.append(rec)
         return rec
 
@@ -95,13 +121,27 @@ class Result:
         self.notes.append(text)
 
     def to_dict(self) -> dict:
-        return _clean({
-            "schema": SCHEMA, "benchmark": self.name, "title": self.title, "paper": self.paper, "mode": self.mode,
-            "git_rev": git_revision(), "cpu_model": cpu_model(), "machine": self.machine_start,
-            "machine_end": machine(), "started_unix_s": self.started_ns / 1e9,
-            "wall_s": (time.time_ns() - self.started_ns) / 1e9, "settings": self.settings,
-            "figures": self.figures, "goals": self.goals, "series": self.series, "pngs": self.pngs,
-            "notes": self.notes})
+        return _clean(
+            {
+                "schema": SCHEMA,
+                "benchmark": self.name,
+                "title": self.title,
+                "paper": self.paper,
+                "mode": self.mode,
+                "git_rev": git_revision(),
+                "cpu_model": cpu_model(),
+                "machine": self.machine_start,
+                "machine_end": machine(),
+                "started_unix_s": self.started_ns / 1e9,
+                "wall_s": (time.time_ns() - self.started_ns) / 1e9,
+                "settings": self.settings,
+                "figures": self.figures,
+                "goals": self.goals,
+                "series": self.series,
+                "pngs": self.pngs,
+                "notes": self.notes,
+            }
+        )
 
     def write(self, out_dir: Path = RESULTS_DIR) -> Path:
         out_dir.mkdir(parents=True, exist_ok=True)

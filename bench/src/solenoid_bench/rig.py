@@ -14,6 +14,7 @@ process simply connects again, and the services see a board reset (new ``boot_id
 This is the only module of the bench that knows python-can backends and Zenoh configuration.
 Every process started here is stopped here, by PID (SIGTERM, then SIGKILL after a timeout).
 """
+
 from __future__ import annotations
 
 import json
@@ -23,9 +24,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -33,9 +34,9 @@ from solenoid_protocol import payloads as pl
 from solenoid_protocol.zenoh_config import loopback_config
 
 BIN = Path(sys.executable).parent
-HUB_PORT_BASE = 18700          # the tests use 176xx; a separate range avoids any overlap
-GROUP_PREFIX = "239.74.164."   # udp_multicast "buses" (the tests use 239.74.163.x)
-UDP_PORT_BASE = 43300          # python-can's udp_multicast default is 43113
+HUB_PORT_BASE = 18700  # the tests use 176xx; a separate range avoids any overlap
+GROUP_PREFIX = "239.74.164."  # udp_multicast "buses" (the tests use 239.74.163.x)
+UDP_PORT_BASE = 43300  # python-can's udp_multicast default is 43113
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ class BusAddr:
     port: int
 
     @classmethod
-    def number(cls, k: int) -> "BusAddr":
+    def number(cls, k: int) -> BusAddr:
         return cls(f"{GROUP_PREFIX}{k}", UDP_PORT_BASE + k)
 
     def __str__(self) -> str:
@@ -75,7 +76,8 @@ def require_private_netns() -> None:
         raise RuntimeError(
             "the end-to-end benchmarks use udp_multicast CAN and must run in a private network namespace "
             f"(interfaces here: {', '.join(ifaces)}); run them as `make bench` or "
-            "`tools/in-netns .venv/bin/solenoid-bench ...`")
+            "`tools/in-netns .venv/bin/solenoid-bench ...`"
+        )
 
 
 class Proc:
@@ -87,8 +89,7 @@ class Proc:
         self.log_path = log
         self._fh = open(log, "w")
         self.started_ns = time.time_ns()
-        self.p = subprocess.Popen(args, stdout=self._fh, stderr=subprocess.STDOUT,
-                                  env={**os.environ, **(env or {})})
+        self.p = subprocess.Popen(args, stdout=self._fh, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
 
     @property
     def pid(self) -> int:
@@ -234,11 +235,17 @@ class Hub:
         blocks = [pl.decode_truth(d) for d in raw]
         blocks = [b for b in blocks if b.t0_ns >= since_ns]
         if not blocks:
-            return {"t_ns": np.zeros(0, np.int64), "sample_index": np.zeros(0, np.int64),
-                    **{f: np.zeros(0) for f in pl.TRUTH_FIELDS}}
-        out = {"t_ns": np.concatenate([b.t_ns for b in blocks]),
-               "sample_index": np.concatenate([b.sample_index0 + np.arange(len(b.data[pl.TRUTH_FIELDS[0]]))
-                                               for b in blocks]).astype(np.int64)}
+            return {
+                "t_ns": np.zeros(0, np.int64),
+                "sample_index": np.zeros(0, np.int64),
+                **{f: np.zeros(0) for f in pl.TRUTH_FIELDS},
+            }
+        out = {
+            "t_ns": np.concatenate([b.t_ns for b in blocks]),
+            "sample_index": np.concatenate(
+                [b.sample_index0 + np.arange(len(b.data[pl.TRUTH_FIELDS[0]])) for b in blocks]
+            ).astype(np.int64),
+        }
         for f in pl.TRUTH_FIELDS:
             out[f] = np.concatenate([b.data[f] for b in blocks])
         order = np.argsort(out["t_ns"], kind="stable")
@@ -278,8 +285,9 @@ class Hub:
     # ------------------------------------------------------------- queries
     def command(self, prefix: str, board: str, verb: str, payload: dict, timeout_s: float = 2.0) -> tuple[bool, dict]:
         """A controller command through the service (``<prefix>/<board>/cmd/<verb>`` query)."""
-        replies = list(self.session.get(pl.cmd_key(board, verb, prefix), payload=json.dumps(payload),
-                                        timeout=timeout_s))
+        replies = list(
+            self.session.get(pl.cmd_key(board, verb, prefix), payload=json.dumps(payload), timeout=timeout_s)
+        )
         if not replies:
             return False, {"error": "no reply"}
         r = replies[0]
@@ -330,7 +338,7 @@ class ServiceSpec:
     prefix: str
     buses: Sequence[BusAddr]
     estimation: dict = field(default_factory=dict)
-    boards: Sequence[dict] = ()          # [[board]] tables, e.g. {"serial": 100001, "calibration_file": ...}
+    boards: Sequence[dict] = ()  # [[board]] tables, e.g. {"serial": 100001, "calibration_file": ...}
 
 
 @dataclass
@@ -342,9 +350,9 @@ class Rig:
     procs: list = field(default_factory=list)
     hub: Hub | None = None
     board_watchdog_ms: int = 3000
-    state_keys: Sequence[str] = ("**/state",)   # what the hub records (a subset keeps it cheap at scale)
+    state_keys: Sequence[str] = ("**/state",)  # what the hub records (a subset keeps it cheap at scale)
 
-    def __enter__(self) -> "Rig":
+    def __enter__(self) -> Rig:
         require_private_netns()
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.hub = Hub(self.hub_port, state_keys=self.state_keys)
@@ -357,12 +365,34 @@ class Rig:
             self.hub = None
 
     # ------------------------------------------------------------------ processes
-    def start_sim(self, bus: BusAddr, *extra: str, nodes: Sequence[int] = (1,), serial_base: int = 100000,
-                  name: str = "sim", truth: bool = True) -> Proc:
-        args = [str(BIN / "solenoid-sim"), "-i", "udp_multicast", "-c", bus.group, "--bus-option", "hop_limit=0",
-                "--bus-option", f"port={bus.port}",
-                "--nodes", ",".join(str(n) for n in nodes), "--serial-base", str(serial_base),
-                "--zenoh-connect", self.hub.endpoint, "--log-level", "WARNING"]
+    def start_sim(
+        self,
+        bus: BusAddr,
+        *extra: str,
+        nodes: Sequence[int] = (1,),
+        serial_base: int = 100000,
+        name: str = "sim",
+        truth: bool = True,
+    ) -> Proc:
+        args = [
+            str(BIN / "solenoid-sim"),
+            "-i",
+            "udp_multicast",
+            "-c",
+            bus.group,
+            "--bus-option",
+            "hop_limit=0",
+            "--bus-option",
+            f"port={bus.port}",
+            "--nodes",
+            ",".join(str(n) for n in nodes),
+            "--serial-base",
+            str(serial_base),
+            "--zenoh-connect",
+            self.hub.endpoint,
+            "--log-level",
+            "WARNING",
+        ]
         if not truth:
             args.append("--no-truth")
         args.extend(extra)
@@ -371,12 +401,20 @@ class Rig:
         return p
 
     def service_config(self, spec: ServiceSpec) -> Path:
-        lines = ["[service]", f"name = {json.dumps(spec.name)}", f"prefix = {json.dumps(spec.prefix)}",
-                 'log_level = "warning"']
+        lines = [
+            "[service]",
+            f"name = {json.dumps(spec.name)}",
+            f"prefix = {json.dumps(spec.prefix)}",
+            'log_level = "warning"',
+        ]
         for b in spec.buses:
             lines += can_table(b)
-        lines += ["[zenoh]", "listen = []", f"connect = [{json.dumps(self.hub.endpoint)}]",
-                  "multicast_scouting = false"]
+        lines += [
+            "[zenoh]",
+            "listen = []",
+            f"connect = [{json.dumps(self.hub.endpoint)}]",
+            "multicast_scouting = false",
+        ]
         if spec.estimation:
             lines.append("[estimation]")
             lines += [f"{k} = {json.dumps(v)}" for k, v in spec.estimation.items()]
@@ -393,8 +431,9 @@ class Rig:
 
     def start_service(self, spec: ServiceSpec) -> Proc:
         cfg = self.service_config(spec)
-        p = Proc([str(BIN / "solenoid-service"), "--config", str(cfg)], self.workdir / f"{spec.name}.log",
-                 name=spec.name)
+        p = Proc(
+            [str(BIN / "solenoid-service"), "--config", str(cfg)], self.workdir / f"{spec.name}.log", name=spec.name
+        )
         self.procs.append(p)
         return p
 
@@ -414,8 +453,14 @@ class Rig:
 
 def can_table(bus: BusAddr) -> list[str]:
     """The ``[[can]]`` table of a service config for one bus."""
-    return ["[[can]]", 'interface = "udp_multicast"', f"channel = {json.dumps(bus.group)}",
-            "[can.options]", "hop_limit = 0", f"port = {bus.port}"]
+    return [
+        "[[can]]",
+        'interface = "udp_multicast"',
+        f"channel = {json.dumps(bus.group)}",
+        "[can.options]",
+        "hop_limit = 0",
+        f"port = {bus.port}",
+    ]
 
 
 class CanSniffer:

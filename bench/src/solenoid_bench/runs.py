@@ -8,12 +8,12 @@ publishes estimates for it, commands the DC current through one service (the ben
 controller, on ``<prefix>/<board>/cmd/current``), lets the motion settle, records a window, and
 stops the simulator. The services see each new simulator as a board reset and carry on.
 """
+
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -68,17 +68,20 @@ class RunData:
 
     label: str
     truth: dict
-    states: dict                       # variant name -> structured array (STATE fields + rx_ns)
-    window_ns: tuple[int, int]         # host-time analysis window
-    window_index: tuple[int, int]      # the same window as board sample indices
+    states: dict  # variant name -> structured array (STATE fields + rx_ns)
+    window_ns: tuple[int, int]  # host-time analysis window
+    window_index: tuple[int, int]  # the same window as board sample indices
     settings: dict = field(default_factory=dict)
-    frames: list = field(default_factory=list)   # raw (arbitration id, data) of the run, if sniffed
-    t_cmd_ns: int = 0                             # host time of the first current command
+    frames: list = field(default_factory=list)  # raw (arbitration id, data) of the run, if sniffed
+    t_cmd_ns: int = 0  # host time of the first current command
 
     def index_at_ns(self, t_ns) -> np.ndarray:
         """Board sample index at host time(s) ``t_ns`` (from the truth's own stamps)."""
-        return np.interp(np.asarray(t_ns, dtype=np.float64), self.truth["t_ns"].astype(np.float64),
-                         self.truth["sample_index"].astype(np.float64))
+        return np.interp(
+            np.asarray(t_ns, dtype=np.float64),
+            self.truth["t_ns"].astype(np.float64),
+            self.truth["sample_index"].astype(np.float64),
+        )
 
     def segment(self, t0_s: float, t1_s: float) -> tuple[int, int]:
         """Sample-index range ``[t_cmd + t0_s, t_cmd + t1_s)``."""
@@ -109,8 +112,9 @@ class RunData:
 
     def truth_at_index(self, index: np.ndarray, name: str) -> np.ndarray:
         """Truth field ``name`` at (fractional) board sample indices, by interpolation."""
-        return np.interp(np.asarray(index, dtype=np.float64), self.truth["sample_index"].astype(np.float64),
-                         self.truth[name])
+        return np.interp(
+            np.asarray(index, dtype=np.float64), self.truth["sample_index"].astype(np.float64), self.truth[name]
+        )
 
     def truth_cycle_mean_at_index(self, index: np.ndarray, name: str, n: int = 20) -> np.ndarray:
         """Truth ``name`` averaged over ``n`` samples (one carrier cycle) centred on each index.
@@ -127,8 +131,9 @@ class RunData:
     def truth_at_ns(self, t_ns: np.ndarray, name: str, shift_s: float = 0.0) -> np.ndarray:
         """Truth field ``name`` at host times ``t_ns - shift_s`` (interpolated)."""
         t0 = self.truth["t_ns"][0]
-        return np.interp((np.asarray(t_ns, dtype=np.int64) - t0) / 1e9 - shift_s,
-                         (self.truth["t_ns"] - t0) / 1e9, self.truth[name])
+        return np.interp(
+            (np.asarray(t_ns, dtype=np.int64) - t0) / 1e9 - shift_s, (self.truth["t_ns"] - t0) / 1e9, self.truth[name]
+        )
 
 
 @dataclass
@@ -153,7 +158,7 @@ class Bench:
     sim_flags: Sequence[str] = ()
     log: Callable[[str], None] = print
     services: dict = field(default_factory=dict)
-    calibration_files: dict = field(default_factory=dict)   # variant name -> path
+    calibration_files: dict = field(default_factory=dict)  # variant name -> path
     runs: int = 0
 
     # ------------------------------------------------------------------ services
@@ -165,9 +170,13 @@ class Bench:
             boards = []
             if v.name in self.calibration_files:
                 boards = [{"serial": SERIAL_BASE + NODE, "calibration_file": str(self.calibration_files[v.name])}]
-            spec = ServiceSpec(name=f"svc-{v.name}", prefix=v.prefix, buses=[self.bus],
-                               estimation={"inductance_method": v.method, "force_estimator": v.estimator},
-                               boards=boards)
+            spec = ServiceSpec(
+                name=f"svc-{v.name}",
+                prefix=v.prefix,
+                buses=[self.bus],
+                estimation={"inductance_method": v.method, "force_estimator": v.estimator},
+                boards=boards,
+            )
             self.services[v.name] = self.rig.start_service(spec)
 
     def stop_services(self) -> None:
@@ -180,8 +189,7 @@ class Bench:
         """The variant whose service the bench sends commands through (any would do)."""
         return self.variants[0]
 
-    def command_current(self, current_a: float, label: str = "", confirm: str = "exact",
-                        confirm_s: float = 1.0) -> int:
+    def command_current(self, current_a: float, label: str = "", confirm: str = "exact", confirm_s: float = 1.0) -> int:
         """Command the DC current through the controller service; confirm it on the truth stream.
 
         A board that is still booting, or one that left the watchdog state, may not act on the
@@ -203,17 +211,19 @@ class Bench:
                 return time.time_ns()
 
             def follows() -> bool:
-                tr = hub.truth_tail(BOARD, t_sent + 20_000_000, 200)
+                tr = hub.truth_tail(BOARD, t_sent + 20_000_000, 200)  # noqa: B023 - polled in this iteration only
                 if tr is None:
                     return False
                 m = float(np.mean(tr))
                 if confirm == "on":
                     return m * np.sign(current_a) > 0.3 * abs(current_a)
                 return abs(m - current_a) < 0.1 * abs(current_a) + 3e-3
+
             if hub.wait(follows, confirm_s, poll_s=0.02):
                 return max(t_sent, hub.truth_last_ns(BOARD))
-        raise RunError(f"{label}: the board does not follow the current command ({current_a * 1e3:.1f} mA; last "
-                       f"reply {reply})")
+        raise RunError(
+            f"{label}: the board does not follow the current command ({current_a * 1e3:.1f} mA; last reply {reply})"
+        )
 
     def _check_alive(self, sim: Proc | None) -> None:
         dead = [n for n, p in self.services.items() if not p.alive()]
@@ -241,18 +251,34 @@ class Bench:
             low = {v: f for v, f in got.items() if f < min_fraction}
             if not low or k == attempts - 1:
                 if low:
-                    self.log(f"  {label}: few estimates received ({', '.join(f'{v} {f:.0%}' for v, f in low.items())})"
-                             f"; kept")
+                    self.log(
+                        f"  {label}: few estimates received ({', '.join(f'{v} {f:.0%}' for v, f in low.items())}); kept"
+                    )
                 return data
-            self.log(f"  {label}: few estimates received ({', '.join(f'{v} {f:.0%}' for v, f in low.items())}); "
-                     f"running it again")
+            self.log(
+                f"  {label}: few estimates received ({', '.join(f'{v} {f:.0%}' for v, f in low.items())}); "
+                f"running it again"
+            )
         raise last if last is not None else RunError(f"{label}: failed")
 
-    def run_once(self, label: str, *, scenario: str | None = None, sets: dict | None = None, current_a: float | None,
-            settle_s: float, dwell_s: float, sim_args: Sequence[str] = (), profile: str | None = None,
-            check_drive: bool = True, schedule: Sequence[tuple[float, float]] = (),
-            on_online: Callable[["Bench"], None] | None = None, sniff: bool = False,
-            run_until_s: float = 0.0, startup_timeout_s: float = 90.0) -> RunData:
+    def run_once(
+        self,
+        label: str,
+        *,
+        scenario: str | None = None,
+        sets: dict | None = None,
+        current_a: float | None,
+        settle_s: float,
+        dwell_s: float,
+        sim_args: Sequence[str] = (),
+        profile: str | None = None,
+        check_drive: bool = True,
+        schedule: Sequence[tuple[float, float]] = (),
+        on_online: Callable[[Bench], None] | None = None,
+        sniff: bool = False,
+        run_until_s: float = 0.0,
+        startup_timeout_s: float = 90.0,
+    ) -> RunData:
         """One simulator run; returns truth and estimates over ``[settle, settle + dwell]``.
 
         ``current_a`` None leaves the drive off (I_dc = 0). ``schedule`` holds further
@@ -273,22 +299,33 @@ class Bench:
                 args += ["--set", f"{k}={v}"]
         t_boot = time.time_ns()
         sniffer = CanSniffer(self.bus) if sniff else None
-        sim = self.rig.start_sim(self.bus, "--watchdog-ms", "0", *args, nodes=(NODE,), serial_base=SERIAL_BASE,
-                                 name=f"sim-{self.runs:03d}")
+        sim = self.rig.start_sim(
+            self.bus, "--watchdog-ms", "0", *args, nodes=(NODE,), serial_base=SERIAL_BASE, name=f"sim-{self.runs:03d}"
+        )
         try:
+
             def online():
                 self._check_alive(sim)
                 # estimates that describe instants after this simulator started: the new board, not
                 # a backlog from the previous one
                 t_last = hub.truth_last_ns(BOARD)
                 if t_last > t_boot and time.time_ns() - t_last > LAG_LIMIT_S * 1e9:
-                    raise RunError(f"{label}: the simulator runs {(time.time_ns() - t_last) / 1e9:.1f} s behind the "
-                                   f"wall clock (machine overloaded)")
-                return all(hub.last_t_ns(v.prefix, BOARD) > t_boot + 100_000_000 and hub.alive(v.prefix, BOARD)
-                           for v in self.variants) and t_last > t_boot
+                    raise RunError(
+                        f"{label}: the simulator runs {(time.time_ns() - t_last) / 1e9:.1f} s behind the "
+                        f"wall clock (machine overloaded)"
+                    )
+                return (
+                    all(
+                        hub.last_t_ns(v.prefix, BOARD) > t_boot + 100_000_000 and hub.alive(v.prefix, BOARD)
+                        for v in self.variants
+                    )
+                    and t_last > t_boot
+                )
+
             if not hub.wait(online, startup_timeout_s):
-                raise RunError(f"{label}: no estimates from every variant within {startup_timeout_s:.0f} s\n"
-                               f"{self.rig.logs()}")
+                raise RunError(
+                    f"{label}: no estimates from every variant within {startup_timeout_s:.0f} s\n{self.rig.logs()}"
+                )
             if on_online is not None:
                 on_online(self)
             t_cmd = time.time_ns()
@@ -297,16 +334,21 @@ class Bench:
                 t_cmd = self.command_current(current_a, label, confirm)
             for t_rel, i_a in schedule:
                 t_due = t_cmd + int(t_rel * 1e9)
-                hub.wait(lambda: (self._check_alive(sim) or True) and hub.truth_last_ns(BOARD) >= t_due,
-                         t_rel + 60.0, poll_s=0.01)
+                hub.wait(
+                    lambda: (self._check_alive(sim) or True) and hub.truth_last_ns(BOARD) >= t_due,  # noqa: B023 - polled now
+                    t_rel + 60.0,
+                    poll_s=0.01,
+                )
                 self.command_current(i_a, label, confirm)
             t_a = t_cmd + int(settle_s * 1e9)
             t_b = t_a + int(dwell_s * 1e9)
             t_end = max(t_b, t_cmd + int(run_until_s * 1e9))  # record beyond the window (e.g. a tail)
             # Wait on the truth stream (board time), not the wall clock: a lagging simulator must
             # still deliver the whole window.
-            if not hub.wait(lambda: (self._check_alive(sim) or True) and hub.truth_last_ns(BOARD) >= t_end + 50_000_000,
-                            (t_end - t_cmd) / 1e9 + 60.0):
+            if not hub.wait(
+                lambda: (self._check_alive(sim) or True) and hub.truth_last_ns(BOARD) >= t_end + 50_000_000,
+                (t_end - t_cmd) / 1e9 + 60.0,
+            ):
                 raise RunError(f"{label}: the simulator did not reach the end of the window")
             # every variant has published past the window (a loaded service may lag behind)
             hub.wait(lambda: all(hub.last_t_ns(v.prefix, BOARD) >= t_end + 20_000_000 for v in self.variants), 8.0)
@@ -321,16 +363,29 @@ class Bench:
             raise RunError(f"{label}: no ground truth received")
         lag = hub.truth_lag_s(BOARD, t_a)
         if lag > LAG_LIMIT_S:
-            raise RunError(f"{label}: the simulator fell {lag:.1f} s behind the wall clock during the window "
-                           f"(machine overloaded)")
+            raise RunError(
+                f"{label}: the simulator fell {lag:.1f} s behind the wall clock during the window (machine overloaded)"
+            )
         idx = np.interp([t_a, t_b], truth["t_ns"].astype(np.float64), truth["sample_index"].astype(np.float64))
         states = {v.name: hub.states(v.prefix, BOARD, t_boot) for v in self.variants}
-        data = RunData(label=label, truth=truth, states=states, window_ns=(t_a, t_b),
-                       window_index=(int(idx[0]), int(idx[1])),
-                       settings={"scenario": scenario, "sets": dict(sets or {}), "current_a": current_a,
-                                 "settle_s": settle_s, "dwell_s": dwell_s, "sim_args": args,
-                                 "schedule": [list(x) for x in schedule]},
-                       frames=frames, t_cmd_ns=t_cmd)
+        data = RunData(
+            label=label,
+            truth=truth,
+            states=states,
+            window_ns=(t_a, t_b),
+            window_index=(int(idx[0]), int(idx[1])),
+            settings={
+                "scenario": scenario,
+                "sets": dict(sets or {}),
+                "current_a": current_a,
+                "settle_s": settle_s,
+                "dwell_s": dwell_s,
+                "sim_args": args,
+                "schedule": [list(x) for x in schedule],
+            },
+            frames=frames,
+            t_cmd_ns=t_cmd,
+        )
         data.settings["sim_lag_max_s"] = lag
         if sniff:
             data.settings["sniffer"] = {"frames": len(frames), "error": sniff_error}
@@ -338,6 +393,8 @@ class Bench:
             tw = data.truth_window()
             i_mean = float(np.mean(tw["current_a"]))
             if abs(i_mean - current_a) > 0.2 * abs(current_a) + 0.005:
-                raise RunError(f"{label}: the drive was lost (mean current {i_mean * 1e3:.1f} mA, "
-                               f"commanded {current_a * 1e3:.1f} mA); board watchdog or fault?")
+                raise RunError(
+                    f"{label}: the drive was lost (mean current {i_mean * 1e3:.1f} mA, "
+                    f"commanded {current_a * 1e3:.1f} mA); board watchdog or fault?"
+                )
         return data

@@ -7,6 +7,7 @@ decode), ``bench/bench_sim.py`` (simulator speed and boards per core), ``bench/b
 needs and a script may lack (git revision, CPU model, the PNG names) and draws a PNG of the key
 figures. A script that is not in the tree (yet) is reported as skipped.
 """
+
 from __future__ import annotations
 
 import json
@@ -45,8 +46,13 @@ def _augment(path: Path, extra: dict) -> dict:
 
 def kernel(out_dir: Path, short: bool, log=print) -> dict:
     out = out_dir / "kernel.json"
-    ok, text = _run("bench_kernel.py", "main", {"duration_s": 1.0 if short else 10.0, "repeat": 1 if short else 3,
-                                                "output": str(out)}, log, 600)
+    ok, text = _run(
+        "bench_kernel.py",
+        "main",
+        {"duration_s": 1.0 if short else 10.0, "repeat": 1 if short else 3, "output": str(out)},
+        log,
+        600,
+    )
     if not ok:
         return {"name": "kernel", "skipped": text}
     doc = json.loads(out.read_text())

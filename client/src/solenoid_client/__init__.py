@@ -14,6 +14,7 @@ Depends on ``solenoid-protocol`` (keys, STATE decoding, its exception tree) and
 ``eclipse-zenoh`` only. The wire contract is ``protocol/PROTOCOL.md``; a program in another
 language reads the same keys with the byte offsets given there.
 """
+
 from solenoid_protocol.payloads import State, StateFlags
 
 from .client import Board, Client, PendingCommand, connect

@@ -12,6 +12,7 @@ Exceptions, bounds and semantics are those of the synchronous API.
             async for state in board.states(timeout_s=1.0):
                 drive.set(0.05 + 2.0 * (0.003 - state.position_m))
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -103,7 +104,7 @@ class AsyncStateStream:
             try:
                 await asyncio.wait_for(self._wake.wait(), remaining)
             except TimeoutError:
-                pass   # loop round: the deadline check above raises StateTimeout
+                pass  # loop round: the deadline check above raises StateTimeout
 
     def __aiter__(self) -> AsyncStateStream:
         return self
@@ -133,10 +134,11 @@ class AsyncDrive:
 
     async def __aenter__(self) -> Drive:
         await asyncio.to_thread(self.drive.__enter__)
-        return self.drive          # Drive.set does not wait for the network: call it directly
+        return self.drive  # Drive.set does not wait for the network: call it directly
 
-    async def __aexit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                        tb: TracebackType | None) -> None:
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         await asyncio.to_thread(self.drive.__exit__, exc_type, exc, tb)
 
 

@@ -12,6 +12,7 @@ Zenoh calls callbacks on its own threads: a STATE or board callback should retur
 1 kHz controller computes and calls :meth:`Drive.set <solenoid_client.drive.Drive.set>` or a
 command with ``reply=False``, which do not wait for the network).
 """
+
 from __future__ import annotations
 
 import logging
@@ -22,6 +23,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Self
 
 import zenoh
+
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.payloads import State
 
@@ -59,8 +61,10 @@ def _first_reply(replies: Any, key: str, timeout_s: float) -> tuple[bool, bytes]
             # Not the service's JSON refusal but Zenoh's own error (a query timeout, for one).
             raise ServiceUnavailable(f"{key}: {body.decode('utf-8', 'replace')}")
         return False, body
-    raise ServiceUnavailable(f"no service answered {key} within {timeout_s:g} s: is solenoid-service running "
-                             f"with this prefix, and reachable from this client?")
+    raise ServiceUnavailable(
+        f"no service answered {key} within {timeout_s:g} s: is solenoid-service running "
+        f"with this prefix, and reachable from this client?"
+    )
 
 
 class Board:
@@ -135,8 +139,9 @@ class Board:
         return parse_info_reply(self.name, ok, payload)
 
     # ------------------------------------------------------------ commands
-    def command(self, verb: str, fields: Mapping[str, Any] | None = None, *, reply: bool = True,
-                timeout_s: float | None = None) -> CommandReply | None:
+    def command(
+        self, verb: str, fields: Mapping[str, Any] | None = None, *, reply: bool = True, timeout_s: float | None = None
+    ) -> CommandReply | None:
         """Send any verb of PROTOCOL.md (``excitation``, ``stream``...) with its JSON fields.
 
         ``reply=True`` (default) waits for the service's verdict and raises on refusal;
@@ -148,8 +153,9 @@ class Board:
         self._session.put(pl.cmd_key(self.name, verb, self.prefix), body)
         return None
 
-    def start_command(self, verb: str, fields: Mapping[str, Any] | None = None,
-                      timeout_s: float | None = None) -> PendingCommand:
+    def start_command(
+        self, verb: str, fields: Mapping[str, Any] | None = None, timeout_s: float | None = None
+    ) -> PendingCommand:
         """Send a command query now; the returned :class:`PendingCommand` waits for its reply."""
         body = command_body(verb, fields)
         key = pl.cmd_key(self.name, verb, self.prefix)
@@ -196,8 +202,10 @@ class Board:
 
     def _offline_message(self) -> str:
         online = ", ".join(self._client.boards) or "none"
-        return (f"board {self.name} is not online: no liveliness token on {pl.alive_key(self.name, self.prefix)} "
-                f"(the service stopped, lost the board, or the link dropped; online now: {online})")
+        return (
+            f"board {self.name} is not online: no liveliness token on {pl.alive_key(self.name, self.prefix)} "
+            f"(the service stopped, lost the board, or the link dropped; online now: {online})"
+        )
 
     def _went_offline(self) -> None:
         self._fanout.offline(self._offline_message())
@@ -231,10 +239,15 @@ class Client:
     Use it as a context manager, or call :meth:`close`.
     """
 
-    def __init__(self, endpoint: str | Sequence[str] | None = None, *,
-                 config: zenoh.Config | str | os.PathLike | None = None, prefix: str = pl.DEFAULT_PREFIX,
-                 session: zenoh.Session | None = None,
-                 query_timeout_s: float = DEFAULT_QUERY_TIMEOUT_S) -> None:
+    def __init__(
+        self,
+        endpoint: str | Sequence[str] | None = None,
+        *,
+        config: zenoh.Config | str | os.PathLike | None = None,
+        prefix: str = pl.DEFAULT_PREFIX,
+        session: zenoh.Session | None = None,
+        query_timeout_s: float = DEFAULT_QUERY_TIMEOUT_S,
+    ) -> None:
         if not prefix or any(c in prefix for c in "*$?#") or prefix.startswith("/") or prefix.endswith("/"):
             raise InvalidArgument(f"prefix: must be a plain key expression such as 'solenoid', got {prefix!r}")
         if not query_timeout_s > 0:
@@ -253,7 +266,7 @@ class Client:
         self.session = session
         self._lock = threading.Lock()
         self._online: set[str] = set()
-        self._heard: set[str] = set()          # boards the liveliness subscriber has spoken about
+        self._heard: set[str] = set()  # boards the liveliness subscriber has spoken about
         self._boards: dict[str, Board] = {}
         self._listeners: list[BoardCallback] = []
         self._changed = threading.Condition(self._lock)
@@ -298,15 +311,20 @@ class Client:
         deadline = time.monotonic() + timeout_s
         with self._changed:
             while True:
-                found = (name if name in self._online else None) if name is not None else \
-                    (min(self._online) if self._online else None)
+                found = (
+                    (name if name in self._online else None)
+                    if name is not None
+                    else (min(self._online) if self._online else None)
+                )
                 if found is not None:
                     break
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     online = ", ".join(sorted(self._online)) or "none"
-                    raise ClientTimeoutError(f"board {name or '(any)'} not online within {timeout_s:g} s on prefix "
-                                             f"{self.prefix!r} (online: {online})")
+                    raise ClientTimeoutError(
+                        f"board {name or '(any)'} not online within {timeout_s:g} s on prefix "
+                        f"{self.prefix!r} (online: {online})"
+                    )
                 self._changed.wait(remaining)
         return self.board(found)
 
@@ -322,6 +340,7 @@ class Client:
             with self._lock:
                 if callback in self._listeners:
                     self._listeners.remove(callback)
+
         return Subscription(remove)
 
     def _is_online(self, name: str) -> bool:
@@ -332,7 +351,7 @@ class Client:
         head, tail = self.prefix + "/", "/alive"
         if not (key.startswith(head) and key.endswith(tail)):
             return None
-        name = key[len(head):-len(tail)]
+        name = key[len(head) : -len(tail)]
         return name if name and "/" not in name else None
 
     def _on_alive(self, sample: zenoh.Sample) -> None:

@@ -6,6 +6,7 @@ Pure set-up, no session: :func:`zenoh_config` returns the ``zenoh.Config`` that
 default (endpoints only) is :func:`solenoid_protocol.zenoh_config.explicit_json5`, the block every
 package shares.
 """
+
 from __future__ import annotations
 
 import json
@@ -19,7 +20,7 @@ from solenoid_protocol.zenoh_config import explicit_json5
 
 from .errors import ClientConfigError
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"   # the service's default listen endpoint
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # the service's default listen endpoint
 
 
 def _endpoints(endpoint: str | Sequence[str]) -> list[str]:
@@ -30,13 +31,15 @@ def _endpoints(endpoint: str | Sequence[str]) -> list[str]:
         # Zenoh's own parser is lenient about some typos (it retries them forever in the background),
         # so the obvious mistakes are caught here, by name.
         if not isinstance(ep, str) or "/" not in ep or any(c.isspace() for c in ep) or ep.startswith("/"):
-            raise ClientConfigError(f"endpoint: {ep!r} is not a Zenoh endpoint '<protocol>/<address>', "
-                                    f"e.g. 'tcp/127.0.0.1:7447'")
+            raise ClientConfigError(
+                f"endpoint: {ep!r} is not a Zenoh endpoint '<protocol>/<address>', e.g. 'tcp/127.0.0.1:7447'"
+            )
     return eps
 
 
-def zenoh_config(endpoint: str | Sequence[str] | None = None,
-                 config: zenoh.Config | str | os.PathLike | None = None) -> zenoh.Config:
+def zenoh_config(
+    endpoint: str | Sequence[str] | None = None, config: zenoh.Config | str | os.PathLike | None = None
+) -> zenoh.Config:
     """The ``zenoh.Config`` for a client session.
 
     Parameters
@@ -76,8 +79,9 @@ def zenoh_config(endpoint: str | Sequence[str] | None = None,
         except zenoh.ZError as err:
             raise ClientConfigError(f"config: {path}: {err}") from err
     else:
-        raise ClientConfigError(f"config: expected a zenoh.Config, JSON5 text or a file path, "
-                                f"got {type(config).__name__}")
+        raise ClientConfigError(
+            f"config: expected a zenoh.Config, JSON5 text or a file path, got {type(config).__name__}"
+        )
     if endpoint is not None:
         _insert(conf, "connect/endpoints", json.dumps(_endpoints(endpoint)))
     return conf

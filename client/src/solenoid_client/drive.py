@@ -10,6 +10,7 @@ setpoint at once with a fire-and-forget put (it does not wait for the network, s
 can call it from a STATE callback). On leaving the block, normally or by an exception, the drive
 is turned ``off``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -50,7 +51,7 @@ class Drive:
         self.verb, self.field = verb, field
         self.period_s = float(period_s)
         self._value = value
-        self._lock = threading.Lock()   # orders setpoint sends: a re-send never overtakes a newer set()
+        self._lock = threading.Lock()  # orders setpoint sends: a re-send never overtakes a newer set()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.reply: CommandReply | None = None
@@ -76,8 +77,10 @@ class Drive:
         keep = self.board.info().config.get("keepalive", {})
         timeout_s = keep.get("controller_timeout_s") if isinstance(keep, dict) else None
         if keep.get("mode") == "controller" and isinstance(timeout_s, (int, float)) and self.period_s > timeout_s / 2:
-            raise InvalidArgument(f"period_s: {self.period_s:g} s is more than half the service's "
-                                  f"keepalive.controller_timeout_s ({timeout_s:g} s); the drive would drop")
+            raise InvalidArgument(
+                f"period_s: {self.period_s:g} s is more than half the service's "
+                f"keepalive.controller_timeout_s ({timeout_s:g} s); the drive would drop"
+            )
 
     def set(self, value: float, *, reply: bool = False) -> CommandReply | None:
         """Hold ``value`` from now on; sent at once (``reply=True``: and wait for the service's verdict)."""
@@ -114,8 +117,9 @@ class Drive:
                     log.debug("off after a failed re-send failed too", exc_info=True)
                 return
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()

@@ -9,6 +9,7 @@ a reply that cannot be decoded raises the protocol package's
 :class:`solenoid_protocol.DecodeError` (or a subclass) instead: bad bytes are the protocol's
 business, wherever they are met.
 """
+
 from __future__ import annotations
 
 __all__ = [
@@ -97,7 +98,9 @@ class StateTimeout(ClientTimeoutError):
     """No STATE arrived from the board within the stream's timeout (the board is still announced)."""
 
     def __init__(self, board: str, timeout_s: float):
-        super().__init__(f"{board}: no STATE within {timeout_s:g} s (its liveliness token is still present: "
-                         f"the service is up but not publishing this board's estimates)")
+        super().__init__(
+            f"{board}: no STATE within {timeout_s:g} s (its liveliness token is still present: "
+            f"the service is up but not publishing this board's estimates)"
+        )
         self.board = board
         self.timeout_s = timeout_s

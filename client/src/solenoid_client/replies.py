@@ -6,6 +6,7 @@ The service answers a command query on ``<prefix>/<board>/cmd/<verb>`` with ``{"
 section 6; the service's ``commands.py`` documents each verb's body). Building a body and reading
 a reply are kept apart from sending, so every rule here is testable without Zenoh.
 """
+
 from __future__ import annotations
 
 import math
@@ -47,7 +48,7 @@ class CommandReply:
 
     board: str
     command: str
-    sent: tuple[str, ...]          # the protocol v1 messages the service sent the board, by name
+    sent: tuple[str, ...]  # the protocol v1 messages the service sent the board, by name
     raw: Mapping[str, Any] = field(repr=False)
 
 
@@ -85,23 +86,24 @@ def parse_command_reply(board: str, verb: str, ok: bool, payload: bytes) -> Comm
     sent = obj.get("sent", [])
     if not isinstance(sent, list) or not all(isinstance(s, str) for s in sent):
         raise DecodeError(f"reply to {board}/cmd/{verb}: 'sent' must be a list of message names, got {sent!r}")
-    return CommandReply(board=str(obj.get("board", board)), command=str(obj.get("command", verb)),
-                        sent=tuple(sent), raw=obj)
+    return CommandReply(
+        board=str(obj.get("board", board)), command=str(obj.get("command", verb)), sent=tuple(sent), raw=obj
+    )
 
 
 @dataclass(frozen=True)
 class BoardInfo:
     """A board as the service knows it: its INFO record, the calibration in use, the service's config."""
 
-    board: str                                  # "sn<serial>"
-    node: int                                   # CAN node id
-    channel: str                                # the service's label for the CAN channel
-    identity: Mapping[str, Any]                 # INFO page 0 (serial_number, rates, excitation...)
-    scaling: Mapping[str, Any]                  # INFO page 1 (ADC scaling and limits)
-    stored_calibration: Mapping[str, Any]       # INFO page 2: what the board stores
-    calibration: Mapping[str, Any] | None       # what the service estimates with (None: no pipeline yet)
-    config: Mapping[str, Any]                   # the service's estimation, limits, stream, keepalive
-    health: Mapping[str, Any]                   # the board's health record at the time of the query
+    board: str  # "sn<serial>"
+    node: int  # CAN node id
+    channel: str  # the service's label for the CAN channel
+    identity: Mapping[str, Any]  # INFO page 0 (serial_number, rates, excitation...)
+    scaling: Mapping[str, Any]  # INFO page 1 (ADC scaling and limits)
+    stored_calibration: Mapping[str, Any]  # INFO page 2: what the board stores
+    calibration: Mapping[str, Any] | None  # what the service estimates with (None: no pipeline yet)
+    config: Mapping[str, Any]  # the service's estimation, limits, stream, keepalive
+    health: Mapping[str, Any]  # the board's health record at the time of the query
     raw: Mapping[str, Any] = field(repr=False)
 
     @property
@@ -130,9 +132,15 @@ def parse_info_reply(board: str, ok: bool, payload: bytes) -> BoardInfo:
     cal = obj.get("calibration")
     if cal is not None and not isinstance(cal, dict):
         raise DecodeError(f"{where}.calibration: expected an object or null, got {type(cal).__name__}")
-    return BoardInfo(board=_take(obj, "board", str, where), node=_take(obj, "node", int, where),
-                     channel=_take(obj, "channel", str, where), identity=identity,
-                     scaling=_take(info, "scaling", dict, where + ".info"),
-                     stored_calibration=_take(info, "calibration", dict, where + ".info"),
-                     calibration=cal, config=_take(obj, "config", dict, where),
-                     health=_take(obj, "health", dict, where), raw=obj)
+    return BoardInfo(
+        board=_take(obj, "board", str, where),
+        node=_take(obj, "node", int, where),
+        channel=_take(obj, "channel", str, where),
+        identity=identity,
+        scaling=_take(info, "scaling", dict, where + ".info"),
+        stored_calibration=_take(info, "calibration", dict, where + ".info"),
+        calibration=cal,
+        config=_take(obj, "config", dict, where),
+        health=_take(obj, "health", dict, where),
+        raw=obj,
+    )

@@ -9,6 +9,7 @@ callback. What cannot be decoded is counted and handed on as the protocol packag
 open stream ends with :class:`~solenoid_client.errors.BoardOffline` after the states it already
 holds.
 """
+
 from __future__ import annotations
 
 import collections
@@ -53,8 +54,9 @@ class StateStream:
     and counted in :attr:`dropped` (a controller wants the newest state, not a backlog).
     """
 
-    def __init__(self, board: str, timeout_s: float | None, maxlen: int,
-                 on_close: Callable[[StateStream], None]) -> None:
+    def __init__(
+        self, board: str, timeout_s: float | None, maxlen: int, on_close: Callable[[StateStream], None]
+    ) -> None:
         if timeout_s is not None and not timeout_s > 0:
             raise InvalidArgument(f"timeout_s: must be positive or None, got {timeout_s}")
         if maxlen < 1:
@@ -85,7 +87,7 @@ class StateStream:
         with self._cond:
             if end is None:
                 self._closed = True
-                self._items.clear()   # closed means no more states, not the backlog first
+                self._items.clear()  # closed means no more states, not the backlog first
             elif self._end is None:
                 self._end = end
             self._cond.notify_all()
@@ -105,7 +107,7 @@ class StateStream:
                 if self._closed:
                     raise StreamClosed(f"{self.board}: STATE stream closed")
                 if self._end is not None:
-                    raise self._end.with_traceback(None)   # raised on every call: do not let tracebacks pile up
+                    raise self._end.with_traceback(None)  # raised on every call: do not let tracebacks pile up
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
                     raise StateTimeout(self.board, t)  # type: ignore[arg-type]
@@ -200,6 +202,7 @@ class StateFanout:
             with self._lock:
                 if entry in self._callbacks:
                     self._callbacks.remove(entry)
+
         return Subscription(remove)
 
     def deliver(self, payload: bytes, key: str) -> None:

@@ -3,9 +3,10 @@
 See ``PROTOCOL.md`` beside this package's sources. The DBC (``data/solenoid_v1.dbc``)
 is the single source of truth for the frame layout; :mod:`.codec` reads it.
 """
-from .codec import *  # noqa: F401,F403
-from .codec import __all__ as _codec_all  # type: ignore[attr-defined]  # noqa: F401
-from .errors import *  # noqa: F401,F403
+
+from .codec import *  # noqa: F403
+from .codec import __all__ as _codec_all  # noqa: F401
+from .errors import *  # noqa: F403
 
 
 def _version() -> str:

@@ -1,4 +1,5 @@
 """``python -m solenoid_protocol``: the same as the ``solenoid-protocol`` command."""
+
 import sys
 
 from .cli import main

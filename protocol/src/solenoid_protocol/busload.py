@@ -31,6 +31,7 @@ bits can hold, so it maximises the nominal-rate part and the total together.
 Neighbours: :mod:`.codec` owns the frames themselves; ``PROTOCOL.md`` carries
 the table :func:`load_table_markdown` renders (a test keeps them equal).
 """
+
 from __future__ import annotations
 
 import math
@@ -38,9 +39,20 @@ from dataclasses import dataclass
 
 from .codec import SAMPLES_PER_FRAME, load_dbc
 
-__all__ = ["FD_PAYLOAD_LENGTHS", "CLASSICAL_PAIRS_PER_FRAME", "STATUS_RATE_HZ", "frame_bits",
-           "frame_time_s", "board_load", "boards_per_bus", "BusConfig", "BUS_CONFIGS",
-           "LoadRow", "load_table", "load_table_markdown"]
+__all__ = [
+    "FD_PAYLOAD_LENGTHS",
+    "CLASSICAL_PAIRS_PER_FRAME",
+    "STATUS_RATE_HZ",
+    "frame_bits",
+    "frame_time_s",
+    "board_load",
+    "boards_per_bus",
+    "BusConfig",
+    "BUS_CONFIGS",
+    "LoadRow",
+    "load_table",
+    "load_table_markdown",
+]
 
 # Data-field sizes a CAN FD DLC can express; classical CAN allows 0..8.
 FD_PAYLOAD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
@@ -55,9 +67,9 @@ INTERMISSION_BITS = 3
 # Bits before the data field, SOF .. DLC (RRS/RTR, IDE, FDF, res, BRS, ESI as the format has them).
 _HEADER_BITS = {  # (fd, extended) -> bits
     (False, False): 19,  # SOF 1, id 11, RTR 1, IDE 1, r0 1, DLC 4
-    (False, True): 39,   # SOF 1, id 11, SRR 1, IDE 1, id-ext 18, RTR 1, r1 1, r0 1, DLC 4
-    (True, False): 22,   # SOF 1, id 11, RRS 1, IDE 1, FDF 1, res 1, BRS 1, ESI 1, DLC 4
-    (True, True): 41,    # SOF 1, id 11, SRR 1, IDE 1, id-ext 18, RRS 1, FDF 1, res 1, BRS 1, ESI 1, DLC 4
+    (False, True): 39,  # SOF 1, id 11, SRR 1, IDE 1, id-ext 18, RTR 1, r1 1, r0 1, DLC 4
+    (True, False): 22,  # SOF 1, id 11, RRS 1, IDE 1, FDF 1, res 1, BRS 1, ESI 1, DLC 4
+    (True, True): 41,  # SOF 1, id 11, SRR 1, IDE 1, id-ext 18, RRS 1, FDF 1, res 1, BRS 1, ESI 1, DLC 4
 }
 # The part of the FD header sent at the nominal rate: SOF .. BRS (the header minus ESI and DLC).
 _FD_ARBITRATION_BITS = {False: 17, True: 36}
@@ -81,8 +93,7 @@ def _fd_crc_field_bits(payload_len: int) -> int:
     return 4 + crc_len + fixed_stuff + 1  # stuff count, CRC, fixed stuff bits, CRC delimiter
 
 
-def frame_bits(payload_len: int, fd: bool = True, brs: bool = True,
-               extended: bool = False) -> tuple[int, int]:
+def frame_bits(payload_len: int, fd: bool = True, brs: bool = True, extended: bool = False) -> tuple[int, int]:
     """Worst-case bits of one data frame on the wire, intermission included.
 
     Parameters
@@ -124,8 +135,14 @@ def frame_bits(payload_len: int, fd: bool = True, brs: bool = True,
     return nominal, total - nominal
 
 
-def frame_time_s(payload_len: int, nominal_bitrate: float, data_bitrate: float,
-                 fd: bool = True, brs: bool = True, extended: bool = False) -> float:
+def frame_time_s(
+    payload_len: int,
+    nominal_bitrate: float,
+    data_bitrate: float,
+    fd: bool = True,
+    brs: bool = True,
+    extended: bool = False,
+) -> float:
     """Worst-case bus time of one frame in seconds (intermission included).
 
     ``nominal_bitrate`` and ``data_bitrate`` are in bit/s; ``data_bitrate`` only
@@ -150,8 +167,7 @@ def _samples_length() -> int:
     return load_dbc().get_message_by_name("SAMPLES").length
 
 
-def board_load(stream_rate_sps: float, nominal_bitrate: float, data_bitrate: float,
-               fd: bool = True) -> float:
+def board_load(stream_rate_sps: float, nominal_bitrate: float, data_bitrate: float, fd: bool = True) -> float:
     """Bus load (fraction of bus time, worst-case stuffing) of one streaming board.
 
     The board sends SAMPLES (64 bytes, :data:`~.codec.SAMPLES_PER_FRAME` pairs) at
@@ -165,8 +181,7 @@ def board_load(stream_rate_sps: float, nominal_bitrate: float, data_bitrate: flo
         raise ValueError(f"stream_rate_sps must be >= 0, got {stream_rate_sps!r}")
     _check_rates(nominal_bitrate, data_bitrate)
     if fd:
-        samples_s = stream_rate_sps / SAMPLES_PER_FRAME * frame_time_s(
-            _samples_length(), nominal_bitrate, data_bitrate)
+        samples_s = stream_rate_sps / SAMPLES_PER_FRAME * frame_time_s(_samples_length(), nominal_bitrate, data_bitrate)
         status_s = STATUS_RATE_HZ * frame_time_s(_status_length(), nominal_bitrate, data_bitrate)
     else:
         t8 = frame_time_s(CLASSICAL_MAX_PAYLOAD, nominal_bitrate, nominal_bitrate, fd=False)
@@ -175,8 +190,9 @@ def board_load(stream_rate_sps: float, nominal_bitrate: float, data_bitrate: flo
     return samples_s + status_s
 
 
-def boards_per_bus(stream_rate_sps: float, nominal_bitrate: float, data_bitrate: float,
-                   fd: bool = True, max_load: float = 0.70) -> int:
+def boards_per_bus(
+    stream_rate_sps: float, nominal_bitrate: float, data_bitrate: float, fd: bool = True, max_load: float = 0.70
+) -> int:
     """How many boards streaming at ``stream_rate_sps`` fit on one bus at <= ``max_load``."""
     if not 0 < max_load <= 1:
         raise ValueError(f"max_load must be in (0, 1], got {max_load!r}")
@@ -221,10 +237,15 @@ def load_table(stream_rate_sps: float = 20_000, max_load: float = 0.70) -> list[
         else:
             t = frame_time_s(CLASSICAL_MAX_PAYLOAD, cfg.nominal_bitrate, cfg.nominal_bitrate, fd=False)
             fps = stream_rate_sps / CLASSICAL_PAIRS_PER_FRAME
-        rows.append(LoadRow(cfg, t * 1e6, fps,
-                            board_load(stream_rate_sps, cfg.nominal_bitrate, cfg.data_bitrate, fd=cfg.fd),
-                            boards_per_bus(stream_rate_sps, cfg.nominal_bitrate, cfg.data_bitrate,
-                                           fd=cfg.fd, max_load=max_load)))
+        rows.append(
+            LoadRow(
+                cfg,
+                t * 1e6,
+                fps,
+                board_load(stream_rate_sps, cfg.nominal_bitrate, cfg.data_bitrate, fd=cfg.fd),
+                boards_per_bus(stream_rate_sps, cfg.nominal_bitrate, cfg.data_bitrate, fd=cfg.fd, max_load=max_load),
+            )
+        )
     return rows
 
 

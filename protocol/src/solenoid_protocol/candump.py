@@ -24,6 +24,7 @@ Identifiers of 3 hex digits are 11-bit, of 8 digits 29-bit. The flags nibble of 
 log format's FD frames holds BRS (0x1) and ESI (0x2). Nothing here knows the
 protocol's messages; :func:`solenoid_protocol.codec.decode` does that.
 """
+
 from __future__ import annotations
 
 import re
@@ -41,11 +42,13 @@ _TS = r"\((?P<ts>[^)]*)\)"
 _LOG = re.compile(
     rf"^\s*(?:{_TS}\s+)?(?:(?P<iface>\S+)\s+)?"
     r"(?P<id>[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(?:(?P<fd>#)(?P<flags>[0-9A-Fa-f]))?"
-    r"(?P<data>(?:[0-9A-Fa-f]{2}|\.)*|[Rr][0-9A-Fa-f]?)(?:\s+[RT])?\s*$")
+    r"(?P<data>(?:[0-9A-Fa-f]{2}|\.)*|[Rr][0-9A-Fa-f]?)(?:\s+[RT])?\s*$"
+)
 _DEFAULT = re.compile(
     rf"^\s*(?:{_TS}\s+)?(?P<iface>\S+)\s+(?:(?P<dir>TX|RX)\s+(?P<brs>[B-])\s+(?P<esi>[E-])\s+)?"
     r"(?P<id>[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})\s+\[(?P<len>\d{1,2})\]"
-    r"(?P<rest>.*)$")
+    r"(?P<rest>.*)$"
+)
 _HEX_BYTES = re.compile(r"^((?:\s+[0-9A-Fa-f]{2})*)(?:\s+(?:'.*'|ERRORFRAME.*))?\s*$")
 
 
@@ -101,9 +104,17 @@ def _from_log(m: re.Match) -> CandumpFrame:
     if fd and len(data) > 64 or not fd and len(data) > 8:
         raise CandumpFormatError(f"{len(data)} data bytes do not fit a {'CAN FD' if fd else 'classical'} frame")
     flags = int(m["flags"], 16) if fd else 0
-    return CandumpFrame(arbitration_id=arb_id, data=data, is_fd=fd, is_extended_id=extended,
-                        bitrate_switch=bool(flags & CANFD_BRS) if fd else False, is_remote_frame=remote,
-                        is_error_frame=error, channel=m["iface"], timestamp=m["ts"])
+    return CandumpFrame(
+        arbitration_id=arb_id,
+        data=data,
+        is_fd=fd,
+        is_extended_id=extended,
+        bitrate_switch=bool(flags & CANFD_BRS) if fd else False,
+        is_remote_frame=remote,
+        is_error_frame=error,
+        channel=m["iface"],
+        timestamp=m["ts"],
+    )
 
 
 def _from_default(m: re.Match, text: str) -> CandumpFrame:
@@ -113,8 +124,15 @@ def _from_default(m: re.Match, text: str) -> CandumpFrame:
     # candump prints a classical frame's length as [%d] and a CAN FD frame's as [%02d].
     fd = len(length_text) == 2
     if rest.strip() == "remote request":
-        return CandumpFrame(arbitration_id=arb_id, data=b"", is_fd=False, is_extended_id=extended,
-                            is_remote_frame=True, channel=m["iface"], timestamp=m["ts"])
+        return CandumpFrame(
+            arbitration_id=arb_id,
+            data=b"",
+            is_fd=False,
+            is_extended_id=extended,
+            is_remote_frame=True,
+            channel=m["iface"],
+            timestamp=m["ts"],
+        )
     hexes = _HEX_BYTES.match(rest)
     if hexes is None:
         raise CandumpFormatError(f"unreadable data bytes after [{length_text}]: {text.strip()!r}")
@@ -124,5 +142,13 @@ def _from_default(m: re.Match, text: str) -> CandumpFrame:
     if fd and length > 64 or not fd and length > 8:
         raise CandumpFormatError(f"{length} data bytes do not fit a {'CAN FD' if fd else 'classical'} frame")
     brs = None if m["brs"] is None else m["brs"] == "B"
-    return CandumpFrame(arbitration_id=arb_id, data=data, is_fd=fd, is_extended_id=extended, bitrate_switch=brs,
-                        is_error_frame=error, channel=m["iface"], timestamp=m["ts"])
+    return CandumpFrame(
+        arbitration_id=arb_id,
+        data=data,
+        is_fd=fd,
+        is_extended_id=extended,
+        bitrate_switch=brs,
+        is_error_frame=error,
+        channel=m["iface"],
+        timestamp=m["ts"],
+    )

@@ -12,13 +12,15 @@ reason, an undecodable frame with status 1. Reading stdin, a line that cannot be
 decoded is reported on stderr (with its line number) and the rest are still decoded;
 the exit status is then 1.
 """
+
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
 import sys
-from typing import NoReturn, Sequence
+from collections.abc import Iterable, Sequence
+from typing import NoReturn
 
 import numpy as np
 
@@ -97,8 +99,12 @@ def _print_text(node: int, msg: codec.Message, prefix: str = "") -> None:
 
 def _json_object(node: int, msg: codec.Message) -> dict:
     page = getattr(msg, "PAGE", None)
-    return {"message": msg.DBC_NAME, "page": None if page is None else int(page), "node_id": node,
-            "fields": _message_dict(msg)}
+    return {
+        "message": msg.DBC_NAME,
+        "page": None if page is None else int(page),
+        "node_id": node,
+        "fields": _message_dict(msg),
+    }
 
 
 def cmd_decode(args: argparse.Namespace) -> int:
@@ -138,7 +144,7 @@ def _decode_line(line: str) -> tuple[CandumpFrame, int, codec.Message] | None:
     return frame, node, msg
 
 
-def _decode_stream(stream, as_json: bool) -> int:
+def _decode_stream(stream: Iterable[str], as_json: bool) -> int:
     """Decode candump lines until end of input; every bad line is reported and skipped."""
     bad = 0
     try:
@@ -183,23 +189,40 @@ def cmd_dbc_path(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Helpers for the solenoid CAN FD protocol v1.")
-    parser.add_argument("--version", action="version",
-                        version=f"{PROG} {__version__} (protocol v{codec.PROTOCOL_VERSION})")
+    parser.add_argument(
+        "--version", action="version", version=f"{PROG} {__version__} (protocol v{codec.PROTOCOL_VERSION})"
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("dbc-path", help="print the path of the shipped DBC")
-    p.add_argument("--all-nodes", action="store_true",
-                   help="the derived DBC with each message at every node's identifier (MESSAGE_N<node>), "
-                        "for tools that match identifiers exactly: cantools decode, cantools monitor")
+    p.add_argument(
+        "--all-nodes",
+        action="store_true",
+        help="the derived DBC with each message at every node's identifier (MESSAGE_N<node>), "
+        "for tools that match identifiers exactly: cantools decode, cantools monitor",
+    )
     p.set_defaults(func=cmd_dbc_path)
     p = sub.add_parser("busload", help="print the worst-case bus-load table")
-    p.add_argument("--stream-rate", type=_positive, default=20_000.0, metavar="SPS",
-                   help="stream rate in sample pairs per second (default 20000)")
-    p.add_argument("--max-load", type=_fraction, default=0.70, metavar="FRACTION",
-                   help="bus load allowed when counting boards (default 0.70)")
+    p.add_argument(
+        "--stream-rate",
+        type=_positive,
+        default=20_000.0,
+        metavar="SPS",
+        help="stream rate in sample pairs per second (default 20000)",
+    )
+    p.add_argument(
+        "--max-load",
+        type=_fraction,
+        default=0.70,
+        metavar="FRACTION",
+        help="bus load allowed when counting boards (default 0.70)",
+    )
     p.set_defaults(func=cmd_busload)
-    p = sub.add_parser("decode", help="decode one frame, or candump lines from stdin",
-                       description="Decode one frame given as ID HEX, or, without them, the candump lines on "
-                                   "stdin (candump -L / -l log format or candump's default format).")
+    p = sub.add_parser(
+        "decode",
+        help="decode one frame, or candump lines from stdin",
+        description="Decode one frame given as ID HEX, or, without them, the candump lines on "
+        "stdin (candump -L / -l log format or candump's default format).",
+    )
     p.add_argument("arbitration_id", type=_hex_int, metavar="ID", nargs="?", help="arbitration id in hex, e.g. 403")
     p.add_argument("payload", type=_hex_bytes, metavar="HEX", nargs="?", help="payload bytes in hex")
     p.add_argument("--json", action="store_true", help="print one JSON object (per frame)")

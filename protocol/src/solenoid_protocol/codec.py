@@ -15,19 +15,22 @@ Arbitration identifiers are ``base + node_id`` with ``node_id`` in 0..31; the
 base (a message type in the upper 6 bits) sets CAN priority: FAULT < commands <
 SAMPLES < STATUS < INFO (lower wins).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import enum
 import math
 import numbers
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
-from typing import ClassVar, Iterable, Union
+from typing import ClassVar, cast
 
 import cantools
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .errors import (
     DecodeError,
@@ -38,7 +41,56 @@ from .errors import (
     UnsupportedVersionError,
 )
 
-__all__ = ['PROTOCOL_VERSION', 'SUPPORTED_VERSIONS', 'NODE_COUNT', 'load_dbc', 'dbc_path', 'all_nodes_dbc_path', 'MessageType', 'BoardState', 'DriveMode', 'FaultCode', 'fault_names', 'RejectCode', 'InfoPage', 'INFO_ALL_PAGES', 'CAL_MODEL_QUADRATIC', 'make_arbitration_id', 'split_arbitration_id', 'Fault', 'SetDrive', 'SetExcitation', 'StreamControl', 'SetWatchdog', 'KeepAlive', 'ClearFaults', 'RequestInfo', 'Status', 'InfoIdentity', 'InfoScaling', 'InfoCalibration', 'InfoPageMsg', 'SamplesFrame', 'Message', 'COMMAND_TYPES', 'encode_message', 'encode', 'decode', 'samples_layout', 'SAMPLES_PER_FRAME', 'SAMPLES_INDEX_MODULO', 'ADC_CODE_MAX', 'SamplesBatch', 'decode_samples_batch', 'decode_samples', 'encode_samples_batch', 'encode_samples', 'BoardInfo', 'InfoAssembler', 'codes_to_si']
+__all__ = [
+    "PROTOCOL_VERSION",
+    "SUPPORTED_VERSIONS",
+    "NODE_COUNT",
+    "load_dbc",
+    "dbc_path",
+    "all_nodes_dbc_path",
+    "MessageType",
+    "BoardState",
+    "DriveMode",
+    "FaultCode",
+    "fault_names",
+    "RejectCode",
+    "InfoPage",
+    "INFO_ALL_PAGES",
+    "CAL_MODEL_QUADRATIC",
+    "make_arbitration_id",
+    "split_arbitration_id",
+    "Fault",
+    "SetDrive",
+    "SetExcitation",
+    "StreamControl",
+    "SetWatchdog",
+    "KeepAlive",
+    "ClearFaults",
+    "RequestInfo",
+    "Status",
+    "InfoIdentity",
+    "InfoScaling",
+    "InfoCalibration",
+    "InfoPageMsg",
+    "SamplesFrame",
+    "Message",
+    "COMMAND_TYPES",
+    "encode_message",
+    "encode",
+    "decode",
+    "samples_layout",
+    "SAMPLES_PER_FRAME",
+    "SAMPLES_INDEX_MODULO",
+    "ADC_CODE_MAX",
+    "SamplesBatch",
+    "decode_samples_batch",
+    "decode_samples",
+    "encode_samples_batch",
+    "encode_samples",
+    "BoardInfo",
+    "InfoAssembler",
+    "codes_to_si",
+]
 
 PROTOCOL_VERSION = 1
 SUPPORTED_VERSIONS = (1,)
@@ -50,7 +102,8 @@ NODE_MASK = 0x1F
 def load_dbc() -> cantools.database.can.Database:
     """The protocol v1 database (parsed once)."""
     with resources.as_file(resources.files(__package__) / "data" / "solenoid_v1.dbc") as path:
-        return cantools.database.load_file(str(path), strict=True)
+        # load_file returns a CAN or a diagnostics database by file type; a .dbc is always CAN.
+        return cast(cantools.database.can.Database, cantools.database.load_file(str(path), strict=True))
 
 
 def dbc_path() -> str:
@@ -303,7 +356,7 @@ class InfoCalibration(_Msg):
     cal_frequency_hz: float
 
 
-InfoPageMsg = Union[InfoIdentity, InfoScaling, InfoCalibration]
+InfoPageMsg = InfoIdentity | InfoScaling | InfoCalibration
 _INFO_PAGES: dict[int, type] = {c.PAGE: c for c in (InfoIdentity, InfoScaling, InfoCalibration)}
 
 
@@ -328,23 +381,34 @@ class SamplesFrame(_Msg):
         )
 
 
-Message = Union[Fault, SetDrive, SetExcitation, StreamControl, SetWatchdog, KeepAlive,
-                ClearFaults, RequestInfo, Status, InfoIdentity, InfoScaling, InfoCalibration,
-                SamplesFrame]
+Message = (
+    Fault
+    | SetDrive
+    | SetExcitation
+    | StreamControl
+    | SetWatchdog
+    | KeepAlive
+    | ClearFaults
+    | RequestInfo
+    | Status
+    | InfoIdentity
+    | InfoScaling
+    | InfoCalibration
+    | SamplesFrame
+)
 _BY_TYPE: dict[MessageType, type] = {
     c.TYPE: c
-    for c in (Fault, SetDrive, SetExcitation, StreamControl, SetWatchdog, KeepAlive,
-              ClearFaults, RequestInfo, Status)
+    for c in (Fault, SetDrive, SetExcitation, StreamControl, SetWatchdog, KeepAlive, ClearFaults, RequestInfo, Status)
 }
 COMMAND_TYPES = (SetDrive, SetExcitation, StreamControl, SetWatchdog, KeepAlive, ClearFaults, RequestInfo)
 
 
 # --------------------------------------------------------------------------- generic (cantools)
-def _dbc_message(name: str):
+def _dbc_message(name: str) -> cantools.database.can.Message:
     return load_dbc().get_message_by_name(name)
 
 
-def _check_encode_range(msg_name: str, values: dict, signals) -> dict:
+def _check_encode_range(msg_name: str, values: dict, signals: Iterable[cantools.database.can.Signal]) -> dict:
     """Range-check ``values`` and return them as plain Python numbers for cantools.
 
     cantools takes anything without a ``.value`` attribute for a number only if it
@@ -370,8 +434,12 @@ def _check_encode_range(msg_name: str, values: dict, signals) -> dict:
             raise EncodeRangeError(msg_name, sig.name, value, "maximum", sig.maximum)
         if not sig.is_float and sig.scale == 1 and sig.offset == 0 and fval != int(fval):
             raise EncodeRangeError(msg_name, sig.name, value, "integer", int(fval))
-        if (not sig.is_float and float(sig.scale).is_integer() and sig.scale > 1
-                and (fval - sig.offset) % sig.scale != 0):
+        if (
+            not sig.is_float
+            and float(sig.scale).is_integer()
+            and sig.scale > 1
+            and (fval - sig.offset) % sig.scale != 0
+        ):
             # e.g. STATUS.stream_rate_sps (10 S/s steps): an integer quantity must not be
             # silently rounded to a different integer.
             raise EncodeRangeError(msg_name, sig.name, value, "multiple", sig.scale)
@@ -388,9 +456,10 @@ def encode_message(msg: Message) -> bytes:
         return encode_samples(msg.seq, msg.sample_index, msg.v_codes, msg.i_codes)
     dbc_msg = _dbc_message(msg.DBC_NAME)
     values = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
-    if dbc_msg.is_multiplexed():
-        values["info_page"] = int(msg.PAGE)
-        signals = [s for s in dbc_msg.signals if s.multiplexer_ids in (None, [int(msg.PAGE)])]
+    if dbc_msg.is_multiplexed():  # only the INFO pages are, and each has a PAGE
+        page = int(getattr(msg, "PAGE", -1))
+        values["info_page"] = page
+        signals = [s for s in dbc_msg.signals if s.multiplexer_ids in (None, [page])]
     else:
         signals = dbc_msg.signals
     values = _check_encode_range(msg.DBC_NAME, values, signals)
@@ -405,7 +474,7 @@ def encode(msg: Message, node_id: int) -> tuple[int, bytes]:
     return make_arbitration_id(msg.TYPE, node_id), encode_message(msg)
 
 
-def _check_decode_range(msg_name: str, values: dict, signals) -> None:
+def _check_decode_range(msg_name: str, values: dict, signals: Iterable[cantools.database.can.Signal]) -> None:
     for sig in signals:
         if sig.name not in values:
             continue
@@ -428,7 +497,8 @@ def decode(arbitration_id: int, data: bytes | bytearray | memoryview) -> tuple[i
     if len(data) != dbc_msg.length:
         raise FrameLengthError(name, dbc_msg.length, len(data))
     try:
-        values = dbc_msg.decode(bytes(data), decode_choices=False, scaling=True)
+        # Not a container message, so a dict; decode_choices=False keeps every value a number.
+        values = cast("dict[str, float]", dbc_msg.decode(bytes(data), decode_choices=False, scaling=True))
     except (cantools.database.errors.DecodeError, KeyError, ValueError) as err:
         raise DecodeError(f"{name}: {err}") from err
     if mtype is MessageType.INFO:
@@ -522,8 +592,7 @@ def decode_samples_batch(data: np.ndarray | bytes | Iterable[bytes]) -> SamplesB
         if arr.dtype != np.uint8 and arr.size:
             # Casting would wrap e.g. 300 to 44 silently: refuse anything that is not a byte.
             if (not np.issubdtype(arr.dtype, np.integer)) or arr.min() < 0 or arr.max() > 255:
-                raise DecodeError("SAMPLES: payload array must hold integer byte values 0..255, "
-                                  f"got dtype {arr.dtype}")
+                raise DecodeError(f"SAMPLES: payload array must hold integer byte values 0..255, got dtype {arr.dtype}")
     else:
         rows = list(data)
         for r in rows:
@@ -534,9 +603,9 @@ def decode_samples_batch(data: np.ndarray | bytes | Iterable[bytes]) -> SamplesB
         raise FrameLengthError("SAMPLES", lay.length, arr.shape[-1] if arr.ndim else 0)
     arr = arr.astype(np.uint8, copy=False)
     seq = arr[:, lay.seq_byte].copy()
-    ib = arr[:, lay.index_byte:lay.index_byte + 3].astype(np.uint32)
+    ib = arr[:, lay.index_byte : lay.index_byte + 3].astype(np.uint32)
     index = ib[:, 0] | (ib[:, 1] << 8) | (ib[:, 2] << 16)
-    p = arr[:, lay.first_pair_byte:].reshape(arr.shape[0], lay.n_pairs, 3).astype(np.uint16)
+    p = arr[:, lay.first_pair_byte :].reshape(arr.shape[0], lay.n_pairs, 3).astype(np.uint16)
     v = p[:, :, 0] | ((p[:, :, 1] & 0x0F) << 8)
     i = (p[:, :, 1] >> 4) | (p[:, :, 2] << 4)
     return SamplesBatch(seq, index, v, i)
@@ -567,7 +636,7 @@ def decode_samples(data: bytes | bytearray | memoryview) -> SamplesFrame:
     return SamplesFrame(data[lay.seq_byte], index, v, i)
 
 
-def encode_samples_batch(seq, sample_index, v_codes, i_codes) -> np.ndarray:
+def encode_samples_batch(seq: ArrayLike, sample_index: ArrayLike, v_codes: ArrayLike, i_codes: ArrayLike) -> np.ndarray:
     """Encode ``n`` frames; returns an ``(n, 64)`` uint8 array. Strict range checks."""
     lay = samples_layout()
     v = np.asarray(v_codes)
@@ -579,8 +648,12 @@ def encode_samples_batch(seq, sample_index, v_codes, i_codes) -> np.ndarray:
     n = v.shape[0]
     if v.shape != (n, lay.n_pairs) or i.shape != (n, lay.n_pairs) or seq_a.shape != (n,) or idx_a.shape != (n,):
         raise EncodeRangeError("SAMPLES", "shape", (v.shape, i.shape), "shape", lay.n_pairs)
-    for name, a, hi in (("seq", seq_a, 255), ("sample_index", idx_a, SAMPLES_INDEX_MODULO - 1),
-                        ("v_codes", v, ADC_CODE_MAX), ("i_codes", i, ADC_CODE_MAX)):
+    for name, a, hi in (
+        ("seq", seq_a, 255),
+        ("sample_index", idx_a, SAMPLES_INDEX_MODULO - 1),
+        ("v_codes", v, ADC_CODE_MAX),
+        ("i_codes", i, ADC_CODE_MAX),
+    ):
         if a.size and (not np.issubdtype(a.dtype, np.integer)):
             bad = ~np.isfinite(a) | (a != np.round(a))
             if np.any(bad):  # name the first offending value, not just the first value
@@ -597,16 +670,16 @@ def encode_samples_batch(seq, sample_index, v_codes, i_codes) -> np.ndarray:
     out[:, lay.index_byte + 2] = (idx_u >> 16) & 0xFF
     vu = v.astype(np.uint16)
     iu = i.astype(np.uint16)
-    p = out[:, lay.first_pair_byte:].reshape(n, lay.n_pairs, 3)
+    p = out[:, lay.first_pair_byte :].reshape(n, lay.n_pairs, 3)
     p[:, :, 0] = vu & 0xFF
     p[:, :, 1] = ((vu >> 8) & 0x0F) | ((iu & 0x0F) << 4)
     p[:, :, 2] = iu >> 4
     return out
 
 
-def encode_samples(seq: int, sample_index: int, v_codes, i_codes) -> bytes:
+def encode_samples(seq: int, sample_index: int, v_codes: ArrayLike, i_codes: ArrayLike) -> bytes:
     """Payload of one SAMPLES frame."""
-    return encode_samples_batch(seq, sample_index, v_codes, i_codes)[0].tobytes()
+    return bytes(encode_samples_batch(seq, sample_index, v_codes, i_codes)[0].tobytes())
 
 
 # --------------------------------------------------------------------------- INFO assembly
@@ -640,13 +713,18 @@ class InfoAssembler:
         ident = self._pages.get(InfoPage.IDENTITY)
         if ident is None or any(p not in self._pages for p in _INFO_PAGES):
             return None
-        return BoardInfo(ident, self._pages[InfoPage.SCALING], self._pages[InfoPage.CALIBRATION])
+        # _INFO_PAGES maps each page number to its class, so the casts restate what add() stored.
+        return BoardInfo(
+            cast(InfoIdentity, ident),
+            cast(InfoScaling, self._pages[InfoPage.SCALING]),
+            cast(InfoCalibration, self._pages[InfoPage.CALIBRATION]),
+        )
 
     def reset(self) -> None:
         self._pages.clear()
 
 
-def codes_to_si(v_codes, i_codes, scaling: InfoScaling) -> tuple[np.ndarray, np.ndarray]:
+def codes_to_si(v_codes: ArrayLike, i_codes: ArrayLike, scaling: InfoScaling) -> tuple[np.ndarray, np.ndarray]:
     """ADC codes -> (voltage_v, current_a) with the board's INFO scaling."""
     v = (np.asarray(v_codes, dtype=np.float64) - scaling.voltage_offset_lsb) * scaling.voltage_scale_v_per_lsb
     i = (np.asarray(i_codes, dtype=np.float64) - scaling.current_offset_lsb) * scaling.current_scale_a_per_lsb

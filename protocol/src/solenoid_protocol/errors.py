@@ -6,9 +6,20 @@ allow raises :class:`EncodeRangeError`, naming the message, the field, the bound
 and the value. Stdlib mixins (``ValueError``, ``KeyError``) let callers catch
 these the ordinary way too.
 """
+
 from __future__ import annotations
 
-__all__ = ["ProtocolError", "DecodeError", "FrameLengthError", "UnknownFrameError", "UnsupportedVersionError", "FieldRangeError", "CandumpFormatError", "EncodeError", "EncodeRangeError"]
+__all__ = [
+    "ProtocolError",
+    "DecodeError",
+    "FrameLengthError",
+    "UnknownFrameError",
+    "UnsupportedVersionError",
+    "FieldRangeError",
+    "CandumpFormatError",
+    "EncodeError",
+    "EncodeRangeError",
+]
 
 
 class ProtocolError(Exception):
@@ -37,7 +48,7 @@ class UnknownFrameError(DecodeError, KeyError):
         self.arbitration_id = arbitration_id
 
     def __str__(self) -> str:  # KeyError would otherwise quote the message
-        return self.args[0]
+        return str(self.args[0])
 
 
 class UnsupportedVersionError(DecodeError):
@@ -72,7 +83,7 @@ class EncodeError(ProtocolError, ValueError):
 class EncodeRangeError(EncodeError):
     """A value to be encoded lies outside its field's range (or is not finite)."""
 
-    def __init__(self, message: str, field: str, value: float, bound: str, limit: float):
+    def __init__(self, message: str, field: str, value: object, bound: str, limit: float):
         super().__init__(f"{message}.{field} = {value!r} violates {bound} bound {limit}")
         self.message_name = message
         self.field = field

@@ -22,6 +22,7 @@ version so a consumer in any language can check it before reading further.
 Their Zenoh encoding is ``application/octet-stream`` with schema
 ``solenoid/state/v1`` (resp. ``solenoid/truth/v1``).
 """
+
 from __future__ import annotations
 
 import enum
@@ -92,24 +93,34 @@ class StateFlags(enum.IntFlag):
     """Quality flags of an estimate. ``VALID`` is set only when no other invalidating flag is."""
 
     VALID = 1 << 0
-    OUT_OF_RANGE = 1 << 1      # inductance/position outside the calibrated range
-    ADC_SATURATED = 1 << 2     # a sample in the window hit the ADC rails
-    AFTER_GAP = 1 << 3         # window touches lost samples; filters re-converging
-    STALE = 1 << 4             # board heartbeat/stream overdue
-    IDC_TOO_SMALL = 1 << 5     # method (a) needs |I_dc| above a threshold
-    BOARD_FAULT = 1 << 6       # board reports an active fault
-    WARMUP = 1 << 7            # estimator not yet converged after start/reset
-    PREDICTED = 1 << 8         # observer output extrapolated to the newest sample
-    DRIVE_WATCHDOG = 1 << 9    # board watchdog expired: DC drive forced to zero; sensing unaffected
-    NO_ESTIMATE = 1 << 10      # a number of the estimate is not finite (with the specific reason if known)
-    CAL_UNUSABLE = 1 << 11     # the board's calibration cannot be used: position, velocity, forces NaN
-    LOW_CARRIER = 1 << 12      # carrier current too small or too noisy for the position bound
-    ID_CONFLICT = 1 << 13      # two boards answer on this node id: which one the samples are from is unknown
+    OUT_OF_RANGE = 1 << 1  # inductance/position outside the calibrated range
+    ADC_SATURATED = 1 << 2  # a sample in the window hit the ADC rails
+    AFTER_GAP = 1 << 3  # window touches lost samples; filters re-converging
+    STALE = 1 << 4  # board heartbeat/stream overdue
+    IDC_TOO_SMALL = 1 << 5  # method (a) needs |I_dc| above a threshold
+    BOARD_FAULT = 1 << 6  # board reports an active fault
+    WARMUP = 1 << 7  # estimator not yet converged after start/reset
+    PREDICTED = 1 << 8  # observer output extrapolated to the newest sample
+    DRIVE_WATCHDOG = 1 << 9  # board watchdog expired: DC drive forced to zero; sensing unaffected
+    NO_ESTIMATE = 1 << 10  # a number of the estimate is not finite (with the specific reason if known)
+    CAL_UNUSABLE = 1 << 11  # the board's calibration cannot be used: position, velocity, forces NaN
+    LOW_CARRIER = 1 << 12  # carrier current too small or too noisy for the position bound
+    ID_CONFLICT = 1 << 13  # two boards answer on this node id: which one the samples are from is unknown
 
 
-INVALIDATING = (StateFlags.OUT_OF_RANGE | StateFlags.ADC_SATURATED | StateFlags.AFTER_GAP
-                | StateFlags.STALE | StateFlags.IDC_TOO_SMALL | StateFlags.BOARD_FAULT | StateFlags.WARMUP
-                | StateFlags.NO_ESTIMATE | StateFlags.CAL_UNUSABLE | StateFlags.LOW_CARRIER | StateFlags.ID_CONFLICT)
+INVALIDATING = (
+    StateFlags.OUT_OF_RANGE
+    | StateFlags.ADC_SATURATED
+    | StateFlags.AFTER_GAP
+    | StateFlags.STALE
+    | StateFlags.IDC_TOO_SMALL
+    | StateFlags.BOARD_FAULT
+    | StateFlags.WARMUP
+    | StateFlags.NO_ESTIMATE
+    | StateFlags.CAL_UNUSABLE
+    | StateFlags.LOW_CARRIER
+    | StateFlags.ID_CONFLICT
+)
 
 
 # ---------------------------------------------------------------- STATE v1 (64 bytes)
@@ -133,12 +144,26 @@ INVALIDATING = (StateFlags.OUT_OF_RANGE | StateFlags.ADC_SATURATED | StateFlags.
 STATE_VERSION = 1
 _STATE = struct.Struct("<BBHIqQ9fI")
 STATE_SIZE = _STATE.size
-STATE_DTYPE = np.dtype([
-    ("version", "u1"), ("reserved", "u1"), ("flags", "<u2"), ("seq", "<u4"), ("t_ns", "<i8"),
-    ("sample_index", "<u8"), ("position_m", "<f4"), ("velocity_m_s", "<f4"), ("force_ext_n", "<f4"),
-    ("force_mag_n", "<f4"), ("inductance_h", "<f4"), ("resistance_ohm", "<f4"), ("temperature_c", "<f4"),
-    ("current_dc_a", "<f4"), ("voltage_dc_v", "<f4"), ("reserved2", "<u4"),
-])
+STATE_DTYPE = np.dtype(
+    [
+        ("version", "u1"),
+        ("reserved", "u1"),
+        ("flags", "<u2"),
+        ("seq", "<u4"),
+        ("t_ns", "<i8"),
+        ("sample_index", "<u8"),
+        ("position_m", "<f4"),
+        ("velocity_m_s", "<f4"),
+        ("force_ext_n", "<f4"),
+        ("force_mag_n", "<f4"),
+        ("inductance_h", "<f4"),
+        ("resistance_ohm", "<f4"),
+        ("temperature_c", "<f4"),
+        ("current_dc_a", "<f4"),
+        ("voltage_dc_v", "<f4"),
+        ("reserved2", "<u4"),
+    ]
+)
 assert STATE_DTYPE.itemsize == STATE_SIZE == 64
 
 
@@ -176,9 +201,24 @@ def encode_state(s: State) -> bytes:
     _check_int("STATE", "flags", s.flags, 0, 0xFFFF)
     _check_int("STATE", "t_ns", s.t_ns, -(1 << 63), (1 << 63) - 1)
     _check_int("STATE", "sample_index", s.sample_index, 0, (1 << 64) - 1)
-    return _STATE.pack(STATE_VERSION, 0, s.flags, s.seq & 0xFFFFFFFF, s.t_ns, s.sample_index,
-                       s.position_m, s.velocity_m_s, s.force_ext_n, s.force_mag_n, s.inductance_h,
-                       s.resistance_ohm, s.temperature_c, s.current_dc_a, s.voltage_dc_v, 0)
+    return _STATE.pack(
+        STATE_VERSION,
+        0,
+        s.flags,
+        s.seq & 0xFFFFFFFF,
+        s.t_ns,
+        s.sample_index,
+        s.position_m,
+        s.velocity_m_s,
+        s.force_ext_n,
+        s.force_mag_n,
+        s.inductance_h,
+        s.resistance_ohm,
+        s.temperature_c,
+        s.current_dc_a,
+        s.voltage_dc_v,
+        0,
+    )
 
 
 def decode_state(data: bytes | bytearray | memoryview) -> State:
@@ -200,8 +240,9 @@ def decode_states(payloads: list[bytes]) -> np.ndarray:
         raise FrameLengthError("STATE", STATE_SIZE, len(buf) % STATE_SIZE)
     arr = np.frombuffer(buf, dtype=STATE_DTYPE)
     if arr.size and np.any(arr["version"] != STATE_VERSION):
-        raise UnsupportedVersionError("STATE payload", int(arr["version"][arr["version"] != STATE_VERSION][0]),
-                                      (STATE_VERSION,))
+        raise UnsupportedVersionError(
+            "STATE payload", int(arr["version"][arr["version"] != STATE_VERSION][0]), (STATE_VERSION,)
+        )
     return arr
 
 
@@ -215,8 +256,15 @@ def decode_states(payloads: list[bytes]) -> np.ndarray:
 #  16  u32  dt_ns: spacing of samples
 #  20  u32  sample_index0 (modulo 2^32): stream sample index of sample 0
 # then n_fields arrays of n little-endian f32, in this order:
-TRUTH_FIELDS = ("position_m", "velocity_m_s", "force_ext_n", "force_mag_n", "current_a",
-                "inductance_h", "temperature_c")
+TRUTH_FIELDS = (
+    "position_m",
+    "velocity_m_s",
+    "force_ext_n",
+    "force_mag_n",
+    "current_a",
+    "inductance_h",
+    "temperature_c",
+)
 TRUTH_VERSION = 1
 _TRUTH_HDR = struct.Struct("<BBHIqII")
 
@@ -246,8 +294,9 @@ def encode_truth(block: TruthBlock) -> bytes:
     _check_int("TRUTH", "n", n, 0, 0xFFFF)
     _check_int("TRUTH", "t0_ns", block.t0_ns, -(1 << 63), (1 << 63) - 1)
     _check_int("TRUTH", "dt_ns", block.dt_ns, 0, 0xFFFFFFFF)
-    return _TRUTH_HDR.pack(TRUTH_VERSION, len(TRUTH_FIELDS), n, 0, block.t0_ns, block.dt_ns,
-                           block.sample_index0 & 0xFFFFFFFF) + b"".join(a.tobytes() for a in arrays)
+    return _TRUTH_HDR.pack(
+        TRUTH_VERSION, len(TRUTH_FIELDS), n, 0, block.t0_ns, block.dt_ns, block.sample_index0 & 0xFFFFFFFF
+    ) + b"".join(a.tobytes() for a in arrays)
 
 
 def decode_truth(data: bytes | bytearray | memoryview) -> TruthBlock:
@@ -268,7 +317,7 @@ def encode_json(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_json_default).encode()
 
 
-def _json_default(o: Any):
+def _json_default(o: Any) -> Any:
     if hasattr(o, "__dataclass_fields__"):
         return asdict(o)
     if isinstance(o, (np.integer,)):

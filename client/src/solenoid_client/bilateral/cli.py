@@ -11,40 +11,55 @@ Examples::
     solenoid-bilateral --master sn100001 --slave sn100002
     solenoid-bilateral --master sn100001 --slave sn100002 --gains gains.toml --connect tcp/127.0.0.1:7447
 """
+
 from __future__ import annotations
 
 import argparse
 import logging
 import signal
 import sys
-from typing import Sequence
+from collections.abc import Sequence
+from typing import NoReturn
 
 from .. import __version__
 from ..errors import ClientError
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2
+    def error(self, message: str) -> NoReturn:  # one line, exit 2
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         sys.exit(2)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="solenoid-bilateral", description=__doc__.split("\n\n")[0],
-                formatter_class=argparse.RawDescriptionHelpFormatter, epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p = _Parser(
+        prog="solenoid-bilateral",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+    )
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     p.add_argument("--master", required=True, metavar="BOARD", help="the operator's board, e.g. sn100001")
     p.add_argument("--slave", required=True, metavar="BOARD", help="the environment's board, e.g. sn100002")
     p.add_argument("--gains", metavar="FILE", help="TOML with [gains] and [safety] tables (core.Gains, SafetyConfig)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="Zenoh endpoint of the service (default tcp/127.0.0.1:7447; repeatable)")
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of the service (default tcp/127.0.0.1:7447; repeatable)",
+    )
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file instead")
     p.add_argument("--prefix", default="solenoid", help="the service's key prefix (default solenoid)")
     p.add_argument("--name", default="default", help="the controller's name in its telemetry key")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--wait", type=float, default=10.0, help="how long to wait for the boards, s (default 10)")
-    p.add_argument("--inject-delay-ms", type=float, default=0.0, metavar="MS",
-                   help="extra one-way delay on every command, ms (a delay-margin test; default 0)")
+    p.add_argument(
+        "--inject-delay-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="extra one-way delay on every command, ms (a delay-margin test; default 0)",
+    )
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -52,9 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
-    from .core import Gains, SafetyConfig, load_gains_file  # noqa: PLC0415
-    from .runtime import BilateralRuntime  # noqa: PLC0415
-    from ..client import Client  # noqa: PLC0415
+    from ..client import Client
+    from .core import Gains, SafetyConfig, load_gains_file
+    from .runtime import BilateralRuntime
 
     if args.master == args.slave:
         p.error(f"--master and --slave must be two boards, got {args.master} twice")
@@ -76,8 +91,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ClientError as err:
         p.error(str(err))
     with client:
-        rt = BilateralRuntime(client, args.master, args.slave, gains, safety, name=args.name,
-                              inject_delay_s=args.inject_delay_ms / 1000.0)
+        rt = BilateralRuntime(
+            client, args.master, args.slave, gains, safety, name=args.name, inject_delay_s=args.inject_delay_ms / 1000.0
+        )
         try:
             rt.connect(timeout_s=args.wait)
         except ClientError as err:
@@ -86,8 +102,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, lambda *_: rt.stop())
         signal.signal(signal.SIGINT, lambda *_: rt.stop())
         signal.signal(signal.SIGUSR1, lambda *_: rt.rearm())
-        logging.getLogger("solenoid_bilateral").info("bilateral %s -> %s running; telemetry on %s",
-                                                     args.master, args.slave, rt.telemetry_key)
+        logging.getLogger("solenoid_bilateral").info(
+            "bilateral %s -> %s running; telemetry on %s", args.master, args.slave, rt.telemetry_key
+        )
         rt.run(args.duration)
     return 0
 

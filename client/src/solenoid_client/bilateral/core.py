@@ -96,6 +96,7 @@ Recovery: only when told (:meth:`BilateralCore.rearm`) or, if ``settle_s`` > 0 (
 once both boards have been online with fresh, valid states for ``settle_s`` without a break. The
 same settle period guards the first start. ``settle_s = 0`` means: only when told.
 """
+
 from __future__ import annotations
 
 import math
@@ -109,8 +110,17 @@ from solenoid_protocol.payloads import State, StateFlags
 
 from ..errors import ClientConfigError
 
-__all__ = ["ROLES", "Gains", "SafetyConfig", "ActuatorModel", "Command", "StepResult", "BilateralCore",
-           "load_gains_file", "modal_accelerations"]
+__all__ = [
+    "ROLES",
+    "Gains",
+    "SafetyConfig",
+    "ActuatorModel",
+    "Command",
+    "StepResult",
+    "BilateralCore",
+    "load_gains_file",
+    "modal_accelerations",
+]
 
 ROLES = ("master", "slave")
 
@@ -147,8 +157,8 @@ class Gains:
         full cancellation unstable (it is a delayed positive feedback of K_e), hence the default.
     """
 
-    kp_1_s2: float = (2 * math.pi * 8.0) ** 2     # 8 Hz position bandwidth
-    kv_1_s: float = 2 * 0.8 * 2 * math.pi * 8.0   # damping ratio 0.8
+    kp_1_s2: float = (2 * math.pi * 8.0) ** 2  # 8 Hz position bandwidth
+    kv_1_s: float = 2 * 0.8 * 2 * math.pi * 8.0  # damping ratio 0.8
     kf: float = 1.0
     dc_1_s: float = 20.0
     dob: float = 0.5
@@ -240,23 +250,35 @@ class ActuatorModel:
                 raise ClientConfigError(f"actuator: calibration x(L) has no inverse at x = {x} m")
 
     @classmethod
-    def from_info(cls, info: Any) -> "ActuatorModel":
+    def from_info(cls, info: Any) -> ActuatorModel:
         """From a :class:`solenoid_client.BoardInfo`: stored calibration, scaling and service limits."""
         cal = dict(info.stored_calibration)
         where = f"{getattr(info, 'board', 'board')}: calibration"
         if int(cal.get("cal_model", 0)) != 1:
-            raise ClientConfigError(f"{where}: the controller needs the quadratic model (cal_model 1), got "
-                                    f"{cal.get('cal_model')!r}")
+            raise ClientConfigError(
+                f"{where}: the controller needs the quadratic model (cal_model 1), got {cal.get('cal_model')!r}"
+            )
         limits = info.config.get("limits", {}) if isinstance(info.config, Mapping) else {}
-        i_max = [v for v in (info.scaling.get("current_limit_a"), limits.get("current_a_max"))
-                 if isinstance(v, (int, float)) and v > 0]
+        i_max = [
+            v
+            for v in (info.scaling.get("current_limit_a"), limits.get("current_a_max"))
+            if isinstance(v, (int, float)) and v > 0
+        ]
         f_max = limits.get("force_n_max")
         try:
-            return cls(mass_kg=cal["mass_kg"], spring_k_n_per_m=cal["spring_k_n_per_m"], x0_m=cal["x0_m"],
-                       alpha=cal["alpha"], cal_a_m_per_h2=cal["cal_a_m_per_h2"], cal_b_m_per_h=cal["cal_b_m_per_h"],
-                       cal_c_m=cal["cal_c_m"], stroke_min_m=cal["stroke_min_m"], stroke_max_m=cal["stroke_max_m"],
-                       current_max_a=min(i_max) if i_max else float("nan"),
-                       force_max_n=f_max if isinstance(f_max, (int, float)) else float("inf"))
+            return cls(
+                mass_kg=cal["mass_kg"],
+                spring_k_n_per_m=cal["spring_k_n_per_m"],
+                x0_m=cal["x0_m"],
+                alpha=cal["alpha"],
+                cal_a_m_per_h2=cal["cal_a_m_per_h2"],
+                cal_b_m_per_h=cal["cal_b_m_per_h"],
+                cal_c_m=cal["cal_c_m"],
+                stroke_min_m=cal["stroke_min_m"],
+                stroke_max_m=cal["stroke_max_m"],
+                current_max_a=min(i_max) if i_max else float("nan"),
+                force_max_n=f_max if isinstance(f_max, (int, float)) else float("inf"),
+            )
         except KeyError as err:
             raise ClientConfigError(f"{where}: missing {err.args[0]!r}") from None
         except ClientConfigError as err:
@@ -276,7 +298,7 @@ class ActuatorModel:
 
     def force_mag_max_n(self, x_m: float) -> float:
         """F_max(x): the largest magnetic force reachable at gap x (N)."""
-        f = 0.5 * self.alpha * abs(self.dl_dx_h_per_m(x_m)) * self.current_max_a ** 2
+        f = 0.5 * self.alpha * abs(self.dl_dx_h_per_m(x_m)) * self.current_max_a**2
         return min(f, self.force_max_n)
 
     def spring_n(self, x_m: float) -> float:
@@ -301,8 +323,9 @@ class StepResult:
     reason: str = ""
 
 
-def modal_accelerations(gains: Gains, mass_n_kg: float, x_m: float, v_m: float, f_m: float,
-                        x_s: float, v_s: float, f_s: float) -> tuple[float, float, float, float]:
+def modal_accelerations(
+    gains: Gains, mass_n_kg: float, x_m: float, v_m: float, f_m: float, x_s: float, v_s: float, f_s: float
+) -> tuple[float, float, float, float]:
     """Eqs. 3-5: (a_ref master, a_ref slave, a_diff, a_com) in m/s^2 from the two estimates."""
     a_diff = -gains.kp_1_s2 * (x_m - x_s) - gains.kv_1_s * (v_m - v_s)
     a_com = -gains.kf * (f_m + f_s) / mass_n_kg - gains.dc_1_s * (v_m + v_s)
@@ -310,8 +333,12 @@ def modal_accelerations(gains: Gains, mass_n_kg: float, x_m: float, v_m: float, 
 
 
 def _usable(s: State) -> bool:
-    return (bool(s.flags & StateFlags.VALID) and math.isfinite(s.position_m) and math.isfinite(s.velocity_m_s)
-            and math.isfinite(s.force_ext_n))
+    return (
+        bool(s.flags & StateFlags.VALID)
+        and math.isfinite(s.position_m)
+        and math.isfinite(s.velocity_m_s)
+        and math.isfinite(s.force_ext_n)
+    )
 
 
 @dataclass
@@ -319,9 +346,9 @@ class _Channel:
     """What the core tracks of one board."""
 
     online: bool = True
-    last: State | None = None         # newest usable state
-    arrived_s: float | None = None    # monotonic arrival time of the newest state, usable or not
-    fresh: bool = False               # a usable state arrived since the last step
+    last: State | None = None  # newest usable state
+    arrived_s: float | None = None  # monotonic arrival time of the newest state, usable or not
+    fresh: bool = False  # a usable state arrived since the last step
     invalid_run: int = 0
     sent: Command | None = None
     saturated: int = 0
@@ -343,8 +370,9 @@ class BilateralCore:
     :class:`StepResult`; its commands are to be sent at once.
     """
 
-    def __init__(self, master: ActuatorModel, slave: ActuatorModel, gains: Gains = Gains(),
-                 safety: SafetyConfig = SafetyConfig()) -> None:
+    def __init__(
+        self, master: ActuatorModel, slave: ActuatorModel, gains: Gains = Gains(), safety: SafetyConfig = SafetyConfig()
+    ) -> None:
         self.act = {"master": master, "slave": slave}
         self.gains = gains
         self.safety = safety
@@ -371,13 +399,16 @@ class BilateralCore:
         if not _usable(state):
             ch.invalid_run += 1
             if ch.invalid_run >= self.safety.max_invalid:
-                return self._trip(now_s, f"{role}: {ch.invalid_run} invalid states in a row "
-                                         f"(flags {StateFlags(state.flags & 0xFFFF)!r})")
+                return self._trip(
+                    now_s,
+                    f"{role}: {ch.invalid_run} invalid states in a row (flags {StateFlags(state.flags & 0xFFFF)!r})",
+                )
             return self.poll(now_s)
         ch.invalid_run = 0
         if age_s > self.safety.max_age_s:
-            return self._trip(now_s, f"{role}: state {age_s * 1e3:.1f} ms old on arrival "
-                                     f"(bound {self.safety.max_age_s * 1e3:g} ms)")
+            return self._trip(
+                now_s, f"{role}: state {age_s * 1e3:.1f} ms old on arrival (bound {self.safety.max_age_s * 1e3:g} ms)"
+            )
         ch.last = state
         ch.fresh = True
         res = self.poll(now_s)
@@ -401,18 +432,29 @@ class BilateralCore:
         for role, ch in self.ch.items():
             if self.mode == MODE_ACTIVE and (ch.arrived_s is None or now_s - ch.arrived_s > self.safety.max_gap_s):
                 gap = math.inf if ch.arrived_s is None else now_s - ch.arrived_s
-                return self._trip(now_s, f"{role}: no state for {gap * 1e3:.1f} ms "
-                                         f"(bound {self.safety.max_gap_s * 1e3:g} ms)")
+                return self._trip(
+                    now_s, f"{role}: no state for {gap * 1e3:.1f} ms (bound {self.safety.max_gap_s * 1e3:g} ms)"
+                )
         if self.mode == MODE_ACTIVE:
             return StepResult(self.mode)
-        good = all(ch.online and ch.last is not None and ch.invalid_run == 0 and ch.arrived_s is not None
-                   and now_s - ch.arrived_s <= self.safety.max_gap_s for ch in self.ch.values())
+        good = all(
+            ch.online
+            and ch.last is not None
+            and ch.invalid_run == 0
+            and ch.arrived_s is not None
+            and now_s - ch.arrived_s <= self.safety.max_gap_s
+            for ch in self.ch.values()
+        )
         if not good:
             self._good_since_s = None
         elif self._good_since_s is None:
             self._good_since_s = now_s
-        settled = (good and self.safety.settle_s > 0 and self._good_since_s is not None
-                   and now_s - self._good_since_s >= self.safety.settle_s)
+        settled = (
+            good
+            and self.safety.settle_s > 0
+            and self._good_since_s is not None
+            and now_s - self._good_since_s >= self.safety.settle_s
+        )
         if good and (self._rearm or settled):
             self._rearm = False
             self.mode, self.reason = MODE_ACTIVE, "told to recover" if not settled else "settled"
@@ -443,8 +485,16 @@ class BilateralCore:
     def _step(self) -> StepResult:
         m, s = self.ch["master"].last, self.ch["slave"].last
         assert m is not None and s is not None  # fresh implies a usable state
-        a_m, a_s, _, _ = modal_accelerations(self.gains, self.mass_n_kg, m.position_m, m.velocity_m_s,
-                                             m.force_ext_n, s.position_m, s.velocity_m_s, s.force_ext_n)
+        a_m, a_s, _, _ = modal_accelerations(
+            self.gains,
+            self.mass_n_kg,
+            m.position_m,
+            m.velocity_m_s,
+            m.force_ext_n,
+            s.position_m,
+            s.velocity_m_s,
+            s.force_ext_n,
+        )
         self.a_ref = (a_m, a_s)
         self.x_error_m = m.position_m - s.position_m
         self.f_sum_n = m.force_ext_n + s.force_ext_n
@@ -465,16 +515,27 @@ class BilateralCore:
 
     def snapshot(self) -> dict[str, Any]:
         """The core's figures for telemetry (plain JSON types)."""
+
         def num(v: float) -> float | None:
             return v if math.isfinite(v) else None
 
-        return {"mode": self.mode, "reason": self.reason, "trips": self.trips, "steps": self.steps,
-                "x_error_m": num(self.x_error_m), "f_sum_n": num(self.f_sum_n),
-                "boards": {r: {"online": ch.online, "saturated": ch.saturated,
-                               "requested_force_n": num(ch.requested_n),
-                               "sent": None if ch.sent is None else {"verb": ch.sent.verb,
-                                                                      "force_n": ch.sent.force_n}}
-                           for r, ch in self.ch.items()}}
+        return {
+            "mode": self.mode,
+            "reason": self.reason,
+            "trips": self.trips,
+            "steps": self.steps,
+            "x_error_m": num(self.x_error_m),
+            "f_sum_n": num(self.f_sum_n),
+            "boards": {
+                r: {
+                    "online": ch.online,
+                    "saturated": ch.saturated,
+                    "requested_force_n": num(ch.requested_n),
+                    "sent": None if ch.sent is None else {"verb": ch.sent.verb, "force_n": ch.sent.force_n},
+                }
+                for r, ch in self.ch.items()
+            },
+        }
 
 
 def with_changes(cfg: Any, **changes: Any) -> Any:

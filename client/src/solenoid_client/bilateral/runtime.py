@@ -8,9 +8,11 @@ and publishes the telemetry every ``telemetry_period_s`` on
 :func:`solenoid_protocol.payloads.bilateral_key`. The control law, its bounds and its deadlines
 are in :mod:`solenoid_client.bilateral.core`; nothing here decides anything.
 """
+
 from __future__ import annotations
 
 import collections
+import functools
 import json
 import logging
 import math
@@ -53,14 +55,14 @@ class _Window:
         self.f_sum_sq = 0.0
         self.n = 0
         self.x_err_max = 0.0
-        self.loop_s: list[float] = []   # state arrival -> last command handed to Zenoh
-        self.age_s: list[float] = []    # physical instant of the state -> its arrival
+        self.loop_s: list[float] = []  # state arrival -> last command handed to Zenoh
+        self.age_s: list[float] = []  # physical instant of the state -> its arrival
         self.saturated = {r: 0 for r in ROLES}
 
     def add(self, core: BilateralCore, loop_s: float, age_s: float, sat_before: dict[str, int]) -> None:
         if math.isfinite(core.x_error_m):
-            self.x_err_sq += core.x_error_m ** 2
-            self.f_sum_sq += core.f_sum_n ** 2
+            self.x_err_sq += core.x_error_m**2
+            self.f_sum_sq += core.f_sum_n**2
             self.x_err_max = max(self.x_err_max, abs(core.x_error_m))
             self.n += 1
         self.loop_s.append(loop_s)
@@ -69,12 +71,15 @@ class _Window:
             self.saturated[r] += core.ch[r].saturated - sat_before[r]
 
     def figures(self) -> dict[str, Any]:
-        return {"steps": self.n,
-                "x_error_rms_m": math.sqrt(self.x_err_sq / self.n) if self.n else None,
-                "x_error_max_m": self.x_err_max if self.n else None,
-                "f_sum_rms_n": math.sqrt(self.f_sum_sq / self.n) if self.n else None,
-                "loop_s": _quantiles(self.loop_s), "state_age_s": _quantiles(self.age_s),
-                "saturated_steps": dict(self.saturated)}
+        return {
+            "steps": self.n,
+            "x_error_rms_m": math.sqrt(self.x_err_sq / self.n) if self.n else None,
+            "x_error_max_m": self.x_err_max if self.n else None,
+            "f_sum_rms_n": math.sqrt(self.f_sum_sq / self.n) if self.n else None,
+            "loop_s": _quantiles(self.loop_s),
+            "state_age_s": _quantiles(self.age_s),
+            "saturated_steps": dict(self.saturated),
+        }
 
 
 class BilateralRuntime:
@@ -95,9 +100,17 @@ class BilateralRuntime:
         after the law produced it, in order. 0 (the default) sends from the STATE callback at once.
     """
 
-    def __init__(self, client: Client, master: str, slave: str, gains: Gains = Gains(),
-                 safety: SafetyConfig = SafetyConfig(), name: str = "default",
-                 telemetry_period_s: float = 0.02, inject_delay_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        client: Client,
+        master: str,
+        slave: str,
+        gains: Gains = Gains(),
+        safety: SafetyConfig = SafetyConfig(),
+        name: str = "default",
+        telemetry_period_s: float = 0.02,
+        inject_delay_s: float = 0.0,
+    ) -> None:
         if not (math.isfinite(inject_delay_s) and 0.0 <= inject_delay_s <= 1.0):
             raise ValueError(f"inject_delay_s must be in [0, 1] s, got {inject_delay_s!r}")
         self.client = client
@@ -130,8 +143,9 @@ class BilateralRuntime:
         by_name = {b.name: r for r, b in self.boards.items()}
         self._subs.append(self.client.on_board(lambda name, online: self._on_board(by_name.get(name), online)))
         for role, board in self.boards.items():
-            self._subs.append(board.on_state(lambda s, role=role: self._on_state(role, s),
-                                             lambda err, role=role: self._on_bad_payload(role, err)))
+            self._subs.append(
+                board.on_state(functools.partial(self._on_state, role), functools.partial(self._on_bad_payload, role))
+            )
         return self.core
 
     # ------------------------------------------------------------------ events
