@@ -1,11 +1,12 @@
-# The two commands: `make demo` and `make test`. Everything else is set-up they need.
+# The two commands: `make demo` and `make test`. Everything else is set-up they need
+# (and `make test-fast`, `make lint`: the inner loop while editing).
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: test demo bench venv clean certs
+.PHONY: test test-fast lint demo bench venv clean certs
 
 venv: $(STAMP)
 
@@ -18,8 +19,22 @@ $(STAMP): protocol/pyproject.toml device_sim/pyproject.toml service/pyproject.to
 # The whole suite runs in a private network namespace (loopback only, multicast
 # routed to lo): cross-process CAN over udp_multicast and Zenoh on 127.0.0.1 can
 # never reach another machine.
-test: $(STAMP)
+test: $(STAMP) lint
 	tools/in-netns $(PY) -m pytest -q -ra $(PYTEST_ARGS) tests
+
+# The inner loop: the pure layers (protocol, DSP and estimation, plant, the client's pure parts),
+# without the tests marked `slow` (over ~3 s each). Under a minute; no sockets, so no namespace.
+FAST_TESTS := tests/protocol tests/service_dsp tests/sim_plant tests/client/test_client_pure.py
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -ra -m "not slow" $(PYTEST_ARGS) $(FAST_TESTS)
+
+# ruff (ruff.toml) and mypy (mypy.ini). The format check covers the directories formatted so far;
+# the rest join RUFF_FORMATTED once `ruff format` has been run on them.
+RUFF_FORMATTED := protocol client bench examples
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check $(RUFF_FORMATTED)
+	$(VENV)/bin/mypy
 
 # One process: simulated board + service + live view over an in-process virtual
 # CAN bus and loopback Zenoh (127.0.0.1, no multicast scouting). ~15 s.
