@@ -26,6 +26,8 @@ from solenoid_bench.meta import git_revision  # noqa: E402
 def main(argv: list[str]) -> int:
     script, entry, args = Path(argv[0]), argv[1], json.loads(argv[2])
     spec = importlib.util.spec_from_file_location(script.stem, script)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"{script}: not a loadable Python file")
     mod = importlib.util.module_from_spec(spec)
     sys.modules[script.stem] = mod
     spec.loader.exec_module(mod)

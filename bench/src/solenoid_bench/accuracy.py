@@ -19,6 +19,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -123,7 +124,7 @@ def _dwell(f_hz: float, short: bool, min_s: float, n_periods: int) -> float:
 
 def measure_ep(ctx: Ctx) -> dict:
     gain, fn = _plant_hint(ctx.hint)
-    out = {"gain_m_per_a": gain, "fn_hz": fn, "points": []}
+    out: dict[str, Any] = {"gain_m_per_a": gain, "fn_hz": fn, "points": []}
     for f in ep_frequencies(ctx.short):
         amp = ep_amplitude_a(f, gain, fn)
         for attempt in range(3):
@@ -152,7 +153,7 @@ def measure_ep(ctx: Ctx) -> dict:
                 f"  ep {f:g} Hz: true amplitude {ft.amplitude * 1e6:.0f} um, range {lo * 1e3:.2f}-"
                 f"{hi * 1e3:.2f} mm; retrying with {amp * 1e3:.1f} mA"
             )
-        pt = {
+        pt: dict[str, Any] = {
             "f_hz": f,
             "amplitude_a": amp,
             "true_amplitude_m": ft.amplitude,
@@ -299,7 +300,7 @@ def _realtime_from_run(data: RunData, variants) -> dict:
     tw = data.truth_window()
     t_true_ns = tw["t_ns"]
     t0 = int(t_true_ns[0])
-    out = {"shifts_s": RT_SHIFTS_S.tolist(), "variants": {}}
+    out: dict[str, Any] = {"shifts_s": RT_SHIFTS_S.tolist(), "variants": {}}
     for v in variants:
         e = data.est_window(v)
         if len(e) < 100:
@@ -511,7 +512,7 @@ BW_CURRENT_A = 0.10
 
 
 def measure_bandwidth(ctx: Ctx) -> dict:
-    out = {"points": []}
+    out: dict[str, Any] = {"points": []}
     for f in bw_frequencies(ctx.short):
         data = ctx.bench.run(
             f"bandwidth {f:g} Hz",
@@ -521,7 +522,7 @@ def measure_bandwidth(ctx: Ctx) -> dict:
             settle_s=0.5,
             dwell_s=1.0 if ctx.short else 2.0,
         )
-        pt = {"f_hz": f, "variants": {}}
+        pt: dict[str, Any] = {"f_hz": f, "variants": {}}
         for v in ctx.variants:
             ft, fe, n = _sine_pair(data, v, "position_m", "position_m", f)
             if fe is None:
@@ -630,7 +631,7 @@ EF_CONTACT = {"x_e_m": 2.0e-3, "k_n_per_m": 1000.0, "d_n_s_per_m": 0.1}
 
 
 def measure_ef(ctx: Ctx) -> dict:
-    out = {"points": []}
+    out: dict[str, Any] = {"points": []}
     for f in ef_frequencies(ctx.short):
         dwell = _dwell(f, ctx.short, 1.0 if ctx.short else 2.0, 1 if ctx.short else 2)
         data = ctx.bench.run(
@@ -643,7 +644,7 @@ def measure_ef(ctx: Ctx) -> dict:
         )
         tw = data.truth_window()
         ft = fit_sine(_tb(tw["sample_index"]), tw["force_ext_n"], f)
-        pt = {
+        pt: dict[str, Any] = {
             "f_hz": f,
             "true_amplitude_n": ft.amplitude,
             "true_mean_n": ft.offset,
@@ -786,7 +787,7 @@ def measure_weight(ctx: Ctx) -> dict:
         b2 = b - (int(0.05 * FS_HZ) if b < idx.size else 0)
         if b2 - a2 > 0.4 * FS_HZ:
             segs.append(("on" if on[a] else "off", int(idx[a2]), int(idx[b2 - 1])))
-    out = {"segments": [], "variants": {}, "series": {}}
+    out: dict[str, Any] = {"segments": [], "variants": {}, "series": {}}
     sub = slice(None, None, 20)
     out["series"]["truth"] = {
         "t_s": (_tb(idx[sub]) - _tb(idx[0])).tolist(),
@@ -799,7 +800,7 @@ def measure_weight(ctx: Ctx) -> dict:
             continue
         xt = data.truth_cycle_mean_at_index(e["sample_index"], "position_m", N_PER_CYCLE)
         ftr = data.truth_cycle_mean_at_index(e["sample_index"], "force_ext_n", N_PER_CYCLE)
-        per = []
+        per: list[dict[str, Any]] = []
         for kind, a, b in segs:
             m = (e["sample_index"] >= a) & (e["sample_index"] <= b)
             if m.sum() < 100:
@@ -989,7 +990,7 @@ def _static_run(
         run_until_s=3.5 if i0_tail else 0.0,
     )
     tw = data.truth_window()
-    out = {
+    out: dict[str, Any] = {
         "x_true_m": float(np.mean(tw["position_m"])),
         "temperature_c": float(np.mean(tw["temperature_c"])),
         "variants": {},
@@ -1060,7 +1061,7 @@ def _rest_run(ctx: Ctx) -> dict:
     for k, i_a in enumerate(levels):
         lo, hi = data.segment((k + 1) * REST_STEP_S - REST_AVG_S, (k + 1) * REST_STEP_S)
         tr = data.truth_range(lo, hi)
-        pt = {
+        pt: dict[str, Any] = {
             "current_a": i_a,
             "x_true_m": float(np.mean(tr["position_m"])),
             "x_true_std_m": float(np.std(tr["position_m"])),
@@ -1131,7 +1132,7 @@ def _noise_from_frames(data: RunData, ctx: Ctx) -> dict:
 
 
 def measure_static(ctx: Ctx, with_noise: bool = True, with_robustness: bool = True) -> dict:
-    out = {"points": [], "hot": [], "scaling": {}}
+    out: dict[str, Any] = {"points": [], "hot": [], "scaling": {}}
     for x in static_positions(ctx.short):
         ref = abs(x - noise_position(ctx.short)) < 1e-9 and (with_noise or with_robustness)
         data, pt = _static_run(
@@ -1396,6 +1397,7 @@ def report_noise(by_tag: dict, mode: str, out_dir: Path) -> Result:
                 f"{name} channel, equivalent white noise at the carrier",
                 nonideal=tag,
             )
+        assert pt is not None  # nz came from it
         for v, pv in pt["variants"].items():
             slope = d["calibration_slope"].get(v, {}).get("dx_dl_m_per_h")
             if "std_m" not in pv or slope is None:

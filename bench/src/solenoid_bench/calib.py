@@ -159,13 +159,13 @@ def run(bench: Bench, tag: str, short: bool, out_dir: Path, log=print) -> tuple[
         dwell_s=len(fl) * step,
         schedule=[(k * step, i) for k, i in enumerate(fl) if k > 0],
     )
-    rest_i, rest_x = [], []
+    i_pts, x_pts = [], []
     for k, _ in enumerate(fl):
         lo, hi = fs.segment((k + 1) * step - p["force_avg_s"], (k + 1) * step)
         tr = fs.truth_range(lo, hi)
-        rest_i.append(float(np.mean(tr["current_a"])))
-        rest_x.append(float(np.mean(tr["position_m"])))
-    rest_i, rest_x = np.array(rest_i), np.array(rest_x)
+        i_pts.append(float(np.mean(tr["current_a"])))
+        x_pts.append(float(np.mean(tr["position_m"])))
+    rest_i, rest_x = np.array(i_pts), np.array(x_pts)
     log(
         f"calibration {tag}: rest points I = {np.round(rest_i * 1e3, 1).tolist()} mA, "
         f"x = {np.round(rest_x * 1e3, 3).tolist()} mm"
@@ -466,15 +466,9 @@ def run_tool(
             "the tool calibrates with either inductance method",
             rc == 0,
             nonideal=tag,
-            **(
-                {}
-                if rc == 0
-                else {
-                    "limited_by": next(
-                        (ln for ln in text.splitlines() if ln.startswith("solenoid-calibrate:")), text[-200:]
-                    )
-                }
-            ),
+            limited_by=""
+            if rc == 0
+            else next((ln for ln in text.splitlines() if ln.startswith("solenoid-calibrate:")), text[-200:]),
         )
         if rc != 0 or not out.exists():
             raise RuntimeError(f"solenoid-calibrate ({method}) failed with exit {rc}:\n{text[-3000:]}")

@@ -40,7 +40,9 @@ import sys
 import tempfile
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from . import __version__
 
@@ -348,7 +350,7 @@ def _accuracy_reports(rows, by_row, mode, out_dir, prog, written, errors) -> Non
 
     for tag, res in by_row["calibration"].items():
         written.append(res.write(out_dir))
-    jobs = []
+    jobs: list[tuple[str, Callable[..., Any], tuple[Any, ...]]] = []
     if "ep" in rows and ok(by_row["ep"]):
         jobs.append(("position_ep", acc.report_ep, (ok(by_row["ep"]), mode, out_dir)))
     if "realtime" in rows and ok(by_row["realtime"]):
@@ -418,8 +420,14 @@ def write_summary(out_dir: Path, written: list[Path], errors: dict, mode: str, w
             names = [n for n in old.get("files", []) if (out_dir / n).exists()]
     except (OSError, ValueError):
         pass
-    this = {"command": "solenoid-bench " + " ".join(argv), "wall_s": wall_s, "files": [Path(p).name for p in written],
-            "errors": errors, "git_rev": git_revision(), "finished_unix_s": time.time()}
+    this: dict[str, Any] = {
+        "command": "solenoid-bench " + " ".join(argv),
+        "wall_s": wall_s,
+        "files": [Path(p).name for p in written],
+        "errors": errors,
+        "git_rev": git_revision(),
+        "finished_unix_s": time.time(),
+    }
     runs = (runs + [this])[-20:]
     names = sorted(set(names) | set(this["files"]))
     goals = []

@@ -8,6 +8,7 @@ plots are not available as data, so only the values its text states are drawn (e
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -26,7 +27,7 @@ NONIDEAL_LINE = {"on": "-", "off": ":"}
 
 
 def style(variant: str, nonideal: str = "on") -> dict:
-    st = dict(VARIANT_STYLE.get(variant, dict(color="k", marker=".")))
+    st: dict[str, Any] = dict(VARIANT_STYLE.get(variant, dict(color="k", marker=".")))
     st["linestyle"] = NONIDEAL_LINE.get(nonideal, "-")
     st.setdefault("markersize", 5)
     return st

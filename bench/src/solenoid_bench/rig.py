@@ -223,7 +223,7 @@ class Hub:
         out = np.zeros(len(rows), dtype=dtype)
         if rows:
             arr = pl.decode_states([d for _, d in rows])
-            for f in pl.STATE_DTYPE.names:
+            for f in pl.STATE_DTYPE.names or ():  # a structured dtype: always names
                 out[f] = arr[f]
             out["rx_ns"] = [t for t, _ in rows]
         return out
@@ -291,7 +291,10 @@ class Hub:
         if not replies:
             return False, {"error": "no reply"}
         r = replies[0]
-        raw = (r.ok if r.ok is not None else r.err).payload.to_bytes()
+        sample = r.ok if r.ok is not None else r.err
+        if sample is None:
+            return False, {"error": "reply with neither a sample nor an error"}
+        raw = sample.payload.to_bytes()
         try:
             body = json.loads(raw)
         except ValueError:  # e.g. a Zenoh-level error (timeout) rather than the service's reply
@@ -348,21 +351,28 @@ class Rig:
     workdir: Path
     hub_port: int = HUB_PORT_BASE
     procs: list = field(default_factory=list)
-    hub: Hub | None = None
     board_watchdog_ms: int = 3000
     state_keys: Sequence[str] = ("**/state",)  # what the hub records (a subset keeps it cheap at scale)
+    _hub: Hub | None = field(default=None, init=False, repr=False)
+
+    @property
+    def hub(self) -> Hub:
+        """The hub, which exists while the rig is entered (``with Rig(...) as rig``)."""
+        if self._hub is None:
+            raise RuntimeError("the rig's hub exists only inside `with Rig(...)`")
+        return self._hub
 
     def __enter__(self) -> Rig:
         require_private_netns()
         self.workdir.mkdir(parents=True, exist_ok=True)
-        self.hub = Hub(self.hub_port, state_keys=self.state_keys)
+        self._hub = Hub(self.hub_port, state_keys=self.state_keys)
         return self
 
     def __exit__(self, *exc) -> None:
         self.stop_all()
-        if self.hub is not None:
-            self.hub.close()
-            self.hub = None
+        if self._hub is not None:
+            self._hub.close()
+            self._hub = None
 
     # ------------------------------------------------------------------ processes
     def start_sim(
@@ -422,9 +432,9 @@ class Rig:
         # The board watchdog is set well above the default 500 ms: on a shared, loaded 2-core
         # machine a process can be descheduled for longer than that without anything being wrong.
         lines += ["[keepalive]", 'mode = "always"', f"board_watchdog_ms = {self.board_watchdog_ms}"]
-        for b in spec.boards:
+        for board in spec.boards:
             lines.append("[[board]]")
-            lines += [f"{k} = {json.dumps(v)}" for k, v in b.items()]
+            lines += [f"{k} = {json.dumps(v)}" for k, v in board.items()]
         path = self.workdir / f"{spec.name}.toml"
         path.write_text("\n".join(lines) + "\n")
         return path

@@ -225,12 +225,14 @@ class Bench:
             f"{label}: the board does not follow the current command ({current_a * 1e3:.1f} mA; last reply {reply})"
         )
 
-    def _check_alive(self, sim: Proc | None) -> None:
+    def _check_alive(self, sim: Proc | None) -> bool:
+        """Raise :class:`RunError` if a process exited; True otherwise (so it can lead a condition)."""
         dead = [n for n, p in self.services.items() if not p.alive()]
         if sim is not None and not sim.alive():
             dead.append("simulator")
         if dead:
             raise RunError(f"process(es) exited: {', '.join(dead)}\n{self.rig.logs()}")
+        return True
 
     # ------------------------------------------------------------------ one run
     def run(self, label: str, *, attempts: int = 3, min_fraction: float = 0.6, **kw) -> RunData:

@@ -183,6 +183,8 @@ def measure_scale(rig: Rig, short: bool, log=print, progress=lambda: None) -> di
             th1 = time.monotonic()
             mem = proc.memory_info()
             cores = (c1 - c0) / (w1 - w0)
+            if h0 is None or h1 is None:  # the service went quiet: a failed step, not a KeyError
+                raise RuntimeError(f"scale: no health record around the {n}-board window\n{rig.logs()}")
             s0, s1 = _sum_boards(h0, names), _sum_boards(h1, names)
             st = rig.hub.states(PREFIX, LATENCY_BOARD, t0_ns)
             st = st[st["rx_ns"] < t1_ns]
