@@ -22,9 +22,16 @@ $(STAMP): protocol/pyproject.toml device_sim/pyproject.toml service/pyproject.to
 test: $(STAMP) lint
 	tools/in-netns $(PY) -m pytest -q -ra $(PYTEST_ARGS) tests
 
-# The inner loop: the pure layers (protocol, DSP and estimation, plant, the client's pure parts),
-# without the tests marked `slow` (over ~3 s each). Under a minute; no sockets, so no namespace.
-FAST_TESTS := tests/protocol tests/service_dsp tests/sim_plant tests/client/test_client_pure.py
+# The inner loop: the pure layers (protocol, DSP and estimation, plant, the client's pure parts,
+# the service's stream/pipeline/command logic, the simulated firmware) without the tests marked
+# `slow` (over ~3 s each). Under a minute; nothing opens a socket to anything, so no namespace.
+FAST_TESTS := tests/protocol tests/service_dsp tests/sim_plant tests/client/test_client_pure.py \
+	tests/service_core/test_ingest.py tests/service_core/test_pipeline_flags.py \
+	tests/service_core/test_pipeline_invariants.py tests/service_core/test_commands.py \
+	tests/service_core/test_carrier_quality.py tests/service_core/test_watchdog_flags.py \
+	tests/service_core/test_session_latency.py \
+	tests/sim_board/test_board_firmware.py tests/sim_board/test_decimation.py \
+	tests/sim_board/test_truth_window_mean.py tests/sim_board/test_real_hardware.py
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -ra -m "not slow" $(PYTEST_ARGS) $(FAST_TESTS)
 

@@ -25,6 +25,7 @@ def run(rig: Rig, *args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120, check=False)
 
 
+@pytest.mark.slow
 def test_quickstart_reads_holds_and_turns_off(rig):
     out = run(rig, "--count", "5", "--current", "0.05", "--hold", "0.5")
     assert out.returncode == 0, out.stdout + out.stderr
@@ -40,6 +41,7 @@ def test_quickstart_reads_holds_and_turns_off(rig):
                for c in rig.commands(4242, SetDrive))
 
 
+@pytest.mark.slow
 def test_quickstart_reports_a_refusal_and_a_missing_board(rig):
     out = run(rig, "--count", "0", "--current", str(rig.cfg.limits.current_a_max * 3))
     assert out.returncode == 2 and "rejected: current_a:" in out.stdout and "outside" in out.stdout, out.stdout

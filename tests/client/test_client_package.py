@@ -6,6 +6,8 @@ import re
 import subprocess
 import sys
 
+import pytest
+
 import solenoid_client
 
 
@@ -16,6 +18,7 @@ def test_declared_dependencies_are_exactly_protocol_and_zenoh():
     assert solenoid_client.__version__ == importlib.metadata.version("solenoid-client")
 
 
+@pytest.mark.slow
 def test_import_pulls_no_heavy_or_service_modules():
     code = ("import sys, solenoid_client\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in "

@@ -39,6 +39,7 @@ def _codec_values(msg: codec.Message) -> dict:
     return out
 
 
+@pytest.mark.slow
 def test_all_nodes_file_is_what_the_tool_derives():
     # --check compares message by message (not text), so a cantools version's formatting does not matter.
     assert load_tool("make_all_nodes_dbc").main(["--check"]) == 0, "run protocol/tools/make_all_nodes_dbc.py"
@@ -98,6 +99,7 @@ def _candump_lines(fmt: str) -> tuple[str, list[tuple[int, codec.Message]]]:
     return "\n".join(lines) + "\n", frames
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["log", "default"])
 def test_cantools_decode_cli_reads_candump_output(fmt):
     # The command PROTOCOL.md gives: candump ... | python -m cantools decode <all-nodes DBC>.

@@ -19,7 +19,7 @@ GCC = shutil.which("gcc")
 CFLAGS = ["-std=c11", "-O0", "-Wall", "-Wextra", "-Werror"]
 VECTORS = Path(codec.dbc_path()).with_name("golden_vectors.txt")
 
-pytestmark = pytest.mark.skipif(GCC is None, reason="gcc is not installed")
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(GCC is None, reason="gcc is not installed")]
 
 
 def _build(out: Path, *cantools_options: str) -> Path:

@@ -97,6 +97,7 @@ def _decode(stdin: str, *args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=60)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["log", "default"])
 def test_decode_reads_candump_lines_on_stdin(fmt):
     r = _decode(_text(fmt), "--json")
@@ -119,6 +120,7 @@ def test_decode_reads_candump_lines_on_stdin(fmt):
     assert "  current_setpoint_a = 0.1 A" in r.stdout
 
 
+@pytest.mark.slow
 def test_decode_stdin_reports_bad_lines_and_goes_on():
     good = _text("log").splitlines()
     text = "\n".join([good[0], "garbage", "(1.0) can0 7FF##100", "", "(1.0) can0 12345678#00",
@@ -136,6 +138,7 @@ def test_decode_stdin_reports_bad_lines_and_goes_on():
     assert "line 7: cannot decode can0 081: CMD_SET_DRIVE: expected 8 data bytes, got 2" in err[4]
 
 
+@pytest.mark.slow
 def test_decode_empty_stdin_is_fine():
     r = _decode("")
     assert r.returncode == 0 and r.stdout == "" and r.stderr == ""

@@ -25,6 +25,7 @@ def _expected_raw(raws: dict, msg_cls) -> dict:
     return {k: (f32_bits(v) if sigs[k].is_float else int(v)) for k, v in raws.items()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cls", NON_SAMPLES_CLASSES, ids=lambda c: c.__name__)
 @SETTINGS
 @given(data=st.data(), node=node_ids)
@@ -40,6 +41,7 @@ def test_codec_encode_cantools_decode(cls, data, node):
         assert decoded["info_page"] == cls.PAGE
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cls", NON_SAMPLES_CLASSES, ids=lambda c: c.__name__)
 @SETTINGS
 @given(data=st.data(), node=node_ids)
@@ -55,6 +57,7 @@ def test_cantools_encode_codec_decode(cls, data, node):
     assert got == msg
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(pair=samples_and_raw(), node=node_ids)
 def test_samples_codec_encode_cantools_decode(pair, node):
@@ -64,6 +67,7 @@ def test_samples_codec_encode_cantools_decode(pair, node):
     assert DB.get_message_by_name("SAMPLES").decode(payload, scaling=False) == raws
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(pair=samples_and_raw(), node=node_ids)
 def test_samples_cantools_encode_codec_decode(pair, node):
@@ -74,6 +78,7 @@ def test_samples_cantools_encode_codec_decode(pair, node):
     assert codec.encode_samples_batch(msg.seq, msg.sample_index, msg.v_codes, msg.i_codes)[0].tobytes() == payload
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(st.lists(st.binary(min_size=64, max_size=64), min_size=1, max_size=30))
 def test_samples_batch_decode_equals_cantools_per_frame(frames):

@@ -11,6 +11,8 @@ import pytest
 from proto_strategies import REPO
 from solenoid_protocol import __version__, busload, codec
 
+pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
+
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "solenoid_protocol", *args], capture_output=True, text=True,

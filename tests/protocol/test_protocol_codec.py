@@ -20,6 +20,7 @@ DBC_LENGTH = {int(t): DB.get_message_by_frame_id(int(t)).length for t in Message
 
 
 # --------------------------------------------------------------------- (c) round trips
+@pytest.mark.slow
 @SETTINGS
 @given(msg=any_message(), node=node_ids)
 def test_round_trip_every_message(msg, node):
@@ -126,6 +127,7 @@ def test_any_frame_decodes_or_raises_decode_error(arb_id, payload):
         pass
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(arb_id=st.sampled_from(_ALL_IDS), payload=st.binary(max_size=70))
 def test_wrong_lengths_raise_frame_length_error(arb_id, payload):

@@ -22,6 +22,7 @@ states = st.builds(
 )
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(s=states)
 def test_state_round_trip(s):

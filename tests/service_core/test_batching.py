@@ -108,6 +108,7 @@ def run(cfg, msgs: list[can.Message], sizes) -> dict[str, list[bytes]]:
     return dict(got), acct
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shrinking_delay", [False, True], ids=["jitter", "shrinking-delay"])
 @pytest.mark.parametrize("estimator", ["kalman", "direct"])
 def test_estimates_do_not_depend_on_batch_boundaries(estimator, shrinking_delay):

@@ -77,6 +77,7 @@ bodies = st.one_of(st.binary(max_size=64), json_values.map(lambda v: json.dumps(
 verbs = st.sampled_from([*COMMAND_VERBS, "launch"])
 
 
+@pytest.mark.slow
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(verb=verbs, body=bodies, board=st.sampled_from([BOARD, BOARD, "sn1"]))
 def test_every_query_gets_exactly_one_reply(rig, verb, body, board):

@@ -5,6 +5,7 @@ import time
 from pathlib import Path
 
 import can
+import pytest
 
 from solenoid_service.config import parse_config
 from solenoid_service.runtime.service import Service
@@ -15,6 +16,7 @@ from .test_service_fakeboard import wait_for
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
+@pytest.mark.slow
 def test_subscribe_and_command_examples():
     chan = "examples"
     board_bus = can.Bus(interface="virtual", channel=chan)

@@ -25,6 +25,8 @@ from solenoid_service.runtime.pipeline import make_pipeline
 
 from .fakeboard import FakeBoard
 
+pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
+
 T0 = 1_797_000_000.0   # s, arrival time of the first frame
 N_FRAMES = 2500        # 2.5 s of the real board at 1 kframe/s (longer than the 2 s reorder window)
 ATTACK_RATIO = 5       # attacker frames per real frame: 5 kframes/s

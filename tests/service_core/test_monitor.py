@@ -137,6 +137,7 @@ def png_description(path: Path) -> dict:
         return json.loads(im.text["Description"])
 
 
+@pytest.mark.slow
 def test_monitor_plot_saves_one_line_per_field_and_board(tmp_path):
     port = 17523
     pub = FakePublisher(port, ["sn1", "sn2"])
@@ -163,6 +164,7 @@ def test_monitor_plot_saves_one_line_per_field_and_board(tmp_path):
     (["--plot-save", "x.png"], "needs --plot"),
     (["--plot", "position_m", "--plot-window", "0"], "--plot-window must be > 0"),
 ])
+@pytest.mark.slow
 def test_monitor_plot_bad_arguments(argv, needle):
     p = subprocess.run([str(BIN / "solenoid-monitor"), *argv], capture_output=True, text=True, timeout=BOUND_S)
     assert p.returncode == 2 and needle in p.stderr, p.stderr

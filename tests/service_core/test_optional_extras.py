@@ -52,6 +52,7 @@ def test_the_blocker_blocks(env):
     assert p.returncode != 0 and "blocked by the test" in p.stderr
 
 
+@pytest.mark.slow
 def test_daemon_entry_points_import_without_rich_and_matplotlib(env):
     code = ("import sys\n"
             "import solenoid_service, solenoid_service.cli, solenoid_service.runtime.service, solenoid_service.runtime.pipeline\n"
@@ -65,6 +66,7 @@ def test_daemon_entry_points_import_without_rich_and_matplotlib(env):
     assert p.returncode == 0 and "--record" in p.stdout, p.stderr
 
 
+@pytest.mark.slow
 def test_daemon_runs_without_rich_and_matplotlib(env, tmp_path):
     cfg = tmp_path / "svc.toml"
     cfg.write_text('[[can]]\ninterface = "virtual"\nchannel = "no-extras"\n'
@@ -94,6 +96,7 @@ def test_daemon_runs_without_rich_and_matplotlib(env, tmp_path):
     ["solenoid-calibrate"],
     ["solenoid-service", "replay", "no-such-recording.blf", "--out", "est.npz"],
 ])
+@pytest.mark.slow
 def test_tools_name_the_extra_they_need(env, tmp_path, argv):
     p = run([str(BIN / argv[0]), *argv[1:]], env, cwd=tmp_path)
     assert p.returncode == 2, p.stdout + p.stderr
@@ -102,6 +105,7 @@ def test_tools_name_the_extra_they_need(env, tmp_path, argv):
     assert "Traceback" not in p.stderr
 
 
+@pytest.mark.slow
 def test_monitor_json_runs_without_rich(env):
     # --json and --plain never need rich (the live table, on a terminal, falls back to them)
     p = run([str(BIN / "solenoid-monitor"), "--json", "--duration", "0.5", "--zenoh-connect",

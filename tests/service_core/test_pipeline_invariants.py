@@ -195,6 +195,7 @@ def usable(cal_info: InfoCalibration) -> Calibration | None:
 
 
 # ------------------------------------------------------------------ the invariants
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cal_info=info_calibrations(), chunks=streams(), estimator=st.sampled_from(["kalman", "direct"]),
        method=st.sampled_from(["impedance", "impedance", "eq18"]))

@@ -51,6 +51,7 @@ def wait_until(pred, timeout_s: float, step=None) -> bool:
     return pred()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix", [".blf", ".log"])
 def test_recording_equals_independent_logger(tmp_path, suffix):
     rec = tmp_path / f"rec{suffix}"

@@ -56,6 +56,7 @@ def live_run(tmp_path, suffix, port):
     return cfg, rec, np.frombuffer(b"".join(pl.encode_state(s) for s in live), dtype=pl.STATE_DTYPE)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix,port", [(".blf", 17471), (".asc", 17472), (".log", 17473)])
 def test_replay_equals_live(tmp_path, suffix, port):
     cfg, rec, live = live_run(tmp_path, suffix, port)
@@ -95,6 +96,7 @@ def wait_until(pred, timeout_s: float, step=None) -> bool:
     return pred()
 
 
+@pytest.mark.slow
 def test_can_logger_recording_replays(tmp_path):
     """A log written by python-can's own `can.logger` (udp_multicast inside the test netns)."""
     log = tmp_path / "candump.log"

@@ -210,6 +210,7 @@ def test_cli_bad_config_names_the_key(tmp_path):
     assert len(lines) == 1 and "estimation.inductance_method" in lines[0]
 
 
+@pytest.mark.slow
 def test_monitor_shows_boards(tmp_path):
     chan = "monitor"
     board_bus = can.Bus(interface="virtual", channel=chan)

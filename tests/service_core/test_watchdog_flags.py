@@ -61,6 +61,7 @@ def test_watchdog_alone_keeps_estimates_valid_and_says_so():
     assert not any(s.flags & StateFlags.DRIVE_WATCHDOG for s in ref)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("code", [c for c in FaultCode if c is not FaultCode.WATCHDOG_TIMEOUT])
 def test_other_faults_still_invalidate(code):
     alone = estimates(status(BoardState.FAULT, code.bit))

@@ -328,6 +328,7 @@ def _surface_points(rng, n_per_level=400, levels=(0.0, 0.05, 0.1, 0.15, 0.2, 0.2
     return lh, i, x
 
 
+@pytest.mark.slow
 def test_fit_surface_recovers_saturating_coil_over_the_stroke():
     from solenoid_service.estimate.fit import fit_surface
 
@@ -386,6 +387,7 @@ def test_surface_refuses_a_pair_that_is_not_mutually_inverse():
         fit_surface(lh[i == 0.1], i[i == 0.1], x[i == 0.1])
 
 
+@pytest.mark.slow
 def test_warm_up_compiles_the_specialisations_live_calls_use():
     """In a fresh interpreter (other tests here have compiled the live types already)."""
     import subprocess

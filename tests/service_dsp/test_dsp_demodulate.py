@@ -202,6 +202,7 @@ def _signal(n: int, seed: int = 3):
     return v, i
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hop", [None, 7, 40])
 def test_streaming_random_chunks_equals_batch(hop):
     v, i = _signal(5000)

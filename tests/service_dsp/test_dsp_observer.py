@@ -105,6 +105,7 @@ def test_static_force_converges(name):
     assert e.force_mag_n == pytest.approx(CAL.force_mag_n(2.5e-3, 0.15), rel=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["direct", "kalman"])
 def test_static_force_with_noise(name):
     est = make_estimator(name, CAL)
@@ -158,6 +159,7 @@ def test_direct_without_inertia_is_biased_by_exactly_m_xdd():
     np.testing.assert_allclose(got, f_ext_truth(x, xdd, i) + CAL.mass_kg * xdd, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_kalman_tracks_sinusoidal_force_and_compensates_delay():
     f_hz = 5.0
     kf, w = run_sine(KalmanEstimator(CAL), f_hz)

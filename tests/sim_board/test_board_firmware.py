@@ -269,6 +269,7 @@ def test_frames_for_other_nodes_and_non_commands_are_ignored():
     assert (b.cmd_accepted, b.cmd_rejected, b.streaming) == (0, 0, False)
 
 
+@pytest.mark.slow
 def test_random_bytes_on_every_command_id_never_crash():
     b, _ = booted(watchdog_timeout_ms=0)
     rng = np.random.default_rng(1)
@@ -376,6 +377,7 @@ def test_watchdog_timeout_ramps_drive_down_and_latches():
     assert cmd(b, codec.SetDrive(DriveMode.VOLTAGE, 1.0, 0.0)) is None
 
 
+@pytest.mark.slow
 def test_keepalive_and_any_command_feed_the_watchdog():
     b, _ = booted()
     cmd(b, codec.SetDrive(DriveMode.CURRENT, 0.0, 0.1))

@@ -35,6 +35,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_help_and_version():
     r = run_cli("--help")
     assert r.returncode == 0
@@ -70,12 +71,14 @@ def test_bad_arguments_exit_nonzero_with_one_line(args, needle, capsys):
     assert len(lines) == 1 and needle in lines[0], lines
 
 
+@pytest.mark.slow
 def test_bad_argument_from_the_console_script():
     r = run_cli("--boards", "0")
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "--boards" in r.stderr
 
 
+@pytest.mark.slow
 def test_fast_run_writes_truth_file(tmp_path):
     path = tmp_path / "truth.npz"
     r = run_cli("-i", "virtual", "-c", "cli-fast", "--fast", "--duration", "0.3", "--no-truth",
@@ -91,6 +94,7 @@ def test_fast_run_writes_truth_file(tmp_path):
     assert d["force_ext_n"][-1000:].mean() == pytest.approx(4.0e-3 * 9.80665, rel=0.05)  # the 4 g weight
 
 
+@pytest.mark.slow
 def test_short_run_over_udp_multicast_with_zenoh_truth(mcast_channel):
     import zenoh
 

@@ -16,6 +16,7 @@ def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
                           timeout=timeout, env=ENV)
 
 
+@pytest.mark.slow
 def test_each_node_runs_its_own_scenario(tmp_path):
     path = tmp_path / "truth.npz"
     r = run_cli("-i", "virtual", "-c", "node-scen", "--fast", "--duration", "0.4", "--no-truth",
@@ -33,6 +34,7 @@ def test_each_node_runs_its_own_scenario(tmp_path):
     assert abs(free).max() < 1e-9
 
 
+@pytest.mark.slow
 def test_node_scenario_for_an_unknown_node_is_refused():
     r = run_cli("-i", "virtual", "--nodes", "1,2", "--node-scenario", "3=wall")
     assert r.returncode == 2 and "--node-scenario" in r.stderr and len(r.stderr.strip().splitlines()) == 1

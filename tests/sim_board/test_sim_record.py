@@ -9,6 +9,7 @@ import pytest
 from solenoid_protocol import MessageType, split_arbitration_id
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix", [".log", ".blf"])
 def test_sim_records_its_traffic(tmp_path, suffix):
     rec = tmp_path / f"sim{suffix}"

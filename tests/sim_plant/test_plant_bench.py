@@ -8,12 +8,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from solenoid_sim import Hardware, load_profile, load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_bench_script_draws_fig4_and_fig5(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_plant.py"), "--figures", "--no-bench",
                           "--out-dir", str(tmp_path)], capture_output=True, text=True, timeout=120)
@@ -35,6 +37,7 @@ def test_bench_script_draws_fig4_and_fig5(tmp_path):
     assert "fig4 max" in out.stdout
 
 
+@pytest.mark.slow
 def test_one_hardware_runs_well_above_real_time():
     """The issue needs >= 20x real time for a board with its firmware; the plant alone, with every
     non-ideality on, in 10 ms blocks: best of three 0.5 s runs (CPU time, so other load on the

@@ -97,6 +97,7 @@ def test_bad_hand_parameters_are_named():
         load_scenario("hand", k_n_per_m=-1.0)
 
 
+@pytest.mark.slow
 def test_plant_hand_carries_a_free_mover(profile):
     """No drive: the mover sits between the hand's intent and the spring's rest gap, quasi-statically
     at 1 Hz (resonance of hand + mover ~20 Hz): x = (K_h x_d + k x0) / (K_h + k). The truth F_ext is

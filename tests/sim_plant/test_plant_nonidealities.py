@@ -75,6 +75,7 @@ def test_saturation_on_incremental_inductance_falls_with_current(profile):
     assert drop == pytest.approx(1 - 1 / (1 + 3 * (lam / 2.0) ** 2), rel=1e-6)
 
 
+@pytest.mark.slow
 def test_self_heating_follows_the_thermal_rc(profile):
     """4 V DC on the coil for 8 s: T(t) solves C dT/dt = V^2/R(T) - (T - T_amb)/R_th, R rises with it."""
     ni = OFF.replace(self_heating=True)

@@ -16,6 +16,8 @@ from scipy.integrate import solve_ivp
 from solenoid_sim import Hardware
 from solenoid_sim import _kernel as K
 
+pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
+
 DURATION_S = 0.04
 ATOL = [1e-13, 1e-13, 1e-13, 1e-11, 1e-9]  # Psi_a, Psi_b (Wb), x (m), v (m/s), T (degC)
 
