@@ -13,6 +13,7 @@ def _run(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
     return subprocess.run([*CMD, *args], capture_output=True, text=True, timeout=timeout_s)
 
 
+@pytest.mark.slow
 def test_help_and_version():
     r = _run("--help")
     assert r.returncode == 0 and "--master" in r.stdout and "--gains" in r.stdout and "SIGUSR1" in r.stdout
@@ -29,6 +30,7 @@ def test_help_and_version():
     (("--master", "sn1", "--slave", "sn2", "--inject-delay-ms", "nan"), "--inject-delay-ms"),
     (("--master", "sn1", "--slave", "sn2", "--inject-delay-ms", "-2"), "--inject-delay-ms"),
 ])
+@pytest.mark.slow
 def test_bad_arguments_exit_non_zero_with_one_line(args, words):
     r = _run(*args)
     assert r.returncode == 2

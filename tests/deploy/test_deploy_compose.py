@@ -64,6 +64,7 @@ def test_build_context_is_the_repository_root():
         assert (DOCKER / compose()["services"][name]["build"]["context"]).resolve() == REPO
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", BUILT)
 def test_command_is_a_project_console_script_the_cli_accepts(name):
     assert_cli_accepts(effective_argv(name), f"compose service {name}")

@@ -114,6 +114,7 @@ def test_can_probe_sees_a_board_frame():
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
+@pytest.mark.slow
 def test_can_probe_ignores_host_commands():
     """The service's keep-alives are on the same bus: they are no sign of a live board."""
     from solenoid_protocol import codec
@@ -157,6 +158,7 @@ START_S = 30.0  # health probes: the unit waits for readiness without a limit (T
 STOP_S = seconds(unit_value(UNIT, "Service", "TimeoutStopSec"))
 
 
+@pytest.mark.slow
 def test_service_passes_the_image_healthcheck(router, tmp_path):
     """The service image's HEALTHCHECK, as Docker runs it, against the real service (no board
     on the bus: the service is healthy while it runs, whether boards are online or not)."""
@@ -177,6 +179,7 @@ def test_service_passes_the_image_healthcheck(router, tmp_path):
     assert "Traceback" not in output, output
 
 
+@pytest.mark.slow
 def test_service_keeps_the_units_notify_contract_on_an_idle_bus(tmp_path):
     """solenoid-service.service: Type=notify, TimeoutStartSec=infinity, WatchdogSec, TimeoutStopSec.
     With no board powered the service is not ready (READY=1 means estimates are being published)

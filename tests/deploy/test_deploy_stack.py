@@ -54,6 +54,7 @@ def read_json_lines_until(proc: subprocess.Popen, accept, timeout_s: float) -> d
     pytest.fail(f"the monitor never showed an online board with estimates flowing; its output: {seen[-20:]}")
 
 
+@pytest.mark.slow
 def test_compose_stack_runs_end_to_end(tmp_path):
     services = compose()["services"]
     sim_argv = on_udp_multicast(effective_argv("sim"))

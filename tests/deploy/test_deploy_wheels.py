@@ -23,6 +23,8 @@ import pytest
 
 from deploytools import distributions
 
+pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
+
 DOC_SUFFIXES = {".md", ".rst", ".txt"}
 
 

@@ -62,6 +62,7 @@ def row(text: str, label: str) -> list[float]:
     return [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", line[len(label):])]
 
 
+@pytest.mark.slow
 def test_demo_short_run(tmp_path):
     png = tmp_path / "demo.png"
     cmd = [sys.executable, str(DEMO), "--duration", "6", "--plain", "--out", str(png), "--port", str(free_port())]

@@ -41,6 +41,7 @@ def plateau(est, tr, to_board, t0, t1):
     return e, {f: truth_at(tr, e["t_ns"], f) for f in ("position_m", "force_ext_n", "current_a")}
 
 
+@pytest.mark.slow
 def test_static_position_and_weight(rig):
     # weight on 3-5 s, off 5-7 s, on 7-9 s (board time)
     sim, svc, col = start(rig, "--scenario", "weight", "--set", "start_s=3", "--set", "on_s=2", "--set", "off_s=2")
@@ -67,6 +68,7 @@ def test_static_position_and_weight(rig):
     assert abs(np.mean(on1["force_ext_n"]) - np.mean(on1_t["force_ext_n"])) < 0.008
 
 
+@pytest.mark.slow
 def test_contact_force_follows_truth(rig):
     # Spring-damper object (paper Eq. 24, Ke = 1000 N/m, De = 0.1 N s/m), DC drive modulated at 2 Hz.
     sim, svc, col = start(rig, "--scenario", "contact", "--set", "frequency_hz=2")

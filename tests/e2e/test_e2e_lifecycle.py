@@ -5,11 +5,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from solenoid_protocol import payloads as pl
 
 from .test_e2e_estimation import BOARD, FS, start
+
+pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
 
 PUT, DELETE = zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE
 ALIVE = f"solenoid/{BOARD}/alive"

@@ -19,6 +19,8 @@ from solenoid_service.estimate.calfile import load_calibration
 from solenoid_service.runtime.commands import CommandContext, build_commands
 from .test_calibrate_sim import BOARD, Rig, VerifyService
 
+pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
+
 STAGE = {"center_m": 2.5e-3, "amplitude_m": 2.2e-3, "frequency_hz": 0.5}
 
 

@@ -35,6 +35,8 @@ from solenoid_service.runtime.service import Service
 from solenoid_sim.runner import BoardConfig, SimRunner
 from solenoid_sim.truth import MemoryTruthSink, TeeTruthSink, ZenohTruthPublisher, zenoh_config
 
+pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
+
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "calibration" / "ds05a-sim-sn100001.toml"
 BOARD = "sn100001"
 # Short timing keeps the suite fast; the simulated mover settles within ~0.3 s of a ramp
