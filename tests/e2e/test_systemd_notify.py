@@ -9,11 +9,14 @@ import signal
 import socket
 import time
 
+import pytest
+
 from .test_e2e_estimation import BOARD
 
 WATCHDOG_S = 1.0
 
 
+@pytest.mark.slow
 def test_notify_sequence(rig, tmp_path):
     path = str(tmp_path / "notify.sock")
     srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
