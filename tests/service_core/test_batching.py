@@ -20,7 +20,8 @@ from solenoid_protocol.payloads import decode_states, encode_state
 from solenoid_service.runtime import canbus
 from solenoid_service.estimate import stream as ingest_mod
 from solenoid_service.config import parse_config
-from solenoid_service.runtime.service import IngestPacer, Service
+from solenoid_service.runtime.ingest import IngestPacer
+from solenoid_service.runtime.service import Service
 from solenoid_service.runtime.frames import FrameProcessor, _timestamp_us_ns_text, timestamp_us_ns
 from solenoid_service.estimate.stream import ClockMapper, SegmentedClock
 from solenoid_service.runtime.pipeline import make_pipeline
@@ -359,7 +360,7 @@ def test_blas_is_limited_to_one_thread_in_the_service():
     import ctypes
     import os
 
-    from solenoid_service.runtime.service import limit_blas_threads
+    from solenoid_service.runtime.tuning import limit_blas_threads
 
     if os.environ.get("OPENBLAS_NUM_THREADS"):
         pytest.skip("OPENBLAS_NUM_THREADS set: the service leaves it alone")

@@ -14,7 +14,6 @@ import zenoh
 from solenoid_protocol import KeepAlive, SetDrive
 from solenoid_protocol import payloads as pl
 from solenoid_service.runtime import canbus
-from solenoid_service.runtime import service as daemon
 from solenoid_service.config import parse_config
 from solenoid_service.runtime.service import Service
 from solenoid_service.errors import BusError
@@ -57,7 +56,7 @@ def test_vanishing_interface_is_reported_and_reopened(monkeypatch, caplog):
         inner = can.Bus(interface="virtual", channel=chan)
         return FlakyBus(inner) if len(opened) == 2 else inner
 
-    monkeypatch.setattr(daemon, "open_bus", fake_open)
+    monkeypatch.setattr(canbus, "open_bus", fake_open)  # what Buses.open calls
     board_bus = can.Bus(interface="virtual", channel=chan)
     cfg = parse_config({"can": [{"interface": "virtual", "channel": chan}],
                         "zenoh": {"listen": ["tcp/127.0.0.1:17491"]}})

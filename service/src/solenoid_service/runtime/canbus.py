@@ -15,18 +15,33 @@ generic one calls ``bus.recv(0)`` until it returns nothing; the one for
 python-can's ``udp_multicast`` bus reads the datagrams itself with the same
 decoding python-can does (same :class:`can.Message`, same timestamp, same errors)
 at about half the cost per frame, which matters at 16 boards' 16,000 frames/s.
+
+Writing and closing: :class:`Buses` holds the configured channels' buses (given
+by the caller or opened here), sends through one lock per bus, closes the ones
+it opened, and owns the :class:`Recording` (the ``record`` option), which writes
+every frame once: sent frames when sent, received frames less the echoes of our
+own sends.
 """
 from __future__ import annotations
 
+import collections
 import logging
 import os
 import socket
 import struct
+import threading
+import time
+from typing import TYPE_CHECKING
 
 import can
 
+from solenoid_protocol import encode
+
 from ..config import CanChannelConfig
 from ..errors import BusError
+
+if TYPE_CHECKING:
+    from .frames import ChannelStats
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +113,10 @@ def selectable_fd(bus: can.BusABC) -> int | None:
     return fd if isinstance(fd, int) and fd >= 0 else None
 
 
+#: What reading a bus may raise when the bus (not our code) fails: the channel is then re-opened.
+READ_ERRORS = (can.CanError, OSError, ValueError)
+
+
 class Drainer:
     """Reads the frames already queued on a bus, never waiting: ``drain(limit)`` -> list of messages."""
 
@@ -113,6 +132,15 @@ class Drainer:
                 break
             out.append(m)
         return out
+
+    def read(self, timeout_s: float, limit: int) -> list[can.Message]:
+        """Wait up to ``timeout_s`` for one frame, then take what else is queued without waiting
+        again (latency stays that of one frame); [] when nothing came. For a bus that cannot be
+        selected; raises what the bus raises (:data:`READ_ERRORS`)."""
+        m = self.bus.recv(timeout_s)
+        if m is None:
+            return []
+        return [m, *self.drain(limit - 1)]
 
     def close(self) -> None:
         pass
@@ -228,3 +256,171 @@ def make_message(arbitration_id: int, data: bytes) -> can.Message:
     """A protocol v1 frame: 11-bit id, CAN FD with bit-rate switch."""
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_fd=True,
                        bitrate_switch=True)
+
+
+MAX_PENDING_ECHOES = 4096  # distinct sent frames whose echo the recording still expects, at most
+SEND_TIMEOUT_S = 0.05      # a full transmit queue costs one frame, never a stuck sender
+
+
+class Recording:
+    """The service's recording of its channels (the ``record`` option), each frame once.
+
+    Every frame the host sends is recorded once, when sent (direction Tx); on a bus that hands
+    our sends back (``udp_multicast``, ``receive_own_messages``) the echo is recognised by its
+    identifier and data and skipped, so the file holds what any other logger on the bus sees.
+    A foreign frame identical to one of ours still in flight is taken for the echo and ours
+    for the foreign one: the recording's frames stay the same, only which copy is dropped moves.
+    """
+
+    def __init__(self, path: str, n_channels: int) -> None:
+        self._writer = can.Logger(path)
+        self._lock = threading.Lock()  # received batches come from the ingest threads, sends from others
+        self._echoes = [collections.Counter() for _ in range(n_channels)]  # frames sent, echo not yet read
+
+    def received(self, idx: int, batch: list[can.Message]) -> None:
+        """Write a received batch, less the echoes of frames we sent ourselves."""
+        writer = self._writer
+        with self._lock:
+            pending = self._echoes[idx]
+            for m in batch:
+                if pending:
+                    key = (m.arbitration_id, bytes(m.data))
+                    if key in pending:
+                        self._forget_echo(idx, key)
+                        continue
+                m.channel = idx  # so a multi-channel recording replays onto the right channel
+                writer.on_message_received(m)
+            if len(pending) > MAX_PENDING_ECHOES:  # echoes lost (never on loopback): do not grow
+                pending.clear()
+
+    def expect_echo(self, idx: int, key: tuple[int, bytes]) -> None:
+        with self._lock:
+            self._echoes[idx][key] += 1
+
+    def unexpect_echo(self, idx: int, key: tuple[int, bytes]) -> None:
+        """The frame ``key`` was not sent after all: no echo of it will come."""
+        with self._lock:
+            self._forget_echo(idx, key)
+
+    def sent(self, frame: can.Message) -> None:
+        with self._lock:
+            self._writer.on_message_received(frame)
+
+    def _forget_echo(self, idx: int, key: tuple[int, bytes]) -> None:
+        """One expected echo of ``key`` on channel ``idx`` less (the caller holds the lock)."""
+        pending = self._echoes[idx]
+        n = pending.get(key, 0)
+        if n > 1:
+            pending[key] = n - 1
+        elif n == 1:
+            del pending[key]
+
+    def stop(self) -> None:
+        with self._lock:
+            self._writer.stop()
+
+
+class Buses:
+    """The configured channels' buses: opened, written and closed here.
+
+    Buses given by the caller (tests, the demo: in-process ``virtual`` buses) are used as they are
+    and never closed here; the others are opened from the configuration by :meth:`open` and closed
+    by :meth:`discard` (after a failure) or :meth:`close`. Open and send failures are counted in
+    the channel's :class:`~.frames.ChannelStats`, where health reports them.
+    """
+
+    def __init__(self, channels: tuple[CanChannelConfig, ...] | list[CanChannelConfig], stats: list[ChannelStats],
+                 given: list[can.BusABC] | None = None) -> None:
+        if given is not None and len(given) != len(channels):
+            raise ValueError(f"{len(given)} buses given for {len(channels)} configured channels")
+        self.channels = list(channels)
+        self.stats = stats
+        self.owned = given is None
+        self._buses: list[can.BusABC | None] = list(given) if given is not None else [None] * len(channels)
+        self._locks = [threading.Lock() for _ in channels]
+        self.recording: Recording | None = None
+        self._tx_closed = False   # set once every board got its drive-off: nothing may follow it
+
+    def __len__(self) -> int:
+        return len(self._buses)
+
+    def get(self, idx: int) -> can.BusABC | None:
+        return self._buses[idx]
+
+    def open(self, idx: int) -> can.BusABC | None:
+        """Open channel ``idx`` from its configuration; None (counted, logged) when it cannot be."""
+        ch = self.channels[idx]
+        try:
+            bus = open_bus(ch)
+        except BusError as err:
+            st = self.stats[idx]
+            st.errors += 1
+            st.last_error = str(err)
+            log.error("%s; retrying", err)
+            return None
+        log.info("CAN channel %s open", ch.label)
+        with self._locks[idx]:
+            self._buses[idx] = bus
+        return bus
+
+    def discard(self, idx: int, bus: can.BusABC) -> None:
+        """``bus`` failed: close it if it is ours, so that the next :meth:`open` makes a new one."""
+        if not self.owned:
+            return
+        with self._locks[idx]:
+            try:
+                bus.shutdown()
+            except Exception:  # the bus is already broken
+                pass
+            self._buses[idx] = None
+
+    def record_to(self, path: str) -> None:
+        self.recording = Recording(path, len(self._buses))
+
+    def send(self, idx: int, node: int, msg) -> bool:
+        """Encode ``msg`` for ``node`` and send it on channel ``idx``; False (counted, logged) when it
+        could not be sent, or after :meth:`close_tx`."""
+        bus = self._buses[idx]
+        if bus is None or self._tx_closed:
+            return False
+        arb, data = encode(msg, node)
+        frame = make_message(arb, data)
+        rec = self.recording
+        echo = None
+        if rec is not None:
+            frame.timestamp = time.time()
+            frame.channel = idx
+            frame.is_rx = False
+            if echoes_own_sends(bus):
+                # The bus will hand this frame back to our own reads: note it before sending (the
+                # ingest thread may read the echo before send() returns), so that it is skipped there.
+                echo = (arb, bytes(data))
+                rec.expect_echo(idx, echo)
+        try:
+            with self._locks[idx]:
+                bus.send(frame, timeout=SEND_TIMEOUT_S)
+        except (can.CanError, OSError) as err:
+            if echo is not None:
+                rec.unexpect_echo(idx, echo)
+            self.stats[idx].errors += 1
+            log.warning("CAN channel %s: send failed: %s", self.channels[idx].label, err)
+            return False
+        if rec is not None:
+            rec.sent(frame)
+        return True
+
+    def close_tx(self) -> None:
+        """Send nothing from now on (the drive-off was the last frame)."""
+        self._tx_closed = True
+
+    def close(self) -> None:
+        """Close the buses opened here, then the recording."""
+        if self.owned:
+            for b in self._buses:
+                if b is not None:
+                    try:
+                        b.shutdown()
+                    except Exception:  # shutting down: nothing more to report to
+                        pass
+        if self.recording is not None:
+            self.recording.stop()
