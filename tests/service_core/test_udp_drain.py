@@ -1,15 +1,25 @@
 """The service's own reader for python-can's udp_multicast bus reads exactly what python-can reads.
 
+It uses no private attribute of python-can (a bus whose internals moved is still read fast), and
+where what it relies on does not hold it is not used: the service then reads through ``recv``,
+and reads the same frames. With the python-can these tests run against, the fast reader must be
+the one chosen: a python-can release that disengages it fails here loudly, not in production.
+
 udp_multicast with hop limit 0, inside the test network namespace (``tools/in-netns``) only. On
 loopback a datagram is in every receiver's queue when ``sendto`` returns, so nothing waits here.
 """
 from __future__ import annotations
 
+import logging
+import os
 import socket
 
 import can
 import pytest
 
+from can.interfaces.udp_multicast import UdpMulticastBus as PythonCanUdpMulticastBus
+
+from solenoid_service.runtime import canbus
 from solenoid_service.runtime.canbus import Drainer, UdpMulticastDrainer, make_drainer, open_bus, selectable_fd
 from solenoid_service.config import CanChannelConfig
 
@@ -92,7 +102,8 @@ def test_service_bus_gets_a_larger_receive_buffer():
     try:
         with open("/proc/sys/net/core/rmem_max") as fh:
             rmem_max = int(fh.read())
-        got = b._multicast._socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        with socket.socket(fileno=os.dup(b.fileno())) as sock:
+            got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         assert got >= default and (got > default or rmem_max <= default // 2)
     finally:
         b.shutdown()
@@ -111,3 +122,132 @@ def test_other_buses_are_drained_by_recv():
         assert d.drain(10) == []
     finally:
         v.shutdown()
+
+
+def read_all(reader) -> list[can.Message]:
+    """Everything queued, through a Drainer (all of it is queued already: see the module docstring)."""
+    out, more = [], reader.drain(1000)
+    while more:
+        out += more
+        more = reader.drain(1000)
+    return out
+
+
+def same_frames(got: list[can.Message], expected: list[can.Message]) -> None:
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected):
+        for f in FIELDS:
+            assert getattr(g, f) == getattr(e, f), f
+        assert bytes(g.data) == bytes(e.data)
+
+
+class UdpMulticastBus(PythonCanUdpMulticastBus):
+    """python-can's bus with its private state under another name, as a later release may keep it.
+
+    Same class name (the service chooses readers by it) and the same public API; anything that
+    reads ``bus._multicast`` (or what is behind it) fails with AttributeError here.
+    """
+
+    def fileno(self) -> int:
+        return self._moved.fileno()
+
+    def shutdown(self) -> None:
+        can.BusABC.shutdown(self)
+        self._moved.shutdown()
+
+
+def moved(b: PythonCanUdpMulticastBus) -> UdpMulticastBus:
+    b.__class__ = UdpMulticastBus
+    b._moved = b.__dict__.pop("_multicast")
+    return b
+
+
+def test_fast_reader_needs_no_private_attribute_of_python_can():
+    ref, ours, tx = bus(), moved(bus()), bus()
+    with pytest.raises(AttributeError):
+        ours._multicast  # noqa: B018 - the point: the private attribute is gone
+    drainer = make_drainer(ours)
+    try:
+        assert isinstance(drainer, UdpMulticastDrainer)
+        assert selectable_fd(ours) == ours.fileno()
+        for m in frames():
+            tx.send(m)
+        expected = read_all(Drainer(ref))
+        same_frames(read_all(drainer), expected)
+    finally:
+        drainer.close()
+        for b in (ref, ours, tx):
+            b.shutdown()
+
+
+def broken_unpack(data, replace=None, check=False):
+    """A python-can codec whose wire format changed: the probe frame comes back different."""
+    m = can.Message(arbitration_id=0x7FF, data=b"", check=check)
+    m.timestamp = (replace or {}).get("timestamp", 0.0)
+    return m
+
+
+def renamed_unpack(data, overrides=None, check=False):
+    """A python-can codec whose signature changed: ``replace`` is no longer a keyword."""
+    raise AssertionError("not reached: the probe's TypeError comes first")
+
+
+@pytest.mark.parametrize("codec", ["missing", "changed", "renamed"])
+def test_fast_reader_falls_back_to_recv_when_python_can_changes(monkeypatch, caplog, codec):
+    from can.interfaces.udp_multicast.utils import pack_message
+
+    replacement = {"missing": None, "changed": (pack_message, broken_unpack),
+                   "renamed": (pack_message, renamed_unpack)}[codec]
+    monkeypatch.setattr(canbus, "_python_can_udp_codec", lambda: replacement)
+    ref, ours, tx = bus(), bus(), bus()
+    caplog.set_level(logging.INFO, logger=canbus.__name__)
+    drainer = make_drainer(ours)
+    try:
+        assert type(drainer) is Drainer
+        assert "udp_multicast fast reader not used" in caplog.text  # said once, where an operator looks
+        sent = frames()
+        for m in sent:
+            tx.send(m)
+        expected = read_all(Drainer(ref))
+        got = read_all(drainer)
+        same_frames(got, expected)
+        assert [bytes(m.data) for m in got] == [bytes(m.data) for m in sent]
+    finally:
+        drainer.close()
+        for b in (ref, ours, tx):
+            b.shutdown()
+
+
+def test_fast_reader_is_not_used_on_a_filtered_bus():
+    """python-can filters in software, after its recv: the fast reader would bypass the filters."""
+    ours = can.Bus(interface="udp_multicast", channel=GROUP, port=PORT, hop_limit=0, fd=True,
+                   can_filters=[{"can_id": 0x201, "can_mask": 0x7FF, "extended": False}])
+    tx = bus()
+    drainer = make_drainer(ours)
+    try:
+        assert type(drainer) is Drainer
+        for m in frames():
+            tx.send(m)
+        assert [m.arbitration_id for m in read_all(drainer)] == [0x201]
+    finally:
+        drainer.close()
+        ours.shutdown()
+        tx.shutdown()
+
+
+def test_fast_reader_is_not_used_on_a_classical_can_bus():
+    """python-can in CAN 2.0 mode drops FD frames in its recv; only recv knows to."""
+    ours = can.Bus(interface="udp_multicast", channel=GROUP, port=PORT, hop_limit=0, fd=False)
+    tx = bus()
+    drainer = make_drainer(ours)
+    try:
+        assert type(drainer) is Drainer
+        for m in frames():
+            tx.send(m)
+        # A dropped frame ends a pass (recv returns None for it), so take one pass per datagram.
+        got = [m for _ in frames() for m in drainer.drain(1000)]
+        assert [m.arbitration_id for m in got] == [0x401, 0x123]  # the two CAN 2.0 frames
+    finally:
+        drainer.close()
+        ours.shutdown()
+        tx.shutdown()

@@ -1,6 +1,6 @@
-"""The service's one hardware seam: building python-can buses from configuration, reading them.
+"""The service's one hardware seam: it opens, reads, writes and closes every CAN bus.
 
-Only this module knows python-can backends. A ``[[can]]`` table becomes
+Only this module knows python-can. A ``[[can]]`` table becomes
 ``can.Bus(**kwargs)`` with only the keys the user gave; python-can fills the
 rest from its config files and ``CAN_*`` environment variables. CAN FD is
 always requested (protocol v1 needs 64-byte frames). For ``udp_multicast`` the
@@ -8,13 +8,18 @@ hop limit defaults to 0 so that frames never leave the host unless the user
 asks for it, and the socket's receive buffer is enlarged so that a few hundred
 milliseconds without CPU (a loaded host) do not cost frames.
 
-:func:`selectable_fd` says whether a bus can be waited on with ``select`` (so one
-thread can serve every channel), and :func:`make_drainer` gives the function the
-service uses to read every frame already queued on a bus without waiting: the
-generic one calls ``bus.recv(0)`` until it returns nothing; the one for
-python-can's ``udp_multicast`` bus reads the datagrams itself with the same
-decoding python-can does (same :class:`can.Message`, same timestamp, same errors)
-at about half the cost per frame, which matters at 16 boards' 16,000 frames/s.
+Reading: :func:`selectable_fd` says whether a bus can be waited on with ``select``
+(so one thread can serve every channel), and :func:`make_drainer` gives the
+object the ingest loop reads a bus through: the generic :class:`Drainer` calls
+``bus.recv(0)`` until it returns nothing; :class:`UdpMulticastDrainer` reads
+python-can's ``udp_multicast`` datagrams itself, in one non-blocking loop, and
+decodes them with python-can's own ``unpack_message`` (the same
+:class:`can.Message`, the same kernel timestamp, the same errors) at about half
+the cost per frame, which matters at 16 boards' 16,000 frames/s. It touches no
+private attribute of python-can: it works on a duplicate of the bus's public
+``fileno()``, checks what it relies on when it is built (the socket delivers
+nanosecond timestamps, python-can's codec round-trips a probe frame) and, when
+anything does not hold, the service reads through ``recv`` as before.
 
 Writing and closing: :class:`Buses` holds the configured channels' buses (given
 by the caller or opened here), sends through one lock per bus, closes the ones
@@ -29,9 +34,10 @@ import logging
 import os
 import socket
 import struct
+import sys
 import threading
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import can
 
@@ -87,14 +93,20 @@ UDP_RECEIVE_BUFFER_BYTES = 4 << 20  # the kernel caps it at net.core.rmem_max
 
 
 def _enlarge_receive_buffer(bus: can.BusABC) -> None:
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is None:
+    # Through a duplicate of the public descriptor: a socket option belongs to the socket, not to
+    # the descriptor, so setting it on the duplicate enlarges the bus's own buffer.
+    try:
+        sock = socket.socket(fileno=os.dup(bus.fileno()))
+    except (OSError, ValueError, NotImplementedError) as err:
+        log.debug("cannot reach the bus's socket to enlarge its receive buffer: %s", err)
         return
     try:
         if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < UDP_RECEIVE_BUFFER_BYTES:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
     except OSError as err:  # not fatal: the default buffer works, it only absorbs less
         log.debug("cannot enlarge the receive buffer: %s", err)
+    finally:
+        sock.close()
 
 
 #: Buses whose descriptor is readable exactly when ``recv`` has a frame (no frames buffered in
@@ -146,50 +158,94 @@ class Drainer:
         pass
 
 
-_SO_TIMESTAMPNS = 35
+_SO_TIMESTAMPNS = 35  # Linux's value; python-can asks for it on Linux only
 _TIMESPEC = struct.Struct("@ll")
+_MAX_DATAGRAM = 4096  # python-can's own receive size; a packed CAN FD frame is about 150 bytes
+
+
+def _python_can_udp_codec() -> tuple[Callable, Callable] | None:
+    """python-can's ``udp_multicast`` wire codec (pack, unpack), or None where it is not found."""
+    try:
+        from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+    except ImportError:  # python-can without the interface (or without msgpack), or it moved
+        return None
+    return pack_message, unpack_message
+
+
+class UnusableFastPath(Exception):
+    """The udp_multicast fast reader cannot be used on this bus (the reason is the message)."""
 
 
 class UdpMulticastDrainer(Drainer):
     """python-can's ``udp_multicast`` receive path without its per-call ``select``.
 
     python-can's ``recv`` costs a ``select`` and several Python layers per datagram; here the
-    socket is read with ``MSG_DONTWAIT`` until it is empty, through a duplicate of the bus's
-    descriptor (its own non-blocking socket object, so python-can's send timeout on the original
-    never applies to these reads). Decoding is python-can's, step for step: msgpack, the kernel's
-    SO_TIMESTAMPNS receive time as ``seconds + nanoseconds * 1e-9``, ``can.Message(check=True)``,
-    and the same :class:`can.CanOperationError` for a datagram it would refuse.
+    socket is read with ``MSG_DONTWAIT`` until it is empty, through a duplicate of the bus's public
+    ``fileno()`` (its own non-blocking socket object, so python-can's send timeout on the original
+    never applies to these reads). Every step is python-can's: the kernel's SO_TIMESTAMPNS receive
+    time as ``seconds + nanoseconds * 1e-9``, ``unpack_message(data, replace={"timestamp": t},
+    check=True)``, and the same :class:`can.CanOperationError` for a datagram it would refuse.
+
+    Built only where that holds (:class:`UnusableFastPath` otherwise, and :func:`make_drainer`
+    falls back to :class:`Drainer`): a python-can ``UdpMulticastBus`` in CAN FD mode with no
+    software filters, a datagram socket with nanosecond timestamps switched on, and python-can's
+    codec turning a probe frame back into the same frame.
     """
 
     def __init__(self, bus: can.BusABC) -> None:
         super().__init__(bus)
-        import msgpack
-
-        mc = bus._multicast  # noqa: SLF001 - checked by usable() before we get here
-        self._unpackb = msgpack.unpackb
-        self._max = int(mc.max_buffer)
-        self._anc = int(mc.received_ancillary_buffer_size)
-        self._sock = socket.socket(fileno=os.dup(mc._socket.fileno()))  # noqa: SLF001
-        self._sock.settimeout(0.0)
+        why = self.unusable(bus)
+        if why is not None:
+            raise UnusableFastPath(why)
+        codec = _python_can_udp_codec()
+        if codec is None:
+            raise UnusableFastPath("python-can's udp_multicast codec is not importable")
+        pack, self._unpack = codec
+        self._check_codec(pack, self._unpack)
+        self._sock = socket.socket(fileno=os.dup(bus.fileno()))
+        try:
+            if self._sock.type != socket.SOCK_DGRAM:
+                raise UnusableFastPath(f"the bus's descriptor is not a datagram socket ({self._sock.type!r})")
+            if not self._sock.getsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS):
+                raise UnusableFastPath("the bus's socket does not deliver nanosecond timestamps")
+            self._sock.settimeout(0.0)
+        except BaseException:
+            self._sock.close()
+            raise
+        self._anc = socket.CMSG_SPACE(_TIMESPEC.size)
 
     @staticmethod
-    def usable(bus: can.BusABC) -> bool:
+    def unusable(bus: can.BusABC) -> str | None:
+        """Why the fast reader cannot read ``bus`` by what the bus says of itself, or None."""
         try:
             from can.interfaces.udp_multicast import UdpMulticastBus
         except ImportError:  # python-can without the interface
-            return False
-        mc = getattr(bus, "_multicast", None)
-        return (isinstance(bus, UdpMulticastBus) and mc is not None and getattr(mc, "_socket", None) is not None
-                and getattr(mc, "timestamp_nanosecond", False) is True
-                and isinstance(getattr(mc, "max_buffer", None), int)
-                and isinstance(getattr(mc, "received_ancillary_buffer_size", None), int)
-                and getattr(bus, "protocol", None) == can.CanProtocol.CAN_FD
-                and getattr(bus, "_filters", None) is None)  # python-can would filter in software
+            return "python-can has no udp_multicast interface"
+        if not isinstance(bus, UdpMulticastBus):
+            return f"not a udp_multicast bus ({type(bus).__name__})"
+        if not sys.platform.startswith("linux"):
+            return "nanosecond receive timestamps are read the Linux way"
+        if bus.protocol != can.CanProtocol.CAN_FD:
+            return "the bus is not in CAN FD mode (python-can drops FD frames there)"
+        if bus.filters is not None:
+            return "the bus has filters (python-can applies them in software)"
+        return None
+
+    @staticmethod
+    def _check_codec(pack: Callable, unpack: Callable) -> None:
+        probe = can.Message(timestamp=1.5, arbitration_id=0x201, data=bytes(range(64)), is_fd=True,
+                            bitrate_switch=True, is_extended_id=False, channel="probe")
+        try:
+            back = unpack(pack(probe), replace={"timestamp": 2.5}, check=True)
+        except Exception as err:  # any change of python-can's codec: fall back, never guess
+            raise UnusableFastPath(f"python-can's udp_multicast codec failed a probe frame: {err!r}") from err
+        if not (isinstance(back, can.Message) and back.timestamp == 2.5 and back.equals(probe, timestamp_delta=None)):
+            raise UnusableFastPath("python-can's udp_multicast codec does not round-trip a probe frame")
 
     def drain(self, limit: int) -> list[can.Message]:
         out: list[can.Message] = []
-        recvmsg, unpackb, message = self._sock.recvmsg, self._unpackb, can.Message
-        size, anc_size, flags = self._max, self._anc, socket.MSG_DONTWAIT
+        recvmsg, unpack = self._sock.recvmsg, self._unpack
+        size, anc_size, flags = _MAX_DATAGRAM, self._anc, socket.MSG_DONTWAIT
         sol, tsns, unpack_ts = socket.SOL_SOCKET, _SO_TIMESTAMPNS, _TIMESPEC.unpack
         while len(out) < limit:
             try:
@@ -205,9 +261,7 @@ class UdpMulticastDrainer(Drainer):
             if nsec >= 1e9:
                 raise can.CanOperationError(f"Timestamp nanoseconds field was out of range: {nsec} not less than 1e9")
             try:
-                fields = unpackb(data, raw=False)
-                fields["timestamp"] = sec + nsec * 1.0e-9
-                out.append(message(check=True, **fields))
+                out.append(unpack(data, replace={"timestamp": sec + nsec * 1.0e-9}, check=True))
             except Exception as exception:
                 raise can.CanOperationError("could not unpack received message") from exception
         return out
@@ -221,11 +275,11 @@ class UdpMulticastDrainer(Drainer):
 
 def make_drainer(bus: can.BusABC) -> Drainer:
     """The fastest correct way to read what ``bus`` has queued (see the module docstring)."""
-    if UdpMulticastDrainer.usable(bus):
+    if type(bus).__name__ == "UdpMulticastBus":
         try:
             return UdpMulticastDrainer(bus)
-        except (OSError, ValueError, AttributeError, ImportError) as err:
-            log.debug("udp_multicast fast path unavailable (%s); using recv()", err)
+        except (UnusableFastPath, OSError, ValueError, NotImplementedError) as err:
+            log.info("udp_multicast fast reader not used (%s); reading with recv()", err)
     return Drainer(bus)
 
 
