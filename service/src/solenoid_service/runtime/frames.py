@@ -14,9 +14,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Callable
-
-import can
+from typing import TYPE_CHECKING, Callable
 
 from solenoid_protocol import DecodeError, MessageType, decode, split_arbitration_id
 from solenoid_protocol.errors import UnknownFrameError
@@ -24,6 +22,9 @@ from solenoid_protocol.payloads import State
 
 from ..config import ServiceConfig
 from .session import BoardSession
+
+if TYPE_CHECKING:
+    import can  # frames arrive as python-can messages; only canbus opens or reads a bus
 
 log = logging.getLogger("solenoid_service")
 
