@@ -180,25 +180,30 @@ def test_fast_reader_needs_no_private_attribute_of_python_can():
             b.shutdown()
 
 
-def broken_unpack(data, replace=None, check=False):
-    """A python-can codec whose wire format changed: the probe frame comes back different."""
-    m = can.Message(arbitration_id=0x7FF, data=b"", check=check)
-    m.timestamp = (replace or {}).get("timestamp", 0.0)
-    return m
+def pack_renamed_keys(message: can.Message) -> bytes:
+    """python-can's wire format with a field renamed, as a later release might send it."""
+    import msgpack
+
+    return msgpack.packb({"timestamp": message.timestamp, "can_id": message.arbitration_id,
+                          "data": bytes(message.data), "is_fd": message.is_fd}, use_bin_type=True)
 
 
-def renamed_unpack(data, overrides=None, check=False):
-    """A python-can codec whose signature changed: ``replace`` is no longer a keyword."""
+def pack_as_list(message: can.Message) -> bytes:
+    """python-can's wire format as a positional array instead of a map."""
+    import msgpack
+
+    return msgpack.packb([message.timestamp, message.arbitration_id, bytes(message.data)], use_bin_type=True)
+
+
+def pack_new_signature(message: can.Message, *, version: int) -> bytes:
+    """python-can's ``pack_message`` with a new required argument."""
     raise AssertionError("not reached: the probe's TypeError comes first")
 
 
-@pytest.mark.parametrize("codec", ["missing", "changed", "renamed"])
-def test_fast_reader_falls_back_to_recv_when_python_can_changes(monkeypatch, caplog, codec):
-    from can.interfaces.udp_multicast.utils import pack_message
-
-    replacement = {"missing": None, "changed": (pack_message, broken_unpack),
-                   "renamed": (pack_message, renamed_unpack)}[codec]
-    monkeypatch.setattr(canbus, "_python_can_udp_codec", lambda: replacement)
+@pytest.mark.parametrize("pack", [None, pack_renamed_keys, pack_as_list, pack_new_signature],
+                         ids=["missing", "renamed-keys", "as-list", "new-signature"])
+def test_fast_reader_falls_back_to_recv_when_python_can_changes(monkeypatch, caplog, pack):
+    monkeypatch.setattr(canbus, "_python_can_udp_pack", lambda: pack)
     ref, ours, tx = bus(), bus(), bus()
     caplog.set_level(logging.INFO, logger=canbus.__name__)
     drainer = make_drainer(ours)

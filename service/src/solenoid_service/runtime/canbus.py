@@ -12,14 +12,14 @@ Reading: :func:`selectable_fd` says whether a bus can be waited on with ``select
 (so one thread can serve every channel), and :func:`make_drainer` gives the
 object the ingest loop reads a bus through: the generic :class:`Drainer` calls
 ``bus.recv(0)`` until it returns nothing; :class:`UdpMulticastDrainer` reads
-python-can's ``udp_multicast`` datagrams itself, in one non-blocking loop, and
-decodes them with python-can's own ``unpack_message`` (the same
-:class:`can.Message`, the same kernel timestamp, the same errors) at about half
-the cost per frame, which matters at 16 boards' 16,000 frames/s. It touches no
-private attribute of python-can: it works on a duplicate of the bus's public
-``fileno()``, checks what it relies on when it is built (the socket delivers
-nanosecond timestamps, python-can's codec round-trips a probe frame) and, when
-anything does not hold, the service reads through ``recv`` as before.
+python-can's ``udp_multicast`` datagrams itself, in one non-blocking loop, with
+the same decoding python-can does (the same :class:`can.Message`, the same
+kernel timestamp, the same errors) at about half the cost per frame, which
+matters at 16 boards' 16,000 frames/s. It touches no private attribute of
+python-can: it works on a duplicate of the bus's public ``fileno()``, checks
+what it relies on when it is built (the socket delivers nanosecond timestamps,
+a frame packed by python-can's ``pack_message`` decodes into the same frame)
+and, when anything does not hold, the service reads through ``recv`` as before.
 
 Writing and closing: :class:`Buses` holds the configured channels' buses (given
 by the caller or opened here), sends through one lock per bus, closes the ones
@@ -50,6 +50,7 @@ if TYPE_CHECKING:
     from .frames import ChannelStats
 
 log = logging.getLogger(__name__)
+svc_log = logging.getLogger("solenoid_service")  # what the service reports of its channels (as before the split)
 
 
 def bus_kwargs(ch: CanChannelConfig) -> dict:
@@ -163,13 +164,13 @@ _TIMESPEC = struct.Struct("@ll")
 _MAX_DATAGRAM = 4096  # python-can's own receive size; a packed CAN FD frame is about 150 bytes
 
 
-def _python_can_udp_codec() -> tuple[Callable, Callable] | None:
-    """python-can's ``udp_multicast`` wire codec (pack, unpack), or None where it is not found."""
+def _python_can_udp_pack() -> Callable | None:
+    """python-can's ``udp_multicast`` encoder (``pack_message``), or None where it is not found."""
     try:
-        from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+        from can.interfaces.udp_multicast.utils import pack_message
     except ImportError:  # python-can without the interface (or without msgpack), or it moved
         return None
-    return pack_message, unpack_message
+    return pack_message
 
 
 class UnusableFastPath(Exception):
@@ -182,14 +183,16 @@ class UdpMulticastDrainer(Drainer):
     python-can's ``recv`` costs a ``select`` and several Python layers per datagram; here the
     socket is read with ``MSG_DONTWAIT`` until it is empty, through a duplicate of the bus's public
     ``fileno()`` (its own non-blocking socket object, so python-can's send timeout on the original
-    never applies to these reads). Every step is python-can's: the kernel's SO_TIMESTAMPNS receive
-    time as ``seconds + nanoseconds * 1e-9``, ``unpack_message(data, replace={"timestamp": t},
-    check=True)``, and the same :class:`can.CanOperationError` for a datagram it would refuse.
+    never applies to these reads). Decoding is python-can's, step for step: msgpack, the kernel's
+    SO_TIMESTAMPNS receive time as ``seconds + nanoseconds * 1e-9``, ``can.Message(check=True)``,
+    and the same :class:`can.CanOperationError` for a datagram it would refuse. (Inlined rather
+    than calling python-can's ``unpack_message``: this is the loop every frame goes through.)
 
     Built only where that holds (:class:`UnusableFastPath` otherwise, and :func:`make_drainer`
     falls back to :class:`Drainer`): a python-can ``UdpMulticastBus`` in CAN FD mode with no
-    software filters, a datagram socket with nanosecond timestamps switched on, and python-can's
-    codec turning a probe frame back into the same frame.
+    software filters, a datagram socket with nanosecond timestamps switched on, and a probe frame
+    packed by python-can's own ``pack_message`` decoding here into the same frame (so a change
+    of python-can's wire format disables the fast reader instead of misreading frames).
     """
 
     def __init__(self, bus: can.BusABC) -> None:
@@ -197,11 +200,15 @@ class UdpMulticastDrainer(Drainer):
         why = self.unusable(bus)
         if why is not None:
             raise UnusableFastPath(why)
-        codec = _python_can_udp_codec()
-        if codec is None:
-            raise UnusableFastPath("python-can's udp_multicast codec is not importable")
-        pack, self._unpack = codec
-        self._check_codec(pack, self._unpack)
+        try:
+            from msgpack import unpackb
+        except ImportError as err:
+            raise UnusableFastPath("msgpack is not installed") from err
+        self._unpackb = unpackb
+        pack = _python_can_udp_pack()
+        if pack is None:
+            raise UnusableFastPath("python-can's udp_multicast pack_message is not importable")
+        self._check_codec(pack)
         self._sock = socket.socket(fileno=os.dup(bus.fileno()))
         try:
             if self._sock.type != socket.SOCK_DGRAM:
@@ -231,20 +238,25 @@ class UdpMulticastDrainer(Drainer):
             return "the bus has filters (python-can applies them in software)"
         return None
 
-    @staticmethod
-    def _check_codec(pack: Callable, unpack: Callable) -> None:
+    def _decode(self, data: bytes, timestamp_s: float) -> can.Message:
+        """One datagram -> message, as :meth:`drain` does it (which inlines this)."""
+        fields = self._unpackb(data, raw=False)
+        fields["timestamp"] = timestamp_s
+        return can.Message(check=True, **fields)
+
+    def _check_codec(self, pack: Callable) -> None:
         probe = can.Message(timestamp=1.5, arbitration_id=0x201, data=bytes(range(64)), is_fd=True,
                             bitrate_switch=True, is_extended_id=False, channel="probe")
         try:
-            back = unpack(pack(probe), replace={"timestamp": 2.5}, check=True)
-        except Exception as err:  # any change of python-can's codec: fall back, never guess
-            raise UnusableFastPath(f"python-can's udp_multicast codec failed a probe frame: {err!r}") from err
-        if not (isinstance(back, can.Message) and back.timestamp == 2.5 and back.equals(probe, timestamp_delta=None)):
-            raise UnusableFastPath("python-can's udp_multicast codec does not round-trip a probe frame")
+            back = self._decode(pack(probe), 2.5)
+        except Exception as err:  # any change of python-can's wire format: fall back, never guess
+            raise UnusableFastPath(f"python-can's udp_multicast frames no longer decode here: {err!r}") from err
+        if not (back.timestamp == 2.5 and back.equals(probe, timestamp_delta=None)):
+            raise UnusableFastPath("python-can's udp_multicast frames decode here into a different frame")
 
     def drain(self, limit: int) -> list[can.Message]:
         out: list[can.Message] = []
-        recvmsg, unpack = self._sock.recvmsg, self._unpack
+        recvmsg, unpackb, message = self._sock.recvmsg, self._unpackb, can.Message
         size, anc_size, flags = _MAX_DATAGRAM, self._anc, socket.MSG_DONTWAIT
         sol, tsns, unpack_ts = socket.SOL_SOCKET, _SO_TIMESTAMPNS, _TIMESPEC.unpack
         while len(out) < limit:
@@ -261,7 +273,9 @@ class UdpMulticastDrainer(Drainer):
             if nsec >= 1e9:
                 raise can.CanOperationError(f"Timestamp nanoseconds field was out of range: {nsec} not less than 1e9")
             try:
-                out.append(unpack(data, replace={"timestamp": sec + nsec * 1.0e-9}, check=True))
+                fields = unpackb(data, raw=False)
+                fields["timestamp"] = sec + nsec * 1.0e-9
+                out.append(message(check=True, **fields))
             except Exception as exception:
                 raise can.CanOperationError("could not unpack received message") from exception
         return out
@@ -410,9 +424,9 @@ class Buses:
             st = self.stats[idx]
             st.errors += 1
             st.last_error = str(err)
-            log.error("%s; retrying", err)
+            svc_log.error("%s; retrying", err)
             return None
-        log.info("CAN channel %s open", ch.label)
+        svc_log.info("CAN channel %s open", ch.label)
         with self._locks[idx]:
             self._buses[idx] = bus
         return bus
@@ -457,7 +471,7 @@ class Buses:
             if echo is not None:
                 rec.unexpect_echo(idx, echo)
             self.stats[idx].errors += 1
-            log.warning("CAN channel %s: send failed: %s", self.channels[idx].label, err)
+            svc_log.warning("CAN channel %s: send failed: %s", self.channels[idx].label, err)
             return False
         if rec is not None:
             rec.sent(frame)
