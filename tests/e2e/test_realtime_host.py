@@ -68,6 +68,13 @@ def _threads(pid: int) -> list[int]:
     return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
 
 
+def _name(pid: int, tid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+    except OSError:
+        return "?"
+
+
 def _vm_locked_kib(pid: int) -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmLck:"):
@@ -83,8 +90,9 @@ def test_affinity_policy_and_locking_reach_every_thread(tmp_path):
         tids = _threads(proc.pid)
         assert len(tids) >= 4, tids  # ingest, commands, housekeeping, Zenoh's runtime ...
         for tid in tids:
-            assert os.sched_getaffinity(tid) == {cpu}, f"thread {tid}: {os.sched_getaffinity(tid)}"
-            assert os.sched_getscheduler(tid) & 0xFF == os.SCHED_BATCH, f"thread {tid} policy"
+            who = f"thread {tid} ({_name(proc.pid, tid)})"
+            assert os.sched_getaffinity(tid) == {cpu}, f"{who}: {os.sched_getaffinity(tid)}"
+            assert os.sched_getscheduler(tid) & 0xFF == os.SCHED_BATCH, f"{who} policy"
         try:
             locked = _vm_locked_kib(proc.pid)
         except AssertionError:
@@ -121,7 +129,7 @@ def test_fifo_is_applied_or_refused_with_a_reason(tmp_path):
             assert "Traceback" not in text, text
         else:
             for tid in _threads(proc.pid):
-                assert os.sched_getscheduler(tid) & 0xFF == os.SCHED_FIFO, f"thread {tid}"
+                assert os.sched_getscheduler(tid) & 0xFF == os.SCHED_FIFO, f"thread {tid} ({_name(proc.pid, tid)})"
                 assert os.sched_getparam(tid).sched_priority == 10
     finally:
         _stop(proc)

@@ -74,8 +74,8 @@ def run(cfg) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        # Before any thread exists, and so before numpy is imported (OpenBLAS starts its thread
-        # pool at import): every thread the service, its libraries and Zenoh start inherits it.
+        # Before the service starts its threads: they, python-can's and Zenoh's inherit it (threads
+        # that exist already, such as OpenBLAS's pool, are set one by one).
         rt = apply_realtime(cfg.realtime)
         if cfg.realtime != type(cfg.realtime)():
             log.info("realtime: CPUs %s, policy %s priority %d, locked %s KiB", rt["cpu_affinity"],

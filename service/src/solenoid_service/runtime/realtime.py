@@ -1,10 +1,11 @@
 """What a real-time host gives the service: CPU affinity, scheduling policy and priority, locked memory.
 
 Opt-in (``[realtime]`` in the config; everything off by default) and applied once, by
-:func:`apply_realtime`, in the main thread *before* the service starts any thread or opens
-Zenoh: Linux threads inherit their creator's CPU mask and scheduling policy (glibc's default
-``PTHREAD_INHERIT_SCHED``), so the ingest thread, the command sender, python-can's and Zenoh's
-own threads all run with what was asked. ``mlockall(MCL_CURRENT | MCL_FUTURE)`` keeps every page
+:func:`apply_realtime`, before the service starts its threads or opens Zenoh. Linux threads
+inherit their creator's CPU mask and scheduling policy (glibc's default ``PTHREAD_INHERIT_SCHED``),
+so the ingest thread, the command sender, python-can's and Zenoh's own threads run with what was
+asked; threads that already exist (OpenBLAS starts its pool when numpy is imported, which any
+import of the protocol package does) are set one by one, from ``/proc/self/task``. ``mlockall(MCL_CURRENT | MCL_FUTURE)`` keeps every page
 resident, so a page fault on a cold code path cannot stall the ingest loop.
 
 Strict: a setting that cannot be applied (no ``CAP_SYS_NICE`` or ``LimitRTPRIO=`` for a real-time
@@ -19,6 +20,7 @@ import ctypes
 import ctypes.util
 import errno
 import os
+import threading
 
 from ..config import RealtimeConfig
 from ..errors import ConfigError
@@ -38,6 +40,22 @@ def _mlockall() -> None:
         raise OSError(err, os.strerror(err))
 
 
+def _each_thread(apply) -> None:
+    """``apply(tid)`` for this process's threads, the calling one first. A thread that ends in
+    between is skipped; an error on the calling thread is raised (it decides for all)."""
+    me = threading.get_native_id()
+    apply(me)
+    try:
+        others = [int(t) for t in os.listdir("/proc/self/task") if int(t) != me]
+    except OSError:  # no /proc: the calling thread only (later threads still inherit it)
+        others = []
+    for tid in others:
+        try:
+            apply(tid)
+        except ProcessLookupError:
+            pass
+
+
 def apply_realtime(rt: RealtimeConfig) -> dict:
     """Apply ``rt`` to this process (call from the main thread before any other thread exists).
 
@@ -50,11 +68,11 @@ def apply_realtime(rt: RealtimeConfig) -> dict:
         if missing:
             raise ConfigError(f"realtime.cpu_affinity: CPU(s) {missing} are not available to this process "
                               f"(allowed: {sorted(allowed)}), got {list(rt.cpu_affinity)}")
-        os.sched_setaffinity(0, set(rt.cpu_affinity))
+        _each_thread(lambda tid: os.sched_setaffinity(tid, set(rt.cpu_affinity)))
     if rt.scheduling_policy != "other" or rt.scheduling_priority:
         policy = POLICIES[rt.scheduling_policy]
         try:
-            os.sched_setscheduler(0, policy, os.sched_param(rt.scheduling_priority))
+            _each_thread(lambda tid: os.sched_setscheduler(tid, policy, os.sched_param(rt.scheduling_priority)))
         except PermissionError as err:
             raise ConfigError(f"realtime.scheduling_policy: {rt.scheduling_policy} at priority "
                               f"{rt.scheduling_priority} not permitted ({err.strerror}); grant CAP_SYS_NICE or "
