@@ -35,12 +35,10 @@ FAST_TESTS := tests/protocol tests/service_dsp tests/sim_plant tests/client/test
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -ra -m "not slow" $(PYTEST_ARGS) $(FAST_TESTS)
 
-# ruff (ruff.toml) and mypy (mypy.ini). The format check covers the directories formatted so far;
-# the rest join RUFF_FORMATTED once `ruff format` has been run on them.
-RUFF_FORMATTED := protocol client bench examples
+# ruff (ruff.toml: lint and format, the whole tree) and mypy (mypy.ini).
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/ruff format --check $(RUFF_FORMATTED)
+	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy
 
 # One process: simulated board + service + live view over an in-process virtual

@@ -10,6 +10,7 @@ Zenoh client in its own process. Figures are the service's own health (estimates
 over a quiet window and a flooded one, the SetDrive frames the listener saw, and the time from
 SIGTERM (sent while flooding) to the process's exit. Writes bench/results/command_flood.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,26 +36,49 @@ GROUP = "239.74.163.200"
 PORT = 17951
 
 
-def main(rate: float = 16000.0, seconds: float = 3.0, max_command_rate_hz: float = 200.0,
-         out: Path = REPO / "bench" / "results" / "command_flood.json") -> dict:
+def main(
+    rate: float = 16000.0,
+    seconds: float = 3.0,
+    max_command_rate_hz: float = 200.0,
+    out: Path = REPO / "bench" / "results" / "command_flood.json",
+) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="bench-flood-"))
     cfg = tmp / "service.toml"
-    cfg.write_text("\n".join([
-        '[service]', 'name = "bench"', '[[can]]', 'interface = "udp_multicast"', f'channel = "{GROUP}"',
-        '[can.options]', 'hop_limit = 0', '[zenoh]', f'listen = ["tcp/127.0.0.1:{PORT}"]',
-        '[limits]', f'max_command_rate_hz = {max_command_rate_hz}']) + "\n")
+    cfg.write_text(
+        "\n".join(
+            [
+                "[service]",
+                'name = "bench"',
+                "[[can]]",
+                'interface = "udp_multicast"',
+                f'channel = "{GROUP}"',
+                "[can.options]",
+                "hop_limit = 0",
+                "[zenoh]",
+                f'listen = ["tcp/127.0.0.1:{PORT}"]',
+                "[limits]",
+                f"max_command_rate_hz = {max_command_rate_hz}",
+            ]
+        )
+        + "\n"
+    )
     board = PumpedBoard(GROUP)
     log = open(tmp / "service.log", "w")
-    svc = subprocess.Popen([str(Path(sys.executable).parent / "solenoid-service"), "--config", str(cfg)],
-                           stdout=log, stderr=subprocess.STDOUT)
+    svc = subprocess.Popen(
+        [str(Path(sys.executable).parent / "solenoid-service"), "--config", str(cfg)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     zc = loopback_config(connect=[f"tcp/127.0.0.1:{PORT}"])
     health: list[tuple[float, dict]] = []
     result: dict = {"flood_rate_puts_s": rate, "max_command_rate_hz": max_command_rate_hz}
     lis = None
     try:
         with zenoh.open(zc) as z:
-            z.declare_subscriber("solenoid/service/bench/health",
-                                 lambda s: health.append((time.monotonic(), json.loads(s.payload.to_bytes()))))
+            z.declare_subscriber(
+                "solenoid/service/bench/health",
+                lambda s: health.append((time.monotonic(), json.loads(s.payload.to_bytes()))),
+            )
             deadline = time.monotonic() + 90
             while time.monotonic() < deadline and not any(h["estimate_rate_hz"] > 100 for _, h in health):
                 time.sleep(0.1)
@@ -62,9 +86,19 @@ def main(rate: float = 16000.0, seconds: float = 3.0, max_command_rate_hz: float
             t0, f0 = time.monotonic(), board.frames_sent
             time.sleep(seconds + 1.0)
             t1, f1 = time.monotonic(), board.frames_sent
-            fl = subprocess.Popen([sys.executable, "-c", FLOOD, f"tcp/127.0.0.1:{PORT}",
-                                   f"solenoid/{BOARD}/cmd/current", str(int(rate * (seconds + 2))), str(rate)],
-                                  stdout=subprocess.PIPE, text=True)
+            fl = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-c",
+                    FLOOD,
+                    f"tcp/127.0.0.1:{PORT}",
+                    f"solenoid/{BOARD}/cmd/current",
+                    str(int(rate * (seconds + 2))),
+                    str(rate),
+                ],
+                stdout=subprocess.PIPE,
+                text=True,
+            )
             time.sleep(seconds + 1.0)
             t2, f2 = time.monotonic(), board.frames_sent
             t_term = time.monotonic()
@@ -76,21 +110,25 @@ def main(rate: float = 16000.0, seconds: float = 3.0, max_command_rate_hz: float
             fl.wait(5)
 
         def window(a, b):
-            hs = [h for t, h in health if a + 1.0 <= t <= b]   # skip the report straddling the edge
+            hs = [h for t, h in health if a + 1.0 <= t <= b]  # skip the report straddling the edge
             if not hs:
                 return None
-            return {"estimates_per_s": round(sum(h["estimate_rate_hz"] for h in hs) / len(hs), 1),
-                    "latency_p50_ms": round(sorted(h["latency_ms"]["p50"] for h in hs)[len(hs) // 2], 2),
-                    "latency_p99_ms": round(max(h["latency_ms"]["p99"] for h in hs), 2),
-                    "reports": len(hs)}
+            return {
+                "estimates_per_s": round(sum(h["estimate_rate_hz"] for h in hs) / len(hs), 1),
+                "latency_p50_ms": round(sorted(h["latency_ms"]["p50"] for h in hs)[len(hs) // 2], 2),
+                "latency_p99_ms": round(max(h["latency_ms"]["p99"] for h in hs), 2),
+                "reports": len(hs),
+            }
 
         result["quiet"] = window(t0, t1)
         result["flooded"] = window(t1, t2)
         sd = [t for t, a, _ in lis.frames if a == SET_DRIVE and t1 <= t <= t2]
         result["set_drive_frames_per_s_flooded"] = round(len(sd) / (t2 - t1), 1)
         # one estimate per SAMPLES frame: what the board offered in each window
-        result["board_frames_per_s"] = {"quiet": round((f1 - f0) / (t1 - t0), 1),
-                                        "flooded": round((f2 - f1) / (t2 - t1), 1)}
+        result["board_frames_per_s"] = {
+            "quiet": round((f1 - f0) / (t1 - t0), 1),
+            "flooded": round((f2 - f1) / (t2 - t1), 1),
+        }
         result["load_average_1min"] = os.getloadavg()[0]
     finally:
         if lis is not None:

@@ -30,6 +30,7 @@ Usage::
 
     .venv/bin/python bench/bench_force_delay.py [--short] [--output-dir bench/results]
 """
+
 from __future__ import annotations
 
 import os
@@ -47,14 +48,13 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from solenoid_bench.meta import cpu_model, git_revision  # noqa: E402
 from solenoid_protocol import DriveMode, InfoAssembler  # noqa: E402
 from solenoid_service.estimate.models import Calibration  # noqa: E402
 from solenoid_service.estimate.observer import delay_noise_frontier  # noqa: E402
 from solenoid_service.runtime.pipeline import BoardPipeline  # noqa: E402
 from solenoid_sim.board import Board  # noqa: E402
 from solenoid_sim.plant import ExternalInput, Hardware  # noqa: E402
-
-from solenoid_bench.meta import cpu_model, git_revision  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 FS_HZ, F_CARRIER_HZ = 20000.0, 1000.0
@@ -92,7 +92,7 @@ def ou_force(duration_s: float, seed: int, dt_s: float = 1e-4):
 
 @dataclass
 class Run:
-    t_s: np.ndarray       # t_ns of each record, as board seconds
+    t_s: np.ndarray  # t_ns of each record, as board seconds
     force_n: np.ndarray
     position_m: np.ndarray
     valid: np.ndarray
@@ -123,8 +123,9 @@ def simulate(force, duration_s: float, current_a: float, seed: int = 0) -> Recor
     """Run the board (constant current drive, ``F_ext = force(t)``); the plant does not depend on
     the estimator, so one recording serves every setting."""
     hw = Hardware("ds05a", seed=seed)
-    board = Board(1, hw, scenario=ForceScenario(force), autostream=True,
-                  initial_drive=(DriveMode.CURRENT, current_a), boot_id=1)
+    board = Board(
+        1, hw, scenario=ForceScenario(force), autostream=True, initial_drive=(DriveMode.CURRENT, current_a), boot_id=1
+    )
     board.advance_s(0.06)  # boot
     asm = InfoAssembler()
     info = None
@@ -141,8 +142,13 @@ def simulate(force, duration_s: float, current_a: float, seed: int = 0) -> Recor
         if s is not None and len(s):
             chunks.append((int(s.sample_index[0]), s.v_codes.reshape(-1), s.i_codes.reshape(-1)))
     tk = np.concatenate([(c.k0 + np.arange(len(c))) / FS_HZ for c in truths])
-    return Recording(info, chunks, tk, np.concatenate([c.data["force_ext_n"] for c in truths]),
-                     np.concatenate([c.data["position_m"] for c in truths]))
+    return Recording(
+        info,
+        chunks,
+        tk,
+        np.concatenate([c.data["force_ext_n"] for c in truths]),
+        np.concatenate([c.data["position_m"] for c in truths]),
+    )
 
 
 def run(rec: Recording, estimator: str, options: dict, settle_s: float = 0.5) -> Run:
@@ -150,8 +156,15 @@ def run(rec: Recording, estimator: str, options: dict, settle_s: float = 0.5) ->
     cal = Calibration.from_info(rec.info.calibration)
     opts = dict(options)
     noise = opts.pop("measurement_noise_m", 10e-6)
-    pipe = BoardPipeline(rec.info, cal, fs_hz=FS_HZ, f_carrier_hz=F_CARRIER_HZ, force_estimator=estimator,
-                         measurement_noise_m=noise, estimator_options=opts)
+    pipe = BoardPipeline(
+        rec.info,
+        cal,
+        fs_hz=FS_HZ,
+        f_carrier_hz=F_CARRIER_HZ,
+        force_estimator=estimator,
+        measurement_noise_m=noise,
+        estimator_options=opts,
+    )
     clock = _Clock()
     recs = []
     for first, v, i in rec.chunks:
@@ -175,7 +188,7 @@ def best_fit_delay(r: Run, max_s: float = 0.03) -> tuple[float, float, float]:
     err0 = y - np.interp(t, r.truth_t_s, r.truth_force_n)
     rms0 = float(np.std(err0))
     if 0 < j < len(ds) - 1:
-        c0, c1, c2 = cost[j - 1:j + 2]
+        c0, c1, c2 = cost[j - 1 : j + 2]
         den = c0 - 2 * c1 + c2
         off = 0.5 * (c0 - c2) / den if den > 0 else 0.0
         return float(ds[j] + off * (ds[1] - ds[0])), float(math.sqrt(c1)), rms0
@@ -207,8 +220,13 @@ def phase_ef(r: Run, freqs) -> dict:
     ce = multisine_fit(r.t_s[sel], r.force_n[sel], freqs)
     tsel = (r.truth_t_s >= r.t_s[sel][0]) & (r.truth_t_s <= r.t_s[sel][-1])
     ct = multisine_fit(r.truth_t_s[tsel], r.truth_force_n[tsel], freqs)
-    return {str(f): {"phase_deg": math.degrees(math.remainder(np.angle(e) - np.angle(t), 2 * math.pi)),
-                     "ef_db": 10 * math.log10(abs(t) / abs(e))} for f, e, t in zip(freqs, ce, ct)}
+    return {
+        str(f): {
+            "phase_deg": math.degrees(math.remainder(np.angle(e) - np.angle(t), 2 * math.pi)),
+            "ef_db": 10 * math.log10(abs(t) / abs(e)),
+        }
+        for f, e, t in zip(freqs, ce, ct)
+    }
 
 
 def position_noise_density(r: Run) -> tuple[float, float]:
@@ -233,8 +251,11 @@ def main(argv=None) -> int:
     ap.add_argument("--output-dir", default=str(REPO / "bench" / "results"))
     ap.add_argument("--current-a", type=float, default=0.1)
     ap.add_argument("--plot-only", action="store_true", help="redraw the PNG from an existing force_delay.json")
-    ap.add_argument("--settings", default="kalman:0.03,0.1,0.15,0.3,1;direct:15,30,45,60",
-                    help="estimator:values;...  (kalman: sqrt(q_F) N/sqrt(s); direct: cutoff Hz)")
+    ap.add_argument(
+        "--settings",
+        default="kalman:0.03,0.1,0.15,0.3,1;direct:15,30,45,60",
+        help="estimator:values;...  (kalman: sqrt(q_F) N/sqrt(s); direct: cutoff Hz)",
+    )
     args = ap.parse_args(argv)
     if args.plot_only:
         out_dir = Path(args.output_dir)
@@ -253,6 +274,7 @@ def main(argv=None) -> int:
             key = "force_rate_noise_n_per_sqrt_s" if name == "kalman" else "cutoff_hz"
             settings.append((name, {key: float(v)}))
     from solenoid_service.estimate.observer import DirectEstimator, KalmanEstimator
+
     default_kf = KalmanEstimator.__init__.__kwdefaults__["force_rate_noise_n_per_sqrt_s"]
     default_direct = DirectEstimator.__init__.__kwdefaults__["cutoff_hz"]
     rows = []
@@ -260,8 +282,9 @@ def main(argv=None) -> int:
     dur_sine = 4.5 if args.short else 10.5
     sim_rest = simulate(lambda t: np.zeros_like(t), dur_rest, args.current_a)
     sim_ou = simulate(ou, dur_ou, args.current_a)
-    sim_sine = simulate(lambda t: SINE_AMPLITUDE_N * sum(np.sin(2 * np.pi * f * t + f) for f in SINE_FREQS_HZ),
-                        dur_sine, args.current_a)
+    sim_sine = simulate(
+        lambda t: SINE_AMPLITUDE_N * sum(np.sin(2 * np.pi * f * t + f) for f in SINE_FREQS_HZ), dur_sine, args.current_a
+    )
     print(f"simulated in {time.time() - t_start:.0f} s", flush=True)
     rest_direct = run(sim_rest, "direct", {})
     r_density, sigma_x = position_noise_density(rest_direct)
@@ -272,19 +295,31 @@ def main(argv=None) -> int:
         delay, rms_err, rms0 = best_fit_delay(run(sim_ou, name, opts))
         # the random-walk delay the bound is stated in: E[(F_hat - F)^2] = N^2 + q Delta, with the
         # OU force's q = 2 sigma^2 / tau above 1/tau (the noise measured at rest)
-        rw_delay = (rms0 ** 2 - noise ** 2) / (2 * OU_SIGMA_N ** 2 / OU_TAU_S)
+        rw_delay = (rms0**2 - noise**2) / (2 * OU_SIGMA_N**2 / OU_TAU_S)
         sines = phase_ef(run(sim_sine, name, opts), SINE_FREQS_HZ)
         value = opts.get("force_rate_noise_n_per_sqrt_s", opts.get("cutoff_hz"))
         default = value == (default_kf if name == "kalman" else default_direct)
         before = name == "kalman" and value == BEFORE_KALMAN
-        rows.append({"estimator": name, "options": opts, "default": default, "before_default": before,
-                     "force_noise_rest_n": noise,
-                     "force_delay_s": delay, "force_rms_error_ou_n": rms_err, "force_rms_error_ou_no_shift_n": rms0,
-                     "force_rw_delay_s": rw_delay, "sines": sines})
-        print(f"{name:6s} {opts}: noise {noise * 1e3:.2f} mN  delay {delay * 1e3:.2f} ms  rw delay "
-              f"{rw_delay * 1e3:.2f} ms  "
-              + "  ".join(f"{f}: {s['phase_deg']:+.1f} deg {s['ef_db']:+.2f} dB" for f, s in sines.items()),
-              flush=True)
+        rows.append(
+            {
+                "estimator": name,
+                "options": opts,
+                "default": default,
+                "before_default": before,
+                "force_noise_rest_n": noise,
+                "force_delay_s": delay,
+                "force_rms_error_ou_n": rms_err,
+                "force_rms_error_ou_no_shift_n": rms0,
+                "force_rw_delay_s": rw_delay,
+                "sines": sines,
+            }
+        )
+        print(
+            f"{name:6s} {opts}: noise {noise * 1e3:.2f} mN  delay {delay * 1e3:.2f} ms  rw delay "
+            f"{rw_delay * 1e3:.2f} ms  "
+            + "  ".join(f"{f}: {s['phase_deg']:+.1f} deg {s['ef_db']:+.2f} dB" for f, s in sines.items()),
+            flush=True,
+        )
     # the bound, from the measured position noise and INFO's mass and stiffness
     info = sim_rest.info
     cal = Calibration.from_info(info.calibration)
@@ -292,39 +327,70 @@ def main(argv=None) -> int:
     _, g = cal.force_mag_and_stiffness(x_rest, args.current_a)
     stiff = cal.spring_k_n_per_m + float(g)
     q_grid = np.geomspace(1e-4, 10.0, 31)
-    front = delay_noise_frontier(cal.mass_kg, stiff, math.sqrt(r_density * 1e3), q_grid, dt_s=1e-3,
-                                 lookahead_s=0.975e-3, window_s=2e-3, ou_tau_s=OU_TAU_S)
-    bound = [{"force_rate_noise_n_per_sqrt_s": float(q), "force_delay_s": float(d), "rw_delay_s": float(dd),
-              "force_noise_n": float(n)} for q, d, dd, n in zip(q_grid, front.best_fit_delay_s, front.delay_s,
-                                                                  front.force_noise_n)]
+    front = delay_noise_frontier(
+        cal.mass_kg,
+        stiff,
+        math.sqrt(r_density * 1e3),
+        q_grid,
+        dt_s=1e-3,
+        lookahead_s=0.975e-3,
+        window_s=2e-3,
+        ou_tau_s=OU_TAU_S,
+    )
+    bound = [
+        {
+            "force_rate_noise_n_per_sqrt_s": float(q),
+            "force_delay_s": float(d),
+            "rw_delay_s": float(dd),
+            "force_noise_n": float(n),
+        }
+        for q, d, dd, n in zip(q_grid, front.best_fit_delay_s, front.delay_s, front.force_noise_n)
+    ]
     for row in rows:
-        row["bound_noise_at_rw_delay_n"] = float(np.interp(row["force_rw_delay_s"], front.delay_s[::-1],
-                                                            front.force_noise_n[::-1]))
+        row["bound_noise_at_rw_delay_n"] = float(
+            np.interp(row["force_rw_delay_s"], front.delay_s[::-1], front.force_noise_n[::-1])
+        )
         row["noise_over_bound_rw"] = row["force_noise_rest_n"] / row["bound_noise_at_rw_delay_n"]
-        row["kalman_family_noise_at_delay_n"] = float(np.interp(row["force_delay_s"], front.best_fit_delay_s[::-1],
-                                                         front.force_noise_n[::-1]))
+        row["kalman_family_noise_at_delay_n"] = float(
+            np.interp(row["force_delay_s"], front.best_fit_delay_s[::-1], front.force_noise_n[::-1])
+        )
         row["noise_over_kalman_family"] = row["force_noise_rest_n"] / row["kalman_family_noise_at_delay_n"]
     out_dir = Path(args.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    result = {"schema": "solenoid-bench/result/v1", "benchmark": "force_delay",
-              "title": "Force freshness: best-fit delay vs force noise at rest, against the bound",
-              "git_rev": git_revision(), "cpu_model": cpu_model(), "mode": "short" if args.short else "full",
-              "wall_s": time.time() - t_start,
-              "settings": {"profile": "ds05a (service knows it only from INFO)", "current_a": args.current_a,
-                           "ou_sigma_n": OU_SIGMA_N, "ou_tau_s": OU_TAU_S, "ou_duration_s": dur_ou,
-                           "rest_duration_s": dur_rest, "sine_amplitude_n": SINE_AMPLITUDE_N,
-                           "delay": "best-fit shift d minimising RMS(F_hat(t_ns) - F(t_ns - d))",
-                           "noise": "RMS of F_hat - mean at rest",
-                           "position_noise_density_m2_s": r_density,
-                           "position_noise_equivalent_m": math.sqrt(r_density * 1e3),
-                           "position_std_per_estimate_m": sigma_x,
-                           "bound_stiffness_n_per_m": stiff, "bound_mass_kg": cal.mass_kg},
-              "rows": rows, "bound": bound}
+    result = {
+        "schema": "solenoid-bench/result/v1",
+        "benchmark": "force_delay",
+        "title": "Force freshness: best-fit delay vs force noise at rest, against the bound",
+        "git_rev": git_revision(),
+        "cpu_model": cpu_model(),
+        "mode": "short" if args.short else "full",
+        "wall_s": time.time() - t_start,
+        "settings": {
+            "profile": "ds05a (service knows it only from INFO)",
+            "current_a": args.current_a,
+            "ou_sigma_n": OU_SIGMA_N,
+            "ou_tau_s": OU_TAU_S,
+            "ou_duration_s": dur_ou,
+            "rest_duration_s": dur_rest,
+            "sine_amplitude_n": SINE_AMPLITUDE_N,
+            "delay": "best-fit shift d minimising RMS(F_hat(t_ns) - F(t_ns - d))",
+            "noise": "RMS of F_hat - mean at rest",
+            "position_noise_density_m2_s": r_density,
+            "position_noise_equivalent_m": math.sqrt(r_density * 1e3),
+            "position_std_per_estimate_m": sigma_x,
+            "bound_stiffness_n_per_m": stiff,
+            "bound_mass_kg": cal.mass_kg,
+        },
+        "rows": rows,
+        "bound": bound,
+    }
     result["figures"] = summary(result)
     (out_dir / "force_delay.json").write_text(json.dumps(result, indent=1))
     plot(result, out_dir / "fig_force_delay.png")
-    print(f"position noise: {sigma_x * 1e6:.2f} um per estimate, {math.sqrt(r_density * 1e3) * 1e6:.2f} um "
-          f"white-equivalent at 1 kHz; wrote {out_dir / 'force_delay.json'}")
+    print(
+        f"position noise: {sigma_x * 1e6:.2f} um per estimate, {math.sqrt(r_density * 1e3) * 1e6:.2f} um "
+        f"white-equivalent at 1 kHz; wrote {out_dir / 'force_delay.json'}"
+    )
     return 0
 
 
@@ -337,21 +403,60 @@ def summary(result: dict) -> list[dict]:
         tag = f"{r['estimator']} {list(r['options'].values())[0]:g}" + (" (default)" if r["default"] else " (before)")
         sines = r["sines"]
         out += [
-            {"name": "force_delay", "value": r["force_delay_s"] * 1e3, "unit": "ms", "setting": tag,
-             "description": "best-fit delay of F_hat by t_ns, OU force 30 mN / 0.2 s", "goal": "<= 4 ms"},
-            {"name": "force_noise_rest", "value": r["force_noise_rest_n"] * 1e3, "unit": "mN", "setting": tag,
-             "description": "RMS of F_hat at rest", "goal": "<= 3 mN"},
-            {"name": "force_rw_delay", "value": r["force_rw_delay_s"] * 1e3, "unit": "ms", "setting": tag,
-             "description": "random-walk delay (MSE - N^2) / q, the bound's delay"},
-            {"name": "noise_over_bound", "value": r["noise_over_bound_rw"], "unit": "1", "setting": tag,
-             "description": "force noise / bound at the measured random-walk delay", "goal": "<= 1.5"},
-            {"name": "noise_over_kalman_family", "value": r["noise_over_kalman_family"], "unit": "1",
-             "setting": tag, "description": "force noise / exact-model Kalman family at the best-fit delay"},
-            {"name": "force_phase_max_to_10hz", "value": max(abs(sines[f]["phase_deg"]) for f in sines
-                                                             if float(f) <= 10), "unit": "deg", "setting": tag,
-             "description": "largest |phase| of F_hat - F at 1, 5, 10 Hz", "goal": "<= 15 deg"},
-            {"name": "force_ef_max_to_20hz", "value": max(abs(s["ef_db"]) for s in sines.values()), "unit": "dB",
-             "setting": tag, "description": "largest |Ef| at 1, 5, 10, 20 Hz", "goal": "<= 0.5 dB"},
+            {
+                "name": "force_delay",
+                "value": r["force_delay_s"] * 1e3,
+                "unit": "ms",
+                "setting": tag,
+                "description": "best-fit delay of F_hat by t_ns, OU force 30 mN / 0.2 s",
+                "goal": "<= 4 ms",
+            },
+            {
+                "name": "force_noise_rest",
+                "value": r["force_noise_rest_n"] * 1e3,
+                "unit": "mN",
+                "setting": tag,
+                "description": "RMS of F_hat at rest",
+                "goal": "<= 3 mN",
+            },
+            {
+                "name": "force_rw_delay",
+                "value": r["force_rw_delay_s"] * 1e3,
+                "unit": "ms",
+                "setting": tag,
+                "description": "random-walk delay (MSE - N^2) / q, the bound's delay",
+            },
+            {
+                "name": "noise_over_bound",
+                "value": r["noise_over_bound_rw"],
+                "unit": "1",
+                "setting": tag,
+                "description": "force noise / bound at the measured random-walk delay",
+                "goal": "<= 1.5",
+            },
+            {
+                "name": "noise_over_kalman_family",
+                "value": r["noise_over_kalman_family"],
+                "unit": "1",
+                "setting": tag,
+                "description": "force noise / exact-model Kalman family at the best-fit delay",
+            },
+            {
+                "name": "force_phase_max_to_10hz",
+                "value": max(abs(sines[f]["phase_deg"]) for f in sines if float(f) <= 10),
+                "unit": "deg",
+                "setting": tag,
+                "description": "largest |phase| of F_hat - F at 1, 5, 10 Hz",
+                "goal": "<= 15 deg",
+            },
+            {
+                "name": "force_ef_max_to_20hz",
+                "value": max(abs(s["ef_db"]) for s in sines.values()),
+                "unit": "dB",
+                "setting": tag,
+                "description": "largest |Ef| at 1, 5, 10, 20 Hz",
+                "goal": "<= 0.5 dB",
+            },
         ]
     return out
 
@@ -364,10 +469,20 @@ def plot(result: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(17, 5))
     b = result["bound"]
-    panels = ((axes[0], "force_delay_s", "best-fit force delay by t_ns (ms), OU force 30 mN / 0.2 s",
-               "Kalman family, exact model (reference)"),
-              (axes[1], "force_rw_delay_s", "random-walk delay Delta = (MSE - N^2) / q (ms)",
-               "bound (observer docstring), measured position noise"))
+    panels = (
+        (
+            axes[0],
+            "force_delay_s",
+            "best-fit force delay by t_ns (ms), OU force 30 mN / 0.2 s",
+            "Kalman family, exact model (reference)",
+        ),
+        (
+            axes[1],
+            "force_rw_delay_s",
+            "random-walk delay Delta = (MSE - N^2) / q (ms)",
+            "bound (observer docstring), measured position noise",
+        ),
+    )
     for ax, key, xlabel, blabel in panels:
         bkey = "rw_delay_s" if key == "force_rw_delay_s" else "force_delay_s"
         ax.plot([p[bkey] * 1e3 for p in b], [p["force_noise_n"] * 1e3 for p in b], "k-", lw=2, label=blabel)
@@ -379,8 +494,11 @@ def plot(result: dict, path: Path) -> None:
             ax.plot([r[key] * 1e3 for r in pts], [r["force_noise_rest_n"] * 1e3 for r in pts], marker, label=name)
             for r in pts:
                 v = list(r["options"].values())[0]
-                ax.annotate(("default " if r["default"] else "before " if r["before_default"] else "") + f"{v:g}",
-                            (r[key] * 1e3, r["force_noise_rest_n"] * 1e3), fontsize=8)
+                ax.annotate(
+                    ("default " if r["default"] else "before " if r["before_default"] else "") + f"{v:g}",
+                    (r[key] * 1e3, r["force_noise_rest_n"] * 1e3),
+                    fontsize=8,
+                )
         ax.axvline(4.0, color="g", ls="--", lw=0.8)
         ax.axhline(3.0, color="g", ls="--", lw=0.8, label="goal (4 ms, 3 mN)")
         ax.set_xlabel(xlabel)
@@ -393,9 +511,13 @@ def plot(result: dict, path: Path) -> None:
     ax2 = axes[2]
     for r in result["rows"]:
         fs = [float(f) for f in r["sines"]]
-        ax2.plot(fs, [r["sines"][k]["phase_deg"] for k in r["sines"]], "o-" if r["estimator"] == "kalman" else "s--",
-                 label=f"{r['estimator']} {list(r['options'].values())[0]:g}"
-                 + (" (default)" if r["default"] else " (before)" if r["before_default"] else ""))
+        ax2.plot(
+            fs,
+            [r["sines"][k]["phase_deg"] for k in r["sines"]],
+            "o-" if r["estimator"] == "kalman" else "s--",
+            label=f"{r['estimator']} {list(r['options'].values())[0]:g}"
+            + (" (default)" if r["default"] else " (before)" if r["before_default"] else ""),
+        )
     ax2.axhspan(-15, 15, color="g", alpha=0.08)
     ax2.set_xscale("log")
     ax2.set_xlabel("force frequency (Hz)")

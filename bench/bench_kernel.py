@@ -20,6 +20,7 @@ Usage::
 
     .venv/bin/python bench/bench_kernel.py [--duration-s 10] [--estimator kalman] [--output PATH]
 """
+
 from __future__ import annotations
 
 import os
@@ -43,22 +44,30 @@ try:
 except ImportError:  # running from a checkout without the package installed
     sys.path.insert(0, str(REPO / "service" / "src"))
 
-from solenoid_service.estimate.models import Calibration, QuadraticCalibration  # noqa: E402
-from solenoid_service.estimate.dsp import StreamingDemodulator, demodulate  # noqa: E402
-from solenoid_service.estimate.inductance import estimate_inductance  # noqa: E402
-from solenoid_service.estimate.observer import make_estimator  # noqa: E402
-
 # One definition for every benchmark: the bench package's.
 from solenoid_bench.meta import cpu_model, git_revision, pin_to_one_core  # noqa: E402
+from solenoid_service.estimate.dsp import StreamingDemodulator, demodulate  # noqa: E402
+from solenoid_service.estimate.inductance import estimate_inductance  # noqa: E402
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration  # noqa: E402
+from solenoid_service.estimate.observer import make_estimator  # noqa: E402
 
 FS_HZ = 20_000.0
 F_CARRIER_HZ = 1_000.0
 FRAME = 20  # sample pairs per SAMPLES frame
 
 # The paper's actuator (Table 1 in SI) as the board would report it.
-CALIBRATION = Calibration(QuadraticCalibration(33.5, -1.56, 0.0178, 0.0107, 0.0199), alpha=4.55,
-                          spring_k_n_per_m=50.0, mass_kg=0.0048, x0_m=0.004, r_nominal_ohm=20.0,
-                          r_reference_c=25.0, stroke_min_m=0.0, stroke_max_m=0.005, cal_frequency_hz=1000.0)
+CALIBRATION = Calibration(
+    QuadraticCalibration(33.5, -1.56, 0.0178, 0.0107, 0.0199),
+    alpha=4.55,
+    spring_k_n_per_m=50.0,
+    mass_kg=0.0048,
+    x0_m=0.004,
+    r_nominal_ohm=20.0,
+    r_reference_c=25.0,
+    stroke_min_m=0.0,
+    stroke_max_m=0.005,
+    cal_frequency_hz=1000.0,
+)
 
 
 def synthesize(duration_s: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -96,8 +105,9 @@ def chain_batch(v, i, estimator_name: str) -> int:
     CALIBRATION.temperature_c(est.resistance_ohm)
     obs = make_estimator(estimator_name, CALIBRATION)
     valid = est.valid & pos.in_range
-    return run_observer(obs, d.t_center_s.tolist(), pos.position_m.tolist(), d.i_dc_a.tolist(), valid,
-                        (d.end_index / FS_HZ).tolist())
+    return run_observer(
+        obs, d.t_center_s.tolist(), pos.position_m.tolist(), d.i_dc_a.tolist(), valid, (d.end_index / FS_HZ).tolist()
+    )
 
 
 def chain_stream(v, i, estimator_name: str, frames_per_feed: int = 1) -> int:
@@ -107,7 +117,7 @@ def chain_stream(v, i, estimator_name: str, frames_per_feed: int = 1) -> int:
     n_out = 0
     chunk = FRAME * frames_per_feed
     for start in range(0, v.size - chunk + 1, chunk):
-        d = demod.feed(v[start:start + chunk], i[start:start + chunk], start)
+        d = demod.feed(v[start : start + chunk], i[start : start + chunk], start)
         if len(d) == 0:
             continue
         est = estimate_inductance(d, r_dc_initial_ohm=r_last)
@@ -116,8 +126,13 @@ def chain_stream(v, i, estimator_name: str, frames_per_feed: int = 1) -> int:
         CALIBRATION.temperature_c(est.resistance_ohm)
         t_c, t_end = d.t_center_s, d.end_index / FS_HZ
         for w in range(len(d)):
-            obs.update(float(t_c[w]), float(pos.position_m[w]), float(d.i_dc_a[w]),
-                       bool(est.valid[w] and pos.in_range[w]), t_report_s=float(t_end[w]))
+            obs.update(
+                float(t_c[w]),
+                float(pos.position_m[w]),
+                float(d.i_dc_a[w]),
+                bool(est.valid[w] and pos.in_range[w]),
+                t_report_s=float(t_end[w]),
+            )
             n_out += 1
     return n_out
 
@@ -125,17 +140,32 @@ def chain_stream(v, i, estimator_name: str, frames_per_feed: int = 1) -> int:
 def pipeline_stream(v, i, estimator_name: str, frames_per_feed: int = 1) -> int:
     """The service's own per-board chain (:class:`solenoid_service.runtime.pipeline.BoardPipeline`): codes in,
     STATE records out, with the compiled Kalman batch kernel -- what the daemon runs per board."""
-    from solenoid_protocol import BoardInfo, InfoIdentity, InfoScaling, InfoCalibration
+    from solenoid_protocol import BoardInfo, InfoCalibration, InfoIdentity, InfoScaling
     from solenoid_service.estimate.stream import ClockMapper
     from solenoid_service.runtime.pipeline import BoardPipeline
 
     pos = CALIBRATION.position
-    info = BoardInfo(InfoIdentity(3, 1, 1, 0, 0, 12, FRAME, 1, 200000, int(FS_HZ), 3.0, F_CARRIER_HZ),
-                     InfoScaling(24 / 4096, 2048.0, 1 / 4096, 2048.0, 12.0, 0.5, 20e-6),
-                     InfoCalibration(1, pos.a_m_per_h2, pos.b_m_per_h, pos.c_m, CALIBRATION.alpha,
-                                     CALIBRATION.spring_k_n_per_m, CALIBRATION.mass_kg, CALIBRATION.x0_m,
-                                     CALIBRATION.r_nominal_ohm, CALIBRATION.r_reference_c, CALIBRATION.stroke_min_m,
-                                     CALIBRATION.stroke_max_m, pos.l_min_h, pos.l_max_h, F_CARRIER_HZ))
+    info = BoardInfo(
+        InfoIdentity(3, 1, 1, 0, 0, 12, FRAME, 1, 200000, int(FS_HZ), 3.0, F_CARRIER_HZ),
+        InfoScaling(24 / 4096, 2048.0, 1 / 4096, 2048.0, 12.0, 0.5, 20e-6),
+        InfoCalibration(
+            1,
+            pos.a_m_per_h2,
+            pos.b_m_per_h,
+            pos.c_m,
+            CALIBRATION.alpha,
+            CALIBRATION.spring_k_n_per_m,
+            CALIBRATION.mass_kg,
+            CALIBRATION.x0_m,
+            CALIBRATION.r_nominal_ohm,
+            CALIBRATION.r_reference_c,
+            CALIBRATION.stroke_min_m,
+            CALIBRATION.stroke_max_m,
+            pos.l_min_h,
+            pos.l_max_h,
+            F_CARRIER_HZ,
+        ),
+    )
     pipe = BoardPipeline(info, CALIBRATION, fs_hz=FS_HZ, f_carrier_hz=F_CARRIER_HZ, force_estimator=estimator_name)
     clock = ClockMapper(fs_hz=FS_HZ)
     clock.observe(FRAME - 1, 10**18)
@@ -144,8 +174,11 @@ def pipeline_stream(v, i, estimator_name: str, frames_per_feed: int = 1) -> int:
     chunk = FRAME * frames_per_feed
     n_out = 0
     for start in range(0, v.size - chunk + 1, chunk):
-        n_out += len(pipe.feed(start, vc[start:start + chunk], ic[start:start + chunk], after_gap=False,
-                               status=None, clock=clock))
+        n_out += len(
+            pipe.feed(
+                start, vc[start : start + chunk], ic[start : start + chunk], after_gap=False, status=None, clock=clock
+            )
+        )
     return n_out
 
 
@@ -158,8 +191,12 @@ def best_time(fn, repeat: int) -> tuple[float, object]:
     return best, result
 
 
-def main(duration_s: float = 10.0, estimator: str = "kalman", repeat: int = 3,
-         output: Path = REPO / "bench" / "results" / "kernel.json") -> dict:
+def main(
+    duration_s: float = 10.0,
+    estimator: str = "kalman",
+    repeat: int = 3,
+    output: Path = REPO / "bench" / "results" / "kernel.json",
+) -> dict:
     cpu = pin_to_one_core()
     v, i = synthesize(duration_s)
     n = v.size
@@ -181,22 +218,33 @@ def main(duration_s: float = 10.0, estimator: str = "kalman", repeat: int = 3,
 
     warm_up()
     for fpf in (1, 10):
-        t, _ = best_time(lambda: pipeline_stream(v, i, estimator, fpf), repeat)
-        add(f"pipeline_x{fpf}", n / t, "sample_pairs/s",
-            f"service BoardPipeline.feed, {fpf} frame(s) per call, {estimator} (compiled), STATE records out")
+        t, _ = best_time(lambda fpf=fpf: pipeline_stream(v, i, estimator, fpf), repeat)
+        add(
+            f"pipeline_x{fpf}",
+            n / t,
+            "sample_pairs/s",
+            f"service BoardPipeline.feed, {fpf} frame(s) per call, {estimator} (compiled), STATE records out",
+        )
 
     d = demodulate(v, i, FS_HZ, F_CARRIER_HZ)
     est = estimate_inductance(d)
     pos = CALIBRATION.position.evaluate(est.inductance_h, d.i_dc_a)
-    args = (d.t_center_s.tolist(), pos.position_m.tolist(), d.i_dc_a.tolist(), est.valid & pos.in_range,
-            (d.end_index / FS_HZ).tolist())
+    args = (
+        d.t_center_s.tolist(),
+        pos.position_m.tolist(),
+        d.i_dc_a.tolist(),
+        est.valid & pos.in_range,
+        (d.end_index / FS_HZ).tolist(),
+    )
     for name in ("kalman", "direct"):
-        t, m = best_time(lambda: run_observer(make_estimator(name, CALIBRATION), *args), repeat)
+        t, m = best_time(lambda name=name: run_observer(make_estimator(name, CALIBRATION), *args), repeat)
         add(f"observer_{name}", m / t, "updates/s", f"{name} estimator update() alone")
 
     realtime = next(r["value"] for r in results if r["name"] == "pipeline_x1") / FS_HZ
-    print(f"streaming chain: {realtime:.1f}x real time for one board at {FS_HZ:g} S/s "
-          f"({n_win_s} estimates from {n} sample pairs)")
+    print(
+        f"streaming chain: {realtime:.1f}x real time for one board at {FS_HZ:g} S/s "
+        f"({n_win_s} estimates from {n} sample pairs)"
+    )
     record = {
         "benchmark": "kernel",
         "git_rev": git_revision(),

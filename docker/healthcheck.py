@@ -16,6 +16,7 @@ FAULT) arrives. The bus comes from python-can's own layered config (``CAN_INTERF
 
 Run by Docker as the image's user, with the image's venv first on ``PATH``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,6 +64,7 @@ def probe_zenoh(connect: str, key: str, timeout_s: float) -> int:
 
 def probe_can(timeout_s: float) -> int:
     import can
+
     from solenoid_protocol import codec
     from solenoid_protocol.errors import DecodeError
 
@@ -92,8 +94,9 @@ def probe_can(timeout_s: float) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--timeout-s", type=float, default=3.0,
-                        help="how long to wait for evidence (default: %(default)s)")
+    parser.add_argument(
+        "--timeout-s", type=float, default=3.0, help="how long to wait for evidence (default: %(default)s)"
+    )
     sub = parser.add_subparsers(dest="probe", required=True)
     z = sub.add_parser("zenoh", help="the service publishes its health record")
     z.add_argument("--connect", default=os.environ.get("SOLENOID_ZENOH_CONNECT", DEFAULT_CONNECT))

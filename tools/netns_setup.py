@@ -5,6 +5,7 @@ multicast (224.0.0.0/4) to ``lo``, so python-can's ``udp_multicast`` bus and
 Zenoh on 127.0.0.1 work while no packet can leave the namespace (it has no other
 interface). Uses ioctls rather than iproute2 so a machine with only python3 works.
 """
+
 from __future__ import annotations
 
 import fcntl
@@ -37,8 +38,19 @@ def multicast_route_on_lo(sock: socket.socket) -> None:
     # rt_pad2, rt_pad3, rt_pad4..., rt_metric, rt_dev, rt_mtu, rt_window, rt_irtt
     rt = struct.pack(
         "L16s16s16sHhLPhPLLH",
-        0, sockaddr("224.0.0.0"), sockaddr("0.0.0.0"), sockaddr("240.0.0.0"),
-        RTF_UP, 0, 0, 0, 0, dev_ptr, 0, 0, 0,
+        0,
+        sockaddr("224.0.0.0"),
+        sockaddr("0.0.0.0"),
+        sockaddr("240.0.0.0"),
+        RTF_UP,
+        0,
+        0,
+        0,
+        0,
+        dev_ptr,
+        0,
+        0,
+        0,
     )
     try:
         fcntl.ioctl(sock, SIOCADDRT, rt)

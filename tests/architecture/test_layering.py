@@ -10,6 +10,7 @@
 Checked twice: statically, every ``import`` in the source (function-level ones too, relative ones
 resolved), and dynamically, by importing every ``estimate`` module in a fresh interpreter.
 """
+
 from __future__ import annotations
 
 import ast
@@ -22,11 +23,23 @@ import pytest
 PKG_DIR = Path(__file__).resolve().parents[2] / "service" / "src" / "solenoid_service"
 
 FORBIDDEN = {
-    "estimate": ("can", "zenoh", "threading", "_thread", "socket", "selectors", "asyncio", "subprocess",
-                 "logging.handlers", "solenoid_service.runtime", "solenoid_service.tools",
-                 # the protocol package's codec loads cantools, which loads python-can: the runtime
-                 # hands estimate/ the DBC's numbers instead
-                 "solenoid_protocol", "solenoid_sim"),
+    "estimate": (
+        "can",
+        "zenoh",
+        "threading",
+        "_thread",
+        "socket",
+        "selectors",
+        "asyncio",
+        "subprocess",
+        "logging.handlers",
+        "solenoid_service.runtime",
+        "solenoid_service.tools",
+        # the protocol package's codec loads cantools, which loads python-can: the runtime
+        # hands estimate/ the DBC's numbers instead
+        "solenoid_protocol",
+        "solenoid_sim",
+    ),
     "runtime": ("solenoid_service.tools", "solenoid_sim"),
     "tools": ("solenoid_sim",),
     "": ("solenoid_sim",),
@@ -49,8 +62,13 @@ def _imports(path: Path, text: str | None = None) -> list[tuple[int, str]]:
     out = []
     tree = ast.parse(path.read_text() if text is None else text, str(path))
     # `if TYPE_CHECKING:` bodies are for the type checker only: never executed, they load nothing.
-    type_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If) and _is_type_checking(node.test)
-                 for stmt in node.body for n in ast.walk(stmt)}
+    type_only = {
+        id(n)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.If) and _is_type_checking(node.test)
+        for stmt in node.body
+        for n in ast.walk(stmt)
+    }
     for node in ast.walk(tree):
         if id(node) in type_only:
             continue
@@ -69,8 +87,9 @@ def _imports(path: Path, text: str | None = None) -> list[tuple[int, str]]:
 
 
 def _is_type_checking(test: ast.expr) -> bool:
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or \
-        (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
 
 
 def _layer(path: Path) -> str:
@@ -95,8 +114,11 @@ def test_the_layers_exist():
 def test_imports_respect_the_layers(path):
     layer = _layer(path)
     banned = FORBIDDEN.get(layer, ()) + FORBIDDEN[""]
-    bad = [f"line {line}: {mod} (not allowed in {layer or 'the top level'}/)"
-           for line, mod in _imports(path) for _ in _hits(mod, banned)]
+    bad = [
+        f"line {line}: {mod} (not allowed in {layer or 'the top level'}/)"
+        for line, mod in _imports(path)
+        for _ in _hits(mod, banned)
+    ]
     assert not bad, f"{path.relative_to(PKG_DIR)}: " + "; ".join(bad)
 
 
@@ -114,9 +136,12 @@ def test_the_scanner_sees_a_violation():
 def test_estimate_loads_without_bus_or_zenoh():
     """Importing the whole estimation core pulls in neither python-can nor Zenoh."""
     mods = [_module_name(p) for p in SOURCES if _layer(p) == "estimate"]
-    code = ("import sys\n" + "".join(f"import {m}\n" for m in mods) +
-            "bad = [m for m in ('can', 'zenoh') if m in sys.modules]\n"
-            "print(','.join(bad))\n")
+    code = (
+        "import sys\n"
+        + "".join(f"import {m}\n" for m in mods)
+        + "bad = [m for m in ('can', 'zenoh') if m in sys.modules]\n"
+        "print(','.join(bad))\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "", f"estimate/ loaded {out.stdout.strip()}"

@@ -6,6 +6,7 @@ processes in the private network namespace ``make test`` runs the suite in). It 
 result files and PNGs are written with the expected keys and units; it asserts no timing goal
 (the machine is shared and noisy).
 """
+
 from __future__ import annotations
 
 import json
@@ -28,8 +29,12 @@ def bench_out(tmp_path_factory):
     except RuntimeError as err:
         pytest.skip(str(err))
     out = tmp_path_factory.mktemp("bench-results")
-    p = subprocess.run([str(BIN / "solenoid-bench"), "--short", "--rows", "kernel,latency", "--plain",
-                        "--out-dir", str(out)], capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [str(BIN / "solenoid-bench"), "--short", "--rows", "kernel,latency", "--plain", "--out-dir", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-4000:]
     return out, p.stdout
 

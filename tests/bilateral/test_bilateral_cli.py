@@ -1,4 +1,5 @@
 """solenoid-bilateral's command line: --help, --version, and a one-line non-zero exit on bad arguments."""
+
 from __future__ import annotations
 
 import subprocess
@@ -21,15 +22,18 @@ def test_help_and_version():
     assert r.returncode == 0 and r.stdout.startswith("solenoid-bilateral ")
 
 
-@pytest.mark.parametrize("args, words", [
-    ((), "required"),
-    (("--master", "sn1", "--slave", "sn1"), "two boards"),
-    (("--master", "sn1", "--slave", "a/b"), "board name"),
-    (("--master", "sn1", "--slave", "sn2", "--duration", "-1"), "--duration"),
-    (("--master", "sn1", "--slave", "sn2", "--gains", "/nonexistent/g.toml"), "cannot read gains file"),
-    (("--master", "sn1", "--slave", "sn2", "--inject-delay-ms", "nan"), "--inject-delay-ms"),
-    (("--master", "sn1", "--slave", "sn2", "--inject-delay-ms", "-2"), "--inject-delay-ms"),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        ((), "required"),
+        (("--master", "sn1", "--slave", "sn1"), "two boards"),
+        (("--master", "sn1", "--slave", "a/b"), "board name"),
+        (("--master", "sn1", "--slave", "sn2", "--duration", "-1"), "--duration"),
+        (("--master", "sn1", "--slave", "sn2", "--gains", "/nonexistent/g.toml"), "cannot read gains file"),
+        (("--master", "sn1", "--slave", "sn2", "--inject-delay-ms", "nan"), "--inject-delay-ms"),
+        (("--master", "sn1", "--slave", "sn2", "--inject-delay-ms", "-2"), "--inject-delay-ms"),
+    ],
+)
 @pytest.mark.slow
 def test_bad_arguments_exit_non_zero_with_one_line(args, words):
     r = _run(*args)

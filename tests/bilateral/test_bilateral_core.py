@@ -4,6 +4,7 @@ Stability of the default gains on a linearised two-mass model (linear_model.py),
 bounds from a DS-05A calibration, saturation reported, and each safe-state rule tripping within
 its stated bound; recovery only when told or after the settle period.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -12,17 +13,33 @@ import math
 import numpy as np
 import pytest
 
-from solenoid_client.bilateral.core import (ActuatorModel, BilateralCore, Gains, SafetyConfig, load_gains_file,
-                                            modal_accelerations)
+from solenoid_client.bilateral.core import (
+    ActuatorModel,
+    BilateralCore,
+    Gains,
+    SafetyConfig,
+    load_gains_file,
+    modal_accelerations,
+)
 from solenoid_client.errors import ClientConfigError
 from solenoid_protocol.payloads import State, StateFlags
 
 from .linear_model import Loop, simulate, spectral_radius
 
 # The DS-05A's INFO page 2 (paper Table 1 in SI, as the simulated board stores it).
-DS05A = dict(mass_kg=4.8e-3, spring_k_n_per_m=50.0, x0_m=3.0e-3, alpha=4.55, cal_a_m_per_h2=33.5,
-             cal_b_m_per_h=-1.56, cal_c_m=0.0178, stroke_min_m=0.0, stroke_max_m=5e-3, current_max_a=0.4,
-             force_max_n=0.3)
+DS05A = dict(
+    mass_kg=4.8e-3,
+    spring_k_n_per_m=50.0,
+    x0_m=3.0e-3,
+    alpha=4.55,
+    cal_a_m_per_h2=33.5,
+    cal_b_m_per_h=-1.56,
+    cal_c_m=0.0178,
+    stroke_min_m=0.0,
+    stroke_max_m=5e-3,
+    current_max_a=0.4,
+    force_max_n=0.3,
+)
 VALID = int(StateFlags.VALID)
 
 
@@ -39,8 +56,9 @@ def state(x_m=2.5e-3, v=0.0, f=0.0, flags=VALID, t_ns=0, seq=0) -> State:
 def test_default_gains_are_stable_on_the_two_mass_model(env):
     """1-3 ms from state to command, the F_ext estimate lagging 2 ms, the magnet +-10 % off."""
     for delay, force_gain in itertools.product((1, 2, 3), (0.9, 1.0, 1.1)):
-        loop = Loop(env_k_n_per_m=env[0], env_d_n_s_per_m=env[1], delay_samples=delay, force_lag_s=0.002,
-                    force_gain=force_gain)
+        loop = Loop(
+            env_k_n_per_m=env[0], env_d_n_s_per_m=env[1], delay_samples=delay, force_lag_s=0.002, force_gain=force_gain
+        )
         assert spectral_radius(loop) < 0.996, (env, delay, force_gain)
     # and a tracking error really decays: 100 um between the movers, 1 s later < 1 um
     z0 = np.zeros(8 + 6 * 3)
@@ -51,8 +69,7 @@ def test_default_gains_are_stable_on_the_two_mass_model(env):
 
 def test_full_disturbance_cancellation_is_unstable_on_the_wall():
     """Why dob < 1: cancelling all of a delayed 2000 N/m wall is a delayed positive feedback."""
-    assert spectral_radius(Loop(gains=Gains(dob=1.0), env_k_n_per_m=2000.0, env_d_n_s_per_m=0.1,
-                                delay_samples=3)) > 1.0
+    assert spectral_radius(Loop(gains=Gains(dob=1.0), env_k_n_per_m=2000.0, env_d_n_s_per_m=0.1, delay_samples=3)) > 1.0
 
 
 def test_modal_law_signs():
@@ -173,8 +190,9 @@ def test_invalid_states_trip_after_max_invalid():
         bad = state(flags=int(StateFlags.WARMUP), t_ns=int(t * 1e9)) if k % 2 else state(f=math.nan, t_ns=int(t * 1e9))
         res = core.on_state("slave", bad, t, int(t * 1e9))
         if k < cfg.max_invalid:
-            assert core.mode == "active" and all(c.verb != "force" or math.isfinite(c.force_n)
-                                                 for c in res.commands.values())
+            assert core.mode == "active" and all(
+                c.verb != "force" or math.isfinite(c.force_n) for c in res.commands.values()
+            )
     assert core.mode == "safe" and "invalid" in core.reason and "slave" in core.reason
 
 

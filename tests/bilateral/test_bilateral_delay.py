@@ -4,6 +4,7 @@ The runtime is driven with a fake client (the boards record when each command re
 the timer loop runs for real, so the poll's ``off`` re-sends while ``starting`` go through the
 delayed path too.
 """
+
 from __future__ import annotations
 
 import threading

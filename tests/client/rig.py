@@ -5,6 +5,7 @@ from their INFO; a pump thread streams each one's SAMPLES at its own rate (200 s
 20 kS/s), sends a heartbeat every 50 ms and answers commands, as a board's firmware would. A board
 can be paused (it falls silent: the service takes it offline) and resumed.
 """
+
 from __future__ import annotations
 
 import socket
@@ -13,6 +14,7 @@ import time
 
 import can
 import zenoh
+
 from solenoid_protocol.zenoh_config import loopback_config
 from solenoid_service.config import parse_config
 from solenoid_service.runtime.service import Service
@@ -20,7 +22,7 @@ from solenoid_service.runtime.service import Service
 from ..service_core.fakeboard import FakeBoard
 
 PUMP_PERIOD_S = 0.01
-FRAMES_PER_PUMP = 10          # 10 frames x 20 samples / 20 kS/s = 10 ms of signal per 10 ms tick
+FRAMES_PER_PUMP = 10  # 10 frames x 20 samples / 20 kS/s = 10 ms of signal per 10 ms tick
 
 
 def free_port() -> int:
@@ -49,14 +51,23 @@ def wait_for(pred, timeout_s: float = 10.0) -> bool:
 
 
 class Rig:
-    def __init__(self, name: str, boards: tuple[tuple[int, int], ...] = ((1, 4242),),
-                 keepalive: dict | None = None, active: tuple[int, ...] | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        boards: tuple[tuple[int, int], ...] = ((1, 4242),),
+        keepalive: dict | None = None,
+        active: tuple[int, ...] | None = None,
+    ) -> None:
         chan = f"client-{name}"
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self._buses = [can.Bus(interface="virtual", channel=chan, receive_own_messages=False)]
-        self.cfg = parse_config({"can": [{"interface": "virtual", "channel": chan}],
-                                 "zenoh": {"listen": [self.endpoint]},
-                                 "keepalive": keepalive or {"mode": "controller"}})
+        self.cfg = parse_config(
+            {
+                "can": [{"interface": "virtual", "channel": chan}],
+                "zenoh": {"listen": [self.endpoint]},
+                "keepalive": keepalive or {"mode": "controller"},
+            }
+        )
         self.svc = Service(self.cfg, buses=[self._buses[0]])
         self.boards: dict[int, FakeBoard] = {}
         for node, serial in boards:

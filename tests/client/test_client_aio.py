@@ -1,4 +1,5 @@
 """The asyncio flavour against the real in-process service (same rig as the synchronous tests)."""
+
 from __future__ import annotations
 
 import asyncio
@@ -7,6 +8,7 @@ import math
 import time
 
 import pytest
+
 import solenoid_client as sc
 from solenoid_client.aio import AsyncClient
 from solenoid_protocol import DriveMode, SetDrive
@@ -40,7 +42,7 @@ def test_async_stream_commands_drive_and_service_going_away(rig):
                 await board.set_current(rig.cfg.limits.current_a_max * 2)
             async with board.hold_current(0.06, period_s=0.05) as drive:
                 async with board.states(timeout_s=5.0) as stream:
-                    async for _ in stream:       # a controller loop, on the event loop
+                    async for _ in stream:  # a controller loop, on the event loop
                         if drive.resends >= 3:
                             break
             assert wait_for(lambda: rig.commands(4242, SetDrive)[-1].drive_mode == DriveMode.OFF)
@@ -54,6 +56,7 @@ def test_async_stream_commands_drive_and_service_going_away(rig):
                 while True:
                     await stream.get()
             assert time.monotonic() - t0 < 2.0
+
     asyncio.run(scenario())
 
 
@@ -93,7 +96,8 @@ def test_async_stream_timeout_order_and_close_without_a_network():
         assert (await s.get()).seq == 5
         with pytest.raises(FrameLengthError):
             await s.get()
-        assert s.dropped == 2          # maxlen 2: the first two of four were dropped
+        assert s.dropped == 2  # maxlen 2: the first two of four were dropped
         s.close()
         assert [x async for x in s] == []
+
     asyncio.run(scenario())

@@ -1,4 +1,5 @@
 """examples/client_quickstart.py runs for real (a subprocess) against the service and a fake board."""
+
 from __future__ import annotations
 
 import subprocess
@@ -6,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from solenoid_protocol import DriveMode, SetDrive
 
 from .rig import Rig, wait_for
@@ -21,8 +23,13 @@ def rig(request):
 
 
 def run(rig: Rig, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(EXAMPLE), "--connect", rig.endpoint, *args],
-                          capture_output=True, text=True, timeout=120, check=False)
+    return subprocess.run(
+        [sys.executable, str(EXAMPLE), "--connect", rig.endpoint, *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
 
 
 @pytest.mark.slow
@@ -37,8 +44,10 @@ def test_quickstart_reads_holds_and_turns_off(rig):
     assert int(held.split(":")[1].split()[0]) >= 2
     assert lines[-1] == "drive off"
     assert wait_for(lambda: rig.commands(4242, SetDrive)[-1].drive_mode == DriveMode.OFF)
-    assert any(c.drive_mode == DriveMode.CURRENT and abs(c.current_setpoint_a - 0.05) < 2e-5
-               for c in rig.commands(4242, SetDrive))
+    assert any(
+        c.drive_mode == DriveMode.CURRENT and abs(c.current_setpoint_a - 0.05) < 2e-5
+        for c in rig.commands(4242, SetDrive)
+    )
 
 
 @pytest.mark.slow

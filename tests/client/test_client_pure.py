@@ -1,4 +1,5 @@
 """The client's pure layers without a network: reply parsing, command bodies, Zenoh config, the stream queue."""
+
 from __future__ import annotations
 
 import json
@@ -6,8 +7,9 @@ import threading
 import time
 
 import pytest
-import solenoid_client as sc
 import zenoh
+
+import solenoid_client as sc
 from solenoid_client.replies import command_body, parse_command_reply, parse_info_reply
 from solenoid_client.stream import StateFanout
 from solenoid_protocol import DecodeError, FrameLengthError, UnsupportedVersionError
@@ -16,19 +18,27 @@ from solenoid_protocol.zenoh_config import loopback_config
 
 
 def state(seq: int) -> bytes:
-    return pl.encode_state(pl.State(int(pl.StateFlags.VALID), seq, 1_000 * seq, 20 * seq, 0.003, 0.0, 0.0, 0.0,
-                                    0.02, 20.0, 25.0, 0.1, 2.0))
+    return pl.encode_state(
+        pl.State(int(pl.StateFlags.VALID), seq, 1_000 * seq, 20 * seq, 0.003, 0.0, 0.0, 0.0, 0.02, 20.0, 25.0, 0.1, 2.0)
+    )
 
 
 # ---------------------------------------------------------------- replies
-@pytest.mark.parametrize("ok, body, exc, reason", [
-    (False, {"ok": False, "board": "sn1", "command": "current", "error": "current_a: 9 outside [-0.4, 0.4]"},
-     sc.CommandRejected, "current_a: 9 outside [-0.4, 0.4]"),
-    (False, {"ok": False, "error": "unknown board 'sn1'"}, sc.UnknownBoardError, "unknown board 'sn1'"),
-    # an ok reply that says it is not ok is a refusal all the same
-    (True, {"ok": False, "error": "busy"}, sc.CommandRejected, "busy"),
-    (False, {"ok": False}, sc.CommandRejected, "rejected without a reason: {'ok': False}"),
-])
+@pytest.mark.parametrize(
+    "ok, body, exc, reason",
+    [
+        (
+            False,
+            {"ok": False, "board": "sn1", "command": "current", "error": "current_a: 9 outside [-0.4, 0.4]"},
+            sc.CommandRejected,
+            "current_a: 9 outside [-0.4, 0.4]",
+        ),
+        (False, {"ok": False, "error": "unknown board 'sn1'"}, sc.UnknownBoardError, "unknown board 'sn1'"),
+        # an ok reply that says it is not ok is a refusal all the same
+        (True, {"ok": False, "error": "busy"}, sc.CommandRejected, "busy"),
+        (False, {"ok": False}, sc.CommandRejected, "rejected without a reason: {'ok': False}"),
+    ],
+)
 def test_refusals(ok, body, exc, reason):
     with pytest.raises(exc) as ei:
         parse_command_reply("sn1", "current", ok, json.dumps(body).encode())
@@ -48,13 +58,22 @@ def test_malformed_replies_are_decode_errors(payload):
 
 
 def test_info_reply_fields_are_checked():
-    good = {"board": "sn5", "node": 3, "channel": "virtual:x", "config": {}, "health": {}, "calibration": None,
-            "info": {"identity": {"serial_number": 5}, "scaling": {}, "calibration": {}}}
+    good = {
+        "board": "sn5",
+        "node": 3,
+        "channel": "virtual:x",
+        "config": {},
+        "health": {},
+        "calibration": None,
+        "info": {"identity": {"serial_number": 5}, "scaling": {}, "calibration": {}},
+    }
     info = parse_info_reply("sn5", True, json.dumps(good).encode())
     assert (info.serial_number, info.node, info.calibration) == (5, 3, None)
-    for broken, why in [({**good, "node": "3"}, "node: expected int"),
-                        ({**good, "info": {"scaling": {}}}, "missing field 'identity'"),
-                        ({**good, "calibration": [1]}, "calibration: expected an object")]:
+    for broken, why in [
+        ({**good, "node": "3"}, "node: expected int"),
+        ({**good, "info": {"scaling": {}}}, "missing field 'identity'"),
+        ({**good, "calibration": [1]}, "calibration: expected an object"),
+    ]:
         with pytest.raises(DecodeError, match=why):
             parse_info_reply("sn5", True, json.dumps(broken).encode())
     with pytest.raises(sc.UnknownBoardError):
@@ -64,9 +83,11 @@ def test_info_reply_fields_are_checked():
 def test_command_bodies():
     assert json.loads(command_body("current", {"current_a": 0.1})) == {"current_a": 0.1}
     assert json.loads(command_body("off")) == {}
-    for verb, fields, why in [("current", {"current_a": float("inf")}, "finite"),
-                              ("current", {"current_a": True}, "expected a number"),
-                              ("warp", None, "unknown command verb")]:
+    for verb, fields, why in [
+        ("current", {"current_a": float("inf")}, "finite"),
+        ("current", {"current_a": True}, "expected a number"),
+        ("warp", None, "unknown command verb"),
+    ]:
         with pytest.raises(sc.InvalidArgument, match=why):
             command_body(verb, fields)
 
@@ -101,13 +122,13 @@ def test_stream_order_timeout_end_and_overflow():
     assert time.monotonic() - t0 >= 0.05
     for k in range(5):
         f.deliver(state(k), "solenoid/sn1/state")
-    assert s.dropped == 2 and f.received == 5 and f.latest.seq == 4   # a slow reader keeps the newest three
+    assert s.dropped == 2 and f.received == 5 and f.latest.seq == 4  # a slow reader keeps the newest three
     f.deliver(b"\x01short", "solenoid/sn1/state")
     f.offline("board sn1 is not online")
-    assert [s.get().seq for _ in range(2)] == [3, 4]   # states received before the end come first
-    with pytest.raises(FrameLengthError):                  # then the bad payload, in its place
+    assert [s.get().seq for _ in range(2)] == [3, 4]  # states received before the end come first
+    with pytest.raises(FrameLengthError):  # then the bad payload, in its place
         s.get()
-    for _ in range(2):                                     # then the end, on every call
+    for _ in range(2):  # then the end, on every call
         with pytest.raises(sc.BoardOffline, match="not online"):
             s.get()
     assert f.latest.seq == 4 and f.decode_errors == 1
@@ -120,9 +141,9 @@ def test_stream_wakes_a_waiting_consumer_and_closes_cleanly():
     assert s.get().seq == 7
     threading.Timer(0.05, s.close).start()
     t0 = time.monotonic()
-    assert list(s) == []                       # close ends a for loop, and promptly
+    assert list(s) == []  # close ends a for loop, and promptly
     assert time.monotonic() - t0 < 2.0
-    f.deliver(state(8), "k")                   # a closed stream is no longer fed
+    f.deliver(state(8), "k")  # a closed stream is no longer fed
     with pytest.raises(sc.StreamClosed):
         s.get()
 
@@ -139,7 +160,7 @@ def test_callbacks_errors_and_a_faulty_consumer():
     f.deliver(state(1), "k")
     f.deliver(bytes([9]) + state(2)[1:], "k")
     f.offline("gone")
-    assert [s.seq for s in got] == [1] and f.callback_errors == 1     # the broken one did not stop the other
+    assert [s.seq for s in got] == [1] and f.callback_errors == 1  # the broken one did not stop the other
     assert [type(e) for e in errs] == [UnsupportedVersionError, sc.BoardOffline]
     sub.close()
     f.deliver(state(3), "k")
@@ -148,12 +169,12 @@ def test_callbacks_errors_and_a_faulty_consumer():
 
 def test_a_borrowed_session_is_left_open_and_arguments_are_checked():
     conf = loopback_config()  # no endpoints at all
-    with zenoh.open(conf) as session:    # talks to nobody: nothing leaves this process
+    with zenoh.open(conf) as session:  # talks to nobody: nothing leaves this process
         with sc.Client(session=session) as c:
             assert c.boards == () and c.session is session
             with pytest.raises(sc.ServiceUnavailable, match="no service answered solenoid/sn1/info"):
                 c.board("sn1").info()
-        assert not session.is_closed()                  # the client did not close what it did not open
+        assert not session.is_closed()  # the client did not close what it did not open
         session.put("test/after", b"still open")
         with pytest.raises(sc.InvalidArgument, match="either session or endpoint"):
             sc.Client("tcp/127.0.0.1:7447", session=session)

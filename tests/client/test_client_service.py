@@ -1,4 +1,5 @@
 """solenoid_client against the real in-process service, fake boards on a virtual CAN bus, loopback Zenoh."""
+
 from __future__ import annotations
 
 import itertools
@@ -8,6 +9,7 @@ import threading
 import time
 
 import pytest
+
 import solenoid_client as sc
 from solenoid_protocol import (
     ClearFaults,
@@ -23,7 +25,7 @@ from solenoid_protocol import payloads as pl
 from .rig import Rig, free_port, wait_for, zenoh_peer
 
 BOARD = "sn4242"
-X_TRUE_M = 0.003    # where the fake coil sits (FakeBoard's default), on its own INFO quadratic
+X_TRUE_M = 0.003  # where the fake coil sits (FakeBoard's default), on its own INFO quadratic
 
 
 @pytest.fixture
@@ -53,8 +55,12 @@ def valid_state(board: sc.Board, timeout_s: float = 15.0) -> sc.State:
 
 # ---------------------------------------------------------------- connect, discover
 def test_connect_by_endpoint_json5_text_and_file(rig, tmp_path):
-    conf = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}, "listen": {"endpoints": []},
-            "connect": {"endpoints": [rig.endpoint]}}
+    conf = {
+        "mode": "peer",
+        "scouting": {"multicast": {"enabled": False}},
+        "listen": {"endpoints": []},
+        "connect": {"endpoints": [rig.endpoint]},
+    }
     path = tmp_path / "zenoh.json5"
     path.write_text("// a comment, as JSON5 allows\n" + json.dumps(conf))
     for how in ({"endpoint": rig.endpoint}, {"config": json.dumps(conf)}, {"config": path}, {"config": str(path)}):
@@ -77,10 +83,10 @@ def test_discovery_follows_liveliness_as_boards_come_and_go(request):
             sub = c.on_board(lambda name, online: events.append((name, online)))
             c.wait_for_board(BOARD, timeout_s=15.0)
             assert c.boards == (BOARD,)
-            r.set_active(4343, True)        # a second board is plugged in
+            r.set_active(4343, True)  # a second board is plugged in
             assert c.wait_for_board("sn4343", timeout_s=15.0).online
             assert c.boards == (BOARD, "sn4343")
-            r.set_active(4343, False)       # ... and falls silent: the service withdraws its token
+            r.set_active(4343, False)  # ... and falls silent: the service withdraws its token
             assert wait_for(lambda: c.boards == (BOARD,), timeout_s=15.0), c.boards
             assert not c.board("sn4343").online
             assert (BOARD, True) in events and ("sn4343", True) in events and ("sn4343", False) in events
@@ -89,7 +95,7 @@ def test_discovery_follows_liveliness_as_boards_come_and_go(request):
             n = len(events)
             r.set_active(4343, True)
             c.wait_for_board("sn4343", timeout_s=15.0)
-            assert len(events) == n          # a closed listener hears nothing more
+            assert len(events) == n  # a closed listener hears nothing more
             with pytest.raises(sc.ClientTimeoutError, match="sn999 not online"):
                 c.wait_for_board("sn999", timeout_s=0.2)
     finally:
@@ -99,7 +105,7 @@ def test_discovery_follows_liveliness_as_boards_come_and_go(request):
 # ---------------------------------------------------------------- state
 def test_stream_by_iterator_and_latest(client):
     board = client.board(BOARD)
-    assert client.board(BOARD) is board          # one handle per name
+    assert client.board(BOARD) is board  # one handle per name
     valid_state(board)
     got = []
     with board.states(timeout_s=5.0) as stream:
@@ -180,10 +186,10 @@ def test_bad_state_payloads_raise_decode_errors_in_place(rig):
                 seen.append(type(err))
                 assert "received on solenoid/sn4242/state" in "".join(getattr(err, "__notes__", []))
         assert seen == [UnsupportedVersionError, FrameLengthError]
-        assert stream.get().seq > 0          # and the stream goes on with the service's states
+        assert stream.get().seq > 0  # and the stream goes on with the service's states
     assert board.decode_errors == 2
     assert [type(e) for e in errors] == [UnsupportedVersionError, FrameLengthError]
-    assert board.latest is not None and board.latest.seq != 1   # a bad payload never becomes `latest`
+    assert board.latest is not None and board.latest.seq != 1  # a bad payload never becomes `latest`
     sub.close()
     client.close()
     z.close()
@@ -194,16 +200,16 @@ def test_service_going_away_ends_the_stream(client, rig):
     stream = board.states(timeout_s=5.0)
     stream.get()
     t0 = time.monotonic()
-    rig.svc.stop()     # withdraws every board's liveliness token
+    rig.svc.stop()  # withdraws every board's liveliness token
     with pytest.raises(sc.BoardOffline, match="sn4242 is not online") as ei:
         while True:
             stream.get()
     # bound stated in the client's README: an orderly stop is seen at once (here well under 2 s)
     assert time.monotonic() - t0 < 2.0
     assert isinstance(ei.value, ConnectionError)
-    with pytest.raises(sc.BoardOffline):   # and on every later call
+    with pytest.raises(sc.BoardOffline):  # and on every later call
         stream.get()
-    with pytest.raises(sc.BoardOffline):   # a new stream fails fast
+    with pytest.raises(sc.BoardOffline):  # a new stream fails fast
         board.states()
     assert not board.online and client.boards == ()
     with pytest.raises(sc.ServiceUnavailable, match="no service answered"):
@@ -215,26 +221,37 @@ def test_info(client):
     info = client.board(BOARD).info()
     assert info.board == BOARD and info.serial_number == 4242 and info.node == 1
     assert info.calibration is not None and info.calibration["source"] == "INFO"
-    assert info.stored_calibration["a_m_per_h2"] == pytest.approx(33.5) if "a_m_per_h2" in \
-        info.stored_calibration else info.stored_calibration
+    assert (
+        info.stored_calibration["a_m_per_h2"] == pytest.approx(33.5)
+        if "a_m_per_h2" in info.stored_calibration
+        else info.stored_calibration
+    )
     assert info.config["keepalive"]["mode"] == "controller"
 
 
 def test_each_verb_reply_and_what_the_board_receives(client, rig):
     board = client.board(BOARD)
-    valid_state(board)   # the force verb needs a valid position estimate
+    valid_state(board)  # the force verb needs a valid position estimate
 
     def last_drive():
         return (rig.commands(4242, SetDrive) or [SetDrive(int(DriveMode.OFF), 0.0, 0.0)])[-1]
 
     r = board.set_current(0.1)
     assert (r.board, r.command, r.sent) == (BOARD, "current", ("SetDrive",))
-    assert wait_for(lambda: last_drive().drive_mode == DriveMode.CURRENT
-                    and math.isclose(last_drive().current_setpoint_a, 0.1, abs_tol=2e-5))
+    assert wait_for(
+        lambda: (
+            last_drive().drive_mode == DriveMode.CURRENT
+            and math.isclose(last_drive().current_setpoint_a, 0.1, abs_tol=2e-5)
+        )
+    )
     r = board.set_voltage(1.5)
     assert r.command == "voltage" and r.sent == ("SetDrive",)
-    assert wait_for(lambda: last_drive().drive_mode == DriveMode.VOLTAGE
-                    and math.isclose(last_drive().voltage_setpoint_v, 1.5, abs_tol=1e-3))
+    assert wait_for(
+        lambda: (
+            last_drive().drive_mode == DriveMode.VOLTAGE
+            and math.isclose(last_drive().voltage_setpoint_v, 1.5, abs_tol=1e-3)
+        )
+    )
     r = board.set_force(0.01)
     assert r.command == "force" and r.sent == ("SetDrive",)
     assert wait_for(lambda: last_drive().drive_mode == DriveMode.CURRENT and last_drive().current_setpoint_a > 0)
@@ -263,7 +280,7 @@ def test_rejection_raises_with_the_services_reason(client, rig):
     with pytest.raises(sc.CommandRejected, match="stream rate"):
         board.command("excitation", {"amplitude_v": 2.0, "frequency_hz": 3})
     n = len(rig.commands(4242, SetDrive))
-    with pytest.raises(sc.InvalidArgument, match="must be finite"):   # refused before anything is sent
+    with pytest.raises(sc.InvalidArgument, match="must be finite"):  # refused before anything is sent
         board.set_current(float("nan"))
     assert len(rig.commands(4242, SetDrive)) == n
 
@@ -279,7 +296,7 @@ def test_unknown_board_fails_fast(client):
         ghost.info()
     with pytest.raises(sc.BoardOffline, match=f"online now: {BOARD}"):
         ghost.states()
-    assert time.monotonic() - t0 < 1.0      # three refusals, none of them waited for a timeout
+    assert time.monotonic() - t0 < 1.0  # three refusals, none of them waited for a timeout
     with pytest.raises(sc.InvalidArgument):
         client.board("sn*/x")
 
@@ -304,8 +321,7 @@ def test_held_drive_resends_and_is_turned_off_on_exit(client, rig):
         # the service keeps the board's watchdog fed because this controller keeps commanding
         assert wait_for(lambda: len(rig.commands(4242, KeepAlive)) > k0 + 2)
         drive.set(0.07)
-        assert wait_for(lambda: math.isclose(rig.commands(4242, SetDrive)[-1].current_setpoint_a, 0.07,
-                                             abs_tol=2e-5))
+        assert wait_for(lambda: math.isclose(rig.commands(4242, SetDrive)[-1].current_setpoint_a, 0.07, abs_tol=2e-5))
         assert drive.set(0.08, reply=True).command == "current"
         assert wait_for(lambda: drive.resends >= 9)
     held = rig.commands(4242, SetDrive)[n0:]
@@ -314,7 +330,7 @@ def test_held_drive_resends_and_is_turned_off_on_exit(client, rig):
     # after the off, nothing re-sends a setpoint
     n1 = len(rig.commands(4242, SetDrive))
     with board.states(timeout_s=5.0) as stream:
-        for _ in range(200):   # 200 carrier cycles = 0.2 s, four re-send periods
+        for _ in range(200):  # 200 carrier cycles = 0.2 s, four re-send periods
             stream.get()
     assert len(rig.commands(4242, SetDrive)) == n1
     with pytest.raises(sc.InvalidArgument, match="outside its with block"):
@@ -344,7 +360,7 @@ def test_held_drive_refused_or_misconfigured_raises_before_the_block(client, rig
 def test_held_drive_stops_when_the_board_goes_offline(client, rig):
     board = client.board(BOARD)
     with pytest.raises(sc.BoardOffline), board.hold_current(0.05, period_s=0.05) as drive:
-        rig.set_active(4242, False)     # the board falls silent; the service withdraws its token
+        rig.set_active(4242, False)  # the board falls silent; the service withdraws its token
         assert wait_for(lambda: drive.error is not None, timeout_s=15.0)
         with pytest.raises(sc.BoardOffline):
             drive.set(0.06)

@@ -5,6 +5,7 @@ The deployment files name programs, paths and options that live elsewhere in the
 helpers read both sides so each test can cross-check one against the other. Nothing here needs a
 Docker engine or a running systemd.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,10 +33,10 @@ DISTRIBUTIONS = ("protocol", "device_sim", "service", "client")
 # ------------------------------------------------------------------ pyproject.toml
 @dataclass(frozen=True)
 class Distribution:
-    name: str                       # as in [project] name, e.g. "solenoid-service"
+    name: str  # as in [project] name, e.g. "solenoid-service"
     version: str
-    path: Path                      # the folder holding pyproject.toml
-    scripts: dict[str, str]         # [project.scripts]
+    path: Path  # the folder holding pyproject.toml
+    scripts: dict[str, str]  # [project.scripts]
     dependencies: tuple[str, ...]
 
     @property
@@ -50,8 +51,12 @@ def distributions() -> dict[str, Distribution]:
     for folder in DISTRIBUTIONS:
         project = tomllib.loads((REPO / folder / "pyproject.toml").read_text())["project"]
         out[project["name"]] = Distribution(
-            project["name"], project["version"], REPO / folder,
-            dict(project.get("scripts", {})), tuple(project.get("dependencies", ())))
+            project["name"],
+            project["version"],
+            REPO / folder,
+            dict(project.get("scripts", {})),
+            tuple(project.get("dependencies", ())),
+        )
     return out
 
 
@@ -72,20 +77,20 @@ def distribution_for_wheel(wheel_glob: str) -> Distribution:
 def cli_path(script: str) -> Path:
     """The console script in the test venv, or a clear failure (never a skip) if it is missing."""
     if script not in console_scripts():
-        pytest.fail(f"{script!r} is not a console script of any pyproject.toml "
-                    f"(declared: {sorted(console_scripts())})")
+        pytest.fail(f"{script!r} is not a console script of any pyproject.toml (declared: {sorted(console_scripts())})")
     path = VENV_BIN / script
     if not path.exists():
         dist = console_scripts()[script]
-        pytest.fail(f"{script} is declared by {dist.name} but not installed in {VENV_BIN}: "
-                    f"the CLI does not exist yet, or the venv is stale (make venv)")
+        pytest.fail(
+            f"{script} is declared by {dist.name} but not installed in {VENV_BIN}: "
+            f"the CLI does not exist yet, or the venv is stale (make venv)"
+        )
     return path
 
 
 @cache
 def cli_help(script: str) -> str:
-    proc = subprocess.run([str(cli_path(script)), "--help"], capture_output=True, text=True,
-                          timeout=60, cwd=REPO)
+    proc = subprocess.run([str(cli_path(script)), "--help"], capture_output=True, text=True, timeout=60, cwd=REPO)
     if proc.returncode != 0:
         pytest.fail(f"`{script} --help` exited {proc.returncode}:\n{proc.stderr[-3000:]}")
     return proc.stdout
@@ -99,11 +104,12 @@ def assert_cli_accepts(argv: list[str], where: str) -> None:
     """``argv[0]`` is a project console script whose ``--help`` lists every long option used."""
     script = Path(argv[0]).name
     assert script in console_scripts(), (
-        f"{where}: runs {argv[0]!r}, which is none of the project's console scripts "
-        f"{sorted(console_scripts())}")
+        f"{where}: runs {argv[0]!r}, which is none of the project's console scripts {sorted(console_scripts())}"
+    )
     help_text = cli_help(script)
-    missing = [opt for opt in long_options(argv[1:])
-               if not re.search(rf"(?<![\w-]){re.escape(opt)}(?![\w-])", help_text)]
+    missing = [
+        opt for opt in long_options(argv[1:]) if not re.search(rf"(?<![\w-]){re.escape(opt)}(?![\w-])", help_text)
+    ]
     assert not missing, f"{where}: `{script} --help` does not list {missing}:\n{help_text}"
 
 
@@ -117,9 +123,9 @@ class Instruction:
     def flags_and_rest(self) -> tuple[dict[str, str], str]:
         """Leading ``--flag=value`` options (COPY --from=..., RUN --mount=...) and the rest."""
         flags, rest = {}, self.args
-        while (m := re.match(r"--([\w-]+)(?:=(\S*))?\s+", rest)):
+        while m := re.match(r"--([\w-]+)(?:=(\S*))?\s+", rest):
             flags[m.group(1)] = m.group(2) or ""
-            rest = rest[m.end():]
+            rest = rest[m.end() :]
         return flags, rest
 
     def exec_form(self) -> list[str]:
@@ -144,10 +150,13 @@ class Stage:
 
 
 def dockerfiles() -> list[Path]:
-    return sorted(p for p in DOCKER.rglob("*")
-                  if p.is_file() and not p.name.endswith(".dockerignore")
-                  and (p.name == "Dockerfile" or p.name.startswith("Dockerfile.")
-                       or p.name.endswith(".Dockerfile")))
+    return sorted(
+        p
+        for p in DOCKER.rglob("*")
+        if p.is_file()
+        and not p.name.endswith(".dockerignore")
+        and (p.name == "Dockerfile" or p.name.startswith("Dockerfile.") or p.name.endswith(".Dockerfile"))
+    )
 
 
 def parse_dockerfile(path: Path) -> tuple[dict[str, str], list[Stage]]:
@@ -173,8 +182,7 @@ def parse_dockerfile(path: Path) -> tuple[dict[str, str], list[Stage]]:
         if keyword == "FROM":
             m = re.fullmatch(r"(?:--\S+\s+)*(\S+)(?:\s+AS\s+(\S+))?", args, re.IGNORECASE)
             assert m, f"{path}:{line}: cannot read FROM {args!r}"
-            base = re.sub(r"\$\{?(\w+)\}?", lambda v: global_args.get(v.group(1), v.group(0)),
-                          m.group(1))
+            base = re.sub(r"\$\{?(\w+)\}?", lambda v: global_args.get(v.group(1), v.group(0)), m.group(1))
             stages.append(Stage(base, m.group(2)))
         elif not stages and keyword == "ARG":
             name, _, default = args.partition("=")
@@ -204,10 +212,10 @@ def _ignore_regex(pattern: str) -> re.Pattern[str]:
 
 @dataclass(frozen=True)
 class DockerIgnore:
-    rules: tuple[tuple[bool, re.Pattern[str]], ...]   # (is_exception, regex)
+    rules: tuple[tuple[bool, re.Pattern[str]], ...]  # (is_exception, regex)
 
     @classmethod
-    def read(cls, path: Path) -> "DockerIgnore":
+    def read(cls, path: Path) -> DockerIgnore:
         rules = []
         for raw in path.read_text().splitlines():
             line = raw.strip()
@@ -237,8 +245,7 @@ class DockerIgnore:
 
 def dockerignore_for(dockerfile: Path) -> DockerIgnore:
     """BuildKit prefers <Dockerfile>.dockerignore beside the Dockerfile to the context's own."""
-    for candidate in (dockerfile.with_name(dockerfile.name + ".dockerignore"),
-                      REPO / ".dockerignore"):
+    for candidate in (dockerfile.with_name(dockerfile.name + ".dockerignore"), REPO / ".dockerignore"):
         if candidate.exists():
             return DockerIgnore.read(candidate)
     return DockerIgnore(())
@@ -286,7 +293,7 @@ def effective_argv(name: str) -> list[str]:
     if "command" in svc:
         cmd = argv_of(svc["command"])
     elif "entrypoint" in svc:
-        cmd = []                    # a new entrypoint drops the image's CMD
+        cmd = []  # a new entrypoint drops the image's CMD
     else:
         cmd = stage.last("CMD").exec_form() if stage.last("CMD") else []
     return entry + cmd
@@ -294,7 +301,7 @@ def effective_argv(name: str) -> list[str]:
 
 # ------------------------------------------------------------------ images' health probes
 ROUTER_CONFIG = DOCKER / "zenoh-router.json5"
-CAN_GROUP = "239.74.163.2"          # python-can's udp_multicast IPv4 default group
+CAN_GROUP = "239.74.163.2"  # python-can's udp_multicast IPv4 default group
 
 
 @cache
@@ -315,8 +322,12 @@ def healthcheck(stage_name: str) -> tuple[list[str], dict[str, str], float]:
     stage = docker_stages()[stage_name]
     options, _, cmd = stage.last("HEALTHCHECK").args.partition("CMD ")
     argv = json.loads(cmd)
-    copies = {i.args.split()[-1]: REPO / i.args.split()[0]
-              for s in docker_stages().values() for i in s.all("COPY") if "--from" not in i.args}
+    copies = {
+        i.args.split()[-1]: REPO / i.args.split()[0]
+        for s in docker_stages().values()
+        for i in s.all("COPY")
+        if "--from" not in i.args
+    }
     assert argv[0] == "python" and argv[1] in copies, argv
     timeout = re.search(r"--timeout=(\d+)s", options)
     env = {**os.environ, **{k: v for k, v in stage_env(stage).items() if k != "PATH"}}
@@ -325,7 +336,7 @@ def healthcheck(stage_name: str) -> tuple[list[str], dict[str, str], float]:
 
 def with_timeout(argv: list[str], timeout_s: float) -> list[str]:
     i = argv.index("--timeout-s")
-    return argv[:i + 1] + [str(timeout_s)] + argv[i + 2:]
+    return argv[: i + 1] + [str(timeout_s)] + argv[i + 2 :]
 
 
 def toml_table(name: str, table: dict) -> str:
@@ -337,9 +348,12 @@ def docker_config_on_udp_multicast(tmp_path: Path) -> Path:
     """docker/service.toml with its CAN bus swapped for udp_multicast: this kernel may lack vcan."""
     docker_cfg = tomllib.loads((DOCKER / "service.toml").read_text())
     config = tmp_path / "service.toml"
-    config.write_text(toml_table("service", docker_cfg["service"])
-                      + "[[can]]\n" + f'interface = "udp_multicast"\nchannel = "{CAN_GROUP}"\nfd = true\n'
-                      + toml_table("zenoh", docker_cfg["zenoh"]))
+    config.write_text(
+        toml_table("service", docker_cfg["service"])
+        + "[[can]]\n"
+        + f'interface = "udp_multicast"\nchannel = "{CAN_GROUP}"\nfd = true\n'
+        + toml_table("zenoh", docker_cfg["zenoh"])
+    )
     return config
 
 

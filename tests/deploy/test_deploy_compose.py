@@ -1,5 +1,6 @@
 """docker/compose.yaml, checked without a Docker engine: the Compose specification's JSON schema,
 the images and Dockerfile targets it names, the files it mounts, and the commands it runs."""
+
 from __future__ import annotations
 
 import json
@@ -8,9 +9,7 @@ from pathlib import Path
 
 import jsonschema
 import pytest
-
-from deploytools import (DOCKER, REPO, argv_of, assert_cli_accepts, compose, effective_argv,
-                         interpolate)
+from deploytools import DOCKER, REPO, argv_of, assert_cli_accepts, compose, effective_argv, interpolate
 
 # The specification lives beside the repository (shared reference material), never in it.
 COMPOSE_SPEC = REPO.parent / "shared" / "reference" / "compose-spec.json"
@@ -38,8 +37,11 @@ def test_runs_router_simulator_service_and_monitor():
 
 def test_zenoh_router_image_matches_the_python_binding():
     binding = metadata.version("eclipse-zenoh")
-    tags = [svc["image"].rpartition(":")[2] for svc in compose()["services"].values()
-            if svc.get("image", "").startswith(ROUTER_IMAGE + ":")]
+    tags = [
+        svc["image"].rpartition(":")[2]
+        for svc in compose()["services"].values()
+        if svc.get("image", "").startswith(ROUTER_IMAGE + ":")
+    ]
     assert tags == [binding], f"router image tag(s) {tags}; eclipse-zenoh in the venv is {binding}"
 
 
@@ -89,8 +91,7 @@ def test_same_image_name_means_same_build():
 
 
 def test_router_config_mounted_is_the_one_in_docker():
-    router = next(s for s in compose()["services"].values()
-                  if s.get("image", "").startswith(ROUTER_IMAGE + ":"))
+    router = next(s for s in compose()["services"].values() if s.get("image", "").startswith(ROUTER_IMAGE + ":"))
     argv = argv_of(router.get("command"))
     config_in_container = argv[argv.index("--config") + 1]
     mounts = {v.split(":")[1]: v.split(":")[0] for v in router["volumes"]}

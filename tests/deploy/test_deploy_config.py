@@ -1,5 +1,6 @@
 """The shipped service configurations: accepted by the service's own loader, documented key for key,
 defaults stated truthfully, limits inside the protocol, and no endpoint off loopback."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -8,7 +9,6 @@ import subprocess
 import tomllib
 
 import pytest
-
 from deploytools import DEPLOY, DOCKER, REPO, cli_path
 
 CONFIGS = [DOCKER / "service.toml", DEPLOY / "etc" / "solenoid" / "service.toml"]
@@ -28,24 +28,36 @@ def sections() -> dict[str, object]:
     """TOML table name -> the loader's default dataclass instance for it."""
     cfg = loader()
     default = cfg.ServiceConfig()
-    return {"service": default, "can": cfg.CanChannelConfig(), "zenoh": default.zenoh,
-            "estimation": default.estimation, "stream": default.stream, "limits": default.limits,
-            "keepalive": default.keepalive, "clock": default.clock, "board": cfg.BoardOverride(),
-            "realtime": default.realtime}
+    return {
+        "service": default,
+        "can": cfg.CanChannelConfig(),
+        "zenoh": default.zenoh,
+        "estimation": default.estimation,
+        "stream": default.stream,
+        "limits": default.limits,
+        "keepalive": default.keepalive,
+        "clock": default.clock,
+        "board": cfg.BoardOverride(),
+        "realtime": default.realtime,
+    }
 
 
 def section_keys(section: str) -> set[str]:
     obj = sections()[section]
     names = {f.name for f in dataclasses.fields(obj)}
-    if section == "service":            # the other fields of ServiceConfig are tables
+    if section == "service":  # the other fields of ServiceConfig are tables
         names = {"name", "log_level", "prefix", "record"}
     return names
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=IDS)
 def test_service_accepts_the_config(path):
-    proc = subprocess.run([str(cli_path("solenoid-service")), "--config", str(path), "--check-config"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [str(cli_path("solenoid-service")), "--config", str(path), "--check-config"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr
 
 
@@ -75,7 +87,8 @@ def test_example_documents_exactly_the_loaders_keys():
     assert found == expected, (
         f"missing from {EXAMPLE.name}: "
         f"{ {s: sorted(expected[s] - found.get(s, set())) for s in expected} }; "
-        f"not known to the loader: { {s: sorted(found[s] - expected.get(s, set())) for s in found} }")
+        f"not known to the loader: { {s: sorted(found[s] - expected.get(s, set())) for s in found} }"
+    )
 
 
 def test_example_states_the_loaders_defaults():
@@ -87,8 +100,9 @@ def test_example_states_the_loaders_defaults():
         default = getattr(sections()[section], key)
         if isinstance(default, tuple):
             default = list(default)
-        assert shown == default, f"[{section}] {key} = {value} is shown as the default; " \
-                                 f"the loader's default is {default!r}"
+        assert shown == default, (
+            f"[{section}] {key} = {value} is shown as the default; the loader's default is {default!r}"
+        )
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=IDS)
@@ -116,9 +130,13 @@ LOOPBACK = re.compile(r"127(?:\.\d{1,3}){3}|localhost|\[::1\]")
 
 def test_every_configured_endpoint_is_loopback():
     """No shipped file points a process at an address off this host, commented examples aside."""
-    files = [p for p in list(DOCKER.rglob("*")) + list(DEPLOY.rglob("*"))
-             if p.is_file() and p.suffix in {".toml", ".json5", ".yaml", ".service", ".conf", ""}
-             or p.name.endswith("Dockerfile")]
+    files = [
+        p
+        for p in list(DOCKER.rglob("*")) + list(DEPLOY.rglob("*"))
+        if p.is_file()
+        and p.suffix in {".toml", ".json5", ".yaml", ".service", ".conf", ""}
+        or p.name.endswith("Dockerfile")
+    ]
     seen = 0
     for path in files:
         for n, line in enumerate(path.read_text().splitlines(), 1):

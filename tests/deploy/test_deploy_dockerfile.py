@@ -1,5 +1,6 @@
 """The Dockerfiles, checked without a Docker engine: hadolint, the build context they COPY from,
 the base images, and the programs their images run."""
+
 from __future__ import annotations
 
 import json
@@ -12,10 +13,18 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from deploytools import (
+    DOCKER,
+    REPO,
+    assert_cli_accepts,
+    console_scripts,
+    distribution_for_wheel,
+    distributions,
+    dockerfiles,
+    dockerignore_for,
+    parse_dockerfile,
+)
 from packaging.specifiers import SpecifierSet
-
-from deploytools import (DOCKER, REPO, assert_cli_accepts, console_scripts, distribution_for_wheel,
-                         distributions, dockerfiles, dockerignore_for, parse_dockerfile)
 
 DOCKERFILES = dockerfiles()
 IDS = [p.relative_to(REPO).as_posix() for p in DOCKERFILES]
@@ -39,12 +48,16 @@ def test_hadolint_reports_nothing(dockerfile, tmp_path):
     config = tmp_path / "hadolint.yaml"
     config.write_text("{}\n")
     env = {k: v for k, v in os.environ.items() if not k.startswith("HADOLINT_")}
-    proc = subprocess.run([hadolint, "--config", str(config), "--format", "json", str(dockerfile)],
-                          capture_output=True, text=True, timeout=60, env=env)
+    proc = subprocess.run(
+        [hadolint, "--config", str(config), "--format", "json", str(dockerfile)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
     findings = json.loads(proc.stdout or "[]")
     # Every level fails, style included: stricter than hadolint's default threshold (info).
-    assert not findings, "\n".join(f"{f['line']}: {f['code']} {f['level']}: {f['message']}"
-                                   for f in findings)
+    assert not findings, "\n".join(f"{f['line']}: {f['code']} {f['level']}: {f['message']}" for f in findings)
     assert proc.returncode == 0, proc.stderr
 
 
@@ -52,8 +65,10 @@ def test_hadolint_reports_nothing(dockerfile, tmp_path):
 def test_base_images_are_pinned_and_fit_requires_python(dockerfile):
     _args, stages = parse_dockerfile(dockerfile)
     names = {s.name for s in stages if s.name}
-    requires = [SpecifierSet(tomllib.loads((d.path / "pyproject.toml").read_text())
-                             ["project"]["requires-python"]) for d in distributions().values()]
+    requires = [
+        SpecifierSet(tomllib.loads((d.path / "pyproject.toml").read_text())["project"]["requires-python"])
+        for d in distributions().values()
+    ]
     for stage in stages:
         if stage.base in names:
             continue
@@ -64,8 +79,9 @@ def test_base_images_are_pinned_and_fit_requires_python(dockerfile):
             version = re.match(r"\d+\.\d+", tag)
             assert version, f"FROM {stage.base}: tag names no Python version"
             for spec in requires:
-                assert version.group(0) in spec, f"FROM {stage.base}: Python {version.group(0)} " \
-                                                 f"outside requires-python {spec}"
+                assert version.group(0) in spec, (
+                    f"FROM {stage.base}: Python {version.group(0)} outside requires-python {spec}"
+                )
 
 
 @pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=IDS)
@@ -77,7 +93,7 @@ def test_every_copied_path_is_in_the_build_context(dockerfile):
         for instr in stage.all("COPY") + stage.all("ADD"):
             flags, rest = instr.flags_and_rest()
             if "from" in flags:
-                continue            # from another stage, not the context
+                continue  # from another stage, not the context
             *sources, _dest = instr.exec_form() if rest.startswith("[") else rest.split()
             for src in sources:
                 path = REPO / src
@@ -88,11 +104,12 @@ def test_every_copied_path_is_in_the_build_context(dockerfile):
                     # A distribution folder must reach the builder with all its build inputs:
                     # its top-level files and its sources (build leftovers aside).
                     inputs = [p for p in path.iterdir() if p.is_file()] + [
-                        p for p in (path / "src").rglob("*") if p.is_file()
-                        and "__pycache__" not in p.parts and ".egg-info" not in str(p)]
+                        p
+                        for p in (path / "src").rglob("*")
+                        if p.is_file() and "__pycache__" not in p.parts and ".egg-info" not in str(p)
+                    ]
                     kept_set = set(kept)
-                    lost = [r for r in (p.relative_to(REPO).as_posix() for p in inputs)
-                            if r not in kept_set]
+                    lost = [r for r in (p.relative_to(REPO).as_posix() for p in inputs) if r not in kept_set]
                     assert not lost, f"COPY {src}: .dockerignore drops {lost[:10]}"
                 checked += 1
     assert checked, f"{dockerfile.name} copies nothing from the context"
@@ -101,9 +118,13 @@ def test_every_copied_path_is_in_the_build_context(dockerfile):
 @pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=IDS)
 def test_build_context_leaves_out_the_venv_git_and_tests(dockerfile):
     ignore = dockerignore_for(dockerfile)
-    for rel in (".venv/bin/python", ".git/HEAD", "tests/deploy/deploytools.py",
-                "protocol/src/solenoid_protocol/__pycache__/codec.cpython-311.pyc",
-                "protocol/src/solenoid_protocol.egg-info/PKG-INFO"):
+    for rel in (
+        ".venv/bin/python",
+        ".git/HEAD",
+        "tests/deploy/deploytools.py",
+        "protocol/src/solenoid_protocol/__pycache__/codec.cpython-311.pyc",
+        "protocol/src/solenoid_protocol.egg-info/PKG-INFO",
+    ):
         assert ignore.excluded(rel), f"{rel} would be sent to the Docker daemon"
 
 
@@ -113,15 +134,15 @@ def test_final_stages_install_only_local_wheels_and_run_unprivileged(dockerfile)
     assert stages, f"{dockerfile.name}: no stage has an ENTRYPOINT"
     for stage in stages:
         runs = " ".join(i.args for i in stage.all("RUN"))
-        assert not re.search(r"apt-get|apk |gcc|build-essential|pip wheel|-m build", runs), \
+        assert not re.search(r"apt-get|apk |gcc|build-essential|pip wheel|-m build", runs), (
             f"stage {stage.name}: build tooling in a final stage"
+        )
         installs = re.findall(r"pip\b.*?\binstall\b(.*?)(?:&&|$)", runs)
         assert installs, f"stage {stage.name}: installs nothing"
         for args in installs:
             assert "--no-index" in args, f"stage {stage.name}: pip may reach an index: {args}"
         user = stage.last("USER")
-        assert user and user.args.split(":")[0] not in ("root", "0"), \
-            f"stage {stage.name}: runs as root"
+        assert user and user.args.split(":")[0] not in ("root", "0"), f"stage {stage.name}: runs as root"
         assert stage.last("HEALTHCHECK"), f"stage {stage.name}: no HEALTHCHECK"
 
 
@@ -139,7 +160,8 @@ def test_entrypoint_is_a_console_script_of_the_installed_wheel(dockerfile):
         dist = installed_distribution(stage)
         assert entry[0] in dist.scripts, (
             f"stage {stage.name}: ENTRYPOINT {entry[0]!r} is not a console script of {dist.name} "
-            f"(its scripts: {sorted(dist.scripts)}; all: {sorted(console_scripts())})")
+            f"(its scripts: {sorted(dist.scripts)}; all: {sorted(console_scripts())})"
+        )
 
 
 @pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=IDS)
@@ -157,15 +179,15 @@ def test_health_probe_key_is_the_one_the_service_publishes():
 
     config = tomllib.loads((DOCKER / "service.toml").read_text())
     service = config.get("service", {})
-    expected = payloads.service_health_key(service["name"],
-                                           service.get("prefix", payloads.DEFAULT_PREFIX))
+    expected = payloads.service_health_key(service["name"], service.get("prefix", payloads.DEFAULT_PREFIX))
     for dockerfile in DOCKERFILES:
         for stage in final_stages(dockerfile):
             env = " ".join(i.args for i in stage.all("ENV"))
             key = re.search(r"SOLENOID_HEALTH_KEY=(\S+)", env)
             if key:
-                assert key.group(1) == expected, f"stage {stage.name}: health key {key.group(1)} " \
-                                                 f"but docker/service.toml publishes {expected}"
+                assert key.group(1) == expected, (
+                    f"stage {stage.name}: health key {key.group(1)} but docker/service.toml publishes {expected}"
+                )
                 assert installed_distribution(stage).name == "solenoid-service"
                 return
     pytest.fail("no final stage sets SOLENOID_HEALTH_KEY for its health probe")
@@ -190,13 +212,15 @@ def test_service_image_caches_numba_in_a_writable_place_and_ships_a_warm_seed():
     assert cache and seed, env
     tmpfs = compose()["services"]["service"].get("tmpfs", [])
     assert compose()["services"]["service"].get("read_only") is True
-    assert any(cache == t or cache.startswith(t.rstrip("/") + "/") for t in tmpfs), \
+    assert any(cache == t or cache.startswith(t.rstrip("/") + "/") for t in tmpfs), (
         f"NUMBA_CACHE_DIR={cache} is not on the service's tmpfs {tmpfs} (its root is read-only)"
+    )
     warm = [i for i in stage.all("RUN") if "solenoid_service.runtime.kernels --warm" in i.args]
     assert len(warm) == 1, "no RUN step warms the kernels' cache"
     assert f"NUMBA_CACHE_DIR={seed} " in warm[0].args, warm[0].args
     users = [i for i in stage.all("USER") if i.line < warm[0].line]
-    assert users and users[-1].args.split(":")[0] == stage.last("USER").args.split(":")[0] != "0", \
+    assert users and users[-1].args.split(":")[0] == stage.last("USER").args.split(":")[0] != "0", (
         "the seed must be warmed as the runtime user"
+    )
     install = [i for i in stage.all("RUN") if "pip" in i.args and "install" in i.args]
     assert install and install[-1].line < warm[0].line, "warm the installed files, after the install"

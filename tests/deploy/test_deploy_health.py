@@ -2,6 +2,7 @@
 relies on, run for real inside the test network namespace: a Zenoh router from
 docker/zenoh-router.json5, the service on a udp_multicast CAN bus, a notify socket in place of
 systemd. The probes run exactly as the Dockerfile's HEALTHCHECK states, with the image's ENV."""
+
 from __future__ import annotations
 
 import json
@@ -15,10 +16,19 @@ import time
 
 import pytest
 import zenoh
+from deploytools import (
+    CAN_GROUP,
+    DOCKER,
+    ROUTER_CONFIG,
+    SYSTEMD,
+    cli_path,
+    docker_config_on_udp_multicast,
+    healthcheck,
+    read_unit,
+    unit_value,
+    with_timeout,
+)
 
-from deploytools import (CAN_GROUP, DOCKER, ROUTER_CONFIG, SYSTEMD, cli_path,
-                         docker_config_on_udp_multicast, healthcheck, read_unit, unit_value,
-                         with_timeout)
 
 @pytest.fixture
 def router():
@@ -40,8 +50,7 @@ def test_service_config_reaches_the_router(router):
 
     router.declare_queryable("solenoid/deploy-test", lambda q: q.reply(q.key_expr, b"pong"))
     with zenoh.open(load_config(DOCKER / "service.toml").zenoh.to_zenoh()) as client:
-        replies = [r.ok.payload.to_bytes() for r in client.get("solenoid/deploy-test", timeout=5)
-                   if r.ok is not None]
+        replies = [r.ok.payload.to_bytes() for r in client.get("solenoid/deploy-test", timeout=5) if r.ok is not None]
     assert replies == [b"pong"]
 
 
@@ -52,8 +61,7 @@ def test_zenoh_probe_sees_a_published_health_record(router):
     matched = threading.Event()
     pub = router.declare_publisher(key)
     listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
-    proc = subprocess.Popen(with_timeout(argv, 10), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(with_timeout(argv, 10), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert matched.wait(10), "the probe never subscribed to the health key"
         pub.put(json.dumps({"status": "ok"}))
@@ -90,14 +98,16 @@ def run_can_probe(frame_id: int, data: bytes, timeout_s: float) -> subprocess.Co
 
     argv, env, _ = healthcheck("sim")
     env.update(CAN_INTERFACE="udp_multicast", CAN_CHANNEL=CAN_GROUP)
-    proc = subprocess.Popen(with_timeout(argv, timeout_s), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        with_timeout(argv, timeout_s), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         # The probe says when its bus is open; one frame after that must reach it.
         assert "waiting" in proc.stdout.readline()
         with can.Bus(interface="udp_multicast", channel=CAN_GROUP, fd=True) as bus:
-            bus.send(can.Message(arbitration_id=frame_id, data=data, is_fd=True,
-                                 bitrate_switch=True, is_extended_id=False))
+            bus.send(
+                can.Message(arbitration_id=frame_id, data=data, is_fd=True, bitrate_switch=True, is_extended_id=False)
+            )
             out, err = proc.communicate(timeout=timeout_s + 15)
     finally:
         proc.kill()
@@ -106,6 +116,7 @@ def run_can_probe(frame_id: int, data: bytes, timeout_s: float) -> subprocess.Co
 
 def test_can_probe_sees_a_board_frame():
     import numpy as np
+
     from solenoid_protocol import codec
 
     codes = np.zeros(codec.SAMPLES_PER_FRAME, dtype=np.uint16)
@@ -130,8 +141,7 @@ def seconds(value: str) -> float:
     return float(m.group(1)) * {"ms": 1e-3, "s": 1.0, "min": 60.0, None: 1.0}[m.group(2)]
 
 
-def recv_until(sock: socket.socket, wanted: str, timeout_s: float,
-               proc: subprocess.Popen) -> list[str]:
+def recv_until(sock: socket.socket, wanted: str, timeout_s: float, proc: subprocess.Popen) -> list[str]:
     """Notify datagrams until ``wanted``; fails at once if the daemon exits first."""
     deadline = time.monotonic() + timeout_s
     seen: list[str] = []
@@ -139,12 +149,13 @@ def recv_until(sock: socket.socket, wanted: str, timeout_s: float,
         sock.settimeout(min(left, 0.5))
         try:
             lines = sock.recv(4096).decode().splitlines()
-        except socket.timeout:
+        except TimeoutError:
             lines = None
         if lines is None:
             if proc.poll() is not None and wanted != "STOPPING=1":
-                pytest.fail(f"solenoid-service exited {proc.returncode} before {wanted}:\n"
-                            f"{proc.communicate()[0][-4000:]}")
+                pytest.fail(
+                    f"solenoid-service exited {proc.returncode} before {wanted}:\n{proc.communicate()[0][-4000:]}"
+                )
             continue
         seen += lines
         if wanted in lines:
@@ -162,14 +173,22 @@ STOP_S = seconds(unit_value(UNIT, "Service", "TimeoutStopSec"))
 def test_service_passes_the_image_healthcheck(router, tmp_path):
     """The service image's HEALTHCHECK, as Docker runs it, against the real service (no board
     on the bus: the service is healthy while it runs, whether boards are online or not)."""
-    proc = subprocess.Popen([str(cli_path("solenoid-service")), "--config",
-                             str(docker_config_on_udp_multicast(tmp_path))],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [str(cli_path("solenoid-service")), "--config", str(docker_config_on_udp_multicast(tmp_path))],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         argv, probe_env, docker_timeout_s = healthcheck("service")
         # Docker allows --start-period before a failing probe counts; the service is up well within.
-        probe = subprocess.run(with_timeout(argv, START_S), env=probe_env, capture_output=True,
-                               text=True, timeout=START_S + docker_timeout_s)
+        probe = subprocess.run(
+            with_timeout(argv, START_S),
+            env=probe_env,
+            capture_output=True,
+            text=True,
+            timeout=START_S + docker_timeout_s,
+        )
         assert probe.returncode == 0, probe.stdout + probe.stderr
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(STOP_S) == 0
@@ -191,20 +210,24 @@ def test_service_keeps_the_units_notify_contract_on_an_idle_bus(tmp_path):
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp_path / "notify"))
     notify.settimeout(0.2)
-    env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"),
-           "WATCHDOG_USEC": str(int(WATCHDOG_S * 1e6))}
+    env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "WATCHDOG_USEC": str(int(WATCHDOG_S * 1e6))}
     config = docker_config_on_udp_multicast(tmp_path)
     # The unit's own Zenoh set-up needs no router: a peer listening on loopback (the example's).
     config.write_text(config.read_text().split("[zenoh]")[0])
-    proc = subprocess.Popen([str(cli_path("solenoid-service")), "--config", str(config)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [str(cli_path("solenoid-service")), "--config", str(config)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         seen = []
         deadline = time.monotonic() + 2 * WATCHDOG_S
         while time.monotonic() < deadline:
             try:
                 seen.append(notify.recv(4096).decode())
-            except socket.timeout:
+            except TimeoutError:
                 pass
         assert not any("READY=1" in m or "WATCHDOG=1" in m for m in seen), seen
         proc.send_signal(signal.SIGTERM)

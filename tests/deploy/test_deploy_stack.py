@@ -3,6 +3,7 @@ containers would run (the argv compose.yaml and the Dockerfile give them), insid
 namespace. Only the CAN bus differs: vcan0 becomes python-can's udp_multicast, since this kernel may
 have no vcan. Both images' health probes must pass, and the monitor must see the simulated board's
 estimates arrive through the router."""
+
 from __future__ import annotations
 
 import json
@@ -14,9 +15,17 @@ from pathlib import Path
 
 import pytest
 import zenoh
-
-from deploytools import (CAN_GROUP, ROUTER_CONFIG, VENV_BIN, cli_path, compose,
-                         docker_config_on_udp_multicast, effective_argv, healthcheck, with_timeout)
+from deploytools import (
+    CAN_GROUP,
+    ROUTER_CONFIG,
+    VENV_BIN,
+    cli_path,
+    compose,
+    docker_config_on_udp_multicast,
+    effective_argv,
+    healthcheck,
+    with_timeout,
+)
 
 STARTUP_S = 60.0
 
@@ -30,8 +39,9 @@ def on_udp_multicast(argv: list[str]) -> list[str]:
 
 def spawn(argv: list[str], **kwargs) -> subprocess.Popen:
     cli_path(argv[0])
-    return subprocess.Popen([str(VENV_BIN / argv[0])] + argv[1:], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, **kwargs)
+    return subprocess.Popen(
+        [str(VENV_BIN / argv[0])] + argv[1:], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kwargs
+    )
 
 
 def read_json_lines_until(proc: subprocess.Popen, accept, timeout_s: float) -> dict:
@@ -43,7 +53,7 @@ def read_json_lines_until(proc: subprocess.Popen, accept, timeout_s: float) -> d
             break
         line = proc.stdout.readline()
         if not line:
-            break                               # the monitor exited
+            break  # the monitor exited
         seen.append(line.rstrip())
         try:
             row = json.loads(line)
@@ -62,9 +72,9 @@ def test_compose_stack_runs_end_to_end(tmp_path):
     config_in_container = service_argv[service_argv.index("--config") + 1]
     assert any(v.endswith(":" + config_in_container + ":ro") for v in services["service"]["volumes"])
     service_argv[service_argv.index("--config") + 1] = str(docker_config_on_udp_multicast(tmp_path))
-    monitor_argv = effective_argv("monitor") + ["--json"]   # a line per board instead of the TUI
+    monitor_argv = effective_argv("monitor") + ["--json"]  # a line per board instead of the TUI
 
-    serial_base = 100000            # solenoid-sim's default --serial-base; node 1 -> sn100001
+    serial_base = 100000  # solenoid-sim's default --serial-base; node 1 -> sn100001
     procs: list[subprocess.Popen] = []
     with zenoh.open(zenoh.Config.from_file(str(ROUTER_CONFIG))):
         try:
@@ -74,14 +84,26 @@ def test_compose_stack_runs_end_to_end(tmp_path):
                 argv, env, docker_timeout_s = healthcheck(image)
                 if image == "sim":
                     env.update(CAN_INTERFACE="udp_multicast", CAN_CHANNEL=CAN_GROUP)
-                probe = subprocess.run(with_timeout(argv, STARTUP_S), env=env, capture_output=True,
-                                       text=True, timeout=STARTUP_S + docker_timeout_s)
+                probe = subprocess.run(
+                    with_timeout(argv, STARTUP_S),
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                    timeout=STARTUP_S + docker_timeout_s,
+                )
                 assert probe.returncode == 0, f"{image} probe: {probe.stdout}{probe.stderr}"
             monitor = spawn(monitor_argv)
             procs.append(monitor)
             read_json_lines_until(
-                monitor, lambda r: r.get("board") == f"sn{serial_base + 1}" and r.get("online")
-                and (r.get("estimates") or 0) > 0 and (r.get("rate_hz") or 0) > 0, STARTUP_S)
+                monitor,
+                lambda r: (
+                    r.get("board") == f"sn{serial_base + 1}"
+                    and r.get("online")
+                    and (r.get("estimates") or 0) > 0
+                    and (r.get("rate_hz") or 0) > 0
+                ),
+                STARTUP_S,
+            )
             for proc in procs:
                 assert proc.poll() is None, f"{proc.args[0]} exited {proc.returncode}"
         finally:

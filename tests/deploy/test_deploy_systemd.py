@@ -7,6 +7,7 @@ targets they name, and an executable stand-in at each absolute ExecStart= path; 
 ``systemd-analyze verify --root=<root>``. So the unit files are checked byte for byte as shipped,
 and the programs themselves are checked elsewhere (their --help, and the wheel test).
 """
+
 from __future__ import annotations
 
 import json
@@ -17,9 +18,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-
-from deploytools import (DEPLOY, SYSTEMD, assert_cli_accepts, exec_argv, read_unit, unit_value,
-                         unit_values)
+from deploytools import DEPLOY, SYSTEMD, assert_cli_accepts, exec_argv, read_unit, unit_value, unit_values
 
 UNITS = sorted(SYSTEMD.glob("*.service"))
 UNIT_IDS = [p.name for p in UNITS]
@@ -58,8 +57,12 @@ def unit_root(tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("unit", UNIT_IDS)
 def test_systemd_analyze_verify_accepts_unit(unit, unit_root):
-    proc = subprocess.run([systemd_tool("systemd-analyze"), "verify", f"--root={unit_root}",
-                           "--man=no", unit], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [systemd_tool("systemd-analyze"), "verify", f"--root={unit_root}", "--man=no", unit],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     # verify reports unknown keys and bad values as warnings with exit status 0: fail on any output.
     assert proc.returncode == 0 and not (proc.stdout + proc.stderr).strip(), proc.stdout + proc.stderr
 
@@ -67,9 +70,12 @@ def test_systemd_analyze_verify_accepts_unit(unit, unit_root):
 @pytest.mark.parametrize("unit", UNIT_IDS)
 def test_unit_exposure_is_low(unit, unit_root):
     """systemd's own hardening score (0 = locked down, 10 = fully exposed); 'OK' is below 4.0."""
-    proc = subprocess.run([systemd_tool("systemd-analyze"), "security", "--offline=yes",
-                           f"--root={unit_root}", "--no-pager", unit],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [systemd_tool("systemd-analyze"), "security", "--offline=yes", f"--root={unit_root}", "--no-pager", unit],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     m = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", proc.stdout)
     assert m, proc.stdout + proc.stderr
     # All three score 1.7 as shipped; above 2.0 some hardening has been lost.
@@ -82,15 +88,19 @@ def test_drop_in_is_read_and_names_device_units(unit_root):
     for conf in drop_ins:
         unit = read_unit(conf)
         devices = unit_values(unit, "Unit", "Wants") + unit_values(unit, "Unit", "After")
-        assert devices and all(d.startswith("sys-subsystem-net-devices-") and d.endswith(".device")
-                               for d in devices), devices
+        assert devices and all(d.startswith("sys-subsystem-net-devices-") and d.endswith(".device") for d in devices), (
+            devices
+        )
     # The clean verify above covers the drop-in only if verify reads that directory: a probe
     # drop-in with an unknown key must be reported.
     probe = unit_root / "etc/systemd/system/solenoid-service.service.d/zz-probe.conf"
     probe.write_text("[Unit]\nNoSuchSetting=1\n")
     try:
-        proc = subprocess.run([systemd_tool("systemd-analyze"), "verify", f"--root={unit_root}",
-                               "--man=no", "solenoid-service.service"], capture_output=True, text=True)
+        proc = subprocess.run(
+            [systemd_tool("systemd-analyze"), "verify", f"--root={unit_root}", "--man=no", "solenoid-service.service"],
+            capture_output=True,
+            text=True,
+        )
     finally:
         probe.unlink()
     assert "zz-probe.conf" in proc.stderr and "NoSuchSetting" in proc.stderr, proc.stderr
@@ -138,8 +148,9 @@ def test_networkd_file_uses_only_settings_networkd_knows(path):
     known = networkd_settings()
     for section, items in read_unit(path).items():
         for key, _value in items:
-            assert b"\0" + f"{section}.{key}".encode() + b"\0" in known, \
+            assert b"\0" + f"{section}.{key}".encode() + b"\0" in known, (
                 f"{path.name}: [{section}] {key}= is not a systemd-networkd setting"
+            )
 
 
 def test_vcan0_netdev_is_can_fd():
@@ -155,13 +166,13 @@ def test_vcan0_netdev_is_can_fd():
 def test_interface_names_agree():
     """The drop-in, the oneshot, networkd and the Docker config all mean the same vcan0."""
     drop_in = read_unit(SYSTEMD / "solenoid-service.service.d" / "can-interface.conf")
-    wanted = {d.removeprefix("sys-subsystem-net-devices-").removesuffix(".device")
-              for d in unit_values(drop_in, "Unit", "Wants")}
+    wanted = {
+        d.removeprefix("sys-subsystem-net-devices-").removesuffix(".device")
+        for d in unit_values(drop_in, "Unit", "Wants")
+    }
     setup = read_unit(SYSTEMD / "vcan0-setup.service")
-    created = {exec_argv(v)[exec_argv(v).index("dev") + 1]
-               for v in unit_values(setup, "Service", "ExecStart")}
-    docker = {c["channel"] for c in tomllib.loads((DEPLOY.parent / "docker" / "service.toml")
-                                                  .read_text())["can"]}
+    created = {exec_argv(v)[exec_argv(v).index("dev") + 1] for v in unit_values(setup, "Service", "ExecStart")}
+    docker = {c["channel"] for c in tomllib.loads((DEPLOY.parent / "docker" / "service.toml").read_text())["can"]}
     assert wanted == created == docker == {"vcan0"}
 
 
@@ -177,8 +188,11 @@ def test_vcan_setup_commands_make_a_can_fd_interface():
         assert probe.returncode == 0, probe.stderr
         for argv in starts[1:]:
             subprocess.run(argv, check=True, capture_output=True, text=True)
-        link = json.loads(subprocess.run(["ip", "-details", "-json", "link", "show", "vcan0"],
-                                         check=True, capture_output=True, text=True).stdout)[0]
+        link = json.loads(
+            subprocess.run(
+                ["ip", "-details", "-json", "link", "show", "vcan0"], check=True, capture_output=True, text=True
+            ).stdout
+        )[0]
         assert link["mtu"] == 72 and "UP" in link["flags"], link
     finally:
         subprocess.run(stop, capture_output=True)

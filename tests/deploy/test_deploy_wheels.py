@@ -9,6 +9,7 @@ site-packages. The project's own packages there are editable installs found thro
 .pth files, which Python does not follow from a .pth-added directory; and the fresh venv's own
 site-packages comes first on sys.path. So an import of solenoid_* can only succeed from the wheels.
 """
+
 from __future__ import annotations
 
 import os
@@ -20,7 +21,6 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
 from deploytools import distributions
 
 pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
@@ -35,13 +35,16 @@ def wheels(tmp_path_factory) -> dict[str, Path]:
     built = {}
     for dist in distributions().values():
         src = work / "src" / dist.path.name
-        shutil.copytree(dist.path, src, ignore=shutil.ignore_patterns(
-            "build", "dist", "*.egg-info", "__pycache__", "*.pyc"))
-        proc = subprocess.run([sys.executable, "-m", "build", "--wheel", "--no-isolation",
-                               "--outdir", str(out / dist.name), str(src)],
-                              capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 0, f"{dist.name}: wheel build failed:\n{proc.stdout[-3000:]}" \
-                                     f"\n{proc.stderr[-3000:]}"
+        shutil.copytree(
+            dist.path, src, ignore=shutil.ignore_patterns("build", "dist", "*.egg-info", "__pycache__", "*.pyc")
+        )
+        proc = subprocess.run(
+            [sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", str(out / dist.name), str(src)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert proc.returncode == 0, f"{dist.name}: wheel build failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
         (wheel,) = (out / dist.name).glob(f"{dist.wheel_prefix}-{dist.version}-*.whl")
         built[dist.name] = wheel
     return built
@@ -50,9 +53,15 @@ def wheels(tmp_path_factory) -> dict[str, Path]:
 def package_files(dist) -> set[str]:
     """Files a wheel must carry: everything under src/ but byte code and documents."""
     src = dist.path / "src"
-    return {p.relative_to(src).as_posix() for p in src.rglob("*")
-            if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc"
-            and p.suffix not in DOC_SUFFIXES and not any(q.endswith(".egg-info") for q in p.parts)}
+    return {
+        p.relative_to(src).as_posix()
+        for p in src.rglob("*")
+        if p.is_file()
+        and "__pycache__" not in p.parts
+        and p.suffix != ".pyc"
+        and p.suffix not in DOC_SUFFIXES
+        and not any(q.endswith(".egg-info") for q in p.parts)
+    }
 
 
 @pytest.mark.parametrize("name", sorted(distributions()))
@@ -60,8 +69,7 @@ def test_wheel_carries_every_module_and_data_file(wheels, name):
     dist = distributions()[name]
     with zipfile.ZipFile(wheels[name]) as zf:
         names = set(zf.namelist())
-        entry_points = next((zf.read(n).decode() for n in names
-                             if n.endswith(".dist-info/entry_points.txt")), "")
+        entry_points = next((zf.read(n).decode() for n in names if n.endswith(".dist-info/entry_points.txt")), "")
     expected = package_files(dist)
     assert expected, f"{name}: no package sources under {dist.path / 'src'}"
     missing = sorted(expected - names)
@@ -75,21 +83,41 @@ def fresh_venv(wheels, tmp_path_factory) -> Path:
     venv = tmp_path_factory.mktemp("venv") / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
     python = venv / "bin" / "python"
-    purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                             check=True, capture_output=True, text=True).stdout.strip()
+    purelib = subprocess.run(
+        [str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
     dev_libs = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
     Path(purelib, "zz_dev_dependencies.pth").write_text("\n".join(sorted(dev_libs)) + "\n")
     # This venv's pip, run by the fresh interpreter (--python), as the Dockerfile does; no index.
-    proc = subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install",
-                           "--no-index", "--no-deps", "--ignore-installed", "--no-warn-script-location",
-                           *map(str, wheels.values())], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(python),
+            "install",
+            "--no-index",
+            "--no-deps",
+            "--ignore-installed",
+            "--no-warn-script-location",
+            *map(str, wheels.values()),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return venv
 
 
 def clean_env() -> dict[str, str]:
-    return {k: v for k, v in os.environ.items()
-            if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV", "PYTHONSTARTUP")}
+    return {
+        k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV", "PYTHONSTARTUP")
+    }
 
 
 def test_packages_import_from_the_wheels(fresh_venv, tmp_path):
@@ -102,12 +130,23 @@ def test_packages_import_from_the_wheels(fresh_venv, tmp_path):
         "(name, mod.__file__)\n"
         "from solenoid_protocol import codec\n"
         "assert Path(codec.dbc_path()).resolve().is_relative_to(Path(sys.prefix).resolve())\n"
-        "codec.load_dbc()\n")
-    packages = [p.name for d in distributions().values() for p in (d.path / "src").iterdir()
-                if p.is_dir() and p.name != "__pycache__" and not p.name.endswith(".egg-info")]
+        "codec.load_dbc()\n"
+    )
+    packages = [
+        p.name
+        for d in distributions().values()
+        for p in (d.path / "src").iterdir()
+        if p.is_dir() and p.name != "__pycache__" and not p.name.endswith(".egg-info")
+    ]
     assert len(packages) >= len(distributions()), packages
-    proc = subprocess.run([str(fresh_venv / "bin" / "python"), "-c", code, *packages], cwd=tmp_path,
-                          env=clean_env(), capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [str(fresh_venv / "bin" / "python"), "-c", code, *packages],
+        cwd=tmp_path,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
 
 
@@ -116,8 +155,9 @@ def test_console_script_runs_from_the_wheels(fresh_venv, script, tmp_path):
     dist = next(d for d in distributions().values() if script in d.scripts)
     path = fresh_venv / "bin" / script
     assert path.exists(), f"installing the {dist.name} wheel made no {script}"
-    proc = subprocess.run([str(path), "--version"], cwd=tmp_path, env=clean_env(),
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [str(path), "--version"], cwd=tmp_path, env=clean_env(), capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, f"`{script} --version` exited {proc.returncode}:\n{proc.stderr[-3000:]}"
     assert dist.version in proc.stdout + proc.stderr, proc.stdout
 
@@ -129,10 +169,15 @@ def test_sdist_builds_and_carries_the_sources(tmp_path, name):
 
     dist = distributions()[name]
     src = tmp_path / "src" / dist.path.name
-    shutil.copytree(dist.path, src, ignore=shutil.ignore_patterns("build", "dist", "*.egg-info", "__pycache__",
-                                                                  "*.pyc"))
-    proc = subprocess.run([sys.executable, "-m", "build", "--sdist", "--no-isolation", "--outdir",
-                           str(tmp_path / "dist"), str(src)], capture_output=True, text=True, timeout=300)
+    shutil.copytree(
+        dist.path, src, ignore=shutil.ignore_patterns("build", "dist", "*.egg-info", "__pycache__", "*.pyc")
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "build", "--sdist", "--no-isolation", "--outdir", str(tmp_path / "dist"), str(src)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, f"{name}: sdist build failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     (sdist,) = (tmp_path / "dist").glob("*.tar.gz")
     with tarfile.open(sdist) as tf:
@@ -167,8 +212,9 @@ def test_wheel_is_typed_versioned_and_lists_msgpack_only_where_imported(wheels, 
     for pkg in packages:
         assert f"{pkg}/py.typed" in names, f"{name}: {pkg}/py.typed missing from the wheel"
         init = (dist.path / "src" / pkg / "__init__.py").read_text()
-        assert "__version__ = _version()" in init and 'version("' + dist.name + '")' in init, \
+        assert "__version__ = _version()" in init and 'version("' + dist.name + '")' in init, (
             f"{pkg}.__version__ is not read from the {dist.name} metadata"
+        )
     requires = meta.get_all("Requires-Dist") or []
     runtime = [r for r in requires if "extra ==" not in r]
     lists_msgpack = any(r.replace(" ", "").startswith("msgpack") for r in runtime)
@@ -186,14 +232,22 @@ def test_service_wheel_keeps_rich_and_matplotlib_in_extras(wheels):
 
 
 def test_versions_come_from_the_installed_metadata(fresh_venv, tmp_path):
-    code = ("import importlib, importlib.metadata as m, sys\n"
-            "for pkg, dist in zip(sys.argv[1::2], sys.argv[2::2]):\n"
-            "    assert importlib.import_module(pkg).__version__ == m.version(dist), pkg\n")
+    code = (
+        "import importlib, importlib.metadata as m, sys\n"
+        "for pkg, dist in zip(sys.argv[1::2], sys.argv[2::2]):\n"
+        "    assert importlib.import_module(pkg).__version__ == m.version(dist), pkg\n"
+    )
     args = []
     for d in distributions().values():
         for p in (d.path / "src").iterdir():
             if p.is_dir() and (p / "__init__.py").exists():
                 args += [p.name, d.name]
-    proc = subprocess.run([str(fresh_venv / "bin" / "python"), "-c", code, *args], cwd=tmp_path,
-                          env=clean_env(), capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [str(fresh_venv / "bin" / "python"), "-c", code, *args],
+        cwd=tmp_path,
+        env=clean_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr

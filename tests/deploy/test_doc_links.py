@@ -5,6 +5,7 @@ A link ``[text](path)``, ``[text](path#anchor)`` or ``[text](#anchor)`` must nam
 GitHub slugs it: lower case, punctuation other than ``-`` and ``_`` dropped, spaces to ``-``,
 repeated headings suffixed ``-1``, ``-2``, ... External links (``scheme:``) are not fetched.
 """
+
 from __future__ import annotations
 
 import re
@@ -22,8 +23,11 @@ HEADING = re.compile(r"^(#{1,6})\s+(.*?)\s*#*\s*$")
 
 
 def markdown_files() -> list[Path]:
-    return sorted(p for p in REPO.rglob("*.md")
-                  if not any(part in SKIP_DIRS or part.endswith(".egg-info") for part in p.relative_to(REPO).parts))
+    return sorted(
+        p
+        for p in REPO.rglob("*.md")
+        if not any(part in SKIP_DIRS or part.endswith(".egg-info") for part in p.relative_to(REPO).parts)
+    )
 
 
 def prose_lines(text: str):
@@ -38,10 +42,10 @@ def prose_lines(text: str):
 
 
 def slug(heading: str) -> str:
-    text = re.sub(r"`([^`]*)`", r"\1", heading)                 # code spans keep their text
-    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", text)        # links keep their text
+    text = re.sub(r"`([^`]*)`", r"\1", heading)  # code spans keep their text
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", text)  # links keep their text
     text = re.sub(r"<[^>]+>", "", text).strip().lower()
-    text = re.sub(r"[^\w\- ]", "", text)                        # \w: unicode letters, digits, _
+    text = re.sub(r"[^\w\- ]", "", text)  # \w: unicode letters, digits, _
     return text.replace(" ", "-")
 
 
@@ -89,15 +93,19 @@ def check(md: Path) -> list[str]:
 def test_slug_is_githubs():
     assert slug("6. Zenoh payloads") == "6-zenoh-payloads"
     assert slug("Setting up `vcan0` with CAN FD") == "setting-up-vcan0-with-can-fd"
-    assert slug("Without vcan: `udp_multicast` in a private network namespace") == \
-        "without-vcan-udp_multicast-in-a-private-network-namespace"
+    assert (
+        slug("Without vcan: `udp_multicast` in a private network namespace")
+        == "without-vcan-udp_multicast-in-a-private-network-namespace"
+    )
     assert slug("4.1 The sample stream (SAMPLES)") == "41-the-sample-stream-samples"
 
 
 def test_checker_sees_a_broken_link(tmp_path, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "REPO", tmp_path)
-    (tmp_path / "a.md").write_text("# Top\n## Top\n[ok](#top-1) [ok](b.md#x) [bad](#nope) [bad](c.md)\n"
-                                   "```\n[not a link](nowhere.md)\n```\n`[code](nowhere.md)`\n")
+    (tmp_path / "a.md").write_text(
+        "# Top\n## Top\n[ok](#top-1) [ok](b.md#x) [bad](#nope) [bad](c.md)\n"
+        "```\n[not a link](nowhere.md)\n```\n`[code](nowhere.md)`\n"
+    )
     (tmp_path / "b.md").write_text("# X\n")
     bad = check(tmp_path / "a.md")
     assert len(bad) == 2 and "#nope" in bad[0] and "c.md" in bad[1], bad

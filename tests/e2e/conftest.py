@@ -5,6 +5,7 @@ because the whole suite runs inside the private network namespace that
 ``make test`` creates. Zenoh is loopback TCP with multicast scouting off. Every
 process a test starts is stopped by the test, by PID.
 """
+
 from __future__ import annotations
 
 import json
@@ -48,8 +49,7 @@ class Proc:
         self.args = args
         self.log_path = log
         self._fh = open(log, "w")
-        self.p = subprocess.Popen(args, stdout=self._fh, stderr=subprocess.STDOUT,
-                                  env={**os.environ, **(env or {})})
+        self.p = subprocess.Popen(args, stdout=self._fh, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
 
     @property
     def pid(self) -> int:
@@ -121,9 +121,12 @@ class Collector:
     def truth_arrays(self) -> dict[str, np.ndarray]:
         with self.cond:
             blocks = list(self.truth)
-        out = {"t_ns": np.concatenate([b.t_ns for b in blocks]),
-               "sample_index": np.concatenate([b.sample_index0 + np.arange(len(b.data[pl.TRUTH_FIELDS[0]]))
-                                               for b in blocks])}
+        out = {
+            "t_ns": np.concatenate([b.t_ns for b in blocks]),
+            "sample_index": np.concatenate(
+                [b.sample_index0 + np.arange(len(b.data[pl.TRUTH_FIELDS[0]])) for b in blocks]
+            ),
+        }
         for f in pl.TRUTH_FIELDS:
             out[f] = np.concatenate([b.data[f] for b in blocks])
         return out
@@ -147,17 +150,36 @@ class Rig:
     procs: list = field(default_factory=list)
 
     def start_sim(self, *extra: str, name="sim") -> Proc:
-        args = [str(BIN / "solenoid-sim"), "-i", "udp_multicast", "-c", self.group, "--bus-option", "hop_limit=0",
-                "--zenoh-listen", f"tcp/127.0.0.1:{self.sim_port}", "--log-level", "WARNING", *extra]
+        args = [
+            str(BIN / "solenoid-sim"),
+            "-i",
+            "udp_multicast",
+            "-c",
+            self.group,
+            "--bus-option",
+            "hop_limit=0",
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{self.sim_port}",
+            "--log-level",
+            "WARNING",
+            *extra,
+        ]
         p = Proc(args, self.tmp / f"{name}.log")
         self.procs.append(p)
         return p
 
     def service_config(self, **sections) -> Path:
-        lines = ['[service]', 'name = "e2e"',
-                 '[[can]]', 'interface = "udp_multicast"', f'channel = "{self.group}"',
-                 '[can.options]', 'hop_limit = 0',
-                 '[zenoh]', f'listen = ["tcp/127.0.0.1:{self.svc_port}"]']
+        lines = [
+            "[service]",
+            'name = "e2e"',
+            "[[can]]",
+            'interface = "udp_multicast"',
+            f'channel = "{self.group}"',
+            "[can.options]",
+            "hop_limit = 0",
+            "[zenoh]",
+            f'listen = ["tcp/127.0.0.1:{self.svc_port}"]',
+        ]
         for sec, kv in sections.items():
             lines.append(f"[{sec}]")
             for k, v in kv.items():
@@ -181,8 +203,11 @@ class Rig:
         replies = list(session.get(pl.cmd_key(board, verb), payload=json.dumps(payload), timeout=2.0))
         assert replies, "no reply to command query"
         r = replies[0]
-        return (True, json.loads(r.ok.payload.to_bytes())) if r.ok is not None else \
-            (False, json.loads(r.err.payload.to_bytes()))
+        return (
+            (True, json.loads(r.ok.payload.to_bytes()))
+            if r.ok is not None
+            else (False, json.loads(r.err.payload.to_bytes()))
+        )
 
     def logs(self) -> str:
         return "\n".join(f"--- {p.log_path.name}\n{p.output()[-3000:]}" for p in self.procs)

@@ -7,13 +7,13 @@ on what a user reads: the side-by-side table (the shipped calibration clearly be
 one on position; the weight reads 39.2 mN against the window-averaged truth), the counts, and
 the PNG's series (time never runs backwards).
 """
+
 import os
 import re
 import socket
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +59,7 @@ class Lines:
 def row(text: str, label: str) -> list[float]:
     """The numbers of one table row (both columns), e.g. ``position RMS error  11.3 um  33.0 um``."""
     line = next(ln for ln in text.splitlines() if ln.startswith(label))
-    return [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", line[len(label):])]
+    return [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", line[len(label) :])]
 
 
 @pytest.mark.slow
@@ -95,7 +95,7 @@ def test_demo_short_run(tmp_path):
 
     x_cal, x_info = row(text, "position RMS error")
     assert x_cal < 0.6 * x_info, text  # the shipped calibration beats the plug-and-play INFO one
-    assert x_cal < 25, text            # µm, the paper's figure is ~30 µm with its own calibration
+    assert x_cal < 25, text  # µm, the paper's figure is ~30 µm with its own calibration
     f_on_cal, f_on_true, f_on_info, _ = row(text, "force, weight on (true)")
     # the truth averaged over each estimate's window is the weight: the carrier's ripple, sampled
     # at one phase, read ~33 mN
@@ -131,13 +131,25 @@ def test_demo_calibration_is_the_demo_boards():
     assert cal.position.kind == "surface"
 
 
-@pytest.mark.skipif(os.environ.get("SOLENOID_REALTIME_TESTS") != "1",
-                    reason="the bilateral loop needs ~1.2 idle cores in real time: SOLENOID_REALTIME_TESTS=1")
+@pytest.mark.skipif(
+    os.environ.get("SOLENOID_REALTIME_TESTS") != "1",
+    reason="the bilateral loop needs ~1.2 idle cores in real time: SOLENOID_REALTIME_TESTS=1",
+)
 def test_demo_bilateral_short_run(tmp_path):
     """``make demo DEMO_ARGS=--bilateral``: two boards, the service and the controller in one process."""
     png = tmp_path / "bilateral.png"
-    cmd = [sys.executable, str(DEMO), "--bilateral", "--duration", "6", "--plain", "--out", str(png),
-           "--port", str(free_port())]
+    cmd = [
+        sys.executable,
+        str(DEMO),
+        "--bilateral",
+        "--duration",
+        "6",
+        "--plain",
+        "--out",
+        str(png),
+        "--port",
+        str(free_port()),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     try:
         out = Lines(proc)
@@ -154,10 +166,15 @@ def test_demo_bilateral_short_run(tmp_path):
     assert m, text
     # 6 s at the 1 kHz estimate rate, less the 1 s settle: thousands of steps, never a trip
     assert int(m.group(2)) > 2000 and int(m.group(3)) == 0, text
-    free_pct, x_free, contact_pct, f_sum, x_contact = (float(v) for v in re.search(
-        r"free air \((\d+) %.*RMS x_m - x_s (\S+) um; contact \((\d+) %\): RMS F_m \+ F_s (\S+) mN, "
-        r"RMS x_m - x_s (\S+) um", text).groups())
-    assert free_pct > 10 and contact_pct > 10, text   # the 1 mm sine crosses the object's surface
+    free_pct, x_free, contact_pct, f_sum, x_contact = (
+        float(v)
+        for v in re.search(
+            r"free air \((\d+) %.*RMS x_m - x_s (\S+) um; contact \((\d+) %\): RMS F_m \+ F_s (\S+) mN, "
+            r"RMS x_m - x_s (\S+) um",
+            text,
+        ).groups()
+    )
+    assert free_pct > 10 and contact_pct > 10, text  # the 1 mm sine crosses the object's surface
     # loose (3x the issue's goals, as the cross-process e2e test): the bench holds the tight figures
     assert x_free < 60 and f_sum < 9 and x_contact < 90, text
     assert png.stat().st_size > 20_000

@@ -17,6 +17,7 @@ docstring states for that case: the service's last keep-alive (at most ``keepali
 That bound is measured on the boards' own time axis (the truth's stamps), so a simulator that
 lags the wall clock under load does not eat into it.
 """
+
 import json
 import os
 import signal
@@ -36,8 +37,10 @@ from .conftest import BIN, Proc, free_port
 # the service reported the boards offline and the controller tripped to safe, as designed, so the
 # goals could not be measured. Run it where the loop has its cores: SOLENOID_REALTIME_TESTS=1.
 REALTIME = os.environ.get("SOLENOID_REALTIME_TESTS") == "1"
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(not REALTIME, reason="needs ~1.2 idle cores in real time: SOLENOID_REALTIME_TESTS=1")]
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not REALTIME, reason="needs ~1.2 idle cores in real time: SOLENOID_REALTIME_TESTS=1"),
+]
 
 MASTER, SLAVE = "sn100001", "sn100002"
 BOARDS = (MASTER, SLAVE)
@@ -117,9 +120,26 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
     alive = lambda c: all((f"solenoid/{b}/alive", zenoh.SampleKind.PUT) in c.alive for b in BOARDS)  # noqa: E731
     assert col.wait(alive, 240), rig.logs()
     tel = Telemetry(col.session, "e2e")
-    rig.procs.append(Proc([str(BIN / "solenoid-bilateral"), "--master", MASTER, "--slave", SLAVE, "--name", "e2e",
-                           "--connect", f"tcp/127.0.0.1:{rig.svc_port}", "--wait", "120", "--log-level", "INFO"],
-                          rig.tmp / "bilateral.log"))
+    rig.procs.append(
+        Proc(
+            [
+                str(BIN / "solenoid-bilateral"),
+                "--master",
+                MASTER,
+                "--slave",
+                SLAVE,
+                "--name",
+                "e2e",
+                "--connect",
+                f"tcp/127.0.0.1:{rig.svc_port}",
+                "--wait",
+                "120",
+                "--log-level",
+                "INFO",
+            ],
+            rig.tmp / "bilateral.log",
+        )
+    )
 
     # free motion: 4 s of the 1 Hz sine, from 1 s after the controller went active
     t_act = wait_active(tel, 0, 180)
@@ -131,16 +151,19 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
     x_rms = float(np.sqrt(np.mean((xm - xs) ** 2)))
     trips = [r["reason"] for r in tel.records if r["mode"] == "safe"]
     assert np.ptp(xm) > 0.5e-3, f"the hand did not move the master: {np.ptp(xm) * 1e3:.2f} mm p-p"
-    assert x_rms < 3 * 20e-6, (f"free motion: RMS x_m - x_s {x_rms * 1e6:.1f} um (goal 20 um) "
-                               f"{lag_note(truth)}; trips: {sorted(set(trips))[:3]}\n{rig.logs()}")
+    assert x_rms < 3 * 20e-6, (
+        f"free motion: RMS x_m - x_s {x_rms * 1e6:.1f} um (goal 20 um) "
+        f"{lag_note(truth)}; trips: {sorted(set(trips))[:3]}\n{rig.logs()}"
+    )
 
     # contact: a new simulator process, the hand pressing, the slave above the wall
     sim.stop()
     rig.procs.remove(sim)
     t_restart = time.time_ns()
-    rig.start_sim("--nodes", "1,2", "--node-scenario", "1=hand_press", "--node-scenario", "2=wall", *to_truth,
-                  name="sim2")
-    t_act = wait_active(tel, t_restart, 180)   # re-armed after its settle period
+    rig.start_sim(
+        "--nodes", "1,2", "--node-scenario", "1=hand_press", "--node-scenario", "2=wall", *to_truth, name="sim2"
+    )
+    t_act = wait_active(tel, t_restart, 180)  # re-armed after its settle period
     assert t_act, rig.logs()
     # hand_press: press from 1.0 s of board time, 0.2 s ramp, held 3 s: the first plateau
     t0, t1 = t_act, t_act + 5_000_000_000
@@ -148,7 +171,7 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
     tm, ts = truth.arrays(MASTER, t_restart), truth.arrays(SLAVE, t_restart)
     xm, xs = on_grid(tm, ts, "position_m", t0, t1)
     fm, fs = on_grid(tm, ts, "force_ext_n", t0, t1)
-    in_contact = fs < -5e-3   # the wall pushes the slave up: F_ext < 0 (DESIGN.md signs)
+    in_contact = fs < -5e-3  # the wall pushes the slave up: F_ext < 0 (DESIGN.md signs)
     assert in_contact.sum() > 1000, f"the slave never pressed the wall: min F_s {fs.min() * 1e3:.1f} mN"
     f_rms = float(np.sqrt(np.mean((fm + fs)[in_contact] ** 2)))
     xc_rms = float(np.sqrt(np.mean((xm - xs)[in_contact] ** 2)))
@@ -165,13 +188,17 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
         i = np.abs(tr["current_a"])
         on = np.nonzero(i > 1e-3)[0]
         t_off = tr["t_ns"][on[-1]] if on.size else t_kill
-        assert (t_off - t_kill) / 1e9 < OFF_BOUND_S, f"{b}: current {i[-1] * 1e3:.1f} mA still flowing " \
+        assert (t_off - t_kill) / 1e9 < OFF_BOUND_S, (
+            f"{b}: current {i[-1] * 1e3:.1f} mA still flowing "
             f"{(t_off - t_kill) / 1e9:.3f} s after the kill (bound {OFF_BOUND_S} s)"
+        )
         assert tr["t_ns"][-1] - t_off > 0.2e9, f"{b}: no stretch of zero current recorded after the drive went off"
     # and the controller says so: it went safe on the service's loss
     assert wait_active(tel, t_kill, 0) is None
-    assert any(r["mode"] == "safe" and r["rx_ns"] >= t_kill for r in tel.records) or \
-        "offline" in (rig.tmp / "bilateral.log").read_text(), rig.logs()
+    assert (
+        any(r["mode"] == "safe" and r["rx_ns"] >= t_kill for r in tel.records)
+        or "offline" in (rig.tmp / "bilateral.log").read_text()
+    ), rig.logs()
     truth.close()
 
 

@@ -5,6 +5,7 @@ drive-off as the last frame the board receives (seen by an independent CAN liste
 A real ``solenoid-service`` process on udp_multicast; the board is the deterministic fake board
 (tests/service_core/fakeboard.py) driven from this process, which keeps the rig cheap enough that
 the flood, not the simulator, is what is measured."""
+
 import json
 import signal
 import subprocess
@@ -16,7 +17,6 @@ import can
 import pytest
 
 from solenoid_protocol import DriveMode, MessageType, decode
-
 from tests.service_core.fakeboard import FakeBoard
 
 BOARD = "sn4242"
@@ -26,7 +26,7 @@ pytestmark = pytest.mark.slow
 NODE = 1
 SET_DRIVE = int(MessageType.CMD_SET_DRIVE) | NODE
 COMMAND_IDS = {int(t) | NODE for t in MessageType if t.name.startswith("CMD_")}
-RATE_HZ = 100.0   # [limits] max_command_rate_hz for these tests
+RATE_HZ = 100.0  # [limits] max_command_rate_hz for these tests
 
 # The flooder is its own process, so its puts do not compete with this process's listeners for the GIL.
 FLOOD = r"""
@@ -109,9 +109,20 @@ def start(rig, **sections):
 
 
 def flooder(rig, n: int, rate: float) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", FLOOD, f"tcp/127.0.0.1:{rig.svc_port}",
-                             f"solenoid/{BOARD}/cmd/current", str(n), str(rate)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            FLOOD,
+            f"tcp/127.0.0.1:{rig.svc_port}",
+            f"solenoid/{BOARD}/cmd/current",
+            str(n),
+            str(rate),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def is_off(data: bytes) -> bool:
@@ -134,7 +145,7 @@ def test_sigterm_during_a_flood_leaves_drive_off_last(rig):
         svc.signal(signal.SIGTERM)
         rc = svc.wait(10)
         exit_s = time.monotonic() - t_term
-        time.sleep(0.5)   # frames still in flight reach the listener
+        time.sleep(0.5)  # frames still in flight reach the listener
     finally:
         fl.kill()
         fl.wait(5)
@@ -144,9 +155,8 @@ def test_sigterm_during_a_flood_leaves_drive_off_last(rig):
     cmds = [(t, a, d) for t, a, d in lis.frames if a in COMMAND_IDS and t >= t_term]
     offs = [i for i, (t, a, d) in enumerate(cmds) if a == SET_DRIVE and is_off(d)]
     assert offs, f"no drive-off after SIGTERM; command frames after it: {len(cmds)}"
-    after = cmds[offs[0] + 1:]
-    assert not after, f"{len(after)} command frame(s) followed the drive-off: " \
-                      f"{[hex(a) for _, a, _ in after[:10]]}"
+    after = cmds[offs[0] + 1 :]
+    assert not after, f"{len(after)} command frame(s) followed the drive-off: {[hex(a) for _, a, _ in after[:10]]}"
     # issue 14: the unit's TimeoutStopSec is 10 s; the service must be gone within 1 s of SIGTERM
     # (measured 0.4 s from the signal's log line to "stopped" on a 2-core box at load 19)
     assert exit_s < 1.0, f"SIGTERM to exit took {exit_s:.2f} s\n{rig.logs()}"
@@ -156,7 +166,7 @@ def test_flood_is_rate_limited_and_estimates_keep_their_rate(rig):
     board, svc, col = start(rig, limits={"max_command_rate_hz": RATE_HZ})
     assert col.wait(lambda c: len(c.states) > 500, 30), rig.logs()
 
-    health = []   # (rx ns, estimates so far): the service's own count, 1 Hz
+    health = []  # (rx ns, estimates so far): the service's own count, 1 Hz
 
     def on_health(sample):
         h = json.loads(sample.payload.to_bytes())
@@ -178,7 +188,7 @@ def test_flood_is_rate_limited_and_estimates_keep_their_rate(rig):
         t0, f0 = time.time_ns(), board.frames_sent
         time.sleep(3.0)
         t1, f1 = time.time_ns(), board.frames_sent
-        fl = flooder(rig, 48000, 16000.0)   # 3 s at 16 kput/s
+        fl = flooder(rig, 48000, 16000.0)  # 3 s at 16 kput/s
         try:
             out, _ = fl.communicate(timeout=60)
         finally:

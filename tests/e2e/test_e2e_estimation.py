@@ -6,6 +6,7 @@ calibration a manufacturer stores, deliberately not the simulated plant's true
 curve), so the position tolerance here is the plug-and-play one; the bench
 measures the calibrated figures.
 """
+
 import numpy as np
 import pytest
 
@@ -29,7 +30,9 @@ def start(rig, *sim_args, keepalive="always", **svc_sections):
     cfg = rig.service_config(keepalive={"mode": keepalive}, **svc_sections)
     svc = rig.start_service(cfg)
     col = rig.collector()
-    assert col.wait(lambda c: (f"solenoid/{BOARD}/alive", __import__("zenoh").SampleKind.PUT) in c.alive, 60), rig.logs()
+    assert col.wait(lambda c: (f"solenoid/{BOARD}/alive", __import__("zenoh").SampleKind.PUT) in c.alive, 60), (
+        rig.logs()
+    )
     return sim, svc, col
 
 

@@ -14,6 +14,7 @@ Asserted loosely enough for a loaded 2-core box (the bench holds tight figures):
 - no VALID estimate during the attack is wrong: its position error against the truth stays inside
   the baseline's worst error plus 50 um (a corrupt window gives errors of millimetres).
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -86,8 +87,12 @@ def test_random_samples_payloads_from_another_process(rig):
     t_base = col.states[-1][0]
     assert col.wait(lambda c: c.states[-1][0] >= t_base + BASELINE_S * 1e9, BASELINE_S + 60), rig.logs()
 
-    attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, rig.group, str(ATTACK_RATE_HZ),
-                                 str(ATTACK_MAX_FRAMES)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    attacker = subprocess.Popen(
+        [sys.executable, "-c", ATTACKER, rig.group, str(ATTACK_RATE_HZ), str(ATTACK_MAX_FRAMES)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         first = attacker.stdout.readline()
         assert first.startswith("attacking"), first + attacker.stdout.read()
@@ -119,13 +124,16 @@ def test_random_samples_payloads_from_another_process(rig):
     s_base, s_during = share(kb), share(kd)
     worst_base = float(eb[vb].max())
     worst_during = float(ed[vd].max()) if vd.any() else 0.0
-    print(f"attack: {sent} random SAMPLES frames in {(t_attack1 - t_attack0) / 1e9:.2f} s; estimates received "
-          f"{s_base:.1%} before, {s_during:.1%} during; VALID {vb.mean():.1%} / {vd.mean():.1%}; worst VALID "
-          f"error {worst_base * 1e6:.1f} um before, {worst_during * 1e6:.1f} um during")
+    print(
+        f"attack: {sent} random SAMPLES frames in {(t_attack1 - t_attack0) / 1e9:.2f} s; estimates received "
+        f"{s_base:.1%} before, {s_during:.1%} during; VALID {vb.mean():.1%} / {vd.mean():.1%}; worst VALID "
+        f"error {worst_base * 1e6:.1f} um before, {worst_during * 1e6:.1f} um during"
+    )
     assert s_during >= 0.8 * s_base, f"estimates fell from {s_base:.1%} to {s_during:.1%} of the rate"
     assert vd.mean() >= 0.8 * vb.mean(), f"VALID share fell from {vb.mean():.1%} to {vd.mean():.1%}"
-    assert worst_during <= worst_base + 50e-6, \
+    assert worst_during <= worst_base + 50e-6, (
         f"a VALID estimate {worst_during * 1e6:.0f} um from the truth during the attack"
+    )
     # The service counted what it refused (health), rather than believing it.
     flags = pl.StateFlags
     assert not any(s.flags & flags.ID_CONFLICT for s in during)

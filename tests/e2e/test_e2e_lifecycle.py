@@ -1,4 +1,5 @@
 """End to end: a board that goes silent or restarts, invalid commands, SIGTERM with the board at zero drive."""
+
 import re
 import signal
 import time
@@ -7,8 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-
-from solenoid_protocol import payloads as pl
 
 from .test_e2e_estimation import BOARD, FS, start
 
@@ -27,7 +26,7 @@ def test_silent_board_and_restart_are_survived(rig):
     assert col.wait(lambda c: (ALIVE, DELETE) in c.alive, 10), rig.logs()
     assert svc.p.poll() is None, "service must survive a silent board"
     n_before = len(col.states)
-    sim2 = rig.start_sim("--nodes", "1", "--scenario", "free", name="sim2")  # the board restarts (new boot_id)
+    rig.start_sim("--nodes", "1", "--scenario", "free", name="sim2")  # the board restarts (new boot_id)
     assert col.wait(lambda c: c.alive.count((ALIVE, PUT)) >= 2, 60), rig.logs()
     assert col.wait(lambda c: sum(1 for _, _, s in c.states[n_before:] if s.valid) > 50, 30), rig.logs()
     assert svc.p.poll() is None
@@ -35,8 +34,12 @@ def test_silent_board_and_restart_are_survived(rig):
 
 def test_invalid_commands_are_rejected(rig):
     sim, svc, col = start(rig, "--scenario", "free")
-    for payload, why in [({"current_a": 5.0}, "outside"), ({"current_a": "lots"}, "number"),
-                         ({"voltage_v": 1.0}, "unknown field"), ({}, "missing")]:
+    for payload, why in [
+        ({"current_a": 5.0}, "outside"),
+        ({"current_a": "lots"}, "number"),
+        ({"voltage_v": 1.0}, "unknown field"),
+        ({}, "missing"),
+    ]:
         ok, reply = rig.command(col.session, BOARD, "current", payload)
         assert not ok and why in reply["error"], reply
     ok, reply = rig.command(col.session, "sn999", "current", {"current_a": 0.1})

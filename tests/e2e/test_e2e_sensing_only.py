@@ -7,6 +7,7 @@ DRIVE_WATCHDOG. Then a controller commands a current for a while and goes quiet:
 ground truth shows the drive falling to zero within the documented bound
 (``KeepaliveConfig.drive_off_bound_s``) while VALID estimates continue.
 """
+
 import collections
 import threading
 import time
@@ -22,15 +23,15 @@ from .test_e2e_estimation import BOARD, FS
 
 pytestmark = pytest.mark.slow
 
-SENSE_S = 30.0          # phase 1: seconds of stream measured with no command ever sent
+SENSE_S = 30.0  # phase 1: seconds of stream measured with no command ever sent
 CURRENT_A = 0.15
-COMMAND_S = 1.0         # phase 2: how long the controller keeps commanding
+COMMAND_S = 1.0  # phase 2: how long the controller keeps commanding
 COMMAND_PERIOD_S = 0.1  # well inside controller_timeout_s, as a controller would
-SPC = 20                # stream samples per carrier cycle (20 kS/s, 1 kHz): whole cycles cancel the AC
-BUSY_SLACK_S = 0.8      # the service and simulator share 2 busy cores with other work
+SPC = 20  # stream samples per carrier cycle (20 kS/s, 1 kHz): whole cycles cancel the AC
+BUSY_SLACK_S = 0.8  # the service and simulator share 2 busy cores with other work
 # A starved subscriber (this test, in Python, on a busy 2-core box) misses publications: the counts
 # only have to show that the stream ran, the fractions are what is asserted.
-MIN_RECEIVED = 0.25     # of the 1 kHz estimate rate
+MIN_RECEIVED = 0.25  # of the 1 kHz estimate rate
 
 
 class Health:
@@ -40,8 +41,10 @@ class Health:
         self.items: list[tuple[int, dict]] = []
         self.truth_lag_s: list[float] = []
         self.cond = threading.Condition()
-        self.subs = [session.declare_subscriber(f"solenoid/{BOARD}/health", self._on),
-                     session.declare_subscriber(f"solenoid-truth/{BOARD}/truth", self._on_truth)]
+        self.subs = [
+            session.declare_subscriber(f"solenoid/{BOARD}/health", self._on),
+            session.declare_subscriber(f"solenoid-truth/{BOARD}/truth", self._on_truth),
+        ]
 
     def _on(self, s):
         h = pl.decode_json(s.payload.to_bytes())
@@ -106,8 +109,10 @@ def test_sensing_without_controller_then_drive_watchdog(rig):
         valid = sum(1 for s in sensed if s.valid)
         wd = sum(1 for s in sensed if s.flags & pl.StateFlags.DRIVE_WATCHDOG)
         why = collections.Counter(pl.StateFlags(s.flags).name for s in sensed if not s.valid)
-        print(f"phase 1: {n} estimates in {SENSE_S:.0f} s, {valid / n:.2%} VALID, {wd / n:.2%} DRIVE_WATCHDOG; "
-              f"invalid: {dict(why)}")
+        print(
+            f"phase 1: {n} estimates in {SENSE_S:.0f} s, {valid / n:.2%} VALID, {wd / n:.2%} DRIVE_WATCHDOG; "
+            f"invalid: {dict(why)}"
+        )
         assert n > MIN_RECEIVED * SENSE_S * 1000, f"only {n} estimates in {SENSE_S} s (1 kHz expected)"
         assert valid >= 0.99 * n, f"{n - valid} of {n} estimates not VALID with no controller: {dict(why)}"
         # The watchdog did expire (0.5 s after configuration): this is the state the issue is about.
@@ -129,7 +134,7 @@ def test_sensing_without_controller_then_drive_watchdog(rig):
             if not c.truth:
                 return False
             i = c.truth[-1].data["current_a"]
-            return i.size >= 10 * SPC and abs(float(np.mean(i[-10 * SPC:])) - CURRENT_A) < 0.01
+            return i.size >= 10 * SPC and abs(float(np.mean(i[-10 * SPC :])) - CURRENT_A) < 0.01
 
         t_cmd0 = time.time_ns()
         t_last_sent, t_last_reply = command()
@@ -154,8 +159,9 @@ def test_sensing_without_controller_then_drive_watchdog(rig):
 
         # the command took hold: DC current at the setpoint just before the controller stopped
         on = (t_cyc > t_last_sent - 0.3e9) & (t_cyc < t_last_sent)
-        assert on.sum() > 100 and np.all(np.abs(i_cyc[on] - CURRENT_A) < 0.02), \
+        assert on.sum() > 100 and np.all(np.abs(i_cyc[on] - CURRENT_A) < 0.02), (
             f"drive not at {CURRENT_A} A before the stop: {i_cyc[on][:5]} ... (n={on.sum()})"
+        )
         # the drive falls to zero after the stop, within the documented bound, and stays there: the
         # moment it went off for good is the first off cycle after the last on cycle. (A service
         # starved for over 0.5 s lets the watchdog cut the drive while the controller is still
@@ -169,9 +175,11 @@ def test_sensing_without_controller_then_drive_watchdog(rig):
         assert (t_cyc[-1] - t_zero) / 1e9 > 2.0, "the truth does not reach 2 s past the drive going off"
         cuts = int(np.sum(is_on[:-1] & ~is_on[1:] & (t_cyc[1:] > t_on - 0.5e9) & (t_cyc[1:] < t_zero)))
         delay_s = (t_zero - t_last_reply) / 1e9
-        print(f"phase 2: drive at zero {(t_zero - t_last_sent) / 1e9:.3f} s after the last command "
-              f"(documented bound {bound_s:.2f} s); truth arrives {np.median(lag) * 1e3:.0f} ms "
-              f"(max {lag.max() * 1e3:.0f} ms) after its stamps; {cuts} earlier cut(s) while commanding")
+        print(
+            f"phase 2: drive at zero {(t_zero - t_last_sent) / 1e9:.3f} s after the last command "
+            f"(documented bound {bound_s:.2f} s); truth arrives {np.median(lag) * 1e3:.0f} ms "
+            f"(max {lag.max() * 1e3:.0f} ms) after its stamps; {cuts} earlier cut(s) while commanding"
+        )
         # never before the board's own watchdog could have expired (the command restarts it) ...
         assert (t_zero - t_last_sent) / 1e9 > 0.3, f"drive off only {(t_zero - t_last_sent) / 1e9:.3f} s after"
         # ... and within the bound (the slack is for the busy box, not for the design)
@@ -197,8 +205,9 @@ def test_sensing_without_controller_then_drive_watchdog(rig):
         k_last = np.interp(t_last_sent, t_cyc, k_cyc)
         driven = [s for s in est if k_last - 0.5 * FS <= s.sample_index < k_last]
         assert driven and not any(s.flags & pl.StateFlags.DRIVE_WATCHDOG for s in driven)
-        h = health.wait(lambda h: h["watchdog"]["events"] > events_before and h["state"] == "watchdog_timeout",
-                        t_last_reply, 10)
+        h = health.wait(
+            lambda h: h["watchdog"]["events"] > events_before and h["state"] == "watchdog_timeout", t_last_reply, 10
+        )
         assert h is not None and h["drive_forced_off"], rig.logs()
         assert svc.p.poll() is None
     finally:

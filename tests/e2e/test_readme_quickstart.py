@@ -6,6 +6,7 @@ the venv) and ``tools/in-netns bash`` (the suite already runs inside that namesp
 else, sim, service config, service, monitor, controller and the final ``kill``, runs verbatim, from
 the repository root, so a README edit that breaks a command breaks this test.
 """
+
 from __future__ import annotations
 
 import os
@@ -31,8 +32,14 @@ def quickstart_block() -> str:
 
 def test_block_is_what_the_test_expects():
     block = quickstart_block()
-    for needle in ("solenoid-sim -i udp_multicast", "hop_limit", "solenoid-service --config",
-                   "solenoid-monitor", "examples/command_current.py", "kill "):
+    for needle in (
+        "solenoid-sim -i udp_multicast",
+        "hop_limit",
+        "solenoid-service --config",
+        "solenoid-monitor",
+        "examples/command_current.py",
+        "kill ",
+    ):
         assert needle in block, f"README quick start lost {needle!r}: update this test with it"
 
 
@@ -44,8 +51,15 @@ def test_vcan_free_quick_start_runs_as_written(tmp_path):
     # running; `wait` then lets the script end only when both jobs have exited.
     script.write_text("\n".join(lines) + "\nwait\n")
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    p = subprocess.Popen(["bash", str(script)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                         text=True, env=env, start_new_session=True)
+    p = subprocess.Popen(
+        ["bash", str(script)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        start_new_session=True,
+    )
     try:
         # the block's own durations: monitor 40 s, controller 10 s; the rest is start-up on a busy box
         out, _ = p.communicate(timeout=240)
@@ -54,7 +68,7 @@ def test_vcan_free_quick_start_runs_as_written(tmp_path):
         out, _ = p.communicate()
         pytest.fail("quick start did not finish within 240 s:\n" + out[-4000:])
     assert p.returncode == 0, out[-4000:]
-    assert "sn100001" in out, out[-4000:]                 # the monitor saw the board
+    assert "sn100001" in out, out[-4000:]  # the monitor saw the board
     # The controller's command went through: accepted and held to the end, or accepted and then
     # stopped because the board went offline (a starved simulator on a loaded 2-core box falls
     # seconds behind and the service reports the silence honestly; the drive then stops, by design).

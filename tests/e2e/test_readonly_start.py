@@ -8,6 +8,7 @@ unwritable, on a read-only bind mount (root ignores permission bits, not EROFS),
 root laid out like tests/deploy/test_deploy_systemd.py lays out the units. It must publish its first estimate
 within 10 s of process start, cache or no cache, and say in one line when it cannot cache.
 """
+
 from __future__ import annotations
 
 import json
@@ -25,8 +26,8 @@ import zenoh
 
 from solenoid_protocol.zenoh_config import loopback_config
 from solenoid_service.estimate import _jit
-from solenoid_service.estimate.models import Calibration, SurfaceCalibration
 from solenoid_service.estimate.fit import fit_surface
+from solenoid_service.estimate.models import Calibration, SurfaceCalibration
 from solenoid_service.estimate.observer import KalmanEstimator, update_batch
 
 from .conftest import BIN, Collector, Proc, free_port, new_group
@@ -57,12 +58,23 @@ def test_no_writable_place_turns_caching_off_and_says_why(tmp_path, monkeypatch)
     shm.mkdir()
     (shm / f"solenoid-service-numba-{os.geteuid()}").write_text("")  # the name taken by a file
     monkeypatch.setattr(_jit, "SHM_DIR", str(shm))
-    env = {"NUMBA_CACHE_DIR": str(b / "n"), "CACHE_DIRECTORY": str(b / "c"), "XDG_CACHE_HOME": str(b / "x"),
-           "HOME": str(b / "h"), "TMPDIR": str(b / "t")}
+    env = {
+        "NUMBA_CACHE_DIR": str(b / "n"),
+        "CACHE_DIRECTORY": str(b / "c"),
+        "XDG_CACHE_HOME": str(b / "x"),
+        "HOME": str(b / "h"),
+        "TMPDIR": str(b / "t"),
+    }
     st = _jit.decide(env)
     assert not st.enabled and st.cache_dir is None
-    assert [r.split("=")[0] for r in st.rejected] == ["NUMBA_CACHE_DIR", "CACHE_DIRECTORY", "XDG_CACHE_HOME",
-                                                      "HOME", "temp dir", "/dev/shm"]
+    assert [r.split("=")[0] for r in st.rejected] == [
+        "NUMBA_CACHE_DIR",
+        "CACHE_DIRECTORY",
+        "XDG_CACHE_HOME",
+        "HOME",
+        "temp dir",
+        "/dev/shm",
+    ]
     assert all("Not a directory" in r for r in st.rejected[:-1]) and "File exists" in st.rejected[-1], st.rejected
 
 
@@ -112,9 +124,11 @@ def _surface() -> SurfaceCalibration:
 @pytest.fixture
 def deferred(monkeypatch):
     """The state the daemon is in while its kernels compile: call sites take the Python paths."""
+
     def set_ready(ready: bool) -> None:
         monkeypatch.setattr(_jit, "_deferred", True)
         monkeypatch.setattr(_jit, "_state", _jit.COMPILED if ready else _jit.COMPILING)
+
     return set_ready
 
 
@@ -137,9 +151,18 @@ def test_surface_numpy_path_equals_kernel(deferred):
 
 def test_switch_to_the_kernel_mid_stream_keeps_the_results(deferred):
     """A board that starts on the Python path and switches between two batches (as at start-up)."""
-    cal = Calibration(_surface(), alpha=4.55, spring_k_n_per_m=50.0, mass_kg=0.0048, x0_m=0.003,
-                      r_nominal_ohm=20.0, r_reference_c=20.0, stroke_min_m=0.0, stroke_max_m=0.005,
-                      cal_frequency_hz=1000.0)
+    cal = Calibration(
+        _surface(),
+        alpha=4.55,
+        spring_k_n_per_m=50.0,
+        mass_kg=0.0048,
+        x0_m=0.003,
+        r_nominal_ohm=20.0,
+        r_reference_c=20.0,
+        stroke_min_m=0.0,
+        stroke_max_m=0.005,
+        cal_frequency_hz=1000.0,
+    )
     rng = np.random.default_rng(3)
     n = 400
     t = 0.001 * np.arange(1, n + 1)
@@ -174,8 +197,9 @@ print(json.dumps(out))
 
 
 def _stats(env: dict) -> dict:
-    p = subprocess.run([sys.executable, "-c", _STATS], env={**os.environ, **env}, capture_output=True, text=True,
-                       timeout=280)
+    p = subprocess.run(
+        [sys.executable, "-c", _STATS], env={**os.environ, **env}, capture_output=True, text=True, timeout=280
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     return json.loads(p.stdout.strip().splitlines()[-1])
 
@@ -207,13 +231,27 @@ def _read_only_mounts(root: Path, writable: Path | None) -> list[str]:
     if unshare is None:
         pytest.skip("unshare (util-linux) not found")
     # A private /dev/shm (Zenoh needs it writable) where the cache's last fallback name is taken.
-    script = ('set -e; mount --bind "$R" "$R"; mount -o remount,bind,ro "$R" "$R"; '
-              'mount -t tmpfs -o size=64m,mode=1777 tmpfs /dev/shm; : > "/dev/shm/solenoid-service-numba-$(id -u)"; ')
+    script = (
+        'set -e; mount --bind "$R" "$R"; mount -o remount,bind,ro "$R" "$R"; '
+        'mount -t tmpfs -o size=64m,mode=1777 tmpfs /dev/shm; : > "/dev/shm/solenoid-service-numba-$(id -u)"; '
+    )
     if writable is not None:
         script += 'mount --bind "$W" "$R/var/cache/solenoid-service"; '
     script += 'exec "$@"'
-    return [unshare, "--mount", "--propagation", "private", "--", "env", f"R={root}", f"W={writable or ''}",
-            "sh", "-c", script, "sh"]
+    return [
+        unshare,
+        "--mount",
+        "--propagation",
+        "private",
+        "--",
+        "env",
+        f"R={root}",
+        f"W={writable or ''}",
+        "sh",
+        "-c",
+        script,
+        "sh",
+    ]
 
 
 @pytest.fixture
@@ -221,8 +259,9 @@ def scratch_root(tmp_path):
     """<root>/opt/solenoid/src (a copy of the package), /etc/solenoid, /var/cache; no home. The
     service sees all of it read-only (see _read_only_mounts)."""
     root = tmp_path / "root"
-    shutil.copytree(SERVICE_SRC, root / "opt" / "solenoid" / "src", ignore=shutil.ignore_patterns("__pycache__",
-                                                                                                "*.egg-info"))
+    shutil.copytree(
+        SERVICE_SRC, root / "opt" / "solenoid" / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info")
+    )
     (root / "etc" / "solenoid").mkdir(parents=True)
     (root / "var" / "cache" / "solenoid-service").mkdir(parents=True)
     (root / "tmp").mkdir()
@@ -246,30 +285,75 @@ def _wait_for_board(group: str, sim: Proc, timeout_s: float = 90.0) -> None:
 def _start(root: Path, *, cache_directory: Path | None, log: Path):
     """The sim, a collector listening for the service, then the service in its read-only view."""
     sim_port, col_port, group = free_port(), free_port(), new_group()
-    sim = Proc([str(BIN / "solenoid-sim"), "-i", "udp_multicast", "-c", group, "--bus-option", "hop_limit=0",
-                "--zenoh-listen", f"tcp/127.0.0.1:{sim_port}", "--log-level", "WARNING", "--nodes", "1",
-                "--scenario", "free"], log.with_name("sim.log"))
+    sim = Proc(
+        [
+            str(BIN / "solenoid-sim"),
+            "-i",
+            "udp_multicast",
+            "-c",
+            group,
+            "--bus-option",
+            "hop_limit=0",
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{sim_port}",
+            "--log-level",
+            "WARNING",
+            "--nodes",
+            "1",
+            "--scenario",
+            "free",
+        ],
+        log.with_name("sim.log"),
+    )
     _wait_for_board(group, sim)  # the clock below is the service's start-up, not the simulator's
     zc = loopback_config(listen=[f"tcp/127.0.0.1:{col_port}"], connect=[f"tcp/127.0.0.1:{sim_port}"])
     col = Collector(zenoh.open(zc)).start()
     health: list[dict] = []
-    hsub = col.session.declare_subscriber("solenoid/service/ro/health",
-                                          lambda s: health.append(json.loads(s.payload.to_bytes())))
+    hsub = col.session.declare_subscriber(
+        "solenoid/service/ro/health", lambda s: health.append(json.loads(s.payload.to_bytes()))
+    )
     cfg = root / "etc" / "solenoid" / "service.toml"
-    cfg.write_text("\n".join([
-        '[service]', 'name = "ro"', '[keepalive]', 'mode = "always"',
-        '[[can]]', 'interface = "udp_multicast"', f'channel = "{group}"', '[can.options]', 'hop_limit = 0',
-        '[zenoh]', 'listen = []', f'connect = ["tcp/127.0.0.1:{col_port}"]']) + "\n")
+    cfg.write_text(
+        "\n".join(
+            [
+                "[service]",
+                'name = "ro"',
+                "[keepalive]",
+                'mode = "always"',
+                "[[can]]",
+                'interface = "udp_multicast"',
+                f'channel = "{group}"',
+                "[can.options]",
+                "hop_limit = 0",
+                "[zenoh]",
+                "listen = []",
+                f'connect = ["tcp/127.0.0.1:{col_port}"]',
+            ]
+        )
+        + "\n"
+    )
     blocked = root / "nonexistent"  # the image's HOME; it cannot be created on a read-only root
-    env = {"HOME": str(blocked), "XDG_CACHE_HOME": str(blocked / ".cache"), "NUMBA_CACHE_DIR": str(blocked / "numba"),
-           "TMPDIR": str(root / "tmp"),  # read-only too: the harshest case (the unit's PrivateTmp is writable)
-           "PYTHONPATH": str(root / "opt" / "solenoid" / "src"), "PYTHONDONTWRITEBYTECODE": "1",
-           "MPLCONFIGDIR": str(blocked / "mpl"), "PYTHONUNBUFFERED": "1", _jit.SEED_ENV: ""}
+    env = {
+        "HOME": str(blocked),
+        "XDG_CACHE_HOME": str(blocked / ".cache"),
+        "NUMBA_CACHE_DIR": str(blocked / "numba"),
+        "TMPDIR": str(root / "tmp"),  # read-only too: the harshest case (the unit's PrivateTmp is writable)
+        "PYTHONPATH": str(root / "opt" / "solenoid" / "src"),
+        "PYTHONDONTWRITEBYTECODE": "1",
+        "MPLCONFIGDIR": str(blocked / "mpl"),
+        "PYTHONUNBUFFERED": "1",
+        _jit.SEED_ENV: "",
+    }
     if cache_directory is not None:  # systemd's CacheDirectory=solenoid-service
         env["CACHE_DIRECTORY"] = str(root / "var" / "cache" / "solenoid-service")
     wrap = _read_only_mounts(root, cache_directory)
-    where = subprocess.run([*wrap, sys.executable, "-c", "import solenoid_service; print(solenoid_service.__file__)"],
-                           env={**os.environ, **env}, capture_output=True, text=True, timeout=60)
+    where = subprocess.run(
+        [*wrap, sys.executable, "-c", "import solenoid_service; print(solenoid_service.__file__)"],
+        env={**os.environ, **env},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert where.stdout.strip().startswith(str(root)), (where.stdout, where.stderr)  # the read-only copy runs
 
     def launch(log_path: Path):
@@ -325,8 +409,10 @@ def test_unit_layout_caches_in_cache_directory_and_switches_to_the_kernels(scrat
         out = svc.output()
         assert first is not None and first < FIRST_ESTIMATE_S, f"first estimate {first} s after start\n{out}"
         # the cold compile runs in a subprocess meanwhile; a minute or more on a loaded 2-core box
-        assert col.wait(lambda c: health and health[-1]["kernels"]["state"] == "compiled", 240), \
-            (health[-1:], svc.output())
+        assert col.wait(lambda c: health and health[-1]["kernels"]["state"] == "compiled", 240), (
+            health[-1:],
+            svc.output(),
+        )
         k = health[-1]["kernels"]
         assert k["cache_dir"] == str(scratch_root / "var/cache/solenoid-service/numba"), k
         assert k["compiled_in"] == "subprocess", k
@@ -334,8 +420,9 @@ def test_unit_layout_caches_in_cache_directory_and_switches_to_the_kernels(scrat
         # Estimates go on through the switch. Counted whatever their flags: on a loaded box a late
         # keep-alive trips the board's drive watchdog, a fault that (for now) invalidates them.
         n = len(col.states)
-        assert col.wait(lambda c: sum(1 for _, _, s in c.states[n:] if np.isfinite(s.inductance_h)) > 200, 60), \
+        assert col.wait(lambda c: sum(1 for _, _, s in c.states[n:] if np.isfinite(s.inductance_h)) > 200, 60), (
             svc.output()
+        )
         assert svc.p.poll() is None
         out = svc.output()
         assert "Traceback" not in out and "numba cache disabled" not in out, out
@@ -343,8 +430,10 @@ def test_unit_layout_caches_in_cache_directory_and_switches_to_the_kernels(scrat
         # A restart (systemd's Restart=, a reboot): the kernels come from the cache, no compiler runs.
         health.clear()
         t1, svc = sim.launch(tmp_path / "service-restart.log")
-        assert col.wait(lambda c: health and health[-1]["kernels"]["state"] == "compiled", 120), \
-            (health[-1:], svc.output())
+        assert col.wait(lambda c: health and health[-1]["kernels"]["state"] == "compiled", 120), (
+            health[-1:],
+            svc.output(),
+        )
         k2 = health[-1]["kernels"]
         assert k2["compiled_in"] == "cache", k2
         assert "compiled in a subprocess" not in svc.output(), svc.output()
@@ -354,5 +443,7 @@ def test_unit_layout_caches_in_cache_directory_and_switches_to_the_kernels(scrat
         col.session.close()
         svc.stop()
         sim.stop()
-    print(f"unit layout, cold cache: first estimate {first:.2f} s, kernels after {k['ready_after_s']} s; "
-          f"restart: kernels after {k2['ready_after_s']} s")
+    print(
+        f"unit layout, cold cache: first estimate {first:.2f} s, kernels after {k['ready_after_s']} s; "
+        f"restart: kernels after {k2['ready_after_s']} s"
+    )

@@ -5,6 +5,7 @@ and Zenoh's - is read back from the kernel. SCHED_BATCH needs no privilege, so t
 anywhere; SCHED_FIFO is checked where this machine allows it and otherwise must be refused with a
 one-line reason and exit code 2, never silently ignored.
 """
+
 from __future__ import annotations
 
 import os

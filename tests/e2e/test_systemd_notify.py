@@ -4,7 +4,7 @@ Expected sequence: READY=1 only after the first estimates are published;
 WATCHDOG=1 at least twice per watchdog period while data flows; no pings once
 the CAN stream stalls (so systemd would restart the service); STOPPING=1 on SIGTERM.
 """
-import os
+
 import signal
 import socket
 import time
@@ -29,7 +29,7 @@ def test_notify_sequence(rig, tmp_path):
         while time.monotonic() < end:
             try:
                 data = srv.recv(4096).decode()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             msgs.append((time.monotonic(), data))
             if stop is not None and stop(data):

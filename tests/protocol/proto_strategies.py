@@ -4,6 +4,7 @@ Strategies draw *raw* field values within each signal's DBC range and derive the
 physical value as cantools does (raw * scale + offset), so a generated message
 is exactly representable and round trips compare with ``==``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -29,9 +30,20 @@ FEW = settings(max_examples=40, deadline=None, suppress_health_check=[HealthChec
 
 DB = codec.load_dbc()
 
-NON_SAMPLES_CLASSES = (codec.Fault, codec.SetDrive, codec.SetExcitation, codec.StreamControl,
-                       codec.SetWatchdog, codec.KeepAlive, codec.ClearFaults, codec.RequestInfo,
-                       codec.Status, codec.InfoIdentity, codec.InfoScaling, codec.InfoCalibration)
+NON_SAMPLES_CLASSES = (
+    codec.Fault,
+    codec.SetDrive,
+    codec.SetExcitation,
+    codec.StreamControl,
+    codec.SetWatchdog,
+    codec.KeepAlive,
+    codec.ClearFaults,
+    codec.RequestInfo,
+    codec.Status,
+    codec.InfoIdentity,
+    codec.InfoScaling,
+    codec.InfoCalibration,
+)
 # Fields whose only decodable value is the protocol version.
 VERSION_FIELDS = {"protocol_version", "info_protocol_version"}
 
@@ -126,8 +138,9 @@ def samples_and_raw(draw):
 
 def any_message():
     """Any valid message of protocol v1 (every class, SAMPLES included)."""
-    return st.one_of([message_and_raw(c).map(lambda t: t[0]) for c in NON_SAMPLES_CLASSES]
-                     + [samples_and_raw().map(lambda t: t[0])])
+    return st.one_of(
+        [message_and_raw(c).map(lambda t: t[0]) for c in NON_SAMPLES_CLASSES] + [samples_and_raw().map(lambda t: t[0])]
+    )
 
 
 node_ids = st.integers(0, codec.NODE_COUNT - 1)

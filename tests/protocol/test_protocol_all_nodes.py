@@ -7,6 +7,7 @@ at every node's identifier; cantools can also mask the node bits with the single
 (``frame_id_mask=0x7E0``, ``cantools decode -m 0x7E0``). Frames are made by our codec;
 cantools reading the shipped files must give the values the codec decodes.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -15,8 +16,8 @@ import sys
 
 import cantools
 import pytest
-
 from proto_strategies import PROTOCOL_DIR, load_tool
+
 from solenoid_protocol import codec
 
 NODES = (0, 1, 31)
@@ -84,17 +85,40 @@ def test_cantools_with_the_shipped_files_decodes_codec_frames(description, _node
 
 def _candump_lines(fmt: str) -> tuple[str, list[tuple[int, codec.Message]]]:
     """candump text of a few frames from/to nodes 0, 1 and 31, in candump's ``-L`` or default format."""
-    frames = [(0, codec.SetDrive(codec.DriveMode.CURRENT, 0.0, 0.1)),
-              (1, codec.StreamControl(1, 20000)),
-              (31, codec.Status(1, codec.BoardState.STREAMING, codec.DriveMode.CURRENT, 0, 0.0, 0.1, 3.0, 1000,
-                                20000, 25.5, 0, 2, 0, 0, 0xA5, 123456, 500, 7)),
-              (31, VECTORS[[d for d, _n, _m in VECTORS].index("ramp of codes")][2])]
+    frames = [
+        (0, codec.SetDrive(codec.DriveMode.CURRENT, 0.0, 0.1)),
+        (1, codec.StreamControl(1, 20000)),
+        (
+            31,
+            codec.Status(
+                1,
+                codec.BoardState.STREAMING,
+                codec.DriveMode.CURRENT,
+                0,
+                0.0,
+                0.1,
+                3.0,
+                1000,
+                20000,
+                25.5,
+                0,
+                2,
+                0,
+                0,
+                0xA5,
+                123456,
+                500,
+                7,
+            ),
+        ),
+        (31, VECTORS[[d for d, _n, _m in VECTORS].index("ramp of codes")][2]),
+    ]
     lines = []
     for k, (node, msg) in enumerate(frames):
         arb_id, data = codec.encode(msg, node)
         if fmt == "log":  # candump -L: (time) iface ID##<flags><data>, flags 1 = BRS
             lines.append(f"(1700000000.{k:06d}) can0 {arb_id:03X}##1{data.hex().upper()}")
-        else:             # candump: iface ID [NN] XX XX ..., CAN FD lengths as two digits
+        else:  # candump: iface ID [NN] XX XX ..., CAN FD lengths as two digits
             lines.append(f"  can0  {arb_id:03X}  [{len(data):02d}]  {' '.join(f'{b:02X}' for b in data)}")
     return "\n".join(lines) + "\n", frames
 
@@ -105,8 +129,13 @@ def test_cantools_decode_cli_reads_candump_output(fmt):
     # The command PROTOCOL.md gives: candump ... | python -m cantools decode <all-nodes DBC>.
     text, frames = _candump_lines(fmt)
     for args in ([codec.all_nodes_dbc_path()], ["-m", hex(MASK), codec.dbc_path()]):
-        r = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", *args], input=text,
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [sys.executable, "-m", "cantools", "decode", "--single-line", *args],
+            input=text,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r.returncode == 0, r.stderr
         out = r.stdout.splitlines()
         assert len(out) == len(frames)
@@ -120,8 +149,14 @@ def test_cantools_decode_cli_reads_candump_output(fmt):
 
 def test_protocol_md_shows_these_commands():
     doc = (PROTOCOL_DIR / "PROTOCOL.md").read_text(encoding="utf-8")
-    for text in ('DBC=$(solenoid-protocol dbc-path --all-nodes)', 'candump -L can0 | python -m cantools decode "$DBC"',
-                 'candump can0    | python -m cantools decode "$DBC"', "cantools decode -m 0x7E0",
-                 "frame_id_mask=0x7E0", "candump -L can0 | solenoid-protocol decode", "`CMD_SET_DRIVE_N1` = 0x081"):
+    for text in (
+        "DBC=$(solenoid-protocol dbc-path --all-nodes)",
+        'candump -L can0 | python -m cantools decode "$DBC"',
+        'candump can0    | python -m cantools decode "$DBC"',
+        "cantools decode -m 0x7E0",
+        "frame_id_mask=0x7E0",
+        "candump -L can0 | solenoid-protocol decode",
+        "`CMD_SET_DRIVE_N1` = 0x081",
+    ):
         assert text in doc, text
     assert hex(MASK) == "0x7e0"

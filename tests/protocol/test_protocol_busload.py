@@ -7,6 +7,7 @@ classical EFF 160, CAN FD SFF 712, CAN FD EFF 736 (8 resp. 64 data bytes). The
 classical form is also Davis et al. (2007), C = g + 8s + 13 + floor((g + 8s - 1)/4)
 with g = 34 (11-bit id): for s = 8, 34 + 64 + 13 + floor(97/4) = 111 + 24 = 135.
 """
+
 from __future__ import annotations
 
 import math
@@ -17,12 +18,15 @@ from solenoid_protocol import busload
 from solenoid_protocol.busload import board_load, boards_per_bus, frame_bits, frame_time_s
 
 
-@pytest.mark.parametrize("n, expected", [
-    # 47 + 8n fixed bits (SOF..CRC 34 + 8n, CRC delim 1, ACK 2, EOF 7, IFS 3) + floor((33 + 8n)/4)
-    (0, 47 + 8),            # floor(33/4) = 8  -> 55
-    (1, 55 + 10),           # 47 + 8 = 55 fixed, floor(41/4) = 10 -> 65
-    (8, 111 + 24),          # 47 + 64 = 111 fixed, floor(97/4) = 24 -> 135
-])
+@pytest.mark.parametrize(
+    "n, expected",
+    [
+        # 47 + 8n fixed bits (SOF..CRC 34 + 8n, CRC delim 1, ACK 2, EOF 7, IFS 3) + floor((33 + 8n)/4)
+        (0, 47 + 8),  # floor(33/4) = 8  -> 55
+        (1, 55 + 10),  # 47 + 8 = 55 fixed, floor(41/4) = 10 -> 65
+        (8, 111 + 24),  # 47 + 64 = 111 fixed, floor(97/4) = 24 -> 135
+    ],
+)
 def test_classical_standard_frames(n, expected):
     assert frame_bits(n, fd=False) == (expected, 0)
     # Classical frames have no BRS: the flag changes nothing.
@@ -35,16 +39,19 @@ def test_classical_extended_8_bytes():
     assert frame_bits(8, fd=False, extended=True) == (160, 0)
 
 
-@pytest.mark.parametrize("n, nominal, data", [
-    # nominal: SOF..BRS 17 + 3 stuff bits inside + ACK 1 + ACK delim 1 + EOF 7 + IFS 3 = 32
-    # data: stuffed(22 + 8n) - 20 + CRC field (CRC-17: 4 + 17 + 6 + 1 = 28; CRC-21: 4 + 21 + 7 + 1 = 33)
-    (0, 32, 27 - 20 + 28),      # stuffed(22) = 22 + 5 = 27            -> 35
-    (8, 32, 107 - 20 + 28),     # stuffed(86) = 86 + 21 = 107          -> 115
-    (16, 32, 187 - 20 + 28),    # stuffed(150) = 150 + 37 = 187        -> 195
-    (20, 32, 227 - 20 + 33),    # stuffed(182) = 182 + 45 = 227, CRC-21 -> 240
-    (32, 32, 347 - 20 + 33),    # stuffed(278) = 278 + 69 = 347        -> 360
-    (64, 32, 667 - 20 + 33),    # stuffed(534) = 534 + 133 = 667       -> 680
-])
+@pytest.mark.parametrize(
+    "n, nominal, data",
+    [
+        # nominal: SOF..BRS 17 + 3 stuff bits inside + ACK 1 + ACK delim 1 + EOF 7 + IFS 3 = 32
+        # data: stuffed(22 + 8n) - 20 + CRC field (CRC-17: 4 + 17 + 6 + 1 = 28; CRC-21: 4 + 21 + 7 + 1 = 33)
+        (0, 32, 27 - 20 + 28),  # stuffed(22) = 22 + 5 = 27            -> 35
+        (8, 32, 107 - 20 + 28),  # stuffed(86) = 86 + 21 = 107          -> 115
+        (16, 32, 187 - 20 + 28),  # stuffed(150) = 150 + 37 = 187        -> 195
+        (20, 32, 227 - 20 + 33),  # stuffed(182) = 182 + 45 = 227, CRC-21 -> 240
+        (32, 32, 347 - 20 + 33),  # stuffed(278) = 278 + 69 = 347        -> 360
+        (64, 32, 667 - 20 + 33),  # stuffed(534) = 534 + 133 = 667       -> 680
+    ],
+)
 def test_fd_standard_frames_with_brs(n, nominal, data):
     assert frame_bits(n) == (nominal, data)
 
@@ -82,8 +89,8 @@ def test_board_load_at_20_ksps():
 
 
 def test_boards_per_bus():
-    assert boards_per_bus(20_000, 1e6, 2e6) == 1          # floor(0.70 / 0.37412) = floor(1.87)
-    assert boards_per_bus(20_000, 1e6, 5e6) == 4          # floor(0.70 / 0.16904) = floor(4.14)
+    assert boards_per_bus(20_000, 1e6, 2e6) == 1  # floor(0.70 / 0.37412) = floor(1.87)
+    assert boards_per_bus(20_000, 1e6, 5e6) == 4  # floor(0.70 / 0.16904) = floor(4.14)
     assert boards_per_bus(20_000, 1e6, 1e6, fd=False) == 0
     assert boards_per_bus(20_000, 1e6, 5e6, max_load=1.0) == 5  # floor(5.92)
 
@@ -107,13 +114,16 @@ def test_load_table_rows():
     assert [r.frames_per_s for r in rows] == [1000, 1000, 10000]
 
 
-@pytest.mark.parametrize("kwargs", [
-    dict(payload_len=9),                  # no DLC for 9 bytes in CAN FD
-    dict(payload_len=65),
-    dict(payload_len=-1),
-    dict(payload_len=12, fd=False),       # classical stops at 8
-    dict(payload_len=1.5),
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(payload_len=9),  # no DLC for 9 bytes in CAN FD
+        dict(payload_len=65),
+        dict(payload_len=-1),
+        dict(payload_len=12, fd=False),  # classical stops at 8
+        dict(payload_len=1.5),
+    ],
+)
 def test_frame_bits_rejects_impossible_lengths(kwargs):
     with pytest.raises(ValueError):
         frame_bits(**kwargs)

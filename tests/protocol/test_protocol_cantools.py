@@ -4,15 +4,24 @@ For the low-rate messages the codec wraps cantools, so this mostly guards the
 dataclass <-> signal mapping, scaling and the range checks; for SAMPLES the
 numpy fast path is independent of cantools and this is the proof they are equal.
 """
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from proto_strategies import (
+    DB,
+    NON_SAMPLES_CLASSES,
+    SETTINGS,
+    dbc_message,
+    f32_bits,
+    message_and_raw,
+    node_ids,
+    samples_and_raw,
+)
 
-from proto_strategies import (DB, NON_SAMPLES_CLASSES, SETTINGS, dbc_message, f32_bits, message_and_raw,
-                              node_ids, samples_and_raw)
 from solenoid_protocol import codec
 
 

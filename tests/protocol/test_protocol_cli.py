@@ -1,4 +1,5 @@
 """The solenoid-protocol command and the decode benchmark, run as subprocesses so they stay true."""
+
 from __future__ import annotations
 
 import json
@@ -7,16 +8,17 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from proto_strategies import REPO
+
 from solenoid_protocol import __version__, busload, codec
 
 pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "solenoid_protocol", *args], capture_output=True, text=True,
-                          timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "solenoid_protocol", *args], capture_output=True, text=True, timeout=60
+    )
 
 
 def test_version_and_help():
@@ -54,20 +56,27 @@ def test_decode_text_and_json():
     assert r.returncode == 0, r.stderr
     assert "CMD_SET_DRIVE" in r.stdout and "node 1" in r.stdout and "current_setpoint_a = 0.1 A" in r.stdout
     r = _cli("decode", "0x081", "02 00 00 00 88 13 00 00", "--json")
-    assert json.loads(r.stdout) == {"message": "CMD_SET_DRIVE", "page": None, "node_id": 1,
-                                    "fields": {"drive_mode": 2, "voltage_setpoint_v": 0.0, "current_setpoint_a": 0.1}}
+    assert json.loads(r.stdout) == {
+        "message": "CMD_SET_DRIVE",
+        "page": None,
+        "node_id": 1,
+        "fields": {"drive_mode": 2, "voltage_setpoint_v": 0.0, "current_setpoint_a": 0.1},
+    }
 
 
-@pytest.mark.parametrize("args, status, reason", [
-    (("decode", "zz", "00"), 2, "not a hexadecimal identifier"),
-    (("decode", "081", "0g"), 2, "not a hexadecimal payload"),
-    (("decode", "081"), 2, "give both ID and HEX, or neither"),
-    (("decode", "203", "0011"), 1, "expected 64 data bytes, got 2"),
-    (("decode", "7ff", "00"), 1, "unknown arbitration id 0x7FF"),
-    (("busload", "--max-load", "2"), 2, "must be in (0, 1]"),
-    (("frobnicate",), 2, "invalid choice"),
-    ((), 2, "required"),
-])
+@pytest.mark.parametrize(
+    "args, status, reason",
+    [
+        (("decode", "zz", "00"), 2, "not a hexadecimal identifier"),
+        (("decode", "081", "0g"), 2, "not a hexadecimal payload"),
+        (("decode", "081"), 2, "give both ID and HEX, or neither"),
+        (("decode", "203", "0011"), 1, "expected 64 data bytes, got 2"),
+        (("decode", "7ff", "00"), 1, "unknown arbitration id 0x7FF"),
+        (("busload", "--max-load", "2"), 2, "must be in (0, 1]"),
+        (("frobnicate",), 2, "invalid choice"),
+        ((), 2, "required"),
+    ],
+)
 def test_bad_arguments_exit_non_zero_with_one_line(args, status, reason):
     r = _cli(*args)
     assert r.returncode == status
@@ -78,8 +87,21 @@ def test_bad_arguments_exit_non_zero_with_one_line(args, status, reason):
 def test_bench_decode_tiny_run(tmp_path):
     # Keeps bench/bench_decode.py from rotting; asserts no timing (that is the full run's job).
     out = tmp_path / "decode.json"
-    r = subprocess.run([sys.executable, str(REPO / "bench" / "bench_decode.py"), "--frames", "200",
-                        "--min-time-s", "0.001", "--output", str(out)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "bench" / "bench_decode.py"),
+            "--frames",
+            "200",
+            "--min-time-s",
+            "0.001",
+            "--output",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     report = json.loads(out.read_text())
     results = report["results"]

@@ -1,4 +1,5 @@
 """Codec behaviour: round trips, fuzzed decode, and the errors bad input must raise."""
+
 from __future__ import annotations
 
 import math
@@ -7,14 +8,33 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from proto_strategies import DB, FEW, NON_SAMPLES_CLASSES, SETTINGS, any_message, message_and_raw, node_ids, signals_of
 
-from proto_strategies import (DB, FEW, NON_SAMPLES_CLASSES, SETTINGS, any_message, message_and_raw,
-                              node_ids, signals_of)
 from solenoid_protocol import codec
-from solenoid_protocol.codec import (BoardState, DriveMode, InfoCalibration, InfoIdentity, InfoScaling, KeepAlive,
-                                     MessageType, SamplesFrame, SetDrive, SetExcitation, Status, StreamControl)
-from solenoid_protocol.errors import (DecodeError, EncodeError, EncodeRangeError, FieldRangeError, FrameLengthError,
-                                      ProtocolError, UnknownFrameError, UnsupportedVersionError)
+from solenoid_protocol.codec import (
+    BoardState,
+    DriveMode,
+    InfoCalibration,
+    InfoIdentity,
+    InfoScaling,
+    KeepAlive,
+    MessageType,
+    SamplesFrame,
+    SetDrive,
+    SetExcitation,
+    Status,
+    StreamControl,
+)
+from solenoid_protocol.errors import (
+    DecodeError,
+    EncodeError,
+    EncodeRangeError,
+    FieldRangeError,
+    FrameLengthError,
+    ProtocolError,
+    UnknownFrameError,
+    UnsupportedVersionError,
+)
 
 DBC_LENGTH = {int(t): DB.get_message_by_frame_id(int(t)).length for t in MessageType}
 
@@ -54,8 +74,7 @@ def test_off_grid_values_round_to_the_nearest_lsb(cls, data):
 def test_info_pages_assemble_in_any_order():
     ident = InfoIdentity(3, 1, 1, 0, 0, 12, 20, 42, 200000, 20000, 3.0, 1000.0)
     scaling = InfoScaling(0.0064453125, 2048.0, 0.000244140625, 2048.0, 12.0, 0.5, 2e-05)
-    cal = InfoCalibration(1, 33.5, -1.5, 0.0178, 4.5, 50.0, 0.0048, 0.003, 20.0, 25.0, 0.0, 0.005, 0.0106, 0.02,
-                          1000.0)
+    cal = InfoCalibration(1, 33.5, -1.5, 0.0178, 4.5, 50.0, 0.0048, 0.003, 20.0, 25.0, 0.0, 0.005, 0.0106, 0.02, 1000.0)
     # as received: f32 fields arrive rounded to float32 (0.0064453125 is not a float32)
     ident, scaling, cal = (codec.decode(*codec.encode(p, 3))[1] for p in (ident, scaling, cal))
     asm = codec.InfoAssembler()
@@ -149,8 +168,9 @@ def test_unknown_identifiers(arb_id):
 
 
 def test_status_with_other_protocol_version():
-    good = bytearray(codec.encode_message(Status(1, BoardState.IDLE, DriveMode.OFF, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
-                                                 0, 0, 0, 0, 0)))
+    good = bytearray(
+        codec.encode_message(Status(1, BoardState.IDLE, DriveMode.OFF, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+    )
     for version in (0, 2, 255):
         good[0] = version
         with pytest.raises(UnsupportedVersionError) as err:
@@ -165,17 +185,20 @@ def test_info_with_other_protocol_version():
         codec.decode(0x601, bytes(data))
 
 
-@pytest.mark.parametrize("arb_id, payload_hex, field", [
-    (0x081, "0300000000000000", "drive_mode"),             # mode 3 is not defined (range 0..2)
-    (0x081, "0100e12e00000000", "voltage_setpoint_v"),     # 0x2EE1 = 12001 mV > 12 V
-    (0x081, "02000000a8610000", "current_setpoint_a"),     # 0x61A8 = 25000 -> 0.5 A is the bound; ok below
-    (0x0A1, "0000" "0000", "exc_frequency_hz"),            # 0 Hz < 1 Hz
-    (0x0A1, "e12e" "e803", "exc_amplitude_v"),             # 12001 mV
-    (0x0C1, "0100000041 0d0300".replace(" ", ""), "stream_rate_sps"),  # 0x30D41 = 200001 S/s
-    (0x0E1, "61ea", "watchdog_timeout_ms"),                # 0xEA61 = 60001 ms
-    (0x021, "1001000000000000", "fault_code"),             # 16 > 15
-    (0x021, "0102000000000000", "fault_event"),            # 2 > 1
-])
+@pytest.mark.parametrize(
+    "arb_id, payload_hex, field",
+    [
+        (0x081, "0300000000000000", "drive_mode"),  # mode 3 is not defined (range 0..2)
+        (0x081, "0100e12e00000000", "voltage_setpoint_v"),  # 0x2EE1 = 12001 mV > 12 V
+        (0x081, "02000000a8610000", "current_setpoint_a"),  # 0x61A8 = 25000 -> 0.5 A is the bound; ok below
+        (0x0A1, "00000000", "exc_frequency_hz"),  # 0 Hz < 1 Hz
+        (0x0A1, "e12ee803", "exc_amplitude_v"),  # 12001 mV
+        (0x0C1, "0100000041 0d0300".replace(" ", ""), "stream_rate_sps"),  # 0x30D41 = 200001 S/s
+        (0x0E1, "61ea", "watchdog_timeout_ms"),  # 0xEA61 = 60001 ms
+        (0x021, "1001000000000000", "fault_code"),  # 16 > 15
+        (0x021, "0102000000000000", "fault_event"),  # 2 > 1
+    ],
+)
 def test_out_of_range_fields_on_decode(arb_id, payload_hex, field):
     data = bytes.fromhex(payload_hex)
     if field == "current_setpoint_a":
@@ -218,18 +241,21 @@ def test_decode_samples_batch_bad_input():
 
 
 # --------------------------------------------------------------------- (e) bad input on encode
-@pytest.mark.parametrize("msg, field, bound, limit", [
-    (SetDrive(DriveMode.VOLTAGE, 12.001, 0.0), "voltage_setpoint_v", "maximum", 12.0),
-    (SetDrive(DriveMode.VOLTAGE, -12.5, 0.0), "voltage_setpoint_v", "minimum", -12.0),
-    (SetDrive(DriveMode.CURRENT, 0.0, 0.6), "current_setpoint_a", "maximum", 0.5),
-    (SetDrive(3, 0.0, 0.0), "drive_mode", "maximum", 2),
-    (SetExcitation(1.0, 0), "exc_frequency_hz", "minimum", 1),
-    (SetExcitation(1.0, 10001), "exc_frequency_hz", "maximum", 10000),
-    (StreamControl(1, 200001), "stream_rate_sps", "maximum", 200000),
-    (KeepAlive(256), "keepalive_counter", "maximum", 255),
-    (KeepAlive(-1), "keepalive_counter", "minimum", 0),
-    (InfoCalibration(1, 1e10, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), "cal_a_m_per_h2", "maximum", 1e9),
-])
+@pytest.mark.parametrize(
+    "msg, field, bound, limit",
+    [
+        (SetDrive(DriveMode.VOLTAGE, 12.001, 0.0), "voltage_setpoint_v", "maximum", 12.0),
+        (SetDrive(DriveMode.VOLTAGE, -12.5, 0.0), "voltage_setpoint_v", "minimum", -12.0),
+        (SetDrive(DriveMode.CURRENT, 0.0, 0.6), "current_setpoint_a", "maximum", 0.5),
+        (SetDrive(3, 0.0, 0.0), "drive_mode", "maximum", 2),
+        (SetExcitation(1.0, 0), "exc_frequency_hz", "minimum", 1),
+        (SetExcitation(1.0, 10001), "exc_frequency_hz", "maximum", 10000),
+        (StreamControl(1, 200001), "stream_rate_sps", "maximum", 200000),
+        (KeepAlive(256), "keepalive_counter", "maximum", 255),
+        (KeepAlive(-1), "keepalive_counter", "minimum", 0),
+        (InfoCalibration(1, 1e10, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), "cal_a_m_per_h2", "maximum", 1e9),
+    ],
+)
 def test_encode_out_of_range(msg, field, bound, limit):
     with pytest.raises(EncodeRangeError) as err:
         codec.encode(msg, 1)
@@ -250,12 +276,15 @@ def test_encode_rejects_non_finite(value):
         codec.encode(info, 1)
 
 
-@pytest.mark.parametrize("msg, field, bound", [
-    (SetExcitation(1.0, 1000.5), "exc_frequency_hz", "integer"),      # integer field
-    (KeepAlive("7"), "keepalive_counter", "type"),                     # str is not a number
-    (KeepAlive(None), "keepalive_counter", "type"),
-    (StreamControl(1, 1j), "stream_rate_sps", "type"),
-])
+@pytest.mark.parametrize(
+    "msg, field, bound",
+    [
+        (SetExcitation(1.0, 1000.5), "exc_frequency_hz", "integer"),  # integer field
+        (KeepAlive("7"), "keepalive_counter", "type"),  # str is not a number
+        (KeepAlive(None), "keepalive_counter", "type"),
+        (StreamControl(1, 1j), "stream_rate_sps", "type"),
+    ],
+)
 def test_encode_rejects_wrong_types(msg, field, bound):
     with pytest.raises(EncodeRangeError) as err:
         codec.encode(msg, 1)
@@ -270,16 +299,19 @@ def test_encode_refuses_to_round_an_integer_quantity():
     assert (err.value.field, err.value.bound, err.value.limit) == ("stream_rate_sps", "multiple", 10)
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    (dict(seq=256), "seq"),
-    (dict(seq=-1), "seq"),
-    (dict(sample_index=1 << 24), "sample_index"),
-    (dict(v_codes=np.full(20, 4096)), "v_codes"),
-    (dict(i_codes=np.full(20, -1)), "i_codes"),
-    (dict(v_codes=np.full(20, 0.5)), "v_codes"),
-    (dict(v_codes=np.full(20, np.nan)), "v_codes"),
-    (dict(v_codes=np.zeros(19)), "shape"),
-])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(seq=256), "seq"),
+        (dict(seq=-1), "seq"),
+        (dict(sample_index=1 << 24), "sample_index"),
+        (dict(v_codes=np.full(20, 4096)), "v_codes"),
+        (dict(i_codes=np.full(20, -1)), "i_codes"),
+        (dict(v_codes=np.full(20, 0.5)), "v_codes"),
+        (dict(v_codes=np.full(20, np.nan)), "v_codes"),
+        (dict(v_codes=np.zeros(19)), "shape"),
+    ],
+)
 def test_encode_samples_out_of_range(kwargs, field):
     args = dict(seq=0, sample_index=0, v_codes=np.zeros(20, int), i_codes=np.zeros(20, int)) | kwargs
     with pytest.raises(EncodeRangeError) as err:

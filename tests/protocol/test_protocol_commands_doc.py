@@ -6,14 +6,15 @@ the frame the row names; the defaults the text quotes are the config's; the erro
 is the parser's own message. The reply shapes are checked on a live service in
 tests/service_core/test_board_naming.py.
 """
+
 from __future__ import annotations
 
 import json
 import re
 
 import pytest
-
 from proto_strategies import PROTOCOL_DIR
+
 from solenoid_protocol import codec, payloads
 
 commands = pytest.importorskip("solenoid_service.runtime.commands")
@@ -21,7 +22,7 @@ config = pytest.importorskip("solenoid_service.config")
 errors = pytest.importorskip("solenoid_service.errors")
 
 DOC = (PROTOCOL_DIR / "PROTOCOL.md").read_text(encoding="utf-8")
-SECTION = DOC[DOC.index("### Commands\n"):DOC.index("### Lost and restarted STATE records\n")]
+SECTION = DOC[DOC.index("### Commands\n") : DOC.index("### Lost and restarted STATE records\n")]
 LIMITS = config.LimitsConfig()
 # A board streaming at 20 kS/s with a 1 kHz carrier, and a stand-in force -> current conversion
 # (the real one needs a position estimate; the parser only needs a finite current back).
@@ -50,8 +51,11 @@ def test_documented_example_body_is_accepted(verb):
     msg = msgs[0]
     assert frames.startswith(msg.DBC_NAME)
     if isinstance(msg, codec.SetDrive):
-        mode = {"current mode": codec.DriveMode.CURRENT, "voltage mode": codec.DriveMode.VOLTAGE,
-                "drive off": codec.DriveMode.OFF}[frames.split(", ", 1)[1]]
+        mode = {
+            "current mode": codec.DriveMode.CURRENT,
+            "voltage mode": codec.DriveMode.VOLTAGE,
+            "drive off": codec.DriveMode.OFF,
+        }[frames.split(", ", 1)[1]]
         assert msg.drive_mode == mode
     # every key of the example is a documented field
     for key in body:
@@ -63,8 +67,9 @@ def test_quoted_defaults_are_the_configs():
     for name, unit in (("current_a_max", "A"), ("force_n_max", "N"), ("voltage_v_max", "V")):
         text = f"{name}]` (`[limits]`, {getattr(lim, name):g} {unit})"
         assert text in SECTION, text
-    text = (f"`[min_excitation_v, excitation_v_max]` (`[limits]`, {lim.min_excitation_v:g} V and "
-            f"{lim.excitation_v_max:g} V")
+    text = (
+        f"`[min_excitation_v, excitation_v_max]` (`[limits]`, {lim.min_excitation_v:g} V and {lim.excitation_v_max:g} V"
+    )
     assert text in SECTION, text
     assert f"board_watchdog_ms`, {keep.board_watchdog_ms} ms" in SECTION
     assert f"every `period_s` ({keep.period_s:g} s)" in SECTION
@@ -83,5 +88,6 @@ def test_documented_replies():
         commands.build_commands(err["command"], {"current_a": value}, LIMITS, CTX)
     assert str(info.value) == err["error"] and info.value.reason == err["reason"]
     # and the accepted example's frame list is what the parser returns for that verb
-    assert [type(m).__name__ for m in commands.build_commands(ok["command"], {"current_a": 0.1}, LIMITS, CTX)] \
-        == ok["sent"]
+    assert [type(m).__name__ for m in commands.build_commands(ok["command"], {"current_a": 0.1}, LIMITS, CTX)] == ok[
+        "sent"
+    ]

@@ -1,12 +1,13 @@
 """The DBC itself: frame format, ranges, units, and its agreement with the codec's names."""
+
 from __future__ import annotations
 
 import dataclasses
 import re
 
 import pytest
-
 from proto_strategies import DB, NON_SAMPLES_CLASSES
+
 from solenoid_protocol import busload, codec
 
 MESSAGES = sorted(DB.messages, key=lambda m: m.frame_id)
@@ -14,9 +15,23 @@ SIGNALS = [(m, s) for m in MESSAGES for s in m.signals]
 
 # Name suffix -> the unit the DBC must state: the name and the unit must never disagree.
 SUFFIX_UNITS = [
-    ("_m_per_h2", "m/H^2"), ("_m_per_h", "m/H"), ("_n_per_m", "N/m"), ("_v_per_lsb", "V/LSB"),
-    ("_a_per_lsb", "A/LSB"), ("_m_s", "m/s"), ("_lsb", "LSB"), ("_sps", "S/s"), ("_hz", "Hz"), ("_ms", "ms"),
-    ("_ohm", "Ohm"), ("_kg", "kg"), ("_c", "degC"), ("_v", "V"), ("_a", "A"), ("_h", "H"), ("_m", "m"),
+    ("_m_per_h2", "m/H^2"),
+    ("_m_per_h", "m/H"),
+    ("_n_per_m", "N/m"),
+    ("_v_per_lsb", "V/LSB"),
+    ("_a_per_lsb", "A/LSB"),
+    ("_m_s", "m/s"),
+    ("_lsb", "LSB"),
+    ("_sps", "S/s"),
+    ("_hz", "Hz"),
+    ("_ms", "ms"),
+    ("_ohm", "Ohm"),
+    ("_kg", "kg"),
+    ("_c", "degC"),
+    ("_v", "V"),
+    ("_a", "A"),
+    ("_h", "H"),
+    ("_m", "m"),
     ("_s", "s"),
 ]
 # Dimensionless fields (counters, codes, enumerations, bit masks, versions, the paper's alpha).
@@ -24,7 +39,8 @@ DIMENSIONLESS = re.compile(
     r"^(seq|.*_seq|fault_code|fault_event|fault_bits|drive_mode|stream_action|keepalive_counter|clear_mask|"
     r"info_page|protocol_version|info_protocol_version|state|tx_overruns|cmd_accepted|cmd_rejected|"
     r"last_reject_code|boot_id|n_pages|fw_major|fw_minor|fw_patch|adc_bits|samples_per_frame|serial_number|"
-    r"cal_model|alpha)$")
+    r"cal_model|alpha)$"
+)
 
 
 def _id(ms):

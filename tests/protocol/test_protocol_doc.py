@@ -1,12 +1,13 @@
 """PROTOCOL.md cannot drift: generated sections, Zenoh layouts, keys and examples are checked here."""
+
 from __future__ import annotations
 
 import re
 import struct
 
 import pytest
-
 from proto_strategies import PROTOCOL_DIR, load_tool
+
 from solenoid_protocol import busload, payloads
 
 DOC_PATH = PROTOCOL_DIR / "PROTOCOL.md"
@@ -20,7 +21,7 @@ def _section(heading: str) -> str:
     """Text from ``heading`` up to the next heading of the same or a higher level."""
     level = heading.split(" ")[0]
     start = DOC.index(heading + "\n")
-    rest = DOC[start + len(heading) + 1:]
+    rest = DOC[start + len(heading) + 1 :]
     m = re.search(rf"^#{{1,{len(level)}}} ", rest, re.M)
     return rest[: m.start()] if m else rest
 
@@ -52,7 +53,7 @@ def test_generated_sections_are_up_to_date():
 def test_bus_load_table_matches_busload():
     begin = DOC.index("<!-- BEGIN GENERATED: bus-load")
     end = DOC.index("<!-- END GENERATED: bus-load -->")
-    table = DOC[DOC.index("\n", begin) + 1:end]
+    table = DOC[DOC.index("\n", begin) + 1 : end]
     assert table == busload.load_table_markdown()
     # and the hand arithmetic quoted in the prose is what busload computes
     for text in ("= 135` bits", "712 bits", "372 µs", "168 µs"):
@@ -61,8 +62,19 @@ def test_bus_load_table_matches_busload():
 
 
 def test_every_message_has_a_field_table():
-    for name in ("FAULT", "CMD_SET_DRIVE", "CMD_SET_EXCITATION", "CMD_STREAM", "CMD_WATCHDOG", "CMD_KEEPALIVE",
-                 "CMD_CLEAR_FAULTS", "CMD_REQUEST_INFO", "SAMPLES", "STATUS", "INFO"):
+    for name in (
+        "FAULT",
+        "CMD_SET_DRIVE",
+        "CMD_SET_EXCITATION",
+        "CMD_STREAM",
+        "CMD_WATCHDOG",
+        "CMD_KEEPALIVE",
+        "CMD_CLEAR_FAULTS",
+        "CMD_REQUEST_INFO",
+        "SAMPLES",
+        "STATUS",
+        "INFO",
+    ):
         assert f"\n### {name}\n" in DOC
     for page in (0, 1, 2):
         assert f"\n#### INFO page {page}: " in DOC
@@ -71,15 +83,17 @@ def test_every_message_has_a_field_table():
 def test_state_layout_matches_payloads():
     rows = _table_rows(_section("### STATE v1"))
     documented = [(int(r[0]), int(r[1]), r[2], _plain(r[3])) for r in rows]
-    actual = [(off, dt.itemsize, _TYPES[dt.str if dt.str != "|u1" else "u1"], name)
-              for name, (dt, off) in payloads.STATE_DTYPE.fields.items()]
+    actual = [
+        (off, dt.itemsize, _TYPES[dt.str if dt.str != "|u1" else "u1"], name)
+        for name, (dt, off) in payloads.STATE_DTYPE.fields.items()
+    ]
     assert documented == actual
     assert documented[-1][0] + documented[-1][1] == payloads.STATE_SIZE == 64
 
 
 def test_state_flags_match_payloads():
     text = _section("### STATE v1")
-    flags_text = text[text.index("STATE flags"):]
+    flags_text = text[text.index("STATE flags") :]
     rows = [[_plain(c) for c in r] for r in _table_rows(flags_text)]
     assert [(int(r[0]), r[1]) for r in rows] == [(f.value.bit_length() - 1, f.name) for f in payloads.StateFlags]
     invalidating = {r[1] for r in rows if r[2] == "yes"}
@@ -104,10 +118,16 @@ def test_truth_layout_matches_payloads():
 
 def test_key_hierarchy_matches_payloads():
     board, prefix = "<board>", "<prefix>"
-    keys = [payloads.state_key(board, prefix), payloads.health_key(board, prefix), payloads.info_key(board, prefix),
-            payloads.cmd_key(board, "*", prefix).replace("*", "<verb>"), payloads.alive_key(board, prefix),
-            payloads.service_health_key("<name>", prefix), payloads.bilateral_key("<name>", prefix),
-            payloads.truth_key(board, "<truth_prefix>")]
+    keys = [
+        payloads.state_key(board, prefix),
+        payloads.health_key(board, prefix),
+        payloads.info_key(board, prefix),
+        payloads.cmd_key(board, "*", prefix).replace("*", "<verb>"),
+        payloads.alive_key(board, prefix),
+        payloads.service_health_key("<name>", prefix),
+        payloads.bilateral_key("<name>", prefix),
+        payloads.truth_key(board, "<truth_prefix>"),
+    ]
     rows = _table_rows(_section("## 6. Zenoh payloads"))
     assert [_plain(r[0]) for r in rows] == keys
     assert re.findall(r"`(\w+)`", rows[3][2]) == list(payloads.COMMAND_VERBS)

@@ -4,6 +4,7 @@ The table below is written by hand from the DBC (moteus style), so it checks the
 codec independently of cantools and of make_golden.py. Notation in the comments:
 bytes in wire order, multi-byte fields little-endian.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -13,12 +14,27 @@ import struct
 
 import numpy as np
 import pytest
-
 from proto_strategies import load_tool
+
 from solenoid_protocol import codec, payloads
-from solenoid_protocol.codec import (BoardState, ClearFaults, DriveMode, Fault, FaultCode, InfoCalibration,
-                                     InfoIdentity, KeepAlive, RejectCode, RequestInfo, SamplesFrame, SetDrive,
-                                     SetExcitation, SetWatchdog, Status, StreamControl)
+from solenoid_protocol.codec import (
+    BoardState,
+    ClearFaults,
+    DriveMode,
+    Fault,
+    FaultCode,
+    InfoCalibration,
+    InfoIdentity,
+    KeepAlive,
+    RejectCode,
+    RequestInfo,
+    SamplesFrame,
+    SetDrive,
+    SetExcitation,
+    SetWatchdog,
+    Status,
+    StreamControl,
+)
 
 _SAMPLES_V = np.zeros(20, dtype=np.uint16)
 _SAMPLES_I = np.zeros(20, dtype=np.uint16)
@@ -27,69 +43,139 @@ _SAMPLES_V[19], _SAMPLES_I[19] = 0xFFF, 0x001
 
 GOLDEN = [
     # (message, node, arbitration id, payload hex)
-    (SetDrive(DriveMode.CURRENT, 0.0, 0.1), 1, 0x081,
-     # id 0x080 | 1; drive_mode 2; reserved 00; voltage 0 -> 0000;
-     # current 0.1 A / 2e-05 A = 5000 = 0x1388 -> 88 13; reserved 0000
-     "02" "00" "0000" "8813" "0000"),
-    (SetDrive(DriveMode.VOLTAGE, -1.5, 0.0), 2, 0x082,
-     # voltage -1.5 V / 0.001 V = -1500 -> two's complement 65536 - 1500 = 64036 = 0xFA24 -> 24 FA
-     "01" "00" "24fa" "0000" "0000"),
-    (SetDrive(DriveMode.CURRENT, 0.0, -0.5), 3, 0x083,
-     # -0.5 A / 2e-05 A = -25000 -> 65536 - 25000 = 40536 = 0x9E58 -> 58 9E
-     "02" "00" "0000" "589e" "0000"),
-    (SetExcitation(3.0, 1000), 3, 0x0A3,
-     # amplitude 3.0 V / 0.001 = 3000 = 0x0BB8 -> B8 0B; 1000 Hz = 0x03E8 -> E8 03
-     "b80b" "e803"),
-    (StreamControl(1, 20000), 0, 0x0C0,
-     # action 1; bytes 1-3 reserved; rate 20000 = 0x00004E20 -> 20 4E 00 00
-     "01" "000000" "204e0000"),
-    (SetWatchdog(500), 31, 0x0FF,
-     # id 0x0E0 | 31 = 0x0FF; 500 ms = 0x01F4 -> F4 01
-     "f401"),
+    (
+        SetDrive(DriveMode.CURRENT, 0.0, 0.1),
+        1,
+        0x081,
+        # id 0x080 | 1; drive_mode 2; reserved 00; voltage 0 -> 0000;
+        # current 0.1 A / 2e-05 A = 5000 = 0x1388 -> 88 13; reserved 0000
+        "0200000088130000",
+    ),
+    (
+        SetDrive(DriveMode.VOLTAGE, -1.5, 0.0),
+        2,
+        0x082,
+        # voltage -1.5 V / 0.001 V = -1500 -> two's complement 65536 - 1500 = 64036 = 0xFA24 -> 24 FA
+        "010024fa00000000",
+    ),
+    (
+        SetDrive(DriveMode.CURRENT, 0.0, -0.5),
+        3,
+        0x083,
+        # -0.5 A / 2e-05 A = -25000 -> 65536 - 25000 = 40536 = 0x9E58 -> 58 9E
+        "02000000589e0000",
+    ),
+    (
+        SetExcitation(3.0, 1000),
+        3,
+        0x0A3,
+        # amplitude 3.0 V / 0.001 = 3000 = 0x0BB8 -> B8 0B; 1000 Hz = 0x03E8 -> E8 03
+        "b80be803",
+    ),
+    (
+        StreamControl(1, 20000),
+        0,
+        0x0C0,
+        # action 1; bytes 1-3 reserved; rate 20000 = 0x00004E20 -> 20 4E 00 00
+        "01000000204e0000",
+    ),
+    (
+        SetWatchdog(500),
+        31,
+        0x0FF,
+        # id 0x0E0 | 31 = 0x0FF; 500 ms = 0x01F4 -> F4 01
+        "f401",
+    ),
     (KeepAlive(0xAB), 5, 0x105, "ab"),
-    (ClearFaults(FaultCode.WATCHDOG_TIMEOUT.bit), 4, 0x124,
-     # watchdog_timeout is code 5 -> bit 4 -> mask 0x0010 -> 10 00
-     "1000"),
+    (
+        ClearFaults(FaultCode.WATCHDOG_TIMEOUT.bit),
+        4,
+        0x124,
+        # watchdog_timeout is code 5 -> bit 4 -> mask 0x0010 -> 10 00
+        "1000",
+    ),
     (RequestInfo(255), 9, 0x149, "ff"),
-    (Fault(FaultCode.OVER_TEMPERATURE, 1, 0x0003, 0x01020304), 2, 0x022,
-     # code 2; raised 1; active bits 0x0003 -> 03 00; counter 0x01020304 -> 04 03 02 01
-     "02" "01" "0300" "04030201"),
-    (SamplesFrame(0x12, 0xABCDEF, _SAMPLES_V, _SAMPLES_I), 3, 0x203,
-     # seq 12; index 0xABCDEF -> EF CD AB;
-     # pair 0: v = 0x123, i = 0x456 -> v low byte 23, (v >> 8) | (i & 0xF) << 4 = 0x1 | 0x60 = 61, i >> 4 = 45
-     # pairs 1..18 zero; pair 19: v = 0xFFF, i = 0x001 -> FF, 0xF | 0x1 << 4 = 1F, 00
-     "12" "efcdab" "236145" + "000000" * 18 + "ff1f00"),
-    (Status(1, BoardState.STREAMING, DriveMode.CURRENT, 0, 0.0, 0.1, 3.0, 1000, 20000, 25.5, 1, 2, 3,
-            RejectCode.OUT_OF_RANGE, 0xA5, 0x01020304, 500, 7), 1, 0x401,
-     # version 01; state 2 in bits 0-3, drive_mode 2 in bits 4-7 -> 0x22; fault_bits 0000;
-     # voltage 0000; current 0.1 / 2e-05 = 5000 -> 88 13; exc 3.0 / 0.001 = 3000 -> B8 0B;
-     # freq 1000 -> E8 03; rate 20000 / 10 = 2000 = 0x07D0 -> D0 07; temp 25.5 / 0.01 = 2550 = 0x09F6 -> F6 09;
-     # tx_overruns 1 -> 01 00; accepted 2 -> 02 00; rejected 3 -> 03 00; last_reject 2; boot_id A5;
-     # sample_counter 0x01020304 -> 04 03 02 01; watchdog 500 -> F4 01; heartbeat 07; reserved 00
-     "01" "22" "0000" "0000" "8813" "b80b" "e803" "d007" "f609" "0100" "0200" "0300" "02" "a5"
-     "04030201" "f401" "07" "00"),
-    (Status(1, BoardState.FAULT, DriveMode.OFF, 0x0001, -0.001, -0.00002, 0.0, 0, 0, -40.0, 0, 0, 0, 0, 0, 0, 0,
-            255), 0, 0x400,
-     # state 3, drive 0 -> 0x03; fault_bits 1 -> 01 00; voltage -1 LSB -> FF FF; current -1 LSB -> FF FF;
-     # temperature -40 / 0.01 = -4000 -> 65536 - 4000 = 61536 = 0xF060 -> 60 F0; heartbeat FF
-     "01" "03" "0100" "ffff" "ffff" "0000" "0000" "0000" "60f0" "0000" "0000" "0000" "00" "00"
-     "00000000" "0000" "ff" "00"),
-    (InfoIdentity(3, 1, 1, 2, 3, 12, 20, 1001, 200000, 20000, 3.0, 1000.0), 1, 0x601,
-     # page 00; n_pages 03; version 01; fw 01 02 03; adc_bits 0C; samples_per_frame 14;
-     # serial 1001 = 0x3E9 -> E9 03 00 00; adc rate 200000 = 0x30D40 -> 40 0D 03 00;
-     # stream rate 20000 -> 20 4E 00 00; f32 3.0 = 0x40400000 -> 00 00 40 40;
-     # f32 1000.0 = 0x447A0000 -> 00 00 7A 44; bytes 28-63 reserved
-     "00" "03" "01" "010203" "0c" "14" "e9030000" "400d0300" "204e0000" "00004040" "00007a44" + "00" * 36),
-    (InfoCalibration(1, 33.5, -1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1000.0), 1, 0x601,
-     # page 02; cal_model 01; bytes 2-3 reserved;
-     # f32 33.5 = 1.046875 * 2^5 -> exponent 127 + 5 = 0x84, mantissa 3/64 -> 0x42060000 -> 00 00 06 42;
-     # f32 -1.5 = 0xBFC00000 -> 00 00 C0 BF; c .. l_max zero (bytes 12-55); f32 1000.0 -> 00 00 7A 44 at 56
-     "02" "01" "0000" "00000642" "0000c0bf" + "00" * 44 + "00007a44" + "00" * 4),
+    (
+        Fault(FaultCode.OVER_TEMPERATURE, 1, 0x0003, 0x01020304),
+        2,
+        0x022,
+        # code 2; raised 1; active bits 0x0003 -> 03 00; counter 0x01020304 -> 04 03 02 01
+        "0201030004030201",
+    ),
+    (
+        SamplesFrame(0x12, 0xABCDEF, _SAMPLES_V, _SAMPLES_I),
+        3,
+        0x203,
+        # seq 12; index 0xABCDEF -> EF CD AB;
+        # pair 0: v = 0x123, i = 0x456 -> v low byte 23, (v >> 8) | (i & 0xF) << 4 = 0x1 | 0x60 = 61, i >> 4 = 45
+        # pairs 1..18 zero; pair 19: v = 0xFFF, i = 0x001 -> FF, 0xF | 0x1 << 4 = 1F, 00
+        "12efcdab236145" + "000000" * 18 + "ff1f00",
+    ),
+    (
+        Status(
+            1,
+            BoardState.STREAMING,
+            DriveMode.CURRENT,
+            0,
+            0.0,
+            0.1,
+            3.0,
+            1000,
+            20000,
+            25.5,
+            1,
+            2,
+            3,
+            RejectCode.OUT_OF_RANGE,
+            0xA5,
+            0x01020304,
+            500,
+            7,
+        ),
+        1,
+        0x401,
+        # version 01; state 2 in bits 0-3, drive_mode 2 in bits 4-7 -> 0x22; fault_bits 0000;
+        # voltage 0000; current 0.1 / 2e-05 = 5000 -> 88 13; exc 3.0 / 0.001 = 3000 -> B8 0B;
+        # freq 1000 -> E8 03; rate 20000 / 10 = 2000 = 0x07D0 -> D0 07; temp 25.5 / 0.01 = 2550 = 0x09F6 -> F6 09;
+        # tx_overruns 1 -> 01 00; accepted 2 -> 02 00; rejected 3 -> 03 00; last_reject 2; boot_id A5;
+        # sample_counter 0x01020304 -> 04 03 02 01; watchdog 500 -> F4 01; heartbeat 07; reserved 00
+        "0122000000008813b80be803d007f60901000200030002a504030201f4010700",
+    ),
+    (
+        Status(
+            1, BoardState.FAULT, DriveMode.OFF, 0x0001, -0.001, -0.00002, 0.0, 0, 0, -40.0, 0, 0, 0, 0, 0, 0, 0, 255
+        ),
+        0,
+        0x400,
+        # state 3, drive 0 -> 0x03; fault_bits 1 -> 01 00; voltage -1 LSB -> FF FF; current -1 LSB -> FF FF;
+        # temperature -40 / 0.01 = -4000 -> 65536 - 4000 = 61536 = 0xF060 -> 60 F0; heartbeat FF
+        "01030100ffffffff00000000000060f00000000000000000000000000000ff00",
+    ),
+    (
+        InfoIdentity(3, 1, 1, 2, 3, 12, 20, 1001, 200000, 20000, 3.0, 1000.0),
+        1,
+        0x601,
+        # page 00; n_pages 03; version 01; fw 01 02 03; adc_bits 0C; samples_per_frame 14;
+        # serial 1001 = 0x3E9 -> E9 03 00 00; adc rate 200000 = 0x30D40 -> 40 0D 03 00;
+        # stream rate 20000 -> 20 4E 00 00; f32 3.0 = 0x40400000 -> 00 00 40 40;
+        # f32 1000.0 = 0x447A0000 -> 00 00 7A 44; bytes 28-63 reserved
+        "0003010102030c14e9030000400d0300204e00000000404000007a44" + "00" * 36,
+    ),
+    (
+        InfoCalibration(1, 33.5, -1.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1000.0),
+        1,
+        0x601,
+        # page 02; cal_model 01; bytes 2-3 reserved;
+        # f32 33.5 = 1.046875 * 2^5 -> exponent 127 + 5 = 0x84, mantissa 3/64 -> 0x42060000 -> 00 00 06 42;
+        # f32 -1.5 = 0xBFC00000 -> 00 00 C0 BF; c .. l_max zero (bytes 12-55); f32 1000.0 -> 00 00 7A 44 at 56
+        "02010000000006420000c0bf" + "00" * 44 + "00007a44" + "00" * 4,
+    ),
 ]
 
 
-@pytest.mark.parametrize("msg, node, arb_id, payload_hex", GOLDEN,
-                         ids=[f"{m.DBC_NAME}-{k}" for k, (m, *_r) in enumerate(GOLDEN)])
+@pytest.mark.parametrize(
+    "msg, node, arb_id, payload_hex", GOLDEN, ids=[f"{m.DBC_NAME}-{k}" for k, (m, *_r) in enumerate(GOLDEN)]
+)
 def test_golden_bytes(msg, node, arb_id, payload_hex):
     assert codec.encode(msg, node) == (arb_id, bytes.fromhex(payload_hex))
     assert codec.decode(arb_id, bytes.fromhex(payload_hex)) == (node, msg)
@@ -117,8 +203,21 @@ def _message_from(vector) -> codec.Message:
     if vector["message"] == "INFO":
         cls = {0: codec.InfoIdentity, 1: codec.InfoScaling, 2: codec.InfoCalibration}[vector["page"]]
     else:
-        cls = next(c for c in (Fault, SetDrive, SetExcitation, StreamControl, SetWatchdog, KeepAlive, ClearFaults,
-                               RequestInfo, Status) if c.DBC_NAME == vector["message"])
+        cls = next(
+            c
+            for c in (
+                Fault,
+                SetDrive,
+                SetExcitation,
+                StreamControl,
+                SetWatchdog,
+                KeepAlive,
+                ClearFaults,
+                RequestInfo,
+                Status,
+            )
+            if c.DBC_NAME == vector["message"]
+        )
     return cls(**phys)
 
 
@@ -177,8 +276,9 @@ def test_payload_vectors_cover_state_and_truth():
     assert any(v["values"]["flags"] & payloads.StateFlags.VALID for v in states)
 
 
-@pytest.mark.parametrize("vector", [v for v in _payload_vectors() if v["payload"] == "STATE"],
-                         ids=lambda v: v["description"][:40])
+@pytest.mark.parametrize(
+    "vector", [v for v in _payload_vectors() if v["payload"] == "STATE"], ids=lambda v: v["description"][:40]
+)
 def test_state_golden_vector(vector):
     data = bytes.fromhex(vector["data_hex"])
     assert len(data) == payloads.STATE_SIZE
@@ -192,8 +292,9 @@ def test_state_golden_vector(vector):
         assert raw == vector["raw"][name], name
 
 
-@pytest.mark.parametrize("vector", [v for v in _payload_vectors() if v["payload"] == "TRUTH"],
-                         ids=lambda v: v["description"][:40])
+@pytest.mark.parametrize(
+    "vector", [v for v in _payload_vectors() if v["payload"] == "TRUTH"], ids=lambda v: v["description"][:40]
+)
 def test_truth_golden_vector(vector):
     data = bytes.fromhex(vector["data_hex"])
     block = payloads.decode_truth(data)
@@ -204,5 +305,9 @@ def test_truth_golden_vector(vector):
         assert [struct.unpack("<I", struct.pack("<f", x))[0] for x in block.data[f]] == vector["raw"][f]
     n = vector["raw"]["n"]
     assert len(data) == 24 + 4 * len(payloads.TRUTH_FIELDS) * n
-    assert payloads.encode_truth(payloads.TruthBlock(v["t0_ns"], v["dt_ns"], v["sample_index0"],
-                                                     {f: v[f] for f in payloads.TRUTH_FIELDS})) == data
+    assert (
+        payloads.encode_truth(
+            payloads.TruthBlock(v["t0_ns"], v["dt_ns"], v["sample_index0"], {f: v[f] for f in payloads.TRUTH_FIELDS})
+        )
+        == data
+    )

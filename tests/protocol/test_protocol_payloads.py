@@ -1,4 +1,5 @@
 """Zenoh payloads (payloads.py): STATE v1 / TRUTH v1 round trips, bad input, keys, JSON."""
+
 from __future__ import annotations
 
 import struct
@@ -7,8 +8,8 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-
 from proto_strategies import SETTINGS
+
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.errors import DecodeError, EncodeRangeError, FrameLengthError, UnsupportedVersionError
 
@@ -16,9 +17,19 @@ f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 
 states = st.builds(
     pl.State,
-    flags=st.integers(0, 0xFFFF), seq=st.integers(0, 0xFFFFFFFF), t_ns=st.integers(-(1 << 63), (1 << 63) - 1),
-    sample_index=st.integers(0, (1 << 64) - 1), position_m=f32, velocity_m_s=f32, force_ext_n=f32,
-    force_mag_n=f32, inductance_h=f32, resistance_ohm=f32, temperature_c=f32, current_dc_a=f32, voltage_dc_v=f32,
+    flags=st.integers(0, 0xFFFF),
+    seq=st.integers(0, 0xFFFFFFFF),
+    t_ns=st.integers(-(1 << 63), (1 << 63) - 1),
+    sample_index=st.integers(0, (1 << 64) - 1),
+    position_m=f32,
+    velocity_m_s=f32,
+    force_ext_n=f32,
+    force_mag_n=f32,
+    inductance_h=f32,
+    resistance_ohm=f32,
+    temperature_c=f32,
+    current_dc_a=f32,
+    voltage_dc_v=f32,
 )
 
 
@@ -37,10 +48,21 @@ def test_state_round_trip(s):
 
 
 def test_state_golden_bytes():
-    s = pl.State(flags=pl.StateFlags.VALID | pl.StateFlags.PREDICTED, seq=7, t_ns=1_700_000_000_123_456_789,
-                 sample_index=0x0102030405, position_m=0.0025, velocity_m_s=0.0, force_ext_n=0.0392,
-                 force_mag_n=0.0, inductance_h=0.015, resistance_ohm=20.0, temperature_c=25.0, current_dc_a=0.1,
-                 voltage_dc_v=2.0)
+    s = pl.State(
+        flags=pl.StateFlags.VALID | pl.StateFlags.PREDICTED,
+        seq=7,
+        t_ns=1_700_000_000_123_456_789,
+        sample_index=0x0102030405,
+        position_m=0.0025,
+        velocity_m_s=0.0,
+        force_ext_n=0.0392,
+        force_mag_n=0.0,
+        inductance_h=0.015,
+        resistance_ohm=20.0,
+        temperature_c=25.0,
+        current_dc_a=0.1,
+        voltage_dc_v=2.0,
+    )
     data = pl.encode_state(s)
     # byte 0 version 01, byte 1 reserved 00, flags VALID | PREDICTED = 0x0101 -> 01 01, seq 7 -> 07 00 00 00
     assert data[:8] == bytes.fromhex("0100010107000000")
@@ -75,13 +97,19 @@ def test_state_bad_input():
     assert pl.decode_states([]).shape == (0,)
 
 
-@pytest.mark.parametrize("field, value", [("flags", 0x10000), ("flags", -1), ("t_ns", 1 << 63),
-                                          ("sample_index", -1), ("sample_index", 1 << 64)])
+@pytest.mark.parametrize(
+    "field, value",
+    [("flags", 0x10000), ("flags", -1), ("t_ns", 1 << 63), ("sample_index", -1), ("sample_index", 1 << 64)],
+)
 def test_state_encode_out_of_range(field, value):
     kwargs = dict(flags=0, seq=0, t_ns=0, sample_index=0) | {field: value}
     with pytest.raises(EncodeRangeError) as err:
-        pl.encode_state(pl.State(**kwargs, **{k: 0.0 for k in pl.State.__dataclass_fields__ if k not in
-                                             ("flags", "seq", "t_ns", "sample_index")}))
+        pl.encode_state(
+            pl.State(
+                **kwargs,
+                **{k: 0.0 for k in pl.State.__dataclass_fields__ if k not in ("flags", "seq", "t_ns", "sample_index")},
+            )
+        )
     assert err.value.field == field
 
 
@@ -92,8 +120,13 @@ def test_state_flags():
 
 
 @SETTINGS
-@given(n=st.integers(0, 50), t0=st.integers(-(1 << 62), 1 << 62), dt=st.integers(0, 0xFFFFFFFF),
-       idx0=st.integers(0, (1 << 40)), seed=st.integers(0, 2**32 - 1))
+@given(
+    n=st.integers(0, 50),
+    t0=st.integers(-(1 << 62), 1 << 62),
+    dt=st.integers(0, 0xFFFFFFFF),
+    idx0=st.integers(0, (1 << 40)),
+    seed=st.integers(0, 2**32 - 1),
+)
 def test_truth_round_trip(n, t0, dt, idx0, seed):
     rng = np.random.default_rng(seed)
     data = {f: rng.normal(size=n).astype(np.float32).astype(np.float64) for f in pl.TRUTH_FIELDS}
@@ -139,8 +172,12 @@ def test_keys():
 
 def test_json_helpers():
     obj = {"a": np.int64(3), "b": np.float32(0.5), "c": np.arange(3), "d": pl.State(1, 0, 0, 0, *([0.0] * 9))}
-    assert pl.decode_json(pl.encode_json(obj)) == {"a": 3, "b": 0.5, "c": [0, 1, 2],
-                                                   "d": pl.decode_json(pl.encode_json(obj["d"]))}
+    assert pl.decode_json(pl.encode_json(obj)) == {
+        "a": 3,
+        "b": 0.5,
+        "c": [0, 1, 2],
+        "d": pl.decode_json(pl.encode_json(obj["d"])),
+    }
     with pytest.raises(ValueError):
         pl.encode_json({"x": float("nan")})  # JSON has no NaN
     with pytest.raises(DecodeError):

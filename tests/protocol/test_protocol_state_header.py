@@ -7,17 +7,18 @@ to the Python one; the compiler then holds the structs to those asserts
 (DRIVE_WATCHDOG, NO_ESTIMATE, CAL_UNUSABLE) even where payloads.StateFlags does not have
 them yet; a header flag that StateFlags lacks is skipped, never allowed to collide.
 """
+
 from __future__ import annotations
 
 import re
 import struct
 
 from proto_strategies import PROTOCOL_DIR
+
 from solenoid_protocol import payloads
 
 HEADER = (PROTOCOL_DIR / "c" / "solenoid_state.h").read_text(encoding="utf-8")
-_C_TYPES = {"uint8_t": "u1", "uint16_t": "<u2", "uint32_t": "<u4", "uint64_t": "<u8", "int64_t": "<i8",
-            "float": "<f4"}
+_C_TYPES = {"uint8_t": "u1", "uint16_t": "<u2", "uint32_t": "<u4", "uint64_t": "<u8", "int64_t": "<i8", "float": "<f4"}
 _STRUCT_OF = {"u1": "B", "<u2": "H", "<u4": "I", "<u8": "Q", "<i8": "q", "<f4": "f"}
 
 
@@ -27,8 +28,7 @@ def _struct_members(name: str) -> list[tuple[str, str]]:
 
 
 def _asserted_offsets(name: str) -> dict[str, int]:
-    return {m.group(1): int(m.group(2)) for m in
-            re.finditer(rf"offsetof\(struct {name}, (\w+)\) == (\d+)", HEADER)}
+    return {m.group(1): int(m.group(2)) for m in re.finditer(rf"offsetof\(struct {name}, (\w+)\) == (\d+)", HEADER)}
 
 
 def _define(name: str) -> int:
@@ -61,15 +61,20 @@ def test_truth_header_struct_matches_payloads():
 
 
 def _header_flags() -> dict[str, int]:
-    return {m.group(1): 1 << int(m.group(2)) for m in
-            re.finditer(r"#define SOLENOID_STATE_FLAG_(\w+) \(1u << (\d+)\)", HEADER)}
+    return {
+        m.group(1): 1 << int(m.group(2))
+        for m in re.finditer(r"#define SOLENOID_STATE_FLAG_(\w+) \(1u << (\d+)\)", HEADER)
+    }
 
 
 def test_flag_bits_match_payloads():
     header = _header_flags()
     # The lead's bits for issue 10, defined here whatever this branch's StateFlags has.
-    assert {k: header[k] for k in ("DRIVE_WATCHDOG", "NO_ESTIMATE", "CAL_UNUSABLE")} == \
-        {"DRIVE_WATCHDOG": 1 << 9, "NO_ESTIMATE": 1 << 10, "CAL_UNUSABLE": 1 << 11}
+    assert {k: header[k] for k in ("DRIVE_WATCHDOG", "NO_ESTIMATE", "CAL_UNUSABLE")} == {
+        "DRIVE_WATCHDOG": 1 << 9,
+        "NO_ESTIMATE": 1 << 10,
+        "CAL_UNUSABLE": 1 << 11,
+    }
     for flag in payloads.StateFlags:
         assert header.get(flag.name) == flag.value, f"solenoid_state.h lacks or misnumbers {flag.name}"
     known = {f.name for f in payloads.StateFlags}

@@ -4,6 +4,7 @@ Table-driven: which endpoints count as loopback, what the JSON5 says, which call
 with what message; then that the protocol package builds the text without Zenoh, and that two
 sessions built by :func:`loopback_config` do talk to each other over 127.0.0.1 (and nothing else).
 """
+
 from __future__ import annotations
 
 import json
@@ -14,32 +15,37 @@ import threading
 
 import pytest
 
-from solenoid_protocol.zenoh_config import (check_endpoints, explicit_json5, is_loopback_endpoint, loopback_config,
-                                            loopback_json5)
+from solenoid_protocol.zenoh_config import (
+    check_endpoints,
+    explicit_json5,
+    is_loopback_endpoint,
+    loopback_config,
+    loopback_json5,
+)
 
 LOOPBACK = [
     "tcp/127.0.0.1:7447",
     "tcp/127.0.0.1:0",
     "udp/127.0.0.1:7447",
-    "tcp/127.3.4.5:7447",              # all of 127.0.0.0/8 is the loopback interface
+    "tcp/127.3.4.5:7447",  # all of 127.0.0.0/8 is the loopback interface
     "tcp/[::1]:7447",
     "tcp/localhost:7447",
     "tcp/LOCALHOST:7447",
-    "tls/127.0.0.1:7447?iface=lo",     # metadata after ? is not part of the address
+    "tls/127.0.0.1:7447?iface=lo",  # metadata after ? is not part of the address
     "tcp/127.0.0.1:7447#rx_buffer_size=65536",
     "unixsock-stream//tmp/zenoh.sock",
 ]
 NOT_LOOPBACK = [
-    "tcp/0.0.0.0:7447",                # every interface
+    "tcp/0.0.0.0:7447",  # every interface
     "tcp/[::]:7447",
     "tcp/192.168.1.10:7447",
-    "udp/224.0.0.224:7446",            # a multicast group
+    "udp/224.0.0.224:7446",  # a multicast group
     "tcp/[fe80::1]:7447",
-    "tcp/router.example:7447",         # a host name may resolve anywhere
-    "tcp/127.0.0.1",                   # no port: not an address Zenoh would take either
-    "tcp/[::1:7447",                   # unclosed bracket
-    "serial//dev/ttyUSB0",             # leaves the host on a wire
-    "127.0.0.1:7447",                  # no protocol
+    "tcp/router.example:7447",  # a host name may resolve anywhere
+    "tcp/127.0.0.1",  # no port: not an address Zenoh would take either
+    "tcp/[::1:7447",  # unclosed bracket
+    "serial//dev/ttyUSB0",  # leaves the host on a wire
+    "127.0.0.1:7447",  # no protocol
     "tcp/",
 ]
 
@@ -68,8 +74,11 @@ def test_the_json5_names_every_endpoint_and_turns_scouting_off():
 
 
 def test_a_non_loopback_endpoint_is_refused_by_name_unless_allowed():
-    with pytest.raises(ValueError, match=r"connect endpoint 'tcp/10\.0\.0\.7:7447' is not on the loopback.*"
-                                         r"allow_non_loopback=True"):
+    with pytest.raises(
+        ValueError,
+        match=r"connect endpoint 'tcp/10\.0\.0\.7:7447' is not on the loopback.*"
+        r"allow_non_loopback=True",
+    ):
         loopback_json5(connect=["tcp/127.0.0.1:7447", "tcp/10.0.0.7:7447"])
     with pytest.raises(ValueError, match=r"listen endpoint 'tcp/0\.0\.0\.0:7447'"):
         loopback_json5(listen=["tcp/0.0.0.0:7447"])
@@ -78,12 +87,15 @@ def test_a_non_loopback_endpoint_is_refused_by_name_unless_allowed():
     assert allowed["scouting"]["gossip"] == {"enabled": False}  # still no scouting of any kind
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"connect": "tcp/127.0.0.1:7447"}, "expected a sequence of endpoints, got the string"),
-    ({"listen": ["7447"]}, r"listen endpoint '7447': expected '<proto>/<address>'"),
-    ({"connect": [7447]}, r"connect endpoint 7447: expected '<proto>/<address>'"),
-    ({"mode": "server"}, "zenoh mode must be one of peer, client, router, got 'server'"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"connect": "tcp/127.0.0.1:7447"}, "expected a sequence of endpoints, got the string"),
+        ({"listen": ["7447"]}, r"listen endpoint '7447': expected '<proto>/<address>'"),
+        ({"connect": [7447]}, r"connect endpoint 7447: expected '<proto>/<address>'"),
+        ({"mode": "server"}, "zenoh mode must be one of peer, client, router, got 'server'"),
+    ],
+)
 def test_malformed_arguments_are_value_errors_even_when_anything_is_allowed(kwargs, message):
     with pytest.raises(ValueError, match=message):
         loopback_json5(allow_non_loopback=True, **kwargs)
@@ -91,17 +103,20 @@ def test_malformed_arguments_are_value_errors_even_when_anything_is_allowed(kwar
 
 def test_explicit_json5_leaves_gossip_to_zenoh_and_multicast_to_the_caller():
     # The service's [zenoh] loader and the client's default use this form: the operator's choices.
-    conf = json.loads(explicit_json5(mode="router", listen=["tcp/0.0.0.0:7447"], multicast_scouting=True,
-                                     allow_non_loopback=True))
+    conf = json.loads(
+        explicit_json5(mode="router", listen=["tcp/0.0.0.0:7447"], multicast_scouting=True, allow_non_loopback=True)
+    )
     assert conf["scouting"] == {"multicast": {"enabled": True}}
     assert conf["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"] and conf["mode"] == "router"
     assert check_endpoints(("tcp/127.0.0.1:1",), "connect") == ["tcp/127.0.0.1:1"]
 
 
 def test_the_protocol_package_builds_the_text_without_importing_zenoh():
-    code = ("import sys; from solenoid_protocol.zenoh_config import loopback_json5; "
-            "loopback_json5(listen=['tcp/127.0.0.1:7447']); import solenoid_protocol; "
-            "print('zenoh' in sys.modules)")
+    code = (
+        "import sys; from solenoid_protocol.zenoh_config import loopback_json5; "
+        "loopback_json5(listen=['tcp/127.0.0.1:7447']); import solenoid_protocol; "
+        "print('zenoh' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "False"
 

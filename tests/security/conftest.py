@@ -14,6 +14,7 @@ official zenohd image cannot run here. The simulator's ground truth comes over a
 plain loopback session of its own: it is the test's view of the coil, not part of the secured
 topology. Every process is stopped by the fixture that started it, by PID.
 """
+
 from __future__ import annotations
 
 import os
@@ -112,13 +113,13 @@ class Watch:
     """What one session receives: STATE, board health, liveliness, and (truth session) ground truth."""
 
     session: zenoh.Session
-    states: list = field(default_factory=list)     # (key, StateRecord)
-    health: list = field(default_factory=list)     # board health dicts
-    alive: list = field(default_factory=list)      # (key, kind)
-    truth: list = field(default_factory=list)      # TruthBlock
+    states: list = field(default_factory=list)  # (key, StateRecord)
+    health: list = field(default_factory=list)  # board health dicts
+    alive: list = field(default_factory=list)  # (key, kind)
+    truth: list = field(default_factory=list)  # TruthBlock
     cond: threading.Condition = field(default_factory=threading.Condition)
 
-    def subscribe(self) -> "Watch":
+    def subscribe(self) -> Watch:
         self._subs = [
             self.session.declare_subscriber("solenoid/*/state", self._on_state),
             self.session.declare_subscriber("solenoid/*/health", self._on_health),
@@ -126,7 +127,7 @@ class Watch:
         ]
         return self
 
-    def subscribe_truth(self) -> "Watch":
+    def subscribe_truth(self) -> Watch:
         self._subs = [self.session.declare_subscriber("solenoid-truth/*/truth", self._on_truth)]
         return self
 
@@ -156,8 +157,10 @@ class Watch:
 
     def __repr__(self) -> str:
         # pytest prints a failing test's arguments: the whole record lists would take minutes
-        return (f"Watch({len(self.states)} states, {len(self.health)} health, {len(self.alive)} alive, "
-                f"{len(self.truth)} truth blocks)")
+        return (
+            f"Watch({len(self.states)} states, {len(self.health)} health, {len(self.alive)} alive, "
+            f"{len(self.truth)} truth blocks)"
+        )
 
     def close(self) -> None:
         for s in getattr(self, "_subs", []):
@@ -195,8 +198,11 @@ class SecureRig:
         return f"SecureRig({self.topology}, port {self.port}, {len(self.watches)} watches)"
 
     def logs(self) -> str:
-        return "\n".join(f"--- {p.log_path.name}\n{p.output()[-3000:]}"
-                         for p in (self.router, self.sim, self.service) if p is not None)
+        return "\n".join(
+            f"--- {p.log_path.name}\n{p.output()[-3000:]}"
+            for p in (self.router, self.sim, self.service)
+            if p is not None
+        )
 
 
 @pytest.fixture(scope="session")
@@ -215,22 +221,58 @@ def secure_rig(request, tmp_path_factory, certs):
     try:
         router = None
         if topology == "router":
-            router = Proc([sys.executable, str(Path(__file__).with_name("zenoh_router.py")),
-                           str(secure_config("router", certs, port, tmp))], tmp / "router.log")
+            router = Proc(
+                [
+                    sys.executable,
+                    str(Path(__file__).with_name("zenoh_router.py")),
+                    str(secure_config("router", certs, port, tmp)),
+                ],
+                tmp / "router.log",
+            )
             procs.append(router)
             assert router.wait_for("ready", 30), router.output()
         service_zenoh = secure_config("service" if topology == "router" else "service-peer", certs, port, tmp)
-        sim = Proc([str(BIN / "solenoid-sim"), "-i", "udp_multicast", "-c", group, "--bus-option", "hop_limit=0",
-                    "--nodes", "1", "--scenario", "free", "--zenoh-listen", f"tcp/127.0.0.1:{truth_port}",
-                    "--log-level", "WARNING"], tmp / "sim.log")
+        sim = Proc(
+            [
+                str(BIN / "solenoid-sim"),
+                "-i",
+                "udp_multicast",
+                "-c",
+                group,
+                "--bus-option",
+                "hop_limit=0",
+                "--nodes",
+                "1",
+                "--scenario",
+                "free",
+                "--zenoh-listen",
+                f"tcp/127.0.0.1:{truth_port}",
+                "--log-level",
+                "WARNING",
+            ],
+            tmp / "sim.log",
+        )
         procs.append(sim)
         svc_toml = tmp / "service.toml"
-        svc_toml.write_text("\n".join([
-            '[service]', 'name = "secure"',
-            '[[can]]', 'interface = "udp_multicast"', f'channel = "{group}"', '[can.options]', 'hop_limit = 0',
-            '[zenoh]', f'config_file = "{service_zenoh}"',
-            # a drive set by a command stays until the next one: an effect of a command is then visible
-            '[keepalive]', 'mode = "always"', ""]))
+        svc_toml.write_text(
+            "\n".join(
+                [
+                    "[service]",
+                    'name = "secure"',
+                    "[[can]]",
+                    'interface = "udp_multicast"',
+                    f'channel = "{group}"',
+                    "[can.options]",
+                    "hop_limit = 0",
+                    "[zenoh]",
+                    f'config_file = "{service_zenoh}"',
+                    # a drive set by a command stays until the next one: an effect of a command is then visible
+                    "[keepalive]",
+                    'mode = "always"',
+                    "",
+                ]
+            )
+        )
         service = Proc([str(BIN / "solenoid-service"), "--config", str(svc_toml)], tmp / "service.log")
         procs.append(service)
         # In the peer layout the service is what clients connect to: it listens once it logs
@@ -239,7 +281,7 @@ def secure_rig(request, tmp_path_factory, certs):
         rig = SecureRig(tmp, certs, port, truth_port, topology, router, sim, service)
         yield rig
     finally:
-        for w in (rig.watches if rig else []):
+        for w in rig.watches if rig else []:
             w.close()
         for p in reversed(procs):
             p.stop()

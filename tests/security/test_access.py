@@ -8,6 +8,7 @@ certificate (a valid certificate of an identity the policy does not name), the i
 claiming CN "service" from another CA. A command's effect is judged from the simulator's ground
 truth and the service's per-board command counter, never from the reply alone.
 """
+
 from __future__ import annotations
 
 import json
@@ -71,8 +72,9 @@ def test_anonymous_clients_cannot_connect(rig):
     anonymous = {
         "plain tcp": plain_config(f"tcp/127.0.0.1:{rig.port}"),
         # server-authenticated TLS only: the router demands a client certificate (CertificateRequired)
-        "tls without a certificate": plain_config(f"tls/127.0.0.1:{rig.port}",
-                                                  {"root_ca_certificate": str(rig.certs / "ca.pem")}),
+        "tls without a certificate": plain_config(
+            f"tls/127.0.0.1:{rig.port}", {"root_ca_certificate": str(rig.certs / "ca.pem")}
+        ),
     }
     for what, cfg in anonymous.items():
         with pytest.raises(zenoh.ZError):
@@ -128,8 +130,10 @@ def test_viewer_commands_have_no_effect(rig):
     assert commands_rejected(w)[-1] == rejected_before, "the service received a viewer's command"
     # the figure deploy/README.md quotes: a denied query ends at once, it does not wait out its timeout
     assert max(durations) < 2.5, durations
-    print(f"denied cmd query: get() ended after {1e3 * np.median(durations):.1f} ms median "
-          f"({1e3 * max(durations):.1f} ms max) of a 5 s timeout, with no reply")
+    print(
+        f"denied cmd query: get() ended after {1e3 * np.median(durations):.1f} ms median "
+        f"({1e3 * max(durations):.1f} ms max) of a 5 s timeout, with no reply"
+    )
 
 
 def test_controller_commands_work(rig):
@@ -143,14 +147,16 @@ def test_controller_commands_work(rig):
     replies, _ = query(w.session, pl.cmd_key(BOARD, "current"), {"current_a": 5.0})
     assert len(replies) == 1 and replies[0].err is not None
     assert "outside" in json.loads(replies[0].err.payload.to_bytes())["error"]
-    assert truth.wait(lambda t: (m := mean_truth_current(t, t0_ns + 300_000_000)) is not None
-                      and abs(m - 0.1) < 0.01, 30), (mean_truth_current(truth, t0_ns), rig.logs())
+    assert truth.wait(
+        lambda t: (m := mean_truth_current(t, t0_ns + 300_000_000)) is not None and abs(m - 0.1) < 0.01, 30
+    ), (mean_truth_current(truth, t0_ns), rig.logs())
     # the same counter that shows a viewer's commands never arrived moves for the controller's
     assert w.wait(lambda w: commands_rejected(w)[-1] == rejected_before + 1, 10), commands_rejected(w)
     w.session.put(pl.cmd_key(BOARD, "off"), "{}")  # a put is fire-and-forget, and allowed too
     t1_ns = time.time_ns()
-    assert truth.wait(lambda t: (m := mean_truth_current(t, t1_ns + 300_000_000)) is not None
-                      and abs(m) < 0.01, 30), mean_truth_current(truth, t1_ns)
+    assert truth.wait(lambda t: (m := mean_truth_current(t, t1_ns + 300_000_000)) is not None and abs(m) < 0.01, 30), (
+        mean_truth_current(truth, t1_ns)
+    )
 
 
 @pytest.mark.parametrize("identity", ["rogue", "viewer"])
@@ -165,10 +171,21 @@ def test_fake_state_and_liveliness_do_not_reach_subscribers(rig, identity):
         # board "online" after the service withdrew its own; Zenoh shows subscribers one token
         # per key, so only the sn999 one can be checked while the service's is up)
         tokens = [fake.liveliness().declare_token(pl.alive_key(b)) for b in (fake_board, BOARD)]
-        record = pl.State(flags=int(pl.StateFlags.VALID), seq=4242, t_ns=time.time_ns(), sample_index=MARK,
-                                position_m=0.00123, velocity_m_s=0.0, force_ext_n=0.0, force_mag_n=0.0,
-                                inductance_h=0.1, resistance_ohm=20.0, temperature_c=25.0, current_dc_a=0.0,
-                                voltage_dc_v=0.0)
+        record = pl.State(
+            flags=int(pl.StateFlags.VALID),
+            seq=4242,
+            t_ns=time.time_ns(),
+            sample_index=MARK,
+            position_m=0.00123,
+            velocity_m_s=0.0,
+            force_ext_n=0.0,
+            force_mag_n=0.0,
+            inductance_h=0.1,
+            resistance_ohm=20.0,
+            temperature_c=25.0,
+            current_dc_a=0.0,
+            voltage_dc_v=0.0,
+        )
         for key in (pl.state_key(BOARD), pl.state_key(fake_board)):
             for _ in range(100):
                 fake.put(key, pl.encode_state(record))
@@ -181,8 +198,9 @@ def test_fake_state_and_liveliness_do_not_reach_subscribers(rig, identity):
         deadline = time.monotonic() + 30
         answers = []
         while time.monotonic() < deadline:
-            answers.append([str(r.ok.key_expr) for r in sub.session.liveliness().get("solenoid/*/alive", timeout=5.0)
-                            if r.ok])
+            answers.append(
+                [str(r.ok.key_expr) for r in sub.session.liveliness().get("solenoid/*/alive", timeout=5.0) if r.ok]
+            )
             if ALIVE in answers[-1]:
                 break
             time.sleep(0.2)  # the next question; the token's return has no event to wait on here

@@ -4,6 +4,7 @@ Judged with the cryptography package's own verification, not by re-reading what 
 each certificate must chain to the CA that is supposed to have signed it, carry its identity as
 CN, and the router's must be valid for the names clients connect to.
 """
+
 from __future__ import annotations
 
 import stat
@@ -36,8 +37,12 @@ def signed_by(cert: x509.Certificate, ca: x509.Certificate) -> bool:
 @pytest.fixture(scope="module")
 def out(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("certs")
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "make_certs.py"), str(out), "--days", "3"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "make_certs.py"), str(out), "--days", "3"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr
     return out
 
@@ -59,7 +64,7 @@ def test_identities_chain_to_the_ca(out, ident):
     assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == ident
     eku = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
     assert ExtendedKeyUsageOID.CLIENT_AUTH in eku
-    key = (out / f"{ident}.key")
+    key = out / f"{ident}.key"
     assert stat.S_IMODE(key.stat().st_mode) == 0o600
     priv = load_pem_private_key(key.read_bytes(), None)
     assert isinstance(priv, ec.EllipticCurvePrivateKey)
@@ -90,6 +95,10 @@ def test_validity_is_as_asked(out):
 
 
 def test_bad_days_is_an_error(tmp_path):
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "make_certs.py"), str(tmp_path), "--days", "0"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "tools" / "make_certs.py"), str(tmp_path), "--days", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2 and "days" in proc.stderr

@@ -4,6 +4,7 @@ The check reads a real ``zenoh.Config`` (built as the service builds it, or from
 secure files), so Zenoh's own defaults are what is judged: a peer without ``listen`` listens on
 every interface, and multicast scouting is on unless turned off.
 """
+
 from __future__ import annotations
 
 import json
@@ -25,12 +26,22 @@ def json5_config(obj: dict) -> zenoh.Config:
     return zenoh.Config.from_json5(json.dumps(obj))
 
 
-@pytest.mark.parametrize("endpoint, loopback", [
-    ("tcp/127.0.0.1:7447", True), ("tcp/127.3.4.5:7447", True), ("tls/localhost:7447", True),
-    ("tcp/[::1]:7447", True), ("udp/127.0.0.1:7447#rel=0", True), ("unixsock-stream/tmp/z.sock", True),
-    ("tcp/0.0.0.0:7447", False), ("tcp/[::]:0", False), ("tcp/192.168.1.20:7447", False),
-    ("tls/router.example.org:7447", False), ("quic/[fe80::1%eth0]:7447", False),
-])
+@pytest.mark.parametrize(
+    "endpoint, loopback",
+    [
+        ("tcp/127.0.0.1:7447", True),
+        ("tcp/127.3.4.5:7447", True),
+        ("tls/localhost:7447", True),
+        ("tcp/[::1]:7447", True),
+        ("udp/127.0.0.1:7447#rel=0", True),
+        ("unixsock-stream/tmp/z.sock", True),
+        ("tcp/0.0.0.0:7447", False),
+        ("tcp/[::]:0", False),
+        ("tcp/192.168.1.20:7447", False),
+        ("tls/router.example.org:7447", False),
+        ("quic/[fe80::1%eth0]:7447", False),
+    ],
+)
 def test_loopback_endpoints(endpoint, loopback):
     assert is_loopback_endpoint(endpoint) is loopback
 
@@ -57,8 +68,11 @@ def test_multicast_scouting_alone_is_exposed():
     assert exposure(ZenohConfig(mode="client", listen=(), multicast_scouting=True).to_zenoh(env={})) == []
 
 
-TLS_LISTEN = {"mode": "peer", "listen": {"endpoints": ["tls/0.0.0.0:7447"]},
-              "scouting": {"multicast": {"enabled": False}}}
+TLS_LISTEN = {
+    "mode": "peer",
+    "listen": {"endpoints": ["tls/0.0.0.0:7447"]},
+    "scouting": {"multicast": {"enabled": False}},
+}
 
 
 def test_tls_without_client_certificates_is_exposed():
@@ -75,8 +89,11 @@ def test_mutual_tls_or_usrpwd_is_authenticated(tmp_path):
     assert [r for r in exposure(json5_config(both)) if "tcp/0.0.0.0:7448" in r and "tls/" not in r]
     dictionary = tmp_path / "users.txt"
     dictionary.write_text("controller:secret\n")
-    usrpwd = {"mode": "peer", "listen": {"endpoints": ["tcp/0.0.0.0:7447"]},
-              "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary)}}}}
+    usrpwd = {
+        "mode": "peer",
+        "listen": {"endpoints": ["tcp/0.0.0.0:7447"]},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(dictionary)}}},
+    }
     assert exposure(json5_config(usrpwd)) == []
 
 
@@ -105,8 +122,11 @@ def _run_service_until(tmp_path: Path, zenoh_lines: list[str], text: str, timeou
     cfg.write_text("\n".join(["[service]", 'name = "exposure"', "[zenoh]", *zenoh_lines, ""]))
     log_path = tmp_path / "service.log"
     with open(log_path, "w") as fh:
-        p = subprocess.Popen([str(Path(sys.executable).parent / "solenoid-service"), "--config", str(cfg)],
-                             stdout=fh, stderr=subprocess.STDOUT)
+        p = subprocess.Popen(
+            [str(Path(sys.executable).parent / "solenoid-service"), "--config", str(cfg)],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+        )
         try:
             deadline = time.monotonic() + timeout_s
             while text not in log_path.read_text() and p.poll() is None and time.monotonic() < deadline:
@@ -133,8 +153,9 @@ def test_service_on_loopback_does_not_warn(tmp_path):
 
 
 def test_the_secure_service_example_uses_the_secure_client_config():
-    from solenoid_service.config import parse_config
     import tomllib
+
+    from solenoid_service.config import parse_config
 
     text = (REPO / "deploy" / "etc" / "solenoid" / "service-secure.toml").read_text()
     installed = "/etc/solenoid/zenoh/service-secure.json5"

@@ -5,6 +5,7 @@ routing and the same access-control and TLS code of the Zenoh release the bindin
 configured by the same file (deploy/zenoh/router-secure.json5). It prints "ready" once it
 listens and exits 0 on SIGTERM or SIGINT.
 """
+
 from __future__ import annotations
 
 import signal

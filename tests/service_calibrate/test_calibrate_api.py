@@ -9,6 +9,7 @@ that has the public API and nothing else (any other attribute raises), so a priv
 fails the test, and a refusal by the service reaches the user as a :class:`CalibrateError`
 carrying the service's reason.
 """
+
 from __future__ import annotations
 
 import ast
@@ -26,8 +27,18 @@ from solenoid_service.tools.calibrate.procedure import CalibrateError, Calibrato
 TOOL_DIR = Path(calibrate_pkg.__file__).parent
 
 #: Attributes of the service (and of its board sessions) the tool must never touch.
-FORBIDDEN_ATTRS = {"_lock", "sessions", "proc", "channel_stats", "send_commands", "controller_ns", "_command",
-                   "_find", "_info", "_commands"}
+FORBIDDEN_ATTRS = {
+    "_lock",
+    "sessions",
+    "proc",
+    "channel_stats",
+    "send_commands",
+    "controller_ns",
+    "_command",
+    "_find",
+    "_info",
+    "_commands",
+}
 #: Names that mean the tool composes or sends commands itself instead of asking the service.
 FORBIDDEN_NAMES = {"build_commands", "CommandContext", "BoardSession", "FrameProcessor"}
 #: runtime/ modules the tool may import: the service (its public class and snapshot type) only.
@@ -42,8 +53,11 @@ def violations(source: str, filename: str = "<src>") -> list[str]:
         if isinstance(node, ast.Attribute):
             if node.attr in FORBIDDEN_ATTRS:
                 out.append(f"{where}: .{node.attr}")
-            elif (node.attr.startswith("_") and not node.attr.startswith("__")
-                  and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"))):
+            elif (
+                node.attr.startswith("_")
+                and not node.attr.startswith("__")
+                and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"))
+            ):
                 out.append(f"{where}: private attribute .{node.attr} of another object")
         elif isinstance(node, ast.Name) and node.id in FORBIDDEN_NAMES:
             out.append(f"{where}: {node.id}")
@@ -51,20 +65,23 @@ def violations(source: str, filename: str = "<src>") -> list[str]:
             mod = node.module or ""
             parts = mod.split(".")
             if "runtime" in parts:
-                rest = parts[parts.index("runtime") + 1:]
+                rest = parts[parts.index("runtime") + 1 :]
                 names = rest or [a.name for a in node.names]
                 bad = [n for n in names if n not in ALLOWED_RUNTIME]
                 if bad:
                     out.append(f"{where}: imports runtime.{'/'.join(bad)}")
             out += [f"{where}: imports {a.name}" for a in node.names if a.name in FORBIDDEN_NAMES]
         elif isinstance(node, ast.Import):
-            out += [f"{where}: imports {a.name}" for a in node.names
-                    if ".runtime." in f".{a.name}." and not a.name.endswith(".runtime.service")]
+            out += [
+                f"{where}: imports {a.name}"
+                for a in node.names
+                if ".runtime." in f".{a.name}." and not a.name.endswith(".runtime.service")
+            ]
     return out
 
 
 # What the tool did before issue 11 (abridged from calibrate.py): four kinds of reaching in.
-OLD = '''
+OLD = """
 from ...runtime.commands import CommandContext, build_commands
 
 def find_board(self):
@@ -78,19 +95,31 @@ def command(self, verb, payload):
         msgs = build_commands(verb, payload, self.cfg.limits, ctx)
         sess.controller_ns = 0
         sess.send_commands(msgs)
-'''
+"""
 
 
 def test_the_scan_catches_the_old_ways_in():
     found = violations(OLD)
     text = "\n".join(found)
-    for what in ("._lock", ".sessions", ".controller_ns", ".send_commands", "imports runtime.commands",
-                 "build_commands", "CommandContext"):
+    for what in (
+        "._lock",
+        ".sessions",
+        ".controller_ns",
+        ".send_commands",
+        "imports runtime.commands",
+        "build_commands",
+        "CommandContext",
+    ):
         assert what in text, (what, found)
     assert sum("._lock" in v for v in found) == 2  # both ``with ..._lock`` of the sample
     # The public API passes: nothing to report.
-    assert violations("svc.command(name, 'current', {'current_a': 0.1})\nv = svc.board(name)\n"
-                      "self._cond.wait(0.1)\nfrom ...runtime.service import Service\n") == []
+    assert (
+        violations(
+            "svc.command(name, 'current', {'current_a': 0.1})\nv = svc.board(name)\n"
+            "self._cond.wait(0.1)\nfrom ...runtime.service import Service\n"
+        )
+        == []
+    )
 
 
 def test_the_tool_uses_only_the_services_public_api():
@@ -101,19 +130,61 @@ def test_the_tool_uses_only_the_services_public_api():
 
 
 # ----------------------------------------------------------------------------- behaviour
-IDENTITY = InfoIdentity(n_pages=3, info_protocol_version=1, fw_major=1, fw_minor=0, fw_patch=0, adc_bits=12,
-                        samples_per_frame=20, serial_number=100001, adc_rate_sps=200000,
-                        info_stream_rate_sps=20000, info_exc_amplitude_v=3.0, info_exc_frequency_hz=1000.0)
-SCALING = InfoScaling(voltage_scale_v_per_lsb=0.01, voltage_offset_lsb=2048.0, current_scale_a_per_lsb=1e-4,
-                      current_offset_lsb=2048.0, voltage_limit_v=12.0, current_limit_a=0.5, dac_period_s=2e-5)
-CALIB = InfoCalibration(cal_model=1, cal_a_m_per_h2=33.5, cal_b_m_per_h=-1.56, cal_c_m=0.0178, alpha=4.55,
-                        spring_k_n_per_m=50.0, mass_kg=4.8e-3, x0_m=3e-3, r_nominal_ohm=20.0, r_reference_c=20.0,
-                        stroke_min_m=0.0, stroke_max_m=5e-3, l_min_h=10.6e-3, l_max_h=20e-3, cal_frequency_hz=1000.0)
+IDENTITY = InfoIdentity(
+    n_pages=3,
+    info_protocol_version=1,
+    fw_major=1,
+    fw_minor=0,
+    fw_patch=0,
+    adc_bits=12,
+    samples_per_frame=20,
+    serial_number=100001,
+    adc_rate_sps=200000,
+    info_stream_rate_sps=20000,
+    info_exc_amplitude_v=3.0,
+    info_exc_frequency_hz=1000.0,
+)
+SCALING = InfoScaling(
+    voltage_scale_v_per_lsb=0.01,
+    voltage_offset_lsb=2048.0,
+    current_scale_a_per_lsb=1e-4,
+    current_offset_lsb=2048.0,
+    voltage_limit_v=12.0,
+    current_limit_a=0.5,
+    dac_period_s=2e-5,
+)
+CALIB = InfoCalibration(
+    cal_model=1,
+    cal_a_m_per_h2=33.5,
+    cal_b_m_per_h=-1.56,
+    cal_c_m=0.0178,
+    alpha=4.55,
+    spring_k_n_per_m=50.0,
+    mass_kg=4.8e-3,
+    x0_m=3e-3,
+    r_nominal_ohm=20.0,
+    r_reference_c=20.0,
+    stroke_min_m=0.0,
+    stroke_max_m=5e-3,
+    l_min_h=10.6e-3,
+    l_max_h=20e-3,
+    cal_frequency_hz=1000.0,
+)
 
 
 def view(name: str, node: int, ready: bool = True) -> BoardView:
-    return BoardView(name=name, channel=0, node=node, online=ready, ready=ready, info_pending=not ready,
-                     status=None, status_ns=0, stream_rate_sps=20000.0, excitation_frequency_hz=1000.0)
+    return BoardView(
+        name=name,
+        channel=0,
+        node=node,
+        online=ready,
+        ready=ready,
+        info_pending=not ready,
+        status=None,
+        status_ns=0,
+        stream_rate_sps=20000.0,
+        excitation_frequency_hz=1000.0,
+    )
 
 
 class PublicServiceOnly:
@@ -152,16 +223,30 @@ class PublicServiceOnly:
     def command(self, board, verb, payload=None):
         self.state["commands"].append((board, verb, payload))
         if self.state["refuse"]:
-            raise CommandRejected(f"command {verb} for {board} refused: {self.state['refuse']}",
-                                  reason=self.state["refuse"])
+            raise CommandRejected(
+                f"command {verb} for {board} refused: {self.state['refuse']}", reason=self.state["refuse"]
+            )
         return {"ok": True, "board": board, "command": verb}
 
 
 def calibrator(svc, board: str | None = None, timeout_s: float = 0.3) -> Calibrator:
     cfg = parse_config({"can": [{"interface": "virtual", "channel": "unused"}]})
-    opts = Options(board=board, reference_key=None, reference_connect="none", mode="current", maximum=None,
-                   steps=2, settle_s=0.1, average_s=0.1, ramp_s=0.0, out=None, plot=None, table=False,
-                   online_timeout_s=timeout_s, coil_temperature_c=None)
+    opts = Options(
+        board=board,
+        reference_key=None,
+        reference_connect="none",
+        mode="current",
+        maximum=None,
+        steps=2,
+        settle_s=0.1,
+        average_s=0.1,
+        ramp_s=0.0,
+        out=None,
+        plot=None,
+        table=False,
+        online_timeout_s=timeout_s,
+        coil_temperature_c=None,
+    )
 
     class Quiet:
         def __getattr__(self, _name):
@@ -200,8 +285,11 @@ def test_several_boards_and_no_board():
     with pytest.raises(UsageError, match=r"several boards online \(sn100001, sn100002\)"):
         cal.find_board()
     cal = calibrator(PublicServiceOnly([view("sn100009", 9, ready=False)]), board="sn100001")
-    with pytest.raises(CalibrateError, match=r"no board sn100001 online within .*boards seen: sn100009.*"
-                                             r"CAN: can0: no such device"):
+    with pytest.raises(
+        CalibrateError,
+        match=r"no board sn100001 online within .*boards seen: sn100009.*"
+        r"CAN: can0: no such device",
+    ):
         cal.find_board()
 
 

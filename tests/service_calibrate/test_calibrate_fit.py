@@ -6,29 +6,55 @@ inductance ``L = Lu / (1 + kappa I**2)``, kappa = 0.75 1/A**2 (cubic magnetisati
 I_s = 2 A: kappa = 3 / I_s**2). Rest positions follow the static balance
 ``k (x0 - x) = (alpha/2) |dL/dx| I**2`` with k = 50 N/m, alpha = 4.55, x0 = 3 mm.
 """
+
 import math
 
 import numpy as np
 import pytest
 
-from solenoid_service.tools.calibrate import (BoardConstants, CalPoint, detect_end_stop, equilibrium_curve, fit_points,
-                                        predicted_pull_in, residual_grows_with_current, sweep_plan)
-from solenoid_service.estimate.models import Calibration, QuadraticCalibration
-from solenoid_service.estimate.fit import fit_quadratic_saturating, fit_saturation, saturation_table
 from solenoid_service.errors import CalibrationError
+from solenoid_service.estimate.fit import fit_quadratic_saturating, fit_saturation, saturation_table
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration
+from solenoid_service.tools.calibrate import (
+    BoardConstants,
+    CalPoint,
+    detect_end_stop,
+    equilibrium_curve,
+    fit_points,
+    predicted_pull_in,
+    residual_grows_with_current,
+    sweep_plan,
+)
 
 A, B, C = 33.5, -1.56, 0.0178
 K, ALPHA, X0 = 50.0, 4.55, 3.0e-3
 KAPPA = 0.75
 PAPER = QuadraticCalibration(A, B, C, 10.633064e-3, 20.0e-3)
-CONSTANTS = BoardConstants(spring_k_n_per_m=K, mass_kg=4.8e-3, x0_m=X0, alpha=ALPHA, r_nominal_ohm=20.0,
-                           r_reference_c=20.0, stroke_min_m=0.0, stroke_max_m=5e-3)
+CONSTANTS = BoardConstants(
+    spring_k_n_per_m=K,
+    mass_kg=4.8e-3,
+    x0_m=X0,
+    alpha=ALPHA,
+    r_nominal_ohm=20.0,
+    r_reference_c=20.0,
+    stroke_min_m=0.0,
+    stroke_max_m=5e-3,
+)
 
 
 def paper_calibration() -> Calibration:
-    return Calibration(position=PAPER, alpha=ALPHA, spring_k_n_per_m=K, mass_kg=4.8e-3, x0_m=X0,
-                       r_nominal_ohm=20.0, r_reference_c=20.0, stroke_min_m=0.0, stroke_max_m=5e-3,
-                       cal_frequency_hz=1000.0)
+    return Calibration(
+        position=PAPER,
+        alpha=ALPHA,
+        spring_k_n_per_m=K,
+        mass_kg=4.8e-3,
+        x0_m=X0,
+        r_nominal_ohm=20.0,
+        r_reference_c=20.0,
+        stroke_min_m=0.0,
+        stroke_max_m=5e-3,
+        cal_frequency_hz=1000.0,
+    )
 
 
 def rest_current_a(x):
@@ -43,12 +69,43 @@ def synthetic_points(x_m, kappa=KAPPA, noise_l_h=0.0, seed=0, stop_currents_a=()
     i = rest_current_a(x_m)
     lu = PAPER.inductance_h_at(x_m)
     lh = lu / (1 + kappa * i * i) + rng.normal(0, noise_l_h, x_m.size)
-    pts = [CalPoint(k, "up", float(i[k]), float(lh[k]), 10e-6, float(i[k]), float(20 * i[k]), float(x_m[k]),
-                    0.2e-6, 500, 5000, 0, 1) for k in range(x_m.size)]
+    pts = [
+        CalPoint(
+            k,
+            "up",
+            float(i[k]),
+            float(lh[k]),
+            10e-6,
+            float(i[k]),
+            float(20 * i[k]),
+            float(x_m[k]),
+            0.2e-6,
+            500,
+            5000,
+            0,
+            1,
+        )
+        for k in range(x_m.size)
+    ]
     l_stop = PAPER.inductance_h_at(0.0)
-    for j, ic in enumerate(stop_currents_a):
-        pts.append(CalPoint(len(pts), "up", ic, float(l_stop / (1 + kappa * ic * ic)), 10e-6, ic, 20 * ic, 0.0,
-                            0.2e-6, 500, 5000, 0, 1))
+    for ic in stop_currents_a:
+        pts.append(
+            CalPoint(
+                len(pts),
+                "up",
+                ic,
+                float(l_stop / (1 + kappa * ic * ic)),
+                10e-6,
+                ic,
+                20 * ic,
+                0.0,
+                0.2e-6,
+                500,
+                5000,
+                0,
+                1,
+            )
+        )
     return pts
 
 
@@ -117,8 +174,7 @@ def test_residual_growth_criterion():
     # F = ((SSR_q - SSR_t)/1) / (SSR_t/(n - 4)) = (1 - 0.49**2) / (0.49**2/(n - 4)): 12 points give
     # F = 25.3 > F(0.99; 1, 8) = 11.3; 7 points give F = 9.5 < F(0.99; 1, 3) = 34.1.
     assert residual_grows_with_current(i, bow, 1e-6, table_residual_m=0.49 * bow, table_extra_params=1)
-    assert not residual_grows_with_current(i[:7], bow[:7], 1e-6, table_residual_m=0.49 * bow[:7],
-                                           table_extra_params=1)
+    assert not residual_grows_with_current(i[:7], bow[:7], 1e-6, table_residual_m=0.49 * bow[:7], table_extra_params=1)
 
 
 def test_fit_saturation_recovers_kappa_at_the_stop():
@@ -140,7 +196,7 @@ def test_saturation_table_inverts_the_model():
     assert (quad.a_m_per_h2, quad.b_m_per_h, quad.c_m) == pytest.approx((A, B, C), rel=1e-6)
     t = saturation_table(quad, KAPPA, 1.05 * i.max())
     # Off the sweep path too: at x = 2.5 mm with 0.12 A (a load would hold it there).
-    l_off = PAPER.inductance_h_at(2.5e-3) / (1 + KAPPA * 0.12 ** 2)
+    l_off = PAPER.inductance_h_at(2.5e-3) / (1 + KAPPA * 0.12**2)
     assert float(t.position_m(l_off, 0.12)) == pytest.approx(2.5e-3, abs=0.5e-6)  # bilinear error < 0.5 um
     assert np.isnan(t.position_m(l_off, 0.2))  # beyond the calibrated current
 
@@ -170,7 +226,7 @@ def test_fit_points_recovers_the_synthetic_plant():
 
     forced = fit_points(pts, CONSTANTS, info=None, f_carrier_hz=1000.0, force_table=True, min_current_span_a=5e-3)
     assert forced.model_kind == "table"
-    assert forced.alpha.alpha == pytest.approx(ALPHA * (1 + KAPPA * 0.1 ** 2), rel=0.01)
+    assert forced.alpha.alpha == pytest.approx(ALPHA * (1 + KAPPA * 0.1**2), rel=0.01)
     assert forced.alpha.residual_rms_n < 0.2e-3
     assert forced.alpha.x0_m == pytest.approx(X0, abs=5e-6)
 
@@ -189,15 +245,17 @@ def test_fit_points_picks_the_table_when_the_quadratic_residual_grows():
 
 def test_fit_points_refuses_a_sweep_that_did_not_move_the_mover():
     x = np.full(7, 3.0e-3)
-    pts = [CalPoint(k, "up", 0.001 * k, 13.3e-3, 10e-6, 0.001 * k, 0.02 * k, float(x[k]), 0.1e-6, 100, 100, 0, 1)
-           for k in range(7)]
+    pts = [
+        CalPoint(k, "up", 0.001 * k, 13.3e-3, 10e-6, 0.001 * k, 0.02 * k, float(x[k]), 0.1e-6, 100, 100, 0, 1)
+        for k in range(7)
+    ]
     with pytest.raises(CalibrationError, match="hardly moved"):
         fit_points(pts, CONSTANTS, info=None, f_carrier_hz=1000.0)
 
 
 def test_first_drive_starts_eq18_above_its_current_threshold():
-    from solenoid_service.tools.calibrate import first_drive
     from solenoid_service.config import parse_config
+    from solenoid_service.tools.calibrate import first_drive
 
     imp = parse_config({"estimation": {"inductance_method": "impedance"}})
     eq18 = parse_config({"estimation": {"inductance_method": "eq18", "min_idc_a": 0.015}})
@@ -223,8 +281,9 @@ def test_positioner_fit_finds_the_clock_lag_and_the_surface():
         t_est = t_ref[10:-10:2]  # estimates at 1 kS/s, within the reference's span
         x_true = np.interp(t_est - 1.7e6, t_ref, x_ref)  # an estimate stamped t describes t - 1.7 ms
         lh = l_of(x_true, i_a) + rng.normal(0, 2e-6, t_est.size)
-        levels.append(PositionerLevel(i_a, t_est.astype(np.int64), lh, np.full(t_est.size, i_a),
-                                      t_ref.astype(np.int64), x_ref))
+        levels.append(
+            PositionerLevel(i_a, t_est.astype(np.int64), lh, np.full(t_est.size, i_a), t_ref.astype(np.int64), x_ref)
+        )
     const = BoardConstants(50.0, 4.8e-3, 3e-3, 4.55, 20.0, 20.0, 0.0, 5e-3)
     rep = fit_positioner(levels, const, f_carrier_hz=1000.0)
     assert rep.lag_s == pytest.approx(-1.7e-3, abs=0.05e-3)

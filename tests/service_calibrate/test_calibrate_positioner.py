@@ -9,14 +9,16 @@ the truth over whole stage periods (so the clock offset between the two, which s
 with the stage's direction, averages out in each position bin), against the INFO quadratic on
 the same estimates.
 """
+
 import time
 
 import numpy as np
 import pytest
 
-from solenoid_service.estimate.models import Calibration, SurfaceCalibration
 from solenoid_service.estimate.calfile import load_calibration
+from solenoid_service.estimate.models import Calibration, SurfaceCalibration
 from solenoid_service.runtime.commands import CommandContext, build_commands
+
 from .test_calibrate_sim import BOARD, Rig, VerifyService
 
 pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
@@ -35,9 +37,23 @@ def stage(tmp_path_factory):
 def positioner_run(stage):
     cfg = stage.service_config("pos1")
     out = stage.tmp / "surface.toml"
-    rc, stdout, stderr = stage.calibrate("--config", str(cfg), "--positioner", "--steps", "2", "--max-current-a",
-                                         "0.2", "--dwell-s", "2.0", "--settle-s", "0.3", "--ramp-s", "0.15",
-                                         "--out", str(out))
+    rc, stdout, stderr = stage.calibrate(
+        "--config",
+        str(cfg),
+        "--positioner",
+        "--steps",
+        "2",
+        "--max-current-a",
+        "0.2",
+        "--dwell-s",
+        "2.0",
+        "--settle-s",
+        "0.3",
+        "--ramp-s",
+        "0.15",
+        "--out",
+        str(out),
+    )
     return {"rc": rc, "stdout": stdout, "stderr": stderr, "out": out}
 
 
@@ -76,7 +92,14 @@ def binned_errors(stage, cal_path, current_a: float, periods: int = 2):
     return out
 
 
-@pytest.mark.xfail(strict=False, reason="known open problem: the positioner surface varies 1-30 um RMS between runs (1.3 um reported in session 2) and the tool sometimes refuses its own fit as not inverse; the previous landing (a0a195f) fails the same way with the current venv on this machine, so it predates session 3")
+@pytest.mark.xfail(
+    strict=False,
+    reason=(
+        "known open problem: the positioner surface varies 1-30 um RMS between runs (1.3 um reported in "
+        "session 2) and the tool sometimes refuses its own fit as not inverse; the previous landing (a0a195f) "
+        "fails the same way with the current venv on this machine, so it predates session 3"
+    ),
+)
 def test_positioner_writes_a_surface_over_the_stroke(positioner_run):
     assert positioner_run["rc"] == 0, positioner_run["stderr"] + positioner_run["stdout"]
     cal = load_calibration(positioner_run["out"])
@@ -88,7 +111,14 @@ def test_positioner_writes_a_surface_over_the_stroke(positioner_run):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.xfail(strict=False, reason="known open problem: the positioner surface varies 1-30 um RMS between runs (1.3 um reported in session 2) and the tool sometimes refuses its own fit as not inverse; the previous landing (a0a195f) fails the same way with the current venv on this machine, so it predates session 3")
+@pytest.mark.xfail(
+    strict=False,
+    reason=(
+        "known open problem: the positioner surface varies 1-30 um RMS between runs (1.3 um reported in "
+        "session 2) and the tool sometimes refuses its own fit as not inverse; the previous landing (a0a195f) "
+        "fails the same way with the current venv on this machine, so it predates session 3"
+    ),
+)
 def test_surface_beats_info_across_the_stroke_at_an_unseen_current(stage, positioner_run):
     assert positioner_run["rc"] == 0, positioner_run["stderr"]
     e = binned_errors(stage, positioner_run["out"], 0.15)

@@ -13,6 +13,7 @@ The ``virtual`` channels declare ``protocol = "CAN_FD"``: python-can's virtual b
 CAN 2.0 unless told otherwise (the value is declarative only), and the service refuses a
 channel that says it cannot carry FD frames.
 """
+
 import contextlib
 import io
 import math
@@ -26,12 +27,12 @@ import can
 import numpy as np
 import pytest
 
-from solenoid_service.tools import calibrate
-from solenoid_service.estimate.models import Calibration, QuadraticCalibration, TableCalibration
-from solenoid_service.estimate.calfile import load_calibration
-from solenoid_service.runtime.commands import CommandContext, build_commands
 from solenoid_service.config import parse_config
+from solenoid_service.estimate.calfile import load_calibration
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration, TableCalibration
+from solenoid_service.runtime.commands import CommandContext, build_commands
 from solenoid_service.runtime.service import Service
+from solenoid_service.tools import calibrate
 from solenoid_sim.runner import BoardConfig, SimRunner
 from solenoid_sim.truth import MemoryTruthSink, TeeTruthSink, ZenohTruthPublisher, zenoh_config
 
@@ -66,8 +67,16 @@ class Rig:
         """The tool's service configuration; ``tolerant``: a loaded CI host may stall the
         simulator or the service for a second, which should not end a test about fitting."""
         path = self.tmp / f"{name}.toml"
-        lines = ["[service]", f'name = "{name}"', "[[can]]", 'interface = "virtual"', f'channel = "{self.channel}"',
-                 'options = { protocol = "CAN_FD" }', "[zenoh]", f'listen = ["tcp/127.0.0.1:{free_port()}"]']
+        lines = [
+            "[service]",
+            f'name = "{name}"',
+            "[[can]]",
+            'interface = "virtual"',
+            f'channel = "{self.channel}"',
+            'options = { protocol = "CAN_FD" }',
+            "[zenoh]",
+            f'listen = ["tcp/127.0.0.1:{free_port()}"]',
+        ]
         if tolerant:
             lines += ["[estimation]", "stale_after_s = 3.0", "[keepalive]", "board_watchdog_ms = 5000"]
         path.write_text("\n".join(lines) + "\n")
@@ -106,8 +115,9 @@ def default_run(rig):
     cfg = rig.service_config("cal1")
     out = rig.tmp / "cal.toml"
     plot = rig.tmp / "cal.png"
-    rc, stdout, stderr = rig.calibrate("--config", str(cfg), "--steps", "5", *FAST, "--out", str(out),
-                                       "--plot", str(plot))
+    rc, stdout, stderr = rig.calibrate(
+        "--config", str(cfg), "--steps", "5", *FAST, "--out", str(out), "--plot", str(plot)
+    )
     return {"rc": rc, "stdout": stdout, "stderr": stderr, "out": out, "plot": plot}
 
 
@@ -120,14 +130,16 @@ class VerifyService:
 
     def __init__(self, rig: Rig, cal_path: Path, name: str = "verify") -> None:
         self.cal_path = cal_path
-        self.cfg = parse_config({
-            "service": {"name": name},
-            "can": [{"interface": "virtual", "channel": rig.channel, "options": {"protocol": "CAN_FD"}}],
-            "zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
-            "estimation": {"force_estimator": "direct", "stale_after_s": 3.0},
-            "keepalive": {"mode": "always", "board_watchdog_ms": 10000},
-            "board": [{"node": 1, "calibration_file": str(cal_path)}],
-        })
+        self.cfg = parse_config(
+            {
+                "service": {"name": name},
+                "can": [{"interface": "virtual", "channel": rig.channel, "options": {"protocol": "CAN_FD"}}],
+                "zenoh": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
+                "estimation": {"force_estimator": "direct", "stale_after_s": 3.0},
+                "keepalive": {"mode": "always", "board_watchdog_ms": 10000},
+                "board": [{"node": 1, "calibration_file": str(cal_path)}],
+            }
+        )
         self.cond = threading.Condition()
         self.states = []
         self.svc = Service(self.cfg, on_states=self._on_states)
@@ -150,8 +162,9 @@ class VerifyService:
             with self.cond:
                 # Its heartbeat too: the board, left by the last controller, is in WATCHDOG_TIMEOUT,
                 # which send_commands clears only once the session has seen that state.
-                assert self.cond.wait_for(lambda: self._board() is not None and self._board().status is not None
-                                          and self.states, timeout=10), "verify service: no board"
+                assert self.cond.wait_for(
+                    lambda: self._board() is not None and self._board().status is not None and self.states, timeout=10
+                ), "verify service: no board"
         except BaseException:
             self.svc.__exit__(None, None, None)  # the with-block never starts: stop the service here
             raise
@@ -181,12 +194,12 @@ def static_errors(rig: Rig, cal_path: Path, currents_a, settle_s=0.5, average_s=
                     sess.send_commands(build_commands("current", {"current_a": value}, cfg.limits, ctx))
                 t_next = time.time_ns() + 20_000_000
                 with cond:
-                    assert cond.wait_for(lambda: states[-1].t_ns >= t_next, timeout=10)
+                    assert cond.wait_for(lambda t_next=t_next: states[-1].t_ns >= t_next, timeout=10)
             i_prev = i_a
             t_a = time.time_ns() + int(settle_s * 1e9)
             t_b = t_a + int(average_s * 1e9)
             with cond:
-                assert cond.wait_for(lambda: states[-1].t_ns >= t_b, timeout=10)
+                assert cond.wait_for(lambda t_b=t_b: states[-1].t_ns >= t_b, timeout=10)
                 win = [s for s in states if t_a <= s.t_ns < t_b and s.valid]
             assert rig.truth_newer_than(t_b, 10)
             tr = rig.truth.arrays(BOARD)
@@ -196,12 +209,16 @@ def static_errors(rig: Rig, cal_path: Path, currents_a, settle_s=0.5, average_s=
             x_true = float(np.mean(np.interp(t_est, tr["t_ns"], tr["position_m"])))
             lh = np.array([s.inductance_h for s in win])
             idc = np.array([s.current_dc_a for s in win])
-            rows.append({
-                "current_a": i_a, "x_true_m": x_true, "n": len(win),
-                "x_service_m": float(np.mean([s.position_m for s in win])),
-                "x_file_m": float(np.mean(file_cal.position.position_m(lh, idc))),
-                "x_info_m": float(np.mean(info_cal.position.position_m(lh, idc))),
-            })
+            rows.append(
+                {
+                    "current_a": i_a,
+                    "x_true_m": x_true,
+                    "n": len(win),
+                    "x_service_m": float(np.mean([s.position_m for s in win])),
+                    "x_file_m": float(np.mean(file_cal.position.position_m(lh, idc))),
+                    "x_info_m": float(np.mean(info_cal.position.position_m(lh, idc))),
+                }
+            )
         with svc._lock:
             sess.drive_off()
     err = lambda key: np.array([r[key] - r["x_true_m"] for r in rows])  # noqa: E731
@@ -255,10 +272,14 @@ def test_position_error_with_the_file_is_much_smaller_than_with_info(rig, defaul
     # Static currents between the sweep's levels (0, 24.9, 49.7, 74.6, 99.5, 124.3 mA).
     res = static_errors(rig, default_run["out"], [0.035, 0.07, 0.11])
     info_rms, file_rms, svc_rms = rms(res["info_m"]), rms(res["file_m"]), rms(res["service_m"])
-    print(f"\nstatic position error RMS: INFO {info_rms * 1e6:.1f} um, calibration file {file_rms * 1e6:.2f} um "
-          f"(service publishing with the file: {svc_rms * 1e6:.2f} um); per current [um]: "
-          + ", ".join(f"{r['current_a'] * 1e3:.0f} mA: INFO {e_i * 1e6:+.1f} / file {e_f * 1e6:+.2f}"
-                      for r, e_i, e_f in zip(res["rows"], res["info_m"], res["file_m"])))
+    print(
+        f"\nstatic position error RMS: INFO {info_rms * 1e6:.1f} um, calibration file {file_rms * 1e6:.2f} um "
+        f"(service publishing with the file: {svc_rms * 1e6:.2f} um); per current [um]: "
+        + ", ".join(
+            f"{r['current_a'] * 1e3:.0f} mA: INFO {e_i * 1e6:+.1f} / file {e_f * 1e6:+.2f}"
+            for r, e_i, e_f in zip(res["rows"], res["info_m"], res["file_m"])
+        )
+    )
     assert all(r["n"] > 100 for r in res["rows"])
     assert all(r["x_true_m"] > 1.5e-3 for r in res["rows"])  # free, inside the calibrated range
     assert file_rms * 2 <= info_rms  # the issue's bar
@@ -287,8 +308,20 @@ def test_end_stop_points_are_dropped_and_measure_saturation(rig, default_run):
     out = rig.tmp / "cal-table.toml"
     # Levels 0, 28, ..., 140, 168 mA: 140 mA pulls the mover in (free at 130 mA), 168 mA holds it,
     # and on the way down 140 mA still does (release needs less, ~0.12 A); 112 mA is free again.
-    rc, stdout, stderr = rig.calibrate("--config", str(cfg), "--board", BOARD, "--steps", "6",
-                                       "--max-current-a", "0.168", "--table", *FAST, "--out", str(out))
+    rc, stdout, stderr = rig.calibrate(
+        "--config",
+        str(cfg),
+        "--board",
+        BOARD,
+        "--steps",
+        "6",
+        "--max-current-a",
+        "0.168",
+        "--table",
+        *FAST,
+        "--out",
+        str(out),
+    )
     assert rc == 0, stderr + stdout
     cal = load_calibration(out)
     assert isinstance(cal.position, TableCalibration)
@@ -331,8 +364,9 @@ def test_a_level_cut_by_the_watchdog_is_measured_again(rig, monkeypatch):
     out = rig.tmp / "cal-retry.toml"
     # In voltage mode, which this run covers as well (levels 0, 1.24, 2.49 V from 90 % of the
     # INFO pull-in current times INFO's 20 ohm).
-    rc, stdout, stderr = rig.calibrate("--config", str(cfg), "--mode", "voltage", "--steps", "2", *FAST,
-                                       "--out", str(out))
+    rc, stdout, stderr = rig.calibrate(
+        "--config", str(cfg), "--mode", "voltage", "--steps", "2", *FAST, "--out", str(out)
+    )
     assert rc == 0, stderr + stdout
     assert "voltage sweep 0 .. 2.486 V" in stdout
     assert "watchdog cut the drive" in stdout and "measuring this level again (retry 1/2)" in stdout
@@ -348,16 +382,28 @@ def test_several_boards_need_board(tmp_path):
     runner.start()
     try:
         cfg = tmp_path / "two.toml"
-        cfg.write_text(f'[[can]]\ninterface = "virtual"\nchannel = "{chan}"\noptions = {{ protocol = "CAN_FD" }}\n'
-                       f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n')
+        cfg.write_text(
+            f'[[can]]\ninterface = "virtual"\nchannel = "{chan}"\noptions = {{ protocol = "CAN_FD" }}\n'
+            f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n'
+        )
         out, err = io.StringIO(), io.StringIO()
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             rc = calibrate.main(["--config", str(cfg), "--reference-connect", "none"])
         assert rc == 2
         assert "several boards online (sn100001, sn100002); choose one with --board" in err.getvalue()
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            rc = calibrate.main(["--config", str(cfg), "--reference-connect", "none", "--board", "sn100002",
-                                 "--reference-key", "nobody/publishes/here"])
+            rc = calibrate.main(
+                [
+                    "--config",
+                    str(cfg),
+                    "--reference-connect",
+                    "none",
+                    "--board",
+                    "sn100002",
+                    "--reference-key",
+                    "nobody/publishes/here",
+                ]
+            )
         # The named board is found; then nothing publishes on the reference key: a runtime failure.
         assert rc == 1
         assert "the reference sensor on 'nobody/publishes/here'" in err.getvalue()

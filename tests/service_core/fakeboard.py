@@ -7,6 +7,7 @@ requires). The inductance it reports for a position comes from the quadratic in
 its own INFO record, so the plumbing tests here check the service's wiring,
 not the estimator's accuracy (that is the simulator's and the bench's job).
 """
+
 from __future__ import annotations
 
 import math
@@ -14,8 +15,18 @@ import math
 import can
 import numpy as np
 
-from solenoid_protocol import (BoardState, DriveMode, InfoCalibration, InfoIdentity, InfoScaling, SetDrive, Status,
-                               decode, encode, encode_samples_batch)
+from solenoid_protocol import (
+    BoardState,
+    DriveMode,
+    InfoCalibration,
+    InfoIdentity,
+    InfoScaling,
+    SetDrive,
+    Status,
+    decode,
+    encode,
+    encode_samples_batch,
+)
 
 V_LSB = 24.0 / 4096
 I_LSB = 1.0 / 4096
@@ -24,16 +35,27 @@ A_CAL, B_CAL, C_CAL = 33.5, -1.56, 0.0178  # paper Table 1 in SI (m/H^2, m/H, m)
 
 def l_of_x(x_m: float) -> float:
     """Lower branch of x = aL^2 + bL + c."""
-    return (-B_CAL - math.sqrt(B_CAL ** 2 - 4 * A_CAL * (C_CAL - x_m))) / (2 * A_CAL)
+    return (-B_CAL - math.sqrt(B_CAL**2 - 4 * A_CAL * (C_CAL - x_m))) / (2 * A_CAL)
 
 
 class FakeBoard:
-    def __init__(self, bus: can.BusABC, node: int = 1, serial: int = 4242, fs: int = 20000, f_exc: int = 1000,
-                 r_ohm: float = 20.0, x_m: float = 0.003, v_dc: float = 2.0, amp_v: float = 3.0, boot_id: int = 7):
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node: int = 1,
+        serial: int = 4242,
+        fs: int = 20000,
+        f_exc: int = 1000,
+        r_ohm: float = 20.0,
+        x_m: float = 0.003,
+        v_dc: float = 2.0,
+        amp_v: float = 3.0,
+        boot_id: int = 7,
+    ):
         self.bus, self.node, self.serial = bus, node, serial
         self.fs, self.f_exc, self.r, self.x, self.v_dc, self.amp = fs, f_exc, r_ohm, x_m, v_dc, amp_v
         self.boot_id = boot_id
-        self.k = 0          # next sample index
+        self.k = 0  # next sample index
         self.seq = 0
         self.commands: list = []
         self.drive = SetDrive(int(DriveMode.VOLTAGE), v_dc, 0.0)
@@ -41,19 +63,54 @@ class FakeBoard:
     # ---------------------------------------------------------------- out
     def _send(self, msg) -> None:
         arb, data = encode(msg, self.node)
-        self.bus.send(can.Message(arbitration_id=arb, data=data, is_fd=True, bitrate_switch=True,
-                                  is_extended_id=False))
+        self.bus.send(can.Message(arbitration_id=arb, data=data, is_fd=True, bitrate_switch=True, is_extended_id=False))
 
     def status(self) -> None:
-        self._send(Status(1, int(BoardState.STREAMING), int(self.drive.drive_mode), 0, self.v_dc, 0.0, self.amp,
-                          self.f_exc, self.fs, 25.0, 0, len(self.commands), 0, 0, self.boot_id, self.k & 0xFFFFFFFF,
-                          500, 0))
+        self._send(
+            Status(
+                1,
+                int(BoardState.STREAMING),
+                int(self.drive.drive_mode),
+                0,
+                self.v_dc,
+                0.0,
+                self.amp,
+                self.f_exc,
+                self.fs,
+                25.0,
+                0,
+                len(self.commands),
+                0,
+                0,
+                self.boot_id,
+                self.k & 0xFFFFFFFF,
+                500,
+                0,
+            )
+        )
 
     def info(self) -> None:
         self._send(InfoIdentity(3, 1, 1, 0, 0, 12, 20, self.serial, 200000, self.fs, self.amp, float(self.f_exc)))
         self._send(InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6))
-        self._send(InfoCalibration(1, A_CAL, B_CAL, C_CAL, 4.55, 50.0, 0.0048, 0.003, 20.0, 20.0, 0.0, 0.005,
-                                   l_of_x(0.005), l_of_x(0.0), 1000.0))
+        self._send(
+            InfoCalibration(
+                1,
+                A_CAL,
+                B_CAL,
+                C_CAL,
+                4.55,
+                50.0,
+                0.0048,
+                0.003,
+                20.0,
+                20.0,
+                0.0,
+                0.005,
+                l_of_x(0.005),
+                l_of_x(0.0),
+                1000.0,
+            )
+        )
 
     def waveform(self, k0: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         k = np.arange(k0, k0 + n)
@@ -75,8 +132,15 @@ class FakeBoard:
         seqs = (self.seq + np.arange(n_frames)) & 0xFF
         idx = (self.k + 20 * np.arange(n_frames)) % (1 << 24)
         for row in encode_samples_batch(seqs, idx, vc, ic):
-            self.bus.send(can.Message(arbitration_id=0x200 | self.node, data=row.tobytes(), is_fd=True,
-                                      bitrate_switch=True, is_extended_id=False))
+            self.bus.send(
+                can.Message(
+                    arbitration_id=0x200 | self.node,
+                    data=row.tobytes(),
+                    is_fd=True,
+                    bitrate_switch=True,
+                    is_extended_id=False,
+                )
+            )
         self.k += 20 * n_frames
         self.seq = (self.seq + n_frames) & 0xFF
 

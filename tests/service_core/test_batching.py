@@ -5,6 +5,7 @@ No sleeps stand in for synchronisation here and nothing asserts a duration: the 
 logic on given times, and the daemon tests wait on predicates (``wait_for``) or on the bus's own
 record of what it was asked.
 """
+
 from __future__ import annotations
 
 import collections
@@ -17,14 +18,14 @@ import numpy as np
 import pytest
 
 from solenoid_protocol.payloads import decode_states, encode_state
-from solenoid_service.runtime import canbus
-from solenoid_service.estimate import stream as ingest_mod
 from solenoid_service.config import parse_config
-from solenoid_service.runtime.ingest import IngestPacer
-from solenoid_service.runtime.service import Service
-from solenoid_service.runtime.frames import FrameProcessor, _timestamp_us_ns_text, timestamp_us_ns
+from solenoid_service.estimate import stream as ingest_mod
 from solenoid_service.estimate.stream import ClockMapper, SegmentedClock
+from solenoid_service.runtime import canbus
+from solenoid_service.runtime.frames import FrameProcessor, _timestamp_us_ns_text, timestamp_us_ns
+from solenoid_service.runtime.ingest import IngestPacer
 from solenoid_service.runtime.pipeline import make_pipeline
+from solenoid_service.runtime.service import Service
 
 from .fakeboard import FakeBoard
 from .test_service_fakeboard import wait_for
@@ -43,8 +44,9 @@ class Collector:
         return None
 
 
-def board_stream(seed: int, n_frames: int = 600, gaps: bool = True, nodes=(1, 2),
-                 shrinking_delay: bool = False) -> list[can.Message]:
+def board_stream(
+    seed: int, n_frames: int = 600, gaps: bool = True, nodes=(1, 2), shrinking_delay: bool = False
+) -> list[can.Message]:
     """INFO, STATUS at 10 Hz and SAMPLES of ``nodes``, with arrival times that jitter (so the clock
     mapping moves, also in the middle of a batch), a gap and a duplicate per board. With
     ``shrinking_delay`` the transport delay keeps falling, so nearly every frame moves the mapping."""
@@ -58,7 +60,7 @@ def board_stream(seed: int, n_frames: int = 600, gaps: bool = True, nodes=(1, 2)
         b.status()
         b.info()
         boards.append((b, col))
-    for b, col in boards:
+    for _b, col in boards:
         for m in col.sent:
             m.timestamp = t0
             out.append(m)
@@ -78,8 +80,13 @@ def board_stream(seed: int, n_frames: int = 600, gaps: bool = True, nodes=(1, 2)
                     m.timestamp = due + rng.expovariate(1 / 0.0008) + (0.02 if rng.random() < 0.01 else 0.0)
                 out.append(m)
             if gaps and k == n_frames // 3 and sent:  # the same SAMPLES frame twice
-                dup = can.Message(arbitration_id=sent[-1].arbitration_id, data=sent[-1].data, is_fd=True,
-                                  is_extended_id=False, timestamp=sent[-1].timestamp + 1e-4)
+                dup = can.Message(
+                    arbitration_id=sent[-1].arbitration_id,
+                    data=sent[-1].data,
+                    is_fd=True,
+                    is_extended_id=False,
+                    timestamp=sent[-1].timestamp + 1e-4,
+                )
                 out.append(dup)
     return out
 
@@ -101,7 +108,7 @@ def run(cfg, msgs: list[can.Message], sizes) -> dict[str, list[bytes]]:
     i = 0
     while i < len(msgs):
         n = sizes(i)
-        batch = msgs[i:i + n]
+        batch = msgs[i : i + n]
         i += n
         for sess, states in proc.process(0, batch, int(batch[-1].timestamp * 1e9)):
             got[sess.name].extend(encode_state(s) for s in states)
@@ -113,8 +120,9 @@ def run(cfg, msgs: list[can.Message], sizes) -> dict[str, list[bytes]]:
 @pytest.mark.parametrize("shrinking_delay", [False, True], ids=["jitter", "shrinking-delay"])
 @pytest.mark.parametrize("estimator", ["kalman", "direct"])
 def test_estimates_do_not_depend_on_batch_boundaries(estimator, shrinking_delay):
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": "x"}],
-                        "estimation": {"force_estimator": estimator}})
+    cfg = parse_config(
+        {"can": [{"interface": "virtual", "channel": "x"}], "estimation": {"force_estimator": estimator}}
+    )
     msgs = board_stream(seed=3, shrinking_delay=shrinking_delay)
     one, acct_one = run(cfg, msgs, lambda i: 1)
     rng = random.Random(5)
@@ -125,7 +133,7 @@ def test_estimates_do_not_depend_on_batch_boundaries(estimator, shrinking_delay)
         assert set(other) == set(one)
         for name in one:
             same_estimates(decode_states(one[name]), decode_states(other[name]))
-    assert acct_mixed == acct_one and acct_big == acct_one   # gaps, losses, duplicates, estimates
+    assert acct_mixed == acct_one and acct_big == acct_one  # gaps, losses, duplicates, estimates
     t = acct_one["sn7001"][0]
     assert t["gaps"] == 1 and t["lost_frames"] == 3 and t["duplicates"] == 1
 
@@ -160,15 +168,15 @@ def test_a_run_is_one_pipeline_call_even_where_the_clock_mapping_moves(monkeypat
     proc = FrameProcessor(cfg, lambda idx, node, msg: True, factory, trust_timestamps=True)
     is_samples = [(m.arbitration_id >> 5) == 0x10 for m in msgs]  # SAMPLES: 0x200 | node
     first = is_samples.index(True)
-    head = msgs[:first]                                            # STATUS and INFO
-    samples = [m for m, s in zip(msgs, is_samples) if s]           # (no STATUS between batches)
+    head = msgs[:first]  # STATUS and INFO
+    samples = [m for m, s in zip(msgs, is_samples) if s]  # (no STATUS between batches)
     proc.process(0, head, 0)
     n_batches = 0
     for i in range(0, len(samples), 40):
-        proc.process(0, samples[i:i + 40], 0)
+        proc.process(0, samples[i : i + 40], 0)
         n_batches += 1
-    assert moved["all"] > 2 * n_batches     # the mapping moved inside batches ...
-    assert calls["sn7001"] == n_batches     # ... and still one call per batch
+    assert moved["all"] > 2 * n_batches  # the mapping moved inside batches ...
+    assert calls["sn7001"] == n_batches  # ... and still one call per batch
 
 
 def test_segmented_clock_maps_each_range_like_its_own_mapping():
@@ -179,8 +187,13 @@ def test_segmented_clock_maps_each_range_like_its_own_mapping():
         maps.append(c.mapping())
     seg = SegmentedClock(c, [40, 60], maps)
     idx = np.array([0.0, 39.0, 40.0, 59.0, 60.0, 1000.0])
-    want = np.concatenate([c.frozen_from(maps[0]).to_host_ns(idx[:2]), c.frozen_from(maps[1]).to_host_ns(idx[2:4]),
-                           c.frozen_from(maps[2]).to_host_ns(idx[4:])])
+    want = np.concatenate(
+        [
+            c.frozen_from(maps[0]).to_host_ns(idx[:2]),
+            c.frozen_from(maps[1]).to_host_ns(idx[2:4]),
+            c.frozen_from(maps[2]).to_host_ns(idx[4:]),
+        ]
+    )
     np.testing.assert_array_equal(seg.to_host_ns(idx), want)
     assert seg.to_host_ns(45) == c.frozen_from(maps[1]).to_host_ns(45)
     assert seg.fs_hz == 20000.0
@@ -190,7 +203,7 @@ def test_segmented_clock_maps_each_range_like_its_own_mapping():
 
 def test_timestamp_rounding_is_the_text_logs_rounding():
     rng = random.Random(1)
-    values = [1_797_115_288.0 + k * 0.5e-6 for k in range(20000)]              # µs ties and near-ties
+    values = [1_797_115_288.0 + k * 0.5e-6 for k in range(20000)]  # µs ties and near-ties
     values += [rng.uniform(0, 2e9) for _ in range(20000)]
     values += [rng.random() * 10.0 ** rng.randint(-8, 9) for _ in range(20000)]
     values += [0.5, 1.5, 2.5, 5e-7, 1.5e-6, 2.5e-6, 0.0, -1.25, 1797115288.8367585]
@@ -212,7 +225,7 @@ def test_pacer_lets_batches_grow_when_saturated_and_bounds_the_wait():
     p = IngestPacer(busy_target=0.75, max_linger_s=0.02)
     # frames were already waiting (no wait before the pass), 3 ms of work
     nb = p.pass_done(started=1.0, waited_s=0.0, finished=1.003)
-    assert nb == pytest.approx(1.004)             # 3 ms busy of 4 ms
+    assert nb == pytest.approx(1.004)  # 3 ms busy of 4 ms
     assert p.linger_s(1.003) == pytest.approx(0.001)
     assert p.linger_s(1.0045) == 0.0
     # a very long pass: the hold-back is bounded
@@ -313,8 +326,12 @@ def test_queued_frames_are_one_batch_per_board_and_nothing_waits_for_more(monkey
         pipe.feed = recording_feed
         return pipe
 
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": "queue"}],
-                        "zenoh": {"listen": ["tcp/127.0.0.1:17511" if selectable else "tcp/127.0.0.1:17512"]}})
+    cfg = parse_config(
+        {
+            "can": [{"interface": "virtual", "channel": "queue"}],
+            "zenoh": {"listen": ["tcp/127.0.0.1:17511" if selectable else "tcp/127.0.0.1:17512"]},
+        }
+    )
     with Service(cfg, buses=[bus], pipeline_factory=factory) as svc:
         boards, col = _boards_on(bus, 4)
         assert wait_for(lambda: len(svc.sessions) == 4 and all(s.ready for s in svc.sessions.values()), timeout=10)
@@ -342,8 +359,9 @@ def test_ingest_thread_reopens_a_failing_selectable_channel(monkeypatch):
         return real(timeout)
 
     bus._recv_internal = flaky
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": "queue"}],
-                        "zenoh": {"listen": ["tcp/127.0.0.1:17513"]}})
+    cfg = parse_config(
+        {"can": [{"interface": "virtual", "channel": "queue"}], "zenoh": {"listen": ["tcp/127.0.0.1:17513"]}}
+    )
     with Service(cfg, buses=[bus]) as svc:
         boards, col = _boards_on(bus, 1)
         assert wait_for(lambda: svc.channel_stats[0].errors == 1, timeout=10)
@@ -352,8 +370,11 @@ def test_ingest_thread_reopens_a_failing_selectable_channel(monkeypatch):
         def pump():
             bus.put(_frames(boards, col, 2))
 
-        assert wait_for(lambda: svc.sessions and all(s.counters.estimates > 10 for s in svc.sessions.values()),
-                        timeout=10, step=pump)
+        assert wait_for(
+            lambda: svc.sessions and all(s.counters.estimates > 10 for s in svc.sessions.values()),
+            timeout=10,
+            step=pump,
+        )
 
 
 def test_blas_is_limited_to_one_thread_in_the_service():
@@ -371,8 +392,18 @@ def test_blas_is_limited_to_one_thread_in_the_service():
         libs = {ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ln.rstrip().split()[-1].startswith("/")}
     for path in libs:
         lib = ctypes.CDLL(path)
-        get = next((getattr(lib, s) for s in ("openblas_get_num_threads", "scipy_openblas_get_num_threads",
-                                              "scipy_openblas_get_num_threads64_") if hasattr(lib, s)), None)
+        get = next(
+            (
+                getattr(lib, s)
+                for s in (
+                    "openblas_get_num_threads",
+                    "scipy_openblas_get_num_threads",
+                    "scipy_openblas_get_num_threads64_",
+                )
+                if hasattr(lib, s)
+            ),
+            None,
+        )
         if get is not None:
             assert get() == 1, path
 

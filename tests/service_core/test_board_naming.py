@@ -5,6 +5,7 @@ Three fake boards on one virtual bus: one matched by a ``[[board]]`` table by se
 uses the configured name, the third ``sn<serial>``; the serial name of a named board is not
 an alias. The command reply shapes are the ones PROTOCOL.md shows.
 """
+
 import json
 import threading
 import time
@@ -22,9 +23,9 @@ from .fakeboard import FakeBoard
 
 PORT = 17547
 BOARDS = [  # (node, serial, expected board name)
-    (1, 4242, "left-finger"),   # [[board]] serial = 4242, name = "left-finger"
-    (2, 5151, "sn5151"),        # no [[board]] table: sn<serial>
-    (3, 6161, "slot3"),         # [[board]] node = 3, name = "slot3"
+    (1, 4242, "left-finger"),  # [[board]] serial = 4242, name = "left-finger"
+    (2, 5151, "sn5151"),  # no [[board]] table: sn<serial>
+    (3, 6161, "slot3"),  # [[board]] node = 3, name = "slot3"
 ]
 
 
@@ -49,10 +50,14 @@ def rig(request):
     chan = f"naming-{request.node.name}"
     svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     board_buses = [can.Bus(interface="virtual", channel=chan, receive_own_messages=False) for _ in BOARDS]
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": chan}],
-                        "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
-                        "keepalive": {"mode": "always"},
-                        "board": [{"serial": 4242, "name": "left-finger"}, {"node": 3, "name": "slot3"}]})
+    cfg = parse_config(
+        {
+            "can": [{"interface": "virtual", "channel": chan}],
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
+            "keepalive": {"mode": "always"},
+            "board": [{"serial": 4242, "name": "left-finger"}, {"node": 3, "name": "slot3"}],
+        }
+    )
     svc = Service(cfg, buses=[svc_bus])
     svc.start()
     client = zenoh.open(zcfg([f"tcp/127.0.0.1:{PORT}"]))
@@ -92,8 +97,11 @@ def test_keys_use_the_configured_name_else_sn_serial(rig):
             last_status[0] = now
 
     # heartbeat -> REQUEST_INFO -> INFO -> configured (StreamControl) for every board
-    assert wait_for(lambda: all(any(type(c).__name__ == "StreamControl" for c in b.commands) for b in boards),
-                    timeout=60.0, step=pump)
+    assert wait_for(
+        lambda: all(any(type(c).__name__ == "StreamControl" for c in b.commands) for b in boards),
+        timeout=60.0,
+        step=pump,
+    )
 
     def stream():
         pump()
@@ -105,7 +113,7 @@ def test_keys_use_the_configured_name_else_sn_serial(rig):
     assert wait_for(lambda: alive >= {pl.alive_key(n) for n in names}, timeout=30.0)
     assert alive == {pl.alive_key(n) for n in names}
 
-    for (node, serial, name) in BOARDS:
+    for node, serial, name in BOARDS:
         info = json.loads(list(client.get(pl.info_key(name), timeout=2.0))[0].ok.payload.to_bytes())
         assert (info["board"], info["node"], info["info"]["identity"]["serial_number"]) == (name, node, serial)
         assert info["health"]["board"] == name
@@ -115,17 +123,30 @@ def test_keys_use_the_configured_name_else_sn_serial(rig):
 
     # Commands go by the same name; the serial name of a named board is not an alias.
     r = list(client.get(pl.cmd_key("left-finger", "current"), payload=json.dumps({"current_a": 0.1}), timeout=2.0))
-    assert json.loads(r[0].ok.payload.to_bytes()) == {"ok": True, "board": "left-finger", "command": "current",
-                                                      "sent": ["SetDrive"]}
+    assert json.loads(r[0].ok.payload.to_bytes()) == {
+        "ok": True,
+        "board": "left-finger",
+        "command": "current",
+        "sent": ["SetDrive"],
+    }
     r = list(client.get(pl.cmd_key("sn4242", "current"), payload=json.dumps({"current_a": 0.1}), timeout=2.0))
     assert r[0].err is not None
-    assert json.loads(r[0].err.payload.to_bytes()) == {"ok": False, "board": "sn4242", "command": "current",
-                                                       "reason": "unknown_board", "error": "unknown board 'sn4242'"}
+    assert json.loads(r[0].err.payload.to_bytes()) == {
+        "ok": False,
+        "board": "sn4242",
+        "command": "current",
+        "reason": "unknown_board",
+        "error": "unknown board 'sn4242'",
+    }
     # the error reply PROTOCOL.md shows, for the default [limits] current_a_max = 0.4 A
     r = list(client.get(pl.cmd_key("sn5151", "current"), payload=json.dumps({"current_a": 0.9}), timeout=2.0))
-    assert json.loads(r[0].err.payload.to_bytes()) == {"ok": False, "board": "sn5151", "command": "current",
-                                                       "reason": "out_of_range",
-                                                       "error": "current_a: 0.9 outside [-0.4, 0.4] (limits.current_a_max)"}
+    assert json.loads(r[0].err.payload.to_bytes()) == {
+        "ok": False,
+        "board": "sn5151",
+        "command": "current",
+        "reason": "out_of_range",
+        "error": "current_a: 0.9 outside [-0.4, 0.4] (limits.current_a_max)",
+    }
     # the service's health lists each board by the same name
     assert sorted(s.name for s in svc.sessions.values()) == sorted(names)
     sub.undeclare()

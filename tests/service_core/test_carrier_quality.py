@@ -16,6 +16,7 @@ Every VALID estimate is compared with the truth averaged over its own window
 carrier check (LOW_CARRIER) a 0.05 V carrier gave VALID estimates 0.35 mm off (median),
 1.5 mm at worst.
 """
+
 from pathlib import Path
 
 import numpy as np
@@ -23,11 +24,11 @@ import pytest
 
 from solenoid_protocol import DriveMode, InfoAssembler, encode
 from solenoid_protocol.payloads import StateFlags
-from solenoid_service.estimate.calfile import load_calibration
-from solenoid_service.runtime.commands import CommandContext, build_commands
 from solenoid_service.config import EstimationConfig, LimitsConfig
 from solenoid_service.errors import CommandRejected
+from solenoid_service.estimate.calfile import load_calibration
 from solenoid_service.estimate.stream import ClockMapper
+from solenoid_service.runtime.commands import CommandContext, build_commands
 from solenoid_service.runtime.pipeline import BoardPipeline
 from solenoid_sim.runner import BoardConfig, build_board
 from solenoid_sim.truth import window_mean
@@ -41,9 +42,18 @@ SETTLE_S = 0.01
 
 
 def sweep(amplitudes=SWEEP_V, dwell_s=DWELL_S, seed=5):
-    board = build_board(BoardConfig(node_id=1, seed=seed, autostream=True, watchdog_timeout_ms=0, scenario="shaker",
-                                    scenario_overrides={"center_m": 2.5e-3, "amplitude_m": 0.0},
-                                    initial_drive=(DriveMode.CURRENT, 0.1), exc_amplitude_v=3.0))
+    board = build_board(
+        BoardConfig(
+            node_id=1,
+            seed=seed,
+            autostream=True,
+            watchdog_timeout_ms=0,
+            scenario="shaker",
+            scenario_overrides={"center_m": 2.5e-3, "amplitude_m": 0.0},
+            initial_drive=(DriveMode.CURRENT, 0.1),
+            exc_amplitude_v=3.0,
+        )
+    )
     asm, info = InfoAssembler(), None
     for page in board.info_pages():
         info = asm.add(page) or info
@@ -63,8 +73,11 @@ def sweep(amplitudes=SWEEP_V, dwell_s=DWELL_S, seed=5):
                 t_x.append(chunk.data["position_m"])
             s = board.pop_samples()
             for j in range(0 if s is None else len(s)):
-                states.extend(pipe.feed(int(s.sample_index[j]), s.v_codes[j], s.i_codes[j], after_gap=False,
-                                        status=None, clock=clock))
+                states.extend(
+                    pipe.feed(
+                        int(s.sample_index[j]), s.v_codes[j], s.i_codes[j], after_gap=False, status=None, clock=clock
+                    )
+                )
 
     advance(0.6)  # 3 V: the observer warms up
     for amp in amplitudes:
@@ -85,11 +98,15 @@ def sweep(amplitudes=SWEEP_V, dwell_s=DWELL_S, seed=5):
         e = err[lo:hi][valid]
         # steady: windows that start SETTLE_S after the step (a window holding the step is rightly
         # LOW_CARRIER: its fit residual is the step, not noise)
-        steady = valid[round(SETTLE_S * 1000):]
-        out[amp] = {"n": hi - lo, "valid_fraction": float(valid.mean()), "steady_valid_fraction": float(steady.mean()),
-                    "worst_valid_error_m": float(e.max()) if e.size else 0.0,
-                    "median_valid_error_m": float(np.median(e)) if e.size else float("nan"),
-                    "low_carrier_fraction": float(np.mean((flags[lo:hi] & int(StateFlags.LOW_CARRIER)) != 0))}
+        steady = valid[round(SETTLE_S * 1000) :]
+        out[amp] = {
+            "n": hi - lo,
+            "valid_fraction": float(valid.mean()),
+            "steady_valid_fraction": float(steady.mean()),
+            "worst_valid_error_m": float(e.max()) if e.size else 0.0,
+            "median_valid_error_m": float(np.median(e)) if e.size else float("nan"),
+            "low_carrier_fraction": float(np.mean((flags[lo:hi] & int(StateFlags.LOW_CARRIER)) != 0)),
+        }
     return out
 
 

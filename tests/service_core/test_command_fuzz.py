@@ -1,5 +1,6 @@
 """Arbitrary bytes and JSON at every command verb, as put and as query: every query gets exactly
 one reply, and the service keeps estimating. In-process service, virtual CAN, the fake board."""
+
 import json
 import threading
 
@@ -11,8 +12,8 @@ from hypothesis import strategies as st
 
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.payloads import COMMAND_VERBS
-from solenoid_service.runtime.commands import REASONS
 from solenoid_service.config import parse_config
+from solenoid_service.runtime.commands import REASONS
 from solenoid_service.runtime.service import Service
 
 from .fakeboard import FakeBoard
@@ -28,8 +29,9 @@ def rig():
     chan = "fuzz-commands"
     board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": chan}],
-                        "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]}})
+    cfg = parse_config(
+        {"can": [{"interface": "virtual", "channel": chan}], "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]}}
+    )
     svc = Service(cfg, buses=[svc_bus])
     svc.start()
     client = zenoh.open(zcfg(connect=[f"tcp/127.0.0.1:{PORT}"]))
@@ -59,21 +61,42 @@ def rig():
     svc_bus.shutdown()
 
 
-scalars = (st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True)
-           | st.text(max_size=20) | st.sampled_from(["start", "stop"]))
-json_values = st.recursive(scalars, lambda c: st.lists(c, max_size=4)
-                           | st.dictionaries(st.text(max_size=8), c, max_size=4), max_leaves=12)
+scalars = (
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=20)
+    | st.sampled_from(["start", "stop"])
+)
+json_values = st.recursive(
+    scalars, lambda c: st.lists(c, max_size=4) | st.dictionaries(st.text(max_size=8), c, max_size=4), max_leaves=12
+)
 objects = st.dictionaries(st.sampled_from(FIELDS) | st.text(max_size=8), json_values, max_size=4)
 crafted = st.one_of(
-    st.integers(300, 6000).map(lambda n: b'{"current_a": ' + b"9" * n + b"}"),           # huge integers
-    st.integers(20, 20_000).map(lambda n: b"[" * n + b"]" * n),                          # deep nesting
+    st.integers(300, 6000).map(lambda n: b'{"current_a": ' + b"9" * n + b"}"),  # huge integers
+    st.integers(20, 20_000).map(lambda n: b"[" * n + b"]" * n),  # deep nesting
     st.integers(20, 3000).map(lambda n: b'{"mask": ' + b"[" * n + b"1" + b"]" * n + b"}"),
-    st.sampled_from([b'{"current_a": NaN}', b'{"voltage_v": Infinity}', b'{"amplitude_v": -Infinity}',
-                     b'{"action": "start", "rate_sps": 1e999}', b"", b"null", b"[]", b'"x"']),
-    st.integers(4000, 9000).map(lambda n: b'{"action": "' + b"a" * n + b'"}'),            # size bound
+    st.sampled_from(
+        [
+            b'{"current_a": NaN}',
+            b'{"voltage_v": Infinity}',
+            b'{"amplitude_v": -Infinity}',
+            b'{"action": "start", "rate_sps": 1e999}',
+            b"",
+            b"null",
+            b"[]",
+            b'"x"',
+        ]
+    ),
+    st.integers(4000, 9000).map(lambda n: b'{"action": "' + b"a" * n + b'"}'),  # size bound
 )
-bodies = st.one_of(st.binary(max_size=64), json_values.map(lambda v: json.dumps(v).encode()),
-                   objects.map(lambda v: json.dumps(v).encode()), crafted)
+bodies = st.one_of(
+    st.binary(max_size=64),
+    json_values.map(lambda v: json.dumps(v).encode()),
+    objects.map(lambda v: json.dumps(v).encode()),
+    crafted,
+)
 verbs = st.sampled_from([*COMMAND_VERBS, "launch"])
 
 
@@ -82,7 +105,7 @@ verbs = st.sampled_from([*COMMAND_VERBS, "launch"])
 @given(verb=verbs, body=bodies, board=st.sampled_from([BOARD, BOARD, "sn1"]))
 def test_every_query_gets_exactly_one_reply(rig, verb, body, board):
     svc, client, states = rig
-    key = f"solenoid/{board}/cmd/{verb}"   # by hand: pl.cmd_key refuses an unknown verb
+    key = f"solenoid/{board}/cmd/{verb}"  # by hand: pl.cmd_key refuses an unknown verb
     client.put(key, body)
     replies = list(client.get(key, payload=body, timeout=10.0))
     assert len(replies) == 1, (verb, body[:80], replies)

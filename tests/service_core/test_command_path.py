@@ -1,20 +1,27 @@
 """The command path's pure parts: bounded parsing, the board's own rules, the coalescing queue."""
+
 import threading
 import time
 
 import pytest
 
 from solenoid_protocol import BoardState, DriveMode, SetDrive, SetExcitation, StreamControl
-from solenoid_service.runtime.command_queue import CONFIG, CONFIG_QUEUE_MAX, DRIVE, CommandQueue
-from solenoid_service.runtime.commands import REASONS, CommandContext, build_commands, parse_payload
 from solenoid_service.config import LimitsConfig
 from solenoid_service.errors import CommandRejected
+from solenoid_service.runtime.command_queue import CONFIG, CONFIG_QUEUE_MAX, DRIVE, CommandQueue
+from solenoid_service.runtime.commands import REASONS, CommandContext, build_commands, parse_payload
 
 LIM = LimitsConfig()
 # The fake board's facts: 200 kS/s ADC, streaming at 20 kS/s with a 1 kHz carrier, 12 V / 0.5 A limits.
-BOARD = CommandContext(stream_rate_sps=20000, excitation_frequency_hz=1000, adc_rate_sps=200000,
-                       voltage_limit_v=12.0, current_limit_a=0.5, board_state=int(BoardState.STREAMING),
-                       streaming=True)
+BOARD = CommandContext(
+    stream_rate_sps=20000,
+    excitation_frequency_hz=1000,
+    adc_rate_sps=200000,
+    voltage_limit_v=12.0,
+    current_limit_a=0.5,
+    board_state=int(BoardState.STREAMING),
+    streaming=True,
+)
 
 
 def rejected(verb, body, ctx=BOARD, limits=LIM) -> CommandRejected:
@@ -25,10 +32,13 @@ def rejected(verb, body, ctx=BOARD, limits=LIM) -> CommandRejected:
 
 
 # ------------------------------------------------------------------ parsing: the issue's crashes
-@pytest.mark.parametrize("body", [
-    b'{"current_a": ' + b"9" * 400 + b"}",     # OverflowError in math.isfinite before
-    b'{"current_a": ' + b"9" * 5000 + b"}",    # ValueError (int_max_str_digits) before
-])
+@pytest.mark.parametrize(
+    "body",
+    [
+        b'{"current_a": ' + b"9" * 400 + b"}",  # OverflowError in math.isfinite before
+        b'{"current_a": ' + b"9" * 5000 + b"}",  # ValueError (int_max_str_digits) before
+    ],
+)
 def test_huge_integers_are_refused_not_raised(body):
     try:
         obj = parse_payload(body, max_bytes=1 << 20)
@@ -43,7 +53,7 @@ def test_huge_integer_in_an_integer_field_is_out_of_range():
     obj = parse_payload(b'{"action": "start", "rate_sps": ' + b"1" * 300 + b"}", max_bytes=4096)
     assert rejected("stream", obj).reason == "out_of_range"
     # an exact int of many digits still compares exactly (no float rounding to a valid value)
-    assert rejected("clear_faults", {"mask": 10 ** 30}).reason == "out_of_range"
+    assert rejected("clear_faults", {"mask": 10**30}).reason == "out_of_range"
 
 
 def test_deep_nesting_is_refused_before_json_recurses():
@@ -80,7 +90,7 @@ def test_empty_body_is_an_empty_object():
 
 # ------------------------------------------------------------------ the board's rules (false success)
 def test_stream_rate_must_divide_the_adc_rate():
-    err = rejected("stream", {"action": "start", "rate_sps": 7000})   # 200000 / 7000 is not whole
+    err = rejected("stream", {"action": "start", "rate_sps": 7000})  # 200000 / 7000 is not whole
     assert err.reason == "rate_not_divisor_of_adc_rate" and "7000" in str(err) and "200000" in str(err)
 
 
@@ -95,16 +105,20 @@ def test_rate_change_while_streaming_is_refused():
 
 
 def test_excitation_needs_four_samples_per_cycle():
-    err = rejected("excitation", {"amplitude_v": 3.0, "frequency_hz": 10000})   # N = 20000 / 10000 = 2
+    err = rejected("excitation", {"amplitude_v": 3.0, "frequency_hz": 10000})  # N = 20000 / 10000 = 2
     assert err.reason == "samples_per_cycle_below_4" and "2" in str(err)
-    assert build_commands("excitation", {"amplitude_v": 3.0, "frequency_hz": 5000}, LIM, BOARD) == \
-        [SetExcitation(3.0, 5000)]   # N = 4
+    assert build_commands("excitation", {"amplitude_v": 3.0, "frequency_hz": 5000}, LIM, BOARD) == [
+        SetExcitation(3.0, 5000)
+    ]  # N = 4
 
 
-@pytest.mark.parametrize("rate,reason", [
-    (20005, "rate_not_divisor_of_adc_rate"),   # 200000 / 20005 not whole
-    (2000, "samples_per_cycle_below_4"),       # 2000 / 1000 = 2
-])
+@pytest.mark.parametrize(
+    "rate,reason",
+    [
+        (20005, "rate_not_divisor_of_adc_rate"),  # 200000 / 20005 not whole
+        (2000, "samples_per_cycle_below_4"),  # 2000 / 1000 = 2
+    ],
+)
 def test_stream_rules(rate, reason):
     idle = CommandContext(**{**BOARD.__dict__, "streaming": False})
     assert rejected("stream", {"action": "start", "rate_sps": rate}, idle).reason == reason
@@ -112,7 +126,7 @@ def test_stream_rules(rate, reason):
 
 def test_board_limits_tighter_than_the_config_apply():
     ctx = CommandContext(**{**BOARD.__dict__, "current_limit_a": 0.2})
-    err = rejected("current", {"current_a": 0.3}, ctx)   # within limits.current_a_max 0.4, above the board's 0.2
+    err = rejected("current", {"current_a": 0.3}, ctx)  # within limits.current_a_max 0.4, above the board's 0.2
     assert err.reason == "out_of_range" and "current_limit_a" in str(err)
 
 
@@ -147,7 +161,7 @@ def drive(i):
 
 def test_flood_is_coalesced_newest_wins_and_rate_limited():
     rec = Recorder()
-    q = CommandQueue(rec, rate_hz=50.0)   # at most one command per 20 ms per board
+    q = CommandQueue(rec, rate_hz=50.0)  # at most one command per 20 ms per board
     t0 = time.monotonic()
     n = 0
     while time.monotonic() - t0 < 0.5:
@@ -209,7 +223,7 @@ def test_close_makes_the_final_action_the_last_send():
     assert rec.wait(20)
     q.close(final=lambda: rec("b", ["OFF"]))
     n_at_close = len(rec.sent)
-    time.sleep(0.1)   # floods keep submitting after close: nothing of theirs may be sent
+    time.sleep(0.1)  # floods keep submitting after close: nothing of theirs may be sent
     stop.set()
     for t in threads:
         t.join()
@@ -222,7 +236,6 @@ def test_protocol_doc_lists_every_reason():
     from pathlib import Path
 
     doc = (Path(__file__).resolve().parents[2] / "protocol" / "PROTOCOL.md").read_text()
-    section = doc[doc.index("#### Command handling in the service"):doc.index("### 4.6 ")]
-    listed = [line.split("|")[1].strip().strip("`") for line in section.splitlines()
-              if line.startswith("| `")]
+    section = doc[doc.index("#### Command handling in the service") : doc.index("### 4.6 ")]
+    listed = [line.split("|")[1].strip().strip("`") for line in section.splitlines() if line.startswith("| `")]
     assert listed == list(REASONS)

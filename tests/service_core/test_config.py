@@ -1,4 +1,5 @@
 """The config loader: defaults are loopback-only; every error names its key."""
+
 import re
 
 import pytest
@@ -48,21 +49,24 @@ name = "left-finger"
     assert cfg.estimation.force_estimator == "direct"
 
 
-@pytest.mark.parametrize("data,key", [
-    ({"estimation": {"inductance_method": "magic"}}, "estimation.inductance_method"),
-    ({"can": [{"channel": 3}]}, "can[0].channel"),
-    ({"can": [{"fd": False}]}, "can[0].fd"),
-    ({"limits": {"current_a_max": -1.0}}, "limits.current_a_max"),
-    ({"limits": {"current_a_max": float("nan")}}, "limits.current_a_max"),
-    ({"stream": {"rate_sps": 20500}}, "stream.rate_sps"),
-    ({"keepalive": {"period_s": 1.0, "board_watchdog_ms": 500}}, "keepalive.period_s"),
-    ({"service": {"prefix": "a/*"}}, "service.prefix"),
-    ({"service": {"colour": "red"}}, "service"),
-    ({"board": [{"name": "x"}]}, "board[0]"),
-    ({"board": [{"node": 40}]}, "board[0].node"),
-    ({"zenoh": {"config_file": "/nonexistent.json5"}}, "zenoh.config_file"),
-    ({"surprise": 1}, "top level"),
-])
+@pytest.mark.parametrize(
+    "data,key",
+    [
+        ({"estimation": {"inductance_method": "magic"}}, "estimation.inductance_method"),
+        ({"can": [{"channel": 3}]}, "can[0].channel"),
+        ({"can": [{"fd": False}]}, "can[0].fd"),
+        ({"limits": {"current_a_max": -1.0}}, "limits.current_a_max"),
+        ({"limits": {"current_a_max": float("nan")}}, "limits.current_a_max"),
+        ({"stream": {"rate_sps": 20500}}, "stream.rate_sps"),
+        ({"keepalive": {"period_s": 1.0, "board_watchdog_ms": 500}}, "keepalive.period_s"),
+        ({"service": {"prefix": "a/*"}}, "service.prefix"),
+        ({"service": {"colour": "red"}}, "service"),
+        ({"board": [{"name": "x"}]}, "board[0]"),
+        ({"board": [{"node": 40}]}, "board[0].node"),
+        ({"zenoh": {"config_file": "/nonexistent.json5"}}, "zenoh.config_file"),
+        ({"surprise": 1}, "top level"),
+    ],
+)
 def test_errors_name_the_key(data, key):
     with pytest.raises(ConfigError) as ei:
         parse_config(data)
@@ -82,7 +86,9 @@ def test_zenoh_config_sources(tmp_path):
     import zenoh
 
     f = tmp_path / "z.json5"
-    f.write_text('{ mode: "peer", scouting: { multicast: { enabled: false } }, listen: { endpoints: ["tcp/127.0.0.1:17499"] } }')
+    f.write_text(
+        '{ mode: "peer", scouting: { multicast: { enabled: false } }, listen: { endpoints: ["tcp/127.0.0.1:17499"] } }'
+    )
     cfg = parse_config({})
     # Zenoh's own environment variable is honoured when the service config names no file...
     z = cfg.zenoh.to_zenoh(env={zenoh.Config.DEFAULT_CONFIG_PATH_ENV: str(f)})
@@ -97,17 +103,20 @@ def test_zenoh_config_sources(tmp_path):
         cfg.zenoh.to_zenoh(env={zenoh.Config.DEFAULT_CONFIG_PATH_ENV: str(bad)})
 
 
-@pytest.mark.parametrize("table, key", [
-    ({"cpu_affinity": [-1]}, "realtime.cpu_affinity"),
-    ({"cpu_affinity": [0, 0]}, "realtime.cpu_affinity"),
-    ({"cpu_affinity": "0"}, "realtime.cpu_affinity"),
-    ({"scheduling_policy": "deadline"}, "realtime.scheduling_policy"),
-    ({"scheduling_policy": "fifo", "scheduling_priority": 0}, "realtime.scheduling_priority"),
-    ({"scheduling_policy": "rr", "scheduling_priority": 100}, "realtime.scheduling_priority"),
-    ({"scheduling_priority": 5}, "realtime.scheduling_priority"),
-    ({"lock_memory": 1}, "realtime.lock_memory"),
-    ({"lock": True}, "realtime"),
-])
+@pytest.mark.parametrize(
+    "table, key",
+    [
+        ({"cpu_affinity": [-1]}, "realtime.cpu_affinity"),
+        ({"cpu_affinity": [0, 0]}, "realtime.cpu_affinity"),
+        ({"cpu_affinity": "0"}, "realtime.cpu_affinity"),
+        ({"scheduling_policy": "deadline"}, "realtime.scheduling_policy"),
+        ({"scheduling_policy": "fifo", "scheduling_priority": 0}, "realtime.scheduling_priority"),
+        ({"scheduling_policy": "rr", "scheduling_priority": 100}, "realtime.scheduling_priority"),
+        ({"scheduling_priority": 5}, "realtime.scheduling_priority"),
+        ({"lock_memory": 1}, "realtime.lock_memory"),
+        ({"lock": True}, "realtime"),
+    ],
+)
 def test_realtime_table_is_validated(table, key):
     with pytest.raises(ConfigError, match=re.escape(key)):
         parse_config({"realtime": table})

@@ -1,4 +1,5 @@
 """The README's examples run for real against a service (and a fake board) on loopback."""
+
 import subprocess
 import sys
 import time
@@ -21,14 +22,18 @@ def test_subscribe_and_command_examples():
     chan = "examples"
     board_bus = can.Bus(interface="virtual", channel=chan)
     svc_bus = can.Bus(interface="virtual", channel=chan)
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": chan}],
-                        "zenoh": {"listen": ["tcp/127.0.0.1:17497"]}})
+    cfg = parse_config(
+        {"can": [{"interface": "virtual", "channel": chan}], "zenoh": {"listen": ["tcp/127.0.0.1:17497"]}}
+    )
     with Service(cfg, buses=[svc_bus]) as svc:
         board = FakeBoard(board_bus)
         board.status()
         assert wait_for(lambda: svc.sessions and next(iter(svc.sessions.values())).ready, step=board.poll)
-        sub = subprocess.Popen([sys.executable, str(EXAMPLES / "subscribe_state.py"), "--connect",
-                                "tcp/127.0.0.1:17497", "--count", "5"], stdout=subprocess.PIPE, text=True)
+        sub = subprocess.Popen(
+            [sys.executable, str(EXAMPLES / "subscribe_state.py"), "--connect", "tcp/127.0.0.1:17497", "--count", "5"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         try:
             deadline = time.monotonic() + 30
             while sub.poll() is None and time.monotonic() < deadline:
@@ -42,6 +47,7 @@ def test_subscribe_and_command_examples():
                 sub.kill()
         assert sub.returncode == 0, out
         assert "solenoid/sn4242/state" in out and "x=3.00" in out
+
         def run_pumping(args: list[str]) -> subprocess.CompletedProcess:
             """Run an example while the fake board keeps streaming (a real board never stops; a silent
             one goes offline after 1 s, and a controller waits for it to be online)."""
@@ -63,10 +69,19 @@ def test_subscribe_and_command_examples():
         assert ok.returncode == 0 and "accepted" in ok.stdout, ok.stdout + ok.stderr
         bad = run_pumping([str(EXAMPLES / "command_current.py"), "sn4242", "3.0", "--connect", "tcp/127.0.0.1:17497"])
         assert bad.returncode == 2 and "rejected" in bad.stdout and "outside" in bad.stdout
-        held = run_pumping([str(EXAMPLES / "command_current.py"), "sn4242", "0.05", "--hold", "0.5", "--connect",
-                            "tcp/127.0.0.1:17497"])
+        held = run_pumping(
+            [
+                str(EXAMPLES / "command_current.py"),
+                "sn4242",
+                "0.05",
+                "--hold",
+                "0.5",
+                "--connect",
+                "tcp/127.0.0.1:17497",
+            ]
+        )
         assert held.returncode == 0 and "accepted" in held.stdout, held.stdout + held.stderr
         drives = [c for c in board.commands if type(c).__name__ == "SetDrive"]
-        assert drives and drives[-1].drive_mode == 0, drives[-3:]   # --hold ends with the drive off
+        assert drives and drives[-1].drive_mode == 0, drives[-3:]  # --hold ends with the drive off
     board_bus.shutdown()
     svc_bus.shutdown()

@@ -1,8 +1,19 @@
 """SampleTracker and ClockMapper: index unwrapping, gap/duplicate/late/reset, min-delay clock."""
+
 import numpy as np
 import pytest
 
-from solenoid_service.estimate.stream import DUPLICATE, FIRST, GAP, IMPLAUSIBLE, LATE, OK, RESET, ClockMapper, SampleTracker
+from solenoid_service.estimate.stream import (
+    DUPLICATE,
+    FIRST,
+    GAP,
+    IMPLAUSIBLE,
+    LATE,
+    OK,
+    RESET,
+    ClockMapper,
+    SampleTracker,
+)
 
 M = 1 << 24  # SAMPLES.sample_index modulus
 
@@ -32,9 +43,9 @@ def test_gap_counts_lost_frames_and_keeps_absolute_index():
 def test_duplicate_and_late_frames_are_dropped():
     tr = SampleTracker()
     feed(tr, [0, 20, 40])
-    assert tr.classify(2, 40)[0] == DUPLICATE          # same frame again
-    assert tr.classify(4, 80)[0] == GAP                # 60 skipped...
-    assert tr.classify(3, 60)[0] == LATE               # ...and arrives late
+    assert tr.classify(2, 40)[0] == DUPLICATE  # same frame again
+    assert tr.classify(4, 80)[0] == GAP  # 60 skipped...
+    assert tr.classify(3, 60)[0] == LATE  # ...and arrives late
     assert tr.classify(5, 100)[0] == OK
     assert (tr.counters.duplicates, tr.counters.late) == (1, 1)
 

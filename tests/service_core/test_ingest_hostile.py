@@ -8,6 +8,7 @@ replay use) processes them. The reference is the same board's stream processed w
 attack: an estimate under attack is right when it equals the clean run's at the same sample
 index, so nothing here depends on the fake board sharing the estimator's model.
 """
+
 from __future__ import annotations
 
 import random
@@ -15,22 +16,22 @@ import random
 import can
 import pytest
 
-from solenoid_protocol import Status, BoardState, encode
+from solenoid_protocol import BoardState, Status, encode
 from solenoid_protocol.payloads import StateFlags
-from solenoid_service.runtime import frames as frames_mod
 from solenoid_service.config import parse_config
-from solenoid_service.runtime.frames import FrameProcessor
 from solenoid_service.estimate.stream import CONFLICT, GAP, IMPLAUSIBLE, OK, RESET, SampleTracker
+from solenoid_service.runtime import frames as frames_mod
+from solenoid_service.runtime.frames import FrameProcessor
 from solenoid_service.runtime.pipeline import make_pipeline
 
 from .fakeboard import FakeBoard
 
 pytestmark = pytest.mark.slow  # slow throughout (a ~3 s+ module fixture or every test): not in test-fast
 
-T0 = 1_797_000_000.0   # s, arrival time of the first frame
-N_FRAMES = 2500        # 2.5 s of the real board at 1 kframe/s (longer than the 2 s reorder window)
-ATTACK_RATIO = 5       # attacker frames per real frame: 5 kframes/s
-WRONG_M = 1e-6         # a VALID estimate further than this from the clean run's is wrong (1 µm)
+T0 = 1_797_000_000.0  # s, arrival time of the first frame
+N_FRAMES = 2500  # 2.5 s of the real board at 1 kframe/s (longer than the 2 s reorder window)
+ATTACK_RATIO = 5  # attacker frames per real frame: 5 kframes/s
+WRONG_M = 1e-6  # a VALID estimate further than this from the clean run's is wrong (1 µm)
 
 
 class Collector:
@@ -47,12 +48,14 @@ class Collector:
 
 
 def fd(arb: int, data: bytes, t: float) -> can.Message:
-    return can.Message(arbitration_id=arb, data=data, is_fd=True, bitrate_switch=True, is_extended_id=False,
-                       timestamp=t)
+    return can.Message(
+        arbitration_id=arb, data=data, is_fd=True, bitrate_switch=True, is_extended_id=False, timestamp=t
+    )
 
 
-def board_stream(n_frames=N_FRAMES, node=1, serial=4242, boot_id=7, x_m=0.003, t_start=T0, k0=0,
-                 offset_s=0.0003) -> list[can.Message]:
+def board_stream(
+    n_frames=N_FRAMES, node=1, serial=4242, boot_id=7, x_m=0.003, t_start=T0, k0=0, offset_s=0.0003
+) -> list[can.Message]:
     """STATUS + INFO, then SAMPLES at 1 kframe/s with STATUS every 100 frames."""
     col = Collector()
     b = FakeBoard(col, node=node, serial=serial, boot_id=boot_id, x_m=x_m)
@@ -83,11 +86,12 @@ def merge(*streams: list[can.Message]) -> list[can.Message]:
 def run(msgs: list[can.Message], batch=16, sent=None, now_hook=None):
     cfg = parse_config({"can": [{"interface": "virtual", "channel": "x"}]})
     sent = [] if sent is None else sent
-    proc = FrameProcessor(cfg, lambda idx, node, msg: sent.append((node, msg)) or True, make_pipeline,
-                          trust_timestamps=True)
+    proc = FrameProcessor(
+        cfg, lambda idx, node, msg: sent.append((node, msg)) or True, make_pipeline, trust_timestamps=True
+    )
     states = {}
     for i in range(0, len(msgs), batch):
-        chunk = msgs[i:i + batch]
+        chunk = msgs[i : i + batch]
         for sess, st in proc.process(0, chunk, int(chunk[-1].timestamp * 1e9)):
             states.setdefault(sess.name, []).extend(st)
         if now_hook is not None:
@@ -158,7 +162,7 @@ def test_two_interleaved_streams_are_a_conflict_and_the_first_is_kept():
     for f in range(12):
         verdicts.append(tr.classify(f, 20 * f, t + f * 1_000_000)[0])
         verdicts.append(tr.classify(100 + f, 500_000 + 20 * f, t + f * 1_000_000 + 500_000)[0])
-    assert verdicts[0::2] == ["first"] + [OK] * 11          # the first stream is never given up
+    assert verdicts[0::2] == ["first"] + [OK] * 11  # the first stream is never given up
     assert CONFLICT in verdicts[1::2] and RESET not in verdicts
     assert tr.counters.interleavings >= 3
 
@@ -183,11 +187,11 @@ def test_replayed_and_reordered_frames(clean):
     attack = []
     for t in attack_times(rng):
         # Replay a frame already on the bus: recent (reordered), up to 3 s old, or a run of 2 in order.
-        past = [m for m in samples[:int((t - T0) * 1000)]]
+        past = [m for m in samples[: int((t - T0) * 1000)]]
         if not past:
             continue
         i = rng.randrange(len(past))
-        for m in past[i:i + rng.choice((1, 1, 2))]:
+        for m in past[i : i + rng.choice((1, 1, 2))]:
             attack.append(fd(m.arbitration_id, bytes(m.data), t))
     proc, states = run(merge(honest, attack))
     kept, wrong = score(states["sn4242"], clean)
@@ -200,8 +204,26 @@ def test_status_with_random_boot_id(clean):
     rng = random.Random(3)
     attack = []
     for t in attack_times(rng):
-        st = Status(1, int(BoardState.STREAMING), 1, 0, 2.0, 0.0, 3.0, 1000, 20000, 25.0, 0, 0, 0, 0,
-                    rng.randrange(256), rng.randrange(1 << 32), 500, 0)
+        st = Status(
+            1,
+            int(BoardState.STREAMING),
+            1,
+            0,
+            2.0,
+            0.0,
+            3.0,
+            1000,
+            20000,
+            25.0,
+            0,
+            0,
+            0,
+            0,
+            rng.randrange(256),
+            rng.randrange(1 << 32),
+            500,
+            0,
+        )
         arb, data = encode(st, 1)
         attack.append(fd(arb, bytes(data), t))
     sent = []
@@ -218,10 +240,11 @@ def test_status_with_random_boot_id(clean):
 def test_second_board_on_the_same_node_id_is_flagged_not_mixed(clean):
     real = board_stream()
     # Another board (other serial, boot_id, position, index) joins node 1 after 1 s and answers too.
-    other = board_stream(n_frames=N_FRAMES - 1000, serial=5151, boot_id=99, x_m=0.001, t_start=T0 + 1.0,
-                         k0=7_000_000, offset_s=0.0007)
+    other = board_stream(
+        n_frames=N_FRAMES - 1000, serial=5151, boot_id=99, x_m=0.001, t_start=T0 + 1.0, k0=7_000_000, offset_s=0.0007
+    )
     proc, states = run(merge(real, other))
-    assert set(states) == {"sn4242"}            # the session kept its name
+    assert set(states) == {"sn4242"}  # the session kept its name
     sess = proc.sessions[(0, 1)]
     h = sess.health()
     assert h["board"] == "sn4242" and "node_conflict" in h["faults"] and h["node_conflict"]["active"]
@@ -240,8 +263,9 @@ def test_second_board_on_the_same_node_id_is_flagged_not_mixed(clean):
 
 def test_conflict_ends_when_the_second_board_leaves(clean):
     real = board_stream()
-    other = board_stream(n_frames=200, serial=5151, boot_id=99, x_m=0.001, t_start=T0 + 0.1, k0=7_000_000,
-                         offset_s=0.0007)
+    other = board_stream(
+        n_frames=200, serial=5151, boot_id=99, x_m=0.001, t_start=T0 + 0.1, k0=7_000_000, offset_s=0.0007
+    )
     proc, states = run(merge(real, other))
     est = states["sn4242"]
     # The other board's last frame is at 0.3 s; the conflict holds 2 s past the last evidence.

@@ -1,4 +1,5 @@
 """solenoid-monitor and examples/subscribe_state.py: say what they wait for; ``--plot`` draws the fields."""
+
 from __future__ import annotations
 
 import json
@@ -45,8 +46,13 @@ class FakePublisher:
             t = time.time_ns()
             for j, pub in enumerate(self.pubs.values()):
                 x = 0.002 + 0.001 * j + 0.0005 * math.sin(k / 50)
-                pub.put(pl.encode_state(pl.State(int(pl.StateFlags.VALID), k, t, 20 * k, x, 0.0, 0.01 * j, 0.02,
-                                                  0.03, 20.0, 25.0, 0.1, 2.0)))
+                pub.put(
+                    pl.encode_state(
+                        pl.State(
+                            int(pl.StateFlags.VALID), k, t, 20 * k, x, 0.0, 0.01 * j, 0.02, 0.03, 20.0, 25.0, 0.1, 2.0
+                        )
+                    )
+                )
             self.sent += 1
             k += 1
             time.sleep(0.005)
@@ -85,9 +91,21 @@ def finish(proc: subprocess.Popen) -> tuple[int, str]:
 def test_monitor_says_what_it_waits_for_then_prints_rows():
     port = 17521
     pub = FakePublisher(port, ["sn7"])
-    proc = subprocess.Popen([str(BIN / "solenoid-monitor"), "--json", "--period", "0.2", "--duration", "600",
-                             "--zenoh-connect", f"tcp/127.0.0.1:{port}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            str(BIN / "solenoid-monitor"),
+            "--json",
+            "--period",
+            "0.2",
+            "--duration",
+            "600",
+            "--zenoh-connect",
+            f"tcp/127.0.0.1:{port}",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         err = read_stderr_until(proc, "waiting for", BOUND_S)
         assert f"waiting for solenoid/*/state on tcp/127.0.0.1:{port}\u2026" in err, err
@@ -113,9 +131,12 @@ def test_monitor_says_what_it_waits_for_then_prints_rows():
 def test_subscribe_example_says_what_it_waits_for():
     port = 17522
     pub = FakePublisher(port, ["sn8"])
-    proc = subprocess.Popen([sys.executable, str(EXAMPLES / "subscribe_state.py"), "--connect",
-                             f"tcp/127.0.0.1:{port}", "--count", "5"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(EXAMPLES / "subscribe_state.py"), "--connect", f"tcp/127.0.0.1:{port}", "--count", "5"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         err = read_stderr_until(proc, "waiting for", BOUND_S)
         assert f"waiting for solenoid/*/state on tcp/127.0.0.1:{port}\u2026" in err, err
@@ -144,10 +165,26 @@ def test_monitor_plot_saves_one_line_per_field_and_board(tmp_path):
     pub.go.set()
     png = tmp_path / "live.png"
     try:
-        proc = subprocess.Popen([str(BIN / "solenoid-monitor"), "--plot", "position_m,force_ext_n",
-                                 "--plot-save", str(png), "--plot-window", "5", "--period", "0.2",
-                                 "--duration", "6", "--zenoh-connect", f"tcp/127.0.0.1:{port}"],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        proc = subprocess.Popen(
+            [
+                str(BIN / "solenoid-monitor"),
+                "--plot",
+                "position_m,force_ext_n",
+                "--plot-save",
+                str(png),
+                "--plot-window",
+                "5",
+                "--period",
+                "0.2",
+                "--duration",
+                "6",
+                "--zenoh-connect",
+                f"tcp/127.0.0.1:{port}",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         rc, out = finish(proc)
     finally:
         pub.close()
@@ -159,11 +196,14 @@ def test_monitor_plot_saves_one_line_per_field_and_board(tmp_path):
     assert meta["points"] > 20
 
 
-@pytest.mark.parametrize("argv,needle", [
-    (["--plot", "nosuchfield"], "unknown field"),
-    (["--plot-save", "x.png"], "needs --plot"),
-    (["--plot", "position_m", "--plot-window", "0"], "--plot-window must be > 0"),
-])
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--plot", "nosuchfield"], "unknown field"),
+        (["--plot-save", "x.png"], "needs --plot"),
+        (["--plot", "position_m", "--plot-window", "0"], "--plot-window must be > 0"),
+    ],
+)
 @pytest.mark.slow
 def test_monitor_plot_bad_arguments(argv, needle):
     p = subprocess.run([str(BIN / "solenoid-monitor"), *argv], capture_output=True, text=True, timeout=BOUND_S)

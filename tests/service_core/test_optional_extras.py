@@ -3,6 +3,7 @@
 The subprocesses get a ``sitecustomize`` on PYTHONPATH that makes both libraries unimportable
 (a meta-path finder refusing them), as on a host that installed ``solenoid-service`` without extras.
 """
+
 from __future__ import annotations
 
 import os
@@ -54,12 +55,15 @@ def test_the_blocker_blocks(env):
 
 @pytest.mark.slow
 def test_daemon_entry_points_import_without_rich_and_matplotlib(env):
-    code = ("import sys\n"
-            "import solenoid_service, solenoid_service.cli, solenoid_service.runtime.service, solenoid_service.runtime.pipeline\n"
-            "import solenoid_service.tools.replay, solenoid_service.tools.monitor, solenoid_service.tools.calibrate\n"
-            "import solenoid_service.runtime.zenoh_io, solenoid_service.runtime.canbus, solenoid_service.runtime.session\n"
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('rich', 'matplotlib')]\n"
-            "assert not bad, bad\n")
+    code = (
+        "import sys\n"
+        "import solenoid_service, solenoid_service.cli\n"
+        "import solenoid_service.runtime.service, solenoid_service.runtime.pipeline\n"
+        "import solenoid_service.tools.replay, solenoid_service.tools.monitor, solenoid_service.tools.calibrate\n"
+        "import solenoid_service.runtime.zenoh_io, solenoid_service.runtime.canbus, solenoid_service.runtime.session\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('rich', 'matplotlib')]\n"
+        "assert not bad, bad\n"
+    )
     p = run([sys.executable, "-c", code], env)
     assert p.returncode == 0, p.stderr
     p = run([str(BIN / "solenoid-service"), "--help"], env)
@@ -69,12 +73,15 @@ def test_daemon_entry_points_import_without_rich_and_matplotlib(env):
 @pytest.mark.slow
 def test_daemon_runs_without_rich_and_matplotlib(env, tmp_path):
     cfg = tmp_path / "svc.toml"
-    cfg.write_text('[[can]]\ninterface = "virtual"\nchannel = "no-extras"\n'
-                   '[zenoh]\nlisten = ["tcp/127.0.0.1:17525"]\n')
+    cfg.write_text('[[can]]\ninterface = "virtual"\nchannel = "no-extras"\n[zenoh]\nlisten = ["tcp/127.0.0.1:17525"]\n')
     log = tmp_path / "service.log"
     with open(log, "w") as out:
-        proc = subprocess.Popen([str(BIN / "solenoid-service"), "--config", str(cfg), "--log-level", "info"],
-                                env=env, stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [str(BIN / "solenoid-service"), "--config", str(cfg), "--log-level", "info"],
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
         try:
             deadline = time.monotonic() + BOUND_S
             while time.monotonic() < deadline and "CAN channel" not in log.read_text() and proc.poll() is None:
@@ -91,11 +98,14 @@ def test_daemon_runs_without_rich_and_matplotlib(env, tmp_path):
     assert proc.returncode == 0 and "stopped" in text and "Traceback" not in text, text
 
 
-@pytest.mark.parametrize("argv", [
-    ["solenoid-monitor", "--plot", "position_m"],
-    ["solenoid-calibrate"],
-    ["solenoid-service", "replay", "no-such-recording.blf", "--out", "est.npz"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["solenoid-monitor", "--plot", "position_m"],
+        ["solenoid-calibrate"],
+        ["solenoid-service", "replay", "no-such-recording.blf", "--out", "est.npz"],
+    ],
+)
 @pytest.mark.slow
 def test_tools_name_the_extra_they_need(env, tmp_path, argv):
     p = run([str(BIN / argv[0]), *argv[1:]], env, cwd=tmp_path)
@@ -108,8 +118,9 @@ def test_tools_name_the_extra_they_need(env, tmp_path, argv):
 @pytest.mark.slow
 def test_monitor_json_runs_without_rich(env):
     # --json and --plain never need rich (the live table, on a terminal, falls back to them)
-    p = run([str(BIN / "solenoid-monitor"), "--json", "--duration", "0.5", "--zenoh-connect",
-             "tcp/127.0.0.1:17526"], env)
+    p = run(
+        [str(BIN / "solenoid-monitor"), "--json", "--duration", "0.5", "--zenoh-connect", "tcp/127.0.0.1:17526"], env
+    )
     assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr
 
 

@@ -1,4 +1,5 @@
 """The [estimation] speed options reach the estimator, and the board's info publishes its delay and noise."""
+
 import math
 
 import pytest
@@ -11,18 +12,27 @@ from solenoid_service.runtime.pipeline import BoardPipeline, estimator_options
 
 from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, l_of_x
 
-INFO = BoardInfo(InfoIdentity(3, 1, 1, 0, 0, 12, 20, 7, 200000, 20000, 3.0, 1000.0),
-                 InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6),
-                 InfoCalibration(1, A_CAL, B_CAL, C_CAL, 4.55, 50.0, 0.0048, 0.003, 20.0, 20.0, 0.0, 0.005,
-                                 l_of_x(0.005), l_of_x(0.0), 1000.0))
+INFO = BoardInfo(
+    InfoIdentity(3, 1, 1, 0, 0, 12, 20, 7, 200000, 20000, 3.0, 1000.0),
+    InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6),
+    InfoCalibration(
+        1, A_CAL, B_CAL, C_CAL, 4.55, 50.0, 0.0048, 0.003, 20.0, 20.0, 0.0, 0.005, l_of_x(0.005), l_of_x(0.0), 1000.0
+    ),
+)
 FIGURES = ("force_delay_s", "force_rw_delay_s", "force_noise_n", "position_delay_s", "position_noise_m")
 
 
 def pipeline(estimation: dict) -> BoardPipeline:
     est = parse_config({"estimation": estimation}).estimation
-    return BoardPipeline(INFO, Calibration.from_info(INFO.calibration), fs_hz=20000, f_carrier_hz=1000,
-                         force_estimator=est.force_estimator, measurement_noise_m=est.measurement_noise_m,
-                         estimator_options=estimator_options(est))
+    return BoardPipeline(
+        INFO,
+        Calibration.from_info(INFO.calibration),
+        fs_hz=20000,
+        f_carrier_hz=1000,
+        force_estimator=est.force_estimator,
+        measurement_noise_m=est.measurement_noise_m,
+        estimator_options=estimator_options(est),
+    )
 
 
 def test_defaults_are_documented_values():

@@ -1,4 +1,5 @@
 """Quality flags: an estimate that cannot be trusted is published as such, never as a valid number."""
+
 import numpy as np
 import pytest
 
@@ -10,10 +11,13 @@ from solenoid_service.runtime.pipeline import BoardPipeline
 
 from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, FakeBoard, l_of_x
 
-INFO = BoardInfo(InfoIdentity(3, 1, 1, 0, 0, 12, 20, 7, 200000, 20000, 3.0, 1000.0),
-                 InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6),
-                 InfoCalibration(1, A_CAL, B_CAL, C_CAL, 4.55, 50.0, 0.0048, 0.003, 20.0, 20.0, 0.0, 0.005,
-                                 l_of_x(0.005), l_of_x(0.0), 1000.0))
+INFO = BoardInfo(
+    InfoIdentity(3, 1, 1, 0, 0, 12, 20, 7, 200000, 20000, 3.0, 1000.0),
+    InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6),
+    InfoCalibration(
+        1, A_CAL, B_CAL, C_CAL, 4.55, 50.0, 0.0048, 0.003, 20.0, 20.0, 0.0, 0.005, l_of_x(0.005), l_of_x(0.0), 1000.0
+    ),
+)
 
 
 def run(x_m=0.003, v_dc=2.0, method="impedance", estimator="kalman", n_frames=100, saturate_at=None):
@@ -23,14 +27,21 @@ def run(x_m=0.003, v_dc=2.0, method="impedance", estimator="kalman", n_frames=10
     ic = np.clip(np.round(i / I_LSB + 2048), 0, 4095).astype(np.uint16)
     if saturate_at is not None:
         vc[saturate_at] = 4095  # one sample at the rail
-    p = BoardPipeline(INFO, Calibration.from_info(INFO.calibration), fs_hz=20000, f_carrier_hz=1000,
-                      inductance_method=method, force_estimator=estimator)
+    p = BoardPipeline(
+        INFO,
+        Calibration.from_info(INFO.calibration),
+        fs_hz=20000,
+        f_carrier_hz=1000,
+        inductance_method=method,
+        force_estimator=estimator,
+    )
     clock = ClockMapper(fs_hz=20000)
     clock.observe(19, 10**18)
     out = []
     for k in range(n_frames):
-        out += p.feed(20 * k, vc[20 * k:20 * k + 20], ic[20 * k:20 * k + 20], after_gap=False, status=None,
-                      clock=clock)
+        out += p.feed(
+            20 * k, vc[20 * k : 20 * k + 20], ic[20 * k : 20 * k + 20], after_gap=False, status=None, clock=clock
+        )
     return out
 
 

@@ -13,6 +13,7 @@ the stroke), random codes, rails, constant codes (no carrier: no inductance), ga
 faults and stale heartbeats. The coil's inductance comes from the paper's curve, not from the
 calibration under test (which is random): the invariants hold whatever the board's INFO says.
 """
+
 from __future__ import annotations
 
 import math
@@ -23,12 +24,19 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from solenoid_protocol import (BoardInfo, BoardState, InfoCalibration, InfoIdentity, InfoScaling, Status,
-                               encode_samples_batch)
+from solenoid_protocol import (
+    BoardInfo,
+    BoardState,
+    InfoCalibration,
+    InfoIdentity,
+    InfoScaling,
+    Status,
+    encode_samples_batch,
+)
 from solenoid_protocol.payloads import INVALIDATING, StateFlags, decode_state, encode_state
-from solenoid_service.estimate.models import Calibration
 from solenoid_service.config import parse_config
 from solenoid_service.errors import CalibrationError
+from solenoid_service.estimate.models import Calibration
 from solenoid_service.estimate.stream import ClockMapper
 from solenoid_service.runtime.pipeline import make_pipeline
 from solenoid_service.runtime.session import BoardSession
@@ -38,19 +46,42 @@ from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, l_of_x
 FS, F_EXC, SPF = 20000, 1000, 20
 IDENTITY = InfoIdentity(3, 1, 1, 0, 0, 12, SPF, 7, 200000, FS, 3.0, float(F_EXC))
 SCALING = InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6)
-NOMINAL = dict(cal_model=1, cal_a_m_per_h2=A_CAL, cal_b_m_per_h=B_CAL, cal_c_m=C_CAL, alpha=4.55,
-               spring_k_n_per_m=50.0, mass_kg=0.0048, x0_m=0.003, r_nominal_ohm=20.0, r_reference_c=20.0,
-               stroke_min_m=0.0, stroke_max_m=0.005, l_min_h=l_of_x(0.005), l_max_h=l_of_x(0.0),
-               cal_frequency_hz=1000.0)
+NOMINAL = dict(
+    cal_model=1,
+    cal_a_m_per_h2=A_CAL,
+    cal_b_m_per_h=B_CAL,
+    cal_c_m=C_CAL,
+    alpha=4.55,
+    spring_k_n_per_m=50.0,
+    mass_kg=0.0048,
+    x0_m=0.003,
+    r_nominal_ohm=20.0,
+    r_reference_c=20.0,
+    stroke_min_m=0.0,
+    stroke_max_m=0.005,
+    l_min_h=l_of_x(0.005),
+    l_max_h=l_of_x(0.0),
+    cal_frequency_hz=1000.0,
+)
 FLOAT_FIELDS = [k for k in NOMINAL if k != "cal_model"]
-NUMBERS = ("position_m", "velocity_m_s", "force_ext_n", "force_mag_n", "inductance_h", "resistance_ohm",
-           "temperature_c", "current_dc_a", "voltage_dc_v")
+NUMBERS = (
+    "position_m",
+    "velocity_m_s",
+    "force_ext_n",
+    "force_mag_n",
+    "inductance_h",
+    "resistance_ohm",
+    "temperature_c",
+    "current_dc_a",
+    "voltage_dc_v",
+)
 TOL_M = 25e-6
 _NOEST, _CALBAD, _VALID = int(StateFlags.NO_ESTIMATE), int(StateFlags.CAL_UNUSABLE), int(StateFlags.VALID)
 
 # Every value an f32 INFO field can hold, weighted toward the ones that break things.
-WILD = st.one_of(st.sampled_from([0.0, -0.0, math.nan, math.inf, -math.inf, -1.0, 1e30, -1e30, 1e-30, 3e38]),
-                 st.floats(width=32))
+WILD = st.one_of(
+    st.sampled_from([0.0, -0.0, math.nan, math.inf, -math.inf, -1.0, 1e30, -1e30, 1e-30, 3e38]), st.floats(width=32)
+)
 
 
 def _as_f32(v: float) -> float:
@@ -59,8 +90,9 @@ def _as_f32(v: float) -> float:
 
 @st.composite
 def info_calibrations(draw) -> InfoCalibration:
-    mode = draw(st.sampled_from(["nominal", "perturbed", "one_wild", "random", "non_monotone", "inverted",
-                                 "off_stroke"]))
+    mode = draw(
+        st.sampled_from(["nominal", "perturbed", "one_wild", "random", "non_monotone", "inverted", "off_stroke"])
+    )
     f = dict(NOMINAL)
     if mode == "perturbed":
         for k in FLOAT_FIELDS:
@@ -92,8 +124,19 @@ CHUNK_KINDS = ("coil", "coil", "coil", "random", "rail", "constant", "gap", "res
 @st.composite
 def streams(draw) -> list[tuple]:
     """A list of chunks: (kind, n_frames, seed, fault, stale)."""
-    chunks = draw(st.lists(st.tuples(st.sampled_from(CHUNK_KINDS), st.integers(1, 25), st.integers(0, 2**32 - 1),
-                                     st.booleans(), st.booleans()), min_size=1, max_size=8))
+    chunks = draw(
+        st.lists(
+            st.tuples(
+                st.sampled_from(CHUNK_KINDS),
+                st.integers(1, 25),
+                st.integers(0, 2**32 - 1),
+                st.booleans(),
+                st.booleans(),
+            ),
+            min_size=1,
+            max_size=8,
+        )
+    )
     # One clean, long stretch of coil samples at the end, so that every board has something to say.
     return chunks + [("coil", 40, draw(st.integers(0, 2**32 - 1)), False, False)]
 
@@ -127,19 +170,37 @@ def chunk_codes(kind: str, rng: np.random.Generator, k0: int, n: int, clean: boo
 
 
 def status(fault: bool) -> Status:
-    return Status(1, int(BoardState.STREAMING), 0, 1 if fault else 0, 0.0, 0.0, 3.0, F_EXC, FS, 25.0, 0, 0, 0, 0,
-                  7, 0, 500, 0)
+    return Status(
+        1, int(BoardState.STREAMING), 0, 1 if fault else 0, 0.0, 0.0, 3.0, F_EXC, FS, 25.0, 0, 0, 0, 0, 7, 0, 500, 0
+    )
 
 
 def fake_session(info: BoardInfo, cfg) -> SimpleNamespace:
     """What make_pipeline reads of a BoardSession."""
-    return SimpleNamespace(cfg=cfg, info=info, serial=int(info.identity.serial_number), node=1, channel=0,
-                           name="sn7", stream_rate_sps=FS, excitation_frequency_hz=F_EXC)
+    return SimpleNamespace(
+        cfg=cfg,
+        info=info,
+        serial=int(info.identity.serial_number),
+        node=1,
+        channel=0,
+        name="sn7",
+        stream_rate_sps=FS,
+        excitation_frequency_hz=F_EXC,
+    )
 
 
-CFG = {est: {m: parse_config({"can": [{"interface": "virtual", "channel": "inv"}],
-                              "estimation": {"force_estimator": est, "inductance_method": m}})
-             for m in ("impedance", "eq18")} for est in ("kalman", "direct")}
+CFG = {
+    est: {
+        m: parse_config(
+            {
+                "can": [{"interface": "virtual", "channel": "inv"}],
+                "estimation": {"force_estimator": est, "inductance_method": m},
+            }
+        )
+        for m in ("impedance", "eq18")
+    }
+    for est in ("kalman", "direct")
+}
 
 
 def run_stream(pipeline, chunks) -> tuple[list, list[bool]]:
@@ -197,8 +258,12 @@ def usable(cal_info: InfoCalibration) -> Calibration | None:
 # ------------------------------------------------------------------ the invariants
 @pytest.mark.slow
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(cal_info=info_calibrations(), chunks=streams(), estimator=st.sampled_from(["kalman", "direct"]),
-       method=st.sampled_from(["impedance", "impedance", "eq18"]))
+@given(
+    cal_info=info_calibrations(),
+    chunks=streams(),
+    estimator=st.sampled_from(["kalman", "direct"]),
+    method=st.sampled_from(["impedance", "impedance", "eq18"]),
+)
 def test_random_calibrations_and_streams_keep_the_invariants(cal_info, chunks, estimator, method):
     info = BoardInfo(IDENTITY, SCALING, cal_info)
     cal = usable(cal_info)
@@ -213,12 +278,17 @@ def test_random_calibrations_and_streams_keep_the_invariants(cal_info, chunks, e
         status_ = pipeline.calibration_status
         assert status_["usable"] is False and status_["error"]
         assert all(s.flags & _CALBAD and not s.flags & _VALID for s in states)
-        assert all(math.isnan(getattr(s, f)) for s in states
-                   for f in ("position_m", "velocity_m_s", "force_ext_n", "force_mag_n"))
+        assert all(
+            math.isnan(getattr(s, f))
+            for s in states
+            for f in ("position_m", "velocity_m_s", "force_ext_n", "force_mag_n")
+        )
         # ... but the coil is still measured: the clean stretch gives finite inductance and current
         tail = [s for s, c in zip(states, clean) if c][5:]
-        assert tail and all(math.isfinite(s.inductance_h) and math.isfinite(s.current_dc_a)
-                            and math.isfinite(s.resistance_ohm) for s in tail)
+        assert tail and all(
+            math.isfinite(s.inductance_h) and math.isfinite(s.current_dc_a) and math.isfinite(s.resistance_ohm)
+            for s in tail
+        )
         assert all(abs(s.inductance_h - l_of_x(0.003)) < 0.02 * l_of_x(0.003) for s in tail)
     else:
         assert pipeline.calibration_status == {"source": "INFO", "usable": True, "error": None}
@@ -239,8 +309,13 @@ def test_the_paper_calibration_gives_valid_records_on_a_clean_stream():
 def test_a_session_with_any_info_comes_online_and_reports_its_calibration(cal_info):
     """Through the BoardSession: INFO in, the board is ready, health says whether and why not."""
     sent = []
-    sess = BoardSession(channel=0, node=1, cfg=CFG["kalman"]["impedance"], send=lambda m: sent.append(m) or True,
-                        make_pipeline=make_pipeline)
+    sess = BoardSession(
+        channel=0,
+        node=1,
+        cfg=CFG["kalman"]["impedance"],
+        send=lambda m: sent.append(m) or True,
+        make_pipeline=make_pipeline,
+    )
     sess.on_message(status(False), 10**18)
     for page in (IDENTITY, SCALING, cal_info):
         sess.on_message(page, 10**18)
@@ -285,6 +360,7 @@ def test_a_quadratic_whose_range_lies_off_the_stroke_is_unusable():
 
 def test_a_pipeline_that_cannot_be_built_is_reported_in_health():
     """Anything else a factory raises (a bug, not a calibration) is shown, not only logged."""
+
     def broken(_session):
         raise RuntimeError("no pipeline today")
 
@@ -292,8 +368,7 @@ def test_a_pipeline_that_cannot_be_built_is_reported_in_health():
     assert sess.health()["calibration"] is None  # nothing known before INFO
     for page in (IDENTITY, SCALING, InfoCalibration(**NOMINAL)):
         sess.on_message(page, 10**18)
-    assert sess.health()["calibration"] == {"source": None, "usable": False,
-                                            "error": "RuntimeError: no pipeline today"}
+    assert sess.health()["calibration"] == {"source": None, "usable": False, "error": "RuntimeError: no pipeline today"}
 
 
 # ------------------------------------------------------------------ the issue's cases, one by one
@@ -342,11 +417,10 @@ def test_a_filter_that_loses_its_state_warms_up_again():
     p.estimator.state[:] = np.nan  # as if it had diverged: the next step finds it non-finite and restarts
     (after,) = feed_frames(p, [("coil", 60, 0.003)], k0=SPF * 60)
     nan_records = [s for s in after if math.isnan(s.position_m)]
-    assert nan_records and all(s.flags & _NOEST and s.flags & StateFlags.WARMUP and not s.valid
-                               for s in nan_records)
+    assert nan_records and all(s.flags & _NOEST and s.flags & StateFlags.WARMUP and not s.valid for s in nan_records)
     first = after.index(nan_records[-1]) + 1  # the filter starts again here, from a measurement
-    assert all(s.flags & StateFlags.WARMUP and not s.valid for s in after[first:first + 20])
-    assert all(s.valid for s in after[first + 25:])
+    assert all(s.flags & StateFlags.WARMUP and not s.valid for s in after[first : first + 20])
+    assert all(s.valid for s in after[first + 25 :])
 
 
 def test_a_position_beyond_the_stops_is_out_of_range():

@@ -5,10 +5,10 @@ The service runs as its own process on a ``udp_multicast`` bus (inside the test 
 ``udp_multicast`` bus hands the service its own sends back, which is how every sent frame used to
 be written twice (once on send, once as read).
 """
+
 from __future__ import annotations
 
 import collections
-import os
 import signal
 import subprocess
 import sys
@@ -56,9 +56,11 @@ def wait_until(pred, timeout_s: float, step=None) -> bool:
 def test_recording_equals_independent_logger(tmp_path, suffix):
     rec = tmp_path / f"rec{suffix}"
     cfg = tmp_path / "svc.toml"
-    cfg.write_text(f'[service]\nname = "rec"\n[[can]]\ninterface = "udp_multicast"\nchannel = "{GROUP}"\n'
-                   f'[can.options]\nhop_limit = 0\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT}"]\n'
-                   f'[keepalive]\nmode = "always"\nperiod_s = 0.05\n')
+    cfg.write_text(
+        f'[service]\nname = "rec"\n[[can]]\ninterface = "udp_multicast"\nchannel = "{GROUP}"\n'
+        f'[can.options]\nhop_limit = 0\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT}"]\n'
+        f'[keepalive]\nmode = "always"\nperiod_s = 0.05\n'
+    )
     log_bus = can.Bus(interface="udp_multicast", channel=GROUP, fd=True, hop_limit=0)
     reader = can.BufferedReader()
     notifier = can.Notifier(log_bus, [reader], timeout=0.05)
@@ -71,28 +73,46 @@ def test_recording_equals_independent_logger(tmp_path, suffix):
 
     board_bus = can.Bus(interface="udp_multicast", channel=GROUP, fd=True, hop_limit=0)
     out = open(tmp_path / "service.log", "w")
-    proc = subprocess.Popen([str(BIN / "solenoid-service"), "--config", str(cfg), "--record", str(rec),
-                             "--log-level", "info"], stdout=out, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [str(BIN / "solenoid-service"), "--config", str(cfg), "--record", str(rec), "--log-level", "info"],
+        stdout=out,
+        stderr=subprocess.STDOUT,
+    )
     try:
         # The board speaks only once the service's socket has joined the group, so the logger and
         # the recording cover the same traffic from the first frame on.
-        assert wait_until(lambda: "CAN channel" in (tmp_path / "service.log").read_text()
-                          and " open" in (tmp_path / "service.log").read_text(), EXIT_BOUND_S), \
-            (tmp_path / "service.log").read_text()
+        assert wait_until(
+            lambda: (
+                "CAN channel" in (tmp_path / "service.log").read_text()
+                and " open" in (tmp_path / "service.log").read_text()
+            ),
+            EXIT_BOUND_S,
+        ), (tmp_path / "service.log").read_text()
         board = FakeBoard(board_bus, x_m=0.002)
 
         def pump():
             board.status()
             board.frames(5)
             board.poll()
-        assert wait_until(lambda: any(isinstance(c, StreamControl) for c in board.commands), EXIT_BOUND_S,
-                          step=pump), (tmp_path / "service.log").read_text()
+
+        assert wait_until(lambda: any(isinstance(c, StreamControl) for c in board.commands), EXIT_BOUND_S, step=pump), (
+            tmp_path / "service.log"
+        ).read_text()
         for _ in range(20):
             pump()
         # keep-alives are the frames that were doubled: have a good number of them on the bus
-        assert wait_until(lambda: sum(1 for m in logged() if host_sent(m)
-                                      and split_arbitration_id(m.arbitration_id)[0] is MessageType.CMD_KEEPALIVE)
-                          >= 20, EXIT_BOUND_S, step=pump)  # (a silent board gets no keep-alives)
+        assert wait_until(
+            lambda: (
+                sum(
+                    1
+                    for m in logged()
+                    if host_sent(m) and split_arbitration_id(m.arbitration_id)[0] is MessageType.CMD_KEEPALIVE
+                )
+                >= 20
+            ),
+            EXIT_BOUND_S,
+            step=pump,
+        )  # (a silent board gets no keep-alives)
     finally:
         proc.send_signal(signal.SIGINT)
         try:

@@ -1,7 +1,6 @@
 """Record/replay: a recording replays to exactly the estimates the live run published."""
+
 import dataclasses
-import json
-import os
 import signal
 import subprocess
 import sys
@@ -10,7 +9,6 @@ import time
 import can
 import numpy as np
 import pytest
-import zenoh
 
 from solenoid_protocol import payloads as pl
 from solenoid_service.config import parse_config
@@ -18,7 +16,7 @@ from solenoid_service.runtime.service import Service
 from solenoid_service.tools.replay import replay_file, write_estimates
 
 from .fakeboard import FakeBoard
-from .test_service_fakeboard import wait_for, zcfg
+from .test_service_fakeboard import wait_for
 
 EXIT_BOUND_S = 60.0
 FIELDS = [f for f in pl.STATE_DTYPE.names if not f.startswith("reserved")]
@@ -29,8 +27,13 @@ def live_run(tmp_path, suffix, port):
     board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     rec = tmp_path / f"live{suffix}"
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": chan}],
-                        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]}, "service": {"record": str(rec)}})
+    cfg = parse_config(
+        {
+            "can": [{"interface": "virtual", "channel": chan}],
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]},
+            "service": {"record": str(rec)},
+        }
+    )
     live = []
     svc = Service(cfg, buses=[svc_bus], on_states=lambda sess, states: live.extend(states))
     svc.start()
@@ -43,7 +46,6 @@ def live_run(tmp_path, suffix, port):
             board.frames(10, skip=3 if k == 6 else 0)  # a gap in the middle, for good measure
             board.poll()
         assert wait_for(lambda: len(live) >= 100)
-        n_expected = None
         # wait until the service has drained everything the board sent (the counter stops moving)
         last = -1
         while len(live) != last:
@@ -101,9 +103,25 @@ def test_can_logger_recording_replays(tmp_path):
     """A log written by python-can's own `can.logger` (udp_multicast inside the test netns)."""
     log = tmp_path / "candump.log"
     group = "239.74.163.21"
-    proc = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "udp_multicast", "-c", group, "--fd",
-                             "-f", str(log), "--bus-kwargs", "hop_limit=0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "can.logger",
+            "-i",
+            "udp_multicast",
+            "-c",
+            group,
+            "--fd",
+            "-f",
+            str(log),
+            "--bus-kwargs",
+            "hop_limit=0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         # can.logger prints "Connected to ..." once its bus is open
         line = proc.stdout.readline()
@@ -119,8 +137,9 @@ def test_can_logger_recording_replays(tmp_path):
         # can.logger drops what it has not read when SIGINT arrives, and writes through a file
         # buffer: pad with heartbeats until the file holds more complete lines than the frames that
         # matter (one datagram stream, read and written in order), however slow the box is.
-        assert wait_until(lambda: log.exists() and log.read_text().count("\n") >= n_sent, EXIT_BOUND_S,
-                          step=board.status), "can.logger wrote too few frames"
+        assert wait_until(
+            lambda: log.exists() and log.read_text().count("\n") >= n_sent, EXIT_BOUND_S, step=board.status
+        ), "can.logger wrote too few frames"
         bus.shutdown()
     finally:
         proc.send_signal(signal.SIGINT)

@@ -6,6 +6,7 @@ private attribute of another object: what it needs of python-can is public (``fi
 ``protocol``, ``filters``, the udp_multicast codec), so a python-can release that reshuffles its
 internals cannot break it silently.
 """
+
 from __future__ import annotations
 
 import ast
@@ -28,8 +29,12 @@ def runtime_imports_of_can(tree: ast.Module) -> list[int]:
             continue
         if isinstance(node, ast.Import) and any(a.name == "can" or a.name.startswith("can.") for a in node.names):
             lines.append(node.lineno)
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module and \
-                (node.module == "can" or node.module.startswith("can.")):
+        elif (
+            isinstance(node, ast.ImportFrom)
+            and node.level == 0
+            and node.module
+            and (node.module == "can" or node.module.startswith("can."))
+        ):
             lines.append(node.lineno)
     return lines
 
@@ -42,15 +47,23 @@ def test_only_canbus_imports_python_can():
 
 
 def test_the_checker_sees_an_import_outside_type_checking():
-    tree = ast.parse("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import can\n"
-                     "def f():\n    from can.interfaces import udp_multicast\n")
+    tree = ast.parse(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import can\n"
+        "def f():\n    from can.interfaces import udp_multicast\n"
+    )
     assert runtime_imports_of_can(tree) == [5]
 
 
 def test_canbus_reads_no_private_attribute_of_another_object():
     tree = ast.parse((RUNTIME / "canbus.py").read_text())
-    private = sorted({(node.lineno, ast.unparse(node)) for node in ast.walk(tree)
-                      if isinstance(node, ast.Attribute) and node.attr.startswith("_")
-                      and not node.attr.startswith("__")
-                      and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"))})
+    private = sorted(
+        {
+            (node.lineno, ast.unparse(node))
+            for node in ast.walk(tree)
+            if isinstance(node, ast.Attribute)
+            and node.attr.startswith("_")
+            and not node.attr.startswith("__")
+            and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"))
+        }
+    )
     assert private == [], f"canbus.py reads private attributes: {private}"

@@ -1,4 +1,5 @@
 """sd_notify over a datagram socket the test owns."""
+
 import os
 import socket
 

@@ -6,6 +6,7 @@ process (FakeBoard -> virtual CAN -> Service -> Zenoh -> subscriber): the board 
 STATE records flow with CAL_UNUSABLE, NaN position and forces and the coil's finite inductance,
 and both its health and the info query carry the reason.
 """
+
 import json
 import math
 import threading
@@ -33,8 +34,25 @@ class NonMonotoneBoard(FakeBoard):
     def info(self) -> None:
         self._send(InfoIdentity(3, 1, 1, 0, 0, 12, 20, self.serial, 200000, self.fs, self.amp, float(self.f_exc)))
         self._send(InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6))
-        self._send(InfoCalibration(1, A_CAL, B_CAL, C_CAL, 4.55, 50.0, 0.0048, 0.003, 20.0, 20.0, 0.0, 0.005,
-                                   l_of_x(0.005), L_MAX_NON_MONOTONE_H, 1000.0))
+        self._send(
+            InfoCalibration(
+                1,
+                A_CAL,
+                B_CAL,
+                C_CAL,
+                4.55,
+                50.0,
+                0.0048,
+                0.003,
+                20.0,
+                20.0,
+                0.0,
+                0.005,
+                l_of_x(0.005),
+                L_MAX_NON_MONOTONE_H,
+                1000.0,
+            )
+        )
 
 
 @pytest.fixture
@@ -42,9 +60,13 @@ def rig(request):
     chan = f"fake-{request.node.name}"
     board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": chan}],
-                        "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
-                        "keepalive": {"mode": "always"}})
+    cfg = parse_config(
+        {
+            "can": [{"interface": "virtual", "channel": chan}],
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
+            "keepalive": {"mode": "always"},
+        }
+    )
     svc = Service(cfg, buses=[svc_bus])
     svc.start()
     client = zenoh.open(zcfg(connect=[f"tcp/127.0.0.1:{PORT}"]))
@@ -67,7 +89,9 @@ def test_unusable_info_calibration_is_reported_and_the_board_keeps_publishing(ri
             got.set()
 
     sub = client.declare_subscriber("solenoid/sn4242/state", on_state)
-    hsub = client.declare_subscriber("solenoid/sn4242/health", lambda s: healths.append(json.loads(s.payload.to_bytes())))
+    hsub = client.declare_subscriber(
+        "solenoid/sn4242/health", lambda s: healths.append(json.loads(s.payload.to_bytes()))
+    )
     alive = []
     live = client.liveliness().declare_subscriber("solenoid/*/alive", lambda s: alive.append((str(s.key_expr), s.kind)))
     board.status()
@@ -75,16 +99,20 @@ def test_unusable_info_calibration_is_reported_and_the_board_keeps_publishing(ri
     # Frames in small bursts with heartbeats, as from a board, until enough estimates have arrived.
     assert wait_for(got.is_set, timeout=20.0, step=lambda: (board.status(), board.frames(5), board.poll()))
     tail = states[-30:]
-    assert all(s.flags & pl.StateFlags.CAL_UNUSABLE and s.flags & pl.StateFlags.NO_ESTIMATE and not s.valid
-               for s in tail)
+    assert all(
+        s.flags & pl.StateFlags.CAL_UNUSABLE and s.flags & pl.StateFlags.NO_ESTIMATE and not s.valid for s in tail
+    )
     assert all(math.isnan(s.position_m) and math.isnan(s.force_ext_n) for s in tail)
     # the coil is still measured: the fake board's coil sits at x = 3 mm on the paper's curve
     assert all(abs(s.inductance_h - l_of_x(0.003)) < 1e-3 * l_of_x(0.003) for s in tail)
     assert all(abs(s.current_dc_a - 0.1) < 2e-3 and math.isfinite(s.temperature_c) for s in tail)
     assert wait_for(lambda: ("solenoid/sn4242/alive", zenoh.SampleKind.PUT) in alive, timeout=5.0)
     # health (1 Hz) and the info query say why
-    assert wait_for(lambda: any(h.get("calibration") for h in healths), timeout=5.0,
-                    step=lambda: (board.status(), board.frames(2), board.poll()))
+    assert wait_for(
+        lambda: any(h.get("calibration") for h in healths),
+        timeout=5.0,
+        step=lambda: (board.status(), board.frames(2), board.poll()),
+    )
     health = [h for h in healths if h.get("calibration")][-1]
     assert health["online"] is True
     assert health["calibration"]["usable"] is False and health["calibration"]["source"] == "INFO"

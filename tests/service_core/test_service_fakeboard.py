@@ -1,6 +1,6 @@
 """The daemon end to end in one process: FakeBoard -> virtual CAN -> Service -> Zenoh -> subscriber."""
+
 import json
-import math
 import threading
 import time
 
@@ -8,7 +8,7 @@ import can
 import pytest
 import zenoh
 
-from solenoid_protocol import DriveMode, SetDrive, StreamControl, SetWatchdog, SetExcitation
+from solenoid_protocol import DriveMode, SetDrive, SetExcitation, SetWatchdog, StreamControl
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.zenoh_config import loopback_config
 from solenoid_service.config import parse_config
@@ -28,9 +28,13 @@ def rig(request):
     chan = f"fake-{request.node.name}"
     board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": chan}],
-                        "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
-                        "keepalive": {"mode": "always"}})
+    cfg = parse_config(
+        {
+            "can": [{"interface": "virtual", "channel": chan}],
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
+            "keepalive": {"mode": "always"},
+        }
+    )
     svc = Service(cfg, buses=[svc_bus])
     svc.start()
     client = zenoh.open(zcfg(connect=[f"tcp/127.0.0.1:{PORT}"]))
@@ -92,8 +96,10 @@ def test_discovery_info_configuration_and_estimates(rig):
     tail = seqs[-100:]
     # (DROP sheds more of a burst on a busy box: 100 of 129 was seen with two busy loops)
     assert len(tail) >= 0.7 * (tail[-1] - tail[0] + 1)
-    assert all(b.t_ns - a.t_ns == pytest.approx(1_000_000 * (b.seq - a.seq), abs=20_000)
-               for a, b in zip(states[-20:], states[-19:]))
+    assert all(
+        b.t_ns - a.t_ns == pytest.approx(1_000_000 * (b.seq - a.seq), abs=20_000)
+        for a, b in zip(states[-20:], states[-19:])
+    )
     assert ("solenoid/sn4242/alive", zenoh.SampleKind.PUT) in alive
     # info queryable
     replies = list(client.get("solenoid/sn4242/info", timeout=2.0))

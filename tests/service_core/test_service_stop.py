@@ -1,6 +1,7 @@
 """The service's safe stop, through its public API: commands are refused from the first moment,
 and drive-off is the last frame the board receives, even with a controller flooding drive
 commands and keep-alives due every 20 ms while ``stop()`` runs. In-process, virtual CAN."""
+
 import threading
 
 import can
@@ -20,9 +21,13 @@ def test_stop_refuses_commands_and_sends_drive_off_last():
     chan = "stop-order"
     board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
     svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    cfg = parse_config({"can": [{"interface": "virtual", "channel": chan}],
-                        "zenoh": {"listen": ["tcp/127.0.0.1:17521"]},
-                        "keepalive": {"mode": "always", "period_s": 0.02}})
+    cfg = parse_config(
+        {
+            "can": [{"interface": "virtual", "channel": chan}],
+            "zenoh": {"listen": ["tcp/127.0.0.1:17521"]},
+            "keepalive": {"mode": "always", "period_s": 0.02},
+        }
+    )
     board = FakeBoard(board_bus)
     svc = Service(cfg, buses=[svc_bus])
     svc.start()
@@ -41,6 +46,7 @@ def test_stop_refuses_commands_and_sends_drive_off_last():
 
     t = threading.Thread(target=flood, daemon=True)
     try:
+
         def pump():
             board.status()
             board.frames(2)
@@ -49,13 +55,18 @@ def test_stop_refuses_commands_and_sends_drive_off_last():
         assert wait_for(lambda: (b := svc.board(BOARD)) is not None and b.ready, timeout=60, step=pump)
         t.start()
         # the flood reaches the board, and keep-alives flow (both must stop at drive-off)
-        assert wait_for(lambda: any(isinstance(c, SetDrive) and c.drive_mode == DriveMode.CURRENT
-                                    for c in board.commands)
-                        and any(isinstance(c, KeepAlive) for c in board.commands), timeout=30, step=pump)
+        assert wait_for(
+            lambda: (
+                any(isinstance(c, SetDrive) and c.drive_mode == DriveMode.CURRENT for c in board.commands)
+                and any(isinstance(c, KeepAlive) for c in board.commands)
+            ),
+            timeout=30,
+            step=pump,
+        )
         svc.stop()
         n = len(replies)
         assert wait_for(lambda: len(replies) > n + 5, timeout=30)
-        after = replies[n + 1:]   # replies[n] may have been decided before stop() began
+        after = replies[n + 1 :]  # replies[n] may have been decided before stop() began
     finally:
         done.set()
         t.join(30)

@@ -1,6 +1,7 @@
 """BoardSession: the host-time mapping subtracts the board's INFO sample_latency_s and spans
 ``[clock] window_s``, and a stream rate that no longer matches INFO makes the session ask for INFO
 again."""
+
 import dataclasses
 
 import pytest
@@ -15,15 +16,21 @@ from solenoid_service.runtime.session import BoardSession
 def _info(latency_s: float, rate_sps: int = 20000) -> BoardInfo:
     ident = InfoIdentity(3, 1, 1, 0, 0, 12, 20, 1001, 200000, rate_sps, 3.0, 1000.0)
     scaling = InfoScaling(0.0064453125, 2048.0, 0.000244140625, 2048.0, 12.0, 0.5, 2e-05, latency_s)
-    cal = InfoCalibration(0, 33.5, -1.56, 0.0178, 4.55, 50.0, 0.0048, 0.003, 20.0, 25.0, 0.0, 0.005, 0.0106, 0.02,
-                          1000.0)
+    cal = InfoCalibration(
+        0, 33.5, -1.56, 0.0178, 4.55, 50.0, 0.0048, 0.003, 20.0, 25.0, 0.0, 0.005, 0.0106, 0.02, 1000.0
+    )
     return BoardInfo(ident, scaling, cal)
 
 
 def _session(cfg=None) -> BoardSession:
     sent = []
-    s = BoardSession(channel=0, node=1, cfg=cfg or parse_config({}), send=lambda m: sent.append(m) or True,
-                     make_pipeline=lambda sess: object())
+    s = BoardSession(
+        channel=0,
+        node=1,
+        cfg=cfg or parse_config({}),
+        send=lambda m: sent.append(m) or True,
+        make_pipeline=lambda sess: object(),
+    )
     s.sent = sent
     return s
 

@@ -8,6 +8,7 @@ the one chosen: a python-can release that disengages it fails here loudly, not i
 udp_multicast with hop limit 0, inside the test network namespace (``tools/in-netns``) only. On
 loopback a datagram is in every receiver's queue when ``sendto`` returns, so nothing waits here.
 """
+
 from __future__ import annotations
 
 import logging
@@ -16,16 +17,24 @@ import socket
 
 import can
 import pytest
-
 from can.interfaces.udp_multicast import UdpMulticastBus as PythonCanUdpMulticastBus
 
+from solenoid_service.config import CanChannelConfig
 from solenoid_service.runtime import canbus
 from solenoid_service.runtime.canbus import Drainer, UdpMulticastDrainer, make_drainer, open_bus, selectable_fd
-from solenoid_service.config import CanChannelConfig
 
 GROUP, PORT = "239.74.163.30", 43190
-FIELDS = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "is_fd",
-          "bitrate_switch", "error_state_indicator", "channel")
+FIELDS = (
+    "arbitration_id",
+    "is_extended_id",
+    "is_remote_frame",
+    "is_error_frame",
+    "dlc",
+    "is_fd",
+    "bitrate_switch",
+    "error_state_indicator",
+    "channel",
+)
 
 
 def only_loopback() -> bool:
@@ -61,8 +70,8 @@ def test_drainer_reads_what_python_can_reads():
         expected = []
         while (m := ref.recv(0.0)) is not None:
             expected.append(m)
-        got = drainer.drain(5)          # a limit is a limit ...
-        got += drainer.drain(1000)      # ... and the rest follows
+        got = drainer.drain(5)  # a limit is a limit ...
+        got += drainer.drain(1000)  # ... and the rest follows
         assert drainer.drain(1000) == []  # empty: returns at once
         assert len(expected) == len(got) == len(sent)
         for e, g, s in zip(expected, got, sent):
@@ -184,8 +193,15 @@ def pack_renamed_keys(message: can.Message) -> bytes:
     """python-can's wire format with a field renamed, as a later release might send it."""
     import msgpack
 
-    return msgpack.packb({"timestamp": message.timestamp, "can_id": message.arbitration_id,
-                          "data": bytes(message.data), "is_fd": message.is_fd}, use_bin_type=True)
+    return msgpack.packb(
+        {
+            "timestamp": message.timestamp,
+            "can_id": message.arbitration_id,
+            "data": bytes(message.data),
+            "is_fd": message.is_fd,
+        },
+        use_bin_type=True,
+    )
 
 
 def pack_as_list(message: can.Message) -> bytes:
@@ -200,8 +216,11 @@ def pack_new_signature(message: can.Message, *, version: int) -> bytes:
     raise AssertionError("not reached: the probe's TypeError comes first")
 
 
-@pytest.mark.parametrize("pack", [None, pack_renamed_keys, pack_as_list, pack_new_signature],
-                         ids=["missing", "renamed-keys", "as-list", "new-signature"])
+@pytest.mark.parametrize(
+    "pack",
+    [None, pack_renamed_keys, pack_as_list, pack_new_signature],
+    ids=["missing", "renamed-keys", "as-list", "new-signature"],
+)
 def test_fast_reader_falls_back_to_recv_when_python_can_changes(monkeypatch, caplog, pack):
     monkeypatch.setattr(canbus, "_python_can_udp_pack", lambda: pack)
     ref, ours, tx = bus(), bus(), bus()
@@ -225,8 +244,14 @@ def test_fast_reader_falls_back_to_recv_when_python_can_changes(monkeypatch, cap
 
 def test_fast_reader_is_not_used_on_a_filtered_bus():
     """python-can filters in software, after its recv: the fast reader would bypass the filters."""
-    ours = can.Bus(interface="udp_multicast", channel=GROUP, port=PORT, hop_limit=0, fd=True,
-                   can_filters=[{"can_id": 0x201, "can_mask": 0x7FF, "extended": False}])
+    ours = can.Bus(
+        interface="udp_multicast",
+        channel=GROUP,
+        port=PORT,
+        hop_limit=0,
+        fd=True,
+        can_filters=[{"can_id": 0x201, "can_mask": 0x7FF, "extended": False}],
+    )
     tx = bus()
     drainer = make_drainer(ours)
     try:

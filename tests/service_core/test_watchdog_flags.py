@@ -4,33 +4,64 @@ A STATUS whose only latched fault is ``watchdog_timeout`` leaves estimates VALID
 DRIVE_WATCHDOG; any other fault bit still sets BOARD_FAULT (and clears VALID). The per-board
 health reports the state, the number of watchdog events and whether the drive is forced off.
 """
+
 import numpy as np
 import pytest
 
-from solenoid_protocol import (BoardInfo, BoardState, ClearFaults, DriveMode, FaultCode, InfoCalibration,
-                               InfoIdentity, InfoScaling, SetExcitation, SetWatchdog, Status, StreamControl)
+from solenoid_protocol import (
+    BoardInfo,
+    BoardState,
+    ClearFaults,
+    DriveMode,
+    FaultCode,
+    InfoCalibration,
+    InfoIdentity,
+    InfoScaling,
+    SetExcitation,
+    SetWatchdog,
+    Status,
+    StreamControl,
+)
 from solenoid_protocol.payloads import StateFlags
-from solenoid_service.estimate.models import Calibration
 from solenoid_service.config import KeepaliveConfig, ServiceConfig
+from solenoid_service.estimate.models import Calibration
 from solenoid_service.estimate.stream import ClockMapper
 from solenoid_service.runtime.pipeline import BoardPipeline
 from solenoid_service.runtime.session import BoardSession
 
 from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, FakeBoard, l_of_x
 
-INFO = BoardInfo(InfoIdentity(3, 1, 1, 0, 0, 12, 20, 7, 200000, 20000, 3.0, 1000.0),
-                 InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6),
-                 InfoCalibration(1, A_CAL, B_CAL, C_CAL, 4.55, 50.0, 0.0048, 0.003, 20.0, 20.0, 0.0, 0.005,
-                                 l_of_x(0.005), l_of_x(0.0), 1000.0))
+INFO = BoardInfo(
+    InfoIdentity(3, 1, 1, 0, 0, 12, 20, 7, 200000, 20000, 3.0, 1000.0),
+    InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6),
+    InfoCalibration(
+        1, A_CAL, B_CAL, C_CAL, 4.55, 50.0, 0.0048, 0.003, 20.0, 20.0, 0.0, 0.005, l_of_x(0.005), l_of_x(0.0), 1000.0
+    ),
+)
 WD = FaultCode.WATCHDOG_TIMEOUT.bit
 
 
 def status(state: BoardState, fault_bits: int, heartbeat_seq: int = 0) -> Status:
-    return Status(protocol_version=1, state=int(state), drive_mode=int(DriveMode.OFF), fault_bits=fault_bits,
-                  voltage_setpoint_v=0.0, current_setpoint_a=0.0, exc_amplitude_v=3.0, exc_frequency_hz=1000,
-                  stream_rate_sps=20000, board_temperature_c=25.0, tx_overruns=0, cmd_accepted=3, cmd_rejected=0,
-                  last_reject_code=0, boot_id=7, sample_counter=0, watchdog_timeout_ms=500,
-                  heartbeat_seq=heartbeat_seq)
+    return Status(
+        protocol_version=1,
+        state=int(state),
+        drive_mode=int(DriveMode.OFF),
+        fault_bits=fault_bits,
+        voltage_setpoint_v=0.0,
+        current_setpoint_a=0.0,
+        exc_amplitude_v=3.0,
+        exc_frequency_hz=1000,
+        stream_rate_sps=20000,
+        board_temperature_c=25.0,
+        tx_overruns=0,
+        cmd_accepted=3,
+        cmd_rejected=0,
+        last_reject_code=0,
+        boot_id=7,
+        sample_counter=0,
+        watchdog_timeout_ms=500,
+        heartbeat_seq=heartbeat_seq,
+    )
 
 
 def estimates(st: Status | None, n_frames: int = 100):
@@ -44,8 +75,9 @@ def estimates(st: Status | None, n_frames: int = 100):
     clock.observe(19, 10**18)
     out = []
     for k in range(n_frames):
-        out += p.feed(20 * k, vc[20 * k:20 * k + 20], ic[20 * k:20 * k + 20], after_gap=False, status=st,
-                      clock=clock)
+        out += p.feed(
+            20 * k, vc[20 * k : 20 * k + 20], ic[20 * k : 20 * k + 20], after_gap=False, status=st, clock=clock
+        )
     return out[40:]  # past WARMUP
 
 
@@ -68,8 +100,7 @@ def test_other_faults_still_invalidate(code):
     assert all(s.flags & StateFlags.BOARD_FAULT and not s.valid for s in alone)
     assert not any(s.flags & StateFlags.DRIVE_WATCHDOG for s in alone)
     both = estimates(status(BoardState.FAULT, code.bit | WD))
-    assert all(s.flags & StateFlags.BOARD_FAULT and s.flags & StateFlags.DRIVE_WATCHDOG and not s.valid
-               for s in both)
+    assert all(s.flags & StateFlags.BOARD_FAULT and s.flags & StateFlags.DRIVE_WATCHDOG and not s.valid for s in both)
 
 
 def test_drive_watchdog_is_not_invalidating():
@@ -106,7 +137,7 @@ def test_health_counts_watchdog_events_once_each():
     assert h["state"] == "watchdog_timeout"
     assert h["watchdog"]["expired"] is True and h["watchdog"]["events"] == 1
     assert h["drive_forced_off"] is True
-    hb(BoardState.STREAMING, 0)         # a controller cleared it
+    hb(BoardState.STREAMING, 0)  # a controller cleared it
     hb(BoardState.WATCHDOG_TIMEOUT, WD)  # and went quiet again
     hb(BoardState.FAULT, WD | FaultCode.OVER_TEMPERATURE.bit)
     h = sess.health()
@@ -133,7 +164,8 @@ def test_drive_off_bound_follows_the_keepalive_config():
     k = KeepaliveConfig()
     # 0.5 s controller timeout + 0.1 s keep-alive period + 0.5 s board watchdog + 0.1 s ramp (PROTOCOL.md 4.4)
     assert k.drive_off_bound_s() == pytest.approx(1.2)
-    assert KeepaliveConfig(controller_timeout_s=2.0, board_watchdog_ms=1000).drive_off_bound_s(ramp_s=0.01) \
-        == pytest.approx(2.0 + 0.1 + 1.0 + 0.01)
+    assert KeepaliveConfig(controller_timeout_s=2.0, board_watchdog_ms=1000).drive_off_bound_s(
+        ramp_s=0.01
+    ) == pytest.approx(2.0 + 0.1 + 1.0 + 0.01)
     assert KeepaliveConfig(board_watchdog_ms=0).drive_off_bound_s() is None  # no watchdog: no bound
-    assert KeepaliveConfig(mode="always").drive_off_bound_s() is None        # kept alive while the service runs
+    assert KeepaliveConfig(mode="always").drive_off_bound_s() is None  # kept alive while the service runs

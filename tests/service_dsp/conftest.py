@@ -1,4 +1,5 @@
 """Make ``solenoid_service`` importable from the source tree when it is not installed."""
+
 import sys
 from pathlib import Path
 

@@ -5,6 +5,7 @@ becomes x[m] = 33.5 L^2 - 1.56 L + 0.0178 (0.0335 mm/mH^2 = 0.0335e-3 m / 1e-6 H
 mm/mH = m/H). The saturating table is generated from the same parabola with
 L(x, I) = L_q(x) / (1 + (I / I_sat)^2).
 """
+
 from __future__ import annotations
 
 import math
@@ -14,11 +15,10 @@ import numpy as np
 import pytest
 
 from solenoid_protocol.codec import InfoCalibration
-from solenoid_service.estimate.models import Calibration, QuadraticCalibration, TableCalibration
-from solenoid_service.estimate.calfile import (dumps_calibration, load_calibration, loads_calibration,
-                                               save_calibration)
-from solenoid_service.estimate.fit import fit_alpha, fit_quadratic, fit_table
 from solenoid_service.errors import CalibrationError, ServiceError
+from solenoid_service.estimate.calfile import dumps_calibration, load_calibration, loads_calibration, save_calibration
+from solenoid_service.estimate.fit import fit_alpha, fit_quadratic, fit_table
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration, TableCalibration
 
 A, B, C = 33.5, -1.56, 0.0178
 L_MIN, L_MAX = 0.0107, 0.0199
@@ -30,9 +30,19 @@ def paper_quadratic() -> QuadraticCalibration:
 
 
 def paper_calibration(position=None) -> Calibration:
-    return Calibration(position or paper_quadratic(), alpha=4.55, spring_k_n_per_m=50.0, mass_kg=0.0048,
-                       x0_m=0.004, r_nominal_ohm=20.0, r_reference_c=25.0, stroke_min_m=0.0,
-                       stroke_max_m=0.005, cal_frequency_hz=1000.0, description="paper Table 1")
+    return Calibration(
+        position or paper_quadratic(),
+        alpha=4.55,
+        spring_k_n_per_m=50.0,
+        mass_kg=0.0048,
+        x0_m=0.004,
+        r_nominal_ohm=20.0,
+        r_reference_c=25.0,
+        stroke_min_m=0.0,
+        stroke_max_m=0.005,
+        cal_frequency_hz=1000.0,
+        description="paper Table 1",
+    )
 
 
 def l_q(x):
@@ -78,7 +88,7 @@ def test_quadratic_out_of_range_is_flagged_not_clipped():
     ev = q.evaluate(lh)
     assert ev.in_range.tolist() == q.in_range(lh).tolist() and np.isnan(ev.dl_dx_h_per_m[[0, 4]]).all()
     # extrapolation only on request
-    assert q.position_m(0.021, extrapolate=True) == pytest.approx(A * 0.021 ** 2 + B * 0.021 + C)
+    assert q.position_m(0.021, extrapolate=True) == pytest.approx(A * 0.021**2 + B * 0.021 + C)
     assert np.isnan(q.dl_dx_h_per_m([-0.001, 0.006])).all()
 
 
@@ -106,7 +116,7 @@ def test_force_law():
     assert f == pytest.approx(cal.force_mag_n(0.002, 0.2), rel=1e-12)
     # dF/dx = -alpha a I^2 D^-1.5 = -4.55 * 33.5 * 0.04 / 0.3164^1.5 (D in SI: 0.3164e-6) ...
     d = B * B - 4 * A * (C - 0.002)
-    assert g == pytest.approx(-4.55 * A * 0.04 / d ** 1.5, rel=1e-9)
+    assert g == pytest.approx(-4.55 * A * 0.04 / d**1.5, rel=1e-9)
     assert g == pytest.approx(cal.magnetic_stiffness_n_per_m(0.002, 0.2), rel=1e-6)
     # beyond the calibrated range the law is held at the edge (a model extrapolation)
     hi = cal.position.position_range_m()[1]
@@ -123,9 +133,23 @@ def test_calibration_validation_names_the_field():
 
 
 def _info(**over) -> InfoCalibration:
-    base = dict(cal_model=1, cal_a_m_per_h2=A, cal_b_m_per_h=B, cal_c_m=C, alpha=4.55, spring_k_n_per_m=50.0,
-                mass_kg=0.0048, x0_m=0.004, r_nominal_ohm=20.0, r_reference_c=25.0, stroke_min_m=0.0,
-                stroke_max_m=0.005, l_min_h=L_MIN, l_max_h=L_MAX, cal_frequency_hz=1000.0)
+    base = dict(
+        cal_model=1,
+        cal_a_m_per_h2=A,
+        cal_b_m_per_h=B,
+        cal_c_m=C,
+        alpha=4.55,
+        spring_k_n_per_m=50.0,
+        mass_kg=0.0048,
+        x0_m=0.004,
+        r_nominal_ohm=20.0,
+        r_reference_c=25.0,
+        stroke_min_m=0.0,
+        stroke_max_m=0.005,
+        l_min_h=L_MIN,
+        l_max_h=L_MAX,
+        cal_frequency_hz=1000.0,
+    )
     base.update(over)
     return InfoCalibration(**base)
 
@@ -144,7 +168,10 @@ def test_from_info():
 
 
 # ----------------------------------------------------------------------------- table
-def saturating_table(n_l=41, currents=tuple(np.linspace(0.0, 0.3, 13))) -> TableCalibration:
+TABLE_CURRENTS_A = tuple(np.linspace(0.0, 0.3, 13))
+
+
+def saturating_table(n_l=41, currents=TABLE_CURRENTS_A) -> TableCalibration:
     lg = np.linspace(0.007, 0.020, n_l)
     ig = np.array(currents)
     pos = x_true(lg[None, :], ig[:, None])
@@ -234,23 +261,27 @@ def test_toml_round_trip_table(tmp_path):
 
 def test_toml_string_escaping_round_trip():
     cal = paper_calibration()
-    cal = Calibration(**{**{f: getattr(cal, f) for f in cal.__dataclass_fields__},
-                         "description": 'bench "A" \\ naïve\n\x7f'})
+    cal = Calibration(
+        **{**{f: getattr(cal, f) for f in cal.__dataclass_fields__}, "description": 'bench "A" \\ naïve\n\x7f'}
+    )
     assert loads_calibration(dumps_calibration(cal)).description == cal.description
 
 
-@pytest.mark.parametrize("edit,key", [
-    (lambda t: t.replace("spring_k_n_per_m = 50.0\n", ""), "spring_k_n_per_m"),
-    (lambda t: t.replace("mass_kg = 0.0048", 'mass_kg = "light"'), "mass_kg"),
-    (lambda t: t.replace("mass_kg = 0.0048", "mass_kg = true"), "mass_kg"),
-    (lambda t: t.replace("mass_kg = 0.0048", "mass_g = 4.8"), "mass_g"),
-    (lambda t: t.replace("c_m = 0.0178", "c_m = nan"), "c_m"),
-    (lambda t: t.replace("l_max_h = 0.0199", "l_max_h = 0.026"), "l_min_h"),
-    (lambda t: t.replace('model = "quadratic"', 'model = "spline"'), "model"),
-    (lambda t: t.replace('model = "quadratic"', 'model = "table"'), "table"),
-    (lambda t: t.replace("version = 1", "version = 2"), "version"),
-    (lambda t: t.replace("alpha = 4.55", "alpha = -4.55"), "alpha"),
-])
+@pytest.mark.parametrize(
+    "edit,key",
+    [
+        (lambda t: t.replace("spring_k_n_per_m = 50.0\n", ""), "spring_k_n_per_m"),
+        (lambda t: t.replace("mass_kg = 0.0048", 'mass_kg = "light"'), "mass_kg"),
+        (lambda t: t.replace("mass_kg = 0.0048", "mass_kg = true"), "mass_kg"),
+        (lambda t: t.replace("mass_kg = 0.0048", "mass_g = 4.8"), "mass_g"),
+        (lambda t: t.replace("c_m = 0.0178", "c_m = nan"), "c_m"),
+        (lambda t: t.replace("l_max_h = 0.0199", "l_max_h = 0.026"), "l_min_h"),
+        (lambda t: t.replace('model = "quadratic"', 'model = "spline"'), "model"),
+        (lambda t: t.replace('model = "quadratic"', 'model = "table"'), "table"),
+        (lambda t: t.replace("version = 1", "version = 2"), "version"),
+        (lambda t: t.replace("alpha = 4.55", "alpha = -4.55"), "alpha"),
+    ],
+)
 def test_toml_errors_name_the_key(edit, key):
     text = edit(dumps_calibration(paper_calibration()))
     with pytest.raises(CalibrationError, match=key) as info:
@@ -279,7 +310,7 @@ def test_toml_bad_table_row(tmp_path):
 # ----------------------------------------------------------------------------- fitting
 def test_fit_quadratic_recovers_paper_coefficients():
     lh = np.linspace(0.011, 0.0199, 25)
-    x = A * lh ** 2 + B * lh + C
+    x = A * lh**2 + B * lh + C
     q = fit_quadratic(lh, x)
     assert (q.a_m_per_h2, q.b_m_per_h, q.c_m) == pytest.approx((A, B, C), rel=1e-7)
     assert (q.l_min_h, q.l_max_h) == (lh.min(), lh.max())
@@ -341,7 +372,7 @@ def test_fit_surface_recovers_saturating_coil_over_the_stroke():
     xg, ig = np.meshgrid(np.linspace(0.0005, 0.0045, 21), np.linspace(0.0, 0.25, 6))
     lg = l_q(xg) / (1 + (ig / I_SAT) ** 2)
     err = m.position_m(lg, ig) - xg
-    assert np.sqrt(np.mean(err ** 2)) < 1.0e-6
+    assert np.sqrt(np.mean(err**2)) < 1.0e-6
     est = m.evaluate(lg, ig)  # the compiled path equals the array methods
     np.testing.assert_allclose(est.position_m, m.position_m(lg, ig), rtol=0, atol=1e-15)
     np.testing.assert_allclose(est.dl_dx_h_per_m, m.dl_dx_h_per_m(est.position_m, ig), rtol=1e-12)
@@ -351,8 +382,8 @@ def test_fit_surface_recovers_saturating_coil_over_the_stroke():
 
 
 def test_surface_is_nan_outside_its_box_and_round_trips_through_toml(tmp_path):
-    from solenoid_service.estimate.models import SurfaceCalibration
     from solenoid_service.estimate.fit import fit_surface
+    from solenoid_service.estimate.models import SurfaceCalibration
 
     lh, i, x = _surface_points(np.random.default_rng(6))
     m = fit_surface(lh, i, x).model
@@ -369,8 +400,8 @@ def test_surface_is_nan_outside_its_box_and_round_trips_through_toml(tmp_path):
 
 
 def test_surface_refuses_a_pair_that_is_not_mutually_inverse():
-    from solenoid_service.estimate.models import SurfaceCalibration
     from solenoid_service.estimate.fit import fit_surface
+    from solenoid_service.estimate.models import SurfaceCalibration
 
     lh, i, x = _surface_points(np.random.default_rng(7))
     m = fit_surface(lh, i, x).model

@@ -4,6 +4,7 @@ Signals are written down here from their equations (carrier phasor, DC level, ra
 harmonics, white noise); expected values follow from those equations, with the
 arithmetic in comments.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,7 +12,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from solenoid_service.estimate.dsp import Demodulated, StreamingDemodulator, demodulate, projection_matrix, samples_per_cycle
+from solenoid_service.estimate.dsp import (
+    Demodulated,
+    StreamingDemodulator,
+    demodulate,
+    projection_matrix,
+    samples_per_cycle,
+)
 
 FS = 20_000.0
 FC = 1_000.0
@@ -33,15 +40,17 @@ def plain_dft_phasor(y: np.ndarray, k0: int) -> complex:
 
 
 # ----------------------------------------------------------------------------- (i) exact
-@pytest.mark.parametrize("n_cycles,trend_order,n_harmonics", [
-    (1, 0, 1), (1, 1, 1), (1, 2, 3), (2, 1, 3), (2, 2, 3), (3, 1, 1)])
+@pytest.mark.parametrize(
+    "n_cycles,trend_order,n_harmonics", [(1, 0, 1), (1, 1, 1), (1, 2, 3), (2, 1, 3), (2, 2, 3), (3, 1, 1)]
+)
 @pytest.mark.parametrize("first_index", [0, 7, 123_456_789])
 def test_pure_sinusoid_and_dc_exact(n_cycles, trend_order, n_harmonics, first_index):
     k = first_index + np.arange(400)
     v = 6.0 + carrier(V_PH, k)
     i = 0.25 + carrier(I_PH, k)
-    d = demodulate(v, i, FS, FC, n_cycles=n_cycles, trend_order=trend_order, n_harmonics=n_harmonics,
-                   first_index=first_index)
+    d = demodulate(
+        v, i, FS, FC, n_cycles=n_cycles, trend_order=trend_order, n_harmonics=n_harmonics, first_index=first_index
+    )
     # 400 samples, W = 20 n_cycles, hop 20 -> (400 - W) / 20 + 1 windows.
     assert len(d) == (400 - 20 * n_cycles) // 20 + 1
     np.testing.assert_allclose(d.v_ac_v, V_PH, rtol=1e-9)  # phase referenced to the absolute index
@@ -144,8 +153,8 @@ def test_default_trend_keeps_a_50hz_drive_modulation_out_of_the_carrier():
     err1 = np.max(np.abs(demodulate(i, i, FS, FC, trend_order=1).i_ac_a - 0.016))
     err_default = np.max(np.abs(demodulate(i, i, FS, FC).i_ac_a - 0.016))
     err3 = np.max(np.abs(demodulate(i, i, FS, FC, trend_order=3).i_ac_a - 0.016))
-    assert err1 > 2e-4                 # order 1: > 1 % of the carrier
-    assert err_default < err1 / 8      # order 2 (default): an order of magnitude less
+    assert err1 > 2e-4  # order 1: > 1 % of the carrier
+    assert err_default < err1 / 8  # order 2 (default): an order of magnitude less
     assert err3 < err_default / 8
 
 
@@ -169,8 +178,9 @@ def test_white_noise_amplitude_std(n_cycles, trend_order, n_harmonics):
     k = np.arange(w * n_win)
     ph = 1.0 * np.exp(0.3j)
     v = 0.5 + carrier(ph, k) + sigma * rng.standard_normal(k.size)
-    d = demodulate(v, v, FS, FC, n_cycles=n_cycles, trend_order=trend_order, n_harmonics=n_harmonics,
-                   hop=w)  # hop = W: independent windows
+    d = demodulate(
+        v, v, FS, FC, n_cycles=n_cycles, trend_order=trend_order, n_harmonics=n_harmonics, hop=w
+    )  # hop = W: independent windows
     measured = np.std(np.abs(d.v_ac_v))
     simple = sigma * np.sqrt(2.0 / w)  # plain DFT: each quadrature (2/W) sum noise -> var 2 sigma^2 / W
     # Sample std of 20000 values has a relative standard error 1/sqrt(2 * 20000) = 0.5 %.
@@ -179,7 +189,7 @@ def test_white_noise_amplitude_std(n_cycles, trend_order, n_harmonics):
     exact = _amplitude_std_theory(pinv, trend_order, ph, sigma)  # start phase 0 for every window
     assert measured == pytest.approx(exact, rel=0.03)
     # The residual RMS estimates sigma (unbiased variance: SSR / (W - p)).
-    assert np.mean(d.v_resid_rms_v ** 2) == pytest.approx(sigma ** 2, rel=0.02)
+    assert np.mean(d.v_resid_rms_v**2) == pytest.approx(sigma**2, rel=0.02)
 
 
 def test_one_cycle_trend_noise_penalty_is_documented():
@@ -212,7 +222,7 @@ def test_streaming_random_chunks_equals_batch(hop):
     parts, pos = [], 0
     while pos < v.size:
         n = int(rng.integers(1, 97))
-        parts.append(sd.feed(v[pos:pos + n], i[pos:pos + n], pos))
+        parts.append(sd.feed(v[pos : pos + n], i[pos : pos + n], pos))
         pos += n
     out = Demodulated.concatenate(parts)
     assert np.array_equal(out.start_index, batch.start_index)
@@ -265,7 +275,7 @@ def test_streaming_rejects_old_or_repeated_index_without_changing_state():
     assert sd.next_index == 100
     out = sd.feed(v[100:400], i[100:400], 100)  # continues as if nothing happened
     ref = demodulate(v, i, FS, FC)
-    np.testing.assert_allclose(out.v_ac_v, ref.v_ac_v[-len(out):], rtol=1e-10)
+    np.testing.assert_allclose(out.v_ac_v, ref.v_ac_v[-len(out) :], rtol=1e-10)
     assert not out.after_gap.any()
 
 
@@ -281,16 +291,19 @@ def test_streaming_reset_and_empty_feed():
 
 
 # ----------------------------------------------------------------------------- validation
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(f_carrier_hz=1100.0), "must be an integer"),
-    (dict(fs_hz=-1.0), "fs_hz must be a positive"),
-    (dict(f_carrier_hz=10_000.0), "at least 4 samples"),
-    (dict(trend_order=4), "trend_order"),
-    (dict(n_harmonics=10), "below Nyquist"),
-    (dict(n_cycles=0), "n_cycles"),
-    (dict(hop=0), "hop"),
-    (dict(axis=2), "out of bounds"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(f_carrier_hz=1100.0), "must be an integer"),
+        (dict(fs_hz=-1.0), "fs_hz must be a positive"),
+        (dict(f_carrier_hz=10_000.0), "at least 4 samples"),
+        (dict(trend_order=4), "trend_order"),
+        (dict(n_harmonics=10), "below Nyquist"),
+        (dict(n_cycles=0), "n_cycles"),
+        (dict(hop=0), "hop"),
+        (dict(axis=2), "out of bounds"),
+    ],
+)
 def test_validation_messages(kwargs, match):
     args = dict(fs_hz=FS, f_carrier_hz=FC)
     args.update(kwargs)

@@ -4,6 +4,7 @@ The circuit: a series R-L with DC resistance R_dc and, at the carrier, AC resist
 R_ac = R_dc + R_eddy. With i = I_dc + Re(I e^{jwt}) the steady-state voltage is
 v = R_dc I_dc + Re((R_ac + j w L) I e^{jwt}). Everything expected below follows from it.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -64,9 +65,9 @@ def test_eq18_bias_from_eddy_resistance():
     # L_a = L sqrt(1 + (R_ac^2 - R_dc^2) / (wL)^2); wL = 2 pi 1000 0.015 = 94.25 ohm,
     # (529 - 400) / 8883 = 0.01452 -> L_a / L = 1.007235.
     wl = OMEGA * l_h
-    exact = l_h * np.sqrt(1 + (r_ac ** 2 - r_dc ** 2) / wl ** 2)
+    exact = l_h * np.sqrt(1 + (r_ac**2 - r_dc**2) / wl**2)
     np.testing.assert_allclose(l_a, exact, rtol=1e-9)
-    assert l_a[0] / l_h - 1 == pytest.approx((r_ac ** 2 - r_dc ** 2) / (2 * wl ** 2), rel=0.01)  # first order
+    assert l_a[0] / l_h - 1 == pytest.approx((r_ac**2 - r_dc**2) / (2 * wl**2), rel=0.01)  # first order
     assert l_a[0] / l_h - 1 > 0.007
     np.testing.assert_allclose(l_b, l_h, rtol=1e-9)  # (b) is unaffected
 
@@ -119,7 +120,7 @@ def test_inductance_eq18_masks():
     lh, ok = inductance_eq18([1.0, 1.0, 1.0], [0.1, 0.1, 0.0], [4.0, 4.0, 4.0], [0.2, 0.001, 0.2], OMEGA)
     assert np.isnan(lh).all() and not ok.any()
     lh, ok = inductance_eq18(3.0, 0.03, 4.0, 0.2, OMEGA)  # |Z| = 100, R = 20 -> L = sqrt(9600) / w
-    assert ok and lh == pytest.approx(np.sqrt(100 ** 2 - 20 ** 2) / OMEGA, rel=1e-12)
+    assert ok and lh == pytest.approx(np.sqrt(100**2 - 20**2) / OMEGA, rel=1e-12)
 
 
 def test_inductance_impedance_and_resistance_dc_direct():
@@ -140,8 +141,9 @@ def test_temperature_from_resistance():
     # R = R_ref (1 + alpha (T - T_ref)): 20 ohm at 25 C, alpha 0.00393 -> at 75 C, 23.93 ohm.
     r = 20.0 * (1 + 0.00393 * 50.0)
     assert temperature_from_resistance(r, 20.0, 25.0) == pytest.approx(75.0, rel=1e-12)
-    np.testing.assert_allclose(temperature_from_resistance([20.0, 18.0], 20.0, 25.0, alpha_per_k=0.004),
-                               [25.0, 25.0 + (0.9 - 1) / 0.004])
+    np.testing.assert_allclose(
+        temperature_from_resistance([20.0, 18.0], 20.0, 25.0, alpha_per_k=0.004), [25.0, 25.0 + (0.9 - 1) / 0.004]
+    )
     with pytest.raises(ValueError, match="r_ref_ohm"):
         temperature_from_resistance(20.0, 0.0, 25.0)
 

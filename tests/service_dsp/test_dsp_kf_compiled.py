@@ -1,4 +1,5 @@
 """The compiled Kalman batch path equals the Python reference step by step."""
+
 import math
 import time
 
@@ -6,10 +7,10 @@ import numpy as np
 import pytest
 
 from solenoid_service.estimate import _jit
-from solenoid_service.runtime import kernels
-from solenoid_service.estimate.models import Calibration, QuadraticCalibration, SurfaceCalibration
 from solenoid_service.estimate.fit import fit_surface
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration, SurfaceCalibration
 from solenoid_service.estimate.observer import KalmanEstimator, update_batch
+from solenoid_service.runtime import kernels
 
 A, B, C = 33.5, -1.56, 0.0178  # paper Table 1 in SI
 
@@ -41,9 +42,18 @@ def _surface():
 
 def cal(model="quadratic"):
     pos = _quadratic() if model == "quadratic" else _surface()
-    return Calibration(pos, alpha=4.55, spring_k_n_per_m=50.0, mass_kg=0.0048,
-                       x0_m=0.003, r_nominal_ohm=20.0, r_reference_c=20.0, stroke_min_m=0.0, stroke_max_m=0.005,
-                       cal_frequency_hz=1000.0)
+    return Calibration(
+        pos,
+        alpha=4.55,
+        spring_k_n_per_m=50.0,
+        mass_kg=0.0048,
+        x0_m=0.003,
+        r_nominal_ohm=20.0,
+        r_reference_c=20.0,
+        stroke_min_m=0.0,
+        stroke_max_m=0.005,
+        cal_frequency_hz=1000.0,
+    )
 
 
 def scenario(n=600, seed=3):

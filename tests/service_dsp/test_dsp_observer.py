@@ -6,6 +6,7 @@ F_ext(t) = k (x0 - x) - F_mag(x, I) - m x''(t). Measurements are x at the window
 (plus white noise where stated); they become available at t_c + delay, delay = (W - 1) / (2 fs)
 = 39 / 40000 = 0.975 ms for the default 2-cycle window at 20 kS/s.
 """
+
 from __future__ import annotations
 
 import math
@@ -13,8 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from solenoid_service.estimate.models import Calibration, QuadraticCalibration
 from solenoid_service.errors import ConfigError
+from solenoid_service.estimate.models import Calibration, QuadraticCalibration
 from solenoid_service.estimate.observer import (
     DirectEstimator,
     KalmanEstimator,
@@ -25,9 +26,18 @@ from solenoid_service.estimate.observer import (
     make_estimator,
 )
 
-CAL = Calibration(QuadraticCalibration(33.5, -1.56, 0.0178, 0.0107, 0.0199), alpha=4.55, spring_k_n_per_m=50.0,
-                  mass_kg=0.0048, x0_m=0.004, r_nominal_ohm=20.0, r_reference_c=25.0, stroke_min_m=0.0,
-                  stroke_max_m=0.005, cal_frequency_hz=1000.0)
+CAL = Calibration(
+    QuadraticCalibration(33.5, -1.56, 0.0178, 0.0107, 0.0199),
+    alpha=4.55,
+    spring_k_n_per_m=50.0,
+    mass_kg=0.0048,
+    x0_m=0.004,
+    r_nominal_ohm=20.0,
+    r_reference_c=25.0,
+    stroke_min_m=0.0,
+    stroke_max_m=0.005,
+    cal_frequency_hz=1000.0,
+)
 DT = 1e-3  # one estimate per 1 kHz carrier cycle
 DELAY = 39 / 2 / 20_000  # 0.975 ms
 SIGMA = 10e-6  # per-cycle position noise
@@ -63,12 +73,18 @@ def test_discretize_free_mass_analytic():
     # Q_xF = -q dt^3/(6m), Q_vF = -q dt^2/(2m), Q_FF = q dt, Q_vv = q dt^3/(3 m^2), Q_xv = q dt^4/(8 m^2).
     m, q, dt = 0.0048, 0.09, 1e-3
     expected_phi = np.array([[1, dt, -dt * dt / (2 * m)], [0, 1, -dt / m], [0, 0, 1]])
-    expected_q = q * np.array([[dt ** 5 / (20 * m * m), dt ** 4 / (8 * m * m), -dt ** 3 / (6 * m)],
-                               [dt ** 4 / (8 * m * m), dt ** 3 / (3 * m * m), -dt ** 2 / (2 * m)],
-                               [-dt ** 3 / (6 * m), -dt ** 2 / (2 * m), dt]])
+    expected_q = q * np.array(
+        [
+            [dt**5 / (20 * m * m), dt**4 / (8 * m * m), -(dt**3) / (6 * m)],
+            [dt**4 / (8 * m * m), dt**3 / (3 * m * m), -(dt**2) / (2 * m)],
+            [-(dt**3) / (6 * m), -(dt**2) / (2 * m), dt],
+        ]
+    )
     a = np.array([[0, 1, 0], [0, 0, -1 / m], [0, 0, 0.0]])
-    for phi, gamma, qq in (discretize(a, np.array([0, 2.0, 0]), np.diag([0, 0, q]), dt),
-                           _spring_mass_discretize(0.0, 1 / m, 2.0, 0.0, q, dt)):
+    for phi, gamma, qq in (
+        discretize(a, np.array([0, 2.0, 0]), np.diag([0, 0, q]), dt),
+        _spring_mass_discretize(0.0, 1 / m, 2.0, 0.0, q, dt),
+    ):
         np.testing.assert_allclose(phi, expected_phi, rtol=1e-12, atol=1e-18)
         np.testing.assert_allclose(gamma, [2.0 * dt * dt / 2, 2.0 * dt, 0], rtol=1e-12)  # constant accel 2 m/s^2
         np.testing.assert_allclose(qq, expected_q, rtol=1e-9, atol=1e-30)
@@ -94,7 +110,7 @@ def test_static_force_converges(name):
     # F_mag = 2.275 |dL/dx| 0.0225 with |dL/dx| = 1/sqrt(1.56^2 - 0.134 * 15.3) = 1.6150 H/m -> 82.67 mN,
     # so F_ext = 75 - 82.67 = -7.67 mN (the magnet pulls harder than the spring: an object holds it up).
     expected = 50.0 * 1.5e-3 - CAL.force_mag_n(2.5e-3, 0.15)
-    assert expected == pytest.approx(0.075 - 2.275 * 0.0225 / math.sqrt(1.56 ** 2 - 0.134 * 15.3), rel=1e-9)
+    assert expected == pytest.approx(0.075 - 2.275 * 0.0225 / math.sqrt(1.56**2 - 0.134 * 15.3), rel=1e-9)
     t = 0.0
     est.update(t, 3e-3, 0.1, True)
     for _ in range(600):
@@ -203,9 +219,11 @@ def test_kalman_tracks_sinusoidal_force_and_compensates_delay():
     assert a_kf == pytest.approx(a_f, rel=0.03)
     assert 3.0 < lag_deg(series(kf, "force_ext_n"), p_f) < 12.0
     # Magnetic force reported at the same instant, from the predicted position.
-    np.testing.assert_allclose(series(kf, "force_mag_n"),
-                               CAL.force_mag_n(series(kf, "position_m"), 0.15 + 0.02 * np.sin(
-                                   w * (t_avail - DELAY) + 1.0)), rtol=1e-9)
+    np.testing.assert_allclose(
+        series(kf, "force_mag_n"),
+        CAL.force_mag_n(series(kf, "position_m"), 0.15 + 0.02 * np.sin(w * (t_avail - DELAY) + 1.0)),
+        rtol=1e-9,
+    )
 
 
 def test_direct_force_at_low_frequency():
@@ -291,8 +309,18 @@ def test_kalman_with_table_survives_current_beyond_the_grid():
     q = CAL.position
     row = q.position_m(lg)
     table = TableCalibration(lg, [0.0, 0.3], np.stack([row, row]))
-    cal = Calibration(table, alpha=4.55, spring_k_n_per_m=50.0, mass_kg=0.0048, x0_m=0.004, r_nominal_ohm=20.0,
-                      r_reference_c=25.0, stroke_min_m=0.0, stroke_max_m=0.005, cal_frequency_hz=1000.0)
+    cal = Calibration(
+        table,
+        alpha=4.55,
+        spring_k_n_per_m=50.0,
+        mass_kg=0.0048,
+        x0_m=0.004,
+        r_nominal_ohm=20.0,
+        r_reference_c=25.0,
+        stroke_min_m=0.0,
+        stroke_max_m=0.005,
+        cal_frequency_hz=1000.0,
+    )
     kf = KalmanEstimator(cal)
     for n in range(50):
         e = kf.update(n * DT, 2.5e-3, 0.15 if n < 25 else 0.5, True)

@@ -4,6 +4,7 @@ Checked three ways: the delay measure against a pure delay (analytic), the Ricca
 frontier against the closed form of its inertia limit (the third-order Butterworth), and the
 published figures of each estimator against Monte Carlo runs of the estimator itself.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,9 +25,18 @@ from solenoid_service.estimate.observer import (
 )
 
 M_KG = 4.8e-3
-CAL = Calibration(QuadraticCalibration(33.5, -1.56, 0.0178, 0.0107, 0.0199), alpha=4.55, spring_k_n_per_m=50.0,
-                  mass_kg=M_KG, x0_m=0.004, r_nominal_ohm=20.0, r_reference_c=25.0, stroke_min_m=0.0,
-                  stroke_max_m=0.005, cal_frequency_hz=1000.0)
+CAL = Calibration(
+    QuadraticCalibration(33.5, -1.56, 0.0178, 0.0107, 0.0199),
+    alpha=4.55,
+    spring_k_n_per_m=50.0,
+    mass_kg=M_KG,
+    x0_m=0.004,
+    r_nominal_ohm=20.0,
+    r_reference_c=25.0,
+    stroke_min_m=0.0,
+    stroke_max_m=0.005,
+    cal_frequency_hz=1000.0,
+)
 DT = 1e-3
 DELAY = 39 / 2 / 20_000  # window centre to newest sample, 2-cycle window at 20 kS/s
 SIGMA = 10e-6
@@ -39,7 +49,7 @@ def test_random_walk_delay_of_a_pure_delay_is_that_delay():
     ones = np.ones_like(w, dtype=complex)
     _, delta, best, _, _ = _figures(w, np.exp(-1j * w * d), ones, ones, 1e-6, dt, 0.0, 0.2)
     # the beyond-Nyquist tail is taken as |1 - S| = 1 (its mean square is 2 for a delay): <= dt/pi^2
-    assert delta == pytest.approx(d, abs=dt / math.pi ** 2 + 2e-6)
+    assert delta == pytest.approx(d, abs=dt / math.pi**2 + 2e-6)
     assert best == pytest.approx(d, abs=1e-6)
 
 
@@ -47,12 +57,13 @@ def test_inertia_limit_is_the_third_order_butterworth():
     # No spring, no window, no report latency, estimates at 10 kHz: the continuous triple integrator.
     # w_c = (q / (m^2 r))^(1/6), Delta = 5 / (3 w_c), N^2 = m^2 r w_c^5 / 3 (docstring).
     dt, sigma, w_c = 1e-4, 10e-6, 400.0
-    r = sigma ** 2 * dt
-    q = w_c ** 6 * M_KG ** 2 * r
-    f = kalman_delay_noise(M_KG, 0.0, sigma, math.sqrt(q), dt_s=dt, lookahead_s=0.0, window_s=0.0,
-                           damping_ratio=0.0, n_freq=32768)
+    r = sigma**2 * dt
+    q = w_c**6 * M_KG**2 * r
+    f = kalman_delay_noise(
+        M_KG, 0.0, sigma, math.sqrt(q), dt_s=dt, lookahead_s=0.0, window_s=0.0, damping_ratio=0.0, n_freq=32768
+    )
     assert f.delay_s == pytest.approx(5 / (3 * w_c), rel=0.03)
-    assert f.force_noise_n == pytest.approx(math.sqrt(M_KG ** 2 * r * w_c ** 5 / 3), rel=0.03)
+    assert f.force_noise_n == pytest.approx(math.sqrt(M_KG**2 * r * w_c**5 / 3), rel=0.03)
     assert f.force_noise_n == pytest.approx(float(inertia_noise_bound(f.delay_s, M_KG, r)), rel=0.06)
 
 
@@ -68,10 +79,14 @@ def test_frontier_is_a_lower_envelope():
     def bound_at(delta):
         return math.exp(np.interp(math.log(delta), np.log(front.delay_s[::-1]), np.log(front.force_noise_n[::-1])))
 
-    others = [kalman_delay_noise(M_KG, 45.0, SIGMA, q_f, accel_noise_m_per_s2_per_sqrt_s=q_a, **kw)
-              for q_f, q_a in ((0.1, 0.05), (0.3, 0.2), (0.03, 0.01))]
-    others += [direct_delay_noise(M_KG, 45.0, SIGMA, fc, dt_s=DT, window_s=2e-3, damping_ratio=0.01)
-               for fc in (15.0, 30.0, 60.0, 120.0)]
+    others = [
+        kalman_delay_noise(M_KG, 45.0, SIGMA, q_f, accel_noise_m_per_s2_per_sqrt_s=q_a, **kw)
+        for q_f, q_a in ((0.1, 0.05), (0.3, 0.2), (0.03, 0.01))
+    ]
+    others += [
+        direct_delay_noise(M_KG, 45.0, SIGMA, fc, dt_s=DT, window_s=2e-3, damping_ratio=0.01)
+        for fc in (15.0, 30.0, 60.0, 120.0)
+    ]
     inside = [o for o in others if front.delay_s[-1] < o.delay_s < front.delay_s[0]]
     # (the direct method at a low cutoff is slower than the whole frontier: its resonance error)
     assert len(inside) >= 6
@@ -106,8 +121,10 @@ def test_published_direct_noise_is_the_estimators(cutoff_hz):
 
 
 def test_faster_settings_are_fresher_and_noisier():
-    slow, fast = (estimator_figures(KalmanEstimator(CAL, force_rate_noise_n_per_sqrt_s=q), position_noise_m=SIGMA)
-                  for q in (0.1, 0.3))
+    slow, fast = (
+        estimator_figures(KalmanEstimator(CAL, force_rate_noise_n_per_sqrt_s=q), position_noise_m=SIGMA)
+        for q in (0.1, 0.3)
+    )
     assert fast["force_delay_s"] < slow["force_delay_s"] and fast["force_noise_n"] > slow["force_noise_n"]
     slow, fast = (estimator_figures(DirectEstimator(CAL, cutoff_hz=fc), position_noise_m=SIGMA) for fc in (30.0, 60.0))
     assert fast["force_noise_n"] > slow["force_noise_n"]

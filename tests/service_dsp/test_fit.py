@@ -9,6 +9,7 @@ tests/service_calibrate/test_calibrate_fit.py cover the main recoveries; these c
 other promises (refusals, ranges, error bars) and the sweep-fit pieces that
 :func:`solenoid_service.tools.calibrate.fit_points` is built from.
 """
+
 from __future__ import annotations
 
 import math
@@ -17,10 +18,22 @@ import numpy as np
 import pytest
 
 from solenoid_service.errors import CalibrationError
-from solenoid_service.estimate.fit import (dc_resistance_ohm, fit_alpha, fit_quadratic, fit_quadratic_saturating,
-                                           fit_saturation, fit_surface, fit_sweep_saturation, fit_table,
-                                           inductance_margin_h, position_residual_m, saturation_table,
-                                           static_balance_residual_n, surface_design, sweep_noise_m)
+from solenoid_service.estimate.fit import (
+    dc_resistance_ohm,
+    fit_alpha,
+    fit_quadratic,
+    fit_quadratic_saturating,
+    fit_saturation,
+    fit_surface,
+    fit_sweep_saturation,
+    fit_table,
+    inductance_margin_h,
+    position_residual_m,
+    saturation_table,
+    static_balance_residual_n,
+    surface_design,
+    sweep_noise_m,
+)
 from solenoid_service.estimate.models import Calibration, QuadraticCalibration, TableCalibration
 
 A, B, C = 33.5, -1.56, 0.0178
@@ -49,7 +62,7 @@ def sweep(x, kappa=KAPPA):
 # ----------------------------------------------------------------------------- fit_quadratic
 def test_fit_quadratic_skips_nan_points_and_keeps_a_given_range():
     lh = np.linspace(0.011, 0.0199, 9)
-    x = A * lh ** 2 + B * lh + C
+    x = A * lh**2 + B * lh + C
     lh[3] = np.nan  # a level without estimates
     q = fit_quadratic(lh, x, 0.0105, 0.0201)
     assert (q.a_m_per_h2, q.b_m_per_h, q.c_m) == pytest.approx((A, B, C), rel=1e-7)
@@ -71,12 +84,19 @@ def test_fit_table_on_given_grids_and_refusals():
     xg, ig = np.meshgrid(xs, levels)
     lh = l_u(xg) / (1 + KAPPA * ig * ig)
     lgrid = np.linspace(0.012, 0.016, 5)
-    t = fit_table(lh.ravel(), ig.ravel(), xg.ravel(), inductance_grid_h=lgrid, current_grid_a=[0.0, 0.2],
-                  degree_inductance=2, degree_current_sq=2)
+    t = fit_table(
+        lh.ravel(),
+        ig.ravel(),
+        xg.ravel(),
+        inductance_grid_h=lgrid,
+        current_grid_a=[0.0, 0.2],
+        degree_inductance=2,
+        degree_current_sq=2,
+    )
     np.testing.assert_array_equal(t.inductance_h, lgrid)
     np.testing.assert_array_equal(t.current_a, [0.0, 0.2])
     lu = lgrid[None, :] * (1 + KAPPA * t.current_a[:, None] ** 2)
-    np.testing.assert_allclose(t.position_m_table, A * lu ** 2 + B * lu + C, rtol=1e-9)
+    np.testing.assert_allclose(t.position_m_table, A * lu**2 + B * lu + C, rtol=1e-9)
     with pytest.raises(CalibrationError, match="at least 18 finite points"):  # 2 (2+1)(2+1)
         fit_table(lh.ravel()[:17], ig.ravel()[:17], xg.ravel()[:17], degree_inductance=2, degree_current_sq=2)
     with pytest.raises(CalibrationError, match="two or more current levels"):
@@ -89,7 +109,7 @@ def test_surface_design_columns_are_the_models_monomials():
     u = np.array([0.2, 0.7])
     d = surface_design(s, u, 2, 1)
     # column p (deg_u + 1) + q is s**p u**q
-    expected = np.stack([s ** p * u ** q for p in range(3) for q in range(2)], axis=-1)
+    expected = np.stack([s**p * u**q for p in range(3) for q in range(2)], axis=-1)
     np.testing.assert_array_equal(d, expected)
     assert d.shape == (2, 6) and d[0, 3] == pytest.approx(0.3 * 0.2)  # p = 1, q = 1
 
@@ -108,7 +128,7 @@ def test_fit_surface_box_and_refusals():
     # inverse L(x, I) = Lu(x) / (1 + kappa I**2) holds a square root and a reciprocal, which degrees
     # (6, 2) follow to a fraction of a micrometre (0.37 um here).
     assert fit.residual_rms_m < 1e-12 and fit.inverse_residual_rms_m < 1e-6 and fit.n_rejected == 0
-    assert float(m.position_m(l_u(2.0e-3) / (1 + KAPPA * 0.15 ** 2), 0.15)) == pytest.approx(2.0e-3, abs=0.5e-6)
+    assert float(m.position_m(l_u(2.0e-3) / (1 + KAPPA * 0.15**2), 0.15)) == pytest.approx(2.0e-3, abs=0.5e-6)
     with pytest.raises(CalibrationError, match="finite points"):
         fit_surface(lh[:50], i[:50], x[:50])
     with pytest.raises(CalibrationError, match="same length"):
@@ -135,8 +155,9 @@ def test_fit_saturation_error_bar_covers_the_truth():
     hits = 0
     for seed in range(20):
         rng = np.random.default_rng(seed)
-        noisy = fit_saturation(np.append(i, np.nan), np.append(20e-3 / (1 + KAPPA * i * i)
-                                                               + rng.normal(0, 2e-6, i.size), 0.02))
+        noisy = fit_saturation(
+            np.append(i, np.nan), np.append(20e-3 / (1 + KAPPA * i * i) + rng.normal(0, 2e-6, i.size), 0.02)
+        )
         assert noisy.n_points == i.size  # the NaN point is dropped
         assert noisy.saturation_sd_per_a2 > 0
         hits += abs(noisy.saturation_per_a2 - KAPPA) <= 2 * noisy.saturation_sd_per_a2
@@ -194,7 +215,7 @@ def test_sweep_noise_from_the_quadratics_slope():
     # n_e = 100, sd_x = 0.4 um, n_r = 4: se = sqrt(0.555**2 + 0.2**2) um = 0.58994 um.
     noise, window = sweep_noise_m(PAPER, [0.015], [10e-6], [100], [0.4e-6], [4])
     assert window == pytest.approx(5.55e-6, rel=1e-9)
-    assert noise == pytest.approx(math.sqrt(0.555 ** 2 + 0.2 ** 2) * 1e-6, rel=1e-9)
+    assert noise == pytest.approx(math.sqrt(0.555**2 + 0.2**2) * 1e-6, rel=1e-9)
     # far below the floor: the floor; n = 0 counts as one sample
     assert sweep_noise_m(PAPER, [0.015], [1e-9], [0], [1e-9], [0])[0] == 0.5e-6
 
@@ -202,10 +223,11 @@ def test_sweep_noise_from_the_quadratics_slope():
 def test_sweep_saturation_from_the_end_stop():
     lh, i, x = sweep(np.linspace(1.3e-3, 3.0e-3, 11))
     i_stop = np.array([0.15, 0.16])
-    l_stop = l_u(0.0) / (1 + KAPPA * i_stop ** 2)  # mover held at x = 0 while the current changes
+    l_stop = l_u(0.0) / (1 + KAPPA * i_stop**2)  # mover held at x = 0 while the current changes
     at_stop = np.r_[np.zeros(11, bool), True, True]
-    st = fit_sweep_saturation(np.r_[lh, l_stop], np.r_[i, i_stop], np.r_[x, 0.0, 0.0], at_stop,
-                              l_margin_h=10e-6, min_current_span_a=5e-3)
+    st = fit_sweep_saturation(
+        np.r_[lh, l_stop], np.r_[i, i_stop], np.r_[x, 0.0, 0.0], at_stop, l_margin_h=10e-6, min_current_span_a=5e-3
+    )
     assert st.note == "" and st.saturation.source.startswith("end stop")
     assert st.saturation.saturation_per_a2 == pytest.approx(KAPPA, rel=1e-6)
     assert st.rms_m < 0.2e-6  # the model is exact; what is left is the table's bilinear error
@@ -234,8 +256,18 @@ def test_static_balance_residual():
     lh, i, x = sweep(np.linspace(1.3e-3, 3.0e-3, 6), kappa=0.0)
     np.testing.assert_allclose(static_balance_residual_n(PAPER, i, x, ALPHA, X0, K), 0.0, atol=1e-12)
     # x0 off by 0.1 mm: every point is off by k dx0 = 50 N/m x 1e-4 m = 5 mN
-    cal = Calibration(position=PAPER, alpha=ALPHA, spring_k_n_per_m=K, mass_kg=4.8e-3, x0_m=X0, r_nominal_ohm=20.0,
-                      r_reference_c=20.0, stroke_min_m=0.0, stroke_max_m=5e-3, cal_frequency_hz=1000.0)
+    cal = Calibration(
+        position=PAPER,
+        alpha=ALPHA,
+        spring_k_n_per_m=K,
+        mass_kg=4.8e-3,
+        x0_m=X0,
+        r_nominal_ohm=20.0,
+        r_reference_c=20.0,
+        stroke_min_m=0.0,
+        stroke_max_m=5e-3,
+        cal_frequency_hz=1000.0,
+    )
     np.testing.assert_allclose(static_balance_residual_n(cal, i, x, ALPHA, X0 + 1e-4, K), 5e-3, rtol=1e-9)
     assert np.isnan(static_balance_residual_n(PAPER, [0.1], [6e-3], ALPHA, X0, K)).all()  # no dL/dx there
 

@@ -4,6 +4,7 @@ The prediction is what LOW_CARRIER rests on, so it is checked against the scatte
 inductance itself: a coil ``Z = R + j w L`` driven by a pure carrier, white Gaussian noise
 added to both channels, many independent windows.
 """
+
 import numpy as np
 import pytest
 
@@ -35,8 +36,9 @@ def test_noise_gain_of_a_plain_dft_is_two_times_two_over_w():
 
 
 @pytest.mark.parametrize("method", ["impedance", "eq18"])
-@pytest.mark.parametrize("amp_v,sigma_v,sigma_i", [(3.0, 6e-3, 2.5e-4), (0.3, 6e-3, 2.5e-4), (1.0, 0.0, 1e-3),
-                                                   (1.0, 3e-2, 0.0)])
+@pytest.mark.parametrize(
+    "amp_v,sigma_v,sigma_i", [(3.0, 6e-3, 2.5e-4), (0.3, 6e-3, 2.5e-4), (1.0, 0.0, 1e-3), (1.0, 3e-2, 0.0)]
+)
 def test_predicted_inductance_std_matches_the_scatter(method, amp_v, sigma_v, sigma_i):
     d = windows(amp_v, sigma_v, sigma_i)
     est = estimate_inductance(d, method=method)

@@ -3,6 +3,7 @@
 The host encodes commands with the codec and collects what the boards send, by message type;
 waiting is always on a condition with a timeout (never a sleep standing in for synchronisation).
 """
+
 from __future__ import annotations
 
 import itertools
@@ -11,7 +12,7 @@ import sys
 import threading
 import uuid
 from collections import defaultdict
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import can
 import numpy as np
@@ -19,8 +20,8 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from solenoid_protocol import codec  # noqa: E402
-from solenoid_protocol.codec import MessageType  # noqa: E402
+from solenoid_protocol import codec
+from solenoid_protocol.codec import MessageType
 
 
 class Host(can.Listener):
@@ -57,19 +58,19 @@ class Host(can.Listener):
         opts.update(kw)
         self.bus.send(can.Message(arbitration_id=arb, data=data, **opts))
 
-    def of(self, mtype: MessageType, node: Optional[int] = None) -> list:
+    def of(self, mtype: MessageType, node: int | None = None) -> list:
         with self.cond:
             return [m for _, n, m in self.frames[mtype] if node is None or n == node]
 
-    def timed(self, mtype: MessageType, node: Optional[int] = None) -> list[tuple[float, object]]:
+    def timed(self, mtype: MessageType, node: int | None = None) -> list[tuple[float, object]]:
         with self.cond:
             return [(t, m) for t, n, m in self.frames[mtype] if node is None or n == node]
 
-    def wait_for(self, predicate: Callable[["Host"], bool], timeout_s: float = 5.0) -> bool:
+    def wait_for(self, predicate: Callable[[Host], bool], timeout_s: float = 5.0) -> bool:
         with self.cond:
             return self.cond.wait_for(lambda: predicate(self), timeout_s)
 
-    def wait_count(self, mtype: MessageType, n: int, node: Optional[int] = None, timeout_s: float = 5.0) -> list:
+    def wait_count(self, mtype: MessageType, n: int, node: int | None = None, timeout_s: float = 5.0) -> list:
         ok = self.wait_for(lambda h: len(h.of(mtype, node)) >= n, timeout_s)
         got = self.of(mtype, node)
         assert ok, f"waited {timeout_s} s for {n} {mtype.name} frames, got {len(got)}"

@@ -3,6 +3,7 @@
 Every command path, the rejects (malformed, out of range, not allowed in the state, unsupported),
 the watchdog, faults, INFO and STATUS. Board time is ADC ticks (5 µs); ``ms(x)`` converts.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -95,7 +96,10 @@ def test_boot_then_idle_and_heartbeat_at_10_hz():
     assert status[1].sample_counter == 1000  # the 50 ms boot
     # The INFO record is sent once on entering IDLE.
     assert [type(m) for m in msgs if not isinstance(m, codec.Status)] == [
-        codec.InfoIdentity, codec.InfoScaling, codec.InfoCalibration]
+        codec.InfoIdentity,
+        codec.InfoScaling,
+        codec.InfoCalibration,
+    ]
     assert all(s.protocol_version == 1 and s.boot_id == 42 for s in status)
 
 
@@ -175,15 +179,22 @@ def test_sequence_and_index_wrap():
     assert seq[:8] == [250, 251, 252, 253, 254, 255, 0, 1]
 
 
-@pytest.mark.parametrize("rate, ok", [
-    (20000, True), (10000, True), (40000, True), (100000, True), (5000, True),
-    (1000, False),    # 1 sample per 1 kHz carrier cycle (N >= 4 needed)
-    (12345, False),   # does not divide 200 kS/s
-    (200000, False),  # 10000 frames/s do not fit
-    (2500, False),    # 2.5 samples per 1 kHz carrier cycle
-    (500, False),     # below the minimum
-    (3125, False),    # divides 200 kS/s but STATUS reports in 10 S/s steps and 1 kHz does not divide it
-])
+@pytest.mark.parametrize(
+    "rate, ok",
+    [
+        (20000, True),
+        (10000, True),
+        (40000, True),
+        (100000, True),
+        (5000, True),
+        (1000, False),  # 1 sample per 1 kHz carrier cycle (N >= 4 needed)
+        (12345, False),  # does not divide 200 kS/s
+        (200000, False),  # 10000 frames/s do not fit
+        (2500, False),  # 2.5 samples per 1 kHz carrier cycle
+        (500, False),  # below the minimum
+        (3125, False),  # divides 200 kS/s but STATUS reports in 10 S/s steps and 1 kHz does not divide it
+    ],
+)
 def test_stream_rate_validation(rate, ok):
     b, _ = booted()
     code = cmd(b, codec.StreamControl(1, rate))
@@ -237,12 +248,15 @@ def test_excitation_change_and_rejects():
     assert (b.exc_amplitude_v, b.exc_frequency_hz) == (0.0, 1000)
 
 
-@pytest.mark.parametrize("msg, code", [
-    (codec.SetDrive(DriveMode.VOLTAGE, 11.8, 0.0), RejectCode.OUT_OF_RANGE),  # DBC allows 12 V, the board 11.7
-    (codec.SetDrive(DriveMode.CURRENT, 0.0, 0.45), RejectCode.OUT_OF_RANGE),  # board limit 0.4 A
-    (codec.SetDrive(DriveMode.CURRENT, 0.0, -0.45), RejectCode.OUT_OF_RANGE),
-    (codec.RequestInfo(7), RejectCode.UNSUPPORTED),
-])
+@pytest.mark.parametrize(
+    "msg, code",
+    [
+        (codec.SetDrive(DriveMode.VOLTAGE, 11.8, 0.0), RejectCode.OUT_OF_RANGE),  # DBC allows 12 V, the board 11.7
+        (codec.SetDrive(DriveMode.CURRENT, 0.0, 0.45), RejectCode.OUT_OF_RANGE),  # board limit 0.4 A
+        (codec.SetDrive(DriveMode.CURRENT, 0.0, -0.45), RejectCode.OUT_OF_RANGE),
+        (codec.RequestInfo(7), RejectCode.UNSUPPORTED),
+    ],
+)
 def test_out_of_range_commands(msg, code):
     b, _ = booted()
     assert cmd(b, msg) is code
@@ -255,8 +269,13 @@ def test_field_outside_dbc_range_is_out_of_range_and_short_frame_malformed():
     # drive_mode = 3: decodes as a number but outside the DBC's [0, 2].
     data = bytearray(codec.encode_message(codec.SetDrive(0, 0.0, 0.0)))
     data[0] = 3
-    assert b.handle_frame(codec.make_arbitration_id(MessageType.CMD_SET_DRIVE, NODE), bytes(data)) is RejectCode.OUT_OF_RANGE
-    assert b.handle_frame(codec.make_arbitration_id(MessageType.CMD_SET_DRIVE, NODE), b"\x01\x02") is RejectCode.MALFORMED
+    assert (
+        b.handle_frame(codec.make_arbitration_id(MessageType.CMD_SET_DRIVE, NODE), bytes(data))
+        is RejectCode.OUT_OF_RANGE
+    )
+    assert (
+        b.handle_frame(codec.make_arbitration_id(MessageType.CMD_SET_DRIVE, NODE), b"\x01\x02") is RejectCode.MALFORMED
+    )
     assert (b.cmd_rejected, b.last_reject_code) == (2, RejectCode.MALFORMED)
 
 

@@ -3,6 +3,7 @@ firmware without a Board, and the Board as their composition (its attributes are
 
 test_board_firmware.py tests the behaviour through the Board; these pin the seams between the parts.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,8 +33,8 @@ def _frames(enc: StreamEncoder) -> list[codec.SamplesFrame]:
 
 def test_encoder_frames_twenty_samples_and_carries_the_rest_over():
     enc = StreamEncoder(NODE)
-    enc.push_samples(100, _codes(100, 45))   # 2 frames (100..139), 5 samples wait
-    enc.push_samples(145, _codes(145, 15))   # contiguous: 5 + 15 = the third frame (140..159)
+    enc.push_samples(100, _codes(100, 45))  # 2 frames (100..139), 5 samples wait
+    enc.push_samples(145, _codes(145, 15))  # contiguous: 5 + 15 = the third frame (140..159)
     frames = _frames(enc)
     assert [f.sample_index for f in frames] == [100, 120, 140]
     assert [f.seq for f in frames] == [0, 1, 2]
@@ -45,10 +46,10 @@ def test_encoder_frames_twenty_samples_and_carries_the_rest_over():
 
 def test_encoder_restart_drops_a_partial_frame_and_requantises():
     enc = StreamEncoder(NODE)
-    enc.push_samples(0, _codes(0, 30))       # one frame, 10 samples wait
-    enc.restart_framing()                    # e.g. streaming stopped: those 10 are not sent
+    enc.push_samples(0, _codes(0, 30))  # one frame, 10 samples wait
+    enc.restart_framing()  # e.g. streaming stopped: those 10 are not sent
     out = np.full((2, 20), 2048.4)
-    out[0, 0], out[1, 1] = -3.0, 5000.0      # outside the 12-bit range: clipped to it
+    out[0, 0], out[1, 1] = -3.0, 5000.0  # outside the 12-bit range: clipped to it
     enc.push_samples(40, out)
     frames = _frames(enc)
     assert [f.sample_index for f in frames] == [0, 40]
@@ -58,7 +59,7 @@ def test_encoder_restart_drops_a_partial_frame_and_requantises():
 def test_encoder_index_wraps_at_2_pow_24_and_seq_at_256():
     enc = StreamEncoder(NODE)
     enc.seq = 255
-    k0 = SAMPLES_INDEX_MODULO - 20           # the second frame starts at 2^24, sent as index 0
+    k0 = SAMPLES_INDEX_MODULO - 20  # the second frame starts at 2^24, sent as index 0
     enc.push_samples(k0, _codes(k0, 40))
     frames = _frames(enc)
     assert [(f.seq, f.sample_index) for f in frames] == [(255, SAMPLES_INDEX_MODULO - 20), (0, 0)]
@@ -101,7 +102,7 @@ def test_board_attributes_are_its_parts():
     b = Board(NODE, FakeHardware(), boot_id=9)
     b.advance(round(0.06 * 200_000))
     assert b.tick == b.firmware.tick and b.state is b.firmware.state is BoardState.IDLE
-    b.cmd_accepted = 0xFFFF                  # a register written through the Board is the firmware's
+    b.cmd_accepted = 0xFFFF  # a register written through the Board is the firmware's
     assert b.firmware.cmd_accepted == 0xFFFF
     b.collect_truth = False
     assert b.firmware.collect_truth is False
@@ -110,4 +111,4 @@ def test_board_attributes_are_its_parts():
     assert b.heartbeat_seq == b.tx.heartbeat_seq == len(status) == 2
     assert b.frames_sent == b.tx.frames_sent == 0  # nothing was reported sent: no runner here
     with pytest.raises(AttributeError):
-        b.state = BoardState.FAULT           # derived: read-only, as it always was
+        b.state = BoardState.FAULT  # derived: read-only, as it always was

@@ -1,6 +1,7 @@
 """``solenoid-sim`` as a subprocess: --help/--version, bad arguments, and a short run over
 ``udp_multicast`` (hop limit 0, inside the test network namespace) with truth on loopback Zenoh,
 stopped by SIGTERM. Every process started here is stopped here, by PID."""
+
 from __future__ import annotations
 
 import json
@@ -39,26 +40,51 @@ def free_port() -> int:
 def test_help_and_version():
     r = run_cli("--help")
     assert r.returncode == 0
-    for opt in ("--interface", "--channel", "--no-fd", "--bitrate", "--data-bitrate", "--nodes", "--boards",
-                "--profile", "--scenario", "--set", "--realtime", "--fast", "--duration", "--seed",
-                "--no-adc-noise", "--truth", "--no-truth", "--zenoh-config", "--zenoh-listen",
-                "--zenoh-connect", "--truth-file", "--log-level", "--autostream", "--drive"):
+    for opt in (
+        "--interface",
+        "--channel",
+        "--no-fd",
+        "--bitrate",
+        "--data-bitrate",
+        "--nodes",
+        "--boards",
+        "--profile",
+        "--scenario",
+        "--set",
+        "--realtime",
+        "--fast",
+        "--duration",
+        "--seed",
+        "--no-adc-noise",
+        "--truth",
+        "--no-truth",
+        "--zenoh-config",
+        "--zenoh-listen",
+        "--zenoh-connect",
+        "--truth-file",
+        "--log-level",
+        "--autostream",
+        "--drive",
+    ):
         assert opt in r.stdout, opt
     r = run_cli("--version")
     assert r.returncode == 0 and r.stdout.startswith("solenoid-sim ") and "protocol 1" in r.stdout
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--nodes", "1,40"], "0..31"),
-    (["--stream-rate", "12345"], "stream rate"),
-    (["--fast"], "--duration"),
-    (["--drive", "spin:3"], "drive mode"),
-    (["--scenario", "nonexistent", "--fast", "--duration", "1", "-i", "virtual", "--no-truth"], "unknown scenario"),
-    (["--set", "a=1"], "--set needs --scenario"),
-    (["-i", "no_such_backend", "-c", "x", "--no-truth", "--fast", "--duration", "1"], "no_such_backend"),
-    (["--zenoh-listen", "tcp/0.0.0.0:7448"], "'tcp/0.0.0.0:7448' is not on the loopback"),  # every interface
-    (["--zenoh-connect", "tcp/192.168.1.5:7447"], "beyond loopback needs --zenoh-config"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--nodes", "1,40"], "0..31"),
+        (["--stream-rate", "12345"], "stream rate"),
+        (["--fast"], "--duration"),
+        (["--drive", "spin:3"], "drive mode"),
+        (["--scenario", "nonexistent", "--fast", "--duration", "1", "-i", "virtual", "--no-truth"], "unknown scenario"),
+        (["--set", "a=1"], "--set needs --scenario"),
+        (["-i", "no_such_backend", "-c", "x", "--no-truth", "--fast", "--duration", "1"], "no_such_backend"),
+        (["--zenoh-listen", "tcp/0.0.0.0:7448"], "'tcp/0.0.0.0:7448' is not on the loopback"),  # every interface
+        (["--zenoh-connect", "tcp/192.168.1.5:7447"], "beyond loopback needs --zenoh-config"),
+    ],
+)
 def test_bad_arguments_exit_nonzero_with_one_line(args, needle, capsys):
     from solenoid_sim.cli import main
 
@@ -81,9 +107,27 @@ def test_bad_argument_from_the_console_script():
 @pytest.mark.slow
 def test_fast_run_writes_truth_file(tmp_path):
     path = tmp_path / "truth.npz"
-    r = run_cli("-i", "virtual", "-c", "cli-fast", "--fast", "--duration", "0.3", "--no-truth",
-                "--truth-file", str(path), "--boards", "2", "--scenario", "weight", "--set", "start_s=0.1",
-                "--scenario-drive", "--log-level", "WARNING")
+    r = run_cli(
+        "-i",
+        "virtual",
+        "-c",
+        "cli-fast",
+        "--fast",
+        "--duration",
+        "0.3",
+        "--no-truth",
+        "--truth-file",
+        str(path),
+        "--boards",
+        "2",
+        "--scenario",
+        "weight",
+        "--set",
+        "start_s=0.1",
+        "--scenario-drive",
+        "--log-level",
+        "WARNING",
+    )
     assert r.returncode == 0, r.stderr
     from solenoid_sim.truth import load_truth_file
 
@@ -103,10 +147,31 @@ def test_short_run_over_udp_multicast_with_zenoh_truth(mcast_channel):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen(
-        [PY, "-m", "solenoid_sim", "-i", "udp_multicast", "-c", mcast_channel, "--bus-option", "hop_limit=0",
-         "--nodes", "3,4", "--autostream", "--drive", "current:0.08", "--zenoh-listen", endpoint,
-         "--log-level", "INFO"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+        [
+            PY,
+            "-m",
+            "solenoid_sim",
+            "-i",
+            "udp_multicast",
+            "-c",
+            mcast_channel,
+            "--bus-option",
+            "hop_limit=0",
+            "--nodes",
+            "3,4",
+            "--autostream",
+            "--drive",
+            "current:0.08",
+            "--zenoh-listen",
+            endpoint,
+            "--log-level",
+            "INFO",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
     bus = can.Bus(interface="udp_multicast", channel=mcast_channel, hop_limit=0)
     host = Host(bus)
     got_truth = threading.Event()
@@ -163,8 +228,15 @@ def test_zenoh_config_file_and_explicit_endpoints(tmp_path):
     with pytest.raises(ValueError, match="not on the loopback"):
         zenoh_config(listen=["tcp/0.0.0.0:7448"])  # beyond loopback only with a config file
     path = tmp_path / "zenoh.json5"
-    path.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{free_port()}"]},
-                                "scouting": {"multicast": {"enabled": False}}}))
+    path.write_text(
+        json.dumps(
+            {
+                "mode": "peer",
+                "listen": {"endpoints": [f"tcp/127.0.0.1:{free_port()}"]},
+                "scouting": {"multicast": {"enabled": False}},
+            }
+        )
+    )
     from_file = zenoh_config(config_file=path)
     assert json.loads(from_file.get_json("scouting/multicast/enabled")) is False
     pub = ZenohTruthPublisher(from_file)  # opens a session on that loopback endpoint

@@ -3,6 +3,7 @@
 Convention under test: decimated sample ``k`` is the signal at the instant ``k / fs`` exactly
 (the FIR's group delay is compensated by look-ahead, not left in the index).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,8 +13,13 @@ from fakes import FakeHardware
 
 from solenoid_protocol import codec
 from solenoid_sim.board import Board
-from solenoid_sim.stream import (PASSBAND_FRACTION, Decimator, allowed_stream_rates, check_stream_rate,
-                                 design_decimation_filter)
+from solenoid_sim.stream import (
+    PASSBAND_FRACTION,
+    Decimator,
+    allowed_stream_rates,
+    check_stream_rate,
+    design_decimation_filter,
+)
 
 FS_ADC = 200_000
 
@@ -45,7 +51,7 @@ def test_fir_for_20ks_has_the_documented_edges():
 def _push_in_chunks(dec: Decimator, x: np.ndarray, chunks: list[int]) -> tuple[int, np.ndarray]:
     outs, k0, t = [], None, 0
     for n in chunks:
-        k, y = dec.push(x[:, t:t + n], t)
+        k, y = dec.push(x[:, t : t + n], t)
         if y.shape[1]:
             if k0 is None:
                 k0 = k

@@ -3,6 +3,7 @@
 Current-loop settling, ground-truth alignment (truth sample k is the plant state at tick k*D),
 and the stream's index-is-instant convention checked against the plant's own current.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -53,7 +54,8 @@ def test_spec_from_profile():
     cal = b.info_pages()[2]
     stored = b.hardware.profile.stored_calibration
     assert (cal.cal_a_m_per_h2, cal.cal_b_m_per_h, cal.cal_c_m) == pytest.approx(
-        (stored.cal_a_m_per_h2, stored.cal_b_m_per_h, stored.cal_c_m))
+        (stored.cal_a_m_per_h2, stored.cal_b_m_per_h, stored.cal_c_m)
+    )
     assert b.serial_number == 100002
 
 
@@ -63,7 +65,7 @@ def test_current_loop_settles_without_overshoot_on_the_plant():
     b.advance(12000)  # 60 ms: booted; a control-period boundary
     _cmd(b, codec.SetDrive(DriveMode.CURRENT, 0.0, 0.1))
     b.advance(12000 + 200 * 60)
-    i = hw.field("current_a")[12000:12000 + 200 * 60]
+    i = hw.field("current_a")[12000 : 12000 + 200 * 60]
     cycle_mean = i.reshape(-1, 200).mean(axis=1)  # the quantity the loop regulates (1 ms cycles)
     # The mover moves (the force grows with i^2 and L(x) changes): still no overshoot beyond 2 %,
     # within 2 % of the setpoint after 12 ms, within 0.5 % at the end.
@@ -96,8 +98,16 @@ def test_truth_sample_k_is_the_state_at_tick_k_times_d():
 def test_stream_current_is_the_plant_current_at_the_sample_instant():
     """Index-is-instant on the real plant: with converters ideal, stream sample k = i(k/fs)."""
     ideal_adc = Nonidealities().replace(adc_noise=False, adc_quantisation=False)
-    b = build_board(BoardConfig(node_id=NODE, nonideal=ideal_adc, seed=3, autostream=True,
-                                initial_drive=(DriveMode.CURRENT, 0.1), watchdog_timeout_ms=0))
+    b = build_board(
+        BoardConfig(
+            node_id=NODE,
+            nonideal=ideal_adc,
+            seed=3,
+            autostream=True,
+            initial_drive=(DriveMode.CURRENT, 0.1),
+            watchdog_timeout_ms=0,
+        )
+    )
     b.advance(200000 // 5)  # 0.2 s
     frames = [codec.decode(a, d)[1] for a, d in b.pop_tx()]
     frames = [f for f in frames if isinstance(f, codec.SamplesFrame)]

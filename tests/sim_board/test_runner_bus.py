@@ -1,5 +1,6 @@
 """The runner over a python-can ``virtual`` bus: a test-side host sends commands with the codec and
 reads STATUS, FAULT, INFO and SAMPLES; dispatch to several boards; pacing and latency; overruns."""
+
 from __future__ import annotations
 
 import threading
@@ -8,7 +9,7 @@ import time
 import can
 import numpy as np
 import pytest
-from conftest import Host, samples_arrays
+from conftest import samples_arrays
 from fakes import FakeHardware
 
 from solenoid_protocol import codec
@@ -94,8 +95,9 @@ def test_random_bytes_on_the_bus_are_counted_not_fatal(buses, host):
     n = 0
     for base in (0x080, 0x0A0, 0x0C0, 0x0E0, 0x100, 0x120, 0x140):
         for _ in range(40):
-            host.send_raw(base | 4, rng.integers(0, 256, int(rng.choice([0, 1, 2, 4, 5, 8, 16, 64])),
-                                                 dtype=np.uint8).tobytes())
+            host.send_raw(
+                base | 4, rng.integers(0, 256, int(rng.choice([0, 1, 2, 4, 5, 8, 16, 64])), dtype=np.uint8).tobytes()
+            )
             n += 1
     run_until(runner, lambda: runner.stats.rx_commands >= n)
     runner.run_for(0.2)
@@ -112,7 +114,7 @@ def test_paced_stream_continuity_and_frame_timing(buses, host):
     runner = SimRunner(buses[0], [fake_board(1, autostream=True)], realtime=True, tick_s=0.001)
     runner.start()
     try:
-        frames = host.wait_count(MessageType.SAMPLES, 1500, node=1, timeout_s=10)
+        host.wait_count(MessageType.SAMPLES, 1500, node=1, timeout_s=10)
     finally:
         runner.stop()
     timed = host.timed(MessageType.SAMPLES, 1)
@@ -140,7 +142,7 @@ def test_paced_command_latency(buses, host):
     try:
         host.wait_count(MessageType.STATUS, 2, node=2)
         lat = []
-        for k in range(20):
+        for _ in range(20):
             n0 = len(host.of(MessageType.INFO, 2))
             t0 = time.time()
             host.send(codec.RequestInfo(0), 2)
@@ -216,7 +218,9 @@ def test_over_current_fault_over_the_bus(buses, host):
     runner.run_for(0.02)
     faults = host.wait_count(MessageType.FAULT, 2, node=8)
     assert [(f.fault_code, f.fault_event) for f in faults[:2]] == [
-        (FaultCode.OVER_CURRENT, 1), (FaultCode.ADC_SATURATION, 1)]  # one frame each, in code order
+        (FaultCode.OVER_CURRENT, 1),
+        (FaultCode.ADC_SATURATION, 1),
+    ]  # one frame each, in code order
     assert host.wait_for(lambda h: h.of(MessageType.STATUS, 8)[-1].state == BoardState.FAULT)
     host.send(codec.SetDrive(DriveMode.VOLTAGE, 1.0, 0.0), 8)
     host.send(codec.ClearFaults(0xFFFF), 8)
@@ -226,7 +230,9 @@ def test_over_current_fault_over_the_bus(buses, host):
     assert snap.last_reject_code is RejectCode.NOT_ALLOWED_IN_STATE and snap.fault_bits == 0
     cleared = host.wait_count(MessageType.FAULT, 4, node=8)[2:]
     assert {(f.fault_code, f.fault_event) for f in cleared} == {
-        (FaultCode.OVER_CURRENT, 0), (FaultCode.ADC_SATURATION, 0)}
+        (FaultCode.OVER_CURRENT, 0),
+        (FaultCode.ADC_SATURATION, 0),
+    }
     assert cleared[-1].fault_bits == 0
     assert host.wait_for(lambda h: h.of(MessageType.STATUS, 8)[-1].state == BoardState.IDLE)
     runner.stop()

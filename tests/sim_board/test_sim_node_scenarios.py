@@ -1,5 +1,6 @@
 """``solenoid-sim --node-scenario``: one scenario per board in one process on one bus (a bilateral
 pair: the operator's hand on node 1, an environment on node 2)."""
+
 from __future__ import annotations
 
 import os
@@ -12,16 +13,34 @@ ENV = {k: v for k, v in {**os.environ, "PYTHONUNBUFFERED": "1"}.items() if not k
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "solenoid_sim", *args], capture_output=True, text=True,
-                          timeout=timeout, env=ENV)
+    return subprocess.run(
+        [sys.executable, "-m", "solenoid_sim", *args], capture_output=True, text=True, timeout=timeout, env=ENV
+    )
 
 
 @pytest.mark.slow
 def test_each_node_runs_its_own_scenario(tmp_path):
     path = tmp_path / "truth.npz"
-    r = run_cli("-i", "virtual", "-c", "node-scen", "--fast", "--duration", "0.4", "--no-truth",
-                "--truth-file", str(path), "--nodes", "1,2", "--node-scenario", "1=hand_press",
-                "--node-scenario", "2=free", "--log-level", "WARNING")
+    r = run_cli(
+        "-i",
+        "virtual",
+        "-c",
+        "node-scen",
+        "--fast",
+        "--duration",
+        "0.4",
+        "--no-truth",
+        "--truth-file",
+        str(path),
+        "--nodes",
+        "1,2",
+        "--node-scenario",
+        "1=hand_press",
+        "--node-scenario",
+        "2=free",
+        "--log-level",
+        "WARNING",
+    )
     assert r.returncode == 0, r.stderr
     from solenoid_sim.truth import load_truth_file
 

@@ -1,5 +1,5 @@
 """solenoid-sim --record FILE writes the raw CAN traffic, and the service replays it."""
-import dataclasses
+
 import subprocess
 import sys
 
@@ -13,9 +13,29 @@ from solenoid_protocol import MessageType, split_arbitration_id
 @pytest.mark.parametrize("suffix", [".log", ".blf"])
 def test_sim_records_its_traffic(tmp_path, suffix):
     rec = tmp_path / f"sim{suffix}"
-    p = subprocess.run([sys.executable, "-m", "solenoid_sim", "-i", "virtual", "-c", "rec", "--fast",
-                        "--duration", "0.5", "--autostream", "--drive", "current:0.05", "--no-truth",
-                        "--record", str(rec)], capture_output=True, text=True, timeout=180)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "solenoid_sim",
+            "-i",
+            "virtual",
+            "-c",
+            "rec",
+            "--fast",
+            "--duration",
+            "0.5",
+            "--autostream",
+            "--drive",
+            "current:0.05",
+            "--no-truth",
+            "--record",
+            str(rec),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert p.returncode == 0, p.stdout + p.stderr
     kinds = {}
     for m in can.LogReader(str(rec)):

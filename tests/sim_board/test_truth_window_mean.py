@@ -1,4 +1,5 @@
 """``solenoid_sim.truth.window_mean``: the truth averaged over an estimate's window (analytic checks)."""
+
 import numpy as np
 import pytest
 

@@ -1,5 +1,6 @@
 """Fixtures of the plant tests; makes ``solenoid_sim`` importable from the source tree if it is
 not installed (the plant needs nothing else from the project)."""
+
 from __future__ import annotations
 
 import sys
@@ -12,7 +13,7 @@ try:
 except ImportError:  # pragma: no cover - depends on the environment
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "device_sim" / "src"))
 
-from solenoid_sim import Nonidealities, load_profile  # noqa: E402
+from solenoid_sim import Nonidealities, load_profile
 
 
 @pytest.fixture(scope="session")

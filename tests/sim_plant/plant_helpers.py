@@ -1,4 +1,5 @@
 """Small helpers shared by the plant tests: drive a Hardware through long runs in blocks."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -15,7 +16,7 @@ def run(hw: Hardware, v_dac: np.ndarray, ext_fn=None, block_dac: int = 500) -> d
     """
     parts = []
     for a in range(0, len(v_dac), block_dac):
-        v = v_dac[a:a + block_dac]
+        v = v_dac[a : a + block_dac]
         ext = ext_fn(hw.sample_times_s(len(v) * hw.dac_oversample)) if ext_fn is not None else None
         parts.append(hw.step(v, ext))
     res = {k: np.concatenate([b.truth[k] for b in parts]) for k in parts[0].truth}
@@ -54,4 +55,4 @@ def mechanical_energy(tr: dict, profile, f_ext_n: float = 0.0) -> np.ndarray:
     """1/2 m v^2 + 1/2 k (x - x0)^2 + F_ext*x (a constant F_ext toward x = 0 has potential F*x)."""
     me = profile.mechanics
     x, v = tr["position_m"], tr["velocity_m_s"]
-    return 0.5 * me.mass_kg * v ** 2 + 0.5 * me.spring_k_n_per_m * (x - me.x0_m) ** 2 + f_ext_n * x
+    return 0.5 * me.mass_kg * v**2 + 0.5 * me.spring_k_n_per_m * (x - me.x0_m) ** 2 + f_ext_n * x

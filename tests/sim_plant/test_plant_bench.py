@@ -1,4 +1,5 @@
 """The figure script runs (as the documented command does) and the plant is fast enough."""
+
 from __future__ import annotations
 
 import json
@@ -17,8 +18,12 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.mark.slow
 def test_bench_script_draws_fig4_and_fig5(tmp_path):
-    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_plant.py"), "--figures", "--no-bench",
-                          "--out-dir", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "bench_plant.py"), "--figures", "--no-bench", "--out-dir", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     for name in ("fig4_inductance.png", "fig5_magnetic_force.png"):
         png = tmp_path / name

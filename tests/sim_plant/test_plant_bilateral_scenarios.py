@@ -4,6 +4,7 @@ Analytic checks of each element's force law (the hand's impedance around its int
 soft object and the wall), then plant runs: the hand carries a free mover along its intent, and the
 wall holds a mover that the same drive closes without it.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -60,8 +61,7 @@ def test_hand_trajectories_analytic():
     press = load_scenario("hand_press").parameters  # start 1 s, ramp 0.2 s, hold 3 s, release 2 s
     t = np.array([0.5, 1.0, 1.1, 1.2, 3.0, 4.1, 4.2, 5.0, 6.2])
     x, _ = hand_target(press, t)
-    np.testing.assert_allclose(x, [2.5e-3, 2.5e-3, 2.1e-3, 1.7e-3, 1.7e-3, 2.1e-3, 2.5e-3, 2.5e-3, 1.7e-3],
-                               atol=1e-12)
+    np.testing.assert_allclose(x, [2.5e-3, 2.5e-3, 2.1e-3, 1.7e-3, 1.7e-3, 2.1e-3, 2.5e-3, 2.5e-3, 1.7e-3], atol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["hand_sine", "hand_step", "hand_press"])
@@ -104,8 +104,7 @@ def test_plant_hand_carries_a_free_mover(profile):
     the hand's force K_h (x - x_d) + D_h (v - v_d) + m_h a."""
     sc = load_scenario("hand_sine")
     prm = sc.parameters
-    hw = Hardware(profile, Nonidealities().replace(coulomb_friction=False),
-                  x_init_m=sc.x_init_m)
+    hw = Hardware(profile, Nonidealities().replace(coulomb_friction=False), x_init_m=sc.x_init_m)
     tr = run(hw, np.zeros(int(round(2.0 / hw.dac_period_s))), sc.external)
     t, x = tr["t_s"], tr["position_m"]
     late = t > 1.0

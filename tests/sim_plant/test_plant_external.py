@@ -1,4 +1,5 @@
 """External inputs: a weight (force and riding mass), the contact object, prescribed motion."""
+
 from __future__ import annotations
 
 import math
@@ -42,8 +43,11 @@ def test_contact_equilibrium_and_unilateral_push(profile):
     prof = with_mechanics(profile, viscous_damping_n_s_per_m=0.5)
     hw = Hardware(prof, OFF.replace(viscous_damping=True))
     c = Contact(1000.0, 0.1, 2.0e-3)
-    tr = run(hw, np.full(int(round(0.4 / hw.dac_period_s)), 0.14 * 20.0),
-             lambda t: ExternalInput(np.zeros(t.shape[0]), contact=c))
+    tr = run(
+        hw,
+        np.full(int(round(0.4 / hw.dac_period_s)), 0.14 * 20.0),
+        lambda t: ExternalInput(np.zeros(t.shape[0]), contact=c),
+    )
     x = tr["position_m"][-1]
     assert x < 2.0e-3  # pressed into the object
     assert tr["force_ext_n"][-1] == pytest.approx(-1000.0 * (2.0e-3 - x), rel=1e-6)

@@ -1,4 +1,5 @@
 """Hardware API: block layout, determinism, block-size invariance, snapshots, scaling, errors."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -51,7 +52,9 @@ def test_snapshot_restore_and_reset(profile):
     np.testing.assert_array_equal(cont.v_codes, again.v_codes)
     np.testing.assert_array_equal(cont.truth["current_a"], again.truth["current_a"])
     assert again.sample_index == cont.sample_index
-    assert snap.t_s == pytest.approx(300 * 4 * 5e-6) and snap.current_a == pytest.approx(first.truth["current_a"][-1], abs=2e-3)
+    assert snap.t_s == pytest.approx(300 * 4 * 5e-6) and snap.current_a == pytest.approx(
+        first.truth["current_a"][-1], abs=2e-3
+    )
     with pytest.raises(dataclasses.FrozenInstanceError):
         snap.position_m = 0.0
     hw.reset()
@@ -85,11 +88,14 @@ def test_codes_follow_the_truth_within_noise(profile):
     assert np.abs(err).max() < 5 * lsb_i  # 1 LSB noise, Irwin-Hall bounded at 3.46 LSB, + rounding
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"x_init_m": 6e-3}, "x_init_m"),
-    ({"temperature_c": -300.0}, "temperature_c"),
-    ({"substeps": 3}, "substeps"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"x_init_m": 6e-3}, "x_init_m"),
+        ({"temperature_c": -300.0}, "temperature_c"),
+        ({"substeps": 3}, "substeps"),
+    ],
+)
 def test_bad_construction(profile, kwargs, match):
     with pytest.raises(ValueError, match=match):
         Hardware(profile, **kwargs)
@@ -123,7 +129,7 @@ def test_filter_discretisation_matches_scipy_expm():
 
     from solenoid_sim.plant import _lpf_matrices
 
-    w, q = 2 * np.pi * 15e3, 2 ** -0.5
+    w, q = 2 * np.pi * 15e3, 2**-0.5
     m = np.zeros((5, 5))
     m[0, 1], m[1, 0], m[1, 1], m[1, 3], m[2, 0], m[3, 4] = 1.0, -w * w, -w / q, w * w, 1.0, 1.0
     for dt in (2.5e-6, 5e-6, 1e-4):

@@ -1,4 +1,5 @@
 """Mover mechanics: energy conservation, end stops, friction, and the static force balance."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,7 +19,7 @@ def test_free_oscillation_conserves_energy(profile):
     period_s = 1.0 / profile.mechanics.natural_frequency_hz  # 61.6 ms
     tr = run(hw, np.zeros(int(round(5 * period_s / hw.dac_period_s))))
     e = mechanical_energy(tr, profile)
-    assert e[0] == pytest.approx(0.5 * 50.0 * 1.5e-3 ** 2)  # 1/2 k A^2 = 56.25 uJ
+    assert e[0] == pytest.approx(0.5 * 50.0 * 1.5e-3**2)  # 1/2 k A^2 = 56.25 uJ
     per_period = int(round(period_s * hw.adc_rate_hz))
     drift = np.abs(e[per_period::per_period] - e[:-per_period:per_period]) / e[0]
     assert drift.max() < 1e-3
@@ -55,9 +56,10 @@ def test_end_stop_no_penetration_and_energy_never_increases(profile):
     assert drops.sum() >= 2  # the impacts
     # first impact: kinetic energy after = e^2 * before, i.e. a loss of (1 - e^2) of it
     j = np.argmax(drops)
-    ke_before = e[j] - mechanical_energy({"position_m": np.array([0.0]), "velocity_m_s": np.array([0.0])},
-                                         profile, f)[0]
-    assert -de[j] == pytest.approx((1 - 0.3 ** 2) * ke_before, rel=0.02)
+    ke_before = (
+        e[j] - mechanical_energy({"position_m": np.array([0.0]), "velocity_m_s": np.array([0.0])}, profile, f)[0]
+    )
+    assert -de[j] == pytest.approx((1 - 0.3**2) * ke_before, rel=0.02)
     # at rest on the stop at the end, held there
     assert np.all(tr["position_m"][-1000:] == 0.0) and np.all(tr["velocity_m_s"][-1000:] == 0.0)
 
@@ -79,8 +81,12 @@ def test_coulomb_friction_decay_is_linear(profile):
     hw = Hardware(profile, ni, x_init_m=1.5e-3)
     tr = run(hw, np.zeros(int(round(0.2 / hw.dac_period_s))))
     x = tr["position_m"] - 3e-3
-    ext = np.flatnonzero((np.abs(x[1:-1]) >= np.abs(x[:-2])) & (np.abs(x[1:-1]) >= np.abs(x[2:]))
-                         & (np.abs(x[1:-1]) > 1e-4)) + 1
+    ext = (
+        np.flatnonzero(
+            (np.abs(x[1:-1]) >= np.abs(x[:-2])) & (np.abs(x[1:-1]) >= np.abs(x[2:])) & (np.abs(x[1:-1]) > 1e-4)
+        )
+        + 1
+    )
     amps = []
     for k in ext:  # one extremum per half swing
         if not amps or k - amps[-1][0] > 100:
@@ -125,10 +131,10 @@ def test_static_force_balance(profile, saturation):
         lam = i
         for _ in range(50):  # solve i = lam (1 + lam^2 / I_s^2)
             lam = i / (1 + (lam / i_s) ** 2)
-        f_mag = me.alpha * dl * (lam ** 2 / 2 + 3 * lam ** 4 / (4 * i_s ** 2))
-        assert f_mag < 0.5 * me.alpha * dl * i ** 2  # saturation lowers the force at a given current
+        f_mag = me.alpha * dl * (lam**2 / 2 + 3 * lam**4 / (4 * i_s**2))
+        assert f_mag < 0.5 * me.alpha * dl * i**2  # saturation lowers the force at a given current
     else:
-        f_mag = 0.5 * me.alpha * dl * i ** 2
+        f_mag = 0.5 * me.alpha * dl * i**2
     assert f_spring == pytest.approx(f_mag, rel=1e-6)
     assert tr["force_mag_n"][-1] == pytest.approx(f_spring, rel=1e-6)
     assert 2.0e-3 < x < 2.5e-3  # ~0.76 mm below the rest gap for 0.1 A

@@ -1,4 +1,5 @@
 """Each non-ideality switch changes what it should, and only that."""
+
 from __future__ import annotations
 
 import math
@@ -85,8 +86,10 @@ def test_self_heating_follows_the_thermal_rc(profile):
     el, th = profile.electrical, profile.thermal
 
     def rhs(t, y):
-        return [(v * v / el.resistance_at(y[0]) - (y[0] - th.ambient_c) / th.thermal_resistance_k_per_w)
-                / th.thermal_capacitance_j_per_k]
+        return [
+            (v * v / el.resistance_at(y[0]) - (y[0] - th.ambient_c) / th.thermal_resistance_k_per_w)
+            / th.thermal_capacitance_j_per_k
+        ]
 
     t_check = np.array([2.0, 4.0, 7.99])
     ref = solve_ivp(rhs, (0, 8.0), [th.ambient_c], t_eval=t_check, rtol=1e-10, atol=1e-10).y[0]
@@ -192,8 +195,9 @@ def test_output_filter_attenuates_the_dac_images(profile):
         tr = run(hw, v_in)
         vv = tr["voltage_v"][2000:]
         tt = tr["t_s"][2000:]
-        fit = np.linalg.lstsq(np.column_stack([np.sin(2 * np.pi * 1000 * tt), np.cos(2 * np.pi * 1000 * tt)]),
-                              vv, rcond=None)[0]
+        fit = np.linalg.lstsq(
+            np.column_stack([np.sin(2 * np.pi * 1000 * tt), np.cos(2 * np.pi * 1000 * tt)]), vv, rcond=None
+        )[0]
         rip[lpf] = np.std(vv - np.column_stack([np.sin(2 * np.pi * 1000 * tt), np.cos(2 * np.pi * 1000 * tt)]) @ fit)
     assert 20 * np.log10(rip[False] / rip[True]) > 15
 

@@ -1,5 +1,6 @@
 """Profile layer: the DS-05A values from the paper, the stored calibration in SI, the true
 inductance curve against the paper's quadratic, and strict loading errors."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -93,6 +94,7 @@ def test_available_profiles():
 
 def _toml_with(tmp_path, old: str, new: str):
     from importlib import resources
+
     text = (resources.files("solenoid_sim") / "profiles" / "ds05a.toml").read_text()
     assert old in text
     path = tmp_path / "p.toml"
@@ -100,15 +102,18 @@ def _toml_with(tmp_path, old: str, new: str):
     return path
 
 
-@pytest.mark.parametrize("old, new, words", [
-    ("mass_kg = 4.80e-3 ", "mass_kg = -1.0 ", ["mechanics", "mass_kg", "> 0", "-1.0"]),
-    ("restitution = 0.3 ", "restitution = 1.0 ", ["restitution", "< 1", "1.0"]),
-    ("mass_kg = 4.80e-3 ", "mass_kg = \"heavy\" ", ["mass_kg", "number"]),
-    ("adc_bits = 12", "adc_bits = 12.5", ["adc_bits", "integer"]),
-    ("supply_v = 12.0 ", "supply_v = 12.0\nsupply_a = 1.0 ", ["unknown", "supply_a", "board"]),
-    ("spring_k_n_per_m = 50.0           # paper", "", ["missing", "spring_k_n_per_m"]),
-    ("x0_m = 3.0e-3 ", "x0_m = 6.0e-3 ", ["x0_m", "stroke"]),
-])
+@pytest.mark.parametrize(
+    "old, new, words",
+    [
+        ("mass_kg = 4.80e-3 ", "mass_kg = -1.0 ", ["mechanics", "mass_kg", "> 0", "-1.0"]),
+        ("restitution = 0.3 ", "restitution = 1.0 ", ["restitution", "< 1", "1.0"]),
+        ("mass_kg = 4.80e-3 ", 'mass_kg = "heavy" ', ["mass_kg", "number"]),
+        ("adc_bits = 12", "adc_bits = 12.5", ["adc_bits", "integer"]),
+        ("supply_v = 12.0 ", "supply_v = 12.0\nsupply_a = 1.0 ", ["unknown", "supply_a", "board"]),
+        ("spring_k_n_per_m = 50.0           # paper", "", ["missing", "spring_k_n_per_m"]),
+        ("x0_m = 3.0e-3 ", "x0_m = 6.0e-3 ", ["x0_m", "stroke"]),
+    ],
+)
 def test_bad_profiles_name_the_key_bound_and_value(tmp_path, old, new, words):
     with pytest.raises(ProfileError) as err:
         load_profile(_toml_with(tmp_path, old, new))

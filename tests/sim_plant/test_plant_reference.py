@@ -7,6 +7,7 @@ within a period and kinked at its ends). Scenario: a 1.6 V DC step plus a 3 V, 1
 non-idealities off (so the coil sees the DAC samples joined linearly), physics on (saturation, eddy
 branch, heating, viscous damping); Coulomb friction off (its stick/slip switching is not an ODE).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -37,10 +38,11 @@ def _reference(hw: Hardware, v_dac: np.ndarray) -> np.ndarray:
             u[K.U_VCOIL] = va + (vb - va) * (t - ta) / td
             return K.plant_rhs(yy, u, p)
 
-        sol = solve_ivp(rhs, (ta, ta + td), y, method="DOP853", t_eval=np.linspace(ta, ta + td, ovs + 1),
-                        rtol=1e-10, atol=ATOL)
+        sol = solve_ivp(
+            rhs, (ta, ta + td), y, method="DOP853", t_eval=np.linspace(ta, ta + td, ovs + 1), rtol=1e-10, atol=ATOL
+        )
         assert sol.status == 0
-        ys[:, m * ovs:(m + 1) * ovs] = sol.y[:, :ovs]
+        ys[:, m * ovs : (m + 1) * ovs] = sol.y[:, :ovs]
         y = sol.y[:, ovs]
     return ys
 
@@ -66,7 +68,7 @@ def _rel_rms(a, b):
 def test_current_and_position_match_the_reference(profile, reference_run, substeps, tol):
     ni, v_dac, ys, i_ref = reference_run
     hw = Hardware(profile, ni, substeps=substeps)
-    blocks = [hw.step(v_dac[a:a + 250]) for a in range(0, len(v_dac), 250)]
+    blocks = [hw.step(v_dac[a : a + 250]) for a in range(0, len(v_dac), 250)]
     i_sim = np.concatenate([b.truth["current_a"] for b in blocks])
     x_sim = np.concatenate([b.truth["position_m"] for b in blocks])
     assert np.ptp(ys[2]) > 0.5e-3  # the mover really moves (about 1 mm)

@@ -1,4 +1,5 @@
 """Scenarios: built-ins and their TOML files, overrides, the time functions, and one end to end."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -62,7 +63,7 @@ def test_push_is_seeded_smooth_and_independent_of_the_call_pattern():
     t = np.arange(0, 20.0, 1e-3)
     whole = load_scenario("push", seed=3).external(t).f_ext_n
     sc = load_scenario("push", seed=3)
-    pieces = np.concatenate([sc.external(t[a:a + 777]).f_ext_n for a in range(0, len(t), 777)])
+    pieces = np.concatenate([sc.external(t[a : a + 777]).f_ext_n for a in range(0, len(t), 777)])
     np.testing.assert_array_equal(whole, pieces)
     assert not np.array_equal(whole, load_scenario("push", seed=4).external(t).f_ext_n)
     assert whole.min() >= 0.0 and 0.010 <= whole.max() <= 0.040 + 1e-12
@@ -71,15 +72,18 @@ def test_push_is_seeded_smooth_and_independent_of_the_call_pattern():
     assert len(starts) >= 8  # tens of pushes in 20 s
 
 
-@pytest.mark.parametrize("name, kw, words", [
-    ("modulated", {"frequencyhz": 1.0}, ["frequencyhz", "allowed", "frequency_hz"]),
-    ("modulated", {"frequency_hz": -1.0}, ["frequency_hz", "> 0", "-1.0"]),
-    ("weight", {"inertial": 1}, ["inertial", "true/false"]),
-    ("push", {"seed": 1.5}, ["seed", "integer"]),
-    ("weight", {"ramp_s": 3.0}, ["ramp_s"]),
-    ("free", {"duration_s": 0}, ["duration_s"]),
-    ("free", {"mode": "fast"}, ["drive mode"]),
-])
+@pytest.mark.parametrize(
+    "name, kw, words",
+    [
+        ("modulated", {"frequencyhz": 1.0}, ["frequencyhz", "allowed", "frequency_hz"]),
+        ("modulated", {"frequency_hz": -1.0}, ["frequency_hz", "> 0", "-1.0"]),
+        ("weight", {"inertial": 1}, ["inertial", "true/false"]),
+        ("push", {"seed": 1.5}, ["seed", "integer"]),
+        ("weight", {"ramp_s": 3.0}, ["ramp_s"]),
+        ("free", {"duration_s": 0}, ["duration_s"]),
+        ("free", {"mode": "fast"}, ["drive mode"]),
+    ],
+)
 def test_bad_overrides_are_named(name, kw, words):
     with pytest.raises(ScenarioError) as err:
         load_scenario(name, **kw)
@@ -89,8 +93,10 @@ def test_bad_overrides_are_named(name, kw, words):
 
 def test_scenario_file_by_path(tmp_path):
     path = tmp_path / "slow_weight.toml"
-    path.write_text('kind = "weight"\nduration_s = 30.0\nx_init_m = 2.0e-3\n'
-                    '[parameters]\non_s = 5.0\n[drive]\nmode = "voltage"\nvoltage_setpoint_v = 1.5\n')
+    path.write_text(
+        'kind = "weight"\nduration_s = 30.0\nx_init_m = 2.0e-3\n'
+        '[parameters]\non_s = 5.0\n[drive]\nmode = "voltage"\nvoltage_setpoint_v = 1.5\n'
+    )
     sc = load_scenario(path, off_s=3.0)
     assert (sc.name, sc.kind, sc.duration_s, sc.x_init_m) == ("slow_weight", "weight", 30.0, 2.0e-3)
     assert (sc.parameters["on_s"], sc.parameters["off_s"]) == (5.0, 3.0)
@@ -99,7 +105,7 @@ def test_scenario_file_by_path(tmp_path):
     bad.write_text('kind = "weight"\ncolour = "red"\n')
     with pytest.raises(ScenarioError, match="colour"):
         load_scenario(bad)
-    bad.write_text('[parameters]\non_s = 5.0\n')
+    bad.write_text("[parameters]\non_s = 5.0\n")
     with pytest.raises(ScenarioError, match="kind"):
         load_scenario(bad)
     with pytest.raises(ScenarioError, match="available"):

@@ -38,9 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from solenoid_protocol import payloads as pl
-from solenoid_service.estimate.models import Calibration
 from solenoid_service.estimate.calfile import save_calibration
 from solenoid_service.estimate.fit import fit_alpha, fit_table
+from solenoid_service.estimate.models import Calibration
 
 from . import plots
 from .analysis import rms

@@ -32,6 +32,7 @@ Each row writes ``<out-dir>/<name>.json`` (figures with units, settings, git rev
 its PNGs; ``summary.json`` collects every goal. ``bench/make_readme_results.py`` turns that into
 the README's results section. ``--short`` is the CI smoke mode (few frequencies, short dwell).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,8 +59,16 @@ ALL_ROWS = SUB_ROWS + ACCURACY_ROWS + SCALE_ROWS + LOOP_ROWS
 #: noise stays on: SAMPLES frames carry 12-bit codes, so quantisation happens on the wire whatever
 #: the simulator does, and without noise it is undithered: a 20 um motion changes the current
 #: carrier by about 0.3 LSB, which an undithered quantiser renders with a 25 % gain error.
-OFF_FLAGS = ("--no-saturation", "--no-eddy-currents", "--no-self-heating", "--no-adc-quantisation",
-             "--no-dac-staircase", "--no-output-filter", "--no-supply-limit", "--no-coulomb-friction")
+OFF_FLAGS = (
+    "--no-saturation",
+    "--no-eddy-currents",
+    "--no-self-heating",
+    "--no-adc-quantisation",
+    "--no-dac-staircase",
+    "--no-output-filter",
+    "--no-supply-limit",
+    "--no-coulomb-friction",
+)
 
 
 class Progress:
@@ -70,10 +79,15 @@ class Progress:
         self._rich = None
         if not plain and sys.stdout.isatty():
             try:
-                from rich.progress import BarColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
+                from rich.progress import BarColumn, TextColumn, TimeElapsedColumn
+                from rich.progress import Progress as RichProgress
 
-                self._rich = RichProgress(TextColumn("[bold]{task.description}"), BarColumn(),
-                                          TextColumn("{task.completed}/{task.total} runs"), TimeElapsedColumn())
+                self._rich = RichProgress(
+                    TextColumn("[bold]{task.description}"),
+                    BarColumn(),
+                    TextColumn("{task.completed}/{task.total} runs"),
+                    TimeElapsedColumn(),
+                )
                 self._rich.start()
                 self._task = self._rich.add_task("solenoid-bench", total=total)
             except ImportError:
@@ -106,7 +120,8 @@ class Progress:
 
 
 def _estimate_runs(rows: set[str], tags: list[str], short: bool) -> int:
-    from . import accuracy as acc, scale
+    from . import accuracy as acc
+    from . import scale
 
     n = 0
     if rows & set(ACCURACY_ROWS):
@@ -136,22 +151,34 @@ def _estimate_runs(rows: set[str], tags: list[str], short: bool) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="solenoid-bench", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p = argparse.ArgumentParser(
+        prog="solenoid-bench",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+    )
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     p.add_argument("--short", action="store_true", help="smoke mode: few frequencies, short dwell (CI)")
     p.add_argument("--rows", default=",".join(ALL_ROWS), help=f"rows to run (default all): {','.join(ALL_ROWS)}")
     p.add_argument("--skip", default="", help="rows to leave out")
-    p.add_argument("--nonideal", default=None,
-                   help="simulator non-idealities for the accuracy rows: on, off or on,off (default on,off; "
-                        "--short: on)")
-    p.add_argument("--calibration", choices=("tool", "bench"), default=None,
-                   help="calibration procedure: the project's solenoid-calibrate (default when installed) or the "
-                        "bench's own sweep with the service's fitting helpers")
-    p.add_argument("--reuse-calibration", action="store_true",
-                   help="use the calibration files an earlier run left in the output directory (for re-running "
-                        "some rows; the calibration itself is not repeated)")
+    p.add_argument(
+        "--nonideal",
+        default=None,
+        help="simulator non-idealities for the accuracy rows: on, off or on,off (default on,off; --short: on)",
+    )
+    p.add_argument(
+        "--calibration",
+        choices=("tool", "bench"),
+        default=None,
+        help="calibration procedure: the project's solenoid-calibrate (default when installed) or the "
+        "bench's own sweep with the service's fitting helpers",
+    )
+    p.add_argument(
+        "--reuse-calibration",
+        action="store_true",
+        help="use the calibration files an earlier run left in the output directory (for re-running "
+        "some rows; the calibration itself is not repeated)",
+    )
     p.add_argument("--out-dir", type=Path, default=None, help="where the JSON and PNG go (default bench/results)")
     p.add_argument("--workdir", type=Path, default=None, help="process logs and configs (default: a temporary dir)")
     p.add_argument("--plain", action="store_true", help="plain progress lines instead of a progress bar")
@@ -167,8 +194,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = {r.strip() for r in args.rows.split(",") if r.strip()} - {r.strip() for r in args.skip.split(",")}
     unknown = rows - set(ALL_ROWS)
     if unknown:
-        print(f"solenoid-bench: error: unknown row(s) {', '.join(sorted(unknown))}; rows: {', '.join(ALL_ROWS)}",
-              file=sys.stderr)
+        print(
+            f"solenoid-bench: error: unknown row(s) {', '.join(sorted(unknown))}; rows: {', '.join(ALL_ROWS)}",
+            file=sys.stderr,
+        )
         return 2
     tags = [t.strip() for t in (args.nonideal or ("on" if args.short else "on,off")).split(",") if t.strip()]
     if any(t not in ("on", "off") for t in tags):
@@ -205,8 +234,9 @@ def main(argv: list[str] | None = None) -> int:
 
         procedure = args.calibration or ("tool" if calib.tool_available() else "bench")
         prog.log(f"calibration procedure: {procedure}")
-        _run_all(rows, tags, args.short, mode, out_dir, workdir, prog, written, errors, procedure,
-                 args.reuse_calibration)
+        _run_all(
+            rows, tags, args.short, mode, out_dir, workdir, prog, written, errors, procedure, args.reuse_calibration
+        )
     finally:
         prog.close()
         wall = time.time() - t_start
@@ -228,12 +258,16 @@ def _guard(label: str, errors: dict, prog: Progress, fn, *a, **kw):
         return None
 
 
-def _run_all(rows, tags, short, mode, out_dir, workdir, prog, written, errors, procedure="tool",
-             reuse=False) -> None:
+def _run_all(rows, tags, short, mode, out_dir, workdir, prog, written, errors, procedure="tool", reuse=False) -> None:
     from . import subbench
 
-    for name, fn in (("kernel", subbench.kernel), ("decode", subbench.decode), ("plant", subbench.plant),
-                     ("sim", subbench.sim), ("force_delay", subbench.force_delay)):
+    for name, fn in (
+        ("kernel", subbench.kernel),
+        ("decode", subbench.decode),
+        ("plant", subbench.plant),
+        ("sim", subbench.sim),
+        ("force_delay", subbench.force_delay),
+    ):
         if name in rows:
             prog.stage(f"{name} (bench/bench_{name}.py)")
             r = _guard(name, errors, prog, fn, out_dir, short, prog.log)
@@ -267,16 +301,25 @@ def _reuse_calibration(out_dir: Path, tag: str):
     if not all(p.exists() for p in files.values()) or not rec.exists():
         return None
     doc = json.loads(rec.read_text())
-    res = Result(name=doc["benchmark"], title=doc["title"], paper=doc.get("paper", ""), mode=doc.get("mode", "full"),
-                 settings=doc.get("settings", {}), figures=doc.get("figures", []), goals=doc.get("goals", []),
-                 series=doc.get("series", {}), pngs=doc.get("pngs", []), notes=doc.get("notes", []))
+    res = Result(
+        name=doc["benchmark"],
+        title=doc["title"],
+        paper=doc.get("paper", ""),
+        mode=doc.get("mode", "full"),
+        settings=doc.get("settings", {}),
+        figures=doc.get("figures", []),
+        goals=doc.get("goals", []),
+        series=doc.get("series", {}),
+        pngs=doc.get("pngs", []),
+        notes=doc.get("notes", []),
+    )
     res.note("reused by a later solenoid-bench run (--reuse-calibration)")
     return files, res
 
 
-def _accuracy(rows, tags, short, out_dir, workdir, prog, errors, procedure: str = "tool",
-              reuse: bool = False) -> dict:
-    from . import accuracy as acc, calib
+def _accuracy(rows, tags, short, out_dir, workdir, prog, errors, procedure: str = "tool", reuse: bool = False) -> dict:
+    from . import accuracy as acc
+    from . import calib
     from .rig import BusAddr, Rig
     from .runs import ALL_VARIANTS, Bench
 
@@ -294,14 +337,16 @@ def _accuracy(rows, tags, short, out_dir, workdir, prog, errors, procedure: str 
             if reuse and got:
                 pass
             elif procedure == "tool":
-                got = _guard(f"calibration_{tag}", errors, prog, calib.run_tool, rig, group, flags, tag, short,
-                             out_dir, prog.log)
+                got = _guard(
+                    f"calibration_{tag}", errors, prog, calib.run_tool, rig, group, flags, tag, short, out_dir, prog.log
+                )
             else:
                 cal_bench = Bench(rig, group, variants=calib.CAL_VARIANTS, sim_flags=flags, log=prog.log)
                 cal_bench.start_services()
                 try:
-                    got = _guard(f"calibration_{tag}", errors, prog, calib.run, cal_bench, tag, short, out_dir,
-                                 prog.log)
+                    got = _guard(
+                        f"calibration_{tag}", errors, prog, calib.run, cal_bench, tag, short, out_dir, prog.log
+                    )
                 finally:
                     cal_bench.stop_services()
             prog.advance()
@@ -313,8 +358,9 @@ def _accuracy(rows, tags, short, out_dir, workdir, prog, errors, procedure: str 
             hint = calib.rest_points(files["impedance"])
             bench = Bench(rig, group, variants=ALL_VARIANTS, sim_flags=flags, log=prog.log)
             bench.start_services({v.name: files[v.method] for v in ALL_VARIANTS})
-            ctx = acc.Ctx(bench=bench, tag=tag, short=short, out_dir=out_dir, log=prog.log, hint=hint,
-                          progress=prog.advance)
+            ctx = acc.Ctx(
+                bench=bench, tag=tag, short=short, out_dir=out_dir, log=prog.log, hint=hint, progress=prog.advance
+            )
             try:
                 if "ep" in rows or ("realtime" in rows and short):
                     prog.stage(f"Ep vs frequency, non-idealities {tag}")
@@ -335,8 +381,15 @@ def _accuracy(rows, tags, short, out_dir, workdir, prog, errors, procedure: str 
                     by_row["weight"][tag] = _guard(f"weight_{tag}", errors, prog, acc.measure_weight, ctx)
                 if rows & {"static", "noise", "robustness"}:
                     prog.stage(f"static accuracy / noise / robustness, non-idealities {tag}")
-                    by_row["static"][tag] = _guard(f"static_{tag}", errors, prog, acc.measure_static, ctx,
-                                                   with_noise="noise" in rows, with_robustness="robustness" in rows)
+                    by_row["static"][tag] = _guard(
+                        f"static_{tag}",
+                        errors,
+                        prog,
+                        acc.measure_static,
+                        ctx,
+                        with_noise="noise" in rows,
+                        with_robustness="robustness" in rows,
+                    )
             finally:
                 bench.stop_services()
     return by_row
@@ -348,7 +401,7 @@ def _accuracy_reports(rows, by_row, mode, out_dir, prog, written, errors) -> Non
     def ok(d):
         return {t: v for t, v in d.items() if v}
 
-    for tag, res in by_row["calibration"].items():
+    for res in by_row["calibration"].values():
         written.append(res.write(out_dir))
     jobs: list[tuple[str, Callable[..., Any], tuple[Any, ...]]] = []
     if "ep" in rows and ok(by_row["ep"]):
@@ -372,13 +425,16 @@ def _accuracy_reports(rows, by_row, mode, out_dir, prog, written, errors) -> Non
     for name, fn, a in jobs:
         res = _guard(f"report_{name}", errors, prog, fn, *a)
         if res is not None:
-            res.settings.setdefault("calibration", {t: r.settings.get("files") for t, r in by_row["calibration"].items()})
+            res.settings.setdefault(
+                "calibration", {t: r.settings.get("files") for t, r in by_row["calibration"].items()}
+            )
             written.append(res.write(out_dir))
             prog.log(f"wrote {name}.json ({', '.join(res.pngs)})")
 
 
 def _scale(rows, short, mode, out_dir, workdir, prog, written, errors) -> None:
-    from . import accuracy as acc, scale
+    from . import accuracy as acc
+    from . import scale
     from .rig import HUB_PORT_BASE, Rig
     from .runs import DEFAULT_VARIANT
 
@@ -388,8 +444,9 @@ def _scale(rows, short, mode, out_dir, workdir, prog, written, errors) -> None:
         if "latency" in rows:
             prog.stage("latency and Eq. 23, one service and one board")
             cal = out_dir / "calibration_on_impedance.toml"
-            single = _guard("latency", errors, prog, scale.measure_single, rig, short, prog.log,
-                            cal if cal.exists() else None)
+            single = _guard(
+                "latency", errors, prog, scale.measure_single, rig, short, prog.log, cal if cal.exists() else None
+            )
             prog.advance()
         data = None
         if "scale" in rows:
@@ -400,8 +457,19 @@ def _scale(rows, short, mode, out_dir, workdir, prog, written, errors) -> None:
         if res is not None:
             written.append(res.write(out_dir))
     if single and "latency" in rows:
-        res = _guard("report_latency", errors, prog, acc.report_realtime, {}, {}, mode, out_dir, single,
-                     name="latency", png="fig_latency.png")
+        res = _guard(
+            "report_latency",
+            errors,
+            prog,
+            acc.report_realtime,
+            {},
+            {},
+            mode,
+            out_dir,
+            single,
+            name="latency",
+            png="fig_latency.png",
+        )
         if res is not None:
             written.append(res.write(out_dir))
 
@@ -439,9 +507,19 @@ def write_summary(out_dir: Path, written: list[Path], errors: dict, mode: str, w
         for g in doc.get("goals", []):
             goals.append({"benchmark": doc.get("benchmark", Path(name).stem), **g})
     full_runs = [r for r in runs if r["files"]]
-    summary = {"schema": "solenoid-bench/summary/v1", "mode": mode, "git_rev": git_revision(), "machine": machine(),
-               "command": this["command"], "wall_s": wall_s, "files": names, "goals": goals, "errors": errors,
-               "finished_unix_s": time.time(), "runs": full_runs}
+    summary = {
+        "schema": "solenoid-bench/summary/v1",
+        "mode": mode,
+        "git_rev": git_revision(),
+        "machine": machine(),
+        "command": this["command"],
+        "wall_s": wall_s,
+        "files": names,
+        "goals": goals,
+        "errors": errors,
+        "finished_unix_s": time.time(),
+        "runs": full_runs,
+    }
     path.write_text(json.dumps(summary, indent=1, allow_nan=False, default=str) + "\n")
     return summary
 
@@ -455,8 +533,10 @@ def print_goals(summary: dict) -> None:
         v = g.get("measured")
         vs = f"{v:.4g}" if isinstance(v, (int, float)) and v is not None else str(v)
         met = {True: "yes", False: "NO", None: "-"}[g.get("met")]
-        print(f"{g['row'][:44]:44} {str(g.get('variant', ''))[:18]:18} {str(g.get('nonideal', ''))[:3]:3} "
-              f"{vs:>12} {g.get('unit', ''):9} {met:5} {g.get('goal', '')}")
+        print(
+            f"{g['row'][:44]:44} {str(g.get('variant', ''))[:18]:18} {str(g.get('nonideal', ''))[:3]:3} "
+            f"{vs:>12} {g.get('unit', ''):9} {met:5} {g.get('goal', '')}"
+        )
     for k, v in summary.get("errors", {}).items():
         print(f"error in {k}: {v[:300]}")
 

@@ -2,7 +2,8 @@
 
 ``bench/bench_kernel.py`` (estimation kernel throughput), ``bench/bench_decode.py`` (SAMPLES
 decode), ``bench/bench_sim.py`` (simulator speed and boards per core), ``bench/bench_plant.py``
-(plant speed) and ``bench/bench_force_delay.py`` (force delay against noise) are run as they are, each in its own interpreter through
+(plant speed) and ``bench/bench_force_delay.py`` (force delay against noise) are run as they are,
+each in its own interpreter through
 :mod:`solenoid_bench._script`, writing their own JSON; the bench then adds what a result file
 needs and a script may lack (git revision, CPU model, the PNG names) and draws a PNG of the key
 figures. A script that is not in the tree (yet) is reported as skipped.
@@ -125,8 +126,9 @@ def plant(out_dir: Path, short: bool, log=print) -> dict:
 def force_delay(out_dir: Path, short: bool, log=print) -> dict:
     """``bench/bench_force_delay.py``: force delay against noise per estimator setting (it draws its own PNG)."""
     out = out_dir / "force_delay.json"
-    ok, text = _run("bench_force_delay.py", "main", ["--output-dir", str(out_dir)] + (["--short"] if short else []),
-                    log, 1800)
+    ok, text = _run(
+        "bench_force_delay.py", "main", ["--output-dir", str(out_dir)] + (["--short"] if short else []), log, 1800
+    )
     if not ok:
         return {"name": "force_delay", "skipped": text}
     doc = _augment(out, {"pngs": ["fig_force_delay.png"]})

@@ -57,8 +57,12 @@ def zenoh_config(
     if config is None:
         # The service may be another host's: the endpoints are the user's, checked for form only.
         # Gossip stays at Zenoh's default, as it always was here.
-        text = explicit_json5(mode="peer", connect=_endpoints(DEFAULT_ENDPOINT if endpoint is None else endpoint),
-                              multicast_scouting=False, allow_non_loopback=True)
+        text = explicit_json5(
+            mode="peer",
+            connect=_endpoints(DEFAULT_ENDPOINT if endpoint is None else endpoint),
+            multicast_scouting=False,
+            allow_non_loopback=True,
+        )
         try:
             return zenoh.Config.from_json5(text)
         except zenoh.ZError as err:

@@ -6,6 +6,7 @@ world of :mod:`solenoid_sim.scenarios`. The firmware (:mod:`solenoid_sim.board`,
 :mod:`~solenoid_sim.firmware`, :mod:`~solenoid_sim.commands` and :mod:`~solenoid_sim.stream`), the
 multi-board runner (:mod:`solenoid_sim.runner`) and the command line (:mod:`solenoid_sim.cli`) sit on top.
 """
+
 from .plant import (
     TRUTH_NAMES,
     AdcScaling,
@@ -20,9 +21,24 @@ from .profile import Profile, ProfileError, SolenoidSimError, StoredCalibration,
 from .scenarios import Scenario, ScenarioError, available_scenarios, load_scenario
 
 __all__ = [
-    "TRUTH_NAMES", "AdcScaling", "Contact", "ExternalInput", "Hardware", "HardwareBlock", "Nonidealities",
-    "PlantState", "Profile", "ProfileError", "SolenoidSimError", "StoredCalibration", "available_profiles",
-    "load_profile", "Scenario", "ScenarioError", "available_scenarios", "load_scenario",
+    "TRUTH_NAMES",
+    "AdcScaling",
+    "Contact",
+    "ExternalInput",
+    "Hardware",
+    "HardwareBlock",
+    "Nonidealities",
+    "PlantState",
+    "Profile",
+    "ProfileError",
+    "SolenoidSimError",
+    "StoredCalibration",
+    "available_profiles",
+    "load_profile",
+    "Scenario",
+    "ScenarioError",
+    "available_scenarios",
+    "load_scenario",
 ]
 
 

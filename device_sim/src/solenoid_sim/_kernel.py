@@ -33,6 +33,7 @@ interpolation. If the amplifier clips within a step, ``W`` is the trapezoidal in
 clipped voltage at half-tick spacing. The mover's mode (free, stuck by static friction, held on a
 stop, prescribed) is decided at the start of every step.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -43,77 +44,88 @@ from numba import int64, njit, uint64
 _JIT = dict(cache=True, error_model="numpy", fastmath=True)
 
 # ---------------------------------------------------------------- parameter vector layout
-P_M = 0            # mover mass (kg)
-P_K = 1            # spring (N/m)
-P_X0 = 2           # rest gap (m)
-P_C = 3            # viscous damping (N s/m), 0 when off
-P_FC = 4           # Coulomb friction (N), 0 when off
-P_FS = 5           # static friction (N)
-P_COULOMB = 6      # 1.0: Coulomb/static friction on
-P_REST = 7         # restitution at the end stops
+P_M = 0  # mover mass (kg)
+P_K = 1  # spring (N/m)
+P_X0 = 2  # rest gap (m)
+P_C = 3  # viscous damping (N s/m), 0 when off
+P_FC = 4  # Coulomb friction (N), 0 when off
+P_FS = 5  # static friction (N)
+P_COULOMB = 6  # 1.0: Coulomb/static friction on
+P_REST = 7  # restitution at the end stops
 P_XMIN = 8
 P_XMAX = 9
-P_VREST = 10       # rebound speed below which the mover rests on a stop (m/s)
+P_VREST = 10  # rebound speed below which the mover rests on a stop (m/s)
 P_ALPHA = 11
 P_LLEAK = 12
 P_LM = 13
 P_GC = 14
 P_W = 15
 P_S = 16
-P_ISINV2 = 17      # 1/I_s^2, 0 when saturation is off
-P_BETA = 18        # eddy fraction, 0 when off
+P_ISINV2 = 17  # 1/I_s^2, 0 when saturation is off
+P_BETA = 18  # eddy fraction, 0 when off
 P_RE = 19
-P_INV_1MB = 20     # 1/(1 - beta)
-P_INV_B = 21       # 1/beta (0 when beta = 0)
+P_INV_1MB = 20  # 1/(1 - beta)
+P_INV_B = 21  # 1/beta (0 when beta = 0)
 P_RREF = 22
 P_TREF = 23
 P_TC = 24
 P_TAMB = 25
-P_INV_RTH = 26     # 1/R_th
-P_INV_CTH = 27     # 1/C_th
-P_HEAT = 28        # 1.0: self-heating on
-P_H = 29           # ADC tick (s)
-P_NSUB = 30        # integration steps per DAC period (divides P_OVS)
-P_OVS = 31         # ADC ticks per DAC update
+P_INV_RTH = 26  # 1/R_th
+P_INV_CTH = 27  # 1/C_th
+P_HEAT = 28  # 1.0: self-heating on
+P_H = 29  # ADC tick (s)
+P_NSUB = 30  # integration steps per DAC period (divides P_OVS)
+P_OVS = 31  # ADC ticks per DAC update
 P_VLSB = 32
 P_ILSB = 33
-P_ADC_OFF = 34     # offset code (2048)
-P_ADC_MAX = 35     # largest code (4095)
-P_QUANT = 36       # 1.0: the reported ADC reading is the quantised code
-P_NOISE = 37       # ADC noise RMS in LSB (0 when off)
+P_ADC_OFF = 34  # offset code (2048)
+P_ADC_MAX = 35  # largest code (4095)
+P_QUANT = 36  # 1.0: the reported ADC reading is the quantised code
+P_NOISE = 37  # ADC noise RMS in LSB (0 when off)
 P_DAC_LSB = 38
-P_DAC_CMIN = 39    # DAC code range relative to mid code (-2048, 2047)
+P_DAC_CMIN = 39  # DAC code range relative to mid code (-2048, 2047)
 P_DAC_CMAX = 40
-P_STAIR = 41       # 1.0: 12-bit ZOH DAC; 0.0: unquantised, first-order hold delayed by one DAC period
-P_LPF = 42         # 1.0: output low-pass filter on
-P_SUPPLY = 43      # 1.0: amplifier clips at +-P_VLIM
+P_STAIR = 41  # 1.0: 12-bit ZOH DAC; 0.0: unquantised, first-order hold delayed by one DAC period
+P_LPF = 42  # 1.0: output low-pass filter on
+P_SUPPLY = 43  # 1.0: amplifier clips at +-P_VLIM
 P_VLIM = 44
-P_DAC_T = 45       # DAC period (s)
-P_LPF_HALF = 46    # 15 entries over h/2: Phi (3x3 row-major, the filter augmented with its
-                   # integral), G0 (3, constant input), G1 (3, unit-slope ramp input)
-P_LPF_TICK = 61    # the same 15 entries over one tick h
+P_DAC_T = 45  # DAC period (s)
+P_LPF_HALF = 46  # 15 entries over h/2: Phi (3x3 row-major, the filter augmented with its
+# integral), G0 (3, constant input), G1 (3, unit-slope ramp input)
+P_LPF_TICK = 61  # the same 15 entries over one tick h
 N_LPF = 15
 N_PARAMS = 76
 
 # ---------------------------------------------------------------- state vector layout
-S_PSI_A = 0        # flux linkage of the main part (Wb)
-S_PSI_B = 1        # flux linkage of the eddy-linked part (Wb)
-S_X = 2            # gap (m)
-S_V = 3            # velocity (m/s)
-S_T = 4            # coil temperature (degC)
-S_LPF_Y = 5        # output filter output (V)
-S_LPF_D = 6        # its time derivative (V/s)
-S_DAC_PREV = 7     # DAC output of the previous update (V)
-S_DAC_CUR = 8      # DAC output of the current update (V)
+S_PSI_A = 0  # flux linkage of the main part (Wb)
+S_PSI_B = 1  # flux linkage of the eddy-linked part (Wb)
+S_X = 2  # gap (m)
+S_V = 3  # velocity (m/s)
+S_T = 4  # coil temperature (degC)
+S_LPF_Y = 5  # output filter output (V)
+S_LPF_D = 6  # its time derivative (V/s)
+S_DAC_PREV = 7  # DAC output of the previous update (V)
+S_DAC_CUR = 8  # DAC output of the current update (V)
 N_STATE = 9
 
 # ---------------------------------------------------------------- truth rows written per tick
 R_POS, R_VEL, R_FEXT, R_FMAG, R_CUR, R_VOLT, R_IND, R_TEMP, R_RES, R_FFRIC, R_PSI, R_ACC, R_VADC, R_IADC = range(14)
 N_ROWS = 14
 #: Names of rows 0 .. len - 1 (the ground truth); rows R_VADC, R_IADC hold the ADC readings.
-TRUTH_ROWS = ("position_m", "velocity_m_s", "force_ext_n", "force_mag_n", "current_a", "voltage_v",
-              "inductance_h", "temperature_c", "resistance_ohm", "force_friction_n", "flux_linkage_wb",
-              "acceleration_m_s2")
+TRUTH_ROWS = (
+    "position_m",
+    "velocity_m_s",
+    "force_ext_n",
+    "force_mag_n",
+    "current_a",
+    "voltage_v",
+    "inductance_h",
+    "temperature_c",
+    "resistance_ohm",
+    "force_friction_n",
+    "flux_linkage_wb",
+    "acceleration_m_s2",
+)
 
 # ---------------------------------------------------------------- counters
 C_SUPPLY, C_SAT_V, C_SAT_I, C_IMPACT, C_BAD_INPUT = range(5)
@@ -220,8 +232,23 @@ def plant_rhs(y, u, p):
         dy/dt, computed by the same function the block integrator uses.
     """
     out = np.empty(5)
-    d = _derivs(y[0], y[1], y[2], y[3], y[4], u[U_VCOIL], u[U_FEXT], 1.0 / (p[P_M] + u[U_MADD]), u[U_FRIC_SIGN],
-                u[U_HOLD], u[U_CONTACT], u[U_KE], u[U_DE], u[U_XE], p)
+    d = _derivs(
+        y[0],
+        y[1],
+        y[2],
+        y[3],
+        y[4],
+        u[U_VCOIL],
+        u[U_FEXT],
+        1.0 / (p[P_M] + u[U_MADD]),
+        u[U_FRIC_SIGN],
+        u[U_HOLD],
+        u[U_CONTACT],
+        u[U_KE],
+        u[U_DE],
+        u[U_XE],
+        p,
+    )
     for k in range(5):
         out[k] = d[k]
     return out
@@ -410,10 +437,20 @@ def _adc_noise(rng, out, n, noise):
             s0 ^= s3
             s2 ^= t
             s3 = (s3 << uint64(45)) | (s3 >> uint64(19))
-            out[R_VADC, j] = (int64(r & mask16) + int64((r >> uint64(16)) & mask16)
-                              + int64(r2 & mask16) + int64((r2 >> uint64(16)) & mask16) - 131070) * nscale
-            out[R_IADC, j] = (int64((r >> uint64(32)) & mask16) + int64(r >> uint64(48))
-                              + int64((r2 >> uint64(32)) & mask16) + int64(r2 >> uint64(48)) - 131070) * nscale
+            out[R_VADC, j] = (
+                int64(r & mask16)
+                + int64((r >> uint64(16)) & mask16)
+                + int64(r2 & mask16)
+                + int64((r2 >> uint64(16)) & mask16)
+                - 131070
+            ) * nscale
+            out[R_IADC, j] = (
+                int64((r >> uint64(32)) & mask16)
+                + int64(r >> uint64(48))
+                + int64((r2 >> uint64(32)) & mask16)
+                + int64(r2 >> uint64(48))
+                - 131070
+            ) * nscale
     rng[0] = s0
     rng[1] = s1
     rng[2] = s2
@@ -507,7 +544,7 @@ def run_block(st, p, dac_v, fext, madd, contact, xp, vp, ap, rng, scratch, out, 
     n_dac = dac_v.shape[0]
     ovs = int64(p[P_OVS])
     nsub = int64(p[P_NSUB])
-    tps = ovs // nsub               # ticks per integration step
+    tps = ovs // nsub  # ticks per integration step
     h = p[P_H]
     hstep = tps * h
     lpf_on = p[P_LPF] > 0.0
@@ -539,8 +576,8 @@ def run_block(st, p, dac_v, fext, madd, contact, xp, vp, ap, rng, scratch, out, 
     has_madd = madd.shape[0] > 0
     # Filter points per tick: 1 when the step midpoint is a tick, else 2 (half ticks).
     res0 = 1 if tps % 2 == 0 else 2
-    yh = scratch[0]                 # coil voltage (before clipping) at the step's filter points
-    wh = scratch[1]                 # its integral from the step start
+    yh = scratch[0]  # coil voltage (before clipping) at the step's filter points
+    wh = scratch[1]  # its integral from the step start
 
     _adc_noise(rng, out, n, p[P_NOISE])
 
@@ -578,13 +615,26 @@ def run_block(st, p, dac_v, fext, madd, contact, xp, vp, ap, rng, scratch, out, 
             ly0 = ly
             ld0 = ld
             res = res0
-            ly, ld = _fill_filter(ly0, ld0, ua0, ramp, tps * res, h / res, lpf_on, supply, vlim, p,
-                                  P_LPF_TICK if res == 1 else P_LPF_HALF, yh, wh)
+            ly, ld = _fill_filter(
+                ly0,
+                ld0,
+                ua0,
+                ramp,
+                tps * res,
+                h / res,
+                lpf_on,
+                supply,
+                vlim,
+                p,
+                P_LPF_TICK if res == 1 else P_LPF_HALF,
+                yh,
+                wh,
+            )
             # One RK4 step over the whole step; redone tick by tick if it crosses an end stop.
             nfine = 1
             done = False
             while not done:
-                tpf = tps // nfine          # ticks per (fine) step
+                tpf = tps // nfine  # ticks per (fine) step
                 hs = tpf * h
                 hs2 = 0.5 * hs
                 h6 = hs / 6.0
@@ -650,8 +700,23 @@ def run_block(st, p, dac_v, fext, madd, contact, xp, vp, ap, rng, scratch, out, 
                         c = hs2 if sg < 2 else hs
                         wadd = w_half if sg < 2 else w_full
                         xst = (xs1 if sg < 2 else xs2) if presc else x + c * g_x
-                        dk = _derivs(pa + c * g_pa + wadd, pb + c * g_pb, xst, vst + c * g_v, temp + c * g_t, 0.0,
-                                     fm if sg < 2 else f4, imm if sg < 2 else im4, fsign, hold, c_on, ke, de, xe, p)
+                        dk = _derivs(
+                            pa + c * g_pa + wadd,
+                            pb + c * g_pb,
+                            xst,
+                            vst + c * g_v,
+                            temp + c * g_t,
+                            0.0,
+                            fm if sg < 2 else f4,
+                            imm if sg < 2 else im4,
+                            fsign,
+                            hold,
+                            c_on,
+                            ke,
+                            de,
+                            xe,
+                            p,
+                        )
                         g_pa, g_pb, g_x, g_v, g_t = dk[0], dk[1], dk[2], dk[3], dk[4]
                         wgt = 2.0 if sg < 2 else 1.0
                         sum_pa += wgt * g_pa
@@ -758,8 +823,7 @@ def run_block(st, p, dac_v, fext, madd, contact, xp, vp, ap, rng, scratch, out, 
                     nfine = tps
                     if res == 1:
                         res = 2
-                        _fill_filter(ly0, ld0, ua0, ramp, tps * 2, 0.5 * h, lpf_on, supply, vlim, p, P_LPF_HALF,
-                                     yh, wh)
+                        _fill_filter(ly0, ld0, ua0, ramp, tps * 2, 0.5 * h, lpf_on, supply, vlim, p, P_LPF_HALF, yh, wh)
 
     _adc_pass(out, codes, n, p, counters)
     counters[C_SUPPLY] += n_supply

@@ -14,10 +14,11 @@ runs the hardware, and :meth:`Board.pop_tx` hands out the frames to send (``(arb
 built with :mod:`solenoid_protocol.codec`). :mod:`solenoid_sim.runner` does the I/O and pacing;
 ground truth leaves through :meth:`Board.pop_truth` to :mod:`solenoid_sim.truth`.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 from solenoid_protocol import codec
 from solenoid_protocol.codec import BoardState, DriveMode, RejectCode
@@ -159,37 +160,76 @@ class Board:
     heartbeat_seq = _Part("tx")
     samples_id = _Part("tx")
 
-    def __init__(self, node_id: int, hardware: Any, *, scenario: Any = None, spec: BoardSpec | None = None,
-                 serial_number: int | None = None, stream_rate_sps: int = 20000,
-                 exc_amplitude_v: float = 3.0, exc_frequency_hz: int = 1000,
-                 watchdog_timeout_ms: int = 500, autostream: bool = False,
-                 initial_drive: tuple[int, float] | None = None, boot_id: int | None = None,
-                 boot_duration_s: float = BOOT_DURATION_S):
+    def __init__(
+        self,
+        node_id: int,
+        hardware: Any,
+        *,
+        scenario: Any = None,
+        spec: BoardSpec | None = None,
+        serial_number: int | None = None,
+        stream_rate_sps: int = 20000,
+        exc_amplitude_v: float = 3.0,
+        exc_frequency_hz: int = 1000,
+        watchdog_timeout_ms: int = 500,
+        autostream: bool = False,
+        initial_drive: tuple[int, float] | None = None,
+        boot_id: int | None = None,
+        boot_duration_s: float = BOOT_DURATION_S,
+    ):
         codec.make_arbitration_id(codec.MessageType.STATUS, node_id)  # validates node_id
         self.tx = StreamEncoder(node_id)
         self.firmware = Firmware(
-            node_id, hardware, spec if spec is not None else BoardSpec.from_hardware(hardware, getattr(hardware, "profile", None)),
-            self.tx, scenario=scenario, serial_number=serial_number, stream_rate_sps=stream_rate_sps,
-            exc_amplitude_v=exc_amplitude_v, exc_frequency_hz=exc_frequency_hz,
-            watchdog_timeout_ms=watchdog_timeout_ms, autostream=autostream, initial_drive=initial_drive,
-            boot_id=boot_id, boot_duration_s=boot_duration_s)
+            node_id,
+            hardware,
+            spec if spec is not None else BoardSpec.from_hardware(hardware, getattr(hardware, "profile", None)),
+            self.tx,
+            scenario=scenario,
+            serial_number=serial_number,
+            stream_rate_sps=stream_rate_sps,
+            exc_amplitude_v=exc_amplitude_v,
+            exc_frequency_hz=exc_frequency_hz,
+            watchdog_timeout_ms=watchdog_timeout_ms,
+            autostream=autostream,
+            initial_drive=initial_drive,
+            boot_id=boot_id,
+            boot_duration_s=boot_duration_s,
+        )
         self.commands = CommandHandler(self.firmware)
 
     def snapshot(self) -> BoardSnapshot:
         fw = self.firmware
         return BoardSnapshot(
-            fw.node_id, fw.serial_number, fw.tick, fw.state, fw.fault_bits, fw.drive_mode,
-            fw.voltage_setpoint_v, fw.current_setpoint_a, fw.dc_output_v, fw.exc_amplitude_v,
-            fw.exc_frequency_hz, fw.stream_rate_sps, fw.streaming, fw.board_temperature_c,
-            fw.cmd_accepted, fw.cmd_rejected, fw.last_reject_code, self.tx.tx_overruns,
-            fw.watchdog_timeout_ms, fw.boot_id, fw.sample_counter, self.tx.frames_sent)
+            fw.node_id,
+            fw.serial_number,
+            fw.tick,
+            fw.state,
+            fw.fault_bits,
+            fw.drive_mode,
+            fw.voltage_setpoint_v,
+            fw.current_setpoint_a,
+            fw.dc_output_v,
+            fw.exc_amplitude_v,
+            fw.exc_frequency_hz,
+            fw.stream_rate_sps,
+            fw.streaming,
+            fw.board_temperature_c,
+            fw.cmd_accepted,
+            fw.cmd_rejected,
+            fw.last_reject_code,
+            self.tx.tx_overruns,
+            fw.watchdog_timeout_ms,
+            fw.boot_id,
+            fw.sample_counter,
+            self.tx.frames_sent,
+        )
 
     def info_pages(self) -> list[codec.InfoPageMsg]:
         """The INFO record as it would be sent now."""
         return info_pages(self.firmware)
 
     # ------------------------------------------------------------------ commands in
-    def handle_frame(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> Optional[RejectCode]:
+    def handle_frame(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> RejectCode | None:
         """Execute one received frame. Returns ``None`` if accepted (or not for this board),
         else the :class:`RejectCode`. Never raises for bad input."""
         return self.commands.handle_frame(arbitration_id, data)
@@ -219,7 +259,7 @@ class Board:
         """FAULT/INFO/STATUS frames only (the runner encodes all boards' SAMPLES in one batch)."""
         return self.tx.pop_low_rate_tx()
 
-    def pop_samples(self) -> Optional[SamplesOut]:
+    def pop_samples(self) -> SamplesOut | None:
         """SAMPLES frames produced since the last call, not yet encoded (``None``: none)."""
         return self.tx.pop_samples()
 

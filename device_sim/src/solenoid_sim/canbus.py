@@ -8,13 +8,15 @@ simulator sees a ``can.BusABC``: :func:`to_message` / :class:`FrameSender` turn 
 :func:`install_command_filters` keeps the receive path to the protocol's command identifiers
 where the backend can filter natively.
 """
+
 from __future__ import annotations
 
 import argparse
 import copy
 import logging
 import time
-from typing import Any, Iterable, Optional
+from collections.abc import Iterable
+from typing import Any
 
 import can
 
@@ -22,18 +24,34 @@ from solenoid_protocol.codec import MessageType
 
 log = logging.getLogger(__name__)
 
-__all__ = ["open_bus", "add_bus_arguments", "bus_options_from_args", "to_message", "FrameSender",
-           "COMMAND_FILTERS", "install_command_filters", "parse_bus_option"]
+__all__ = [
+    "open_bus",
+    "add_bus_arguments",
+    "bus_options_from_args",
+    "to_message",
+    "FrameSender",
+    "COMMAND_FILTERS",
+    "install_command_filters",
+    "parse_bus_option",
+]
 
 #: One filter per command message type: base id, all 32 node ids (mask keeps the upper 6 bits).
-COMMAND_FILTERS = [{"can_id": int(t), "can_mask": 0x7E0, "extended": False}
-                   for t in MessageType if t.name.startswith("CMD_")]
+COMMAND_FILTERS = [
+    {"can_id": int(t), "can_mask": 0x7E0, "extended": False} for t in MessageType if t.name.startswith("CMD_")
+]
 
 
-def open_bus(interface: Optional[str] = None, channel: Any = None, *, fd: Optional[bool] = True,
-             bitrate: Optional[int] = None, data_bitrate: Optional[int] = None,
-             config_context: Optional[str] = None, can_filters: Optional[list] = None,
-             **options: Any) -> can.BusABC:
+def open_bus(
+    interface: str | None = None,
+    channel: Any = None,
+    *,
+    fd: bool | None = True,
+    bitrate: int | None = None,
+    data_bitrate: int | None = None,
+    config_context: str | None = None,
+    can_filters: list | None = None,
+    **options: Any,
+) -> can.BusABC:
     """A ``can.BusABC`` for the given options (``None`` = let python-can's configuration decide).
 
     Parameters
@@ -51,9 +69,19 @@ def open_bus(interface: Optional[str] = None, channel: Any = None, *, fd: Option
     **options
         Further backend keyword arguments (e.g. ``hop_limit=0`` for ``udp_multicast``).
     """
-    kwargs: dict[str, Any] = {k: v for k, v in dict(
-        interface=interface, channel=channel, fd=fd, bitrate=bitrate, data_bitrate=data_bitrate,
-        config_context=config_context, can_filters=can_filters).items() if v is not None}
+    kwargs: dict[str, Any] = {
+        k: v
+        for k, v in dict(
+            interface=interface,
+            channel=channel,
+            fd=fd,
+            bitrate=bitrate,
+            data_bitrate=data_bitrate,
+            config_context=config_context,
+            can_filters=can_filters,
+        ).items()
+        if v is not None
+    }
     kwargs.update(options)
     try:
         return can.Bus(**kwargs)
@@ -108,23 +136,36 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--bitrate", type=int, help="nominal bit rate, bit/s")
     g.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bit rate, bit/s")
     g.add_argument("--can-config-context", dest="config_context", help="section of the python-can config file")
-    g.add_argument("--bus-option", dest="bus_options", action="append", default=[], type=parse_bus_option,
-                   metavar="KEY=VALUE", help="extra backend argument, e.g. hop_limit=0 (repeatable)")
+    g.add_argument(
+        "--bus-option",
+        dest="bus_options",
+        action="append",
+        default=[],
+        type=parse_bus_option,
+        metavar="KEY=VALUE",
+        help="extra backend argument, e.g. hop_limit=0 (repeatable)",
+    )
 
 
 def bus_options_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """Keyword arguments for :func:`open_bus` from :func:`add_bus_arguments`' options."""
-    opts: dict[str, Any] = dict(interface=args.interface, channel=args.channel, fd=args.fd,
-                                bitrate=args.bitrate, data_bitrate=args.data_bitrate,
-                                config_context=args.config_context)
+    opts: dict[str, Any] = dict(
+        interface=args.interface,
+        channel=args.channel,
+        fd=args.fd,
+        bitrate=args.bitrate,
+        data_bitrate=args.data_bitrate,
+        config_context=args.config_context,
+    )
     opts.update(dict(args.bus_options))
     return opts
 
 
 def to_message(arbitration_id: int, data: bytes, fd: bool = True) -> can.Message:
     """A protocol v1 frame: 11-bit id, CAN FD with bit-rate switching."""
-    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_fd=fd,
-                       bitrate_switch=fd, check=False)
+    return can.Message(
+        arbitration_id=arbitration_id, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd, check=False
+    )
 
 
 class FrameSender:
@@ -167,8 +208,17 @@ class FrameSender:
         dropped = 0
         for row in rows:
             try:
-                send(msg_cls(arbitration_id=arbitration_id, data=bytearray(row), is_extended_id=False,
-                             is_fd=fd, bitrate_switch=fd, check=False), timeout=timeout)
+                send(
+                    msg_cls(
+                        arbitration_id=arbitration_id,
+                        data=bytearray(row),
+                        is_extended_id=False,
+                        is_fd=fd,
+                        bitrate_switch=fd,
+                        check=False,
+                    ),
+                    timeout=timeout,
+                )
             except can.CanOperationError:
                 dropped += 1
             except can.CanError as err:
@@ -207,13 +257,13 @@ class RecordingBus(can.BusABC):
         with self._log_lock:
             self._log.on_message_received(msg)
 
-    def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.inner.send(msg, timeout)
         rec = copy.copy(msg)
         rec.timestamp = time.time()
         self._record(rec)
 
-    def _recv_internal(self, timeout: Optional[float]):
+    def _recv_internal(self, timeout: float | None):
         msg = self.inner.recv(timeout)
         if msg is not None:
             self._record(msg)

@@ -17,6 +17,7 @@ Examples::
     solenoid-sim -i udp_multicast -c 239.74.163.2 --bus-option hop_limit=0 --autostream --drive current:0.08
     solenoid-sim -i virtual --fast --duration 10 --no-truth --truth-file truth.npz
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,7 +27,8 @@ import signal
 import sys
 import threading
 import time
-from typing import Any, Optional, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from solenoid_protocol import payloads
 
@@ -37,8 +39,18 @@ log = logging.getLogger("solenoid_sim")
 
 __all__ = ["main", "build_parser"]
 
-_NONIDEALITIES = ("saturation", "eddy_currents", "self_heating", "adc_quantisation", "adc_noise",
-                  "dac_staircase", "output_filter", "supply_limit", "viscous_damping", "coulomb_friction")
+_NONIDEALITIES = (
+    "saturation",
+    "eddy_currents",
+    "self_heating",
+    "adc_quantisation",
+    "adc_noise",
+    "dac_staircase",
+    "output_filter",
+    "supply_limit",
+    "viscous_damping",
+    "coulomb_friction",
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,7 +61,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _version() -> str:
-    from . import __version__ as pkg  # noqa: PLC0415
+    from . import __version__ as pkg
 
     fw = ".".join(map(str, FIRMWARE_VERSION))
     return f"solenoid-sim {pkg} (firmware {fw}, protocol 1)"
@@ -78,7 +90,7 @@ def _positive_float(text: str) -> float:
 
 
 def _drive(text: str) -> tuple[Any, float]:
-    from .runner import parse_drive  # noqa: PLC0415
+    from .runner import parse_drive
 
     try:
         return parse_drive(text)
@@ -87,9 +99,12 @@ def _drive(text: str) -> tuple[Any, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="solenoid-sim", description=__doc__.split("\n\n")[0],
-                formatter_class=argparse.RawDescriptionHelpFormatter,
-                epilog="\n\n".join(__doc__.split("\n\n")[1:]))
+    p = _Parser(
+        prog="solenoid-sim",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]),
+    )
     p.add_argument("--version", action="version", version=_version())
     canbus.add_bus_arguments(p)
 
@@ -97,65 +112,126 @@ def build_parser() -> argparse.ArgumentParser:
     x = g.add_mutually_exclusive_group()
     x.add_argument("--nodes", type=_nodes, help="node ids, e.g. 1,2,3 (default 1)")
     x.add_argument("--boards", type=int, metavar="N", help="N boards with node ids 1..N")
-    g.add_argument("--serial-base", type=int, default=DEFAULT_SERIAL_BASE,
-                   help=f"serial number = base + node id (default {DEFAULT_SERIAL_BASE})")
+    g.add_argument(
+        "--serial-base",
+        type=int,
+        default=DEFAULT_SERIAL_BASE,
+        help=f"serial number = base + node id (default {DEFAULT_SERIAL_BASE})",
+    )
     g.add_argument("--profile", default="ds05a", help="profile name or TOML path (default ds05a)")
-    g.add_argument("--scenario", default=None, help="scenario name (free, weight, contact, modulated, shaker, push) "
-                   "or TOML path (default: no external input)")
-    g.add_argument("--set", dest="overrides", action="append", default=[], type=canbus.parse_bus_option,
-                   metavar="KEY=VALUE", help="scenario parameter override (repeatable), e.g. --set on_s=5")
-    g.add_argument("--node-scenario", dest="node_scenarios", action="append", default=[],
-                   type=canbus.parse_bus_option, metavar="NODE=SCENARIO",
-                   help="scenario of one board (repeatable), e.g. --node-scenario 1=hand_sine --node-scenario "
-                        "2=wall; replaces --scenario (and its --set overrides) for that node")
-    g.add_argument("--scenario-drive", action="store_true",
-                   help="apply the scenario's suggested drive and excitation at boot")
+    g.add_argument(
+        "--scenario",
+        default=None,
+        help="scenario name (free, weight, contact, modulated, shaker, push) or TOML path (default: no external input)",
+    )
+    g.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        type=canbus.parse_bus_option,
+        metavar="KEY=VALUE",
+        help="scenario parameter override (repeatable), e.g. --set on_s=5",
+    )
+    g.add_argument(
+        "--node-scenario",
+        dest="node_scenarios",
+        action="append",
+        default=[],
+        type=canbus.parse_bus_option,
+        metavar="NODE=SCENARIO",
+        help="scenario of one board (repeatable), e.g. --node-scenario 1=hand_sine --node-scenario "
+        "2=wall; replaces --scenario (and its --set overrides) for that node",
+    )
+    g.add_argument(
+        "--scenario-drive", action="store_true", help="apply the scenario's suggested drive and excitation at boot"
+    )
     g.add_argument("--seed", type=int, default=0, help="noise seed; board i uses seed + node id (default 0)")
     for name in _NONIDEALITIES:
-        g.add_argument(f"--no-{name.replace('_', '-')}", dest=f"no_{name}", action="store_true",
-                       help=f"switch the {name.replace('_', ' ')} non-ideality off")
+        g.add_argument(
+            f"--no-{name.replace('_', '-')}",
+            dest=f"no_{name}",
+            action="store_true",
+            help=f"switch the {name.replace('_', ' ')} non-ideality off",
+        )
     g.add_argument("--ideal", action="store_true", help="switch every non-ideality off")
 
     g = p.add_argument_group("firmware power-on settings")
     g.add_argument("--stream-rate", type=int, default=20000, help="SAMPLES rate, S/s (default 20000)")
     g.add_argument("--exc-amplitude", type=float, default=3.0, help="AC excitation amplitude, V peak (default 3)")
     g.add_argument("--exc-frequency", type=int, default=1000, help="AC excitation frequency, Hz (default 1000)")
-    g.add_argument("--watchdog-ms", type=int, default=500, help="command watchdog timeout, ms; 0 disables (default 500)")
+    g.add_argument(
+        "--watchdog-ms", type=int, default=500, help="command watchdog timeout, ms; 0 disables (default 500)"
+    )
     g.add_argument("--autostream", action="store_true", help="start streaming at boot (demo without a host)")
-    g.add_argument("--drive", type=_drive, default=None, metavar="MODE[:VALUE]",
-                   help="drive applied at boot: off, voltage:<V> or current:<A>, e.g. current:0.08")
+    g.add_argument(
+        "--drive",
+        type=_drive,
+        default=None,
+        metavar="MODE[:VALUE]",
+        help="drive applied at boot: off, voltage:<V> or current:<A>, e.g. current:0.08",
+    )
 
     g = p.add_argument_group("timing")
     x = g.add_mutually_exclusive_group()
-    x.add_argument("--realtime", dest="realtime", action="store_true", default=True,
-                   help="pace the sample clock to the wall clock (default)")
+    x.add_argument(
+        "--realtime",
+        dest="realtime",
+        action="store_true",
+        default=True,
+        help="pace the sample clock to the wall clock (default)",
+    )
     x.add_argument("--fast", dest="realtime", action="store_false", help="run as fast as possible (needs --duration)")
     g.add_argument("--duration", type=_positive_float, default=None, help="stop after this much board time, s")
-    g.add_argument("--tick-ms", type=_positive_float, default=None,
-                   help="tick length, ms (default: 1 ms for a few boards, longer for many)")
+    g.add_argument(
+        "--tick-ms",
+        type=_positive_float,
+        default=None,
+        help="tick length, ms (default: 1 ms for a few boards, longer for many)",
+    )
 
     g = p.add_argument_group("ground truth (never on the CAN bus)")
     g.add_argument("--truth", dest="truth", action="store_true", default=True, help="publish truth on Zenoh (default)")
     g.add_argument("--no-truth", dest="truth", action="store_false", help="do not publish truth on Zenoh")
     g.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file (replaces the endpoints below)")
-    g.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
-                   help="loopback endpoint to listen on (repeatable; default tcp/127.0.0.1:7448)")
-    g.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
-                   help="loopback endpoint to connect to (repeatable; with only --zenoh-connect nothing is listened on)")
-    g.add_argument("--truth-prefix", default=payloads.DEFAULT_TRUTH_PREFIX,
-                   help=f"key prefix (default {payloads.DEFAULT_TRUTH_PREFIX})")
+    g.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="loopback endpoint to listen on (repeatable; default tcp/127.0.0.1:7448)",
+    )
+    g.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="loopback endpoint to connect to (repeatable; with only --zenoh-connect nothing is listened on)",
+    )
+    g.add_argument(
+        "--truth-prefix",
+        default=payloads.DEFAULT_TRUTH_PREFIX,
+        help=f"key prefix (default {payloads.DEFAULT_TRUTH_PREFIX})",
+    )
     g.add_argument("--truth-file", metavar="PATH", help="also record truth to this .npz file (written at exit)")
-    g.add_argument("--record", metavar="FILE",
-                   help="write the raw CAN traffic (sent and received) to FILE; format by suffix: .blf, .asc, "
-                        "candump .log, .csv ...")
+    g.add_argument(
+        "--record",
+        metavar="FILE",
+        help="write the raw CAN traffic (sent and received) to FILE; format by suffix: .blf, .asc, "
+        "candump .log, .csv ...",
+    )
 
-    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-                   help="logging level (default INFO)")
+    p.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="logging level (default INFO)",
+    )
     return p
 
 
 def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    from .stream import check_stream_rate  # noqa: PLC0415
+    from .stream import check_stream_rate
 
     if args.boards is not None and not 1 <= args.boards <= 32:
         p.error(f"--boards must be in 1..32, got {args.boards}")
@@ -176,7 +252,7 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
             p.error(f"--node-scenario: node {key!r} is not one of the boards {nodes}")
     if args.zenoh_config and (args.zenoh_listen or args.zenoh_connect):
         p.error("--zenoh-config replaces --zenoh-listen/--zenoh-connect; give one or the other")
-    from solenoid_protocol.zenoh_config import check_endpoints  # noqa: PLC0415
+    from solenoid_protocol.zenoh_config import check_endpoints
 
     for what, eps in (("listen", args.zenoh_listen), ("connect", args.zenoh_connect)):
         try:
@@ -186,36 +262,55 @@ def _check_args(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
 
 
 def _board_configs(args: argparse.Namespace) -> list:
-    from .plant import Nonidealities  # noqa: PLC0415
-    from .runner import BoardConfig  # noqa: PLC0415
+    from .plant import Nonidealities
+    from .runner import BoardConfig
 
     nodes = args.nodes or (list(range(1, args.boards + 1)) if args.boards else [1])
     if args.ideal:
         nonideal = Nonidealities.all_off()
     else:
-        nonideal = Nonidealities(**{n: not getattr(args, f"no_{n}") for n in _NONIDEALITIES
-                                    if n in {f.name for f in dataclasses.fields(Nonidealities)}})
+        nonideal = Nonidealities(
+            **{
+                n: not getattr(args, f"no_{n}")
+                for n in _NONIDEALITIES
+                if n in {f.name for f in dataclasses.fields(Nonidealities)}
+            }
+        )
     per_node = {int(k): str(v) for k, v in args.node_scenarios}
-    return [BoardConfig(node_id=n, profile=args.profile, scenario=per_node.get(n, args.scenario),
-                        scenario_overrides={} if n in per_node else dict(args.overrides), nonideal=nonideal,
-                        seed=args.seed + n,
-                        serial_number=args.serial_base + n, stream_rate_sps=args.stream_rate,
-                        exc_amplitude_v=args.exc_amplitude, exc_frequency_hz=args.exc_frequency,
-                        watchdog_timeout_ms=args.watchdog_ms, autostream=args.autostream,
-                        initial_drive=args.drive, scenario_drive=args.scenario_drive)
-            for n in nodes]
+    return [
+        BoardConfig(
+            node_id=n,
+            profile=args.profile,
+            scenario=per_node.get(n, args.scenario),
+            scenario_overrides={} if n in per_node else dict(args.overrides),
+            nonideal=nonideal,
+            seed=args.seed + n,
+            serial_number=args.serial_base + n,
+            stream_rate_sps=args.stream_rate,
+            exc_amplitude_v=args.exc_amplitude,
+            exc_frequency_hz=args.exc_frequency,
+            watchdog_timeout_ms=args.watchdog_ms,
+            autostream=args.autostream,
+            initial_drive=args.drive,
+            scenario_drive=args.scenario_drive,
+        )
+        for n in nodes
+    ]
 
 
 def _truth_sink(args: argparse.Namespace):
-    from .truth import NpzTruthRecorder, TeeTruthSink, ZenohTruthPublisher, zenoh_config  # noqa: PLC0415
+    from .truth import NpzTruthRecorder, TeeTruthSink, ZenohTruthPublisher, zenoh_config
 
     sinks = []
     if args.truth:
         if args.zenoh_config:
             conf = zenoh_config(config_file=args.zenoh_config)
         else:
-            listen = args.zenoh_listen if args.zenoh_listen is not None else (
-                [] if args.zenoh_connect else ["tcp/127.0.0.1:7448"])
+            listen = (
+                args.zenoh_listen
+                if args.zenoh_listen is not None
+                else ([] if args.zenoh_connect else ["tcp/127.0.0.1:7448"])
+            )
             conf = zenoh_config(listen=listen, connect=args.zenoh_connect or [])
         sinks.append(ZenohTruthPublisher(conf, prefix=args.truth_prefix))
     if args.truth_file:
@@ -225,18 +320,20 @@ def _truth_sink(args: argparse.Namespace):
     return sinks[0] if len(sinks) == 1 else TeeTruthSink(sinks)
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _check_args(parser, args)
-    logging.basicConfig(level=getattr(logging, args.log_level), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, args.log_level), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     prog = parser.prog
 
-    from .runner import SimRunner  # noqa: PLC0415
+    from .runner import SimRunner
 
     try:
         configs = _board_configs(args)
-        from .runner import build_board  # noqa: PLC0415
+        from .runner import build_board
 
         boards = [build_board(c) for c in configs]
     except (ValueError, OSError) as err:  # profile/scenario errors are ValueErrors
@@ -257,19 +354,30 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         except Exception as err:
             print(f"{prog}: error: cannot open Zenoh session: {err}", file=sys.stderr)
             return 1
-        runner = SimRunner(bus, boards, realtime=args.realtime, truth=truth,
-                           tick_s=args.tick_ms / 1e3 if args.tick_ms else None, fd=args.fd,
-                           freeze_gc=args.realtime)
+        runner = SimRunner(
+            bus,
+            boards,
+            realtime=args.realtime,
+            truth=truth,
+            tick_s=args.tick_ms / 1e3 if args.tick_ms else None,
+            fd=args.fd,
+            freeze_gc=args.realtime,
+        )
 
         def on_signal(signum: int, _frame: Any) -> None:
             log.info("signal %d: stopping", signum)
             stop.set()
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        log.info("%d board(s) %s on %s (%s), %s, tick %.1f ms", len(boards),
-                 ", ".join(f"node {b.node_id} sn{b.serial_number}" for b in boards), bus.channel_info,
-                 "CAN FD" if args.fd else "classic CAN", "real time" if args.realtime else "fast",
-                 runner.tick_s * 1e3)
+        log.info(
+            "%d board(s) %s on %s (%s), %s, tick %.1f ms",
+            len(boards),
+            ", ".join(f"node {b.node_id} sn{b.serial_number}" for b in boards),
+            bus.channel_info,
+            "CAN FD" if args.fd else "classic CAN",
+            "real time" if args.realtime else "fast",
+            runner.tick_s * 1e3,
+        )
         t_wall = time.monotonic()
         runner.start(args.duration)
         try:
@@ -282,9 +390,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 signal.signal(s, h)
         st = runner.stats
         wall = time.monotonic() - t_wall
-        log.info("stopped at board time %.3f s after %.3f s wall (x%.1f): %d frames sent, %d dropped, "
-                 "max lag %.1f ms, %d late ticks", runner.t_s, wall, runner.t_s / wall if wall > 0 else 0,
-                 st.frames_sent, st.frames_dropped, st.lag_max_s * 1e3, st.late_ticks)
+        log.info(
+            "stopped at board time %.3f s after %.3f s wall (x%.1f): %d frames sent, %d dropped, "
+            "max lag %.1f ms, %d late ticks",
+            runner.t_s,
+            wall,
+            runner.t_s / wall if wall > 0 else 0,
+            st.frames_sent,
+            st.frames_dropped,
+            st.lag_max_s * 1e3,
+            st.late_ticks,
+        )
         return 1 if runner.errors else 0
     finally:
         if truth is not None:

@@ -7,10 +7,12 @@ decodes it with :mod:`solenoid_protocol.codec`, checks it against the board's li
 ``clear_faults``, the watchdog); it counts accepted and rejected commands in the firmware's
 registers, which STATUS reports. Bad input never raises: it becomes a :class:`RejectCode`.
 """
+
 from __future__ import annotations
 
 import logging
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
 from solenoid_protocol import codec
 from solenoid_protocol.codec import INFO_ALL_PAGES, BoardState, DriveMode, MessageType, RejectCode
@@ -32,7 +34,7 @@ class CommandHandler:
     def __init__(self, firmware: Firmware):
         self.fw = firmware
 
-    def handle_frame(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> Optional[RejectCode]:
+    def handle_frame(self, arbitration_id: int, data: bytes | bytearray | memoryview) -> RejectCode | None:
         """Execute one received frame. Returns ``None`` if accepted (or not for this board),
         else the :class:`RejectCode`. Never raises for bad input."""
         fw = self.fw
@@ -56,7 +58,7 @@ class CommandHandler:
         if not fw.booted:
             return fw.count_rejected(RejectCode.NOT_ALLOWED_IN_STATE)
         if code is None:
-            handler: Callable[[Any], Optional[RejectCode]] = getattr(self, "_cmd_" + type(msg).__name__)
+            handler: Callable[[Any], RejectCode | None] = getattr(self, "_cmd_" + type(msg).__name__)
             try:
                 code = handler(msg)
             except Exception:
@@ -73,7 +75,7 @@ class CommandHandler:
         return code
 
     # ------------------------------------------------------------------ one method per command
-    def _cmd_SetDrive(self, m: codec.SetDrive) -> Optional[RejectCode]:
+    def _cmd_SetDrive(self, m: codec.SetDrive) -> RejectCode | None:
         fw = self.fw
         mode = DriveMode(m.drive_mode)
         if mode is not DriveMode.OFF and fw.state in (BoardState.FAULT, BoardState.WATCHDOG_TIMEOUT):
@@ -85,7 +87,7 @@ class CommandHandler:
         fw.set_drive(mode, m.voltage_setpoint_v, m.current_setpoint_a)
         return None
 
-    def _cmd_SetExcitation(self, m: codec.SetExcitation) -> Optional[RejectCode]:
+    def _cmd_SetExcitation(self, m: codec.SetExcitation) -> RejectCode | None:
         fw = self.fw
         f = int(m.exc_frequency_hz)
         if fw.state not in (BoardState.IDLE, BoardState.STREAMING):
@@ -97,7 +99,7 @@ class CommandHandler:
         fw.set_excitation(m.exc_amplitude_v, f)
         return None
 
-    def _cmd_StreamControl(self, m: codec.StreamControl) -> Optional[RejectCode]:
+    def _cmd_StreamControl(self, m: codec.StreamControl) -> RejectCode | None:
         fw = self.fw
         rate = int(m.stream_rate_sps) or fw.stream_rate_sps
         if check_stream_rate(rate, fw.adc_rate_sps, fw.exc_frequency_hz):
@@ -107,18 +109,18 @@ class CommandHandler:
         fw.set_stream(rate, bool(m.stream_action))
         return None
 
-    def _cmd_SetWatchdog(self, m: codec.SetWatchdog) -> Optional[RejectCode]:
+    def _cmd_SetWatchdog(self, m: codec.SetWatchdog) -> RejectCode | None:
         self.fw.watchdog_timeout_ms = int(m.watchdog_timeout_ms)
         return None  # the deadline is re-armed by the acceptance itself
 
-    def _cmd_KeepAlive(self, m: codec.KeepAlive) -> Optional[RejectCode]:
+    def _cmd_KeepAlive(self, m: codec.KeepAlive) -> RejectCode | None:
         return None
 
-    def _cmd_ClearFaults(self, m: codec.ClearFaults) -> Optional[RejectCode]:
+    def _cmd_ClearFaults(self, m: codec.ClearFaults) -> RejectCode | None:
         self.fw.clear_faults(int(m.clear_mask))
         return None
 
-    def _cmd_RequestInfo(self, m: codec.RequestInfo) -> Optional[RejectCode]:
+    def _cmd_RequestInfo(self, m: codec.RequestInfo) -> RejectCode | None:
         page = int(m.info_page)
         pages = info_pages(self.fw)
         if page == INFO_ALL_PAGES:

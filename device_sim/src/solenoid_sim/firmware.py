@@ -13,6 +13,7 @@ Its neighbours: :mod:`solenoid_sim.commands` decodes and checks the commands and
 into frames (:class:`~solenoid_sim.stream.StreamEncoder`, the ``tx`` given at construction);
 :mod:`solenoid_sim.board` puts the three together behind the :class:`~solenoid_sim.board.Board` API.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -20,7 +21,7 @@ import logging
 import math
 import random
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -31,8 +32,7 @@ from .stream import Decimator, StreamEncoder, check_stream_rate, info_pages, pic
 
 log = logging.getLogger(__name__)
 
-__all__ = ["HEARTBEAT_PERIOD_S", "BOOT_DURATION_S", "WATCHDOG_RAMP_S", "LOOP_HEADROOM_V", "CurrentLoop",
-           "Firmware"]
+__all__ = ["HEARTBEAT_PERIOD_S", "BOOT_DURATION_S", "WATCHDOG_RAMP_S", "LOOP_HEADROOM_V", "CurrentLoop", "Firmware"]
 
 #: Heartbeat period (STATUS at 10 Hz), boot duration, watchdog ramp-down of the DC drive.
 HEARTBEAT_PERIOD_S = 0.1
@@ -98,7 +98,6 @@ class CurrentLoop:
         return u
 
 
-
 class Firmware:
     """One board's firmware around one ``Hardware``: its registers and what it does over time.
 
@@ -112,12 +111,24 @@ class Firmware:
     watchdog and the counters).
     """
 
-    def __init__(self, node_id: int, hardware: Any, spec: BoardSpec, tx: StreamEncoder, *, scenario: Any = None,
-                 serial_number: int | None = None, stream_rate_sps: int = 20000,
-                 exc_amplitude_v: float = 3.0, exc_frequency_hz: int = 1000,
-                 watchdog_timeout_ms: int = 500, autostream: bool = False,
-                 initial_drive: tuple[int, float] | None = None, boot_id: int | None = None,
-                 boot_duration_s: float = BOOT_DURATION_S):
+    def __init__(
+        self,
+        node_id: int,
+        hardware: Any,
+        spec: BoardSpec,
+        tx: StreamEncoder,
+        *,
+        scenario: Any = None,
+        serial_number: int | None = None,
+        stream_rate_sps: int = 20000,
+        exc_amplitude_v: float = 3.0,
+        exc_frequency_hz: int = 1000,
+        watchdog_timeout_ms: int = 500,
+        autostream: bool = False,
+        initial_drive: tuple[int, float] | None = None,
+        boot_id: int | None = None,
+        boot_duration_s: float = BOOT_DURATION_S,
+    ):
         self.node_id = int(node_id)
         self.hardware = hardware
         self.scenario = scenario
@@ -129,7 +140,9 @@ class Firmware:
         self._adc_rate = int(s.adc_rate_sps)
         self._ovs = int(s.dac_oversample)
         if exc_frequency_hz <= 0 or self._adc_rate % exc_frequency_hz:
-            raise ValueError(f"excitation frequency must divide the ADC rate {self._adc_rate} Hz, got {exc_frequency_hz}")
+            raise ValueError(
+                f"excitation frequency must divide the ADC rate {self._adc_rate} Hz, got {exc_frequency_hz}"
+            )
         reason = check_stream_rate(int(stream_rate_sps), self._adc_rate, int(exc_frequency_hz))
         if reason:
             raise ValueError(reason)
@@ -153,8 +166,8 @@ class Firmware:
         self.streaming = False
         self.watchdog_timeout_ms = int(watchdog_timeout_ms)
         self._wd_armed = False
-        self._wd_deadline: Optional[int] = None
-        self._ramp: Optional[tuple[int, float]] = None  # (start tick, start volts)
+        self._wd_deadline: int | None = None
+        self._ramp: tuple[int, float] | None = None  # (start tick, start volts)
         self._dc_out_v = 0.0  # DC part of the last DAC value
         self._autostream = bool(autostream)
         self._initial_drive = initial_drive
@@ -177,13 +190,13 @@ class Firmware:
         self._loop_v = 0.0  # DC output of the current loop over the present control period
         #: The runner turns this off when nobody takes the ground truth (saves the picking).
         self.collect_truth = True
-        self._exc_key: Optional[tuple[float, int]] = None
+        self._exc_key: tuple[float, int] | None = None
         self._clipped_last = False
         self._t_base = np.zeros(0)  # tick offsets in s, for the scenario's sample times
         self._cause_window = round(1e-3 * self._adc_rate)  # CLEAR_FAULTS looks at the last 1 ms
         self._clipped = False
-        self._reported_state: Optional[BoardState] = None
-        self._offset_cache: Optional[tuple[int, int, np.ndarray]] = None
+        self._reported_state: BoardState | None = None
+        self._offset_cache: tuple[int, int, np.ndarray] | None = None
         self._exc_table = np.zeros(1)
         self._compile_thresholds()
 
@@ -274,8 +287,9 @@ class Firmware:
 
     def kick_watchdog(self) -> None:
         self._wd_armed = True
-        self._wd_deadline = (None if self.watchdog_timeout_ms == 0 else
-                             self.tick + self.watchdog_timeout_ms * self._adc_rate // 1000)
+        self._wd_deadline = (
+            None if self.watchdog_timeout_ms == 0 else self.tick + self.watchdog_timeout_ms * self._adc_rate // 1000
+        )
 
     def set_drive(self, mode: DriveMode, voltage_v: float, current_a: float) -> None:
         if mode is DriveMode.CURRENT and self.drive_mode is not DriveMode.CURRENT:
@@ -383,14 +397,22 @@ class Firmware:
                     if self.tick >= seg_end:
                         break
                 end = self._chunk_end(seg_end)
-                ext = ext_all if (ext_all is None or end - self.tick == seg_end - t_start) else \
-                    _slice_external(ext_all, self.tick - t_start, end - t_start)
+                ext = (
+                    ext_all
+                    if (ext_all is None or end - self.tick == seg_end - t_start)
+                    else _slice_external(ext_all, self.tick - t_start, end - t_start)
+                )
                 blocks.append(self._step_chunk(end - self.tick, ext))
             self._post_process(t_start, blocks)
 
     def _steady_current_mode(self) -> bool:
-        return (self.drive_mode is DriveMode.CURRENT and self._ramp is None and self._booted
-                and not self.fault_bits & _OUTPUT_OFF_FAULTS and self.tick % self._control_period_ticks() == 0)
+        return (
+            self.drive_mode is DriveMode.CURRENT
+            and self._ramp is None
+            and self._booted
+            and not self.fault_bits & _OUTPUT_OFF_FAULTS
+            and self.tick % self._control_period_ticks() == 0
+        )
 
     def _current_periods(self, seg_end: int, blocks: list) -> None:
         """The hot path: whole control periods in current mode with no external input.
@@ -433,8 +455,12 @@ class Firmware:
         end = target
         if not self._booted:
             end = min(end, self._boot_end)
-        if self._wd_deadline is not None and self._wd_armed and self._wd_deadline > self.tick \
-                and not self.fault_bits & FaultCode.WATCHDOG_TIMEOUT.bit:
+        if (
+            self._wd_deadline is not None
+            and self._wd_armed
+            and self._wd_deadline > self.tick
+            and not self.fault_bits & FaultCode.WATCHDOG_TIMEOUT.bit
+        ):
             end = min(end, self._dac_align(self._wd_deadline))
         if self.drive_mode is DriveMode.CURRENT and self._ramp is None and self.output_enabled:
             p = self._control_period_ticks()
@@ -447,14 +473,19 @@ class Firmware:
             if self._initial_drive is not None:
                 mode, value = self._initial_drive
                 mode = DriveMode(mode)
-                self.set_drive(mode, value if mode is DriveMode.VOLTAGE else 0.0,
-                                value if mode is DriveMode.CURRENT else 0.0)
+                self.set_drive(
+                    mode, value if mode is DriveMode.VOLTAGE else 0.0, value if mode is DriveMode.CURRENT else 0.0
+                )
             if self._autostream:
                 self.streaming = True
             self.tx.send_info(info_pages(self))  # the INFO record once on entering IDLE
             self.status_if_state_changed()
-        if (self._wd_armed and self._wd_deadline is not None and self.tick >= self._wd_deadline
-                and not self.fault_bits & FaultCode.WATCHDOG_TIMEOUT.bit):
+        if (
+            self._wd_armed
+            and self._wd_deadline is not None
+            and self.tick >= self._wd_deadline
+            and not self.fault_bits & FaultCode.WATCHDOG_TIMEOUT.bit
+        ):
             self._wd_deadline = None
             self._set_fault(FaultCode.WATCHDOG_TIMEOUT, True)
             self.status_if_state_changed()
@@ -534,8 +565,12 @@ class Firmware:
         if self._t_base.size < n_ticks:
             self._t_base = np.arange(max(n_ticks, 2 * self._t_base.size)) / self._adc_rate
         ext = self.scenario.external(t0 / self._adc_rate + self._t_base[:n_ticks])
-        if (getattr(ext, "contact", None) is None and getattr(ext, "x_prescribed_m", None) is None
-                and getattr(ext, "added_mass_kg", None) is None and not ext.f_ext_n.any()):
+        if (
+            getattr(ext, "contact", None) is None
+            and getattr(ext, "x_prescribed_m", None) is None
+            and getattr(ext, "added_mass_kg", None) is None
+            and not ext.f_ext_n.any()
+        ):
             return None
         return ext
 
@@ -565,8 +600,11 @@ class Firmware:
         cache = self._offset_cache
         if cache is None or not cache[0] <= tick < cache[0] + cache[1] * cache[2].size or cache[1] != period:
             ticks = tick + period * np.arange(max(1, self._heartbeat_ticks // period))
-            cache = (tick, period, np.asarray(self.scenario.drive_offset(ticks / self._adc_rate, DriveMode.CURRENT),
-                                               dtype=float).ravel())
+            cache = (
+                tick,
+                period,
+                np.asarray(self.scenario.drive_offset(ticks / self._adc_rate, DriveMode.CURRENT), dtype=float).ravel(),
+            )
             self._offset_cache = cache
         return float(cache[2][(tick - cache[0]) // period])
 
@@ -583,7 +621,9 @@ class Firmware:
         dec.append(v_codes, i_codes, t0)
         hi = (int(v_codes.max()), int(i_codes.max()))
         lo = (int(v_codes.min()), int(i_codes.min()))
-        self.board_temperature_c = s.ambient_c + s.board_thermal_coupling * (self._coil_temperature(blocks) - s.ambient_c)
+        self.board_temperature_c = s.ambient_c + s.board_thermal_coupling * (
+            self._coil_temperature(blocks) - s.ambient_c
+        )
         raised = self._fault_conditions(hi, lo, self.output_enabled)
         if self._clipped or any(getattr(b, "n_supply_limited", 0) for b in blocks):  # amplifier clip flag
             raised |= FaultCode.SUPPLY_LIMIT.bit
@@ -641,4 +681,3 @@ def _slice_external(ext: Any, a: int, b: int) -> Any:
             value = value[a:b]
         kwargs[name] = value
     return cls(**kwargs)
-

@@ -16,12 +16,12 @@ construction or :meth:`Hardware.reset`; a block's sample ``j`` is the state at
 ``(block.sample_index + j) / fs``, and the DAC value ``m`` of the block is output from tick
 ``4*m`` of the block on.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -29,8 +29,17 @@ from . import _kernel as K
 from .profile import Profile, load_profile
 
 __all__ = [
-    "Nonidealities", "Contact", "ExternalInput", "HardwareBlock", "PlantState", "AdcScaling",
-    "Hardware", "pack_params", "TRUTH_NAMES", "measure_impedance", "measure_equilibrium",
+    "Nonidealities",
+    "Contact",
+    "ExternalInput",
+    "HardwareBlock",
+    "PlantState",
+    "AdcScaling",
+    "Hardware",
+    "pack_params",
+    "TRUTH_NAMES",
+    "measure_impedance",
+    "measure_equilibrium",
 ]
 
 #: Keys of :attr:`HardwareBlock.truth`.
@@ -83,16 +92,17 @@ class Nonidealities:
     coulomb_friction: bool = True
 
     @classmethod
-    def all_off(cls) -> "Nonidealities":
+    def all_off(cls) -> Nonidealities:
         """Every switch off: ideal converters and the bare Eq. 4-7 physics with L(x) only."""
         return cls(**{f.name: False for f in dataclasses.fields(cls)})
 
-    def without_converters(self) -> "Nonidealities":
+    def without_converters(self) -> Nonidealities:
         """A copy with the converter non-idealities (ADC, DAC, filter, supply) off, physics kept."""
-        return dataclasses.replace(self, adc_quantisation=False, adc_noise=False, dac_staircase=False,
-                                   output_filter=False, supply_limit=False)
+        return dataclasses.replace(
+            self, adc_quantisation=False, adc_noise=False, dac_staircase=False, output_filter=False, supply_limit=False
+        )
 
-    def replace(self, **changes: bool) -> "Nonidealities":
+    def replace(self, **changes: bool) -> Nonidealities:
         """A copy with some switches changed."""
         return dataclasses.replace(self, **changes)
 
@@ -145,12 +155,12 @@ class ExternalInput:
     """
 
     f_ext_n: np.ndarray
-    contact: Optional[Contact] = None
-    x_prescribed_m: Optional[np.ndarray] = None
-    added_mass_kg: Optional[np.ndarray] = None
+    contact: Contact | None = None
+    x_prescribed_m: np.ndarray | None = None
+    added_mass_kg: np.ndarray | None = None
 
     @classmethod
-    def none(cls, n_adc: int) -> "ExternalInput":
+    def none(cls, n_adc: int) -> ExternalInput:
         """No external action for ``n_adc`` ticks."""
         return cls(np.zeros(n_adc))
 
@@ -242,7 +252,7 @@ class PlantState:
     dac_previous_v: float
     dac_current_v: float
     rng_state: tuple
-    prescribed_last_m: Optional[float]
+    prescribed_last_m: float | None
 
     @property
     def t_s(self) -> float:
@@ -282,7 +292,7 @@ def _expm_small(m: list[list[float]]) -> list[list[float]]:
     n = len(m)
     norm = max(sum(abs(v) for v in row) for row in m)
     s = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
-    a = [[v / 2.0 ** s for v in row] for row in m]
+    a = [[v / 2.0**s for v in row] for row in m]
 
     def mul(x, y):
         """Matrix product of two n x n lists."""
@@ -345,7 +355,7 @@ def pack_params(profile: Profile, nonideal: Nonidealities = Nonidealities(), sub
     p[K.P_GC] = mg.core_equivalent_gap_m
     p[K.P_W] = mg.fringing_length_m
     p[K.P_S] = mg.plunger_slope_h_per_m
-    p[K.P_ISINV2] = 1.0 / mg.saturation_current_a ** 2 if nonideal.saturation else 0.0
+    p[K.P_ISINV2] = 1.0 / mg.saturation_current_a**2 if nonideal.saturation else 0.0
     beta = mg.eddy_fraction if nonideal.eddy_currents else 0.0
     p[K.P_BETA] = beta
     p[K.P_RE] = mg.eddy_resistance_ohm
@@ -378,7 +388,7 @@ def pack_params(profile: Profile, nonideal: Nonidealities = Nonidealities(), sub
     p[K.P_DAC_T] = bd.dac_period_s
     for base, dt in ((K.P_LPF_HALF, 0.5 * h), (K.P_LPF_TICK, h)):
         phi, g0, g1 = _lpf_matrices(bd.output_filter_cutoff_hz, bd.output_filter_q, dt)
-        p[base:base + K.N_LPF] = np.concatenate((phi.ravel(), g0, g1))
+        p[base : base + K.N_LPF] = np.concatenate((phi.ravel(), g0, g1))
     return p
 
 
@@ -416,8 +426,16 @@ class Hardware:
         :mod:`solenoid_sim._kernel` for the scheme and the tests for its accuracy.
     """
 
-    def __init__(self, profile: Profile | str = "ds05a", nonideal: Nonidealities = Nonidealities(), seed: int = 0,
-                 x_init_m: float | None = None, *, temperature_c: float | None = None, substeps: int = 1) -> None:
+    def __init__(
+        self,
+        profile: Profile | str = "ds05a",
+        nonideal: Nonidealities = Nonidealities(),
+        seed: int = 0,
+        x_init_m: float | None = None,
+        *,
+        temperature_c: float | None = None,
+        substeps: int = 1,
+    ) -> None:
         self.profile = load_profile(profile) if not isinstance(profile, Profile) else profile
         if not isinstance(nonideal, Nonidealities):
             raise TypeError(f"nonideal must be a Nonidealities, got {type(nonideal).__name__}")
@@ -430,10 +448,14 @@ class Hardware:
         self.dac_oversample = int(bd.dac_oversample)
         self.dac_period_s = bd.dac_period_s
         self.scaling = AdcScaling(
-            voltage_scale_v_per_lsb=bd.voltage_lsb_v, voltage_offset_lsb=float(bd.adc_offset_code),
-            current_scale_a_per_lsb=bd.current_lsb_a, current_offset_lsb=float(bd.adc_offset_code),
-            voltage_limit_v=bd.amplifier_limit_v, current_limit_a=bd.adc_current_full_scale_a,
-            dac_period_s=bd.dac_period_s)
+            voltage_scale_v_per_lsb=bd.voltage_lsb_v,
+            voltage_offset_lsb=float(bd.adc_offset_code),
+            current_scale_a_per_lsb=bd.current_lsb_a,
+            current_offset_lsb=float(bd.adc_offset_code),
+            voltage_limit_v=bd.amplifier_limit_v,
+            current_limit_a=bd.adc_current_full_scale_a,
+            dac_period_s=bd.dac_period_s,
+        )
         self._x_init_m = x_init_m
         self._temperature_c = temperature_c
         self._zeros: dict[int, np.ndarray] = {}
@@ -452,8 +474,11 @@ class Hardware:
         x = x_init_m if x_init_m is not None else (self._x_init_m if self._x_init_m is not None else me.x0_m)
         if not (me.stroke_min_m <= x <= me.stroke_max_m):
             raise ValueError(f"x_init_m must lie in the stroke [{me.stroke_min_m}, {me.stroke_max_m}] m, got {x!r}")
-        t = temperature_c if temperature_c is not None else (
-            self._temperature_c if self._temperature_c is not None else self.profile.thermal.ambient_c)
+        t = (
+            temperature_c
+            if temperature_c is not None
+            else (self._temperature_c if self._temperature_c is not None else self.profile.thermal.ambient_c)
+        )
         if not (math.isfinite(t) and t > -273.15):
             raise ValueError(f"temperature_c must be a finite temperature above -273.15, got {t!r}")
         self._st = np.zeros(K.N_STATE)
@@ -483,12 +508,21 @@ class Hardware:
         st = self._st
         em = K._em(st[K.S_PSI_A], st[K.S_PSI_B], st[K.S_X], st[K.S_T], self._p)
         return PlantState(
-            sample_index=self._index, fs_hz=self.adc_rate_hz, position_m=float(st[K.S_X]),
-            velocity_m_s=float(st[K.S_V]), flux_linkage_main_wb=float(st[K.S_PSI_A]),
-            flux_linkage_eddy_wb=float(st[K.S_PSI_B]), temperature_c=float(st[K.S_T]), current_a=float(em[2]),
-            filter_output_v=float(st[K.S_LPF_Y]), filter_slope_v_per_s=float(st[K.S_LPF_D]),
-            dac_previous_v=float(st[K.S_DAC_PREV]), dac_current_v=float(st[K.S_DAC_CUR]),
-            rng_state=tuple(int(w) for w in self._rng), prescribed_last_m=self._xp_last)
+            sample_index=self._index,
+            fs_hz=self.adc_rate_hz,
+            position_m=float(st[K.S_X]),
+            velocity_m_s=float(st[K.S_V]),
+            flux_linkage_main_wb=float(st[K.S_PSI_A]),
+            flux_linkage_eddy_wb=float(st[K.S_PSI_B]),
+            temperature_c=float(st[K.S_T]),
+            current_a=float(em[2]),
+            filter_output_v=float(st[K.S_LPF_Y]),
+            filter_slope_v_per_s=float(st[K.S_LPF_D]),
+            dac_previous_v=float(st[K.S_DAC_PREV]),
+            dac_current_v=float(st[K.S_DAC_CUR]),
+            rng_state=tuple(int(w) for w in self._rng),
+            prescribed_last_m=self._xp_last,
+        )
 
     def restore(self, state: PlantState) -> None:
         """Continue from a :attr:`state` snapshot (of this or an identically built hardware)."""
@@ -511,7 +545,9 @@ class Hardware:
     def _array(self, a, n: int, name: str) -> np.ndarray:
         arr = np.ascontiguousarray(a, dtype=np.float64)
         if arr.shape != (n,):
-            raise ValueError(f"ExternalInput.{name} must have shape ({n},) (4 ADC ticks per DAC value), got {arr.shape}")
+            raise ValueError(
+                f"ExternalInput.{name} must have shape ({n},) (4 ADC ticks per DAC value), got {arr.shape}"
+            )
         return arr
 
     def step(self, v_dac_v: np.ndarray, ext: ExternalInput | None = None) -> HardwareBlock:
@@ -572,20 +608,33 @@ class Hardware:
             raise ValueError("v_dac_v and the ExternalInput arrays must be finite")
         index = self._index
         self._index = index + n
-        return HardwareBlock(index, self.adc_rate_hz, codes[0], codes[1], out[K.R_VADC], out[K.R_IADC],
-                             dict(zip(TRUTH_NAMES, out[:_N_TRUTH])), s, sv, si, imp)
+        return HardwareBlock(
+            index,
+            self.adc_rate_hz,
+            codes[0],
+            codes[1],
+            out[K.R_VADC],
+            out[K.R_IADC],
+            dict(zip(TRUTH_NAMES, out[:_N_TRUTH])),
+            s,
+            sv,
+            si,
+            imp,
+        )
 
     def _prescribed(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positions at t_0..t_n and central-difference velocity/acceleration at t_0..t_{n-1}."""
         me = self.profile.mechanics
         lo, hi = float(x.min()), float(x.max())
         if lo < me.stroke_min_m or hi > me.stroke_max_m:
-            raise ValueError(f"ExternalInput.x_prescribed_m must lie in the stroke [{me.stroke_min_m}, "
-                             f"{me.stroke_max_m}] m, got range [{lo}, {hi}]")
+            raise ValueError(
+                f"ExternalInput.x_prescribed_m must lie in the stroke [{me.stroke_min_m}, "
+                f"{me.stroke_max_m}] m, got range [{lo}, {hi}]"
+            )
         n = x.shape[0]
         h = 1.0 / self.adc_rate_hz
         ext = np.empty(n + 2)
-        ext[1:n + 1] = x
+        ext[1 : n + 1] = x
         # The sample after the block is not known yet: quadratic extrapolation keeps the last
         # velocity and acceleration second- and first-order accurate (n >= 4: one DAC period).
         nxt = 3.0 * x[-1] - 3.0 * x[-2] + x[-3] if n > 2 else x[-1]
@@ -601,9 +650,16 @@ class Hardware:
 
 
 # ---------------------------------------------------------------------- virtual bench instruments
-def measure_impedance(profile: Profile | str, x_m: float, f_hz: float = 1000.0, amplitude_v: float = 3.0,
-                      nonideal: Nonidealities = Nonidealities(), settle_s: float = 0.03, cycles: int = 10,
-                      seed: int = 0) -> complex:
+def measure_impedance(
+    profile: Profile | str,
+    x_m: float,
+    f_hz: float = 1000.0,
+    amplitude_v: float = 3.0,
+    nonideal: Nonidealities = Nonidealities(),
+    settle_s: float = 0.03,
+    cycles: int = 10,
+    seed: int = 0,
+) -> complex:
     """What an LCR meter reads with the mover clamped at gap ``x_m``: the terminal impedance (ohm).
 
     A sine of ``amplitude_v`` (peak) at ``f_hz`` is put out by the DAC (no DC) with the gap held
@@ -623,8 +679,10 @@ def measure_impedance(profile: Profile | str, x_m: float, f_hz: float = 1000.0, 
         raise ValueError(f"cycles/f_hz must span a whole number of DAC periods, got {cycles} cycles at {f_hz} Hz")
     n = n_settle + n_meas
     t_dac = np.arange(n // hw.dac_oversample) * hw.dac_period_s
-    blk = hw.step(amplitude_v * np.sin(2.0 * np.pi * f_hz * t_dac),
-                  ExternalInput(np.zeros(n), x_prescribed_m=np.full(n, float(x_m))))
+    blk = hw.step(
+        amplitude_v * np.sin(2.0 * np.pi * f_hz * t_dac),
+        ExternalInput(np.zeros(n), x_prescribed_m=np.full(n, float(x_m))),
+    )
     t = blk.t_s[n_settle:]
     ph = np.exp(-2j * np.pi * f_hz * t)
     tr = blk.truth
@@ -634,9 +692,15 @@ def measure_impedance(profile: Profile | str, x_m: float, f_hz: float = 1000.0, 
     return complex(r + 2j * np.pi * f_hz * psi1 / i1)
 
 
-def measure_equilibrium(profile: Profile | str, voltage_v: float, nonideal: Nonidealities = Nonidealities(),
-                        ramp_s: float = 0.5, hold_s: float = 0.5, average_s: float = 0.1,
-                        seed: int = 0) -> tuple[float, float]:
+def measure_equilibrium(
+    profile: Profile | str,
+    voltage_v: float,
+    nonideal: Nonidealities = Nonidealities(),
+    ramp_s: float = 0.5,
+    hold_s: float = 0.5,
+    average_s: float = 0.1,
+    seed: int = 0,
+) -> tuple[float, float]:
     """Static DC operating point with no load: (current_a, position_m), as in the paper's Fig. 5.
 
     The DC voltage is ramped from 0 to ``voltage_v`` over ``ramp_s`` (quasi-static, so the mover is

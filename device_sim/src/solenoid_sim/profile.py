@@ -5,11 +5,13 @@ A profile is one TOML file in SI units (``profiles/<name>.toml``) read into a fr
 :mod:`solenoid_sim.plant` integrates (mechanics, the reluctance-model inductance, saturation, eddy
 branch, resistance and thermal model, board converters) and, apart from it, the
 ``[stored_calibration]`` a manufacturer would burn into the board and the firmware
-(:mod:`solenoid_sim.spec`, :mod:`solenoid_sim.stream`) reports in INFO: the paper's nominal quadratic, never the true curve.
+(:mod:`solenoid_sim.spec`, :mod:`solenoid_sim.stream`) reports in INFO: the paper's nominal quadratic,
+never the true curve.
 The analytic helpers here (:meth:`Profile.inductance_h`, :meth:`Profile.impedance_ohm`,
 :meth:`StoredCalibration.inductance_h`, ...) are the closed forms the tests and figures compare
 the simulation with.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,8 +25,17 @@ from typing import Any
 import numpy as np
 
 __all__ = [
-    "SolenoidSimError", "ProfileError", "Mechanics", "Magnetics", "Electrical", "Thermal", "Board",
-    "StoredCalibration", "Profile", "load_profile", "available_profiles",
+    "SolenoidSimError",
+    "ProfileError",
+    "Mechanics",
+    "Magnetics",
+    "Electrical",
+    "Thermal",
+    "Board",
+    "StoredCalibration",
+    "Profile",
+    "load_profile",
+    "available_profiles",
 ]
 
 
@@ -36,8 +47,13 @@ class ProfileError(SolenoidSimError, ValueError):
     """A profile file is missing, malformed or has a value out of its physical range."""
 
 
-def _num(gt: float | None = None, ge: float | None = None, lt: float | None = None,
-         le: float | None = None, integer: bool = False) -> Any:
+def _num(
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+    integer: bool = False,
+) -> Any:
     """A dataclass field for a number with its admissible range (checked by the loader)."""
     return field(metadata={"gt": gt, "ge": ge, "lt": lt, "le": le, "integer": integer})
 
@@ -107,7 +123,9 @@ class Electrical:
 
     def resistance_at(self, temperature_c: float) -> float:
         """R(T) in ohm."""
-        return self.resistance_ohm * (1.0 + self.resistance_tempco_per_k * (temperature_c - self.resistance_reference_c))
+        return self.resistance_ohm * (
+            1.0 + self.resistance_tempco_per_k * (temperature_c - self.resistance_reference_c)
+        )
 
 
 @dataclass(frozen=True)
@@ -203,7 +221,7 @@ class StoredCalibration:
     cal_frequency_hz: float = _num(gt=0)
 
     def _disc(self, x_m):
-        return self.cal_b_m_per_h ** 2 - 4.0 * self.cal_a_m_per_h2 * (self.cal_c_m - np.asarray(x_m, dtype=float))
+        return self.cal_b_m_per_h**2 - 4.0 * self.cal_a_m_per_h2 * (self.cal_c_m - np.asarray(x_m, dtype=float))
 
     def inductance_h(self, x_m):
         """Lower branch of Eq. 20 solved for L: ``L = (-b - sqrt(b^2 - 4a(c - x))) / (2a)``.
@@ -251,15 +269,18 @@ class Profile:
         g = self.magnetics
         x = np.asarray(x_m, dtype=float)
         d = g.core_equivalent_gap_m * g.fringing_length_m + (g.core_equivalent_gap_m + g.fringing_length_m) * x
-        return (g.leakage_inductance_h - g.plunger_slope_h_per_m * x
-                + g.gap_inductance_h * g.core_equivalent_gap_m * (g.fringing_length_m + x) / d)
+        return (
+            g.leakage_inductance_h
+            - g.plunger_slope_h_per_m * x
+            + g.gap_inductance_h * g.core_equivalent_gap_m * (g.fringing_length_m + x) / d
+        )
 
     def dinductance_dx_h_per_m(self, x_m):
         """dL/dx = -s - L_m * g_c * w^2 / (g_c*w + (g_c + w)*x)^2 (H/m, negative)."""
         g = self.magnetics
         x = np.asarray(x_m, dtype=float)
         d = g.core_equivalent_gap_m * g.fringing_length_m + (g.core_equivalent_gap_m + g.fringing_length_m) * x
-        return -g.plunger_slope_h_per_m - g.gap_inductance_h * g.core_equivalent_gap_m * g.fringing_length_m ** 2 / d ** 2
+        return -g.plunger_slope_h_per_m - g.gap_inductance_h * g.core_equivalent_gap_m * g.fringing_length_m**2 / d**2
 
     def impedance_ohm(self, x_m, f_hz, temperature_c: float | None = None, eddy: bool = True):
         """Small-signal terminal impedance at frequency ``f_hz`` (complex, ohm).
@@ -292,14 +313,22 @@ class Profile:
 
 
 _SECTIONS: dict[str, type] = {
-    "mechanics": Mechanics, "magnetics": Magnetics, "electrical": Electrical, "thermal": Thermal,
-    "board": Board, "stored_calibration": StoredCalibration,
+    "mechanics": Mechanics,
+    "magnetics": Magnetics,
+    "electrical": Electrical,
+    "thermal": Thermal,
+    "board": Board,
+    "stored_calibration": StoredCalibration,
 }
 
 
 def _check_range(where: str, value: float, meta: dict) -> None:
-    for key, ok, word in (("gt", lambda v, b: v > b, ">"), ("ge", lambda v, b: v >= b, ">="),
-                          ("lt", lambda v, b: v < b, "<"), ("le", lambda v, b: v <= b, "<=")):
+    for key, ok, word in (
+        ("gt", lambda v, b: v > b, ">"),
+        ("ge", lambda v, b: v >= b, ">="),
+        ("lt", lambda v, b: v < b, "<"),
+        ("le", lambda v, b: v <= b, "<="),
+    ):
         bound = meta.get(key)
         if bound is not None and not ok(value, bound):
             raise ProfileError(f"{where}: must be {word} {bound}, got {value!r}")
@@ -336,17 +365,25 @@ def _build_section(cls: type, table: Any, section: str, source: str) -> Any:
 def _validate(p: Profile, source: str) -> None:
     m = p.mechanics
     if not m.stroke_min_m < m.stroke_max_m:
-        raise ProfileError(f"{source}: [mechanics] stroke_min_m ({m.stroke_min_m}) must be < stroke_max_m ({m.stroke_max_m})")
+        raise ProfileError(
+            f"{source}: [mechanics] stroke_min_m ({m.stroke_min_m}) must be < stroke_max_m ({m.stroke_max_m})"
+        )
     if not m.stroke_min_m <= m.x0_m <= m.stroke_max_m:
-        raise ProfileError(f"{source}: [mechanics] x0_m must lie in the stroke [{m.stroke_min_m}, {m.stroke_max_m}], got {m.x0_m}")
+        raise ProfileError(
+            f"{source}: [mechanics] x0_m must lie in the stroke [{m.stroke_min_m}, {m.stroke_max_m}], got {m.x0_m}"
+        )
     xs = np.linspace(m.stroke_min_m, m.stroke_max_m, 101)
     if np.any(p.inductance_h(xs) <= 0) or np.any(p.dinductance_dx_h_per_m(xs) >= 0):
         raise ProfileError(f"{source}: [magnetics] L(x) must be positive and falling over the stroke")
     b = p.board
     if b.amplifier_headroom_v >= b.supply_v:
-        raise ProfileError(f"{source}: [board] amplifier_headroom_v ({b.amplifier_headroom_v}) must be < supply_v ({b.supply_v})")
+        raise ProfileError(
+            f"{source}: [board] amplifier_headroom_v ({b.amplifier_headroom_v}) must be < supply_v ({b.supply_v})"
+        )
     if b.output_filter_cutoff_hz >= 0.5 * b.adc_rate_hz:
-        raise ProfileError(f"{source}: [board] output_filter_cutoff_hz must be < adc_rate_hz/2, got {b.output_filter_cutoff_hz}")
+        raise ProfileError(
+            f"{source}: [board] output_filter_cutoff_hz must be < adc_rate_hz/2, got {b.output_filter_cutoff_hz}"
+        )
     if abs(b.adc_rate_hz - round(b.adc_rate_hz)) > 0:
         raise ProfileError(f"{source}: [board] adc_rate_hz must be a whole number of S/s, got {b.adc_rate_hz}")
 

@@ -12,6 +12,7 @@ Ground truth from the boards is stamped with host time (sample at tick ``t`` is
 ``t0_ns + t * 5 µs``), grouped into blocks of ~10 ms and handed to a
 :class:`~solenoid_sim.truth.TruthSink`. The bus is the caller's: the runner never shuts it down.
 """
+
 from __future__ import annotations
 
 import gc
@@ -23,8 +24,9 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Optional, Sequence
+from typing import Any
 
 import can
 import numpy as np
@@ -62,15 +64,15 @@ class BoardConfig:
     scenario_overrides: Mapping[str, Any] = field(default_factory=dict)
     nonideal: Any = None
     seed: int = 0
-    serial_number: Optional[int] = None
-    x_init_m: Optional[float] = None
+    serial_number: int | None = None
+    x_init_m: float | None = None
     stream_rate_sps: int = 20000
     exc_amplitude_v: float = 3.0
     exc_frequency_hz: int = 1000
     watchdog_timeout_ms: int = 500
     autostream: bool = False
-    initial_drive: Optional[tuple[int, float]] = None
-    boot_id: Optional[int] = None
+    initial_drive: tuple[int, float] | None = None
+    boot_id: int | None = None
     scenario_drive: bool = False
     hardware: Any = None
 
@@ -79,15 +81,15 @@ def build_board(cfg: BoardConfig) -> Board:
     """A :class:`Board` with its hardware and scenario as described by ``cfg``."""
     scenario = cfg.scenario
     if isinstance(scenario, (str, os.PathLike)):
-        from .scenarios import load_scenario  # noqa: PLC0415
+        from .scenarios import load_scenario
 
         scenario = load_scenario(scenario, **dict(cfg.scenario_overrides))
     elif cfg.scenario_overrides:
         raise ValueError("scenario overrides need a scenario name or path, not a loaded scenario")
     hardware = cfg.hardware
     if hardware is None:
-        from .plant import Hardware, Nonidealities  # noqa: PLC0415 - heavy (numba) import
-        from .profile import load_profile  # noqa: PLC0415
+        from .plant import Hardware, Nonidealities
+        from .profile import load_profile
 
         profile = load_profile(cfg.profile) if isinstance(cfg.profile, (str, os.PathLike)) else cfg.profile
         nonideal = cfg.nonideal if cfg.nonideal is not None else Nonidealities()
@@ -99,10 +101,19 @@ def build_board(cfg: BoardConfig) -> Board:
         exc_amplitude_v, exc_frequency_hz = float(d.exc_amplitude_v), int(round(d.exc_frequency_hz))
         mode = DriveMode[d.mode.upper()]
         initial_drive = (mode, d.voltage_setpoint_v if mode is DriveMode.VOLTAGE else d.current_setpoint_a)
-    return Board(cfg.node_id, hardware, scenario=scenario, serial_number=cfg.serial_number,
-                 stream_rate_sps=cfg.stream_rate_sps, exc_amplitude_v=exc_amplitude_v,
-                 exc_frequency_hz=exc_frequency_hz, watchdog_timeout_ms=cfg.watchdog_timeout_ms,
-                 autostream=cfg.autostream, initial_drive=initial_drive, boot_id=cfg.boot_id)
+    return Board(
+        cfg.node_id,
+        hardware,
+        scenario=scenario,
+        serial_number=cfg.serial_number,
+        stream_rate_sps=cfg.stream_rate_sps,
+        exc_amplitude_v=exc_amplitude_v,
+        exc_frequency_hz=exc_frequency_hz,
+        watchdog_timeout_ms=cfg.watchdog_timeout_ms,
+        autostream=cfg.autostream,
+        initial_drive=initial_drive,
+        boot_id=cfg.boot_id,
+    )
 
 
 def default_tick_s(n_boards: int, realtime: bool) -> float:
@@ -152,10 +163,20 @@ class SimRunner:
         ~60 ms. Process-wide, hence off by default; the CLI turns it on in real-time mode.
     """
 
-    def __init__(self, bus: can.BusABC, boards: Sequence[BoardConfig | Board], *, realtime: bool = True,
-                 truth: Optional[TruthSink] = None, tick_s: Optional[float] = None, lag_warn_s: float = 0.02,
-                 truth_block_s: float = 0.01, max_catchup_s: float = 0.05, fd: bool = True,
-                 freeze_gc: bool = False):
+    def __init__(
+        self,
+        bus: can.BusABC,
+        boards: Sequence[BoardConfig | Board],
+        *,
+        realtime: bool = True,
+        truth: TruthSink | None = None,
+        tick_s: float | None = None,
+        lag_warn_s: float = 0.02,
+        truth_block_s: float = 0.01,
+        max_catchup_s: float = 0.05,
+        fd: bool = True,
+        freeze_gc: bool = False,
+    ):
         self.bus = bus
         built = [b if isinstance(b, Board) else build_board(b) for b in boards]
         ids = [b.node_id for b in built]
@@ -187,15 +208,15 @@ class SimRunner:
         for b in built:
             b.collect_truth = truth is not None
         self.tick = 0
-        self.t0_ns: Optional[int] = None  # host time of board time 0
-        self._anchor: Optional[tuple[int, float]] = None  # (tick, monotonic) for pacing
+        self.t0_ns: int | None = None  # host time of board time 0
+        self._anchor: tuple[int, float] | None = None  # (tick, monotonic) for pacing
         self._truth_buf: dict[int, list[TruthChunk]] = {n: [] for n in self.boards}
         self._deferred: list = []  # (arrival tick, seq, board, frame): commands received while behind
         self._deferred_seq = itertools.count()
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
         self._stop = threading.Event()
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
         self._last_lag_log = 0.0
         self._closed = False
         # Non-command frames (other boards' SAMPLES, our own on udp_multicast) are dropped by the
@@ -220,7 +241,7 @@ class SimRunner:
         with self._lock:
             return fn()
 
-    def wait_until(self, predicate: Callable[["SimRunner"], bool], timeout_s: float) -> bool:
+    def wait_until(self, predicate: Callable[[SimRunner], bool], timeout_s: float) -> bool:
         """Wait (after each tick) until ``predicate(runner)`` holds; ``False`` on timeout."""
         with self._cond:
             return self._cond.wait_for(lambda: predicate(self), timeout_s)
@@ -233,7 +254,7 @@ class SimRunner:
         """True while the background thread runs."""
         return self._thread is not None and self._thread.is_alive()
 
-    def start(self, duration_s: Optional[float] = None) -> "SimRunner":
+    def start(self, duration_s: float | None = None) -> SimRunner:
         """Run in a background thread until :meth:`stop` (or for ``duration_s`` of board time)."""
         if self._thread is not None:
             raise RuntimeError("runner already started")
@@ -267,14 +288,14 @@ class SimRunner:
         self._stop.clear()
         self._run(self.tick + round(duration_s * self.adc_rate))
 
-    def __enter__(self) -> "SimRunner":
+    def __enter__(self) -> SimRunner:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
     # ------------------------------------------------------------------ loop
-    def _run(self, end_tick: Optional[int]) -> None:
+    def _run(self, end_tick: int | None) -> None:
         if self.realtime and self.tick == 0:
             # One DAC period before the clock starts: the first pass loads the numba kernel and
             # the DBC, which would otherwise put the first paced tick ~0.5 s behind.
@@ -319,7 +340,7 @@ class SimRunner:
         a_tick, a_mono = self._anchor  # type: ignore[misc]
         return a_mono + (tick - a_tick) / self.adc_rate
 
-    def _wait_next_tick(self, end_tick: Optional[int]) -> Optional[int]:
+    def _wait_next_tick(self, end_tick: int | None) -> int | None:
         """Receive commands until the next tick is due; the tick to run to (``None``: stopped)."""
         due_tick = self.tick + self._tick_ticks
         if end_tick is not None:
@@ -345,7 +366,7 @@ class SimRunner:
             target = min(target, end_tick)
         return target
 
-    def _recv(self, timeout: float) -> Optional[can.Message]:
+    def _recv(self, timeout: float) -> can.Message | None:
         try:
             return self.bus.recv(timeout=timeout)
         except can.CanError as err:
@@ -424,8 +445,9 @@ class SimRunner:
                     self.stats.late_ticks += 1
                     if t_end - self._last_lag_log > 5.0:
                         self._last_lag_log = t_end
-                        log.warning("simulation %.1f ms behind the wall clock (%d late ticks)",
-                                    lag * 1e3, self.stats.late_ticks)
+                        log.warning(
+                            "simulation %.1f ms behind the wall clock (%d late ticks)", lag * 1e3, self.stats.late_ticks
+                        )
             self._cond.notify_all()
 
     def _send_pending(self) -> None:
@@ -443,7 +465,7 @@ class SimRunner:
         start = 0
         for board, p in parts:
             n = len(p)
-            dropped = self.sender.send_rows(board.samples_id, rows[start:start + n])
+            dropped = self.sender.send_rows(board.samples_id, rows[start : start + n])
             board.note_samples_sent(n - dropped, dropped)
             self.stats.frames_sent += n - dropped
             self.stats.frames_dropped += dropped
@@ -467,7 +489,11 @@ class SimRunner:
             groups: list[list[TruthChunk]] = [[chunks[0]]]
             for c in chunks[1:]:
                 prev = groups[-1][-1]
-                if c.decimation == prev.decimation and c.k0 == prev.k0 + len(prev) and c.data.keys() == prev.data.keys():
+                if (
+                    c.decimation == prev.decimation
+                    and c.k0 == prev.k0 + len(prev)
+                    and c.data.keys() == prev.data.keys()
+                ):
                     groups[-1].append(c)
                 else:
                     groups.append([c])
@@ -491,8 +517,12 @@ class SimRunner:
         name = self.board_name(node)
         for a in range(0, n, per_block):
             k0 = first.k0 + a
-            block = TruthBlock(t0_ns=int(self.t0_ns) + k0 * d * self._ns_per_tick, dt_ns=d * self._ns_per_tick,
-                               sample_index0=k0, data={k: v[a:a + per_block] for k, v in data.items()})
+            block = TruthBlock(
+                t0_ns=int(self.t0_ns) + k0 * d * self._ns_per_tick,
+                dt_ns=d * self._ns_per_tick,
+                sample_index0=k0,
+                data={k: v[a : a + per_block] for k, v in data.items()},
+            )
             try:
                 self.truth.publish(name, block)  # type: ignore[union-attr]
             except Exception as err:  # truth is for tests/benchmarks: never stop the boards for it

@@ -59,24 +59,35 @@ hand
     over the whole stroke (its one-sided clamp would act only above v = K_h*(x_e - x)/D_h ~ 9 m/s),
     and the applied force ``K_h*(x_e - x_d(t)) - D_h*v_d(t)`` moves the spring's rest point to x_d.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import tomllib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
 from .plant import Contact, ExternalInput
 from .profile import SolenoidSimError
 
-__all__ = ["ScenarioError", "DriveSuggestion", "Scenario", "load_scenario", "available_scenarios", "KINDS",
-           "STANDARD_GRAVITY_M_S2", "HAND_TRAJECTORIES", "hand_target"]
+__all__ = [
+    "ScenarioError",
+    "DriveSuggestion",
+    "Scenario",
+    "load_scenario",
+    "available_scenarios",
+    "KINDS",
+    "STANDARD_GRAVITY_M_S2",
+    "HAND_TRAJECTORIES",
+    "hand_target",
+]
 
 STANDARD_GRAVITY_M_S2 = 9.80665
 
@@ -121,8 +132,8 @@ def _mode_name(mode: Any) -> str:
 class _Kind:
     defaults: Mapping[str, Any]
     duration_s: float
-    external: Callable[["Scenario", np.ndarray], ExternalInput]
-    offset: Callable[["Scenario", np.ndarray, str], np.ndarray] | None
+    external: Callable[[Scenario, np.ndarray], ExternalInput]
+    offset: Callable[[Scenario, np.ndarray, str], np.ndarray] | None
     check: Callable[[Mapping[str, Any]], None]
     x_init: Callable[[Mapping[str, Any]], float | None] = lambda prm: None
 
@@ -241,8 +252,9 @@ def _contact_external(sc: Scenario, t: np.ndarray) -> ExternalInput:
     ext = sc._cache.get(key)
     if ext is None:
         prm = sc.parameters
-        ext = sc._cache[key] = ExternalInput(_zeros(sc, t.shape[0]),
-                                             contact=Contact(prm["k_n_per_m"], prm["d_n_s_per_m"], prm["x_e_m"]))
+        ext = sc._cache[key] = ExternalInput(
+            _zeros(sc, t.shape[0]), contact=Contact(prm["k_n_per_m"], prm["d_n_s_per_m"], prm["x_e_m"])
+        )
     return ext
 
 
@@ -406,30 +418,96 @@ def _check_hand(prm: Mapping[str, Any]) -> None:
     _check_sine(prm)
     _require(prm, prm["hold_s"] > 0, "hold_s", "> 0")
     _require(prm, prm["release_s"] > 0, "release_s", "> 0")
-    _require(prm, prm["ramp_s"] <= min(prm["hold_s"], prm["release_s"], 0.5 / prm["frequency_hz"]), "ramp_s",
-             "<= min(hold_s, release_s, half the step period)")
+    _require(
+        prm,
+        prm["ramp_s"] <= min(prm["hold_s"], prm["release_s"], 0.5 / prm["frequency_hz"]),
+        "ramp_s",
+        "<= min(hold_s, release_s, half the step period)",
+    )
 
 
 _SINE = {"frequency_hz": 1.0, "amplitude_a": 0.02, "amplitude_v": 0.4, "phase_rad": 0.0}
 
 #: The built-in scenario kinds.
-KINDS: Mapping[str, _Kind] = MappingProxyType({
-    "free": _Kind({}, 10.0, _free_external, None, _check_none),
-    "weight": _Kind({"mass_kg": 4.00e-3, "g_m_s2": STANDARD_GRAVITY_M_S2, "start_s": 1.0, "on_s": 2.0,
-                     "off_s": 2.0, "ramp_s": 0.01, "inertial": True}, 20.0, _weight_external, None, _check_weight),
-    "contact": _Kind({"x_e_m": 2.0e-3, "k_n_per_m": 1000.0, "d_n_s_per_m": 0.1, **_SINE, "amplitude_a": 0.01,
-                      "amplitude_v": 0.2}, 10.0, _contact_external, _sine_offset, _check_contact),
-    "modulated": _Kind(dict(_SINE), 10.0, _free_external, _sine_offset, _check_sine),
-    "shaker": _Kind({"center_m": 2.5e-3, "amplitude_m": 0.5e-3, "frequency_hz": 5.0}, 5.0, _shaker_external,
-                    None, _check_shaker, lambda prm: prm["center_m"]),
-    "push": _Kind({"seed": 0, "start_s": 0.5, "force_min_n": 0.010, "force_max_n": 0.040, "duration_min_s": 0.15,
-                   "duration_max_s": 0.6, "gap_min_s": 0.3, "gap_max_s": 1.5}, 30.0, _push_external, None,
-                  _check_push),
-    "hand": _Kind({"trajectory": "sine", "center_m": 2.5e-3, "amplitude_m": 1.0e-3, "frequency_hz": 1.0,
-                   "ramp_s": 0.02, "start_s": 1.0, "hold_s": 3.0, "release_s": 2.0, "mass_kg": 5.0e-3,
-                   "k_n_per_m": 100.0, "d_n_s_per_m": 1.0}, 10.0, _hand_external, None, _check_hand,
-                  lambda prm: prm["center_m"]),
-})
+KINDS: Mapping[str, _Kind] = MappingProxyType(
+    {
+        "free": _Kind({}, 10.0, _free_external, None, _check_none),
+        "weight": _Kind(
+            {
+                "mass_kg": 4.00e-3,
+                "g_m_s2": STANDARD_GRAVITY_M_S2,
+                "start_s": 1.0,
+                "on_s": 2.0,
+                "off_s": 2.0,
+                "ramp_s": 0.01,
+                "inertial": True,
+            },
+            20.0,
+            _weight_external,
+            None,
+            _check_weight,
+        ),
+        "contact": _Kind(
+            {
+                "x_e_m": 2.0e-3,
+                "k_n_per_m": 1000.0,
+                "d_n_s_per_m": 0.1,
+                **_SINE,
+                "amplitude_a": 0.01,
+                "amplitude_v": 0.2,
+            },
+            10.0,
+            _contact_external,
+            _sine_offset,
+            _check_contact,
+        ),
+        "modulated": _Kind(dict(_SINE), 10.0, _free_external, _sine_offset, _check_sine),
+        "shaker": _Kind(
+            {"center_m": 2.5e-3, "amplitude_m": 0.5e-3, "frequency_hz": 5.0},
+            5.0,
+            _shaker_external,
+            None,
+            _check_shaker,
+            lambda prm: prm["center_m"],
+        ),
+        "push": _Kind(
+            {
+                "seed": 0,
+                "start_s": 0.5,
+                "force_min_n": 0.010,
+                "force_max_n": 0.040,
+                "duration_min_s": 0.15,
+                "duration_max_s": 0.6,
+                "gap_min_s": 0.3,
+                "gap_max_s": 1.5,
+            },
+            30.0,
+            _push_external,
+            None,
+            _check_push,
+        ),
+        "hand": _Kind(
+            {
+                "trajectory": "sine",
+                "center_m": 2.5e-3,
+                "amplitude_m": 1.0e-3,
+                "frequency_hz": 1.0,
+                "ramp_s": 0.02,
+                "start_s": 1.0,
+                "hold_s": 3.0,
+                "release_s": 2.0,
+                "mass_kg": 5.0e-3,
+                "k_n_per_m": 100.0,
+                "d_n_s_per_m": 1.0,
+            },
+            10.0,
+            _hand_external,
+            None,
+            _check_hand,
+            lambda prm: prm["center_m"],
+        ),
+    }
+)
 
 
 # ------------------------------------------------------------------------------------- loading
@@ -453,8 +531,17 @@ def _coerce(key: str, value: Any, default: Any, where: str) -> Any:
     raise ScenarioError(f"{where}: parameter {key} has unsupported value {value!r}")  # pragma: no cover
 
 
-def _build(name: str, kind: str, description: str, params: dict, duration_s: Any, x_init_m: Any,
-           drive: dict, overrides: Mapping[str, Any], where: str) -> Scenario:
+def _build(
+    name: str,
+    kind: str,
+    description: str,
+    params: dict,
+    duration_s: Any,
+    x_init_m: Any,
+    drive: dict,
+    overrides: Mapping[str, Any],
+    where: str,
+) -> Scenario:
     if kind not in KINDS:
         raise ScenarioError(f"{where}: unknown kind {kind!r}; kinds: {sorted(KINDS)}")
     spec = KINDS[kind]
@@ -468,7 +555,9 @@ def _build(name: str, kind: str, description: str, params: dict, duration_s: Any
                 drive = {**drive, key: value}
                 continue
             if key not in spec.defaults:
-                allowed = sorted(spec.defaults) + (["duration_s", "x_init_m", *drive_fields] if source == "override" else [])
+                allowed = sorted(spec.defaults) + (
+                    ["duration_s", "x_init_m", *drive_fields] if source == "override" else []
+                )
                 raise ScenarioError(f"{where}: unknown parameter {key!r} for kind {kind!r}; allowed: {allowed}")
             merged[key] = _coerce(key, value, spec.defaults[key], where)
     try:
@@ -485,8 +574,9 @@ def _build(name: str, kind: str, description: str, params: dict, duration_s: Any
         x_init_m = overrides["x_init_m"]
     elif x_init_m is None:
         x_init_m = spec.x_init(merged)
-    if x_init_m is not None and (isinstance(x_init_m, bool) or not isinstance(x_init_m, (int, float))
-                                 or not math.isfinite(x_init_m)):
+    if x_init_m is not None and (
+        isinstance(x_init_m, bool) or not isinstance(x_init_m, (int, float)) or not math.isfinite(x_init_m)
+    ):
         raise ScenarioError(f"{where}: x_init_m must be a finite number (m), got {x_init_m!r}")
     unknown = sorted(set(drive) - set(drive_fields))
     if unknown:
@@ -499,11 +589,19 @@ def _build(name: str, kind: str, description: str, params: dict, duration_s: Any
     except ScenarioError as err:
         raise ScenarioError(f"{where}: {err}") from None
     if not dvals["exc_frequency_hz"] > 0 or not dvals["exc_amplitude_v"] >= 0:
-        raise ScenarioError(f"{where}: drive needs exc_frequency_hz > 0 and exc_amplitude_v >= 0, got "
-                            f"{dvals['exc_frequency_hz']!r}, {dvals['exc_amplitude_v']!r}")
-    return Scenario(name=name, kind=kind, duration_s=float(duration_s),
-                    x_init_m=None if x_init_m is None else float(x_init_m),
-                    parameters=MappingProxyType(merged), drive=DriveSuggestion(**dvals), description=description)
+        raise ScenarioError(
+            f"{where}: drive needs exc_frequency_hz > 0 and exc_amplitude_v >= 0, got "
+            f"{dvals['exc_frequency_hz']!r}, {dvals['exc_amplitude_v']!r}"
+        )
+    return Scenario(
+        name=name,
+        kind=kind,
+        duration_s=float(duration_s),
+        x_init_m=None if x_init_m is None else float(x_init_m),
+        parameters=MappingProxyType(merged),
+        drive=DriveSuggestion(**dvals),
+        description=description,
+    )
 
 
 def available_scenarios() -> list[str]:
@@ -570,6 +668,14 @@ def load_scenario(name_or_path: str | Path, **overrides: Any) -> Scenario:
     for table in ("parameters", "drive"):
         if not isinstance(doc.get(table, {}), dict):
             raise ScenarioError(f"{where}: [{table}] must be a table")
-    return _build(str(doc.get("name", default_name)), str(doc["kind"]), str(doc.get("description", "")),
-                  doc.get("parameters", {}), doc.get("duration_s"), doc.get("x_init_m"), doc.get("drive", {}),
-                  overrides, where)
+    return _build(
+        str(doc.get("name", default_name)),
+        str(doc["kind"]),
+        str(doc.get("description", "")),
+        doc.get("parameters", {}),
+        doc.get("duration_s"),
+        doc.get("x_init_m"),
+        doc.get("drive", {}),
+        overrides,
+        where,
+    )

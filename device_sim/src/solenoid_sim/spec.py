@@ -6,6 +6,7 @@ board's sensor and the stored calibration the board reports in INFO, read from a
 that describes itself (test fakes). The firmware (:mod:`solenoid_sim.firmware`) acts on these
 constants; the stream encoder (:mod:`solenoid_sim.stream`) reports them in INFO.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -56,7 +57,7 @@ class BoardSpec:
         return self.dac_oversample / self.adc_rate_sps
 
     @classmethod
-    def from_hardware(cls, hardware: Any, profile: Any = None) -> "BoardSpec":
+    def from_hardware(cls, hardware: Any, profile: Any = None) -> BoardSpec:
         """Read the constants from a ``Hardware`` (and its profile)."""
         spec = getattr(hardware, "board_spec", None)
         if callable(spec):  # test fakes (and any hardware) may describe themselves directly
@@ -74,14 +75,22 @@ def _spec_from_profile(hardware: Any, profile: Any) -> BoardSpec:
     cal = profile.stored_calibration
     cal_fields = cal.as_info_fields() if hasattr(cal, "as_info_fields") else dataclasses.asdict(cal)
     return BoardSpec(
-        adc_rate_sps=adc_rate, dac_oversample=int(b.dac_oversample), adc_bits=int(b.adc_bits),
-        voltage_scale_v_per_lsb=float(b.voltage_lsb_v), voltage_offset_lsb=float(b.adc_offset_code),
-        current_scale_a_per_lsb=float(b.current_lsb_a), current_offset_lsb=float(b.adc_offset_code),
-        supply_v=float(amp_limit), voltage_limit_v=float(amp_limit),
+        adc_rate_sps=adc_rate,
+        dac_oversample=int(b.dac_oversample),
+        adc_bits=int(b.adc_bits),
+        voltage_scale_v_per_lsb=float(b.voltage_lsb_v),
+        voltage_offset_lsb=float(b.adc_offset_code),
+        current_scale_a_per_lsb=float(b.current_lsb_a),
+        current_offset_lsb=float(b.adc_offset_code),
+        supply_v=float(amp_limit),
+        voltage_limit_v=float(amp_limit),
         current_limit_a=round(CURRENT_SETPOINT_FRACTION * b.adc_current_full_scale_a, 6),
         exc_amplitude_limit_v=float(amp_limit),
         over_current_a=OVER_CURRENT_FRACTION * b.adc_current_full_scale_a,
-        over_temperature_c=OVER_TEMPERATURE_C, ambient_c=float(profile.thermal.ambient_c),
-        board_thermal_coupling=BOARD_THERMAL_COUPLING, r_nominal_ohm=float(cal.r_nominal_ohm),
+        over_temperature_c=OVER_TEMPERATURE_C,
+        ambient_c=float(profile.thermal.ambient_c),
+        board_thermal_coupling=BOARD_THERMAL_COUPLING,
+        r_nominal_ohm=float(cal.r_nominal_ohm),
         serial_base=int(getattr(b, "serial_base", DEFAULT_SERIAL_BASE)),
-        calibration={k: float(v) for k, v in cal_fields.items()})
+        calibration={k: float(v) for k, v in cal_fields.items()},
+    )

@@ -9,12 +9,13 @@ firmware's registers and the :class:`~solenoid_sim.spec.BoardSpec`) and FAULT. I
 ground truth picked at the stream rate (:func:`pick_truth`), which leaves the simulator beside the
 frames. Nothing here touches a bus: the runner pops the frames and reports their fate.
 """
+
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING, Any, Optional
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -35,9 +36,21 @@ if TYPE_CHECKING:
     from .firmware import Firmware
 
 __all__ = [
-    "MAX_FRAME_RATE_HZ", "MIN_STREAM_RATE_SPS", "PASSBAND_FRACTION", "STOPBAND_ATTENUATION_DB",
-    "MIN_SAMPLES_PER_CYCLE", "allowed_stream_rates", "check_stream_rate", "design_decimation_filter",
-    "Decimator", "SamplesOut", "TruthChunk", "TRUTH_NAMES", "pick_truth", "info_pages", "status_message",
+    "MAX_FRAME_RATE_HZ",
+    "MIN_STREAM_RATE_SPS",
+    "PASSBAND_FRACTION",
+    "STOPBAND_ATTENUATION_DB",
+    "MIN_SAMPLES_PER_CYCLE",
+    "allowed_stream_rates",
+    "check_stream_rate",
+    "design_decimation_filter",
+    "Decimator",
+    "SamplesOut",
+    "TruthChunk",
+    "TRUTH_NAMES",
+    "pick_truth",
+    "info_pages",
+    "status_message",
     "StreamEncoder",
 ]
 
@@ -64,12 +77,14 @@ def allowed_stream_rates(adc_rate_sps: int, exc_frequency_hz: int) -> list[int]:
     carrier cycle (so the carrier lies inside the FIR passband, 0.25 fs), and ``rate / 20``
     frames per second fit (:data:`MAX_FRAME_RATE_HZ`).
     """
-    return [adc_rate_sps // d for d in range(adc_rate_sps // MIN_STREAM_RATE_SPS, 0, -1)
-            if check_stream_rate(adc_rate_sps // d, adc_rate_sps, exc_frequency_hz) is None
-            and adc_rate_sps % d == 0]
+    return [
+        adc_rate_sps // d
+        for d in range(adc_rate_sps // MIN_STREAM_RATE_SPS, 0, -1)
+        if check_stream_rate(adc_rate_sps // d, adc_rate_sps, exc_frequency_hz) is None and adc_rate_sps % d == 0
+    ]
 
 
-def check_stream_rate(rate_sps: int, adc_rate_sps: int, exc_frequency_hz: int) -> Optional[str]:
+def check_stream_rate(rate_sps: int, adc_rate_sps: int, exc_frequency_hz: int) -> str | None:
     """``None`` if ``rate_sps`` is allowed, else the reason it is not."""
     if rate_sps < MIN_STREAM_RATE_SPS:
         return f"stream rate {rate_sps} S/s below the minimum {MIN_STREAM_RATE_SPS} S/s"
@@ -82,8 +97,10 @@ def check_stream_rate(rate_sps: int, adc_rate_sps: int, exc_frequency_hz: int) -
     if exc_frequency_hz > 0 and rate_sps % exc_frequency_hz:
         return f"stream rate {rate_sps} S/s is not a multiple of the excitation {exc_frequency_hz} Hz"
     if rate_sps < MIN_SAMPLES_PER_CYCLE * exc_frequency_hz:
-        return (f"stream rate {rate_sps} S/s gives fewer than {MIN_SAMPLES_PER_CYCLE} samples per "
-                f"{exc_frequency_hz} Hz carrier cycle")
+        return (
+            f"stream rate {rate_sps} S/s gives fewer than {MIN_SAMPLES_PER_CYCLE} samples per "
+            f"{exc_frequency_hz} Hz carrier cycle"
+        )
     return None
 
 
@@ -100,15 +117,13 @@ def design_decimation_filter(decimation: int, adc_rate_sps: int) -> np.ndarray:
         raise ValueError(f"decimation must be >= 1, got {decimation}")
     if decimation == 1:
         return np.ones(1)
-    import scipy.signal  # noqa: PLC0415 - a heavy import, needed once per rate
-
+    import scipy.signal
 
     fs_out = adc_rate_sps / decimation
     width = (0.5 - PASSBAND_FRACTION) * fs_out
     n_taps, beta = scipy.signal.kaiserord(STOPBAND_ATTENUATION_DB, width / (0.5 * adc_rate_sps))
     n_taps |= 1
-    taps = scipy.signal.firwin(n_taps, (0.5 + PASSBAND_FRACTION) / 2 * fs_out,
-                               window=("kaiser", beta), fs=adc_rate_sps)
+    taps = scipy.signal.firwin(n_taps, (0.5 + PASSBAND_FRACTION) / 2 * fs_out, window=("kaiser", beta), fs=adc_rate_sps)
     return taps / taps.sum()
 
 
@@ -123,7 +138,7 @@ class Decimator:
     """
 
     def __init__(self, decimation: int, adc_rate_sps: int, capacity: int = 1 << 15):
-        self._buf: Optional[np.ndarray] = None  # (2, capacity) float64 codes, column 0 = tick self._t0
+        self._buf: np.ndarray | None = None  # (2, capacity) float64 codes, column 0 = tick self._t0
         self._t0 = 0
         self._n = 0  # columns in use
         self._capacity = int(capacity)
@@ -161,15 +176,15 @@ class Decimator:
             raise ValueError(f"non-contiguous append at tick {t0_tick}, expected {self._t0 + self._n}")
         if self._n + n > self._buf.shape[1]:
             self._compact(n)
-        self._buf[0, self._n:self._n + n] = v_codes
-        self._buf[1, self._n:self._n + n] = i_codes
+        self._buf[0, self._n : self._n + n] = v_codes
+        self._buf[1, self._n : self._n + n] = i_codes
         self._n += n
 
     def recent(self, n: int) -> np.ndarray:
         """View of the last ``n`` ticks appended, ``(2, n)`` float codes."""
-        return self._buf[:, self._n - n:self._n]
+        return self._buf[:, self._n - n : self._n]
 
-    def process(self, compute: bool = True) -> tuple[int, Optional[np.ndarray]]:
+    def process(self, compute: bool = True) -> tuple[int, np.ndarray | None]:
         """Samples made final by the ticks appended so far: ``(k0, out)``, ``out`` ``(2, m)`` float
         code values of samples ``k0 ..`` (``None`` if not ``compute``: they are skipped, not delayed)."""
         h, d = self.half, self.decimation
@@ -183,11 +198,16 @@ class Decimator:
         buf = self._buf
         s0, s1 = buf.strides
         # The polyphase window view: row j of channel c is buf[c, (k0 + j) * d - h:][:taps] (no copy).
-        windows = np.ndarray((2, m, self.taps.size), dtype=buf.dtype, buffer=buf,
-                             offset=(k0 * d - h - self._t0) * s1, strides=(s0, s1 * d, s1))
+        windows = np.ndarray(
+            (2, m, self.taps.size),
+            dtype=buf.dtype,
+            buffer=buf,
+            offset=(k0 * d - h - self._t0) * s1,
+            strides=(s0, s1 * d, s1),
+        )
         return k0, np.dot(windows, self.taps)
 
-    def push(self, codes: np.ndarray, t0_tick: int, compute: bool = True) -> tuple[int, Optional[np.ndarray]]:
+    def push(self, codes: np.ndarray, t0_tick: int, compute: bool = True) -> tuple[int, np.ndarray | None]:
         """:meth:`append` codes ``(2, n)`` then :meth:`process`."""
         self.append(codes[0], codes[1], t0_tick)
         return self.process(compute)
@@ -197,10 +217,10 @@ class Decimator:
         rest = self._n - keep
         if rest + incoming > self._buf.shape[1]:
             grown = np.empty((2, 2 * (rest + incoming)))
-            grown[:, :rest] = self._buf[:, keep:self._n]
+            grown[:, :rest] = self._buf[:, keep : self._n]
             self._buf = grown
         else:
-            self._buf[:, :rest] = self._buf[:, keep:self._n]
+            self._buf[:, :rest] = self._buf[:, keep : self._n]
         self._t0 += keep
         self._n = rest
 
@@ -224,9 +244,13 @@ class SamplesOut:
         return codec.encode_samples_batch(self.seq, self.sample_index, self.v_codes, self.i_codes)
 
     @staticmethod
-    def concat(parts: list["SamplesOut"]) -> "SamplesOut":
-        return SamplesOut(np.concatenate([p.seq for p in parts]), np.concatenate([p.sample_index for p in parts]),
-                          np.concatenate([p.v_codes for p in parts]), np.concatenate([p.i_codes for p in parts]))
+    def concat(parts: list[SamplesOut]) -> SamplesOut:
+        return SamplesOut(
+            np.concatenate([p.seq for p in parts]),
+            np.concatenate([p.sample_index for p in parts]),
+            np.concatenate([p.v_codes for p in parts]),
+            np.concatenate([p.i_codes for p in parts]),
+        )
 
 
 @dataclass(frozen=True)
@@ -241,12 +265,18 @@ class TruthChunk:
         return len(next(iter(self.data.values()))) if self.data else 0
 
 
+TRUTH_NAMES = (
+    "position_m",
+    "velocity_m_s",
+    "force_ext_n",
+    "force_mag_n",
+    "current_a",
+    "inductance_h",
+    "temperature_c",
+)  # = solenoid_protocol.payloads.TRUTH_FIELDS
 
-TRUTH_NAMES = ("position_m", "velocity_m_s", "force_ext_n", "force_mag_n", "current_a",
-               "inductance_h", "temperature_c")  # = solenoid_protocol.payloads.TRUTH_FIELDS
 
-
-def truth_field(truth: Any, name: str) -> Optional[np.ndarray]:
+def truth_field(truth: Any, name: str) -> np.ndarray | None:
     """One truth array of a hardware block (a dict or an object with attributes), or ``None``."""
     if type(truth) is dict:
         return truth.get(name)
@@ -255,7 +285,7 @@ def truth_field(truth: Any, name: str) -> Optional[np.ndarray]:
     return getattr(truth, name, None)
 
 
-def pick_truth(t0: int, end_tick: int, decimation: int, blocks: list) -> Optional[TruthChunk]:
+def pick_truth(t0: int, end_tick: int, decimation: int, blocks: list) -> TruthChunk | None:
     """Ground truth at the stream rate from hardware ``blocks`` covering ticks ``t0 .. end_tick``:
     sample ``k`` is the state at tick ``k * decimation`` (``None``: no such tick, or no truth)."""
     if blocks[0].truth is None:
@@ -280,7 +310,7 @@ def pick_truth(t0: int, end_tick: int, decimation: int, blocks: list) -> Optiona
 
 
 # --------------------------------------------------------------------------- STATUS and INFO
-def status_message(fw: "Firmware", heartbeat_seq: int, tx_overruns: int) -> codec.Status:
+def status_message(fw: Firmware, heartbeat_seq: int, tx_overruns: int) -> codec.Status:
     """STATUS from the firmware's registers: what is in effect, each value inside its field's range.
 
     ``voltage_setpoint_v`` is the commanded voltage, the current loop's output, or a ramp's value.
@@ -294,34 +324,57 @@ def status_message(fw: "Firmware", heartbeat_seq: int, tx_overruns: int) -> code
     else:
         v_sp = 0.0
     return codec.Status(
-        protocol_version=codec.PROTOCOL_VERSION, state=int(fw.state), drive_mode=int(fw.drive_mode),
-        fault_bits=fw.fault_bits, voltage_setpoint_v=_clamp(round(v_sp, 3), -32.768, 32.767),
+        protocol_version=codec.PROTOCOL_VERSION,
+        state=int(fw.state),
+        drive_mode=int(fw.drive_mode),
+        fault_bits=fw.fault_bits,
+        voltage_setpoint_v=_clamp(round(v_sp, 3), -32.768, 32.767),
         current_setpoint_a=_clamp(fw.current_setpoint_a, -0.65536, 0.65534),
-        exc_amplitude_v=fw.exc_amplitude_v, exc_frequency_hz=fw.exc_frequency_hz,
-        stream_rate_sps=fw.stream_rate_sps, board_temperature_c=_clamp(round(fw.board_temperature_c, 2), -327.68, 327.67),
-        tx_overruns=tx_overruns, cmd_accepted=fw.cmd_accepted, cmd_rejected=fw.cmd_rejected,
-        last_reject_code=int(fw.last_reject_code), boot_id=fw.boot_id,
-        sample_counter=fw.sample_counter & 0xFFFFFFFF, watchdog_timeout_ms=fw.watchdog_timeout_ms,
-        heartbeat_seq=heartbeat_seq)
+        exc_amplitude_v=fw.exc_amplitude_v,
+        exc_frequency_hz=fw.exc_frequency_hz,
+        stream_rate_sps=fw.stream_rate_sps,
+        board_temperature_c=_clamp(round(fw.board_temperature_c, 2), -327.68, 327.67),
+        tx_overruns=tx_overruns,
+        cmd_accepted=fw.cmd_accepted,
+        cmd_rejected=fw.cmd_rejected,
+        last_reject_code=int(fw.last_reject_code),
+        boot_id=fw.boot_id,
+        sample_counter=fw.sample_counter & 0xFFFFFFFF,
+        watchdog_timeout_ms=fw.watchdog_timeout_ms,
+        heartbeat_seq=heartbeat_seq,
+    )
 
 
-def info_pages(fw: "Firmware") -> list[codec.InfoPageMsg]:
+def info_pages(fw: Firmware) -> list[codec.InfoPageMsg]:
     """The INFO record (identity, scaling, stored calibration) of a board as configured now."""
     s = fw.spec
     adc_rate = int(s.adc_rate_sps)
     ident = codec.InfoIdentity(
-        n_pages=len(InfoPage), info_protocol_version=codec.PROTOCOL_VERSION,
-        fw_major=FIRMWARE_VERSION[0], fw_minor=FIRMWARE_VERSION[1], fw_patch=FIRMWARE_VERSION[2],
-        adc_bits=s.adc_bits, samples_per_frame=SAMPLES_PER_FRAME, serial_number=fw.serial_number,
-        adc_rate_sps=adc_rate, info_stream_rate_sps=fw.stream_rate_sps,
-        info_exc_amplitude_v=fw.exc_amplitude_v, info_exc_frequency_hz=float(fw.exc_frequency_hz))
+        n_pages=len(InfoPage),
+        info_protocol_version=codec.PROTOCOL_VERSION,
+        fw_major=FIRMWARE_VERSION[0],
+        fw_minor=FIRMWARE_VERSION[1],
+        fw_patch=FIRMWARE_VERSION[2],
+        adc_bits=s.adc_bits,
+        samples_per_frame=SAMPLES_PER_FRAME,
+        serial_number=fw.serial_number,
+        adc_rate_sps=adc_rate,
+        info_stream_rate_sps=fw.stream_rate_sps,
+        info_exc_amplitude_v=fw.exc_amplitude_v,
+        info_exc_frequency_hz=float(fw.exc_frequency_hz),
+    )
     scaling = codec.InfoScaling(
-        voltage_scale_v_per_lsb=s.voltage_scale_v_per_lsb, voltage_offset_lsb=s.voltage_offset_lsb,
-        current_scale_a_per_lsb=s.current_scale_a_per_lsb, current_offset_lsb=s.current_offset_lsb,
-        voltage_limit_v=s.voltage_limit_v, current_limit_a=s.current_limit_a, dac_period_s=s.dac_period_s,
+        voltage_scale_v_per_lsb=s.voltage_scale_v_per_lsb,
+        voltage_offset_lsb=s.voltage_offset_lsb,
+        current_scale_a_per_lsb=s.current_scale_a_per_lsb,
+        current_offset_lsb=s.current_offset_lsb,
+        voltage_limit_v=s.voltage_limit_v,
+        current_limit_a=s.current_limit_a,
+        dac_period_s=s.dac_period_s,
         # The sample index is compensated for the FIR's group delay, so a sample is final (and
         # its frame can go) that long after the instant it describes.
-        sample_latency_s=fw.decimator.half / adc_rate)
+        sample_latency_s=fw.decimator.half / adc_rate,
+    )
     cal_fields = {f.name for f in dataclasses.fields(codec.InfoCalibration)}
     cal = {k: v for k, v in s.calibration.items() if k in cal_fields}
     cal["cal_model"] = int(cal.get("cal_model", CAL_MODEL_QUADRATIC))
@@ -369,7 +422,7 @@ class StreamEncoder:
     def send_fault(self, code: FaultCode, active: bool, fault_bits: int, sample_counter: int) -> None:
         self.send(codec.Fault(int(code), int(active), fault_bits, sample_counter & 0xFFFFFFFF))
 
-    def send_status(self, fw: "Firmware") -> None:
+    def send_status(self, fw: Firmware) -> None:
         """Queue STATUS (:func:`status_message`); every STATUS sent advances ``heartbeat_seq``."""
         self._tx.append(codec.encode(status_message(fw, self.heartbeat_seq, self.tx_overruns), self.node_id))
         self.heartbeat_seq = (self.heartbeat_seq + 1) & 0xFF
@@ -399,7 +452,7 @@ class StreamEncoder:
             index = (k0 + SAMPLES_PER_FRAME * np.arange(n_frames)) % SAMPLES_INDEX_MODULO
             self._samples.append(SamplesOut(seq, index, block[0], block[1]))
             self.seq = (self.seq + n_frames) & 0xFF
-        self._pend = q[:, n_frames * SAMPLES_PER_FRAME:]
+        self._pend = q[:, n_frames * SAMPLES_PER_FRAME :]
         self._pend_k0 = k0 + n_frames * SAMPLES_PER_FRAME
 
     # ------------------------------------------------------------------ frames out
@@ -417,7 +470,7 @@ class StreamEncoder:
         out, self._tx = self._tx, []
         return out
 
-    def pop_samples(self) -> Optional["SamplesOut"]:
+    def pop_samples(self) -> SamplesOut | None:
         """SAMPLES frames produced since the last call, not yet encoded (``None``: none)."""
         if not self._samples:
             return None

@@ -7,13 +7,15 @@ the CAN bus and the service never reads it; tests and benchmarks compare the ser
 it. The Zenoh session is loopback-only unless the user hands a config file of their own:
 :func:`zenoh_config` builds one with explicit ``tcp/127.0.0.1`` endpoints and scouting off.
 """
+
 from __future__ import annotations
 
 import logging
 import os
 import threading
 from collections import defaultdict
-from typing import Any, Iterable, Optional, Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -22,15 +24,28 @@ from solenoid_protocol.payloads import TRUTH_FIELDS, TruthBlock
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_ZENOH_LISTEN", "zenoh_config", "TruthSink", "MemoryTruthSink", "NpzTruthRecorder",
-           "ZenohTruthPublisher", "TeeTruthSink", "concat_blocks", "load_truth_file", "window_mean"]
+__all__ = [
+    "DEFAULT_ZENOH_LISTEN",
+    "zenoh_config",
+    "TruthSink",
+    "MemoryTruthSink",
+    "NpzTruthRecorder",
+    "ZenohTruthPublisher",
+    "TeeTruthSink",
+    "concat_blocks",
+    "load_truth_file",
+    "window_mean",
+]
 
 #: The simulator listens here by default; subscribers (tests, benchmarks) connect to it.
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7448"
 
 
-def zenoh_config(listen: Sequence[str] | None = (DEFAULT_ZENOH_LISTEN,), connect: Sequence[str] = (),
-                 config_file: str | os.PathLike | None = None) -> Any:
+def zenoh_config(
+    listen: Sequence[str] | None = (DEFAULT_ZENOH_LISTEN,),
+    connect: Sequence[str] = (),
+    config_file: str | os.PathLike | None = None,
+) -> Any:
     """A ``zenoh.Config``: a standard JSON5 file as is, or explicit loopback endpoints, no scouting.
 
     With explicit endpoints both lists are always written (an unset ``listen`` would make a peer
@@ -55,7 +70,7 @@ class TruthSink:
     def close(self) -> None:
         """Flush and release resources (idempotent)."""
 
-    def __enter__(self) -> "TruthSink":
+    def __enter__(self) -> TruthSink:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -66,20 +81,25 @@ def concat_blocks(blocks: Iterable[TruthBlock]) -> dict[str, np.ndarray]:
     """Join blocks into arrays: ``t_ns``, ``sample_index`` and one array per truth field."""
     blocks = list(blocks)
     if not blocks:
-        return {"t_ns": np.zeros(0, np.int64), "sample_index": np.zeros(0, np.int64),
-                **{f: np.zeros(0) for f in TRUTH_FIELDS}}
+        return {
+            "t_ns": np.zeros(0, np.int64),
+            "sample_index": np.zeros(0, np.int64),
+            **{f: np.zeros(0) for f in TRUTH_FIELDS},
+        }
     out: dict[str, np.ndarray] = {
         "t_ns": np.concatenate([b.t_ns for b in blocks]),
-        "sample_index": np.concatenate([b.sample_index0 + np.arange(len(b.data[TRUTH_FIELDS[0]]), dtype=np.int64)
-                                        for b in blocks]),
+        "sample_index": np.concatenate(
+            [b.sample_index0 + np.arange(len(b.data[TRUTH_FIELDS[0]]), dtype=np.int64) for b in blocks]
+        ),
     }
     for f in blocks[0].data:
         out[f] = np.concatenate([np.asarray(b.data[f]) for b in blocks])
     return out
 
 
-def window_mean(sample_index: np.ndarray, values: np.ndarray, first_index, n_samples: int, *,
-                full: bool = False) -> np.ndarray:
+def window_mean(
+    sample_index: np.ndarray, values: np.ndarray, first_index, n_samples: int, *, full: bool = False
+) -> np.ndarray:
     """Mean of a truth series over the sample windows ``[first, first + n_samples)``, one per ``first``.
 
     An estimate describes its demodulation window (whole carrier cycles), not an instant: the
@@ -217,7 +237,7 @@ class ZenohTruthPublisher(TruthSink):
 class TeeTruthSink(TruthSink):
     """Hands every block to several sinks."""
 
-    def __init__(self, sinks: Iterable[Optional[TruthSink]]):
+    def __init__(self, sinks: Iterable[TruthSink | None]):
         self.sinks = [s for s in sinks if s is not None]
 
     def publish(self, board: str, block: TruthBlock) -> None:

@@ -16,14 +16,22 @@ The protocol package does not depend on Zenoh: :func:`loopback_config` imports i
 The service builds its own configuration from ``[zenoh]`` (``solenoid_service.config``), where
 multicast scouting is the operator's choice, with :func:`explicit_json5`.
 """
+
 from __future__ import annotations
 
 import ipaddress
 import json
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
-__all__ = ["LOCAL_SOCKET_PROTOCOLS", "is_loopback_endpoint", "check_endpoints", "explicit_json5",
-           "loopback_json5", "loopback_config"]
+__all__ = [
+    "LOCAL_SOCKET_PROTOCOLS",
+    "is_loopback_endpoint",
+    "check_endpoints",
+    "explicit_json5",
+    "loopback_json5",
+    "loopback_config",
+]
 
 #: Zenoh locator protocols that never leave the host (their address is a path, not a host).
 LOCAL_SOCKET_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe"})
@@ -74,18 +82,25 @@ def check_endpoints(endpoints: Iterable[str], what: str, *, allow_non_loopback: 
     out = []
     for ep in endpoints:
         if not isinstance(ep, str) or "/" not in ep:
-            raise ValueError(f"zenoh {what} endpoint {ep!r}: expected '<proto>/<address>', "
-                             f"e.g. 'tcp/127.0.0.1:7447'")
+            raise ValueError(f"zenoh {what} endpoint {ep!r}: expected '<proto>/<address>', e.g. 'tcp/127.0.0.1:7447'")
         if not allow_non_loopback and not is_loopback_endpoint(ep):
-            raise ValueError(f"zenoh {what} endpoint {ep!r} is not on the loopback interface "
-                             f"(127.0.0.0/8, ::1, localhost or a local socket); pass "
-                             f"allow_non_loopback=True if it is meant to leave this host")
+            raise ValueError(
+                f"zenoh {what} endpoint {ep!r} is not on the loopback interface "
+                f"(127.0.0.0/8, ::1, localhost or a local socket); pass "
+                f"allow_non_loopback=True if it is meant to leave this host"
+            )
         out.append(ep)
     return out
 
 
-def _explicit(mode: str, listen: Iterable[str], connect: Iterable[str], multicast_scouting: bool,
-              gossip: bool | None, allow_non_loopback: bool) -> dict[str, Any]:
+def _explicit(
+    mode: str,
+    listen: Iterable[str],
+    connect: Iterable[str],
+    multicast_scouting: bool,
+    gossip: bool | None,
+    allow_non_loopback: bool,
+) -> dict[str, Any]:
     if mode not in MODES:
         raise ValueError(f"zenoh mode must be one of {', '.join(MODES)}, got {mode!r}")
     # Both lists are always written: an unset listen makes a peer listen on every interface.
@@ -100,9 +115,15 @@ def _explicit(mode: str, listen: Iterable[str], connect: Iterable[str], multicas
     return conf
 
 
-def explicit_json5(*, mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (),
-                   multicast_scouting: bool = False, gossip: bool | None = None,
-                   allow_non_loopback: bool = False) -> str:
+def explicit_json5(
+    *,
+    mode: str = "peer",
+    listen: Iterable[str] = (),
+    connect: Iterable[str] = (),
+    multicast_scouting: bool = False,
+    gossip: bool | None = None,
+    allow_non_loopback: bool = False,
+) -> str:
     """JSON5 text of a configuration with exactly these endpoints (JSON is valid JSON5).
 
     The general form behind :func:`loopback_json5`: multicast scouting as asked, gossip left at
@@ -111,15 +132,23 @@ def explicit_json5(*, mode: str = "peer", listen: Iterable[str] = (), connect: I
     return json.dumps(_explicit(mode, listen, connect, multicast_scouting, gossip, allow_non_loopback))
 
 
-def loopback_json5(*, mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (),
-                   allow_non_loopback: bool = False) -> str:
+def loopback_json5(
+    *, mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (), allow_non_loopback: bool = False
+) -> str:
     """JSON5 text of :func:`loopback_config` (no Zenoh needed to build it)."""
-    return explicit_json5(mode=mode, listen=listen, connect=connect, multicast_scouting=False, gossip=False,
-                          allow_non_loopback=allow_non_loopback)
+    return explicit_json5(
+        mode=mode,
+        listen=listen,
+        connect=connect,
+        multicast_scouting=False,
+        gossip=False,
+        allow_non_loopback=allow_non_loopback,
+    )
 
 
-def loopback_config(*, mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (),
-                    allow_non_loopback: bool = False) -> Any:
+def loopback_config(
+    *, mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (), allow_non_loopback: bool = False
+) -> Any:
     """A ``zenoh.Config`` that listens and connects exactly where told, with no scouting.
 
     Parameters
@@ -136,6 +165,6 @@ def loopback_config(*, mode: str = "peer", listen: Iterable[str] = (), connect: 
         Multicast scouting and gossip off; everything else at Zenoh's defaults.
     """
     text = loopback_json5(mode=mode, listen=listen, connect=connect, allow_non_loopback=allow_non_loopback)
-    import zenoh  # noqa: PLC0415 - only callers that open a session need Zenoh installed
+    import zenoh
 
     return zenoh.Config.from_json5(text)

@@ -3,6 +3,7 @@
 Exit codes: 0 clean stop (SIGTERM/SIGINT), 2 bad arguments or configuration
 (one line on stderr saying which key and why), 1 unexpected failure.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,12 +25,16 @@ log = logging.getLogger("solenoid_service")
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="solenoid-service",
-        description="Sensorless position/force estimation for solenoid boards: CAN FD in, Eclipse Zenoh out.")
+        description="Sensorless position/force estimation for solenoid boards: CAN FD in, Eclipse Zenoh out.",
+    )
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     p.add_argument("--config", metavar="FILE", help="service configuration (TOML); default: built-in loopback config")
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), help="overrides service.log_level")
-    p.add_argument("--record", metavar="FILE",
-                   help="write the raw CAN traffic to FILE (format by suffix: .blf, .asc, .log, .csv, ...)")
+    p.add_argument(
+        "--record",
+        metavar="FILE",
+        help="write the raw CAN traffic to FILE (format by suffix: .blf, .asc, .log, .csv, ...)",
+    )
     p.add_argument("--check-config", action="store_true", help="validate the configuration and exit")
     sub = p.add_subparsers(dest="command")
     r = sub.add_parser("replay", help="run the pipeline offline on a CAN recording, as fast as possible")
@@ -78,8 +83,13 @@ def run(cfg) -> int:
         # that exist already, such as OpenBLAS's pool, are set one by one).
         rt = apply_realtime(cfg.realtime)
         if cfg.realtime != type(cfg.realtime)():
-            log.info("realtime: CPUs %s, policy %s priority %d, locked %s KiB", rt["cpu_affinity"],
-                     rt["scheduling_policy"], rt["scheduling_priority"], rt["locked_memory_kib"])
+            log.info(
+                "realtime: CPUs %s, policy %s priority %d, locked %s KiB",
+                rt["cpu_affinity"],
+                rt["scheduling_policy"],
+                rt["scheduling_priority"],
+                rt["locked_memory_kib"],
+            )
         from .runtime.service import Service
 
         svc = Service(cfg)

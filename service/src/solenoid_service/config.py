@@ -10,14 +10,16 @@ scouting off.
 python-can settings left out of a ``[[can]]`` table are filled by python-can
 itself (its config files and ``CAN_*`` environment variables).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from .errors import ConfigError
 from .estimate.stream import CLOCK_MIN_SLOTS, CLOCK_MIN_WINDOW_S, CLOCK_SLOT_S
@@ -77,8 +79,13 @@ class ZenohConfig:
         # A deployment may listen or connect beyond loopback: the operator's endpoints, as given.
         # Gossip stays at Zenoh's default (the [zenoh] table does not name it).
         try:
-            text = explicit_json5(mode=self.mode, listen=self.listen, connect=self.connect,
-                                  multicast_scouting=self.multicast_scouting, allow_non_loopback=True)
+            text = explicit_json5(
+                mode=self.mode,
+                listen=self.listen,
+                connect=self.connect,
+                multicast_scouting=self.multicast_scouting,
+                allow_non_loopback=True,
+            )
         except ValueError as err:
             raise ConfigError(f"zenoh: {err}") from err
         return zenoh.Config.from_json5(text)
@@ -88,14 +95,14 @@ class ZenohConfig:
 class EstimationConfig:
     inductance_method: str = "impedance"
     force_estimator: str = "kalman"
-    min_idc_a: float = 0.01          # method (a) needs |I_dc| above this
+    min_idc_a: float = 0.01  # method (a) needs |I_dc| above this
     measurement_noise_m: float = 10e-6
     # How fast each estimator's force follows (observer docstring, "Delay against noise"): the
     # direct method's derivative low-pass corner, and the Kalman filter's random-walk intensity
     # sqrt(q_F). Faster means fresher and noisier; the board's info publishes both figures.
     direct_cutoff_hz: float = 30.0
     kalman_force_rate_noise_n_per_sqrt_s: float = 0.15
-    stale_after_s: float = 0.5       # no SAMPLES/STATUS for this long -> STALE, board offline
+    stale_after_s: float = 0.5  # no SAMPLES/STATUS for this long -> STALE, board offline
     # A reported position this far outside the calibration's stroke is OUT_OF_RANGE: ~3.5 sigma of
     # the ~10 um per-cycle position noise, so a mover resting on a stop stays VALID (PROTOCOL.md §6).
     stroke_tolerance_m: float = 25e-6
@@ -135,7 +142,7 @@ DRIVE_RAMP_MAX_S = 0.1
 
 @dataclass(frozen=True)
 class KeepaliveConfig:
-    mode: str = "controller"         # controller: keep the board alive only while controllers command
+    mode: str = "controller"  # controller: keep the board alive only while controllers command
     board_watchdog_ms: int = 500
     period_s: float = 0.1
     controller_timeout_s: float = 0.5
@@ -158,25 +165,25 @@ class KeepaliveConfig:
 class BoardOverride:
     serial: int | None = None
     node: int | None = None
-    channel: int | None = None       # index into [[can]]
+    channel: int | None = None  # index into [[can]]
     name: str | None = None
     calibration_file: str | None = None
 
 
 @dataclass(frozen=True)
 class ClockConfig:
-    fixed_latency_s: float = 0.0     # subtracted from the min-delay mapping (known transport delay)
-    window_s: float = 2.0            # span of the arrival minima the mapping is fitted to (ClockMapper.for_window)
+    fixed_latency_s: float = 0.0  # subtracted from the min-delay mapping (known transport delay)
+    window_s: float = 2.0  # span of the arrival minima the mapping is fitted to (ClockMapper.for_window)
 
 
 @dataclass(frozen=True)
 class RealtimeConfig:
     """``[realtime]``: what a real-time host gives the service (runtime/realtime.py). All off by default."""
 
-    cpu_affinity: tuple[int, ...] = ()   # CPUs the service's threads may run on; () = all
-    scheduling_policy: str = "other"     # one of SCHED_POLICIES
-    scheduling_priority: int = 0         # 1..99 for fifo/rr, 0 otherwise
-    lock_memory: bool = False            # mlockall(MCL_CURRENT | MCL_FUTURE)
+    cpu_affinity: tuple[int, ...] = ()  # CPUs the service's threads may run on; () = all
+    scheduling_policy: str = "other"  # one of SCHED_POLICIES
+    scheduling_priority: int = 0  # 1..99 for fifo/rr, 0 otherwise
+    lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE)
 
 
 @dataclass(frozen=True)
@@ -193,7 +200,7 @@ class ServiceConfig:
     clock: ClockConfig = ClockConfig()
     boards: tuple[BoardOverride, ...] = ()
     realtime: RealtimeConfig = RealtimeConfig()
-    record: str | None = None         # write raw CAN traffic to this file (python-can Logger by suffix)
+    record: str | None = None  # write raw CAN traffic to this file (python-can Logger by suffix)
 
     def board_override(self, serial: int | None, node: int, channel: int) -> BoardOverride | None:
         for b in self.boards:
@@ -251,7 +258,9 @@ def _finite_non_negative(v) -> str | None:
 def _unknown_keys(table: Mapping, allowed: set[str], where: str) -> None:
     extra = sorted(set(table) - allowed)
     if extra:
-        raise ConfigError(f"{where or 'top level'}: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(allowed))}")
+        raise ConfigError(
+            f"{where or 'top level'}: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(allowed))}"
+        )
 
 
 def _table(root: Mapping, key: str) -> Mapping:
@@ -272,15 +281,27 @@ def _dc_from(cls, table: Mapping, where: str, spec: dict[str, tuple]) -> Any:
 
 def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
     """Validate a parsed TOML mapping into a :class:`ServiceConfig`."""
-    _unknown_keys(data, {"service", "can", "zenoh", "estimation", "stream", "limits", "keepalive",
-                         "clock", "board", "realtime"}, "")
+    _unknown_keys(
+        data,
+        {"service", "can", "zenoh", "estimation", "stream", "limits", "keepalive", "clock", "board", "realtime"},
+        "",
+    )
     svc = _table(data, "service")
     _unknown_keys(svc, {"name", "log_level", "prefix", "record"}, "service")
     name = _take(svc, "name", "service", str, "solenoid-service", check=lambda v: None if v else "must not be empty")
     log_level = _take(svc, "log_level", "service", str, "info", choices=LOG_LEVELS)
-    prefix = _take(svc, "prefix", "service", str, "solenoid",
-                   check=lambda v: None if v and not any(c in v for c in "*$?#") and not v.startswith("/")
-                   and not v.endswith("/") else "must be a plain key expression")
+    prefix = _take(
+        svc,
+        "prefix",
+        "service",
+        str,
+        "solenoid",
+        check=lambda v: (
+            None
+            if v and not any(c in v for c in "*$?#") and not v.startswith("/") and not v.endswith("/")
+            else "must be a plain key expression"
+        ),
+    )
     record = _take(svc, "record", "service", str, None)
 
     can_list = data.get("can", None)
@@ -298,79 +319,132 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
             opts = t.get("options", {})
             if not isinstance(opts, dict):
                 raise ConfigError(f"{where}.options: expected a table of python-can keyword arguments")
-            channels.append(CanChannelConfig(
-                interface=_take(t, "interface", where, str, None),
-                channel=_take(t, "channel", where, str, None),
-                fd=_take(t, "fd", where, bool, True),
-                bitrate=_take(t, "bitrate", where, int, None, check=_positive),
-                data_bitrate=_take(t, "data_bitrate", where, int, None, check=_positive),
-                options=dict(opts),
-            ))
+            channels.append(
+                CanChannelConfig(
+                    interface=_take(t, "interface", where, str, None),
+                    channel=_take(t, "channel", where, str, None),
+                    fd=_take(t, "fd", where, bool, True),
+                    bitrate=_take(t, "bitrate", where, int, None, check=_positive),
+                    data_bitrate=_take(t, "data_bitrate", where, int, None, check=_positive),
+                    options=dict(opts),
+                )
+            )
             if not channels[-1].fd:
                 raise ConfigError(f"{where}.fd: protocol v1 requires CAN FD (64-byte SAMPLES frames); set fd = true")
 
     zt = _table(data, "zenoh")
-    zenoh_cfg = _dc_from(ZenohConfig, zt, "zenoh", {
-        "config_file": (str, {}), "listen": (tuple, {}), "connect": (tuple, {}),
-        "multicast_scouting": (bool, {}), "mode": (str, {"choices": ("peer", "client", "router")}),
-    })
+    zenoh_cfg = _dc_from(
+        ZenohConfig,
+        zt,
+        "zenoh",
+        {
+            "config_file": (str, {}),
+            "listen": (tuple, {}),
+            "connect": (tuple, {}),
+            "multicast_scouting": (bool, {}),
+            "mode": (str, {"choices": ("peer", "client", "router")}),
+        },
+    )
     if zenoh_cfg.config_file is not None and not Path(zenoh_cfg.config_file).is_file():
         raise ConfigError(f"zenoh.config_file: no such file {zenoh_cfg.config_file!r}")
 
-    est = _dc_from(EstimationConfig, _table(data, "estimation"), "estimation", {
-        "inductance_method": (str, {"choices": INDUCTANCE_METHODS}),
-        "force_estimator": (str, {"choices": FORCE_ESTIMATORS}),
-        "min_idc_a": (float, {"check": _non_negative}),
-        "measurement_noise_m": (float, {"check": _positive}),
-        "direct_cutoff_hz": (float, {"check": _positive}),
-        "kalman_force_rate_noise_n_per_sqrt_s": (float, {"check": _positive}),
-        "stale_after_s": (float, {"check": _positive}),
-        "stroke_tolerance_m": (float, {"check": _finite_non_negative}),
-        "min_carrier_current_lsb": (float, {"check": _finite_non_negative}),
-        "max_position_std_m": (float, {"check": _positive}),
-    })
-    stream = _dc_from(StreamConfig, _table(data, "stream"), "stream", {
-        "autostart": (bool, {}),
-        "rate_sps": (int, {"check": _positive}),
-        "excitation_amplitude_v": (float, {"check": _positive}),
-        "excitation_frequency_hz": (int, {"check": _positive}),
-    })
+    est = _dc_from(
+        EstimationConfig,
+        _table(data, "estimation"),
+        "estimation",
+        {
+            "inductance_method": (str, {"choices": INDUCTANCE_METHODS}),
+            "force_estimator": (str, {"choices": FORCE_ESTIMATORS}),
+            "min_idc_a": (float, {"check": _non_negative}),
+            "measurement_noise_m": (float, {"check": _positive}),
+            "direct_cutoff_hz": (float, {"check": _positive}),
+            "kalman_force_rate_noise_n_per_sqrt_s": (float, {"check": _positive}),
+            "stale_after_s": (float, {"check": _positive}),
+            "stroke_tolerance_m": (float, {"check": _finite_non_negative}),
+            "min_carrier_current_lsb": (float, {"check": _finite_non_negative}),
+            "max_position_std_m": (float, {"check": _positive}),
+        },
+    )
+    stream = _dc_from(
+        StreamConfig,
+        _table(data, "stream"),
+        "stream",
+        {
+            "autostart": (bool, {}),
+            "rate_sps": (int, {"check": _positive}),
+            "excitation_amplitude_v": (float, {"check": _positive}),
+            "excitation_frequency_hz": (int, {"check": _positive}),
+        },
+    )
     if stream.rate_sps % stream.excitation_frequency_hz:
-        raise ConfigError(f"stream.rate_sps: must be an integer multiple of stream.excitation_frequency_hz "
-                          f"({stream.excitation_frequency_hz}), got {stream.rate_sps}")
-    limits = _dc_from(LimitsConfig, _table(data, "limits"), "limits", {
-        "current_a_max": (float, {"check": _positive}),
-        "voltage_v_max": (float, {"check": _positive}),
-        "force_n_max": (float, {"check": _positive}),
-        "excitation_v_max": (float, {"check": _positive}),
-        "max_command_rate_hz": (float, {"check": _positive}),
-        "max_command_bytes": (int, {"check": _positive}),
-        "min_excitation_v": (float, {"check": _finite_non_negative}),
-    })
+        raise ConfigError(
+            f"stream.rate_sps: must be an integer multiple of stream.excitation_frequency_hz "
+            f"({stream.excitation_frequency_hz}), got {stream.rate_sps}"
+        )
+    limits = _dc_from(
+        LimitsConfig,
+        _table(data, "limits"),
+        "limits",
+        {
+            "current_a_max": (float, {"check": _positive}),
+            "voltage_v_max": (float, {"check": _positive}),
+            "force_n_max": (float, {"check": _positive}),
+            "excitation_v_max": (float, {"check": _positive}),
+            "max_command_rate_hz": (float, {"check": _positive}),
+            "max_command_bytes": (int, {"check": _positive}),
+            "min_excitation_v": (float, {"check": _finite_non_negative}),
+        },
+    )
     if limits.min_excitation_v > limits.excitation_v_max:
-        raise ConfigError(f"limits.min_excitation_v: above limits.excitation_v_max ({limits.excitation_v_max}), "
-                          f"got {limits.min_excitation_v}")
+        raise ConfigError(
+            f"limits.min_excitation_v: above limits.excitation_v_max ({limits.excitation_v_max}), "
+            f"got {limits.min_excitation_v}"
+        )
     if stream.excitation_amplitude_v < limits.min_excitation_v:
-        raise ConfigError(f"stream.excitation_amplitude_v: below limits.min_excitation_v "
-                          f"({limits.min_excitation_v}), got {stream.excitation_amplitude_v}")
+        raise ConfigError(
+            f"stream.excitation_amplitude_v: below limits.min_excitation_v "
+            f"({limits.min_excitation_v}), got {stream.excitation_amplitude_v}"
+        )
     if stream.excitation_amplitude_v > limits.excitation_v_max:
-        raise ConfigError(f"stream.excitation_amplitude_v: above limits.excitation_v_max "
-                          f"({limits.excitation_v_max}), got {stream.excitation_amplitude_v}")
-    keep = _dc_from(KeepaliveConfig, _table(data, "keepalive"), "keepalive", {
-        "mode": (str, {"choices": KEEPALIVE_MODES}),
-        "board_watchdog_ms": (int, {"check": lambda v: None if 0 <= v <= 60000 else "must be in 0..60000"}),
-        "period_s": (float, {"check": _positive}),
-        "controller_timeout_s": (float, {"check": _positive}),
-    })
+        raise ConfigError(
+            f"stream.excitation_amplitude_v: above limits.excitation_v_max "
+            f"({limits.excitation_v_max}), got {stream.excitation_amplitude_v}"
+        )
+    keep = _dc_from(
+        KeepaliveConfig,
+        _table(data, "keepalive"),
+        "keepalive",
+        {
+            "mode": (str, {"choices": KEEPALIVE_MODES}),
+            "board_watchdog_ms": (int, {"check": lambda v: None if 0 <= v <= 60000 else "must be in 0..60000"}),
+            "period_s": (float, {"check": _positive}),
+            "controller_timeout_s": (float, {"check": _positive}),
+        },
+    )
     if keep.board_watchdog_ms and keep.period_s * 1000 >= keep.board_watchdog_ms:
-        raise ConfigError(f"keepalive.period_s: must be shorter than keepalive.board_watchdog_ms "
-                          f"({keep.board_watchdog_ms} ms), got {keep.period_s}")
-    clock = _dc_from(ClockConfig, _table(data, "clock"), "clock", {
-        "fixed_latency_s": (float, {"check": _non_negative}),
-        "window_s": (float, {"check": lambda v: None if math.isfinite(v) and v >= CLOCK_MIN_WINDOW_S else
-                             f"must be >= {CLOCK_MIN_WINDOW_S} (a drift needs {CLOCK_MIN_SLOTS} slots of "
-                             f"{CLOCK_SLOT_S} s)"}),
-    })
+        raise ConfigError(
+            f"keepalive.period_s: must be shorter than keepalive.board_watchdog_ms "
+            f"({keep.board_watchdog_ms} ms), got {keep.period_s}"
+        )
+    clock = _dc_from(
+        ClockConfig,
+        _table(data, "clock"),
+        "clock",
+        {
+            "fixed_latency_s": (float, {"check": _non_negative}),
+            "window_s": (
+                float,
+                {
+                    "check": lambda v: (
+                        None
+                        if math.isfinite(v) and v >= CLOCK_MIN_WINDOW_S
+                        else f"must be >= {CLOCK_MIN_WINDOW_S} (a drift needs {CLOCK_MIN_SLOTS} slots of "
+                        f"{CLOCK_SLOT_S} s)"
+                    )
+                },
+            ),
+        },
+    )
 
     boards = []
     blist = data.get("board", [])
@@ -380,14 +454,34 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
         where = f"board[{n}]"
         if not isinstance(t, dict):
             raise ConfigError(f"{where}: expected a table")
-        b = _dc_from(BoardOverride, t, where, {
-            "serial": (int, {"check": _non_negative}),
-            "node": (int, {"check": lambda v: None if 0 <= v <= 31 else "must be in 0..31"}),
-            "channel": (int, {"check": lambda v: None if 0 <= v < len(channels) else f"must index [[can]] (0..{len(channels) - 1})"}),
-            "name": (str, {"check": lambda v: None if v and v != "service" and not any(c in v for c in "/*$?#@")
-                           else "must be one plain key chunk other than 'service'"}),
-            "calibration_file": (str, {}),
-        })
+        b = _dc_from(
+            BoardOverride,
+            t,
+            where,
+            {
+                "serial": (int, {"check": _non_negative}),
+                "node": (int, {"check": lambda v: None if 0 <= v <= 31 else "must be in 0..31"}),
+                "channel": (
+                    int,
+                    {
+                        "check": lambda v: (
+                            None if 0 <= v < len(channels) else f"must index [[can]] (0..{len(channels) - 1})"
+                        )
+                    },
+                ),
+                "name": (
+                    str,
+                    {
+                        "check": lambda v: (
+                            None
+                            if v and v != "service" and not any(c in v for c in "/*$?#@")
+                            else "must be one plain key chunk other than 'service'"
+                        )
+                    },
+                ),
+                "calibration_file": (str, {}),
+            },
+        )
         if b.serial is None and b.node is None:
             raise ConfigError(f"{where}: needs serial or node to say which board it applies to")
         if b.calibration_file is not None and not Path(b.calibration_file).is_file():
@@ -395,24 +489,46 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
         boards.append(b)
 
     realtime = _realtime(_table(data, "realtime"))
-    return ServiceConfig(name=name, log_level=log_level, prefix=prefix, can=tuple(channels), zenoh=zenoh_cfg,
-                         estimation=est, stream=stream, limits=limits, keepalive=keep, clock=clock,
-                         boards=tuple(boards), realtime=realtime, record=record)
+    return ServiceConfig(
+        name=name,
+        log_level=log_level,
+        prefix=prefix,
+        can=tuple(channels),
+        zenoh=zenoh_cfg,
+        estimation=est,
+        stream=stream,
+        limits=limits,
+        keepalive=keep,
+        clock=clock,
+        boards=tuple(boards),
+        realtime=realtime,
+        record=record,
+    )
 
 
 def _realtime(t: Mapping) -> RealtimeConfig:
     _unknown_keys(t, {"cpu_affinity", "scheduling_policy", "scheduling_priority", "lock_memory"}, "realtime")
     cpus = t.get("cpu_affinity", [])
-    if (not isinstance(cpus, list) or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus)
-            or len(set(cpus)) != len(cpus)):
+    if (
+        not isinstance(cpus, list)
+        or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus)
+        or len(set(cpus)) != len(cpus)
+    ):
         raise ConfigError(f"realtime.cpu_affinity: expected a list of distinct CPU numbers >= 0, got {cpus!r}")
     policy = _take(t, "scheduling_policy", "realtime", str, "other", choices=SCHED_POLICIES)
     lo, hi = (1, 99) if policy in ("fifo", "rr") else (0, 0)
-    prio = _take(t, "scheduling_priority", "realtime", int, lo,
-                 check=lambda v: None if lo <= v <= hi else f"must be in {lo}..{hi} for policy {policy!r}")
+    prio = _take(
+        t,
+        "scheduling_priority",
+        "realtime",
+        int,
+        lo,
+        check=lambda v: None if lo <= v <= hi else f"must be in {lo}..{hi} for policy {policy!r}",
+    )
     lock = _take(t, "lock_memory", "realtime", bool, False)
-    return RealtimeConfig(cpu_affinity=tuple(cpus), scheduling_policy=policy, scheduling_priority=prio,
-                          lock_memory=lock)
+    return RealtimeConfig(
+        cpu_affinity=tuple(cpus), scheduling_policy=policy, scheduling_priority=prio, lock_memory=lock
+    )
 
 
 def load_config(path: str | Path | None) -> ServiceConfig:

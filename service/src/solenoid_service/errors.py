@@ -7,10 +7,18 @@ bus), in the style of python-can's ``CanTimeoutError(CanError, TimeoutError)``.
 Messages name the offending key or argument, the bound and the value received.
 Driver errors are wrapped with ``raise BusError(...) from err``.
 """
+
 from __future__ import annotations
 
-__all__ = ["ServiceError", "ConfigError", "CalibrationError", "CommandRejected", "BusError", "BoardNotFound",
-           "MissingExtraError"]
+__all__ = [
+    "ServiceError",
+    "ConfigError",
+    "CalibrationError",
+    "CommandRejected",
+    "BusError",
+    "BoardNotFound",
+    "MissingExtraError",
+]
 
 
 class ServiceError(Exception):

@@ -5,6 +5,7 @@ progress bars), ``[plot]`` matplotlib (calibration and replay PNGs, ``solenoid-m
 ``[all]`` both. A tool checks before it starts work, so a missing plotting library never costs a
 finished calibration run.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -25,5 +26,6 @@ def available(module: str) -> bool:
 def require(module: str, purpose: str) -> None:
     """Raise :class:`MissingExtraError` naming the extra when ``module`` is not installed."""
     if not available(module):
-        raise MissingExtraError(f"{purpose} needs {module}, which is not installed: "
-                                f"pip install 'solenoid-service[{EXTRA_OF[module]}]'")
+        raise MissingExtraError(
+            f"{purpose} needs {module}, which is not installed: pip install 'solenoid-service[{EXTRA_OF[module]}]'"
+        )

@@ -7,6 +7,7 @@ is shown. :class:`RateLimitFilter` lets at most ``burst`` records with the same
 (logger, message template) through per ``period_s`` and reports how many were
 suppressed when the next one passes, so a stream of bad frames cannot flood the log.
 """
+
 from __future__ import annotations
 
 import logging

@@ -18,24 +18,26 @@ their decorator from here, so that one decision is made once, before numba compi
   keys a cache entry on the source file's directory (the sub-folder name), its content hash and
   the function's line, signature and target CPU, so a seed made from the same installed files on
   the same kind of machine loads as is.
-* **No compile on the critical path** (:func:`solenoid_service.runtime.kernels.start_background`): the daemon starts estimating at
-  once on the Python reference implementations (equal to the kernels to ~1e-9, tested) and each
-  call site switches to a kernel once :func:`compiled_ready` says so. Compiling is done
-  preferably in a *subprocess* that fills the writable cache, after which this process only
+* **No compile on the critical path** (:func:`solenoid_service.runtime.kernels.start_background`):
+  the daemon starts estimating at once on the Python reference implementations (equal to the
+  kernels to ~1e-9, tested) and each call site switches to a kernel once :func:`compiled_ready`
+  says so. Compiling is done preferably in a *subprocess* that fills the writable cache, after which this process only
   loads it (~0.2 s): compiling holds the GIL for tens of seconds of CPU on a busy host, which in
   a thread starves the service's own threads, while a subprocess runs on the other core and
   leaves this interpreter alone. It is not niced: at nice 10 on the loaded 2-core CI box it got
   ~1 % of a CPU and had not finished after 300 s. When the cache already holds every kernel
-  (every start but the first) no subprocess is started; this process loads them. Without a writable cache a subprocess's work is lost, and a
+  (every start but the first) no subprocess is started; this process loads them. Without a writable cache a
+  subprocess's work is lost, and a
   background thread was tried and measured: on the 2-core CI box the board went offline again
   and again and its drive watchdog tripped (keep-alives late) for the ~40 s the compile took. So
   with no writable cache the service stays on the Python reference paths for that run (health
   says ``"python"``), and so it does when the compiler subprocess fails (logged with its last
   line of stderr).
 
-Library users (tests, the calibration tool, benchmarks) never call :func:`~solenoid_service.runtime.kernels.start_background`:
-for them the kernels compile on first use, as before.
+Library users (tests, the calibration tool, benchmarks) never call
+:func:`~solenoid_service.runtime.kernels.start_background`: for them the kernels compile on first use, as before.
 """
+
 from __future__ import annotations
 
 import logging
@@ -48,8 +50,7 @@ from pathlib import Path
 
 log = logging.getLogger("solenoid_service")
 
-__all__ = ["njit", "decide", "cache_status", "CacheStatus", "compiled_ready", "defer", "set_state", "state",
-           "SEED_ENV"]
+__all__ = ["njit", "decide", "cache_status", "CacheStatus", "compiled_ready", "defer", "set_state", "state", "SEED_ENV"]
 
 SEED_ENV = "SOLENOID_NUMBA_SEED_DIR"
 APP_SUBDIR = Path("solenoid-service") / "numba"
@@ -64,8 +65,8 @@ PYTHON, COMPILING, COMPILED, FAILED = "python", "compiling", "compiled", "failed
 class CacheStatus:
     """The decision :func:`cache_status` made (once per process)."""
 
-    cache_dir: str | None   # None: caching off
-    source: str             # which candidate won ("NUMBA_CACHE_DIR", "CACHE_DIRECTORY", ...), or "none"
+    cache_dir: str | None  # None: caching off
+    source: str  # which candidate won ("NUMBA_CACHE_DIR", "CACHE_DIRECTORY", ...), or "none"
     seeded_from: str | None  # the seed copied in at start, if any
     rejected: tuple[str, ...]  # candidates tried and why they were refused (for the log line)
 
@@ -161,13 +162,20 @@ def cache_status() -> CacheStatus:
             if st.enabled:
                 # Read by numba's UserProvidedCacheLocator when each @njit(cache=True) runs.
                 config.CACHE_DIR = st.cache_dir
-                log.debug("numba cache: %s (%s)%s", st.cache_dir, st.source,
-                          f", seeded from {st.seeded_from}" if st.seeded_from else "")
+                log.debug(
+                    "numba cache: %s (%s)%s",
+                    st.cache_dir,
+                    st.source,
+                    f", seeded from {st.seeded_from}" if st.seeded_from else "",
+                )
             else:
-                log.warning("numba cache disabled: no writable cache directory (%s); the service runs on its "
-                            "Python reference code (same estimates, ~30 us more CPU per estimate per board) "
-                            "rather than stall ~10-60 s compiling on every start. Set NUMBA_CACHE_DIR to a "
-                            "writable directory.", "; ".join(st.rejected))
+                log.warning(
+                    "numba cache disabled: no writable cache directory (%s); the service runs on its "
+                    "Python reference code (same estimates, ~30 us more CPU per estimate per board) "
+                    "rather than stall ~10-60 s compiling on every start. Set NUMBA_CACHE_DIR to a "
+                    "writable directory.",
+                    "; ".join(st.rejected),
+                )
             _status = st
         return _status
 
@@ -185,7 +193,7 @@ def njit(*args, **kwargs):
 # Written by :mod:`solenoid_service.runtime.kernels` (which compiles in the background), read on
 # every estimator call through :func:`compiled_ready`.
 _state = PYTHON
-_deferred = False          # True once the daemon asked for background compilation
+_deferred = False  # True once the daemon asked for background compilation
 _detail: dict = {}
 
 

@@ -14,6 +14,7 @@ A step the closed form does not cover (``sqrt(|lam|) dt > 1``: a long gap) is
 not taken: the kernel returns its index and the caller runs that one step in
 Python, then resumes.
 """
+
 from __future__ import annotations
 
 import math
@@ -28,8 +29,28 @@ GL_WEIGHTS = 0.5 * _GL_W
 
 # params layout (P_A, P_B, P_C: quadratic model; P_XC, P_XS, P_IS, P_IMAX: surface model, whose
 # L(x, I) coefficients come as the separate 2-D array ``cl``)
-(P_M, P_K, P_X0, P_ALPHA, P_A, P_B, P_C, P_LO, P_HI, P_QA, P_QF, P_R, P_P0V, P_P0F, P_MAGSTIFF,
- P_MODEL, P_XC, P_XS, P_IS, P_IMAX) = range(20)
+(
+    P_M,
+    P_K,
+    P_X0,
+    P_ALPHA,
+    P_A,
+    P_B,
+    P_C,
+    P_LO,
+    P_HI,
+    P_QA,
+    P_QF,
+    P_R,
+    P_P0V,
+    P_P0F,
+    P_MAGSTIFF,
+    P_MODEL,
+    P_XC,
+    P_XS,
+    P_IS,
+    P_IMAX,
+) = range(20)
 N_PARAMS = 20
 MODEL_QUADRATIC, MODEL_SURFACE = 0.0, 1.0
 # meta layout: t_last, i_last, initialised
@@ -266,5 +287,18 @@ def kf_batch(params, cl, state, P, meta, t, x, i, valid, t_rep, out, nodes, weig
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernel now rather than on the first live batch."""
     out = np.empty((1, 8))
-    kf_batch(np.ones(N_PARAMS), np.zeros((2, 1)), np.zeros(3), np.zeros((3, 3)), np.zeros(3), np.zeros(1), np.zeros(1), np.zeros(1),
-             np.zeros(1, np.bool_), np.zeros(1), out, GL_NODES, GL_WEIGHTS)
+    kf_batch(
+        np.ones(N_PARAMS),
+        np.zeros((2, 1)),
+        np.zeros(3),
+        np.zeros((3, 3)),
+        np.zeros(3),
+        np.zeros(1),
+        np.zeros(1),
+        np.zeros(1),
+        np.zeros(1, np.bool_),
+        np.zeros(1),
+        out,
+        GL_NODES,
+        GL_WEIGHTS,
+    )

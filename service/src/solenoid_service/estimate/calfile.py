@@ -7,6 +7,7 @@ bench write them. Reading is strict: a missing, unknown or misspelt key, a bad v
 a model that does not validate raises :class:`~..errors.CalibrationError` naming the
 file and the key, so a bad file never becomes a valid-looking estimate.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,8 +33,17 @@ CALIBRATION_FORMAT = "solenoid-calibration"
 CALIBRATION_VERSION = 1
 
 
-_TOP_KEYS = ("alpha", "spring_k_n_per_m", "mass_kg", "x0_m", "r_nominal_ohm", "r_reference_c",
-             "stroke_min_m", "stroke_max_m", "cal_frequency_hz")
+_TOP_KEYS = (
+    "alpha",
+    "spring_k_n_per_m",
+    "mass_kg",
+    "x0_m",
+    "r_nominal_ohm",
+    "r_reference_c",
+    "stroke_min_m",
+    "stroke_max_m",
+    "cal_frequency_hz",
+)
 _TOP_OPTIONAL = ("temp_coefficient_per_k", "description")
 _QUAD_KEYS = ("a_m_per_h2", "b_m_per_h", "c_m", "l_min_h", "l_max_h")
 _TABLE_KEYS = ("inductance_h", "current_a", "position_m")
@@ -57,13 +67,15 @@ def _toml_str(s: str) -> str:
 
 def dumps_calibration(cal: Calibration) -> str:
     """The TOML text of ``cal`` (see :func:`save_calibration`)."""
-    out = ["# Solenoid actuator calibration. SI units; every key names its unit.",
-           f"format = {_toml_str(CALIBRATION_FORMAT)}",
-           f"version = {CALIBRATION_VERSION}",
-           f"model = {_toml_str(cal.position.kind)}",
-           f"description = {_toml_str(cal.description)}",
-           "",
-           "# force law F_mag = (alpha/2) |dL/dx| I^2, spring F_spr = k (x0 - x) (Nagai et al. 2016, Eq. 2, 3)"]
+    out = [
+        "# Solenoid actuator calibration. SI units; every key names its unit.",
+        f"format = {_toml_str(CALIBRATION_FORMAT)}",
+        f"version = {CALIBRATION_VERSION}",
+        f"model = {_toml_str(cal.position.kind)}",
+        f"description = {_toml_str(cal.description)}",
+        "",
+        "# force law F_mag = (alpha/2) |dL/dx| I^2, spring F_spr = k (x0 - x) (Nagai et al. 2016, Eq. 2, 3)",
+    ]
     for key in _TOP_KEYS + ("temp_coefficient_per_k",):
         out.append(f"{key} = {_toml_float(getattr(cal, key))}")
     out.append("")
@@ -127,8 +139,9 @@ def _number(src: str, section: str, key: str, value: Any, allow_nan: bool = Fals
 def _check_keys(src: str, section: str, data: dict, required: tuple, optional: tuple = ()) -> None:
     for key in data:  # first, so that a misspelt key is named as such
         if key not in required and key not in optional:
-            raise CalibrationError(f"{src}: unknown key {section}{key} (expected one of "
-                                   f"{', '.join(required + optional)})", key=key)
+            raise CalibrationError(
+                f"{src}: unknown key {section}{key} (expected one of {', '.join(required + optional)})", key=key
+            )
     for key in required:
         if key not in data:
             raise CalibrationError(f"{src}: missing key {section}{key}", key=key)
@@ -140,17 +153,16 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise CalibrationError(f"{source}: not valid TOML: {err}") from err
-    _check_keys(source, "", data, ("format", "version", "model") + _TOP_KEYS,
-                _TOP_OPTIONAL + _MODELS)
+    _check_keys(source, "", data, ("format", "version", "model") + _TOP_KEYS, _TOP_OPTIONAL + _MODELS)
     if data["format"] != CALIBRATION_FORMAT:
         raise CalibrationError(f"{source}: format = {data['format']!r}, expected {CALIBRATION_FORMAT!r}", key="format")
     if data["version"] != CALIBRATION_VERSION or isinstance(data["version"], bool):
-        raise CalibrationError(f"{source}: version = {data['version']!r}, only {CALIBRATION_VERSION} is supported",
-                               key="version")
+        raise CalibrationError(
+            f"{source}: version = {data['version']!r}, only {CALIBRATION_VERSION} is supported", key="version"
+        )
     model = data["model"]
     if model not in _MODELS:
-        raise CalibrationError(f"{source}: model = {model!r}, expected 'quadratic', 'table' or 'surface'",
-                               key="model")
+        raise CalibrationError(f"{source}: model = {model!r}, expected 'quadratic', 'table' or 'surface'", key="model")
     for other in _MODELS:
         if other != model and other in data:
             raise CalibrationError(f"{source}: model = {model!r} but a [{other}] table is present", key=other)
@@ -168,8 +180,7 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
             for key in _SURFACE_ARRAYS:
                 rows = sec[key]
                 if not isinstance(rows, list) or not rows or not all(isinstance(r, list) for r in rows):
-                    raise CalibrationError(f"{source}: surface.{key}: expected an array of arrays of numbers",
-                                           key=key)
+                    raise CalibrationError(f"{source}: surface.{key}: expected an array of arrays of numbers", key=key)
                 arr = [[_number(source, "surface.", key, v) for v in r] for r in rows]
                 if len({len(r) for r in arr}) > 1:
                     raise CalibrationError(f"{source}: surface.{key}: rows differ in length", key=key)
@@ -185,8 +196,9 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
                 grids[key] = [_number(source, "table.", key, v) for v in arr]
             rows = sec["position_m"]
             if not isinstance(rows, list) or not all(isinstance(r, list) for r in rows):
-                raise CalibrationError(f"{source}: table.position_m: expected an array of arrays (one per "
-                                       f"current_a)", key="position_m")
+                raise CalibrationError(
+                    f"{source}: table.position_m: expected an array of arrays (one per current_a)", key="position_m"
+                )
             table = [[_number(source, "table.", "position_m", v, allow_nan=True) for v in r] for r in rows]
             if len({len(r) for r in table}) > 1:
                 raise CalibrationError(f"{source}: table.position_m: rows differ in length", key="position_m")
@@ -197,8 +209,7 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
         raise CalibrationError(f"{source}: {model}.{err.key}: {err}", key=err.key) from err
     kwargs = {k: _number(source, "", k, data[k]) for k in _TOP_KEYS}
     if "temp_coefficient_per_k" in data:
-        kwargs["temp_coefficient_per_k"] = _number(source, "", "temp_coefficient_per_k",
-                                                   data["temp_coefficient_per_k"])
+        kwargs["temp_coefficient_per_k"] = _number(source, "", "temp_coefficient_per_k", data["temp_coefficient_per_k"])
     if "description" in data:
         if not isinstance(data["description"], str):
             raise CalibrationError(f"{source}: description: expected a string", key="description")
@@ -224,4 +235,3 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
     except OSError as err:
         raise CalibrationError(f"{path}: cannot read calibration file: {err.strerror or err}") from err
     return loads_calibration(text, source=str(path))
-

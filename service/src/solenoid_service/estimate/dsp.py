@@ -69,6 +69,7 @@ DC level is the polynomial's value at the window centre (for ``trend_order <= 1`
 also the window mean), the slope is its time derivative there. ``|Y|`` is an amplitude
 (peak), not an RMS value.
 """
+
 from __future__ import annotations
 
 import math
@@ -164,21 +165,40 @@ class Demodulated:
         return 2.0 * math.pi * self.f_carrier_hz
 
     @staticmethod
-    def concatenate(parts: "list[Demodulated]") -> "Demodulated":
+    def concatenate(parts: list[Demodulated]) -> Demodulated:
         """Join results along the window (last) axis; all parts must share fs, carrier, window, hop."""
         if not parts:
             raise ValueError("concatenate needs at least one Demodulated")
         p0 = parts[0]
         for p in parts[1:]:
             if (p.fs_hz, p.f_carrier_hz, p.window_samples, p.hop_samples) != (
-                    p0.fs_hz, p0.f_carrier_hz, p0.window_samples, p0.hop_samples):
+                p0.fs_hz,
+                p0.f_carrier_hz,
+                p0.window_samples,
+                p0.hop_samples,
+            ):
                 raise ValueError("cannot concatenate Demodulated results with different fs/carrier/window/hop")
         arrays = {}
-        for name in ("v_ac_v", "i_ac_a", "v_dc_v", "i_dc_a", "dv_dt_v_per_s", "di_dt_a_per_s",
-                     "v_resid_rms_v", "i_resid_rms_a", "start_index", "after_gap"):
+        for name in (
+            "v_ac_v",
+            "i_ac_a",
+            "v_dc_v",
+            "i_dc_a",
+            "dv_dt_v_per_s",
+            "di_dt_a_per_s",
+            "v_resid_rms_v",
+            "i_resid_rms_a",
+            "start_index",
+            "after_gap",
+        ):
             arrays[name] = np.concatenate([getattr(p, name) for p in parts], axis=-1)
-        return Demodulated(**arrays, fs_hz=p0.fs_hz, f_carrier_hz=p0.f_carrier_hz,
-                           window_samples=p0.window_samples, hop_samples=p0.hop_samples)
+        return Demodulated(
+            **arrays,
+            fs_hz=p0.fs_hz,
+            f_carrier_hz=p0.f_carrier_hz,
+            window_samples=p0.window_samples,
+            hop_samples=p0.hop_samples,
+        )
 
 
 def samples_per_cycle(fs_hz: float, f_carrier_hz: float) -> int:
@@ -200,8 +220,9 @@ def samples_per_cycle(fs_hz: float, f_carrier_hz: float) -> int:
     ratio = fs / fc
     n = round(ratio)
     if abs(ratio - n) > 1e-9 * ratio:
-        raise ValueError(f"fs_hz / f_carrier_hz must be an integer (whole samples per carrier cycle), "
-                         f"got {fs} / {fc} = {ratio!r}")
+        raise ValueError(
+            f"fs_hz / f_carrier_hz must be an integer (whole samples per carrier cycle), got {fs} / {fc} = {ratio!r}"
+        )
     if n < 4:
         raise ValueError(f"need at least 4 samples per carrier cycle, got fs_hz / f_carrier_hz = {n}")
     return int(n)
@@ -220,8 +241,10 @@ def _check_config(n_per_cycle: int, n_cycles, hop, trend_order, n_harmonics) -> 
     if isinstance(n_harmonics, bool) or int(n_harmonics) != n_harmonics or n_harmonics < 1:
         raise ValueError(f"n_harmonics must be an integer >= 1, got {n_harmonics!r}")
     if 2 * n_harmonics >= n_per_cycle:
-        raise ValueError(f"n_harmonics must be below Nyquist: need 2 * n_harmonics < {n_per_cycle} "
-                         f"samples per cycle, got n_harmonics = {n_harmonics}")
+        raise ValueError(
+            f"n_harmonics must be below Nyquist: need 2 * n_harmonics < {n_per_cycle} "
+            f"samples per cycle, got n_harmonics = {n_harmonics}"
+        )
     return n_cycles, int(hop), int(trend_order), int(n_harmonics)
 
 
@@ -237,7 +260,7 @@ def _basis_and_pinv(n_per_cycle: int, n_cycles: int, trend_order: int, n_harmoni
     half = 0.5 * (w - 1)
     u = (n - half) / half
     phi = 2.0 * np.pi * (np.arange(w) % n_per_cycle) / n_per_cycle
-    cols = [u ** p for p in range(trend_order + 1)]
+    cols = [u**p for p in range(trend_order + 1)]
     for h in range(1, n_harmonics + 1):
         cols += [np.cos(h * phi), np.sin(h * phi)]
     a = np.stack(cols, axis=1)
@@ -259,8 +282,12 @@ def _rotations(n_per_cycle: int) -> np.ndarray:
     return rot
 
 
-def projection_matrix(n_per_cycle: int, n_cycles: int = DEFAULT_N_CYCLES, trend_order: int = DEFAULT_TREND_ORDER,
-                      n_harmonics: int = DEFAULT_N_HARMONICS) -> tuple[np.ndarray, np.ndarray]:
+def projection_matrix(
+    n_per_cycle: int,
+    n_cycles: int = DEFAULT_N_CYCLES,
+    trend_order: int = DEFAULT_TREND_ORDER,
+    n_harmonics: int = DEFAULT_N_HARMONICS,
+) -> tuple[np.ndarray, np.ndarray]:
     """Basis ``A`` (W x p) and projection ``A^+`` (p x W) used by :func:`demodulate`.
 
     Columns of ``A``: ``u**0 .. u**trend_order``, then ``cos(h phi), sin(h phi)`` for
@@ -287,9 +314,18 @@ def projection_matrix(n_per_cycle: int, n_cycles: int = DEFAULT_N_CYCLES, trend_
     return a, pinv
 
 
-def demodulate(v, i, fs_hz: float, f_carrier_hz: float, axis: int = -1, n_cycles: int = DEFAULT_N_CYCLES,
-               hop: int | None = None, trend_order: int = DEFAULT_TREND_ORDER,
-               n_harmonics: int = DEFAULT_N_HARMONICS, first_index: int = 0) -> Demodulated:
+def demodulate(
+    v,
+    i,
+    fs_hz: float,
+    f_carrier_hz: float,
+    axis: int = -1,
+    n_cycles: int = DEFAULT_N_CYCLES,
+    hop: int | None = None,
+    trend_order: int = DEFAULT_TREND_ORDER,
+    n_harmonics: int = DEFAULT_N_HARMONICS,
+    first_index: int = 0,
+) -> Demodulated:
     """Carrier phasors, DC levels and DC slopes of ``v`` and ``i``, one set per window.
 
     Windows of ``W = n_cycles * fs_hz / f_carrier_hz`` samples start at offsets
@@ -355,19 +391,32 @@ def demodulate(v, i, fs_hz: float, f_carrier_hz: float, axis: int = -1, n_cycles
     if n < w:
         raise ValueError(f"need at least one window of {w} samples along axis {axis}, got {n}")
     y = np.stack([np.moveaxis(v, axis, -1), np.moveaxis(i, axis, -1)])  # (2, ..., n)
-    res = _demodulate_last_axis(y, float(fs_hz), n_per_cycle, n_cycles, hop, trend_order, n_harmonics,
-                                first_index)
+    res = _demodulate_last_axis(y, float(fs_hz), n_per_cycle, n_cycles, hop, trend_order, n_harmonics, first_index)
     for name, arr in res.items():
         if name != "start_index":
             res[name] = np.moveaxis(arr, -1, axis)
     nw = res["start_index"].shape[0]
-    return Demodulated(**res, after_gap=np.zeros(nw, dtype=bool), fs_hz=float(fs_hz),
-                       f_carrier_hz=float(f_carrier_hz), window_samples=w, hop_samples=hop)
+    return Demodulated(
+        **res,
+        after_gap=np.zeros(nw, dtype=bool),
+        fs_hz=float(fs_hz),
+        f_carrier_hz=float(f_carrier_hz),
+        window_samples=w,
+        hop_samples=hop,
+    )
 
 
-def _demodulate_last_axis(y: np.ndarray, fs_hz: float, n_per_cycle: int, n_cycles: int, hop: int,
-                          trend_order: int, n_harmonics: int, first_index: int,
-                          windows: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def _demodulate_last_axis(
+    y: np.ndarray,
+    fs_hz: float,
+    n_per_cycle: int,
+    n_cycles: int,
+    hop: int,
+    trend_order: int,
+    n_harmonics: int,
+    first_index: int,
+    windows: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
     """Core: ``y`` is ``(2, ..., n)`` (voltage, current) with time on the last axis, n >= W.
 
     ``windows`` may supply the ``(2, ..., nw, W)`` window view directly (the streaming path
@@ -394,10 +443,14 @@ def _demodulate_last_axis(y: np.ndarray, fs_hz: float, n_per_cycle: int, n_cycle
     # u = (n - c) / h with h = (W - 1) / 2 and t = (n - c) / fs, so d/dt = (fs / h) d/du.
     slope = coef[..., 1] * (fs_hz / (0.5 * (w - 1))) if trend_order >= 1 else np.zeros_like(dc)
     return {
-        "v_ac_v": phasor[0], "i_ac_a": phasor[1],
-        "v_dc_v": dc[0], "i_dc_a": dc[1],
-        "dv_dt_v_per_s": slope[0], "di_dt_a_per_s": slope[1],
-        "v_resid_rms_v": resid_rms[0], "i_resid_rms_a": resid_rms[1],
+        "v_ac_v": phasor[0],
+        "i_ac_a": phasor[1],
+        "v_dc_v": dc[0],
+        "i_dc_a": dc[1],
+        "dv_dt_v_per_s": slope[0],
+        "di_dt_a_per_s": slope[1],
+        "v_resid_rms_v": resid_rms[0],
+        "i_resid_rms_a": resid_rms[1],
         "start_index": start,
     }
 
@@ -441,7 +494,8 @@ class StreamingDemodulator:
     def __post_init__(self) -> None:
         self._n_per_cycle = samples_per_cycle(self.fs_hz, self.f_carrier_hz)
         self.n_cycles, self.hop, self.trend_order, self.n_harmonics = _check_config(
-            self._n_per_cycle, self.n_cycles, self.hop, self.trend_order, self.n_harmonics)
+            self._n_per_cycle, self.n_cycles, self.hop, self.trend_order, self.n_harmonics
+        )
         self.window_samples = self._n_per_cycle * self.n_cycles
         _basis_and_pinv(self._n_per_cycle, self.n_cycles, self.trend_order, self.n_harmonics)
         self._buf = np.empty((2, 4 * (self.window_samples + self.hop)))
@@ -486,8 +540,10 @@ class StreamingDemodulator:
             raise ValueError(f"first_index must be a non-negative integer, got {first_index!r}")
         first_index = int(first_index)
         if self.next_index is not None and first_index < self.next_index:
-            raise ValueError(f"sample index {first_index} repeats or precedes the next expected index "
-                             f"{self.next_index} (old or duplicated samples)")
+            raise ValueError(
+                f"sample index {first_index} repeats or precedes the next expected index "
+                f"{self.next_index} (old or duplicated samples)"
+            )
         m = v.size
         if m == 0:
             return self._empty()
@@ -499,10 +555,10 @@ class StreamingDemodulator:
         # Invariant: _buf[:, :_n_buf] holds samples _tail_start .. next_index - 1, contiguous.
         if self._n_buf + m > self._buf.shape[1]:
             grown = np.empty((2, 2 * (self._n_buf + m)))
-            grown[:, :self._n_buf] = self._buf[:, :self._n_buf]
+            grown[:, : self._n_buf] = self._buf[:, : self._n_buf]
             self._buf = grown
-        self._buf[0, self._n_buf:self._n_buf + m] = v
-        self._buf[1, self._n_buf:self._n_buf + m] = i
+        self._buf[0, self._n_buf : self._n_buf + m] = v
+        self._buf[1, self._n_buf : self._n_buf + m] = i
         self._n_buf += m
         self.next_index = first_index + m
         hop, w = self.hop, self.window_samples
@@ -514,10 +570,24 @@ class StreamingDemodulator:
             off = s0 - self._tail_start
             buf = self._buf
             # (2, n_win, W) view: window j starts at column off + j * hop.
-            windows = np.ndarray((2, n_win, w), dtype=np.float64, buffer=buf, offset=off * buf.strides[1],
-                                 strides=(buf.strides[0], hop * buf.strides[1], buf.strides[1]))
-            res = _demodulate_last_axis(None, float(self.fs_hz), self._n_per_cycle, self.n_cycles, hop,
-                                        self.trend_order, self.n_harmonics, s0, windows=windows)
+            windows = np.ndarray(
+                (2, n_win, w),
+                dtype=np.float64,
+                buffer=buf,
+                offset=off * buf.strides[1],
+                strides=(buf.strides[0], hop * buf.strides[1], buf.strides[1]),
+            )
+            res = _demodulate_last_axis(
+                None,
+                float(self.fs_hz),
+                self._n_per_cycle,
+                self.n_cycles,
+                hop,
+                self.trend_order,
+                self.n_harmonics,
+                s0,
+                windows=windows,
+            )
             keep_from = s0 + n_win * hop  # the next window's start
         else:
             keep_from = s0
@@ -525,7 +595,7 @@ class StreamingDemodulator:
         drop = keep_from - self._tail_start
         if drop > 0:
             keep = self._n_buf - drop
-            self._buf[:, :keep] = self._buf[:, drop:self._n_buf]  # numpy handles the overlap
+            self._buf[:, :keep] = self._buf[:, drop : self._n_buf]  # numpy handles the overlap
             self._n_buf = keep
             self._tail_start = keep_from
         if res is None:
@@ -534,11 +604,31 @@ class StreamingDemodulator:
         if self._gap_pending:
             after_gap[0] = True
             self._gap_pending = False
-        return Demodulated(**res, after_gap=after_gap, fs_hz=float(self.fs_hz),
-                           f_carrier_hz=float(self.f_carrier_hz), window_samples=w, hop_samples=hop)
+        return Demodulated(
+            **res,
+            after_gap=after_gap,
+            fs_hz=float(self.fs_hz),
+            f_carrier_hz=float(self.f_carrier_hz),
+            window_samples=w,
+            hop_samples=hop,
+        )
 
     def _empty(self) -> Demodulated:
         z = np.zeros(0)
         zc = np.zeros(0, dtype=complex)
-        return Demodulated(zc, zc, z, z, z, z, z, z, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool),
-                           float(self.fs_hz), float(self.f_carrier_hz), self.window_samples, self.hop)
+        return Demodulated(
+            zc,
+            zc,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            np.zeros(0, dtype=np.int64),
+            np.zeros(0, dtype=bool),
+            float(self.fs_hz),
+            float(self.f_carrier_hz),
+            self.window_samples,
+            self.hop,
+        )

@@ -21,6 +21,7 @@ scipy is imported inside the functions that use it: the service imports :mod:`.m
 :mod:`.calfile` but never fits, and ``scipy.optimize`` alone costs a noticeable part of its
 start-up.
 """
+
 from __future__ import annotations
 
 import math
@@ -53,8 +54,9 @@ __all__ = [
 ]
 
 
-def fit_quadratic(inductance_h, position_m, l_min_h: float | None = None,
-                  l_max_h: float | None = None) -> QuadraticCalibration:
+def fit_quadratic(
+    inductance_h, position_m, l_min_h: float | None = None, l_max_h: float | None = None
+) -> QuadraticCalibration:
     """Least-squares Eq. 20, ``x = a L**2 + b L + c``, from calibration points.
 
     Parameters
@@ -67,15 +69,21 @@ def fit_quadratic(inductance_h, position_m, l_min_h: float | None = None,
     lh = np.asarray(inductance_h, dtype=np.float64).ravel()
     x = np.asarray(position_m, dtype=np.float64).ravel()
     if lh.shape != x.shape or lh.size < 3:
-        raise CalibrationError(f"fit_quadratic: need >= 3 matching (inductance_h, position_m) points, got "
-                               f"{lh.size} and {x.size}")
+        raise CalibrationError(
+            f"fit_quadratic: need >= 3 matching (inductance_h, position_m) points, got {lh.size} and {x.size}"
+        )
     ok = np.isfinite(lh) & np.isfinite(x)
     if ok.sum() < 3:
         raise CalibrationError("fit_quadratic: fewer than 3 finite points")
     poly = np.polynomial.Polynomial.fit(lh[ok], x[ok], 2).convert()
     c, b, a = (list(poly.coef) + [0.0, 0.0, 0.0])[:3]
-    return QuadraticCalibration(a, b, c, float(lh[ok].min()) if l_min_h is None else l_min_h,
-                                float(lh[ok].max()) if l_max_h is None else l_max_h)
+    return QuadraticCalibration(
+        a,
+        b,
+        c,
+        float(lh[ok].min()) if l_min_h is None else l_min_h,
+        float(lh[ok].max()) if l_max_h is None else l_max_h,
+    )
 
 
 def _finite_points(owner: str, inductance_h, i_dc_a, position_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -89,8 +97,17 @@ def _finite_points(owner: str, inductance_h, i_dc_a, position_m) -> tuple[np.nda
     return lh[ok], cur[ok], x[ok]
 
 
-def fit_table(inductance_h, i_dc_a, position_m, *, inductance_grid_h=None, current_grid_a=None,
-              n_inductance: int = 33, degree_inductance: int = 3, degree_current_sq: int = 2) -> TableCalibration:
+def fit_table(
+    inductance_h,
+    i_dc_a,
+    position_m,
+    *,
+    inductance_grid_h=None,
+    current_grid_a=None,
+    n_inductance: int = 33,
+    degree_inductance: int = 3,
+    degree_current_sq: int = 2,
+) -> TableCalibration:
     """Table ``x(L, |I|)`` from scattered calibration points by a smooth 2-D polynomial.
 
     The points (e.g. a position sweep at each of several DC currents) are fitted by
@@ -123,8 +140,10 @@ def fit_table(inductance_h, i_dc_a, position_m, *, inductance_grid_h=None, curre
     lh, cur, x = _finite_points("fit_table", inductance_h, i_dc_a, position_m)
     n_terms = (degree_inductance + 1) * (degree_current_sq + 1)
     if lh.size < 2 * n_terms:
-        raise CalibrationError(f"fit_table: need at least {2 * n_terms} finite points for degrees "
-                               f"({degree_inductance}, {degree_current_sq}), got {lh.size}")
+        raise CalibrationError(
+            f"fit_table: need at least {2 * n_terms} finite points for degrees "
+            f"({degree_inductance}, {degree_current_sq}), got {lh.size}"
+        )
     l_mid, l_half = 0.5 * (lh.max() + lh.min()), 0.5 * (lh.max() - lh.min())
     i_max = cur.max()
     if l_half <= 0:
@@ -133,8 +152,9 @@ def fit_table(inductance_h, i_dc_a, position_m, *, inductance_grid_h=None, curre
     def design(lq, iq):
         ln = (lq - l_mid) / l_half
         un = (iq / i_max) ** 2 if i_max > 0 else np.zeros_like(iq)
-        return np.stack([ln ** p * un ** q for p in range(degree_inductance + 1)
-                         for q in range(degree_current_sq + 1)], axis=-1)
+        return np.stack(
+            [ln**p * un**q for p in range(degree_inductance + 1) for q in range(degree_current_sq + 1)], axis=-1
+        )
 
     coef, *_ = np.linalg.lstsq(design(lh, cur), x, rcond=None)
     if inductance_grid_h is None:
@@ -154,8 +174,9 @@ def fit_table(inductance_h, i_dc_a, position_m, *, inductance_grid_h=None, curre
     pts = np.column_stack([(lh - l_mid) / l_half, cur / span_i])
     try:
         hull = Delaunay(pts)
-        inside = hull.find_simplex(np.column_stack([((gl - l_mid) / l_half).ravel(), (gi / span_i).ravel()]),
-                                   tol=1e-9) >= 0
+        inside = (
+            hull.find_simplex(np.column_stack([((gl - l_mid) / l_half).ravel(), (gi / span_i).ravel()]), tol=1e-9) >= 0
+        )
     except Exception as err:  # degenerate (e.g. one current level): fall back to the L span
         if igrid.size < 2:
             raise CalibrationError("fit_table: need data at two or more current levels") from err
@@ -179,12 +200,22 @@ class SurfaceFit:
 def surface_design(s: np.ndarray, u: np.ndarray, deg_s: int, deg_u: int) -> np.ndarray:
     """Design matrix of ``sum_{p <= deg_s, q <= deg_u} c_pq s**p u**q``: column ``p (deg_u + 1) + q``
     is ``s**p u**q`` (the order :class:`~.models.SurfaceCalibration`'s coefficients reshape to)."""
-    return np.stack([s ** p * u ** q for p in range(deg_s + 1) for q in range(deg_u + 1)], axis=-1)
+    return np.stack([s**p * u**q for p in range(deg_s + 1) for q in range(deg_u + 1)], axis=-1)
 
 
-def fit_surface(inductance_h, i_dc_a, position_m, *, degree_inductance: int = 5, degree_position: int = 6,
-                degree_current_sq: int = 2, reject_sigma: float = 4.0, iterations: int = 3,
-                x_range_m: tuple[float, float] | None = None, i_max_a: float | None = None) -> SurfaceFit:
+def fit_surface(
+    inductance_h,
+    i_dc_a,
+    position_m,
+    *,
+    degree_inductance: int = 5,
+    degree_position: int = 6,
+    degree_current_sq: int = 2,
+    reject_sigma: float = 4.0,
+    iterations: int = 3,
+    x_range_m: tuple[float, float] | None = None,
+    i_max_a: float | None = None,
+) -> SurfaceFit:
     """:class:`SurfaceCalibration` from scattered ``(L, I_dc, x)`` points (a positioner calibration).
 
     Both polynomials are fitted by linear least squares in the normalised variables (see
@@ -206,9 +237,11 @@ def fit_surface(inductance_h, i_dc_a, position_m, *, degree_inductance: int = 5,
         raise CalibrationError(f"fit_surface: need at least {4 * n_terms} finite points, got {lh.size}")
     levels = np.unique(np.round(cur, 3))
     if levels.size < degree_current_sq + 1:
-        raise CalibrationError(f"fit_surface: the points hold {levels.size} distinct current level(s) "
-                               f"({', '.join(f'{v * 1e3:.0f} mA' for v in levels)}); a current degree of "
-                               f"{degree_current_sq} needs at least {degree_current_sq + 1}")
+        raise CalibrationError(
+            f"fit_surface: the points hold {levels.size} distinct current level(s) "
+            f"({', '.join(f'{v * 1e3:.0f} mA' for v in levels)}); a current degree of "
+            f"{degree_current_sq} needs at least {degree_current_sq + 1}"
+        )
     l_c, l_s = 0.5 * (lh.max() + lh.min()), 0.5 * (lh.max() - lh.min())
     x_c, x_s = 0.5 * (x.max() + x.min()), 0.5 * (x.max() - x.min())
     i_s = float(cur.max())
@@ -231,16 +264,24 @@ def fit_surface(inductance_h, i_dc_a, position_m, *, degree_inductance: int = 5,
     r = (a_fwd @ c_fwd - x)[keep]
     lo, hi = (float(x[keep].min()), float(x[keep].max())) if x_range_m is None else map(float, x_range_m)
     model = SurfaceCalibration(
-        l_center_h=l_c, l_scale_h=l_s, x_center_m=x_c, x_scale_m=x_s, i_scale_a=i_s,
-        i_max_a=float(i_s * 1.02 + 1e-3) if i_max_a is None else float(i_max_a), x_min_m=lo, x_max_m=hi,
+        l_center_h=l_c,
+        l_scale_h=l_s,
+        x_center_m=x_c,
+        x_scale_m=x_s,
+        i_scale_a=i_s,
+        i_max_a=float(i_s * 1.02 + 1e-3) if i_max_a is None else float(i_max_a),
+        x_min_m=lo,
+        x_max_m=hi,
         position_coef=c_fwd.reshape(degree_inductance + 1, degree_current_sq + 1),
-        inductance_coef=c_inv.reshape(degree_position + 1, degree_current_sq + 1))
+        inductance_coef=c_inv.reshape(degree_position + 1, degree_current_sq + 1),
+    )
     # The inverse's residual in position units: L error divided by the local slope.
     l_err = (a_inv @ c_inv - lh)[keep]
     slope = model._dl_dx_raw(x[keep], cur[keep])
     inv_rms = float(np.sqrt(np.mean((l_err / slope) ** 2)))
-    return SurfaceFit(model, float(np.sqrt(np.mean(r ** 2))), float(np.max(np.abs(r))), inv_rms,
-                      int(keep.sum()), int((~keep).sum()))
+    return SurfaceFit(
+        model, float(np.sqrt(np.mean(r**2))), float(np.max(np.abs(r))), inv_rms, int(keep.sum()), int((~keep).sum())
+    )
 
 
 @dataclass(frozen=True)
@@ -253,8 +294,7 @@ class AlphaFit:
     n_points: int
 
 
-def fit_alpha(i_dc_a, position_m, model, spring_k_n_per_m: float, x0_m: float, *,
-              fit_x0: bool = False) -> AlphaFit:
+def fit_alpha(i_dc_a, position_m, model, spring_k_n_per_m: float, x0_m: float, *, fit_x0: bool = False) -> AlphaFit:
     """The paper's ``alpha`` from a static sweep: ``k (x0 - x) = (alpha/2) |dL/dx| I**2``.
 
     Each point is a mover at rest (no external force, ``m ddx = 0``) at position ``x``
@@ -286,20 +326,26 @@ def fit_alpha(i_dc_a, position_m, model, spring_k_n_per_m: float, x0_m: float, *
     ok = np.isfinite(g) & np.isfinite(x)
     need = 3 if fit_x0 else 2
     if ok.sum() < need or not np.any(g[ok] > 0):
-        raise CalibrationError(f"fit_alpha: need at least {need} points inside the calibrated range with "
-                               f"non-zero current, got {int(ok.sum())}")
+        raise CalibrationError(
+            f"fit_alpha: need at least {need} points inside the calibrated range with "
+            f"non-zero current, got {int(ok.sum())}"
+        )
     g, x = g[ok], x[ok]
     k = float(spring_k_n_per_m)
     alpha0 = float(np.dot(g, k * (x0_m - x)) / np.dot(g, g))
 
     if fit_x0:
+
         def resid(p):
             return k * (p[1] - x) - p[0] * g
+
         sol = least_squares(resid, x0=[alpha0, float(x0_m)], x_scale=[max(abs(alpha0), 1.0), 1e-3])
         alpha, x0 = float(sol.x[0]), float(sol.x[1])
     else:
+
         def resid(p):
             return k * (x0_m - x) - p[0] * g
+
         sol = least_squares(resid, x0=[alpha0])
         alpha, x0 = float(sol.x[0]), float(x0_m)
     r = k * (x0 - x) - alpha * g
@@ -349,7 +395,7 @@ def _lsq_sd(sol) -> np.ndarray:
     dof = j.shape[0] - j.shape[1]
     if dof <= 0:
         return np.full(j.shape[1], np.nan)
-    s2 = float(np.sum(sol.fun ** 2)) / dof
+    s2 = float(np.sum(sol.fun**2)) / dof
     try:
         cov = np.linalg.inv(j.T @ j) * s2
     except np.linalg.LinAlgError:
@@ -384,8 +430,10 @@ def fit_saturation(i_dc_a, inductance_h, *, source: str = "") -> SaturationFit:
     ok = np.isfinite(i) & np.isfinite(lh)
     i, lh = i[ok], lh[ok]
     if i.size < 2 or np.ptp(i * i) <= 0:
-        raise CalibrationError(f"fit_saturation: need points at two or more currents, got {i.size} "
-                               f"point(s) spanning {np.ptp(i) if i.size else 0.0!r} A")
+        raise CalibrationError(
+            f"fit_saturation: need points at two or more currents, got {i.size} "
+            f"point(s) spanning {np.ptp(i) if i.size else 0.0!r} A"
+        )
     u = i * i
     # Linear start: 1/L = (1 + kappa u)/L0 is linear in u.
     slope, icpt = np.polyfit(u, 1.0 / lh, 1)
@@ -401,8 +449,9 @@ def fit_saturation(i_dc_a, inductance_h, *, source: str = "") -> SaturationFit:
     return SaturationFit(float(sol.x[1]), float(sd[1]), int(i.size), source)
 
 
-def fit_quadratic_saturating(inductance_h, i_dc_a, position_m, *, saturation_per_a2: float | None = None,
-                             l_margin_h: float = 0.0) -> tuple[QuadraticCalibration, SaturationFit]:
+def fit_quadratic_saturating(
+    inductance_h, i_dc_a, position_m, *, saturation_per_a2: float | None = None, l_margin_h: float = 0.0
+) -> tuple[QuadraticCalibration, SaturationFit]:
     """Eq. 20 in the de-saturated inductance: ``x = a Lu**2 + b Lu + c``, ``Lu = L (1 + kappa I**2)``.
 
     With ``saturation_per_a2`` given (e.g. from :func:`fit_saturation` at the end stop) only
@@ -432,8 +481,9 @@ def fit_quadratic_saturating(inductance_h, i_dc_a, position_m, *, saturation_per
     i = np.abs(np.asarray(i_dc_a, dtype=np.float64).ravel())
     x = np.asarray(position_m, dtype=np.float64).ravel()
     if not lh.shape == i.shape == x.shape:
-        raise CalibrationError("fit_quadratic_saturating: inductance_h, i_dc_a and position_m must have the "
-                               "same length")
+        raise CalibrationError(
+            "fit_quadratic_saturating: inductance_h, i_dc_a and position_m must have the same length"
+        )
     ok = np.isfinite(lh) & np.isfinite(i) & np.isfinite(x)
     lh, i, x = lh[ok], i[ok], x[ok]
     if saturation_per_a2 is not None:
@@ -441,8 +491,9 @@ def fit_quadratic_saturating(inductance_h, i_dc_a, position_m, *, saturation_per
         sat = SaturationFit(kappa, float("nan"), int(lh.size), "given")
     else:
         if lh.size < 5:
-            raise CalibrationError(f"fit_quadratic_saturating: need >= 5 points to fit kappa with the "
-                                   f"quadratic, got {lh.size}")
+            raise CalibrationError(
+                f"fit_quadratic_saturating: need >= 5 points to fit kappa with the quadratic, got {lh.size}"
+            )
         q0 = fit_quadratic(lh, x)
         l_mid = 0.5 * (lh.min() + lh.max())
         i2_max = max(float(np.max(i * i)), 1e-12)
@@ -453,7 +504,7 @@ def fit_quadratic_saturating(inductance_h, i_dc_a, position_m, *, saturation_per
             lu = lh * (1.0 + p[3] * (i * i) / i2_max) / l_mid
             return ((p[0] * lu + p[1]) * lu + p[2] - x) * 1e6
 
-        p0 = [q0.a_m_per_h2 * l_mid ** 2, q0.b_m_per_h * l_mid, q0.c_m, 0.0]
+        p0 = [q0.a_m_per_h2 * l_mid**2, q0.b_m_per_h * l_mid, q0.c_m, 0.0]
         sol = least_squares(resid, x0=p0, x_scale="jac")
         sd = _lsq_sd(sol)
         kappa = float(sol.x[3]) / i2_max
@@ -463,8 +514,14 @@ def fit_quadratic_saturating(inductance_h, i_dc_a, position_m, *, saturation_per
     return quad, sat
 
 
-def saturation_table(quadratic: QuadraticCalibration, saturation_per_a2: float, current_max_a: float, *,
-                     n_current: int = 16, n_inductance: int = 65) -> TableCalibration:
+def saturation_table(
+    quadratic: QuadraticCalibration,
+    saturation_per_a2: float,
+    current_max_a: float,
+    *,
+    n_current: int = 16,
+    n_inductance: int = 65,
+) -> TableCalibration:
     """Table ``x(L, |I|) = quadratic(L (1 + kappa I**2))`` on ``|I|`` in ``[0, current_max_a]``.
 
     Cells whose de-saturated inductance falls more than one column outside the quadratic's
@@ -508,7 +565,6 @@ def saturation_table(quadratic: QuadraticCalibration, saturation_per_a2: float, 
     return TableCalibration(lgrid, igrid, table)
 
 
-
 # ----------------------------------------------------------------------------- a DC sweep's pieces
 # The steps of the calibration tool's sweep fit (:func:`..tools.calibrate.fit_points`), each a pure
 # function of the points' arrays so that it can be tested against an analytic answer on its own. The
@@ -548,8 +604,16 @@ def inductance_margin_h(inductance_sd_h, n_sd: float) -> float:
     return m if math.isfinite(m) else 0.0
 
 
-def sweep_noise_m(quadratic: QuadraticCalibration, inductance_h, inductance_sd_h, n_estimates, position_sd_m,
-                  n_reference, *, floor_m: float = 0.5e-6) -> tuple[float, float]:
+def sweep_noise_m(
+    quadratic: QuadraticCalibration,
+    inductance_h,
+    inductance_sd_h,
+    n_estimates,
+    position_sd_m,
+    n_reference,
+    *,
+    floor_m: float = 0.5e-6,
+) -> tuple[float, float]:
     """The points' position noise and a single window's position scatter (m), through Eq. 20.
 
     A window's inductance scatter ``sd_L`` maps to position through ``|dx/dL| = |2 a L + b|``:
@@ -570,7 +634,7 @@ def sweep_noise_m(quadratic: QuadraticCalibration, inductance_h, inductance_sd_h
     n_r = np.maximum(np.asarray(n_reference, dtype=np.float64), 1.0)
     sd_w = np.abs(2 * quadratic.a_m_per_h2 * lh + quadratic.b_m_per_h) * lsd
     se = np.sqrt((sd_w / np.sqrt(n_e)) ** 2 + (np.asarray(position_sd_m, dtype=np.float64) / np.sqrt(n_r)) ** 2)
-    noise = max(float(np.sqrt(np.nanmean(se ** 2))), floor_m)  # stays NaN if no se is finite
+    noise = max(float(np.sqrt(np.nanmean(se**2))), floor_m)  # stays NaN if no se is finite
     return noise, float(np.median(sd_w))
 
 
@@ -602,8 +666,16 @@ class SweepSaturation:
     note: str
 
 
-def fit_sweep_saturation(inductance_h, i_dc_a, position_m, at_stop, *, l_margin_h: float,
-                         min_current_span_a: float, current_margin: float = 1.05) -> SweepSaturation:
+def fit_sweep_saturation(
+    inductance_h,
+    i_dc_a,
+    position_m,
+    at_stop,
+    *,
+    l_margin_h: float,
+    min_current_span_a: float,
+    current_margin: float = 1.05,
+) -> SweepSaturation:
     """The saturation table of a DC sweep: ``x(L, |I|) = q(L (1 + kappa I**2))``.
 
     ``kappa`` (``L_inc = L0 / (1 + kappa I**2)``) is measured where the position is fixed: at the
@@ -644,16 +716,18 @@ def fit_sweep_saturation(inductance_h, i_dc_a, position_m, at_stop, *, l_margin_
         if stop.sum() >= 2 and np.ptp(np.abs(cur[stop])) >= min_current_span_a:
             sat = fit_saturation(cur[stop], lh[stop], source="end stop (fixed position)")
             kappa = max(sat.saturation_per_a2, 0.0)
-            quad, _ = fit_quadratic_saturating(lh[used], cur[used], x[used], saturation_per_a2=kappa,
-                                               l_margin_h=l_margin_h)
+            quad, _ = fit_quadratic_saturating(
+                lh[used], cur[used], x[used], saturation_per_a2=kappa, l_margin_h=l_margin_h
+            )
         else:
             quad, sat = fit_quadratic_saturating(lh[used], cur[used], x[used], l_margin_h=l_margin_h)
             kappa = sat.saturation_per_a2
             if kappa < 0:
                 note = f"joint fit gave kappa = {kappa:.3g} 1/A^2 < 0; table built with kappa = 0"
                 kappa = 0.0
-                quad, _ = fit_quadratic_saturating(lh[used], cur[used], x[used], saturation_per_a2=0.0,
-                                                   l_margin_h=l_margin_h)
+                quad, _ = fit_quadratic_saturating(
+                    lh[used], cur[used], x[used], saturation_per_a2=0.0, l_margin_h=l_margin_h
+                )
         i_top = float(np.max(np.abs(cur[finite])))
         table = saturation_table(quad, kappa, current_margin * i_top)
         res = x - table.position_m(lh, cur)
@@ -665,8 +739,9 @@ def fit_sweep_saturation(inductance_h, i_dc_a, position_m, at_stop, *, l_margin_
     return SweepSaturation(table, quad, sat, res, _rms(res[used]), note)
 
 
-def static_balance_residual_n(model, i_dc_a, position_m, alpha: float, x0_m: float,
-                              spring_k_n_per_m: float) -> np.ndarray:
+def static_balance_residual_n(
+    model, i_dc_a, position_m, alpha: float, x0_m: float, spring_k_n_per_m: float
+) -> np.ndarray:
     """``r = k (x0 - x) - (alpha/2) |dL/dx| I**2`` (N): the static balance's misfit at each point.
 
     Zero at a mover at rest under DC current ``I`` with no external force (Eqs. 2, 3 with

@@ -65,6 +65,7 @@ and ``sigma_x`` of a few um; at 0.05 V it is ~50 times more, and ``|I|`` is 2 LS
 quantisation (not white, correlated with the signal) makes even ``sigma`` meaningless:
 hence also an absolute floor on ``|I|`` in LSB of the board's INFO scaling.
 """
+
 from __future__ import annotations
 
 import math
@@ -72,8 +73,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dsp import (DEFAULT_N_HARMONICS, DEFAULT_TREND_ORDER, Demodulated, projection_matrix,
-                  samples_per_cycle)
+from .dsp import DEFAULT_N_HARMONICS, DEFAULT_TREND_ORDER, Demodulated, projection_matrix, samples_per_cycle
 
 __all__ = [
     "ALPHA_COPPER_PER_K",
@@ -112,8 +112,9 @@ def _min_idc(min_idc_a: float) -> float:
     return m
 
 
-def inductance_eq18(v_ac_amp_v, i_ac_amp_a, v_dc_v, i_dc_a, omega_rad_s,
-                    min_idc_a: float = DEFAULT_MIN_IDC_A) -> tuple[np.ndarray, np.ndarray]:
+def inductance_eq18(
+    v_ac_amp_v, i_ac_amp_a, v_dc_v, i_dc_a, omega_rad_s, min_idc_a: float = DEFAULT_MIN_IDC_A
+) -> tuple[np.ndarray, np.ndarray]:
     """Method (a): the paper's Eq. 18, ``L = (1/w) sqrt((|v_ac|/|i_ac|)**2 - (V_dc/I_dc)**2)``.
 
     Parameters
@@ -206,8 +207,9 @@ def resistance_dc(v_dc_v, i_dc_a, min_idc_a: float = DEFAULT_MIN_IDC_A) -> tuple
     return r, valid
 
 
-def temperature_from_resistance(r_ohm, r_ref_ohm: float, t_ref_c: float,
-                                alpha_per_k: float = ALPHA_COPPER_PER_K) -> np.ndarray:
+def temperature_from_resistance(
+    r_ohm, r_ref_ohm: float, t_ref_c: float, alpha_per_k: float = ALPHA_COPPER_PER_K
+) -> np.ndarray:
     """Coil temperature from its resistance, ``T = T_ref + (R/R_ref - 1)/alpha`` (degC).
 
     Inverts the linear model ``R(T) = R_ref (1 + alpha (T - T_ref))``.
@@ -290,9 +292,14 @@ def _forward_fill(x: np.ndarray, initial: float) -> tuple[np.ndarray, np.ndarray
     return filled, ~good
 
 
-def estimate_inductance(demod: Demodulated, f_carrier_hz: float | None = None, method: str = "impedance",
-                        min_idc_a: float = DEFAULT_MIN_IDC_A, r_dc_initial_ohm: float = float("nan"),
-                        ramp_correction: bool = True) -> InductanceEstimate:
+def estimate_inductance(
+    demod: Demodulated,
+    f_carrier_hz: float | None = None,
+    method: str = "impedance",
+    min_idc_a: float = DEFAULT_MIN_IDC_A,
+    r_dc_initial_ohm: float = float("nan"),
+    ramp_correction: bool = True,
+) -> InductanceEstimate:
     """Inductance and resistance of every window of ``demod``.
 
     Parameters
@@ -338,13 +345,21 @@ def estimate_inductance(demod: Demodulated, f_carrier_hz: float | None = None, m
         filled, carried = r_dc.copy(), np.zeros(r_dc.shape, dtype=bool)
     else:
         filled, carried = _forward_fill(r_dc, float(r_dc_initial_ohm))
-    return InductanceEstimate(inductance_h=inductance, resistance_ohm=filled, resistance_dc_ohm=r_dc,
-                              resistance_ac_ohm=r_ac, idc_too_small=too_small, resistance_carried=carried,
-                              valid=valid, method=method)
+    return InductanceEstimate(
+        inductance_h=inductance,
+        resistance_ohm=filled,
+        resistance_dc_ohm=r_dc,
+        resistance_ac_ohm=r_ac,
+        idc_too_small=too_small,
+        resistance_carried=carried,
+        valid=valid,
+        method=method,
+    )
 
 
-def phasor_noise_gain(n_per_cycle: int, n_cycles: int, trend_order: int = DEFAULT_TREND_ORDER,
-                      n_harmonics: int = DEFAULT_N_HARMONICS) -> float:
+def phasor_noise_gain(
+    n_per_cycle: int, n_cycles: int, trend_order: int = DEFAULT_TREND_ORDER, n_harmonics: int = DEFAULT_N_HARMONICS
+) -> float:
     """``k2 = E|dY|**2 / sigma**2`` of the carrier phasor of :func:`~.dsp.demodulate` (dimensionless).
 
     For white noise of variance ``sigma**2`` per sample; ``2 (2/W)`` for a plain DFT of ``W``
@@ -355,8 +370,13 @@ def phasor_noise_gain(n_per_cycle: int, n_cycles: int, trend_order: int = DEFAUL
     return float(np.sum(pinv[p + 1] ** 2) + np.sum(pinv[p + 2] ** 2))
 
 
-def inductance_std_h(demod: Demodulated, inductance_h=None, method: str = "impedance",
-                     trend_order: int = DEFAULT_TREND_ORDER, n_harmonics: int = DEFAULT_N_HARMONICS) -> np.ndarray:
+def inductance_std_h(
+    demod: Demodulated,
+    inductance_h=None,
+    method: str = "impedance",
+    trend_order: int = DEFAULT_TREND_ORDER,
+    n_harmonics: int = DEFAULT_N_HARMONICS,
+) -> np.ndarray:
     """Predicted standard deviation (H) of each window's inductance, from the fit's own residual.
 
     ``sigma_L = (|Z|/w) sqrt(k2/2) sqrt(sigma_v**2/|V|**2 + sigma_i**2/|I|**2)`` for method (b),

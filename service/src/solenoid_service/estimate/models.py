@@ -32,12 +32,13 @@ The force law is the paper's Eq. 2, ``F_mag = (alpha/2) |dL/dx| I**2``, with the
 ``F_spr = k (x0 - x)`` (Eq. 3); :class:`Calibration` holds these constants and
 evaluates them.
 """
+
 from __future__ import annotations
 
 import math
 import warnings
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING, Any, Union
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -125,8 +126,10 @@ class QuadraticCalibration:
         for f in fields(self):
             object.__setattr__(self, f.name, _finite_number(owner, f.name, getattr(self, f.name)))
         if not 0 < self.l_min_h < self.l_max_h:
-            raise CalibrationError(f"{owner}: need 0 < l_min_h < l_max_h, got l_min_h = {self.l_min_h!r}, "
-                                   f"l_max_h = {self.l_max_h!r}", key="l_min_h")
+            raise CalibrationError(
+                f"{owner}: need 0 < l_min_h < l_max_h, got l_min_h = {self.l_min_h!r}, l_max_h = {self.l_max_h!r}",
+                key="l_min_h",
+            )
         s_lo = 2 * self.a_m_per_h2 * self.l_min_h + self.b_m_per_h
         s_hi = 2 * self.a_m_per_h2 * self.l_max_h + self.b_m_per_h
         if s_lo == 0 or s_hi == 0 or (s_lo > 0) != (s_hi > 0):
@@ -134,7 +137,8 @@ class QuadraticCalibration:
                 f"{owner}: x(L) is not monotonic on [l_min_h, l_max_h] = [{self.l_min_h!r}, {self.l_max_h!r}] H "
                 f"(dx/dL = 2aL + b is {s_lo!r} .. {s_hi!r} m/H; vertex at L = "
                 f"{-self.b_m_per_h / (2 * self.a_m_per_h2) if self.a_m_per_h2 else float('inf')!r} H)",
-                key="l_max_h")
+                key="l_max_h",
+            )
         object.__setattr__(self, "_sign", 1.0 if s_lo > 0 else -1.0)
         x_a = self._x(self.l_min_h)
         x_b = self._x(self.l_max_h)
@@ -163,7 +167,7 @@ class QuadraticCalibration:
         x = np.asarray(position_m, dtype=np.float64)
         lo, hi = self._x_range
         ok = (x >= lo) & (x <= hi)
-        disc = self.b_m_per_h ** 2 - 4.0 * self.a_m_per_h2 * (self.c_m - x)
+        disc = self.b_m_per_h**2 - 4.0 * self.a_m_per_h2 * (self.c_m - x)
         with np.errstate(invalid="ignore", divide="ignore"):
             d = self._sign / np.sqrt(np.where(ok, disc, np.nan))
         return d
@@ -202,8 +206,9 @@ class QuadraticCalibration:
 def _check_grid(name: str, g) -> np.ndarray:
     arr = np.asarray(g, dtype=np.float64)
     if arr.ndim != 1 or arr.size < 2:
-        raise CalibrationError(f"TableCalibration.{name}: need a 1-D grid of at least 2 values, got shape "
-                               f"{arr.shape}", key=name)
+        raise CalibrationError(
+            f"TableCalibration.{name}: need a 1-D grid of at least 2 values, got shape {arr.shape}", key=name
+        )
     if not np.all(np.isfinite(arr)):
         raise CalibrationError(f"TableCalibration.{name}: grid values must be finite", key=name)
     if not np.all(np.diff(arr) > 0):
@@ -250,6 +255,12 @@ class TableCalibration:
 
     kind = "table"
     __slots__ = ("inductance_h", "current_a", "position_m_table", "_grad", "_direction")
+    # Set once in __init__ through object.__setattr__ (the instance is immutable); declared for the type checker.
+    inductance_h: np.ndarray
+    current_a: np.ndarray
+    position_m_table: np.ndarray
+    _grad: np.ndarray
+    _direction: float
 
     def __setattr__(self, name, value):
         raise AttributeError(f"TableCalibration is immutable (cannot set {name!r})")
@@ -258,33 +269,45 @@ class TableCalibration:
         lg = _check_grid("inductance_h", inductance_h)
         ig = _check_grid("current_a", current_a)
         if ig[0] < 0:
-            raise CalibrationError(f"TableCalibration.current_a: currents are magnitudes |I_dc| >= 0, got "
-                                   f"{ig[0]!r}", key="current_a")
+            raise CalibrationError(
+                f"TableCalibration.current_a: currents are magnitudes |I_dc| >= 0, got {ig[0]!r}", key="current_a"
+            )
         pos = np.asarray(position_m, dtype=np.float64)
         if pos.shape != (ig.size, lg.size):
-            raise CalibrationError(f"TableCalibration.position_m: expected shape (len(current_a), "
-                                   f"len(inductance_h)) = {(ig.size, lg.size)}, got {pos.shape}", key="position_m")
+            raise CalibrationError(
+                f"TableCalibration.position_m: expected shape (len(current_a), "
+                f"len(inductance_h)) = {(ig.size, lg.size)}, got {pos.shape}",
+                key="position_m",
+            )
         if np.any(np.isinf(pos)):
-            raise CalibrationError("TableCalibration.position_m: infinite values (use nan outside the "
-                                   "calibrated region)", key="position_m")
+            raise CalibrationError(
+                "TableCalibration.position_m: infinite values (use nan outside the calibrated region)", key="position_m"
+            )
         direction = 0.0
         grad = np.full(pos.shape, np.nan)
         for j, row in enumerate(pos):
             fin = np.flatnonzero(np.isfinite(row))
             if fin.size < 2 or fin[-1] - fin[0] + 1 != fin.size:
-                raise CalibrationError(f"TableCalibration.position_m: row {j} (current_a = {ig[j]!r}) needs at "
-                                       f"least 2 finite values, contiguous", key="position_m")
-            seg = row[fin[0]:fin[-1] + 1]
+                raise CalibrationError(
+                    f"TableCalibration.position_m: row {j} (current_a = {ig[j]!r}) needs at "
+                    f"least 2 finite values, contiguous",
+                    key="position_m",
+                )
+            seg = row[fin[0] : fin[-1] + 1]
             d = np.diff(seg)
             sgn = 1.0 if d[0] > 0 else -1.0
             if not np.all(d * sgn > 0) or (direction and sgn != direction):
-                raise CalibrationError(f"TableCalibration.position_m: row {j} (current_a = {ig[j]!r}) is not "
-                                       f"strictly monotonic in inductance_h, in the same direction as the "
-                                       f"other rows", key="position_m")
+                raise CalibrationError(
+                    f"TableCalibration.position_m: row {j} (current_a = {ig[j]!r}) is not "
+                    f"strictly monotonic in inductance_h, in the same direction as the "
+                    f"other rows",
+                    key="position_m",
+                )
             direction = sgn
-            lseg = lg[fin[0]:fin[-1] + 1]
-            grad[j, fin[0]:fin[-1] + 1] = (np.gradient(seg, lseg, edge_order=2) if seg.size >= 3
-                                           else np.full(2, d[0] / (lseg[1] - lseg[0])))
+            lseg = lg[fin[0] : fin[-1] + 1]
+            grad[j, fin[0] : fin[-1] + 1] = (
+                np.gradient(seg, lseg, edge_order=2) if seg.size >= 3 else np.full(2, d[0] / (lseg[1] - lseg[0]))
+            )
         for arr in (lg, ig, pos, grad):
             arr.setflags(write=False)
         object.__setattr__(self, "inductance_h", lg)
@@ -294,16 +317,20 @@ class TableCalibration:
         object.__setattr__(self, "_direction", direction)
 
     def __repr__(self) -> str:
-        return (f"TableCalibration(inductance_h=[{self.inductance_h[0]:.6g}..{self.inductance_h[-1]:.6g}] "
-                f"x{self.inductance_h.size}, current_a=[{self.current_a[0]:.6g}..{self.current_a[-1]:.6g}] "
-                f"x{self.current_a.size})")
+        return (
+            f"TableCalibration(inductance_h=[{self.inductance_h[0]:.6g}..{self.inductance_h[-1]:.6g}] "
+            f"x{self.inductance_h.size}, current_a=[{self.current_a[0]:.6g}..{self.current_a[-1]:.6g}] "
+            f"x{self.current_a.size})"
+        )
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, TableCalibration):
             return NotImplemented
-        return (np.array_equal(self.inductance_h, other.inductance_h)
-                and np.array_equal(self.current_a, other.current_a)
-                and np.array_equal(self.position_m_table, other.position_m_table, equal_nan=True))
+        return (
+            np.array_equal(self.inductance_h, other.inductance_h)
+            and np.array_equal(self.current_a, other.current_a)
+            and np.array_equal(self.position_m_table, other.position_m_table, equal_nan=True)
+        )
 
     # -- interpolation helpers
     @staticmethod
@@ -517,15 +544,51 @@ class SurfaceCalibration:
     kind = "surface"
     _SCALARS = ("l_center_h", "l_scale_h", "x_center_m", "x_scale_m", "i_scale_a", "i_max_a", "x_min_m", "x_max_m")
     __slots__ = _SCALARS + ("position_coef", "inductance_coef", "_dl1", "_dl2", "_sign", "_consts")
+    # Set once in __init__ through object.__setattr__ (the instance is immutable); declared for the type checker.
+    l_center_h: float
+    l_scale_h: float
+    x_center_m: float
+    x_scale_m: float
+    i_scale_a: float
+    i_max_a: float
+    x_min_m: float
+    x_max_m: float
+    position_coef: np.ndarray
+    inductance_coef: np.ndarray
+    _dl1: np.ndarray
+    _dl2: np.ndarray
+    _sign: float
+    _consts: np.ndarray
 
     def __setattr__(self, name, value):
         raise AttributeError(f"SurfaceCalibration is immutable (cannot set {name!r})")
 
-    def __init__(self, *, l_center_h, l_scale_h, x_center_m, x_scale_m, i_scale_a, i_max_a, x_min_m, x_max_m,
-                 position_coef, inductance_coef, consistency_tol_m: float = 20e-6):
+    def __init__(
+        self,
+        *,
+        l_center_h,
+        l_scale_h,
+        x_center_m,
+        x_scale_m,
+        i_scale_a,
+        i_max_a,
+        x_min_m,
+        x_max_m,
+        position_coef,
+        inductance_coef,
+        consistency_tol_m: float = 20e-6,
+    ):
         owner = "SurfaceCalibration"
-        vals = dict(l_center_h=l_center_h, l_scale_h=l_scale_h, x_center_m=x_center_m, x_scale_m=x_scale_m,
-                    i_scale_a=i_scale_a, i_max_a=i_max_a, x_min_m=x_min_m, x_max_m=x_max_m)
+        vals = dict(
+            l_center_h=l_center_h,
+            l_scale_h=l_scale_h,
+            x_center_m=x_center_m,
+            x_scale_m=x_scale_m,
+            i_scale_a=i_scale_a,
+            i_max_a=i_max_a,
+            x_min_m=x_min_m,
+            x_max_m=x_max_m,
+        )
         for name, v in vals.items():
             object.__setattr__(self, name, _finite_number(owner, name, v))
         for name in ("l_scale_h", "x_scale_m", "i_scale_a"):
@@ -534,17 +597,21 @@ class SurfaceCalibration:
         if not self.i_max_a >= 0:
             raise CalibrationError(f"{owner}.i_max_a: must be >= 0, got {self.i_max_a!r}", key="i_max_a")
         if not self.x_min_m < self.x_max_m:
-            raise CalibrationError(f"{owner}: need x_min_m < x_max_m, got {self.x_min_m!r} >= {self.x_max_m!r}",
-                                   key="x_min_m")
+            raise CalibrationError(
+                f"{owner}: need x_min_m < x_max_m, got {self.x_min_m!r} >= {self.x_max_m!r}", key="x_min_m"
+            )
         for name, c in (("position_coef", position_coef), ("inductance_coef", inductance_coef)):
             try:
                 arr = np.array(c, dtype=np.float64)
             except (TypeError, ValueError) as err:
-                raise CalibrationError(f"{owner}.{name}: expected a rectangular array of numbers ({err})",
-                                       key=name) from None
+                raise CalibrationError(
+                    f"{owner}.{name}: expected a rectangular array of numbers ({err})", key=name
+                ) from None
             if arr.ndim != 2 or arr.shape[0] < 2 or arr.shape[1] < 1:
-                raise CalibrationError(f"{owner}.{name}: expected shape (degree + 1 >= 2, current degree + 1 >= 1), "
-                                       f"got {arr.shape}", key=name)
+                raise CalibrationError(
+                    f"{owner}.{name}: expected shape (degree + 1 >= 2, current degree + 1 >= 1), got {arr.shape}",
+                    key=name,
+                )
             if not np.all(np.isfinite(arr)):
                 raise CalibrationError(f"{owner}.{name}: all coefficients must be finite", key=name)
             arr.setflags(write=False)
@@ -554,35 +621,54 @@ class SurfaceCalibration:
             arr.setflags(write=False)
         object.__setattr__(self, "_dl1", dl1)
         object.__setattr__(self, "_dl2", dl2)
-        consts = np.array([self.l_center_h, self.l_scale_h, self.x_center_m, self.x_scale_m, self.i_scale_a,
-                           self.i_max_a, self.x_min_m, self.x_max_m])
+        consts = np.array(
+            [
+                self.l_center_h,
+                self.l_scale_h,
+                self.x_center_m,
+                self.x_scale_m,
+                self.i_scale_a,
+                self.i_max_a,
+                self.x_min_m,
+                self.x_max_m,
+            ]
+        )
         consts.setflags(write=False)
         object.__setattr__(self, "_consts", consts)
         # Check on the calibrated box: L(x) strictly monotonic, and x(L(x)) = x.
         xg, ig = np.meshgrid(np.linspace(self.x_min_m, self.x_max_m, 61), np.linspace(0.0, self.i_max_a, 7))
         slope = self._dl_dx_raw(xg, ig)
         if not (np.all(slope > 0) or np.all(slope < 0)):
-            raise CalibrationError(f"{owner}.inductance_coef: L(x) is not strictly monotonic on "
-                                   f"[x_min_m, x_max_m] x [0, i_max_a]", key="inductance_coef")
+            raise CalibrationError(
+                f"{owner}.inductance_coef: L(x) is not strictly monotonic on [x_min_m, x_max_m] x [0, i_max_a]",
+                key="inductance_coef",
+            )
         object.__setattr__(self, "_sign", 1.0 if slope.flat[0] > 0 else -1.0)
         err = np.max(np.abs(self._x_raw(self._l_raw(xg, ig), ig) - xg))
         if not err <= consistency_tol_m:
-            raise CalibrationError(f"{owner}: position_coef and inductance_coef are not inverse to each other "
-                                   f"on the calibrated box (worst |x(L(x)) - x| = {err * 1e6:.1f} um > "
-                                   f"{consistency_tol_m * 1e6:.1f} um)", key="position_coef")
+            raise CalibrationError(
+                f"{owner}: position_coef and inductance_coef are not inverse to each other "
+                f"on the calibrated box (worst |x(L(x)) - x| = {err * 1e6:.1f} um > "
+                f"{consistency_tol_m * 1e6:.1f} um)",
+                key="position_coef",
+            )
 
     def __repr__(self) -> str:
-        return (f"SurfaceCalibration(x=[{self.x_min_m * 1e3:.3f}..{self.x_max_m * 1e3:.3f}] mm, "
-                f"|I|<={self.i_max_a:.4g} A, degrees {self.position_coef.shape[0] - 1}/"
-                f"{self.position_coef.shape[1] - 1} and {self.inductance_coef.shape[0] - 1}/"
-                f"{self.inductance_coef.shape[1] - 1})")
+        return (
+            f"SurfaceCalibration(x=[{self.x_min_m * 1e3:.3f}..{self.x_max_m * 1e3:.3f}] mm, "
+            f"|I|<={self.i_max_a:.4g} A, degrees {self.position_coef.shape[0] - 1}/"
+            f"{self.position_coef.shape[1] - 1} and {self.inductance_coef.shape[0] - 1}/"
+            f"{self.inductance_coef.shape[1] - 1})"
+        )
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, SurfaceCalibration):
             return NotImplemented
-        return (all(getattr(self, k) == getattr(other, k) for k in self._SCALARS)
-                and np.array_equal(self.position_coef, other.position_coef)
-                and np.array_equal(self.inductance_coef, other.inductance_coef))
+        return (
+            all(getattr(self, k) == getattr(other, k) for k in self._SCALARS)
+            and np.array_equal(self.position_coef, other.position_coef)
+            and np.array_equal(self.inductance_coef, other.inductance_coef)
+        )
 
     # -- raw polynomials (no range check)
     def _u(self, i_dc_a):
@@ -603,7 +689,7 @@ class SurfaceCalibration:
     def d2l_dx2_raw(self, position_m, i_dc_a):
         """``d2L/dx2`` (H/m**2) at ``(x, I)``, no range check (for the force law's stiffness)."""
         x = np.asarray(position_m, dtype=np.float64)
-        return _poly2(self._dl2, (x - self.x_center_m) / self.x_scale_m, self._u(i_dc_a)) / self.x_scale_m ** 2
+        return _poly2(self._dl2, (x - self.x_center_m) / self.x_scale_m, self._u(i_dc_a)) / self.x_scale_m**2
 
     def _inside(self, position_m, i_dc_a):
         x = np.asarray(position_m, dtype=np.float64)
@@ -636,8 +722,9 @@ class SurfaceCalibration:
     def evaluate(self, inductance_h, i_dc_a=None) -> PositionEstimate:
         """Position, range flag and ``dL/dx`` from inductance and current in one call (compiled, or numpy
         while the service's kernels are not ready)."""
-        lh, cur = np.broadcast_arrays(np.asarray(inductance_h, dtype=np.float64),
-                                      np.asarray(0.0 if i_dc_a is None else i_dc_a, dtype=np.float64))
+        lh, cur = np.broadcast_arrays(
+            np.asarray(inductance_h, dtype=np.float64), np.asarray(0.0 if i_dc_a is None else i_dc_a, dtype=np.float64)
+        )
         shape = lh.shape
         lh, cur = np.array(lh, dtype=np.float64).ravel(), np.array(cur, dtype=np.float64).ravel()
         if compiled_ready():
@@ -658,7 +745,7 @@ class SurfaceCalibration:
         return np.where(ok, x, np.nan), ok, np.where(ok, d, np.nan)
 
 
-PositionModel = Union[QuadraticCalibration, TableCalibration, SurfaceCalibration]
+PositionModel = QuadraticCalibration | TableCalibration | SurfaceCalibration
 
 
 # ----------------------------------------------------------------------------- record
@@ -707,24 +794,39 @@ class Calibration:
     temp_coefficient_per_k: float = ALPHA_COPPER_PER_K
     description: str = ""
 
-    _NUMERIC = ("alpha", "spring_k_n_per_m", "mass_kg", "x0_m", "r_nominal_ohm", "r_reference_c",
-                "stroke_min_m", "stroke_max_m", "cal_frequency_hz", "temp_coefficient_per_k")
-    _POSITIVE = ("alpha", "spring_k_n_per_m", "mass_kg", "r_nominal_ohm", "cal_frequency_hz",
-                 "temp_coefficient_per_k")
+    _NUMERIC = (
+        "alpha",
+        "spring_k_n_per_m",
+        "mass_kg",
+        "x0_m",
+        "r_nominal_ohm",
+        "r_reference_c",
+        "stroke_min_m",
+        "stroke_max_m",
+        "cal_frequency_hz",
+        "temp_coefficient_per_k",
+    )
+    _POSITIVE = ("alpha", "spring_k_n_per_m", "mass_kg", "r_nominal_ohm", "cal_frequency_hz", "temp_coefficient_per_k")
 
     def __post_init__(self) -> None:
         if not isinstance(self.position, (QuadraticCalibration, TableCalibration, SurfaceCalibration)):
-            raise CalibrationError(f"Calibration.position: expected a QuadraticCalibration, TableCalibration or "
-                                   f"SurfaceCalibration, "
-                                   f"got {type(self.position).__name__}", key="position")
+            raise CalibrationError(
+                f"Calibration.position: expected a QuadraticCalibration, TableCalibration or "
+                f"SurfaceCalibration, "
+                f"got {type(self.position).__name__}",
+                key="position",
+            )
         for name in self._NUMERIC:
             object.__setattr__(self, name, _finite_number("Calibration", name, getattr(self, name)))
         for name in self._POSITIVE:
             if not getattr(self, name) > 0:
                 raise CalibrationError(f"Calibration.{name}: must be > 0, got {getattr(self, name)!r}", key=name)
         if not self.stroke_min_m < self.stroke_max_m:
-            raise CalibrationError(f"Calibration.stroke_min_m: need stroke_min_m < stroke_max_m, got "
-                                   f"{self.stroke_min_m!r} >= {self.stroke_max_m!r}", key="stroke_min_m")
+            raise CalibrationError(
+                f"Calibration.stroke_min_m: need stroke_min_m < stroke_max_m, got "
+                f"{self.stroke_min_m!r} >= {self.stroke_max_m!r}",
+                key="stroke_min_m",
+            )
         if not isinstance(self.description, str):
             raise CalibrationError("Calibration.description: expected a string", key="description")
         if isinstance(self.position, QuadraticCalibration):
@@ -736,10 +838,12 @@ class Calibration:
                 raise CalibrationError(
                     f"Calibration.position: the inductance range [{self.position.l_min_h!r}, "
                     f"{self.position.l_max_h!r}] H maps to x in [{lo!r}, {hi!r}] m, outside the stroke "
-                    f"[{self.stroke_min_m!r}, {self.stroke_max_m!r}] m", key="l_min_h")
+                    f"[{self.stroke_min_m!r}, {self.stroke_max_m!r}] m",
+                    key="l_min_h",
+                )
 
     @classmethod
-    def from_info(cls, info: InfoCalibration, description: str = "board INFO") -> "Calibration":
+    def from_info(cls, info: InfoCalibration, description: str = "board INFO") -> Calibration:
         """The calibration a board reports in its INFO record (page CALIBRATION).
 
         Raises
@@ -748,19 +852,31 @@ class Calibration:
             Unknown ``cal_model`` or invalid values (the message names the INFO field).
         """
         if int(info.cal_model) != CAL_MODEL_QUADRATIC:
-            raise CalibrationError(f"InfoCalibration.cal_model = {info.cal_model!r}: only {CAL_MODEL_QUADRATIC} "
-                                   f"(quadratic) is known", key="cal_model")
+            raise CalibrationError(
+                f"InfoCalibration.cal_model = {info.cal_model!r}: only {CAL_MODEL_QUADRATIC} (quadratic) is known",
+                key="cal_model",
+            )
         try:
-            pos = QuadraticCalibration(info.cal_a_m_per_h2, info.cal_b_m_per_h, info.cal_c_m,
-                                       info.l_min_h, info.l_max_h)
-            return cls(position=pos, alpha=info.alpha, spring_k_n_per_m=info.spring_k_n_per_m,
-                       mass_kg=info.mass_kg, x0_m=info.x0_m, r_nominal_ohm=info.r_nominal_ohm,
-                       r_reference_c=info.r_reference_c, stroke_min_m=info.stroke_min_m,
-                       stroke_max_m=info.stroke_max_m, cal_frequency_hz=info.cal_frequency_hz,
-                       description=description)
+            pos = QuadraticCalibration(
+                info.cal_a_m_per_h2, info.cal_b_m_per_h, info.cal_c_m, info.l_min_h, info.l_max_h
+            )
+            return cls(
+                position=pos,
+                alpha=info.alpha,
+                spring_k_n_per_m=info.spring_k_n_per_m,
+                mass_kg=info.mass_kg,
+                x0_m=info.x0_m,
+                r_nominal_ohm=info.r_nominal_ohm,
+                r_reference_c=info.r_reference_c,
+                stroke_min_m=info.stroke_min_m,
+                stroke_max_m=info.stroke_max_m,
+                cal_frequency_hz=info.cal_frequency_hz,
+                description=description,
+            )
         except CalibrationError as err:
             info_key = {"a_m_per_h2": "cal_a_m_per_h2", "b_m_per_h": "cal_b_m_per_h", "c_m": "cal_c_m"}.get(
-                err.key, err.key)
+                err.key, err.key
+            )
             raise CalibrationError(f"InfoCalibration.{info_key}: {err}", key=info_key) from err
 
     # -- force law (Eq. 2, Eq. 3)
@@ -798,7 +914,7 @@ class Calibration:
             lo, hi = pos._x_range
             inside = lo <= x <= hi
             xc = min(max(x, lo), hi)
-            d = pos.b_m_per_h ** 2 - 4.0 * pos.a_m_per_h2 * (pos.c_m - xc)
+            d = pos.b_m_per_h**2 - 4.0 * pos.a_m_per_h2 * (pos.c_m - xc)
             if not d > 0:
                 return float("nan"), float("nan")
             f = 0.5 * self.alpha * i * i / math.sqrt(d)
@@ -827,6 +943,5 @@ class Calibration:
     def temperature_c(self, r_ohm) -> np.ndarray:
         """Coil temperature (degC) from its DC resistance (ohm)."""
         from .inductance import temperature_from_resistance
-        return temperature_from_resistance(r_ohm, self.r_nominal_ohm, self.r_reference_c,
-                                           self.temp_coefficient_per_k)
 
+        return temperature_from_resistance(r_ohm, self.r_nominal_ohm, self.r_reference_c, self.temp_coefficient_per_k)

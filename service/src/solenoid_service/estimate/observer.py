@@ -99,6 +99,7 @@ direct method, whose unfiltered spring term and low-passed inertia term disagree
 reach a shorter best-fit delay at a given noise than the Kalman family, at the price of a far
 larger mean-square error (``Delta`` of 10-30 ms against 4-7 ms).
 """
+
 from __future__ import annotations
 
 import functools
@@ -109,12 +110,21 @@ from typing import Protocol
 import numpy as np
 from scipy.linalg import expm
 
+from ..errors import ConfigError
 from ._jit import compiled_ready
 from .models import Calibration, QuadraticCalibration, SurfaceCalibration
-from ..errors import ConfigError
 
-__all__ = ["Estimate", "EstimateBatch", "update_batch", "Estimator", "DirectEstimator", "KalmanEstimator", "ESTIMATORS", "make_estimator",
-           "discretize"]
+__all__ = [
+    "Estimate",
+    "EstimateBatch",
+    "update_batch",
+    "Estimator",
+    "DirectEstimator",
+    "KalmanEstimator",
+    "ESTIMATORS",
+    "make_estimator",
+    "discretize",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -155,8 +165,9 @@ class Estimator(Protocol):
 
     name: str
 
-    def update(self, t_s: float, x_meas_m: float, i_dc_a: float, valid: bool,
-               t_report_s: float | None = None) -> Estimate: ...
+    def update(
+        self, t_s: float, x_meas_m: float, i_dc_a: float, valid: bool, t_report_s: float | None = None
+    ) -> Estimate: ...
 
     def reset(self) -> None: ...
 
@@ -221,8 +232,9 @@ class DirectEstimator:
         self._a = 0.0
         self._n = 0
 
-    def update(self, t_s: float, x_meas_m: float, i_dc_a: float, valid: bool,
-               t_report_s: float | None = None) -> Estimate:
+    def update(
+        self, t_s: float, x_meas_m: float, i_dc_a: float, valid: bool, t_report_s: float | None = None
+    ) -> Estimate:
         """Process one measurement; ``t_report_s`` is ignored (the values describe ``t_s``).
 
         Parameters
@@ -285,12 +297,12 @@ def discretize(a: np.ndarray, b: np.ndarray, qc: np.ndarray, dt: float) -> tuple
     qa = np.zeros((n + 1, n + 1))
     qa[:n, :n] = qc
     m = np.zeros((2 * n + 2, 2 * n + 2))
-    m[:n + 1, :n + 1] = -aa
-    m[:n + 1, n + 1:] = qa
-    m[n + 1:, n + 1:] = aa.T
+    m[: n + 1, : n + 1] = -aa
+    m[: n + 1, n + 1 :] = qa
+    m[n + 1 :, n + 1 :] = aa.T
     e = expm(m * dt)
-    phi_aug = e[n + 1:, n + 1:].T
-    q_aug = phi_aug @ e[:n + 1, n + 1:]
+    phi_aug = e[n + 1 :, n + 1 :].T
+    q_aug = phi_aug @ e[: n + 1, n + 1 :]
     return phi_aug[:n, :n], phi_aug[:n, n], 0.5 * (q_aug[:n, :n] + q_aug[:n, :n].T)
 
 
@@ -322,8 +334,9 @@ def _oscillator_functions(lam: float, t: float) -> tuple[float, float, float]:
     return c, math.sinh(w * t) / w, (1.0 - c) / lam
 
 
-def _spring_mass_discretize(lam: float, inv_m: float, c_in: float, q_a: float, q_f: float,
-                            dt: float, with_noise: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def _spring_mass_discretize(
+    lam: float, inv_m: float, c_in: float, q_a: float, q_f: float, dt: float, with_noise: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``discretize`` specialised to ``A = [[0, 1, 0], [-lam, 0, -1/m], [0, 0, 0]]``, ``b = [0, c, 0]``.
 
     Closed form for ``Phi`` and ``gamma`` (see :func:`_oscillator_functions`); ``Q`` by
@@ -433,15 +446,26 @@ class KalmanEstimator:
 
     name = "kalman"
 
-    def __init__(self, calibration: Calibration, *, position_noise_m: float = 10e-6,
-                 force_rate_noise_n_per_sqrt_s: float = 0.15, accel_noise_m_per_s2_per_sqrt_s: float = 0.0,
-                 lookahead_s: float = 0.0, magnetic_stiffness: bool = True,
-                 initial_velocity_std_m_s: float = 0.05, initial_force_std_n: float = 0.1):
-        checks = {"position_noise_m": (position_noise_m, True), "lookahead_s": (lookahead_s, False),
-                  "force_rate_noise_n_per_sqrt_s": (force_rate_noise_n_per_sqrt_s, False),
-                  "accel_noise_m_per_s2_per_sqrt_s": (accel_noise_m_per_s2_per_sqrt_s, False),
-                  "initial_velocity_std_m_s": (initial_velocity_std_m_s, False),
-                  "initial_force_std_n": (initial_force_std_n, False)}
+    def __init__(
+        self,
+        calibration: Calibration,
+        *,
+        position_noise_m: float = 10e-6,
+        force_rate_noise_n_per_sqrt_s: float = 0.15,
+        accel_noise_m_per_s2_per_sqrt_s: float = 0.0,
+        lookahead_s: float = 0.0,
+        magnetic_stiffness: bool = True,
+        initial_velocity_std_m_s: float = 0.05,
+        initial_force_std_n: float = 0.1,
+    ):
+        checks = {
+            "position_noise_m": (position_noise_m, True),
+            "lookahead_s": (lookahead_s, False),
+            "force_rate_noise_n_per_sqrt_s": (force_rate_noise_n_per_sqrt_s, False),
+            "accel_noise_m_per_s2_per_sqrt_s": (accel_noise_m_per_s2_per_sqrt_s, False),
+            "initial_velocity_std_m_s": (initial_velocity_std_m_s, False),
+            "initial_force_std_n": (initial_force_std_n, False),
+        }
         for name, (val, strict) in checks.items():
             v = float(val)
             if not math.isfinite(v) or v < 0 or (strict and v == 0):
@@ -497,7 +521,7 @@ class KalmanEstimator:
             self._kparams = p
         return p
 
-    def _update_batch_compiled(self, t, x, i, valid, t_rep) -> "EstimateBatch":
+    def _update_batch_compiled(self, t, x, i, valid, t_rep) -> EstimateBatch:
         from . import _kf_kernel as K
 
         n = t.shape[0]
@@ -513,8 +537,21 @@ class KalmanEstimator:
         meta = np.array([self._t if self._t is not None else 0.0, self._i_last, 0.0 if self.state is None else 1.0])
         j = 0
         while j < n:
-            done = K.kf_batch(self._kernel_params(), self._kcoef, state, cov, meta, t[j:], x[j:], i[j:], valid[j:], t_rep[j:],
-                              out[j:], K.GL_NODES, K.GL_WEIGHTS)
+            done = K.kf_batch(
+                self._kernel_params(),
+                self._kcoef,
+                state,
+                cov,
+                meta,
+                t[j:],
+                x[j:],
+                i[j:],
+                valid[j:],
+                t_rep[j:],
+                out[j:],
+                K.GL_NODES,
+                K.GL_WEIGHTS,
+            )
             self._t = float(meta[K.M_T]) if meta[K.M_INIT] else None
             self._i_last = float(meta[K.M_I])
             self.state = state.copy() if meta[K.M_INIT] else None
@@ -522,8 +559,16 @@ class KalmanEstimator:
             j += done
             if j < n:  # a step beyond the closed form (long gap): the Python method, then resume
                 e = self.update(float(t[j]), float(x[j]), float(i[j]), bool(valid[j]), float(t_rep[j]))
-                out[j] = (e.position_m, e.velocity_m_s, e.force_ext_n, e.force_mag_n, e.force_spring_n,
-                          float(e.measurement_used), e.position_std_m, e.force_ext_std_n)
+                out[j] = (
+                    e.position_m,
+                    e.velocity_m_s,
+                    e.force_ext_n,
+                    e.force_mag_n,
+                    e.force_spring_n,
+                    float(e.measurement_used),
+                    e.position_std_m,
+                    e.force_ext_std_n,
+                )
                 if self.state is not None:
                     state[:] = self.state
                     cov[:, :] = self.covariance
@@ -533,8 +578,9 @@ class KalmanEstimator:
                 j += 1
         return EstimateBatch(t_rep.copy(), out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4], out[:, 5] > 0.5)
 
-    def _predict(self, s: np.ndarray, p: np.ndarray, dt: float, i_dc_a: float,
-                 process_noise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(
+        self, s: np.ndarray, p: np.ndarray, dt: float, i_dc_a: float, process_noise: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
         if dt <= 0:
             return s, p
         cal = self.calibration
@@ -568,11 +614,21 @@ class KalmanEstimator:
         f_mag, _ = cal.force_mag_and_stiffness(x, i_dc_a)
         if not math.isfinite(f_mag):
             f_mag = self._f_mag_last
-        return Estimate(t_report, x, float(s[1]), float(s[2]), f_mag, float(cal.force_spring_n(x)), used,
-                        math.sqrt(max(p[0, 0], 0.0)), math.sqrt(max(p[2, 2], 0.0)))
+        return Estimate(
+            t_report,
+            x,
+            float(s[1]),
+            float(s[2]),
+            f_mag,
+            float(cal.force_spring_n(x)),
+            used,
+            math.sqrt(max(p[0, 0], 0.0)),
+            math.sqrt(max(p[2, 2], 0.0)),
+        )
 
-    def update(self, t_s: float, x_meas_m: float, i_dc_a: float, valid: bool,
-               t_report_s: float | None = None) -> Estimate:
+    def update(
+        self, t_s: float, x_meas_m: float, i_dc_a: float, valid: bool, t_report_s: float | None = None
+    ) -> Estimate:
         """Predict to ``t_s``, update with the measurement if ``valid``, report at ``t_report_s``.
 
         Parameters
@@ -642,10 +698,19 @@ class EstimateBatch:
     measurement_used: np.ndarray
 
     @staticmethod
-    def from_estimates(est: "list[Estimate]") -> "EstimateBatch":
-        cols = {f: np.array([getattr(e, f) for e in est], dtype=bool if f == "measurement_used" else float)
-                for f in ("t_s", "position_m", "velocity_m_s", "force_ext_n", "force_mag_n", "force_spring_n",
-                          "measurement_used")}
+    def from_estimates(est: list[Estimate]) -> EstimateBatch:
+        cols = {
+            f: np.array([getattr(e, f) for e in est], dtype=bool if f == "measurement_used" else float)
+            for f in (
+                "t_s",
+                "position_m",
+                "velocity_m_s",
+                "force_ext_n",
+                "force_mag_n",
+                "force_spring_n",
+                "measurement_used",
+            )
+        }
         return EstimateBatch(**cols)
 
 
@@ -661,12 +726,23 @@ def update_batch(estimator, t_s, x_meas_m, i_dc_a, valid, t_report_s=None) -> Es
     # compiled_ready(): False only while the daemon's kernels compile in the background (._jit); the
     # estimator's state lives in Python either way, so a board switches paths between two batches.
     if isinstance(estimator, KalmanEstimator) and estimator.compiled_ok and compiled_ready():
-        return estimator._update_batch_compiled(t_s, np.asarray(x_meas_m, dtype=np.float64),
-                                                np.asarray(i_dc_a, dtype=np.float64),
-                                                np.asarray(valid, dtype=np.bool_),
-                                                t_s + estimator.lookahead_s if t_rep is None else t_rep)
-    est = [estimator.update(float(t_s[j]), float(x_meas_m[j]), float(i_dc_a[j]), bool(valid[j]),
-                            None if t_rep is None else float(t_rep[j])) for j in range(n)]
+        return estimator._update_batch_compiled(
+            t_s,
+            np.asarray(x_meas_m, dtype=np.float64),
+            np.asarray(i_dc_a, dtype=np.float64),
+            np.asarray(valid, dtype=np.bool_),
+            t_s + estimator.lookahead_s if t_rep is None else t_rep,
+        )
+    est = [
+        estimator.update(
+            float(t_s[j]),
+            float(x_meas_m[j]),
+            float(i_dc_a[j]),
+            bool(valid[j]),
+            None if t_rep is None else float(t_rep[j]),
+        )
+        for j in range(n)
+    ]
     return EstimateBatch.from_estimates(est)
 
 
@@ -728,8 +804,16 @@ def _freq_grid(dt_s: float, n: int = 1024) -> np.ndarray:
     return np.linspace(math.pi / dt_s / n, math.pi / dt_s, n)
 
 
-def _figures(w: np.ndarray, hz_f: np.ndarray, hz_x: np.ndarray, plant: np.ndarray, sigma_m: float, dt_s: float,
-             offset_s: float, ou_tau_s: float) -> tuple[float, float, float, float, float]:
+def _figures(
+    w: np.ndarray,
+    hz_f: np.ndarray,
+    hz_x: np.ndarray,
+    plant: np.ndarray,
+    sigma_m: float,
+    dt_s: float,
+    offset_s: float,
+    ou_tau_s: float,
+) -> tuple[float, float, float, float, float]:
     """Figures from the discrete responses ``hz_f``, ``hz_x`` (measurement -> F_hat, x_hat) at ``w``.
 
     ``plant`` is the response from ``F_ext`` to the measured position (window average included);
@@ -737,12 +821,12 @@ def _figures(w: np.ndarray, hz_f: np.ndarray, hz_x: np.ndarray, plant: np.ndarra
     """
     dw = w[1] - w[0]
     lag = np.exp(-1j * w * offset_s)
-    t_f = hz_f * plant * lag                           # F -> F_hat
-    noise_f = math.sqrt(sigma_m ** 2 * dt_s * np.sum(np.abs(hz_f) ** 2) * dw / math.pi)
-    noise_x = math.sqrt(sigma_m ** 2 * dt_s * np.sum(np.abs(hz_x) ** 2) * dw / math.pi)
+    t_f = hz_f * plant * lag  # F -> F_hat
+    noise_f = math.sqrt(sigma_m**2 * dt_s * np.sum(np.abs(hz_f) ** 2) * dw / math.pi)
+    noise_x = math.sqrt(sigma_m**2 * dt_s * np.sum(np.abs(hz_x) ** 2) * dw / math.pi)
     # Delta = int |1 - T|^2 / w^2 dw / 2 pi over all w; beyond Nyquist the estimate passes nothing
     # (|1 - T| = 1), which adds 2 / (2 pi w_N) = dt / pi**2.
-    delta = float(np.sum(np.abs(1.0 - t_f) ** 2 / w ** 2) * dw / math.pi + dt_s / math.pi ** 2)
+    delta = float(np.sum(np.abs(1.0 - t_f) ** 2 / w**2) * dw / math.pi + dt_s / math.pi**2)
     s_ou = 1.0 / (1.0 + (w * ou_tau_s) ** 2)
     # best-fit shift: the maximum of c(d) = sum S Re(T e^{jwd}), on a 0.5 ms grid, then Newton
     ds = np.arange(-0.01, 0.04, 5e-4)
@@ -766,36 +850,55 @@ def _figures(w: np.ndarray, hz_f: np.ndarray, hz_x: np.ndarray, plant: np.ndarra
 PLANT_DAMPING_RATIO = 0.05
 
 
-def _plant_response(w: np.ndarray, mass_kg: float, stiffness_n_per_m: float, window_s: float,
-                    damping_ratio: float = PLANT_DAMPING_RATIO) -> np.ndarray:
+def _plant_response(
+    w: np.ndarray, mass_kg: float, stiffness_n_per_m: float, window_s: float, damping_ratio: float = PLANT_DAMPING_RATIO
+) -> np.ndarray:
     # m x'' + c x' = -k' x - F (deviations from the operating point), seen through a window average
     c = 2.0 * damping_ratio * math.sqrt(abs(stiffness_n_per_m) * mass_kg)
-    return -np.sinc(w * window_s / (2 * math.pi)) / (stiffness_n_per_m - mass_kg * w ** 2 + 1j * c * w)
+    return -np.sinc(w * window_s / (2 * math.pi)) / (stiffness_n_per_m - mass_kg * w**2 + 1j * c * w)
 
 
-def _kalman_responses(mass_kg: float, stiffness_n_per_m: float, sigma_m: float, q_f: float, q_a: float,
-                      dt_s: float, lookahead_s: float, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _kalman_responses(
+    mass_kg: float,
+    stiffness_n_per_m: float,
+    sigma_m: float,
+    q_f: float,
+    q_a: float,
+    dt_s: float,
+    lookahead_s: float,
+    w: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Steady-state Kalman filter (discrete algebraic Riccati equation) -> responses to the measurement."""
     from scipy.linalg import solve_discrete_are
 
     a = np.array([[0.0, 1.0, 0.0], [-stiffness_n_per_m / mass_kg, 0.0, -1.0 / mass_kg], [0.0, 0.0, 0.0]])
     phi, _, q = discretize(a, np.zeros(3), np.diag([0.0, q_a, q_f]), dt_s)
     h = np.array([[1.0, 0.0, 0.0]])
-    p = solve_discrete_are(phi.T, h.T, q + 1e-30 * np.eye(3), np.array([[sigma_m ** 2]]))  # prior covariance
-    gain = p[:, 0] / (p[0, 0] + sigma_m ** 2)
-    f2 = (np.eye(3) - np.outer(gain, h[0])) @ phi      # posterior recursion s_k = f2 s_{k-1} + gain z_k
-    phi_rep = expm(a * lookahead_s)                     # report: predicted to the newest sample
+    p = solve_discrete_are(phi.T, h.T, q + 1e-30 * np.eye(3), np.array([[sigma_m**2]]))  # prior covariance
+    gain = p[:, 0] / (p[0, 0] + sigma_m**2)
+    f2 = (np.eye(3) - np.outer(gain, h[0])) @ phi  # posterior recursion s_k = f2 s_{k-1} + gain z_k
+    phi_rep = expm(a * lookahead_s)  # report: predicted to the newest sample
     zinv = np.exp(-1j * w * dt_s)
     m = np.eye(3)[None, :, :] - f2[None, :, :] * zinv[:, None, None]
     resp = np.linalg.solve(m, np.broadcast_to(gain, (len(w), 3))[..., None])[..., 0]
     return resp @ phi_rep[2], resp @ phi_rep[0]
 
 
-def kalman_delay_noise(mass_kg: float, stiffness_n_per_m: float, position_noise_m: float,
-                       force_rate_noise_n_per_sqrt_s: float, *, accel_noise_m_per_s2_per_sqrt_s: float = 0.0,
-                       dt_s: float = 1e-3, lookahead_s: float = 0.975e-3, window_s: float = 2e-3,
-                       ou_tau_s: float = REFERENCE_FORCE_TAU_S, filter_noise_m: float | None = None,
-                       damping_ratio: float = PLANT_DAMPING_RATIO, n_freq: int = 1024) -> DelayNoise:
+def kalman_delay_noise(
+    mass_kg: float,
+    stiffness_n_per_m: float,
+    position_noise_m: float,
+    force_rate_noise_n_per_sqrt_s: float,
+    *,
+    accel_noise_m_per_s2_per_sqrt_s: float = 0.0,
+    dt_s: float = 1e-3,
+    lookahead_s: float = 0.975e-3,
+    window_s: float = 2e-3,
+    ou_tau_s: float = REFERENCE_FORCE_TAU_S,
+    filter_noise_m: float | None = None,
+    damping_ratio: float = PLANT_DAMPING_RATIO,
+    n_freq: int = 1024,
+) -> DelayNoise:
     """Steady-state delay and noise of :class:`KalmanEstimator` on a linear plant.
 
     Parameters
@@ -817,16 +920,43 @@ def kalman_delay_noise(mass_kg: float, stiffness_n_per_m: float, position_noise_
     """
     w = _freq_grid(dt_s, n_freq)
     sf = position_noise_m if filter_noise_m is None else filter_noise_m
-    hz_f, hz_x = _kalman_responses(mass_kg, stiffness_n_per_m, sf, force_rate_noise_n_per_sqrt_s ** 2,
-                                   accel_noise_m_per_s2_per_sqrt_s ** 2, dt_s, lookahead_s, w)
-    return DelayNoise(*_figures(w, hz_f, hz_x, _plant_response(w, mass_kg, stiffness_n_per_m, window_s, damping_ratio),
-                                position_noise_m, dt_s, lookahead_s, ou_tau_s))
+    hz_f, hz_x = _kalman_responses(
+        mass_kg,
+        stiffness_n_per_m,
+        sf,
+        force_rate_noise_n_per_sqrt_s**2,
+        accel_noise_m_per_s2_per_sqrt_s**2,
+        dt_s,
+        lookahead_s,
+        w,
+    )
+    return DelayNoise(
+        *_figures(
+            w,
+            hz_f,
+            hz_x,
+            _plant_response(w, mass_kg, stiffness_n_per_m, window_s, damping_ratio),
+            position_noise_m,
+            dt_s,
+            lookahead_s,
+            ou_tau_s,
+        )
+    )
 
 
-def direct_delay_noise(mass_kg: float, stiffness_n_per_m: float, position_noise_m: float, cutoff_hz: float, *,
-                       include_inertia: bool = True, dt_s: float = 1e-3, window_s: float = 2e-3,
-                       ou_tau_s: float = REFERENCE_FORCE_TAU_S, damping_ratio: float = PLANT_DAMPING_RATIO,
-                       n_freq: int = 1024) -> DelayNoise:
+def direct_delay_noise(
+    mass_kg: float,
+    stiffness_n_per_m: float,
+    position_noise_m: float,
+    cutoff_hz: float,
+    *,
+    include_inertia: bool = True,
+    dt_s: float = 1e-3,
+    window_s: float = 2e-3,
+    ou_tau_s: float = REFERENCE_FORCE_TAU_S,
+    damping_ratio: float = PLANT_DAMPING_RATIO,
+    n_freq: int = 1024,
+) -> DelayNoise:
     """Steady-state delay and noise of :class:`DirectEstimator` (stamped at the window centre).
 
     Same terms as :func:`kalman_delay_noise`. The plant must be damped (``damping_ratio > 0``):
@@ -837,15 +967,25 @@ def direct_delay_noise(mass_kg: float, stiffness_n_per_m: float, position_noise_
     zinv = np.exp(-1j * w * dt_s)
     beta = -math.expm1(-dt_s * 2 * math.pi * cutoff_hz)
     l1 = beta / (1.0 - (1.0 - beta) * zinv)
-    acc = ((1.0 - zinv) / dt_s) ** 2 * l1 * l1         # z -> a: two sections, two backward differences
+    acc = ((1.0 - zinv) / dt_s) ** 2 * l1 * l1  # z -> a: two sections, two backward differences
     hz_f = -(stiffness_n_per_m + (mass_kg * acc if include_inertia else 0.0))
-    return DelayNoise(*_figures(w, hz_f, np.ones_like(w, dtype=complex),
-                                _plant_response(w, mass_kg, stiffness_n_per_m, window_s, damping_ratio),
-                                position_noise_m, dt_s, 0.0, ou_tau_s))
+    return DelayNoise(
+        *_figures(
+            w,
+            hz_f,
+            np.ones_like(w, dtype=complex),
+            _plant_response(w, mass_kg, stiffness_n_per_m, window_s, damping_ratio),
+            position_noise_m,
+            dt_s,
+            0.0,
+            ou_tau_s,
+        )
+    )
 
 
-def delay_noise_frontier(mass_kg: float, stiffness_n_per_m: float, position_noise_m: float,
-                         force_rate_noise_n_per_sqrt_s, **kw) -> DelayNoise:
+def delay_noise_frontier(
+    mass_kg: float, stiffness_n_per_m: float, position_noise_m: float, force_rate_noise_n_per_sqrt_s, **kw
+) -> DelayNoise:
     """The bound: :func:`kalman_delay_noise` for each ``sqrt(q_F)`` (arrays), the filter told the true noise.
 
     The plant is the filter's own model (undamped, known mass and stiffness), so each point
@@ -853,33 +993,57 @@ def delay_noise_frontier(mass_kg: float, stiffness_n_per_m: float, position_nois
     ``delay_s`` (module docstring); ``best_fit_delay_s`` places it in the bench's terms.
     """
     kw.setdefault("damping_ratio", 0.0)  # the plant the filter models: each point is then optimal
-    figs = [kalman_delay_noise(mass_kg, stiffness_n_per_m, position_noise_m, float(q), **kw)
-            for q in np.atleast_1d(force_rate_noise_n_per_sqrt_s)]
-    return DelayNoise(*(np.array([getattr(f, name) for f in figs]) for name in
-                        ("force_noise_n", "delay_s", "best_fit_delay_s", "position_noise_m", "position_delay_s")))
+    figs = [
+        kalman_delay_noise(mass_kg, stiffness_n_per_m, position_noise_m, float(q), **kw)
+        for q in np.atleast_1d(force_rate_noise_n_per_sqrt_s)
+    ]
+    return DelayNoise(
+        *(
+            np.array([getattr(f, name) for f in figs])
+            for name in ("force_noise_n", "delay_s", "best_fit_delay_s", "position_noise_m", "position_delay_s")
+        )
+    )
 
 
 def inertia_noise_bound(delay_s, mass_kg: float, position_noise_density_m2_s: float):
     """Closed-form bound where the inertia term dominates: ``sqrt(3125 / 729) m sqrt(r) Delta**-2.5`` (N)."""
     d = np.asarray(delay_s, dtype=np.float64)
-    return math.sqrt(3125.0 / 729.0) * mass_kg * math.sqrt(position_noise_density_m2_s) * d ** -2.5
+    return math.sqrt(3125.0 / 729.0) * mass_kg * math.sqrt(position_noise_density_m2_s) * d**-2.5
 
 
 @functools.lru_cache(maxsize=64)
-def _cached_figures(kind: str, setting: tuple, mass_kg: float, stiffness_n_per_m: float, position_noise_m: float,
-                    dt_s: float, lookahead_s: float, window_s: float) -> DelayNoise:
+def _cached_figures(
+    kind: str,
+    setting: tuple,
+    mass_kg: float,
+    stiffness_n_per_m: float,
+    position_noise_m: float,
+    dt_s: float,
+    lookahead_s: float,
+    window_s: float,
+) -> DelayNoise:
     # boards with one calibration and config share the figures (tens of ms of numpy each)
     if kind == "kalman":
         q_f, q_a = setting
-        return kalman_delay_noise(mass_kg, stiffness_n_per_m, position_noise_m, q_f, accel_noise_m_per_s2_per_sqrt_s=q_a,
-                                  dt_s=dt_s, lookahead_s=lookahead_s, window_s=window_s)
+        return kalman_delay_noise(
+            mass_kg,
+            stiffness_n_per_m,
+            position_noise_m,
+            q_f,
+            accel_noise_m_per_s2_per_sqrt_s=q_a,
+            dt_s=dt_s,
+            lookahead_s=lookahead_s,
+            window_s=window_s,
+        )
     cutoff_hz, inertia = setting
-    return direct_delay_noise(mass_kg, stiffness_n_per_m, position_noise_m, cutoff_hz, include_inertia=inertia,
-                              dt_s=dt_s, window_s=window_s)
+    return direct_delay_noise(
+        mass_kg, stiffness_n_per_m, position_noise_m, cutoff_hz, include_inertia=inertia, dt_s=dt_s, window_s=window_s
+    )
 
 
-def estimator_figures(estimator, *, position_noise_m: float, dt_s: float = 1e-3, lookahead_s: float = 0.975e-3,
-                      window_s: float = 2e-3) -> dict:
+def estimator_figures(
+    estimator, *, position_noise_m: float, dt_s: float = 1e-3, lookahead_s: float = 0.975e-3, window_s: float = 2e-3
+) -> dict:
     """Delay and noise of ``estimator`` at rest on its own calibration's spring, for the board's info.
 
     The operating point is the spring alone (no DC current: ``k' = k``); a DC current lowers
@@ -893,10 +1057,24 @@ def estimator_figures(estimator, *, position_noise_m: float, dt_s: float = 1e-3,
         f = _cached_figures("kalman", (q_f, q_a), m, k, float(position_noise_m), dt_s, lookahead_s, window_s)
         setting = {"force_rate_noise_n_per_sqrt_s": q_f}
     else:
-        f = _cached_figures("direct", (estimator.cutoff_hz, estimator.include_inertia), m, k, float(position_noise_m),
-                            dt_s, 0.0, window_s)
+        f = _cached_figures(
+            "direct",
+            (estimator.cutoff_hz, estimator.include_inertia),
+            m,
+            k,
+            float(position_noise_m),
+            dt_s,
+            0.0,
+            window_s,
+        )
         setting = {"cutoff_hz": estimator.cutoff_hz}
-    return {"name": estimator.name, **setting, "force_delay_s": float(f.best_fit_delay_s),
-            "force_rw_delay_s": float(f.delay_s), "force_noise_n": float(f.force_noise_n),
-            "position_delay_s": float(f.position_delay_s), "position_noise_m": float(f.position_noise_m),
-            "assumed_position_noise_m": float(position_noise_m)}
+    return {
+        "name": estimator.name,
+        **setting,
+        "force_delay_s": float(f.best_fit_delay_s),
+        "force_rw_delay_s": float(f.delay_s),
+        "force_noise_n": float(f.force_noise_n),
+        "position_delay_s": float(f.position_delay_s),
+        "position_noise_m": float(f.position_noise_m),
+        "assumed_position_noise_m": float(position_noise_m),
+    }

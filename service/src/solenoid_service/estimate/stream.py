@@ -27,6 +27,7 @@ offset plus the smallest transport delay. The envelope is kept per time slot
 line fitted through the slot minima gives offset and rate. The slots kept span the mapping's
 window (``[clock] window_s``, :meth:`ClockMapper.for_window`).
 """
+
 from __future__ import annotations
 
 import collections
@@ -47,8 +48,8 @@ CLOCK_SLOT_S = 0.25
 CLOCK_MIN_SLOTS = 3
 CLOCK_MIN_WINDOW_S = CLOCK_MIN_SLOTS * CLOCK_SLOT_S
 
-IMPLAUSIBLE = "implausible"   # does not fit the stream; held as a candidate, dropped
-CONFLICT = "conflict"         # a second stream interleaves with this one on the same identifier
+IMPLAUSIBLE = "implausible"  # does not fit the stream; held as a candidate, dropped
+CONFLICT = "conflict"  # a second stream interleaves with this one on the same identifier
 
 
 @dataclass
@@ -56,14 +57,14 @@ class TrackerCounters:
     """Events, never index deltas: a single corrupt frame moves each counter by at most one."""
 
     frames: int = 0
-    lost_frames: int = 0          # frames lost in confirmed gaps (bounded by elapsed time x frame rate)
+    lost_frames: int = 0  # frames lost in confirmed gaps (bounded by elapsed time x frame rate)
     gaps: int = 0
-    duplicates: int = 0           # repeated frames (same index seen again)
+    duplicates: int = 0  # repeated frames (same index seen again)
     late: int = 0
-    resets: int = 0               # confirmed restarts of the stream
+    resets: int = 0  # confirmed restarts of the stream
     seq_mismatch: int = 0
-    implausible_frames: int = 0   # frames that fitted neither the stream nor a confirmed jump
-    interleavings: int = 0        # a second consistent stream confirmed beside this one
+    implausible_frames: int = 0  # frames that fitted neither the stream nor a confirmed jump
+    interleavings: int = 0  # a second consistent stream confirmed beside this one
 
 
 @dataclass
@@ -74,7 +75,7 @@ class _Candidate:
     next_seq: int
     first_index24: int
     count: int
-    accepted_at: int      # the stream's accepted-frame count when this run began
+    accepted_at: int  # the stream's accepted-frame count when this run began
 
 
 @dataclass
@@ -108,12 +109,12 @@ class SampleTracker:
     fs_hz: float = 20_000.0
     confirm_frames: int = 3
     max_candidates: int = 4
-    next_index: int | None = None        # absolute index expected next
+    next_index: int | None = None  # absolute index expected next
     last_seq: int | None = None
     counters: TrackerCounters = field(default_factory=TrackerCounters)
     _recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
     _candidates: list = field(default_factory=list)
-    _accepted: int = 0                   # frames accepted into the stream since it (re)started
+    _accepted: int = 0  # frames accepted into the stream since it (re)started
     _last_arrival_ns: int | None = None  # arrival of the last accepted frame
     _hint: int | None = None
 
@@ -164,10 +165,10 @@ class SampleTracker:
     def _gap_plausible(self, seq: int, delta: int, arrival_ns: int | None) -> bool:
         spf = self.samples_per_frame
         if delta % spf:
-            return False          # inside one stream, frames are 20 samples apart
+            return False  # inside one stream, frames are 20 samples apart
         lost = delta // spf
         if lost < 256 and self.last_seq is not None and seq != (self.last_seq + lost + 1) & 0xFF:
-            return False          # seq counts every frame produced, lost ones included
+            return False  # seq counts every frame produced, lost ones included
         if arrival_ns is None or self._last_arrival_ns is None:
             return delta <= self.index_modulo // 2 - self.reset_threshold
         # The board cannot have produced more samples than the time since the last accepted frame
@@ -268,7 +269,7 @@ class ClockMapper:
     n_slots: int = 8
     _slots: collections.deque = field(default_factory=lambda: collections.deque(maxlen=8))
     _cur_slot: int | None = None
-    _cur_min: tuple[int, int] | None = None   # (residual_ns, index)
+    _cur_min: tuple[int, int] | None = None  # (residual_ns, index)
     _fit: tuple[float, float, int] | None = None  # (offset_ns at ref, drift ns/sample, ref index)
 
     def __post_init__(self) -> None:
@@ -277,7 +278,7 @@ class ClockMapper:
         self._epoch_ns: int | None = None
 
     @classmethod
-    def for_window(cls, fs_hz: float, window_s: float, fixed_latency_ns: int = 0) -> "ClockMapper":
+    def for_window(cls, fs_hz: float, window_s: float, fixed_latency_ns: int = 0) -> ClockMapper:
         """A mapper whose minima span ``window_s`` (whole slots of :data:`CLOCK_SLOT_S`).
 
         A longer window averages the drift over more minima but follows a change of the transport
@@ -286,8 +287,10 @@ class ClockMapper:
         """
         n_slots = round(float(window_s) / CLOCK_SLOT_S)
         if not math.isfinite(window_s) or n_slots < CLOCK_MIN_SLOTS:
-            raise ValueError(f"clock window must be >= {CLOCK_MIN_WINDOW_S} s "
-                             f"({CLOCK_MIN_SLOTS} slots of {CLOCK_SLOT_S} s), got {window_s}")
+            raise ValueError(
+                f"clock window must be >= {CLOCK_MIN_WINDOW_S} s "
+                f"({CLOCK_MIN_SLOTS} slots of {CLOCK_SLOT_S} s), got {window_s}"
+            )
         return cls(fs_hz=fs_hz, fixed_latency_ns=fixed_latency_ns, slot_s=CLOCK_SLOT_S, n_slots=n_slots)
 
     def reset(self) -> None:
@@ -342,7 +345,7 @@ class ClockMapper:
     def ready(self) -> bool:
         return self._fit is not None
 
-    def frozen(self) -> "ClockMapper":
+    def frozen(self) -> ClockMapper:
         """A copy that keeps today's mapping (for estimates of frames already observed)."""
         return self.frozen_from(self.mapping())
 
@@ -350,10 +353,11 @@ class ClockMapper:
         """Today's mapping as an opaque immutable value (cheap, unlike :meth:`frozen`)."""
         return self._fit, self._epoch_ns
 
-    def frozen_from(self, mapping: tuple) -> "ClockMapper":
+    def frozen_from(self, mapping: tuple) -> ClockMapper:
         """A copy that keeps ``mapping`` (an earlier :meth:`mapping` of this mapper)."""
-        c = ClockMapper(fs_hz=self.fs_hz, fixed_latency_ns=self.fixed_latency_ns, slot_s=self.slot_s,
-                        n_slots=self.n_slots)
+        c = ClockMapper(
+            fs_hz=self.fs_hz, fixed_latency_ns=self.fixed_latency_ns, slot_s=self.slot_s, n_slots=self.n_slots
+        )
         c._fit, c._epoch_ns = mapping
         return c
 

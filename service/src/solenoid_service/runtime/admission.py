@@ -9,12 +9,13 @@ whose one sender thread puts them on the bus through the board's session. Every 
 however broken, gets a reply; nothing here waits for the bus. :meth:`CommandAdmission.close`
 is the first half of the service's safe stop.
 """
+
 from __future__ import annotations
 
 import logging
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from solenoid_protocol import SetDrive
 
@@ -48,8 +49,9 @@ class CommandAdmission:
         The service's lock over the sessions; held for lookups and pure checks only.
     """
 
-    def __init__(self, cfg: ServiceConfig, sessions: dict[tuple[int, int], BoardSession],
-                 lock: threading.RLock) -> None:
+    def __init__(
+        self, cfg: ServiceConfig, sessions: dict[tuple[int, int], BoardSession], lock: threading.RLock
+    ) -> None:
         self.cfg = cfg
         self.sessions = sessions
         self._lock = lock
@@ -67,8 +69,13 @@ class CommandAdmission:
             return self._handle_checked(board, verb, payload)
         except Exception as err:  # the boundary: a bug here must cost one command, not the reply
             log.exception("internal error handling command %s for board %r", verb[:40], board[:40])
-            return False, {"ok": False, "board": board, "command": verb, "reason": "internal",
-                           "error": f"internal error: {type(err).__name__}"}
+            return False, {
+                "ok": False,
+                "board": board,
+                "command": verb,
+                "reason": "internal",
+                "error": f"internal error: {type(err).__name__}",
+            }
 
     def _handle_checked(self, board: str, verb: str, payload: bytes | None) -> tuple[bool, dict]:
         def refused(reason: str, error: str) -> tuple[bool, dict]:
@@ -76,7 +83,7 @@ class CommandAdmission:
 
         if not self._open:
             return refused("stopping", "the service is stopping; commands are no longer accepted")
-        bad: tuple[str, str] | None = None   # not the exception itself: its traceback would pin frames
+        bad: tuple[str, str] | None = None  # not the exception itself: its traceback would pin frames
         try:
             obj = parse_payload(payload, self.cfg.limits.max_command_bytes)
         except CommandRejected as err:
@@ -98,13 +105,16 @@ class CommandAdmission:
             try:
                 streaming, rate = sess.expected_stream()
                 scaling = sess.info.scaling
-                ctx = CommandContext(stream_rate_sps=rate, excitation_frequency_hz=sess.expected_excitation_hz(),
-                                     force_to_current=getattr(sess.pipeline, "force_to_current", None),
-                                     adc_rate_sps=int(sess.info.identity.adc_rate_sps) or None,
-                                     voltage_limit_v=float(scaling.voltage_limit_v),
-                                     current_limit_a=float(scaling.current_limit_a),
-                                     board_state=None if sess.status is None else int(sess.status.state),
-                                     streaming=streaming)
+                ctx = CommandContext(
+                    stream_rate_sps=rate,
+                    excitation_frequency_hz=sess.expected_excitation_hz(),
+                    force_to_current=getattr(sess.pipeline, "force_to_current", None),
+                    adc_rate_sps=int(sess.info.identity.adc_rate_sps) or None,
+                    voltage_limit_v=float(scaling.voltage_limit_v),
+                    current_limit_a=float(scaling.current_limit_a),
+                    board_state=None if sess.status is None else int(sess.status.state),
+                    streaming=streaming,
+                )
                 msgs = build_commands(verb, obj, self.cfg.limits, ctx)
             except CommandRejected as err:
                 sess.counters.commands_rejected += 1
@@ -114,8 +124,12 @@ class CommandAdmission:
             why = self._queue.submit(key, kind, msgs)
             if why is not None:
                 sess.counters.commands_rejected += 1
-                return refused(why, "the service is stopping" if why == "stopping" else
-                               "too many configuration commands are waiting for the bus; retry later")
+                return refused(
+                    why,
+                    "the service is stopping"
+                    if why == "stopping"
+                    else "too many configuration commands are waiting for the bus; retry later",
+                )
             now_ns = time.time_ns()
             sess.controller_ns = now_ns
             sess.note_accepted(msgs, now_ns)

@@ -27,6 +27,7 @@ it opened, and owns the :class:`Recording` (the ``record`` option), which writes
 every frame once: sent frames when sent, received frames less the echoes of our
 own sends.
 """
+
 from __future__ import annotations
 
 import collections
@@ -37,7 +38,8 @@ import struct
 import sys
 import threading
 import time
-from typing import TYPE_CHECKING, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import can
 
@@ -83,8 +85,10 @@ def open_bus(ch: CanChannelConfig) -> can.BusABC:
     proto = getattr(bus, "protocol", None)
     if proto is not None and getattr(proto, "name", "") == "CAN_20":
         bus.shutdown()
-        raise BusError(f"CAN channel {ch.label} is classical CAN 2.0 only; protocol v1 needs CAN FD "
-                       f"(for vcan: ip link set vcan0 mtu 72)")
+        raise BusError(
+            f"CAN channel {ch.label} is classical CAN 2.0 only; protocol v1 needs CAN FD "
+            f"(for vcan: ip link set vcan0 mtu 72)"
+        )
     if kwargs.get("interface") == "udp_multicast":
         _enlarge_receive_buffer(bus)
     return bus
@@ -245,8 +249,15 @@ class UdpMulticastDrainer(Drainer):
         return can.Message(check=True, **fields)
 
     def _check_codec(self, pack: Callable) -> None:
-        probe = can.Message(timestamp=1.5, arbitration_id=0x201, data=bytes(range(64)), is_fd=True,
-                            bitrate_switch=True, is_extended_id=False, channel="probe")
+        probe = can.Message(
+            timestamp=1.5,
+            arbitration_id=0x201,
+            data=bytes(range(64)),
+            is_fd=True,
+            bitrate_switch=True,
+            is_extended_id=False,
+            channel="probe",
+        )
         try:
             back = self._decode(pack(probe), 2.5)
         except Exception as err:  # any change of python-can's wire format: fall back, never guess
@@ -322,12 +333,11 @@ def echoes_own_sends(bus: can.BusABC) -> bool:
 
 def make_message(arbitration_id: int, data: bytes) -> can.Message:
     """A protocol v1 frame: 11-bit id, CAN FD with bit-rate switch."""
-    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_fd=True,
-                       bitrate_switch=True)
+    return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_fd=True, bitrate_switch=True)
 
 
 MAX_PENDING_ECHOES = 4096  # distinct sent frames whose echo the recording still expects, at most
-SEND_TIMEOUT_S = 0.05      # a full transmit queue costs one frame, never a stuck sender
+SEND_TIMEOUT_S = 0.05  # a full transmit queue costs one frame, never a stuck sender
 
 
 class Recording:
@@ -397,8 +407,12 @@ class Buses:
     the channel's :class:`~.frames.ChannelStats`, where health reports them.
     """
 
-    def __init__(self, channels: tuple[CanChannelConfig, ...] | list[CanChannelConfig], stats: list[ChannelStats],
-                 given: list[can.BusABC] | None = None) -> None:
+    def __init__(
+        self,
+        channels: tuple[CanChannelConfig, ...] | list[CanChannelConfig],
+        stats: list[ChannelStats],
+        given: list[can.BusABC] | None = None,
+    ) -> None:
         if given is not None and len(given) != len(channels):
             raise ValueError(f"{len(given)} buses given for {len(channels)} configured channels")
         self.channels = list(channels)
@@ -407,7 +421,7 @@ class Buses:
         self._buses: list[can.BusABC | None] = list(given) if given is not None else [None] * len(channels)
         self._locks = [threading.Lock() for _ in channels]
         self.recording: Recording | None = None
-        self._tx_closed = False   # set once every board got its drive-off: nothing may follow it
+        self._tx_closed = False  # set once every board got its drive-off: nothing may follow it
 
     def __len__(self) -> int:
         return len(self._buses)

@@ -19,14 +19,15 @@ that lock, so no queued command can reach a board after it.
 Knows nothing about boards or buses: keys are opaque, ``send(key, msgs)`` does
 the I/O. The daemon supplies both.
 """
+
 from __future__ import annotations
 
 import collections
 import logging
 import threading
 import time
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
-from typing import Callable, Hashable
 
 log = logging.getLogger(__name__)
 
@@ -40,13 +41,17 @@ class CommandStats:
     """Per-board counts (read by health; written under the queue's lock)."""
 
     submitted: int = 0
-    coalesced: int = 0            # drive setpoints replaced by a newer one before they were sent
-    sent: int = 0                 # commands handed to the bus
-    refused: dict = field(default_factory=dict)   # reason -> count
+    coalesced: int = 0  # drive setpoints replaced by a newer one before they were sent
+    sent: int = 0  # commands handed to the bus
+    refused: dict = field(default_factory=dict)  # reason -> count
 
     def as_dict(self) -> dict:
-        return {"submitted": self.submitted, "coalesced": self.coalesced, "forwarded": self.sent,
-                "refused": dict(self.refused)}
+        return {
+            "submitted": self.submitted,
+            "coalesced": self.coalesced,
+            "forwarded": self.sent,
+            "refused": dict(self.refused),
+        }
 
 
 @dataclass
@@ -72,15 +77,16 @@ class CommandQueue:
         Most commands sent per key per second.
     """
 
-    def __init__(self, send: Callable[[Hashable, list], None], rate_hz: float,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, send: Callable[[Hashable, list], None], rate_hz: float, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self._send = send
         self.interval_s = 1.0 / float(rate_hz)
         self._clock = clock
-        self._cond = threading.Condition(threading.Lock())   # the slots
-        self._send_lock = threading.Lock()                    # held across a send, and by close()
+        self._cond = threading.Condition(threading.Lock())  # the slots
+        self._send_lock = threading.Lock()  # held across a send, and by close()
         self._slots: dict[Hashable, _Slot] = {}
         self._closed = False
         self._thread: threading.Thread | None = None
@@ -184,7 +190,7 @@ class CommandQueue:
                 for key, msgs in due:
                     try:
                         self._send(key, msgs)
-                    except Exception:  # noqa: BLE001 - the sender must outlive any one command
+                    except Exception:
                         log.exception("internal error sending a command")
             with self._cond:
                 for key, _ in due:

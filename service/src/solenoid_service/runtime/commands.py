@@ -24,12 +24,14 @@ Verbs and payloads (JSON objects; units in the key names):
 ``off``            ``{}``                          DC drive off
 =================  ==============================================================
 """
+
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from solenoid_protocol import BoardState, ClearFaults, DriveMode, SetDrive, SetExcitation, StreamControl
 from solenoid_protocol.payloads import COMMAND_VERBS
@@ -47,23 +49,23 @@ MIN_SAMPLES_PER_CYCLE = 4
 
 #: Every ``reason`` a refusal can carry (the reply's ``reason`` field; PROTOCOL.md 6).
 REASONS = (
-    "too_large",                # body longer than [limits] max_command_bytes
-    "malformed",                # not UTF-8 JSON, nested too deep, or not a JSON object
-    "unknown_command",          # verb not one of COMMAND_VERBS
-    "unknown_board",            # no board of that name has sent INFO
-    "node_conflict",            # two boards answer on that board's node id (health says which)
-    "invalid_field",            # a field missing, unknown, of the wrong type or not finite
-    "out_of_range",             # outside [limits] or the board's INFO page 1 limits
-    "no_position",              # force: no valid position estimate to convert it to a current
-    "rate_not_divisor_of_adc_rate",     # stream rate must divide INFO adc_rate_sps
-    "rate_not_multiple_of_10",          # stream rate must be a multiple of 10 S/s
+    "too_large",  # body longer than [limits] max_command_bytes
+    "malformed",  # not UTF-8 JSON, nested too deep, or not a JSON object
+    "unknown_command",  # verb not one of COMMAND_VERBS
+    "unknown_board",  # no board of that name has sent INFO
+    "node_conflict",  # two boards answer on that board's node id (health says which)
+    "invalid_field",  # a field missing, unknown, of the wrong type or not finite
+    "out_of_range",  # outside [limits] or the board's INFO page 1 limits
+    "no_position",  # force: no valid position estimate to convert it to a current
+    "rate_not_divisor_of_adc_rate",  # stream rate must divide INFO adc_rate_sps
+    "rate_not_multiple_of_10",  # stream rate must be a multiple of 10 S/s
     "rate_not_multiple_of_excitation",  # stream rate must be a multiple of the carrier frequency
-    "samples_per_cycle_below_4",        # N = stream rate / carrier frequency must be >= 4
-    "rate_change_while_streaming",      # the board refuses a new rate while streaming: stop first
-    "not_allowed_in_state",     # the board's state refuses this command (booting, fault)
-    "queue_full",               # too many configuration commands waiting for the bus
-    "stopping",                 # the service is shutting down
-    "internal",                 # a bug in the service: the command was not sent
+    "samples_per_cycle_below_4",  # N = stream rate / carrier frequency must be >= 4
+    "rate_change_while_streaming",  # the board refuses a new rate while streaming: stop first
+    "not_allowed_in_state",  # the board's state refuses this command (booting, fault)
+    "queue_full",  # too many configuration commands waiting for the bus
+    "stopping",  # the service is shutting down
+    "internal",  # a bug in the service: the command was not sent
 )
 
 
@@ -81,10 +83,10 @@ class CommandContext:
     # Converts a force setpoint to a DC current at the present operating point;
     # None while the board has no valid position estimate.
     force_to_current: Callable[[float], float] | None = None
-    adc_rate_sps: int | None = None          # INFO page 0
-    voltage_limit_v: float | None = None     # INFO page 1: DC voltage and excitation amplitude
-    current_limit_a: float | None = None     # INFO page 1
-    board_state: int | None = None           # last STATUS (BoardState)
+    adc_rate_sps: int | None = None  # INFO page 0
+    voltage_limit_v: float | None = None  # INFO page 1: DC voltage and excitation amplitude
+    current_limit_a: float | None = None  # INFO page 1
+    board_state: int | None = None  # last STATUS (BoardState)
     streaming: bool | None = None
 
 
@@ -149,8 +151,7 @@ def parse_payload(data: bytes | bytearray | memoryview | None, max_bytes: int) -
 
 
 # ------------------------------------------------------------------ fields
-def _number(payload: dict, key: str, lo: float, hi: float, *, integer: bool = False,
-            bound: str | None = None) -> float:
+def _number(payload: dict, key: str, lo: float, hi: float, *, integer: bool = False, bound: str | None = None) -> float:
     if key not in payload:
         raise _refuse(f"missing field {key!r}", "invalid_field")
     v = payload[key]
@@ -164,7 +165,7 @@ def _number(payload: dict, key: str, lo: float, hi: float, *, integer: bool = Fa
         if integer and not v.is_integer():
             raise _refuse(f"{key}: must be an integer, got {v}", "invalid_field")
     if not lo <= v <= hi:
-        shown = v if isinstance(v, float) or abs(v) < 10 ** 18 else f"an integer of {len(str(abs(v)))} digits"
+        shown = v if isinstance(v, float) or abs(v) < 10**18 else f"an integer of {len(str(abs(v)))} digits"
         raise _refuse(f"{key}: {shown} outside [{lo}, {hi}]" + (f" ({bound})" if bound else ""), "out_of_range")
     return float(v)
 
@@ -193,13 +194,19 @@ def _state_name(state: int | None) -> str:
 def _check_pair(rate: int, f: int, what: str) -> None:
     """N = rate / f must be a whole number >= 4 (PROTOCOL.md 4.5)."""
     if rate % f:
-        text = (f"{f} Hz does not divide the stream rate {rate} S/s" if what == "frequency_hz" else
-                f"{rate} S/s is not a multiple of the excitation frequency {f} Hz")
-        raise _refuse(f"{what}: {text} (whole samples per carrier cycle are required)",
-                      "rate_not_multiple_of_excitation")
+        text = (
+            f"{f} Hz does not divide the stream rate {rate} S/s"
+            if what == "frequency_hz"
+            else f"{rate} S/s is not a multiple of the excitation frequency {f} Hz"
+        )
+        raise _refuse(
+            f"{what}: {text} (whole samples per carrier cycle are required)", "rate_not_multiple_of_excitation"
+        )
     if rate // f < MIN_SAMPLES_PER_CYCLE:
-        raise _refuse(f"{what}: N = {rate} S/s / {f} Hz = {rate // f} samples per carrier cycle, below "
-                      f"{MIN_SAMPLES_PER_CYCLE}", "samples_per_cycle_below_4")
+        raise _refuse(
+            f"{what}: N = {rate} S/s / {f} Hz = {rate // f} samples per carrier cycle, below {MIN_SAMPLES_PER_CYCLE}",
+            "samples_per_cycle_below_4",
+        )
 
 
 # ------------------------------------------------------------------ verbs
@@ -220,8 +227,9 @@ def build_commands(verb: str, payload: Any, limits: LimitsConfig, ctx: CommandCo
         hi, where = _bound(limits.current_a_max, "current_a_max", ctx.current_limit_a, "current_limit_a")
         i = _number(payload, "current_a", -hi, hi, bound=where)
         if in_fault:
-            raise _refuse("current: board state fault holds the DC drive at zero; clear_faults first",
-                          "not_allowed_in_state")
+            raise _refuse(
+                "current: board state fault holds the DC drive at zero; clear_faults first", "not_allowed_in_state"
+            )
         return [SetDrive(int(DriveMode.CURRENT), 0.0, i)]
     if verb == "force":
         _only(payload, {"force_n"})
@@ -233,16 +241,18 @@ def build_commands(verb: str, payload: Any, limits: LimitsConfig, ctx: CommandCo
         if not math.isfinite(i) or abs(i) > hi:
             raise _refuse(f"force: {f} N needs {i:.4g} A, beyond {where} {hi}", "out_of_range")
         if in_fault:
-            raise _refuse("force: board state fault holds the DC drive at zero; clear_faults first",
-                          "not_allowed_in_state")
+            raise _refuse(
+                "force: board state fault holds the DC drive at zero; clear_faults first", "not_allowed_in_state"
+            )
         return [SetDrive(int(DriveMode.CURRENT), 0.0, i)]
     if verb == "voltage":
         _only(payload, {"voltage_v"})
         hi, where = _bound(limits.voltage_v_max, "voltage_v_max", ctx.voltage_limit_v, "voltage_limit_v")
         v = _number(payload, "voltage_v", -hi, hi, bound=where)
         if in_fault:
-            raise _refuse("voltage: board state fault holds the DC drive at zero; clear_faults first",
-                          "not_allowed_in_state")
+            raise _refuse(
+                "voltage: board state fault holds the DC drive at zero; clear_faults first", "not_allowed_in_state"
+            )
         return [SetDrive(int(DriveMode.VOLTAGE), v, 0.0)]
     if verb == "off":
         _only(payload, set())
@@ -253,10 +263,16 @@ def build_commands(verb: str, payload: Any, limits: LimitsConfig, ctx: CommandCo
         a = _number(payload, "amplitude_v", 0.0, hi, bound=where)
         if a < limits.min_excitation_v:
             # A smaller carrier makes every estimate LOW_CARRIER (PROTOCOL.md §6): refuse it here.
-            raise _refuse(f"amplitude_v: {a} below limits.min_excitation_v {limits.min_excitation_v} "
-                          f"(a smaller carrier cannot meet the position noise bound)", "out_of_range")
-        f = int(_number(payload, "frequency_hz", 1, 10000, integer=True, bound="CMD_SET_EXCITATION range")) \
-            if "frequency_hz" in payload else ctx.excitation_frequency_hz
+            raise _refuse(
+                f"amplitude_v: {a} below limits.min_excitation_v {limits.min_excitation_v} "
+                f"(a smaller carrier cannot meet the position noise bound)",
+                "out_of_range",
+            )
+        f = (
+            int(_number(payload, "frequency_hz", 1, 10000, integer=True, bound="CMD_SET_EXCITATION range"))
+            if "frequency_hz" in payload
+            else ctx.excitation_frequency_hz
+        )
         _check_pair(ctx.stream_rate_sps, f, "frequency_hz")
         if in_fault:
             raise _refuse("excitation: not accepted in board state fault; clear_faults first", "not_allowed_in_state")
@@ -265,21 +281,32 @@ def build_commands(verb: str, payload: Any, limits: LimitsConfig, ctx: CommandCo
         _only(payload, {"action", "rate_sps"})
         action = payload.get("action")
         if action not in ("start", "stop"):
-            shown = repr(action) if not isinstance(action, (str, list, dict)) or len(action) <= 40 \
+            shown = (
+                repr(action)
+                if not isinstance(action, (str, list, dict)) or len(action) <= 40
                 else type(action).__name__
+            )
             raise _refuse(f"action: expected 'start' or 'stop', got {shown}", "invalid_field")
-        rate = int(_number(payload, "rate_sps", 1, 200000, integer=True, bound="CMD_STREAM range")) \
-            if "rate_sps" in payload else 0
+        rate = (
+            int(_number(payload, "rate_sps", 1, 200000, integer=True, bound="CMD_STREAM range"))
+            if "rate_sps" in payload
+            else 0
+        )
         if rate:
             if ctx.adc_rate_sps and ctx.adc_rate_sps % rate:
-                raise _refuse(f"rate_sps: {rate} S/s does not divide the board's ADC rate {ctx.adc_rate_sps} S/s",
-                              "rate_not_divisor_of_adc_rate")
+                raise _refuse(
+                    f"rate_sps: {rate} S/s does not divide the board's ADC rate {ctx.adc_rate_sps} S/s",
+                    "rate_not_divisor_of_adc_rate",
+                )
             if rate % 10:
                 raise _refuse(f"rate_sps: {rate} S/s is not a multiple of 10 S/s", "rate_not_multiple_of_10")
             _check_pair(rate, ctx.excitation_frequency_hz, "rate_sps")
             if action == "start" and ctx.streaming and rate != ctx.stream_rate_sps:
-                raise _refuse(f"rate_sps: the board is streaming at {ctx.stream_rate_sps} S/s and refuses a new "
-                              f"rate {rate} S/s while streaming; send stop first", "rate_change_while_streaming")
+                raise _refuse(
+                    f"rate_sps: the board is streaming at {ctx.stream_rate_sps} S/s and refuses a new "
+                    f"rate {rate} S/s while streaming; send stop first",
+                    "rate_change_while_streaming",
+                )
         return [StreamControl(1 if action == "start" else 0, rate)]
     if verb == "clear_faults":
         _only(payload, {"mask"})

@@ -12,6 +12,7 @@ why it is exposed; :func:`warn_if_exposed` logs that once at start. Access contr
 the router's job (deploy/zenoh/, deploy/README.md "Securing a deployment"); this only makes the
 unsafe case loud.
 """
+
 from __future__ import annotations
 
 import ipaddress
@@ -62,12 +63,14 @@ def exposure(config: Any) -> list[str]:
     listen = listen or []
     dictionary = _get(config, "transport/auth/usrpwd/dictionary_file")
     mtls = bool(_get(config, "transport/link/tls/enable_mtls")) and bool(
-        _get(config, "transport/link/tls/root_ca_certificate"))
+        _get(config, "transport/link/tls/root_ca_certificate")
+    )
     if dictionary:  # every link, whatever its protocol, needs a user/password to open a session
         return []
     reasons = []
-    open_endpoints = [e for e in listen
-                      if not is_loopback_endpoint(e) and not (mtls and e.partition("/")[0] in TLS_PROTOCOLS)]
+    open_endpoints = [
+        e for e in listen if not is_loopback_endpoint(e) and not (mtls and e.partition("/")[0] in TLS_PROTOCOLS)
+    ]
     if open_endpoints:
         reasons.append(f"listens on {', '.join(open_endpoints)} without client authentication")
     scouting = _get(config, "scouting/multicast/enabled")
@@ -80,8 +83,10 @@ def warn_if_exposed(config: Any, logger: logging.Logger = log) -> Any:
     """Log one WARNING if ``config`` lets unauthenticated nodes in; return ``config`` unchanged."""
     reasons = exposure(config)
     if reasons:
-        logger.warning("Zenoh session %s: any host that can reach it can command the boards and publish "
-                       "look-alike estimates; for production use TLS with client certificates and the "
-                       "router's access control (deploy/README.md, \"Securing a deployment\")",
-                       "; ".join(reasons))
+        logger.warning(
+            "Zenoh session %s: any host that can reach it can command the boards and publish "
+            "look-alike estimates; for production use TLS with client certificates and the "
+            'router\'s access control (deploy/README.md, "Securing a deployment")',
+            "; ".join(reasons),
+        )
     return config

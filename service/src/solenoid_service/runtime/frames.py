@@ -9,12 +9,14 @@ of its own: replies to the boards go through the ``send`` callable, and the
 caller publishes. The live daemon and ``solenoid-service replay`` both use it,
 which is why replaying a recording reproduces the live estimates exactly.
 """
+
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 from solenoid_protocol import DecodeError, MessageType, decode, split_arbitration_id
 from solenoid_protocol.errors import UnknownFrameError
@@ -28,12 +30,18 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("solenoid_service")
 
-PENDING_EXPIRY_S = 10.0      # a session that has not completed INFO by then is dropped ...
-MAX_PENDING_SESSIONS = 8     # ... and at most this many wait for INFO at once, per channel
+PENDING_EXPIRY_S = 10.0  # a session that has not completed INFO by then is dropped ...
+MAX_PENDING_SESSIONS = 8  # ... and at most this many wait for INFO at once, per channel
 
-COMMAND_TYPES = {MessageType.CMD_SET_DRIVE, MessageType.CMD_SET_EXCITATION, MessageType.CMD_STREAM,
-                 MessageType.CMD_WATCHDOG, MessageType.CMD_KEEPALIVE, MessageType.CMD_CLEAR_FAULTS,
-                 MessageType.CMD_REQUEST_INFO}
+COMMAND_TYPES = {
+    MessageType.CMD_SET_DRIVE,
+    MessageType.CMD_SET_EXCITATION,
+    MessageType.CMD_STREAM,
+    MessageType.CMD_WATCHDOG,
+    MessageType.CMD_KEEPALIVE,
+    MessageType.CMD_CLEAR_FAULTS,
+    MessageType.CMD_REQUEST_INFO,
+}
 
 
 @dataclass
@@ -44,8 +52,8 @@ class ChannelStats:
     error_frames: int = 0
     unknown_ids: int = 0
     foreign_commands: int = 0
-    unclaimed_frames: int = 0    # frames of a node id that has no session (pending limit, or retired)
-    expired_sessions: int = 0    # sessions dropped for never completing INFO
+    unclaimed_frames: int = 0  # frames of a node id that has no session (pending limit, or retired)
+    expired_sessions: int = 0  # sessions dropped for never completing INFO
     last_error: str = ""
 
 
@@ -89,9 +97,14 @@ def _timestamp_us_ns_text(ts: float) -> int:
 
 
 class FrameProcessor:
-    def __init__(self, cfg: ServiceConfig, send: Callable[[int, int, object], bool],
-                 pipeline_factory: Callable, on_online: Callable[[BoardSession], None] | None = None,
-                 trust_timestamps: bool = False) -> None:
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        send: Callable[[int, int, object], bool],
+        pipeline_factory: Callable,
+        on_online: Callable[[BoardSession], None] | None = None,
+        trust_timestamps: bool = False,
+    ) -> None:
         self.cfg = cfg
         self._send = send
         self._pipeline_factory = pipeline_factory
@@ -117,9 +130,14 @@ class FrameProcessor:
             pending = sum(1 for (i, _), s in self.sessions.items() if i == idx and s.info is None)
             if pending >= MAX_PENDING_SESSIONS:
                 return None
-            sess = BoardSession(channel=idx, node=node, cfg=self.cfg,
-                                send=lambda msg, i=idx, n=node: self._send(i, n, msg),
-                                make_pipeline=self._pipeline_factory, created_ns=now_ns)
+            sess = BoardSession(
+                channel=idx,
+                node=node,
+                cfg=self.cfg,
+                send=lambda msg, i=idx, n=node: self._send(i, n, msg),
+                make_pipeline=self._pipeline_factory,
+                created_ns=now_ns,
+            )
             if retired is not None:
                 sess.info_backoff_s = retired[1]  # the back-off survives expiry
                 del self._retired[key]
@@ -202,8 +220,12 @@ class FrameProcessor:
                 continue
             if not m.is_fd:
                 sess.counters.classic_frames += 1
-                log.error("board %s sends CAN 2.0 frames (id 0x%03X); protocol v1 needs CAN FD — check the "
-                          "board's and the interface's FD settings", sess.name, m.arbitration_id)
+                log.error(
+                    "board %s sends CAN 2.0 frames (id 0x%03X); protocol v1 needs CAN FD — check the "
+                    "board's and the interface's FD settings",
+                    sess.name,
+                    m.arbitration_id,
+                )
                 continue
             if mtype is MessageType.SAMPLES:
                 d, t = samples.setdefault(node, ([], []))

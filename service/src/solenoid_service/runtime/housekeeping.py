@@ -9,6 +9,7 @@ service's lock and sends through each session (hence :mod:`.canbus`); it publish
 through :class:`~.zenoh_io.ZenohIO`. :class:`Throughput` is what the publishing
 side counts for it (estimates, latency).
 """
+
 from __future__ import annotations
 
 import collections
@@ -64,8 +65,16 @@ class Housekeeping:
     (the frame processor's ``on_online``) and the thread use it only after that.
     """
 
-    def __init__(self, cfg: ServiceConfig, proc: FrameProcessor, lock: threading.RLock, notifier: SystemdNotifier,
-                 throughput: Throughput, ready: threading.Event, stop: threading.Event) -> None:
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        proc: FrameProcessor,
+        lock: threading.RLock,
+        notifier: SystemdNotifier,
+        throughput: Throughput,
+        ready: threading.Event,
+        stop: threading.Event,
+    ) -> None:
         self.cfg = cfg
         self.proc = proc
         self.sessions = proc.sessions
@@ -119,8 +128,9 @@ class Housekeeping:
                         if sess.online and sess.stale(now_ns):
                             sess.online = False
                             self.zio.board(sess.name).set_online(False)
-                            log.warning("board %s silent for %.1f s; offline", sess.name,
-                                        (now_ns - sess.last_frame_ns) / 1e9)
+                            log.warning(
+                                "board %s silent for %.1f s; offline", sess.name, (now_ns - sess.last_frame_ns) / 1e9
+                            )
                     if now >= next_keepalive:
                         next_keepalive = now + self.cfg.keepalive.period_s
                         self._keep_alive()
@@ -170,15 +180,23 @@ class Housekeeping:
                 if s.info is not None:
                     self.zio.board(s.name).publish_health(h)
         stats = self.proc.channel_stats
-        svc = {"service": self.cfg.name, "version": __version__, "pid": os.getpid(),
-               "estimate_rate_hz": rate, "latency_ms": self.throughput.latency_percentiles_ms(),
-               "cpu_fraction": cpu_fraction, "max_rss_kib": ru.ru_maxrss,
-               "channels": [dict(label=c.label, **st.__dict__) for c, st in zip(self.cfg.can, stats)],
-               "sessions": {"pending": self.proc.pending_sessions(),
-                            "expired": sum(st.expired_sessions for st in stats),
-                            "unclaimed_frames": sum(st.unclaimed_frames for st in stats)},
-               "kernels": kernels.kernel_state(),
-               "boards": boards}
+        svc = {
+            "service": self.cfg.name,
+            "version": __version__,
+            "pid": os.getpid(),
+            "estimate_rate_hz": rate,
+            "latency_ms": self.throughput.latency_percentiles_ms(),
+            "cpu_fraction": cpu_fraction,
+            "max_rss_kib": ru.ru_maxrss,
+            "channels": [dict(label=c.label, **st.__dict__) for c, st in zip(self.cfg.can, stats)],
+            "sessions": {
+                "pending": self.proc.pending_sessions(),
+                "expired": sum(st.expired_sessions for st in stats),
+                "unclaimed_frames": sum(st.unclaimed_frames for st in stats),
+            },
+            "kernels": kernels.kernel_state(),
+            "boards": boards,
+        }
         self.zio.publish_service_health(svc)
         self.notifier.status(self.status_text(rate))
 

@@ -20,6 +20,7 @@ other channels or hangs shutdown. Every bus call is :mod:`.canbus`'s; this
 module only decides when to make them. What the processor returns (new
 estimates per board) goes to the ``publish`` callable the service wires in.
 """
+
 from __future__ import annotations
 
 import logging
@@ -27,8 +28,9 @@ import os
 import selectors
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 from .canbus import READ_ERRORS, Buses, Drainer, make_drainer, selectable_fd
 
@@ -39,10 +41,10 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("solenoid_service")
 
-MAX_BATCH = 512            # frames read from one channel per pass (the others get their turn)
-POLL_S = 0.05              # longest wait in recv/select: how soon a stop or a new channel is seen
-BUSY_TARGET = 0.85         # under saturation, keep the ingest thread busy about this fraction of the time
-MAX_LINGER_S = 0.005       # ... by waiting at most this long between passes
+MAX_BATCH = 512  # frames read from one channel per pass (the others get their turn)
+POLL_S = 0.05  # longest wait in recv/select: how soon a stop or a new channel is seen
+BUSY_TARGET = 0.85  # under saturation, keep the ingest thread busy about this fraction of the time
+MAX_LINGER_S = 0.005  # ... by waiting at most this long between passes
 
 
 class IngestPacer:
@@ -59,13 +61,14 @@ class IngestPacer:
     Pure logic on times given by the caller (seconds, any monotonic clock).
     """
 
-    def __init__(self, busy_target: float = BUSY_TARGET, max_linger_s: float = MAX_LINGER_S,
-                 idle_s: float = 0.0002) -> None:
+    def __init__(
+        self, busy_target: float = BUSY_TARGET, max_linger_s: float = MAX_LINGER_S, idle_s: float = 0.0002
+    ) -> None:
         if not 0.0 < busy_target <= 1.0:
             raise ValueError(f"busy_target must be in (0, 1], got {busy_target}")
         self.busy_target = float(busy_target)
         self.max_linger_s = float(max_linger_s)
-        self.idle_s = float(idle_s)   # a wait shorter than this does not count as idle
+        self.idle_s = float(idle_s)  # a wait shorter than this does not count as idle
         self.not_before = float("-inf")
 
     def pass_done(self, started: float, waited_s: float, finished: float) -> float:
@@ -112,19 +115,25 @@ class Ingest:
         Set by the service when it stops; then :meth:`release` unblocks every thread.
     """
 
-    def __init__(self, buses: Buses, proc: FrameProcessor, lock: threading.RLock,
-                 publish: Callable[[list], None], stop: threading.Event) -> None:
+    def __init__(
+        self,
+        buses: Buses,
+        proc: FrameProcessor,
+        lock: threading.RLock,
+        publish: Callable[[list], None],
+        stop: threading.Event,
+    ) -> None:
         self.buses = buses
         self.proc = proc
         self._lock = lock
         self._publish = publish
         self._stop = stop
         self.pacer = IngestPacer()
-        self._selector: selectors.BaseSelector | None = None   # made in start()
+        self._selector: selectors.BaseSelector | None = None  # made in start()
         self._wake_r = self._wake_w = -1
         self._chan_lock = threading.Lock()
-        self._pending: list[_Channel] = []       # handed over, not yet registered by the ingest thread
-        self._handed: dict[int, _Channel] = {}   # idx -> channel handed over and not finished
+        self._pending: list[_Channel] = []  # handed over, not yet registered by the ingest thread
+        self._handed: dict[int, _Channel] = {}  # idx -> channel handed over and not finished
         self._serving: dict[int, _Channel] = {}  # idx -> channel the ingest thread serves (its thread only)
 
     def start(self) -> list[threading.Thread]:
@@ -134,8 +143,10 @@ class Ingest:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         threads = [threading.Thread(target=self._ingest, name="can-ingest", daemon=True)]
-        threads += [threading.Thread(target=self._channel, args=(idx,), name=f"can-channel-{idx}", daemon=True)
-                    for idx in range(len(self.buses))]
+        threads += [
+            threading.Thread(target=self._channel, args=(idx,), name=f"can-channel-{idx}", daemon=True)
+            for idx in range(len(self.buses))
+        ]
         for t in threads:
             t.start()
         return threads
@@ -281,7 +292,7 @@ class Ingest:
                             continue
                         try:
                             batch = ch.drainer.drain(MAX_BATCH)
-                        except Exception as err:  # noqa: BLE001 - the channel is re-opened, never the thread lost
+                        except Exception as err:
                             self._drop(ch, err)
                             continue
                         if batch:

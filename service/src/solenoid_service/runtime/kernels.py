@@ -7,6 +7,7 @@ calls :func:`start_background`: the service estimates at once on the Python refe
 which this process only loads the kernels (~0.2 s). Why a subprocess and not a thread, and what
 happens with no writable cache, is in :mod:`~solenoid_service.estimate._jit`'s docstring.
 """
+
 from __future__ import annotations
 
 import logging
@@ -32,8 +33,11 @@ def kernel_state() -> dict:
     """For the service's health: ``{"state", "cache_dir", ...}``."""
     st = cache_status()
     state, deferred, detail = _jit.state()
-    return {"state": state if deferred else (COMPILED if state == COMPILED else PYTHON),
-            "cache_dir": st.cache_dir, **detail}
+    return {
+        "state": state if deferred else (COMPILED if state == COMPILED else PYTHON),
+        "cache_dir": st.cache_dir,
+        **detail,
+    }
 
 
 def warm_up_all(kalman: bool = True) -> None:
@@ -70,8 +74,9 @@ def _compile_in_child(cache_dir: str, kalman: bool) -> bool:
     """
     args = [sys.executable, "-m", "solenoid_service.runtime.kernels", "--warm"] + ([] if kalman else ["--no-kalman"])
     try:
-        child = subprocess.Popen(args, env=_child_env(cache_dir), stdin=subprocess.PIPE,
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        child = subprocess.Popen(
+            args, env=_child_env(cache_dir), stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
         # Not communicate(): it would close the child's stdin, its sign that this process is gone.
         err = child.stderr.read()
         child.wait()
@@ -81,8 +86,11 @@ def _compile_in_child(cache_dir: str, kalman: bool) -> bool:
         return False
     if child.returncode != 0:
         tail = err.decode(errors="replace").strip().splitlines()[-1:] or ["?"]
-        log.warning("kernel compiler process exited with %s (%s); staying on the Python reference code",
-                    child.returncode, tail[0])
+        log.warning(
+            "kernel compiler process exited with %s (%s); staying on the Python reference code",
+            child.returncode,
+            tail[0],
+        )
     return child.returncode == 0
 
 
@@ -96,7 +104,7 @@ def _cached_in_full(kalman: bool) -> bool:
         kernels = [models._poly2_flat, models._surface_evaluate] + ([_kf_kernel.kf_batch] if kalman else [])
         # _load_index(): {} when the index is missing, of another numba version, or stale (source changed)
         return all(bool(k._cache._cache_file._load_index()) for k in kernels)
-    except Exception:  # noqa: BLE001 - another numba's internals: let the child decide
+    except Exception:
         return False
 
 
@@ -117,11 +125,19 @@ def _background(kalman: bool) -> None:
                 return
         t1 = time.monotonic()
         warm_up_all(kalman)  # a cache load (~0.2 s): found fresh, or the child has just compiled it
-        _set(COMPILED, compiled_in=how, ready_after_s=round(time.monotonic() - t0, 3),
-             loaded_in_s=round(time.monotonic() - t1, 3))
-        log.info("estimator kernels ready after %.1f s (%s %s); boards switch to them now", time.monotonic() - t0,
-                 "compiled in a subprocess into" if how == "subprocess" else "loaded from", st.cache_dir)
-    except Exception as err:  # noqa: BLE001 - the Python paths keep working; say why the kernels did not come
+        _set(
+            COMPILED,
+            compiled_in=how,
+            ready_after_s=round(time.monotonic() - t0, 3),
+            loaded_in_s=round(time.monotonic() - t1, 3),
+        )
+        log.info(
+            "estimator kernels ready after %.1f s (%s %s); boards switch to them now",
+            time.monotonic() - t0,
+            "compiled in a subprocess into" if how == "subprocess" else "loaded from",
+            st.cache_dir,
+        )
+    except Exception as err:
         _set(FAILED, error=f"{type(err).__name__}: {err}")
         log.exception("estimator kernels failed to load; staying on the Python reference code")
 

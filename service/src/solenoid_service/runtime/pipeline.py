@@ -27,6 +27,7 @@ builds a pipeline without one, which publishes inductance, resistance,
 temperature, current and voltage with CAL_UNUSABLE and NaN position and forces,
 and carries the reason (``calibration_error``) to health and info.
 """
+
 from __future__ import annotations
 
 import logging
@@ -37,12 +38,12 @@ import numpy as np
 from solenoid_protocol import ADC_CODE_MAX, BoardInfo, FaultCode, Status, codes_to_si
 from solenoid_protocol.payloads import INVALIDATING, State, StateFlags
 
-from ..estimate.models import Calibration
-from ..estimate.calfile import load_calibration
 from ..config import EstimationConfig
-from ..estimate.dsp import StreamingDemodulator
 from ..errors import CalibrationError
+from ..estimate.calfile import load_calibration
+from ..estimate.dsp import StreamingDemodulator
 from ..estimate.inductance import ALPHA_COPPER_PER_K, estimate_inductance, inductance_std_h, temperature_from_resistance
+from ..estimate.models import Calibration
 from ..estimate.observer import EstimateBatch, estimator_figures, make_estimator, update_batch
 
 log = logging.getLogger(__name__)
@@ -50,10 +51,19 @@ log = logging.getLogger(__name__)
 WARMUP_ESTIMATES = 20  # windows after (re)start during which the observer is converging
 
 # Plain ints: IntFlag arithmetic on numpy arrays goes through enum machinery per operation.
-_SAT, _GAP, _IDC, _OOR = (int(StateFlags.ADC_SATURATED), int(StateFlags.AFTER_GAP), int(StateFlags.IDC_TOO_SMALL),
-                          int(StateFlags.OUT_OF_RANGE))
-_FAULT, _STALE, _PRED, _WARM, _VALID = (int(StateFlags.BOARD_FAULT), int(StateFlags.STALE), int(StateFlags.PREDICTED),
-                                        int(StateFlags.WARMUP), int(StateFlags.VALID))
+_SAT, _GAP, _IDC, _OOR = (
+    int(StateFlags.ADC_SATURATED),
+    int(StateFlags.AFTER_GAP),
+    int(StateFlags.IDC_TOO_SMALL),
+    int(StateFlags.OUT_OF_RANGE),
+)
+_FAULT, _STALE, _PRED, _WARM, _VALID = (
+    int(StateFlags.BOARD_FAULT),
+    int(StateFlags.STALE),
+    int(StateFlags.PREDICTED),
+    int(StateFlags.WARMUP),
+    int(StateFlags.VALID),
+)
 _NOEST, _CALBAD, _LOWC = int(StateFlags.NO_ESTIMATE), int(StateFlags.CAL_UNUSABLE), int(StateFlags.LOW_CARRIER)
 _INVALIDATING = int(INVALIDATING)
 _DRIVE_WD, _WD_BIT = int(StateFlags.DRIVE_WATCHDOG), int(FaultCode.WATCHDOG_TIMEOUT.bit)
@@ -72,14 +82,24 @@ def _wire(columns) -> np.ndarray:
 class BoardPipeline:
     """The estimation chain of one board (not thread-safe; the daemon serialises calls)."""
 
-    def __init__(self, info: BoardInfo, calibration: Calibration | None, *, fs_hz: float, f_carrier_hz: float,
-                 inductance_method: str = "impedance", force_estimator: str = "kalman", min_idc_a: float = 0.01,
-                 measurement_noise_m: float = 10e-6, calibration_source: str = "INFO",
-                 stroke_tolerance_m: float = EstimationConfig.stroke_tolerance_m,
-                 calibration_error: str | None = None,
-                 min_carrier_current_lsb: float = EstimationConfig.min_carrier_current_lsb,
-                 max_position_std_m: float = EstimationConfig.max_position_std_m,
-                 estimator_options: dict | None = None) -> None:
+    def __init__(
+        self,
+        info: BoardInfo,
+        calibration: Calibration | None,
+        *,
+        fs_hz: float,
+        f_carrier_hz: float,
+        inductance_method: str = "impedance",
+        force_estimator: str = "kalman",
+        min_idc_a: float = 0.01,
+        measurement_noise_m: float = 10e-6,
+        calibration_source: str = "INFO",
+        stroke_tolerance_m: float = EstimationConfig.stroke_tolerance_m,
+        calibration_error: str | None = None,
+        min_carrier_current_lsb: float = EstimationConfig.min_carrier_current_lsb,
+        max_position_std_m: float = EstimationConfig.max_position_std_m,
+        estimator_options: dict | None = None,
+    ) -> None:
         if (calibration is None) != (calibration_error is not None):
             raise ValueError("give either a calibration or the reason there is none (calibration_error)")
         tol = float(stroke_tolerance_m)
@@ -116,8 +136,11 @@ class BoardPipeline:
             self._stroke_m = (math.nan, math.nan)
             self.reset()
             return
-        opts = {"position_noise_m": measurement_noise_m, "lookahead_s": self.demod.delay_s} \
-            if force_estimator == "kalman" else {}
+        opts = (
+            {"position_noise_m": measurement_noise_m, "lookahead_s": self.demod.delay_s}
+            if force_estimator == "kalman"
+            else {}
+        )
         opts.update(estimator_options or {})
         self.estimator = make_estimator(force_estimator, calibration, **opts)
         self.measurement_noise_m = float(measurement_noise_m)
@@ -125,9 +148,13 @@ class BoardPipeline:
         self._r_nominal_ohm = float(calibration.r_nominal_ohm)
         self._stroke_m = (calibration.stroke_min_m - tol, calibration.stroke_max_m + tol)
         if abs(calibration.cal_frequency_hz - self.f_carrier_hz) > 1e-6 * self.f_carrier_hz:
-            log.warning("board %d: calibration measured at %.0f Hz but the carrier is %.0f Hz; inductance differs "
-                        "with frequency (eddy currents)", info.identity.serial_number, calibration.cal_frequency_hz,
-                        self.f_carrier_hz)
+            log.warning(
+                "board %d: calibration measured at %.0f Hz but the carrier is %.0f Hz; inductance differs "
+                "with frequency (eddy currents)",
+                info.identity.serial_number,
+                calibration.cal_frequency_hz,
+                self.f_carrier_hz,
+            )
         self.reset()
 
     def reset(self) -> None:
@@ -144,8 +171,17 @@ class BoardPipeline:
         self.last_position_std_m = np.zeros(0)  # predicted sigma_x of the last batch (m), for tools
 
     # ------------------------------------------------------------------ main path
-    def feed(self, first_index: int, v_codes: np.ndarray, i_codes: np.ndarray, *, after_gap: bool,
-             status: Status | None, clock, stale: bool = False) -> list[State]:
+    def feed(
+        self,
+        first_index: int,
+        v_codes: np.ndarray,
+        i_codes: np.ndarray,
+        *,
+        after_gap: bool,
+        status: Status | None,
+        clock,
+        stale: bool = False,
+    ) -> list[State]:
         """Estimates for every window the new samples complete (vectorised over windows)."""
         v_codes = np.asarray(v_codes)
         i_codes = np.asarray(i_codes)
@@ -159,14 +195,20 @@ class BoardPipeline:
         n = len(d)
         if n == 0:
             return []
-        est = estimate_inductance(d, self.f_carrier_hz, method=self.method, min_idc_a=self.min_idc_a,
-                                  r_dc_initial_ohm=self._r_last)
+        est = estimate_inductance(
+            d, self.f_carrier_hz, method=self.method, min_idc_a=self.min_idc_a, r_dc_initial_ohm=self._r_last
+        )
         r_last = est.last_resistance_ohm
         if math.isfinite(r_last):
             self._r_last = r_last
         temp_c = self._temperature(est.resistance_ohm)
-        sigma_l = inductance_std_h(d, est.inductance_h, method=self.method, trend_order=self.demod.trend_order,
-                                   n_harmonics=self.demod.n_harmonics)
+        sigma_l = inductance_std_h(
+            d,
+            est.inductance_h,
+            method=self.method,
+            trend_order=self.demod.trend_order,
+            n_harmonics=self.demod.n_harmonics,
+        )
         # not (>=): a NaN amplitude is no carrier either
         low_carrier = ~(np.abs(d.i_ac_a) >= self.min_carrier_current_a)
 
@@ -207,8 +249,19 @@ class BoardPipeline:
         else:
             e = self._estimate(d, est, satw, flags, report_index, sigma_l, low_carrier)
         flags[low_carrier] |= _LOWC
-        numbers = _wire((e.position_m, e.velocity_m_s, e.force_ext_n, e.force_mag_n, est.inductance_h,
-                         est.resistance_ohm, temp_c, d.i_dc_a, d.v_dc_v))
+        numbers = _wire(
+            (
+                e.position_m,
+                e.velocity_m_s,
+                e.force_ext_n,
+                e.force_mag_n,
+                est.inductance_h,
+                est.resistance_ohm,
+                temp_c,
+                d.i_dc_a,
+                d.v_dc_v,
+            )
+        )
         finite = np.isfinite(numbers).all(axis=0)
         flags[~finite] |= _NOEST
         x = numbers[0]
@@ -225,11 +278,21 @@ class BoardPipeline:
         seq0 = self._seq
         self._seq = (self._seq + n) & 0xFFFFFFFF
         cols = (flags.tolist(), t_ns.tolist(), sidx.tolist(), *numbers.tolist())
-        return [State(fl, (seq0 + k) & 0xFFFFFFFF, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc)
-                for k, (fl, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc) in enumerate(zip(*cols))]
+        return [
+            State(fl, (seq0 + k) & 0xFFFFFFFF, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc)
+            for k, (fl, tn, si, x, vel, fe, fm, li, r, tc, idc, vdc) in enumerate(zip(*cols))
+        ]
 
-    def _estimate(self, d, est, satw: np.ndarray, flags: np.ndarray, report_index: np.ndarray,
-                  sigma_l: np.ndarray, low_carrier: np.ndarray) -> EstimateBatch:
+    def _estimate(
+        self,
+        d,
+        est,
+        satw: np.ndarray,
+        flags: np.ndarray,
+        report_index: np.ndarray,
+        sigma_l: np.ndarray,
+        low_carrier: np.ndarray,
+    ) -> EstimateBatch:
         """Position from inductance, then the force/motion estimator; sets OUT_OF_RANGE and WARMUP,
         and adds to ``low_carrier`` (in place) the windows whose predicted position noise is too large."""
         pos = self.calibration.position.evaluate(est.inductance_h, d.i_dc_a)
@@ -246,8 +309,9 @@ class BoardPipeline:
         # A noisy window is kept out of the observer too: it would drag the state by the noise.
         measured = lvalid & in_range & ~satw & np.isfinite(x_meas) & ~low_carrier
         t_meas = d.center_index / self.fs_hz
-        e = update_batch(self.estimator, t_meas, x_meas, d.i_dc_a, measured,
-                         report_index / self.fs_hz if self.predicts else None)
+        e = update_batch(
+            self.estimator, t_meas, x_meas, d.i_dc_a, measured, report_index / self.fs_hz if self.predicts else None
+        )
         used = np.asarray(e.measurement_used, dtype=bool)
         # WARMUP until WARMUP_ESTIMATES measurements have been used since the estimator last started,
         # counting earlier batches. A Kalman filter that has no state (not yet initialised, or reset
@@ -286,11 +350,18 @@ class BoardPipeline:
         from ..estimate.calfile import dumps_calibration
 
         usable = self.calibration is not None
-        return {"source": self.calibration_source, "usable": usable, "error": self.calibration_error,
-                "toml": dumps_calibration(self.calibration) if usable else None,
-                "inductance_method": self.method, "force_estimator": self.estimator_name,
-                "fs_hz": self.fs_hz, "f_carrier_hz": self.f_carrier_hz,
-                "stroke_tolerance_m": self.stroke_tolerance_m, "estimator": self.estimator_dict()}
+        return {
+            "source": self.calibration_source,
+            "usable": usable,
+            "error": self.calibration_error,
+            "toml": dumps_calibration(self.calibration) if usable else None,
+            "inductance_method": self.method,
+            "force_estimator": self.estimator_name,
+            "fs_hz": self.fs_hz,
+            "f_carrier_hz": self.f_carrier_hz,
+            "stroke_tolerance_m": self.stroke_tolerance_m,
+            "estimator": self.estimator_dict(),
+        }
 
     def estimator_dict(self) -> dict:
         """The force/motion estimator, its setting and its steady-state delay and noise (PROTOCOL.md, info).
@@ -303,28 +374,46 @@ class BoardPipeline:
         if cached is not None:
             return cached
         if self.estimator is None:
-            d = {"name": self.estimator_name, "force_delay_s": None, "force_rw_delay_s": None, "force_noise_n": None,
-                 "position_delay_s": None, "position_noise_m": None}
+            d = {
+                "name": self.estimator_name,
+                "force_delay_s": None,
+                "force_rw_delay_s": None,
+                "force_noise_n": None,
+                "position_delay_s": None,
+                "position_noise_m": None,
+            }
         else:
             try:
-                d = estimator_figures(self.estimator, position_noise_m=self.measurement_noise_m,
-                                      dt_s=self.demod.hop / self.fs_hz,
-                                      lookahead_s=self.demod.delay_s if self.predicts else 0.0,
-                                      window_s=self.demod.window_samples / self.fs_hz)
+                d = estimator_figures(
+                    self.estimator,
+                    position_noise_m=self.measurement_noise_m,
+                    dt_s=self.demod.hop / self.fs_hz,
+                    lookahead_s=self.demod.delay_s if self.predicts else 0.0,
+                    window_s=self.demod.window_samples / self.fs_hz,
+                )
             except (ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
                 # A calibration the estimator runs with but the steady-state analysis cannot (e.g. a
                 # negative stiffness): the figures are unknown, never made up.
                 log.warning("board %d: estimator figures unavailable: %s", self.info.identity.serial_number, err)
-                d = {"name": self.estimator_name, "force_delay_s": None, "force_rw_delay_s": None,
-                     "force_noise_n": None, "position_delay_s": None, "position_noise_m": None}
+                d = {
+                    "name": self.estimator_name,
+                    "force_delay_s": None,
+                    "force_rw_delay_s": None,
+                    "force_noise_n": None,
+                    "position_delay_s": None,
+                    "position_noise_m": None,
+                }
         self._estimator_dict = d
         return d
 
     @property
     def calibration_status(self) -> dict:
         """Where the calibration came from, whether it is usable, and why not (for health)."""
-        return {"source": self.calibration_source, "usable": self.calibration is not None,
-                "error": self.calibration_error}
+        return {
+            "source": self.calibration_source,
+            "usable": self.calibration is not None,
+            "error": self.calibration_error,
+        }
 
 
 def _usable_positive(v) -> float:
@@ -366,17 +455,29 @@ def make_pipeline(session) -> BoardPipeline:
         # Not silence: the board still gives L, R, temperature, current and voltage (CAL_UNUSABLE),
         # and health and info say why its position cannot be had.
         error = str(err)
-        log.error("board %s: calibration (%s) unusable: %s; publishing inductance, resistance, temperature, "
-                  "current and voltage only, flagged CAL_UNUSABLE", session.name, source, error)
-    return BoardPipeline(info, cal, fs_hz=float(session.stream_rate_sps),
-                         f_carrier_hz=float(session.excitation_frequency_hz),
-                         inductance_method=cfg.estimation.inductance_method,
-                         force_estimator=cfg.estimation.force_estimator, min_idc_a=cfg.estimation.min_idc_a,
-                         measurement_noise_m=cfg.estimation.measurement_noise_m, calibration_source=source,
-                         stroke_tolerance_m=cfg.estimation.stroke_tolerance_m, calibration_error=error,
-                         min_carrier_current_lsb=cfg.estimation.min_carrier_current_lsb,
-                         max_position_std_m=cfg.estimation.max_position_std_m,
-                         estimator_options=estimator_options(cfg.estimation))
+        log.error(
+            "board %s: calibration (%s) unusable: %s; publishing inductance, resistance, temperature, "
+            "current and voltage only, flagged CAL_UNUSABLE",
+            session.name,
+            source,
+            error,
+        )
+    return BoardPipeline(
+        info,
+        cal,
+        fs_hz=float(session.stream_rate_sps),
+        f_carrier_hz=float(session.excitation_frequency_hz),
+        inductance_method=cfg.estimation.inductance_method,
+        force_estimator=cfg.estimation.force_estimator,
+        min_idc_a=cfg.estimation.min_idc_a,
+        measurement_noise_m=cfg.estimation.measurement_noise_m,
+        calibration_source=source,
+        stroke_tolerance_m=cfg.estimation.stroke_tolerance_m,
+        calibration_error=error,
+        min_carrier_current_lsb=cfg.estimation.min_carrier_current_lsb,
+        max_position_std_m=cfg.estimation.max_position_std_m,
+        estimator_options=estimator_options(cfg.estimation),
+    )
 
 
 def estimator_options(est: EstimationConfig) -> dict:

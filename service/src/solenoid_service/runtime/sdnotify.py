@@ -7,6 +7,7 @@ terminal. ``watchdog_interval_s()`` reads ``WATCHDOG_USEC`` (and honours
 ``WATCHDOG_PID``) and returns how often to ping: half the period, as sd_watchdog_enabled(3)
 recommends.
 """
+
 from __future__ import annotations
 
 import os

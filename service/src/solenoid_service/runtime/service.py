@@ -17,14 +17,16 @@ Zenoh's threads. One lock (``Service._lock``) guards the board sessions. The pub
 below the lifecycle is what a program embedding the service (the calibration tool, the
 demo, tests) uses; it returns snapshots, never a session that ingest is changing.
 """
+
 from __future__ import annotations
 
 import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 from solenoid_protocol import Status
 from solenoid_protocol.payloads import encode_state
@@ -57,7 +59,7 @@ class BoardView:
     channel: int
     node: int
     online: bool
-    ready: bool                  # INFO complete and the estimation pipeline built
+    ready: bool  # INFO complete and the estimation pipeline built
     info_pending: bool
     status: Status | None
     status_ns: int
@@ -66,10 +68,18 @@ class BoardView:
 
     @classmethod
     def of(cls, sess: BoardSession) -> BoardView:
-        return cls(name=sess.name, channel=sess.channel, node=sess.node, online=bool(sess.online),
-                   ready=bool(sess.online and sess.pipeline is not None), info_pending=sess.info is None,
-                   status=sess.status, status_ns=int(sess.status_ns), stream_rate_sps=sess.stream_rate_sps,
-                   excitation_frequency_hz=sess.excitation_frequency_hz)
+        return cls(
+            name=sess.name,
+            channel=sess.channel,
+            node=sess.node,
+            online=bool(sess.online),
+            ready=bool(sess.online and sess.pipeline is not None),
+            info_pending=sess.info is None,
+            status=sess.status,
+            status_ns=int(sess.status_ns),
+            stream_rate_sps=sess.stream_rate_sps,
+            excitation_frequency_hz=sess.excitation_frequency_hz,
+        )
 
 
 class Service:
@@ -91,29 +101,41 @@ class Service:
         Called on the ingest thread with every board's new estimates, after they are published.
     """
 
-    def __init__(self, cfg: ServiceConfig, *, buses: list[can.BusABC] | None = None, zenoh_session=None,
-                 notifier: SystemdNotifier | None = None, pipeline_factory: Callable | None = None,
-                 on_states: Callable | None = None) -> None:
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        *,
+        buses: list[can.BusABC] | None = None,
+        zenoh_session=None,
+        notifier: SystemdNotifier | None = None,
+        pipeline_factory: Callable | None = None,
+        on_states: Callable | None = None,
+    ) -> None:
         self.cfg = cfg
         self._zenoh_session = zenoh_session
         self.notifier = notifier or SystemdNotifier()
         if pipeline_factory is None:
-            from .pipeline import make_pipeline as pipeline_factory  # noqa: N813 - deferred: heavy imports
+            from .pipeline import make_pipeline as pipeline_factory
         self._on_states = on_states
-        self._lock = threading.RLock()   # the board sessions: ingest, housekeeping, commands, this API
+        self._lock = threading.RLock()  # the board sessions: ingest, housekeeping, commands, this API
         self._stop = threading.Event()
-        self.ready = threading.Event()   # set with the first published estimate
-        self.zio = None                  # ZenohIO, from start()
+        self.ready = threading.Event()  # set with the first published estimate
+        self.zio = None  # ZenohIO, from start()
         # The frame processor sends through the buses and reports boards coming online to
         # housekeeping (liveliness); both are made just below, and neither call comes before start().
-        self.proc = FrameProcessor(cfg, lambda idx, node, msg: self.buses.send(idx, node, msg), pipeline_factory,
-                                   on_online=lambda sess: self.housekeeping.board_online(sess))
+        self.proc = FrameProcessor(
+            cfg,
+            lambda idx, node, msg: self.buses.send(idx, node, msg),
+            pipeline_factory,
+            on_online=lambda sess: self.housekeeping.board_online(sess),
+        )
         self.sessions = self.proc.sessions
         self.channel_stats = self.proc.channel_stats
         self.buses = Buses(cfg.can, self.channel_stats, given=buses)
         self.throughput = Throughput()
-        self.housekeeping = Housekeeping(cfg, self.proc, self._lock, self.notifier, self.throughput, self.ready,
-                                         self._stop)
+        self.housekeeping = Housekeeping(
+            cfg, self.proc, self._lock, self.notifier, self.throughput, self.ready, self._stop
+        )
         self.ingest = Ingest(self.buses, self.proc, self._lock, self._publish_states, self._stop)
         self.admission = CommandAdmission(cfg, self.sessions, self._lock)
         self._tuning = ProcessTuning()
@@ -121,9 +143,9 @@ class Service:
 
     # ================================================================ lifecycle
     def start(self) -> None:
-        from .zenoh_io import ZenohIO
-
         import zenoh
+
+        from .zenoh_io import ZenohIO
 
         # No compile on the critical path: estimates come from the Python reference code until the
         # kernels (the observer's, the surface model's) are compiled or loaded in the background;
@@ -133,16 +155,28 @@ class Service:
         self.housekeeping.mark_cpu()
         owns = self._zenoh_session is None
         session = self._zenoh_session or zenoh.open(warn_if_exposed(self.cfg.zenoh.to_zenoh()))
-        self.zio = ZenohIO(session, self.cfg.prefix, self.cfg.name, self.admission.handle, self.info,
-                           owns_session=owns, on_coalesced=self.admission.coalesced)
+        self.zio = ZenohIO(
+            session,
+            self.cfg.prefix,
+            self.cfg.name,
+            self.admission.handle,
+            self.info,
+            owns_session=owns,
+            on_coalesced=self.admission.coalesced,
+        )
         self.housekeeping.attach(self.zio)
         if self.cfg.record:
             self.buses.record_to(self.cfg.record)
         self._tuning.apply()
         self._threads = self.ingest.start()
         self._threads.append(self.housekeeping.start())
-        log.info("solenoid-service %s started: %d CAN channel(s) [%s], prefix %r", __version__, len(self.cfg.can),
-                 ", ".join(c.label for c in self.cfg.can), self.cfg.prefix)
+        log.info(
+            "solenoid-service %s started: %d CAN channel(s) [%s], prefix %r",
+            __version__,
+            len(self.cfg.can),
+            ", ".join(c.label for c in self.cfg.can),
+            self.cfg.prefix,
+        )
 
     def stop(self, timeout_s: float = 0.8) -> None:
         """Stop taking commands, drive every board to zero, withdraw liveliness, close. Idempotent.
@@ -226,8 +260,10 @@ class Service:
             if time.monotonic() >= deadline:
                 seen = ", ".join(sorted(b.name for b in self.boards())) or "none"
                 errs = "; ".join(self.bus_errors())
-                raise BoardNotFound(f"no board {name} online within {timeout_s:.0f} s (boards seen: {seen})"
-                                    + (f"; CAN: {errs}" if errs else ""))
+                raise BoardNotFound(
+                    f"no board {name} online within {timeout_s:.0f} s (boards seen: {seen})"
+                    + (f"; CAN: {errs}" if errs else "")
+                )
             self._stop.wait(poll_s)
 
     def bus_errors(self) -> list[str]:
@@ -241,8 +277,9 @@ class Service:
         raw = payload if isinstance(payload, (bytes, type(None))) else json.dumps(payload).encode()
         ok, body = self.admission.handle(board, verb, raw)
         if not ok:
-            raise CommandRejected(f"command {verb} for {board} refused: {body.get('error')}",
-                                  reason=str(body.get("reason", "rejected")))
+            raise CommandRejected(
+                f"command {verb} for {board} refused: {body.get('error')}", reason=str(body.get("reason", "rejected"))
+            )
         return body
 
     def keep_alive(self, board: str) -> None:
@@ -261,12 +298,18 @@ class Service:
                 return None
             pipe = sess.pipeline
             return {
-                "board": sess.name, "channel": self.cfg.can[sess.channel].label, "node": sess.node,
+                "board": sess.name,
+                "channel": self.cfg.can[sess.channel].label,
+                "node": sess.node,
                 "info": sess.info.to_dict(),
                 # usable or not, with the reason (CAL_UNUSABLE); the build error if there is no pipeline
                 "calibration": pipe.calibration_dict() if pipe is not None else sess.calibration_status(),
-                "config": {"estimation": self.cfg.estimation.__dict__, "limits": self.cfg.limits.__dict__,
-                           "stream": self.cfg.stream.__dict__, "keepalive": self.cfg.keepalive.__dict__,
-                           "prefix": self.cfg.prefix},
+                "config": {
+                    "estimation": self.cfg.estimation.__dict__,
+                    "limits": self.cfg.limits.__dict__,
+                    "stream": self.cfg.stream.__dict__,
+                    "keepalive": self.cfg.keepalive.__dict__,
+                    "prefix": self.cfg.prefix,
+                },
                 "health": sess.health(),
             }

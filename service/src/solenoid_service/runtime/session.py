@@ -10,34 +10,66 @@ It never raises on bad input from the bus: every problem is counted and logged
 I/O is injected: ``send(msg)`` puts a codec message on this board's bus; the
 session itself does no Zenoh and no threading (the daemon holds its lock).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import logging
 import math
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
-from solenoid_protocol import (BoardInfo, BoardState, ClearFaults, DecodeError, DriveMode, Fault, FaultCode,
-                               InfoAssembler, InfoCalibration, InfoIdentity, InfoScaling, KeepAlive,
-                               RequestInfo, SAMPLES_INDEX_MODULO, SAMPLES_PER_FRAME, SamplesBatch, SetDrive, SetExcitation, SetWatchdog, Status,
-                               StreamControl, decode_samples_batch, fault_names)
+from solenoid_protocol import (
+    SAMPLES_INDEX_MODULO,
+    SAMPLES_PER_FRAME,
+    BoardInfo,
+    BoardState,
+    ClearFaults,
+    DecodeError,
+    DriveMode,
+    Fault,
+    FaultCode,
+    InfoAssembler,
+    InfoCalibration,
+    InfoIdentity,
+    InfoScaling,
+    KeepAlive,
+    RequestInfo,
+    SamplesBatch,
+    SetDrive,
+    SetExcitation,
+    SetWatchdog,
+    Status,
+    StreamControl,
+    decode_samples_batch,
+    fault_names,
+)
 from solenoid_protocol.payloads import State, StateFlags, board_name
 
-from .command_queue import CommandStats
 from ..config import ServiceConfig
-from ..estimate.stream import CONFLICT, DUPLICATE, FIRST, GAP, IMPLAUSIBLE, LATE, RESET, ClockMapper, SampleTracker, SegmentedClock
+from ..estimate.stream import (
+    CONFLICT,
+    DUPLICATE,
+    FIRST,
+    GAP,
+    IMPLAUSIBLE,
+    LATE,
+    RESET,
+    ClockMapper,
+    SampleTracker,
+    SegmentedClock,
+)
+from .command_queue import CommandStats
 
 log = logging.getLogger(__name__)
 
 DROPPED = (DUPLICATE, LATE, IMPLAUSIBLE)
 
-INFO_RETRY_S = 0.5        # first INFO retry; it doubles per unanswered request ...
-INFO_RETRY_MAX_S = 30.0   # ... up to this (a node id that never answers is asked rarely)
-CONFLICT_HOLD_S = 2.0     # a node id conflict lasts this long after its last evidence
+INFO_RETRY_S = 0.5  # first INFO retry; it doubles per unanswered request ...
+INFO_RETRY_MAX_S = 30.0  # ... up to this (a node id that never answers is asked rarely)
+CONFLICT_HOLD_S = 2.0  # a node id conflict lasts this long after its last evidence
 _VALID = int(StateFlags.VALID)
 _ID_CONFLICT = int(StateFlags.ID_CONFLICT)  # a plain int: IntFlag arithmetic goes through enum machinery
 _WD_BIT = FaultCode.WATCHDOG_TIMEOUT.bit
@@ -58,8 +90,8 @@ class SessionCounters:
     commands_sent: int = 0
     commands_rejected: int = 0
     send_errors: int = 0
-    watchdog_events: int = 0        # times the board's command watchdog expired (seen in STATUS)
-    boot_id_flaps: int = 0          # STATUS with a new boot_id that was not (yet) confirmed
+    watchdog_events: int = 0  # times the board's command watchdog expired (seen in STATUS)
+    boot_id_flaps: int = 0  # STATUS with a new boot_id that was not (yet) confirmed
     info_requests: int = 0
 
 
@@ -70,8 +102,8 @@ class _BootCandidate:
     boot_id: int
     sample_counter: int
     arrival_ns: int
-    resets_at: int                  # the tracker's reset count when it was seen
-    current_seen: bool = False      # a STATUS with the confirmed boot_id arrived since
+    resets_at: int  # the tracker's reset count when it was seen
+    current_seen: bool = False  # a STATUS with the confirmed boot_id arrived since
 
 
 @dataclass
@@ -92,7 +124,7 @@ class BoardSession:
     node: int
     cfg: ServiceConfig
     send: Callable[[object], bool]
-    make_pipeline: Callable[["BoardSession"], object] | None = None
+    make_pipeline: Callable[[BoardSession], object] | None = None
     counters: SessionCounters = field(default_factory=SessionCounters)
     status: Status | None = None
     status_ns: int = 0
@@ -100,27 +132,28 @@ class BoardSession:
     info: BoardInfo | None = None
     online: bool = False
     pipeline: object | None = None
-    pipeline_error: str | None = None   # why the last pipeline could not be built (health, info)
-    tracker: SampleTracker = field(default_factory=lambda: SampleTracker(samples_per_frame=SAMPLES_PER_FRAME,
-                                                                       index_modulo=SAMPLES_INDEX_MODULO))
+    pipeline_error: str | None = None  # why the last pipeline could not be built (health, info)
+    tracker: SampleTracker = field(
+        default_factory=lambda: SampleTracker(samples_per_frame=SAMPLES_PER_FRAME, index_modulo=SAMPLES_INDEX_MODULO)
+    )
     clock: ClockMapper | None = None
-    controller_ns: int = 0              # last controller command (keep-alive policy)
-    keepalive_active: bool = False      # the service is sending this board keep-alives (daemon sets it)
+    controller_ns: int = 0  # last controller command (keep-alive policy)
+    keepalive_active: bool = False  # the service is sending this board keep-alives (daemon sets it)
     _assembler: InfoAssembler = field(default_factory=InfoAssembler)
-    _info_next_ns: int = 0              # earliest time of the next INFO request
+    _info_next_ns: int = 0  # earliest time of the next INFO request
     info_backoff_s: float = INFO_RETRY_S
     created_ns: int = 0
     _boot_id: int | None = None
     _boot_candidate: _BootCandidate | None = None
     conflict: NodeConflict | None = None
     _configured: bool = False
-    needs_info: bool = False            # the board reset: ask again, and configure it again
+    needs_info: bool = False  # the board reset: ask again, and configure it again
     _keepalive_counter: int = 0
     _pending_gap: bool = False
     last_estimate: State | None = None
-    command_stats: CommandStats = field(default_factory=CommandStats)   # the daemon's command queue fills it
-    _expect_stream: tuple[bool, int, int] | None = None     # (streaming, rate, accepted at ns)
-    _expect_exc_hz: tuple[int, int] | None = None           # (frequency, accepted at ns)
+    command_stats: CommandStats = field(default_factory=CommandStats)  # the daemon's command queue fills it
+    _expect_stream: tuple[bool, int, int] | None = None  # (streaming, rate, accepted at ns)
+    _expect_exc_hz: tuple[int, int] | None = None  # (frequency, accepted at ns)
 
     # ------------------------------------------------------------ identity
     @property
@@ -167,8 +200,14 @@ class BoardSession:
             if msg.fault_code == FaultCode.WATCHDOG_TIMEOUT and not self.keepalive_active:
                 # Nobody was keeping the board alive: its drive is off by design, sensing goes on.
                 level = logging.INFO
-            log.log(level, "board %s: fault %s %s (active: %s)", self.name, what,
-                    "raised" if msg.fault_event else "cleared", ", ".join(fault_names(msg.fault_bits)) or "none")
+            log.log(
+                level,
+                "board %s: fault %s %s (active: %s)",
+                self.name,
+                what,
+                "raised" if msg.fault_event else "cleared",
+                ", ".join(fault_names(msg.fault_bits)) or "none",
+            )
         elif isinstance(msg, (InfoIdentity, InfoScaling, InfoCalibration)):
             info = self._assembler.add(msg)
             if info is None:
@@ -193,14 +232,24 @@ class BoardSession:
         # latched bits, so each expiry is one rising edge here however the FAULT frames fared.
         if st.fault_bits & _WD_BIT and not (prev is not None and prev.fault_bits & _WD_BIT):
             self.counters.watchdog_events += 1
-        if (self.info is not None and not self.needs_info and st.stream_rate_sps
-                and int(st.stream_rate_sps) != int(self.info.identity.info_stream_rate_sps)):
+        if (
+            self.info is not None
+            and not self.needs_info
+            and st.stream_rate_sps
+            and int(st.stream_rate_sps) != int(self.info.identity.info_stream_rate_sps)
+        ):
             # INFO (its latency, its rate) describes the stream as it was when INFO was sent.
-            log.info("board %s: stream rate now %d S/s (INFO said %d); requesting INFO again", self.name,
-                     st.stream_rate_sps, self.info.identity.info_stream_rate_sps)
+            log.info(
+                "board %s: stream rate now %d S/s (INFO said %d); requesting INFO again",
+                self.name,
+                st.stream_rate_sps,
+                self.info.identity.info_stream_rate_sps,
+            )
             self._want_info()
         if self._boot_id is not None and st.boot_id != self._boot_id:
-            log.warning("board %s reset (boot_id %d -> %d); restarting its pipeline", self.name, self._boot_id, st.boot_id)
+            log.warning(
+                "board %s reset (boot_id %d -> %d); restarting its pipeline", self.name, self._boot_id, st.boot_id
+            )
             cand = self._boot_candidate
             if cand is None or self.tracker.counters.resets == cand.resets_at:
                 self.tracker.counters.resets += 1  # one reset, whether the index or the boot_id saw it first
@@ -238,13 +287,14 @@ class BoardSession:
             elapsed_s = max(0.0, (arrival_ns - cand.arrival_ns) * 1e-9)
             if d <= (1.5 * elapsed_s + 0.05) * self.stream_rate_sps + 20:
                 if not cand.current_seen:
-                    return True   # confirmed: _on_status restarts the board
+                    return True  # confirmed: _on_status restarts the board
                 self.note_conflict("boot_ids", arrival_ns, boot_ids=(self._boot_id, st.boot_id))
                 cand.sample_counter, cand.arrival_ns, cand.current_seen = int(st.sample_counter), arrival_ns, False
                 return False
         self.counters.boot_id_flaps += 1
-        self._boot_candidate = _BootCandidate(int(st.boot_id), int(st.sample_counter), arrival_ns,
-                                              self.tracker.counters.resets)
+        self._boot_candidate = _BootCandidate(
+            int(st.boot_id), int(st.sample_counter), arrival_ns, self.tracker.counters.resets
+        )
         return False
 
     # ------------------------------------------------------------ node id conflict
@@ -255,8 +305,13 @@ class BoardSession:
             if c is None:
                 c = self.conflict = NodeConflict()
             c.first_ns = now_ns
-            log.error("board %s: node id conflict on %s node %d (%s): estimates flagged ID_CONFLICT, commands "
-                      "refused", self.name, self.cfg.can[self.channel].label, self.node, reason)
+            log.error(
+                "board %s: node id conflict on %s node %d (%s): estimates flagged ID_CONFLICT, commands refused",
+                self.name,
+                self.cfg.can[self.channel].label,
+                self.node,
+                reason,
+            )
         c.events += 1
         c.reasons.add(reason)
         c.serials.update(s for s in serials if s is not None)
@@ -272,10 +327,17 @@ class BoardSession:
         self.needs_info = False
         self.info_backoff_s = INFO_RETRY_S
         self.info = info
-        log.info("board %s: INFO serial %d fw %d.%d.%d, %d S/s, excitation %.2f V %.0f Hz",
-                 self.name, info.identity.serial_number, info.identity.fw_major, info.identity.fw_minor,
-                 info.identity.fw_patch, info.identity.info_stream_rate_sps, info.identity.info_exc_amplitude_v,
-                 info.identity.info_exc_frequency_hz)
+        log.info(
+            "board %s: INFO serial %d fw %d.%d.%d, %d S/s, excitation %.2f V %.0f Hz",
+            self.name,
+            info.identity.serial_number,
+            info.identity.fw_major,
+            info.identity.fw_minor,
+            info.identity.fw_patch,
+            info.identity.info_stream_rate_sps,
+            info.identity.info_exc_amplitude_v,
+            info.identity.info_exc_frequency_hz,
+        )
         self._rebuild_pipeline()
         if first or not self._configured:
             self.configure_board()
@@ -291,8 +353,10 @@ class BoardSession:
             board_latency_s = 0.0
         self.tracker.fs_hz = float(self.stream_rate_sps)
         self.clock = ClockMapper.for_window(
-            fs_hz=float(self.stream_rate_sps), window_s=self.cfg.clock.window_s,
-            fixed_latency_ns=int(round((self.cfg.clock.fixed_latency_s + board_latency_s) * 1e9)))
+            fs_hz=float(self.stream_rate_sps),
+            window_s=self.cfg.clock.window_s,
+            fixed_latency_ns=int(round((self.cfg.clock.fixed_latency_s + board_latency_s) * 1e9)),
+        )
         try:
             # (An unusable calibration is not an error here: make_pipeline builds a pipeline without
             # one, flagged CAL_UNUSABLE. What arrives here is unexpected; health and info show it.)
@@ -316,7 +380,7 @@ class BoardSession:
             good = []
             for d, t in zip(datas, arrivals_ns):
                 try:
-                    b = decode_samples_batch(np.frombuffer(bytes(d), dtype=np.uint8).reshape(1, -1))
+                    decode_samples_batch(np.frombuffer(bytes(d), dtype=np.uint8).reshape(1, -1))
                     good.append((d, t))
                 except (DecodeError, ValueError):
                     self.counters.decode_errors += 1
@@ -331,8 +395,9 @@ class BoardSession:
         spf = batch.v_codes.shape[1]
         out: list[State] = []
         # The heartbeat is the board's word that it is alive and well; samples without it are suspect.
-        heartbeat_stale = (self.status is None
-                           or arrivals_ns[-1] - self.status_ns > self.cfg.estimation.stale_after_s * 1e9)
+        heartbeat_stale = (
+            self.status is None or arrivals_ns[-1] - self.status_ns > self.cfg.estimation.stale_after_s * 1e9
+        )
         run_start = None
         run_rows: list[int] = []
         run_gap = False
@@ -343,8 +408,8 @@ class BoardSession:
         # with the mapping in force when its last frame arrived; any other is called once per
         # piece. Both give exactly what frame-by-frame feeding gives.
         one_call = getattr(pipeline, "predicts", False) is True
-        seg_bounds: list[int] = []     # first sample index of each frame where the mapping moved
-        seg_maps: list[tuple] = []     # the mapping before each of those frames
+        seg_bounds: list[int] = []  # first sample index of each frame where the mapping moved
+        seg_maps: list[tuple] = []  # the mapping before each of those frames
 
         def flush(clock_for_run=None):
             nonlocal run_rows, run_start, run_gap
@@ -357,8 +422,17 @@ class BoardSession:
                     v, i = batch.v_codes[rows].ravel(), batch.i_codes[rows].ravel()
                 if seg_bounds:
                     clock_for_run = SegmentedClock(self.clock, seg_bounds, [*seg_maps, self.clock.mapping()])
-                out.extend(pipeline.feed(run_start, v, i, after_gap=run_gap, status=self.status,
-                                         clock=clock_for_run or self.clock, stale=heartbeat_stale))
+                out.extend(
+                    pipeline.feed(
+                        run_start,
+                        v,
+                        i,
+                        after_gap=run_gap,
+                        status=self.status,
+                        clock=clock_for_run or self.clock,
+                        stale=heartbeat_stale,
+                    )
+                )
             run_rows, run_start, run_gap = [], None, False
             seg_bounds.clear()
             seg_maps.clear()
@@ -513,33 +587,60 @@ class BoardSession:
         conflict = self.conflict_active(now_ns)
         cf = self.conflict
         return {
-            "board": self.name, "channel": self.channel, "node": self.node, "serial": self.serial,
+            "board": self.name,
+            "channel": self.channel,
+            "node": self.node,
+            "serial": self.serial,
             "online": self.online,
             "state": BoardState(st.state).name.lower() if st is not None and st.state in iter(BoardState) else None,
             "faults": (fault_names(st.fault_bits) if st is not None else []) + (["node_conflict"] if conflict else []),
-            "node_conflict": {"active": conflict, "events": cf.events if cf else 0,
-                              "reasons": sorted(cf.reasons) if cf else [],
-                              "serials": sorted(cf.serials) if cf else [],
-                              "boot_ids": sorted(cf.boot_ids) if cf else [],
-                              "since_ns": cf.first_ns if conflict else None},
+            "node_conflict": {
+                "active": conflict,
+                "events": cf.events if cf else 0,
+                "reasons": sorted(cf.reasons) if cf else [],
+                "serials": sorted(cf.serials) if cf else [],
+                "boot_ids": sorted(cf.boot_ids) if cf else [],
+                "since_ns": cf.first_ns if conflict else None,
+            },
             # Any latched fault (the watchdog's included) holds the DC drive at zero until cleared.
             "drive_forced_off": bool(st is not None and st.state in (BoardState.FAULT, BoardState.WATCHDOG_TIMEOUT)),
-            "watchdog": {"timeout_ms": st.watchdog_timeout_ms if st is not None else None,
-                         "expired": bool(st is not None and st.fault_bits & _WD_BIT),
-                         "events": c.watchdog_events, "keepalive": self.keepalive_active},
-            "frames": {"samples": c.samples_frames, "status": c.status_frames, "fault": c.fault_frames,
-                       "decode_errors": c.decode_errors, "classic_frames": c.classic_frames},
+            "watchdog": {
+                "timeout_ms": st.watchdog_timeout_ms if st is not None else None,
+                "expired": bool(st is not None and st.fault_bits & _WD_BIT),
+                "events": c.watchdog_events,
+                "keepalive": self.keepalive_active,
+            },
+            "frames": {
+                "samples": c.samples_frames,
+                "status": c.status_frames,
+                "fault": c.fault_frames,
+                "decode_errors": c.decode_errors,
+                "classic_frames": c.classic_frames,
+            },
             # duplicates/late are the older names of repeated_frames/late_frames, kept for readers.
-            "stream": {"gaps": t.gaps, "lost_frames": t.lost_frames, "duplicates": t.duplicates, "late": t.late,
-                       "resets": t.resets, "seq_mismatch": t.seq_mismatch,
-                       "repeated_frames": t.duplicates, "late_frames": t.late,
-                       "implausible_frames": t.implausible_frames, "interleavings": t.interleavings,
-                       "boot_id_flaps": c.boot_id_flaps},
+            "stream": {
+                "gaps": t.gaps,
+                "lost_frames": t.lost_frames,
+                "duplicates": t.duplicates,
+                "late": t.late,
+                "resets": t.resets,
+                "seq_mismatch": t.seq_mismatch,
+                "repeated_frames": t.duplicates,
+                "late_frames": t.late,
+                "implausible_frames": t.implausible_frames,
+                "interleavings": t.interleavings,
+                "boot_id_flaps": c.boot_id_flaps,
+            },
             "info_requests": c.info_requests,
-            "estimates": c.estimates, "invalid_estimates": c.invalid_estimates,
+            "estimates": c.estimates,
+            "invalid_estimates": c.invalid_estimates,
             "calibration": self.calibration_status(),
-            "commands": {"sent": c.commands_sent, "send_errors": c.send_errors, "rejected": c.commands_rejected,
-                         "board_rejected": st.cmd_rejected if st is not None else 0,
-                         **self.command_stats.as_dict(),
-                         "board_tx_overruns": st.tx_overruns if st is not None else 0},
+            "commands": {
+                "sent": c.commands_sent,
+                "send_errors": c.send_errors,
+                "rejected": c.commands_rejected,
+                "board_rejected": st.cmd_rejected if st is not None else 0,
+                **self.command_stats.as_dict(),
+                "board_tx_overruns": st.tx_overruns if st is not None else 0,
+            },
         }

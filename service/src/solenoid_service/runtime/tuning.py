@@ -4,6 +4,7 @@ Both change the whole interpreter, not one object, so they live here rather than
 part that benefits: :class:`ProcessTuning` applies them when the service starts and puts
 back what it changed when it stops. Nothing here knows CAN or Zenoh.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -34,8 +35,12 @@ def limit_blas_threads(n: int = 1) -> int:
             lib = ctypes.CDLL(path)
         except OSError:
             continue
-        for sym in ("openblas_set_num_threads", "scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_",
-                    "openblas_set_num_threads64_"):
+        for sym in (
+            "openblas_set_num_threads",
+            "scipy_openblas_set_num_threads",
+            "scipy_openblas_set_num_threads64_",
+            "openblas_set_num_threads64_",
+        ):
             fn = getattr(lib, sym, None)
             if fn is not None:
                 fn.argtypes = [ctypes.c_int]

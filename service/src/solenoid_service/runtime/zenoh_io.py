@@ -20,12 +20,13 @@ exactly once whatever happens. Refused puts are logged at a limited rate (a
 flooding client must not flood the log as well). :meth:`ZenohIO.close_commands`
 withdraws the command keys first on shutdown.
 """
+
 from __future__ import annotations
 
 import logging
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import zenoh
 
@@ -36,9 +37,9 @@ log = logging.getLogger(__name__)
 STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(pl.STATE_SCHEMA)
 JSON = zenoh.Encoding.APPLICATION_JSON
 CMD_LOG_PERIOD_S = 1.0  # at most one log line per this long about refused puts
-PUT_RING = 1024         # command puts buffered between drains; under a flood the oldest go
-PUT_POLL_S = 0.005      # how often the put thread drains the ring
-DRIVE_VERBS = frozenset({"current", "force", "voltage", "off"})   # one setpoint: the newest wins
+PUT_RING = 1024  # command puts buffered between drains; under a flood the oldest go
+PUT_POLL_S = 0.005  # how often the put thread drains the ring
+DRIVE_VERBS = frozenset({"current", "force", "voltage", "off"})  # one setpoint: the newest wins
 
 
 class BoardChannel:
@@ -48,8 +49,12 @@ class BoardChannel:
         self.board = board
         self._session = session
         self._state = session.declare_publisher(
-            pl.state_key(board, prefix), encoding=STATE_ENCODING,
-            congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME, express=True)
+            pl.state_key(board, prefix),
+            encoding=STATE_ENCODING,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
         self._health = session.declare_publisher(pl.health_key(board, prefix), encoding=JSON)
         self._alive_key = pl.alive_key(board, prefix)
         self._token: zenoh.LivelinessToken | None = None
@@ -79,10 +84,16 @@ class BoardChannel:
 class ZenohIO:
     """The service's Zenoh session and service-wide declarations."""
 
-    def __init__(self, session: zenoh.Session, prefix: str, service_name: str,
-                 on_command: Callable[[str, str, bytes | None], tuple[bool, dict]],
-                 on_info: Callable[[str], dict | None], owns_session: bool,
-                 on_coalesced: Callable[[str, int], None] | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        prefix: str,
+        service_name: str,
+        on_command: Callable[[str, str, bytes | None], tuple[bool, dict]],
+        on_info: Callable[[str], dict | None],
+        owns_session: bool,
+        on_coalesced: Callable[[str, int], None] | None = None,
+    ) -> None:
         self.session = session
         self.prefix = prefix
         self._owns = owns_session
@@ -115,7 +126,7 @@ class ZenohIO:
 
     # -------------------------------------------------------------- commands in
     def _split(self, key: str) -> tuple[str, str] | None:
-        rest = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else None
+        rest = key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else None
         if rest is None:
             return None
         parts = rest.split("/")
@@ -142,7 +153,9 @@ class ZenohIO:
             return
         more = f" ({self._cmd_log_quiet} more refused since the last report)" if self._cmd_log_quiet else ""
         self._cmd_log_next, self._cmd_log_quiet = now + CMD_LOG_PERIOD_S, 0
-        log.warning("command %s refused (%s): %s%s", key[:200], reply.get("reason"), str(reply.get("error"))[:300], more)
+        log.warning(
+            "command %s refused (%s): %s%s", key[:200], reply.get("reason"), str(reply.get("error"))[:300], more
+        )
 
     def _drain_puts(self) -> None:
         sub = self._cmd_sub
@@ -178,7 +191,7 @@ class ZenohIO:
                     if not ok:
                         self._log_refused(key, reply)
                 time.sleep(PUT_POLL_S)  # let the ring fill: a flood is then coalesced, not parsed
-            except Exception:  # noqa: BLE001 - a put has no one to answer; this thread must survive it
+            except Exception:
                 log.exception("internal error handling a command put")
                 time.sleep(PUT_POLL_S)
 
@@ -187,7 +200,7 @@ class ZenohIO:
             key = str(query.key_expr)
             payload = query.payload.to_bytes() if query.payload is not None else None
             ok, reply = self._handle(key, payload)
-        except Exception as err:  # noqa: BLE001 - every query gets a reply
+        except Exception as err:
             log.exception("internal error handling a command query")
             ok, reply = False, {"ok": False, "reason": "internal", "error": f"internal error: {type(err).__name__}"}
         try:
@@ -206,7 +219,7 @@ class ZenohIO:
     def _info_query(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
         # A wildcard query (solenoid/*/info) is answered once per online board.
-        names = [n for n in self._boards] if "*" in key else [key[len(self.prefix) + 1:].split("/")[0]]
+        names = [n for n in self._boards] if "*" in key else [key[len(self.prefix) + 1 :].split("/")[0]]
         for name in names:
             info = self._on_info(name)
             if info is not None:
@@ -223,7 +236,7 @@ class ZenohIO:
             except zenoh.ZError:  # already undeclared, or the session is closing
                 pass
         if self._put_thread is not threading.current_thread():
-            self._put_thread.join(0.2)   # a put being handled now is refused (stopping)
+            self._put_thread.join(0.2)  # a put being handled now is refused (stopping)
 
     def close(self) -> None:
         self.close_commands()

@@ -11,6 +11,7 @@ waiting for and where. ``--plot FIELD[,FIELD...]`` draws a live matplotlib plot 
 over a rolling window instead of the table (one subplot per field, one line per board);
 ``--plot-save FILE.png`` draws it headless (Agg) for ``--duration`` seconds and writes the PNG.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,11 @@ from ..errors import MissingExtraError
 from ..extras import available, require
 
 #: STATE fields --plot can draw (SI units, as in the payload)
-PLOT_FIELDS = tuple(f for f in pl.STATE_DTYPE.names
-                    if f not in ("version", "flags", "seq", "t_ns", "sample_index") and not f.startswith("reserved"))
+PLOT_FIELDS = tuple(
+    f
+    for f in pl.STATE_DTYPE.names
+    if f not in ("version", "flags", "seq", "t_ns", "sample_index") and not f.startswith("reserved")
+)
 SILENCE_S = 3.0  # this long without an estimate and the monitor says again what it waits for
 
 
@@ -51,16 +55,19 @@ def flags_text(flags: int) -> str:
 
 
 def zenoh_config(args):
-    import zenoh
-
     import os
 
-    path = args.zenoh_config or (None if args.zenoh_connect_given else os.environ.get(zenoh.Config.DEFAULT_CONFIG_PATH_ENV))
+    import zenoh
+
+    path = args.zenoh_config or (
+        None if args.zenoh_connect_given else os.environ.get(zenoh.Config.DEFAULT_CONFIG_PATH_ENV)
+    )
     if path:
         return zenoh.Config.from_file(path)
     # The service watched may be another host's: the user's endpoints, checked for form only.
-    return zenoh.Config.from_json5(explicit_json5(mode="peer", connect=args.zenoh_connect,
-                                                  multicast_scouting=False, allow_non_loopback=True))
+    return zenoh.Config.from_json5(
+        explicit_json5(mode="peer", connect=args.zenoh_connect, multicast_scouting=False, allow_non_loopback=True)
+    )
 
 
 class Monitor:
@@ -69,14 +76,14 @@ class Monitor:
         self.boards: dict[str, BoardView] = {}
         self.lock = threading.Lock()
         self.errors = 0
-        self.last_rx: float | None = None    # monotonic time of the last estimate received
-        self.history_s = history_s           # > 0: keep this many seconds of estimates per board (--plot)
+        self.last_rx: float | None = None  # monotonic time of the last estimate received
+        self.history_s = history_s  # > 0: keep this many seconds of estimates per board (--plot)
         self.history: dict[str, collections.deque] = {}
         self._sub = session.declare_subscriber(f"{prefix}/*/state", self._on_state)
         self._live = session.liveliness().declare_subscriber(f"{prefix}/*/alive", self._on_alive, history=True)
 
     def _board(self, key: str) -> str:
-        return key[len(self.prefix) + 1:].split("/")[0]
+        return key[len(self.prefix) + 1 :].split("/")[0]
 
     def _on_state(self, sample) -> None:
         try:
@@ -114,35 +121,60 @@ class Monitor:
         with self.lock:
             for name, v in sorted(self.boards.items()):
                 s = v.last
-                out.append({
-                    "board": name, "online": v.online, "rate_hz": round(v.rate_hz, 1), "estimates": v.count,
-                    **({} if s is None else {
-                        "position_mm": s.position_m * 1e3, "velocity_mm_s": s.velocity_m_s * 1e3,
-                        "force_ext_mn": s.force_ext_n * 1e3, "force_mag_mn": s.force_mag_n * 1e3,
-                        "inductance_mh": s.inductance_h * 1e3, "resistance_ohm": s.resistance_ohm,
-                        "temperature_c": s.temperature_c, "current_dc_ma": s.current_dc_a * 1e3,
-                        "voltage_dc_v": s.voltage_dc_v, "flags": flags_text(s.flags),
-                        "age_ms": (now_ns - s.t_ns) / 1e6}),
-                })
+                out.append(
+                    {
+                        "board": name,
+                        "online": v.online,
+                        "rate_hz": round(v.rate_hz, 1),
+                        "estimates": v.count,
+                        **(
+                            {}
+                            if s is None
+                            else {
+                                "position_mm": s.position_m * 1e3,
+                                "velocity_mm_s": s.velocity_m_s * 1e3,
+                                "force_ext_mn": s.force_ext_n * 1e3,
+                                "force_mag_mn": s.force_mag_n * 1e3,
+                                "inductance_mh": s.inductance_h * 1e3,
+                                "resistance_ohm": s.resistance_ohm,
+                                "temperature_c": s.temperature_c,
+                                "current_dc_ma": s.current_dc_a * 1e3,
+                                "voltage_dc_v": s.voltage_dc_v,
+                                "flags": flags_text(s.flags),
+                                "age_ms": (now_ns - s.t_ns) / 1e6,
+                            }
+                        ),
+                    }
+                )
         return out
 
     def series(self, fields: list[str]) -> dict[str, tuple[list[int], dict[str, list[float]]]]:
         """Per board: the kept estimates' times [ns] and each field's values (for --plot)."""
         with self.lock:
             snap = {b: list(h) for b, h in self.history.items()}
-        return {b: ([s.t_ns for s in h], {f: [getattr(s, f) for s in h] for f in fields})
-                for b, h in sorted(snap.items())}
+        return {
+            b: ([s.t_ns for s in h], {f: [getattr(s, f) for s in h] for f in fields}) for b, h in sorted(snap.items())
+        }
 
     def close(self) -> None:
         self._sub.undeclare()
         self._live.undeclare()
 
 
-COLUMNS = [("board", "board", "{}"), ("online", "online", "{}"), ("rate_hz", "Hz", "{:.0f}"),
-           ("position_mm", "x [mm]", "{:.4f}"), ("force_ext_mn", "F_ext [mN]", "{:.2f}"),
-           ("force_mag_mn", "F_mag [mN]", "{:.2f}"), ("inductance_mh", "L [mH]", "{:.4f}"),
-           ("resistance_ohm", "R [Ω]", "{:.2f}"), ("temperature_c", "T [°C]", "{:.1f}"),
-           ("current_dc_ma", "I_dc [mA]", "{:.2f}"), ("age_ms", "age [ms]", "{:.2f}"), ("flags", "flags", "{}")]
+COLUMNS = [
+    ("board", "board", "{}"),
+    ("online", "online", "{}"),
+    ("rate_hz", "Hz", "{:.0f}"),
+    ("position_mm", "x [mm]", "{:.4f}"),
+    ("force_ext_mn", "F_ext [mN]", "{:.2f}"),
+    ("force_mag_mn", "F_mag [mN]", "{:.2f}"),
+    ("inductance_mh", "L [mH]", "{:.4f}"),
+    ("resistance_ohm", "R [Ω]", "{:.2f}"),
+    ("temperature_c", "T [°C]", "{:.1f}"),
+    ("current_dc_ma", "I_dc [mA]", "{:.2f}"),
+    ("age_ms", "age [ms]", "{:.2f}"),
+    ("flags", "flags", "{}"),
+]
 
 
 def render_table(rows: list[dict], caption: str | None = None):
@@ -157,23 +189,43 @@ def render_table(rows: list[dict], caption: str | None = None):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="solenoid-monitor", description="Live view of every online solenoid board on Zenoh.")
+    p = argparse.ArgumentParser(
+        prog="solenoid-monitor", description="Live view of every online solenoid board on Zenoh."
+    )
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     p.add_argument("--prefix", default=pl.DEFAULT_PREFIX, help="key prefix (default %(default)s)")
-    p.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="a standard Zenoh JSON5 config file (overrides --zenoh-connect; default: $ZENOH_CONFIG if set)")
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a standard Zenoh JSON5 config file (overrides --zenoh-connect; default: $ZENOH_CONFIG if set)",
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--plain", action="store_true", help="print a text line per board each second (no live table)")
     p.add_argument("--json", action="store_true", help="print one JSON object per board each second")
     p.add_argument("--period", type=float, default=1.0, help="refresh period in seconds (default %(default)s)")
-    p.add_argument("--plot", metavar="FIELD[,FIELD...]",
-                   help=f"live plot of these STATE fields instead of the table (needs the [plot] extra): "
-                        f"{','.join(PLOT_FIELDS)}")
-    p.add_argument("--plot-window", type=float, default=10.0, metavar="SECONDS",
-                   help="rolling window of --plot (default %(default)s s)")
-    p.add_argument("--plot-save", metavar="FILE.png",
-                   help="with --plot: draw headless (no window) until --duration ends, then write this PNG")
+    p.add_argument(
+        "--plot",
+        metavar="FIELD[,FIELD...]",
+        help=f"live plot of these STATE fields instead of the table (needs the [plot] extra): {','.join(PLOT_FIELDS)}",
+    )
+    p.add_argument(
+        "--plot-window",
+        type=float,
+        default=10.0,
+        metavar="SECONDS",
+        help="rolling window of --plot (default %(default)s s)",
+    )
+    p.add_argument(
+        "--plot-save",
+        metavar="FILE.png",
+        help="with --plot: draw headless (no window) until --duration ends, then write this PNG",
+    )
     return p
 
 
@@ -239,7 +291,7 @@ def run_plot(mon: Monitor, fields: list[str], args, deadline: float | None, wait
             for ax, f in zip(axes, fields):
                 ln = lines.get((board, f))
                 if ln is None:
-                    ln, = ax.plot([], [], lw=1.0, label=board)
+                    (ln,) = ax.plot([], [], lw=1.0, label=board)
                     lines[board, f] = ln
                     ax.legend(loc="upper left", fontsize="small")
                 ln.set_data(x, values[f])
@@ -259,8 +311,11 @@ def run_plot(mon: Monitor, fields: list[str], args, deadline: float | None, wait
         meta = {"fields": fields, "boards": sorted(mon.series(fields)), "lines": len(lines), "points": n_points}
         fig.savefig(args.plot_save, dpi=90, metadata={"Description": json.dumps(meta)})
         plt.close(fig)
-        print(f"wrote {args.plot_save}: {len(lines)} line(s), {len(fields)} field(s) x {len(meta['boards'])} "
-              f"board(s), {n_points} estimates", flush=True)
+        print(
+            f"wrote {args.plot_save}: {len(lines)} line(s), {len(fields)} field(s) x {len(meta['boards'])} "
+            f"board(s), {n_points} estimates",
+            flush=True,
+        )
         return 0
     anim = FuncAnimation(fig, update, interval=max(1, int(args.period * 1000)), cache_frame_data=False)
     if deadline is not None:
@@ -309,8 +364,11 @@ def main(argv: list[str] | None = None) -> int:
     waiting.tick()
     live = not (args.plain or args.json or fields) and sys.stdout.isatty()
     if live and not available("rich"):
-        print("solenoid-monitor: the live table needs rich (pip install 'solenoid-service[monitor]'); "
-              "printing plain lines", file=sys.stderr)
+        print(
+            "solenoid-monitor: the live table needs rich (pip install 'solenoid-service[monitor]'); "
+            "printing plain lines",
+            file=sys.stderr,
+        )
         live = False
     try:
         if fields:
@@ -330,8 +388,12 @@ def main(argv: list[str] | None = None) -> int:
                     if args.json:
                         print(json.dumps(r), flush=True)
                     else:
-                        print("  ".join(f"{head}={fmt.format(r[k])}" for k, head, fmt in COLUMNS
-                                        if k in r and r[k] is not None), flush=True)
+                        print(
+                            "  ".join(
+                                f"{head}={fmt.format(r[k])}" for k, head, fmt in COLUMNS if k in r and r[k] is not None
+                            ),
+                            flush=True,
+                        )
     except KeyboardInterrupt:
         pass
     finally:

@@ -8,6 +8,7 @@ NumPy ``.npz`` (fields of ``payloads.STATE_DTYPE`` per board, prefixed
 ``<board>/``) or CSV (one row per estimate with a ``board`` column), with a PNG
 plot beside the file, and can also be published on Zenoh (``--publish``).
 """
+
 from __future__ import annotations
 
 import logging
@@ -71,8 +72,12 @@ def replay_file(cfg, path: str | Path, on_states=None) -> dict[str, np.ndarray]:
                 flush(idx)
         for idx in list(batch):
             flush(idx)
-    log.info("replayed %d frames from %s: %s", n, path,
-             ", ".join(f"{b}: {len(v)} estimates" for b, v in per_board.items()) or "no estimates")
+    log.info(
+        "replayed %d frames from %s: %s",
+        n,
+        path,
+        ", ".join(f"{b}: {len(v)} estimates" for b, v in per_board.items()) or "no estimates",
+    )
     return {b: decode_states(v) for b, v in per_board.items()}
 
 
@@ -81,8 +86,12 @@ def write_estimates(results: dict[str, np.ndarray], out: Path) -> list[Path]:
     out.parent.mkdir(parents=True, exist_ok=True)
     written = []
     if out.suffix == ".npz":
-        arrays = {f"{b}/{f}": a[f] for b, a in results.items() for f in STATE_DTYPE.names
-                  if not f.startswith("reserved") and f != "version"}
+        arrays = {
+            f"{b}/{f}": a[f]
+            for b, a in results.items()
+            for f in STATE_DTYPE.names
+            if not f.startswith("reserved") and f != "version"
+        }
         np.savez(out, **arrays)
     elif out.suffix == ".csv":
         fields = [f for f in STATE_DTYPE.names if not f.startswith("reserved") and f != "version"]
@@ -147,6 +156,7 @@ def replay_main(cfg, args) -> int:
             ch = channels.get(sess.name) or channels.setdefault(sess.name, BoardChannel(session, cfg.prefix, sess.name))
             for s in states:
                 ch.publish_state(encode_state(s))
+
     try:
         results = replay_file(cfg, args.file, on_states=publish)
     except OSError as err:

@@ -12,13 +12,46 @@ and writes a calibration file the service loads. Its rooms:
 * :mod:`.cli`: argparse, :func:`main` and its exit codes (``solenoid-calibrate``,
   ``python -m solenoid_service.tools.calibrate``).
 """
-from .analysis import (BoardConstants, CalPoint, FitReport, PositionerLevel, PositionerReport, SweepPlan,
-                       detect_end_stop, equilibrium_curve, first_drive, fit_points, fit_positioner,
-                       predicted_pull_in, residual_grows_with_current, sweep_plan)
+
+from .analysis import (
+    BoardConstants,
+    CalPoint,
+    FitReport,
+    PositionerLevel,
+    PositionerReport,
+    SweepPlan,
+    detect_end_stop,
+    equilibrium_curve,
+    first_drive,
+    fit_points,
+    fit_positioner,
+    predicted_pull_in,
+    residual_grows_with_current,
+    sweep_plan,
+)
 from .cli import Display, main
 from .procedure import CalibrateError, Calibrator, DriveInterrupted, Options, UsageError
 
-__all__ = ["main", "Display", "Calibrator", "Options", "CalibrateError", "DriveInterrupted", "UsageError",
-           "BoardConstants", "CalPoint", "FitReport", "PositionerLevel", "PositionerReport", "SweepPlan",
-           "detect_end_stop", "equilibrium_curve", "first_drive", "fit_points", "fit_positioner",
-           "predicted_pull_in", "residual_grows_with_current", "sweep_plan"]
+__all__ = [
+    "main",
+    "Display",
+    "Calibrator",
+    "Options",
+    "CalibrateError",
+    "DriveInterrupted",
+    "UsageError",
+    "BoardConstants",
+    "CalPoint",
+    "FitReport",
+    "PositionerLevel",
+    "PositionerReport",
+    "SweepPlan",
+    "detect_end_stop",
+    "equilibrium_curve",
+    "first_drive",
+    "fit_points",
+    "fit_positioner",
+    "predicted_pull_in",
+    "residual_grows_with_current",
+    "sweep_plan",
+]

@@ -1,4 +1,5 @@
 """``python -m solenoid_service.tools.calibrate``: the same as the ``solenoid-calibrate`` script."""
+
 import sys
 
 from . import main

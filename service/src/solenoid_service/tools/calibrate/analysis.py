@@ -37,19 +37,31 @@ step is tested against analytic answers (tests/service_calibrate/test_calibrate_
   minimises the fit residual) and :class:`~...estimate.models.SurfaceCalibration` is fitted,
   valid over the whole stroke and current range.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from ...config import ServiceConfig
 from ...errors import CalibrationError
-from ...estimate.fit import (AlphaFit, SaturationFit, SurfaceFit, dc_resistance_ohm, fit_alpha, fit_quadratic,
-                             fit_surface, fit_sweep_saturation, inductance_margin_h, position_residual_m,
-                             static_balance_residual_n, sweep_noise_m)
+from ...estimate.fit import (
+    AlphaFit,
+    SaturationFit,
+    SurfaceFit,
+    dc_resistance_ohm,
+    fit_alpha,
+    fit_quadratic,
+    fit_surface,
+    fit_sweep_saturation,
+    inductance_margin_h,
+    position_residual_m,
+    static_balance_residual_n,
+    sweep_noise_m,
+)
 from ...estimate.models import Calibration, PositionModel, QuadraticCalibration, TableCalibration
 
 #: Current above which V_dc / I_dc is a usable resistance (the estimator's own threshold).
@@ -97,8 +109,7 @@ def first_drive(cfg: ServiceConfig, mode: str, r_nominal_ohm: float) -> float:
     return i_a if mode == "current" else i_a * r_nominal_ohm
 
 
-def sweep_plan(mode: str, maximum: float, steps: int, *, settle_s: float, average_s: float,
-               ramp_s: float) -> SweepPlan:
+def sweep_plan(mode: str, maximum: float, steps: int, *, settle_s: float, average_s: float, ramp_s: float) -> SweepPlan:
     """Levels ``0, max/N, ..., max, ..., max/N, 0`` (``2N + 1`` points), as in the paper's Fig. 5.
 
     Going up and back down shows the hysteresis of static friction instead of hiding it in one
@@ -112,8 +123,14 @@ def sweep_plan(mode: str, maximum: float, steps: int, *, settle_s: float, averag
         raise ValueError(f"steps must be >= 1, got {steps!r}")
     up = [maximum * k / steps for k in range(steps + 1)]
     down = up[-2::-1]
-    return SweepPlan(mode, tuple(up + down), tuple(["up"] * len(up) + ["down"] * len(down)),
-                     float(settle_s), float(average_s), float(ramp_s))
+    return SweepPlan(
+        mode,
+        tuple(up + down),
+        tuple(["up"] * len(up) + ["down"] * len(down)),
+        float(settle_s),
+        float(average_s),
+        float(ramp_s),
+    )
 
 
 @dataclass(frozen=True)
@@ -193,8 +210,9 @@ def predicted_pull_in(cal: Calibration, n: int = 2000) -> tuple[float, float]:
     return float(i[j]), float(x[j])
 
 
-def detect_end_stop(current_a, position_m, stroke_min_m: float, *, tol_m: float = 20e-6,
-                    min_current_span_a: float = 1e-3) -> np.ndarray:
+def detect_end_stop(
+    current_a, position_m, stroke_min_m: float, *, tol_m: float = 20e-6, min_current_span_a: float = 1e-3
+) -> np.ndarray:
     """Points at which the mover rests on its end stop (bool array).
 
     Two signs, either suffices:
@@ -231,8 +249,9 @@ def detect_end_stop(current_a, position_m, stroke_min_m: float, *, tol_m: float 
     return at
 
 
-def residual_grows_with_current(current_a, residual_m, noise_m: float, table_residual_m=None,
-                                table_extra_params: int = 0, floor_m: float = 0.0) -> bool:
+def residual_grows_with_current(
+    current_a, residual_m, noise_m: float, table_residual_m=None, table_extra_params: int = 0, floor_m: float = 0.0
+) -> bool:
     """Whether the quadratic's residual is a current dependence (the sign that saturation matters).
 
     Along a single sweep path a quadratic in ``L`` absorbs much of a current dependence, since
@@ -282,13 +301,13 @@ def residual_grows_with_current(current_a, residual_m, noise_m: float, table_res
             return False
         from scipy.stats import f as f_dist
 
-        ssr_q, ssr_t = n * rms_q ** 2, n * rms_t ** 2
+        ssr_q, ssr_t = n * rms_q**2, n * rms_t**2
         f_stat = ((ssr_q - ssr_t) / table_extra_params) / (ssr_t / dof) if ssr_t > 0 else math.inf
         return bool(f_stat > f_dist.ppf(0.99, table_extra_params, dof))
     i, r = i[ok], r[ok]
     order = np.argsort(i, kind="stable")
     half = i.size // 2
-    return _rms(r[order[i.size - half:]]) > 2.0 * _rms(r[order[:half]])
+    return _rms(r[order[i.size - half :]]) > 2.0 * _rms(r[order[:half]])
 
 
 def _rms(a) -> float:
@@ -351,22 +370,38 @@ class BoardConstants:
     stroke_max_m: float
 
     @classmethod
-    def from_info(cls, info_cal) -> "BoardConstants":
+    def from_info(cls, info_cal) -> BoardConstants:
         # INFO travels as float32: 7 significant digits are all it holds (4.8e-3, not
         # 0.004800000227987766, in the calibration file).
         def f32(v) -> float:
             return float(f"{float(v):.7g}")
 
-        return cls(f32(info_cal.spring_k_n_per_m), f32(info_cal.mass_kg), f32(info_cal.x0_m),
-                   f32(info_cal.alpha), f32(info_cal.r_nominal_ohm), f32(info_cal.r_reference_c),
-                   f32(info_cal.stroke_min_m), f32(info_cal.stroke_max_m))
+        return cls(
+            f32(info_cal.spring_k_n_per_m),
+            f32(info_cal.mass_kg),
+            f32(info_cal.x0_m),
+            f32(info_cal.alpha),
+            f32(info_cal.r_nominal_ohm),
+            f32(info_cal.r_reference_c),
+            f32(info_cal.stroke_min_m),
+            f32(info_cal.stroke_max_m),
+        )
 
 
-def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: Calibration | None,
-               f_carrier_hz: float, force_table: bool = False, coil_temperature_c: float | None = None,
-               stop_tol_m: float = 20e-6, min_current_span_a: float = 1e-3,
-               description: str = "", position_model: PositionModel | None = None,
-               position_model_source: str = "") -> FitReport:
+def fit_points(
+    points: Sequence[CalPoint],
+    constants: BoardConstants,
+    *,
+    info: Calibration | None,
+    f_carrier_hz: float,
+    force_table: bool = False,
+    coil_temperature_c: float | None = None,
+    stop_tol_m: float = 20e-6,
+    min_current_span_a: float = 1e-3,
+    description: str = "",
+    position_model: PositionModel | None = None,
+    position_model_source: str = "",
+) -> FitReport:
     """Fit Eq. 20, the saturation table and ``alpha`` to the sweep's points (pure).
 
     The arithmetic is in :mod:`...estimate.fit`, one function per step with its equation
@@ -413,16 +448,22 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
     n_est = np.maximum(column(pts, "n_estimates"), 1.0)
     n_ref = np.maximum(column(pts, "n_reference"), 1.0)
     finite = np.isfinite(lh) & np.isfinite(cur) & np.isfinite(x)
-    at_stop = detect_end_stop(cur, x, constants.stroke_min_m, tol_m=stop_tol_m,
-                              min_current_span_a=min_current_span_a) & finite
+    at_stop = (
+        detect_end_stop(cur, x, constants.stroke_min_m, tol_m=stop_tol_m, min_current_span_a=min_current_span_a)
+        & finite
+    )
     used = finite & ~at_stop
     if used.sum() < 4:
-        raise CalibrationError(f"only {int(used.sum())} usable points off the end stop ({int(finite.sum())} "
-                               f"measured, {int(at_stop.sum())} on the stop); need at least 4 — use more "
-                               f"--steps or a smaller --max-current-a")
+        raise CalibrationError(
+            f"only {int(used.sum())} usable points off the end stop ({int(finite.sum())} "
+            f"measured, {int(at_stop.sum())} on the stop); need at least 4 — use more "
+            f"--steps or a smaller --max-current-a"
+        )
     if np.ptp(x[used]) < 5 * stop_tol_m:
-        raise CalibrationError(f"the mover hardly moved ({np.ptp(x[used]) * 1e6:.1f} um over the sweep); "
-                               f"raise --max-current-a / --max-voltage-v")
+        raise CalibrationError(
+            f"the mover hardly moved ({np.ptp(x[used]) * 1e6:.1f} um over the sweep); "
+            f"raise --max-current-a / --max-voltage-v"
+        )
 
     # Quadratic (Eq. 20); its range is the data's, widened by the estimates' own scatter.
     margin_h = inductance_margin_h(lsd[used], RANGE_MARGIN_SD)
@@ -439,11 +480,18 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
     joint = sat is not None and not sat.source.startswith("end stop")
     # A systematic misfit well below a single estimate's scatter does not call for a table.
     floor = 0.5 * window_sd_m if math.isfinite(window_sd_m) else 0.0
-    grows = residual_grows_with_current(cur[used], res_q[used], noise, None if res_t is None else res_t[used],
-                                        table_extra_params=1 if joint else 0, floor_m=floor)
+    grows = residual_grows_with_current(
+        cur[used],
+        res_q[used],
+        noise,
+        None if res_t is None else res_t[used],
+        table_extra_params=1 if joint else 0,
+        floor_m=floor,
+    )
     if (force_table or grows) and table is None:
-        raise CalibrationError(f"a table was {'requested' if force_table else 'needed'} but could not be "
-                               f"built ({note})")
+        raise CalibrationError(
+            f"a table was {'requested' if force_table else 'needed'} but could not be built ({note})"
+        )
     if force_table:
         kind, reason = "table", "--table given"
     elif grows:
@@ -456,8 +504,9 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
         kind, reason = position_model.kind, f"given ({position_model_source or 'position model'})"
         missing = int(np.sum(~np.isfinite(position_model.position_m(lh[used], cur[used]))))
         if missing:
-            raise CalibrationError(f"the given position model does not cover {missing} of the sweep's "
-                                   f"{int(used.sum())} points")
+            raise CalibrationError(
+                f"the given position model does not cover {missing} of the sweep's {int(used.sum())} points"
+            )
 
     k = constants.spring_k_n_per_m
     a_fit = fit_alpha(cur[used], x[used], model, k, constants.x0_m, fit_x0=True)
@@ -476,18 +525,47 @@ def fit_points(points: Sequence[CalPoint], constants: BoardConstants, *, info: C
 
     info_rms = float("nan") if info is None else _rms(position_residual_m(info.position, lh, cur, x)[used])
 
-    cal = Calibration(position=model, alpha=a_fit.alpha, spring_k_n_per_m=k, mass_kg=constants.mass_kg,
-                      x0_m=a_fit.x0_m, r_nominal_ohm=r_nom, r_reference_c=t_ref,
-                      stroke_min_m=constants.stroke_min_m, stroke_max_m=constants.stroke_max_m,
-                      cal_frequency_hz=float(f_carrier_hz), description=description)
-    return FitReport(points=pts, at_stop=at_stop, used=used, quadratic=quad, quadratic_residual_m=res_q,
-                     quadratic_rms_m=q_rms, table=table, table_quadratic=table_quad, saturation=sat,
-                     table_residual_m=res_t, table_rms_m=t_rms, table_note=note, residual_grows=grows,
-                     noise_m=noise, window_sd_m=window_sd_m, model_kind=kind, model_reason=reason,
-                     alpha=a_fit, alpha_info_x0=a_info_x0,
-                     alpha_residual_n=a_res, info=info, info_rms_m=info_rms, r_nominal_ohm=r_nom,
-                     r_reference_c=t_ref, r_source=r_src, calibration=cal)
-
+    cal = Calibration(
+        position=model,
+        alpha=a_fit.alpha,
+        spring_k_n_per_m=k,
+        mass_kg=constants.mass_kg,
+        x0_m=a_fit.x0_m,
+        r_nominal_ohm=r_nom,
+        r_reference_c=t_ref,
+        stroke_min_m=constants.stroke_min_m,
+        stroke_max_m=constants.stroke_max_m,
+        cal_frequency_hz=float(f_carrier_hz),
+        description=description,
+    )
+    return FitReport(
+        points=pts,
+        at_stop=at_stop,
+        used=used,
+        quadratic=quad,
+        quadratic_residual_m=res_q,
+        quadratic_rms_m=q_rms,
+        table=table,
+        table_quadratic=table_quad,
+        saturation=sat,
+        table_residual_m=res_t,
+        table_rms_m=t_rms,
+        table_note=note,
+        residual_grows=grows,
+        noise_m=noise,
+        window_sd_m=window_sd_m,
+        model_kind=kind,
+        model_reason=reason,
+        alpha=a_fit,
+        alpha_info_x0=a_info_x0,
+        alpha_residual_n=a_res,
+        info=info,
+        info_rms_m=info_rms,
+        r_nominal_ohm=r_nom,
+        r_reference_c=t_ref,
+        r_source=r_src,
+        calibration=cal,
+    )
 
 
 # ============================================================================ positioner
@@ -496,7 +574,7 @@ class PositionerLevel:
     """One held current of a positioner calibration: the estimates and the reference over its dwell."""
 
     setpoint_a: float
-    t_ns: np.ndarray          # estimate instants (host CLOCK_REALTIME ns)
+    t_ns: np.ndarray  # estimate instants (host CLOCK_REALTIME ns)
     inductance_h: np.ndarray
     current_a: np.ndarray
     ref_t_ns: np.ndarray
@@ -524,8 +602,9 @@ class PositionerReport:
         return self.calibration.position
 
 
-def pair_with_reference(t_ns: np.ndarray, ref_t_ns: np.ndarray, ref_position_m: np.ndarray,
-                        lag_ns: float = 0.0, max_gap_ns: int = 5_000_000) -> np.ndarray:
+def pair_with_reference(
+    t_ns: np.ndarray, ref_t_ns: np.ndarray, ref_position_m: np.ndarray, lag_ns: float = 0.0, max_gap_ns: int = 5_000_000
+) -> np.ndarray:
     """The reference position at each estimate instant ``t_ns + lag_ns`` (linear interpolation, m).
 
     NaN where the instant lies outside the reference's coverage or inside a gap of more than
@@ -544,10 +623,19 @@ def pair_with_reference(t_ns: np.ndarray, ref_t_ns: np.ndarray, ref_position_m: 
     return np.where(bad, np.nan, x)
 
 
-def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants, *, f_carrier_hz: float,
-                   info: Calibration | None = None, force_law: Calibration | None = None,
-                   force_law_source: str = "INFO", coil_temperature_c: float | None = None,
-                   lag_search_s: float = 0.005, lag_step_s: float = 1e-4, description: str = "") -> PositionerReport:
+def fit_positioner(
+    levels: Sequence[PositionerLevel],
+    constants: BoardConstants,
+    *,
+    f_carrier_hz: float,
+    info: Calibration | None = None,
+    force_law: Calibration | None = None,
+    force_law_source: str = "INFO",
+    coil_temperature_c: float | None = None,
+    lag_search_s: float = 0.005,
+    lag_step_s: float = 1e-4,
+    description: str = "",
+) -> PositionerReport:
     """Fit :class:`~...estimate.models.SurfaceCalibration` to a positioner calibration (pure).
 
     Every per-cycle estimate ``(L, I_dc)`` is paired with the reference position at its instant.
@@ -576,6 +664,7 @@ def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants,
     lc, ls = 0.5 * (np.nanmax(lh) + np.nanmin(lh)), 0.5 * (np.nanmax(lh) - np.nanmin(lh))
     i_s = max(float(np.nanmax(np.abs(cur))), 1e-9)
     from ...estimate.fit import surface_design
+
     design = surface_design((lh - lc) / max(ls, 1e-12), (cur / i_s) ** 2, 5, 2)
     rms = np.full(lags.size, np.inf)
     for j, lag in enumerate(lags):
@@ -587,12 +676,14 @@ def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants,
         r = design[ok] @ coef - x[ok]
         rms[j] = float(np.sqrt(np.mean(r * r)))
     if not np.isfinite(rms).any():
-        raise CalibrationError("the estimates and the reference do not overlap in time (is the reference "
-                               "sensor's clock the host's? see --reference-key)")
+        raise CalibrationError(
+            "the estimates and the reference do not overlap in time (is the reference "
+            "sensor's clock the host's? see --reference-key)"
+        )
     jb = int(np.argmin(rms))
     lag = float(lags[jb])
-    if 0 < jb < lags.size - 1 and np.all(np.isfinite(rms[jb - 1:jb + 2])):
-        y0, y1, y2 = rms[jb - 1:jb + 2]
+    if 0 < jb < lags.size - 1 and np.all(np.isfinite(rms[jb - 1 : jb + 2])):
+        y0, y1, y2 = rms[jb - 1 : jb + 2]
         den = y0 - 2 * y1 + y2
         if den > 0:
             lag += 0.5 * (y0 - y2) / den * lag_step_s
@@ -607,43 +698,75 @@ def fit_positioner(levels: Sequence[PositionerLevel], constants: BoardConstants,
     src = force_law if force_law is not None else None
     t_ref = constants.r_reference_c if coil_temperature_c is None else float(coil_temperature_c)
     if src is not None:
-        cal = Calibration(position=fit.model, alpha=src.alpha, spring_k_n_per_m=src.spring_k_n_per_m,
-                          mass_kg=src.mass_kg, x0_m=src.x0_m, r_nominal_ohm=src.r_nominal_ohm,
-                          r_reference_c=src.r_reference_c, stroke_min_m=src.stroke_min_m,
-                          stroke_max_m=src.stroke_max_m, cal_frequency_hz=float(f_carrier_hz),
-                          temp_coefficient_per_k=src.temp_coefficient_per_k, description=description)
+        cal = Calibration(
+            position=fit.model,
+            alpha=src.alpha,
+            spring_k_n_per_m=src.spring_k_n_per_m,
+            mass_kg=src.mass_kg,
+            x0_m=src.x0_m,
+            r_nominal_ohm=src.r_nominal_ohm,
+            r_reference_c=src.r_reference_c,
+            stroke_min_m=src.stroke_min_m,
+            stroke_max_m=src.stroke_max_m,
+            cal_frequency_hz=float(f_carrier_hz),
+            temp_coefficient_per_k=src.temp_coefficient_per_k,
+            description=description,
+        )
     else:
-        cal = Calibration(position=fit.model, alpha=constants.alpha, spring_k_n_per_m=constants.spring_k_n_per_m,
-                          mass_kg=constants.mass_kg, x0_m=constants.x0_m, r_nominal_ohm=constants.r_nominal_ohm,
-                          r_reference_c=t_ref, stroke_min_m=constants.stroke_min_m,
-                          stroke_max_m=constants.stroke_max_m, cal_frequency_hz=float(f_carrier_hz),
-                          description=description)
-    return PositionerReport(levels=lv, lag_s=lag, lag_curve=(lags, rms), inductance_h=lh, current_a=cur,
-                            position_m=x, fit=fit, residual_m=resid, info_rms_m=info_rms,
-                            force_law_source=force_law_source, calibration=cal)
+        cal = Calibration(
+            position=fit.model,
+            alpha=constants.alpha,
+            spring_k_n_per_m=constants.spring_k_n_per_m,
+            mass_kg=constants.mass_kg,
+            x0_m=constants.x0_m,
+            r_nominal_ohm=constants.r_nominal_ohm,
+            r_reference_c=t_ref,
+            stroke_min_m=constants.stroke_min_m,
+            stroke_max_m=constants.stroke_max_m,
+            cal_frequency_hz=float(f_carrier_hz),
+            description=description,
+        )
+    return PositionerReport(
+        levels=lv,
+        lag_s=lag,
+        lag_curve=(lags, rms),
+        inductance_h=lh,
+        current_a=cur,
+        position_m=x,
+        fit=fit,
+        residual_m=resid,
+        info_rms_m=info_rms,
+        force_law_source=force_law_source,
+        calibration=cal,
+    )
 
 
 def positioner_summary_lines(report: PositionerReport) -> list[str]:
     f = report.fit
     m = report.model
-    lines = [f"positioner calibration: {len(report.levels)} current levels "
-             f"({', '.join(f'{abs(v.setpoint_a) * 1e3:.0f}' for v in report.levels)} mA), "
-             f"{f.n_points} per-cycle points ({f.n_rejected} rejected)",
-             f"  surface x(L, I) over {m.x_min_m * 1e3:.3f} .. {m.x_max_m * 1e3:.3f} mm, |I| <= {m.i_max_a * 1e3:.0f} mA: "
-             f"residual RMS {f.residual_rms_m * 1e6:.2f} um (max {f.residual_max_m * 1e6:.1f} um; one cycle's "
-             f"noise included), inverse L(x, I) {f.inverse_residual_rms_m * 1e6:.2f} um",
-             f"  reference lag {report.lag_s * 1e3:.3f} ms (estimate instants vs reference)"]
+    lines = [
+        f"positioner calibration: {len(report.levels)} current levels "
+        f"({', '.join(f'{abs(v.setpoint_a) * 1e3:.0f}' for v in report.levels)} mA), "
+        f"{f.n_points} per-cycle points ({f.n_rejected} rejected)",
+        f"  surface x(L, I) over {m.x_min_m * 1e3:.3f} .. {m.x_max_m * 1e3:.3f} mm, |I| <= {m.i_max_a * 1e3:.0f} mA: "
+        f"residual RMS {f.residual_rms_m * 1e6:.2f} um (max {f.residual_max_m * 1e6:.1f} um; one cycle's "
+        f"noise included), inverse L(x, I) {f.inverse_residual_rms_m * 1e6:.2f} um",
+        f"  reference lag {report.lag_s * 1e3:.3f} ms (estimate instants vs reference)",
+    ]
     if math.isfinite(report.info_rms_m):
         lines.append(f"  INFO quadratic on the same points: {report.info_rms_m * 1e6:.1f} um RMS")
     c = report.calibration
-    lines.append(f"  force law from {report.force_law_source}: alpha {c.alpha:.4g}, k {c.spring_k_n_per_m:.4g} N/m, "
-                 f"x0 {c.x0_m * 1e3:.4f} mm (run a free-mover sweep with --position-model to fit alpha and x0 "
-                 f"with this surface)")
+    lines.append(
+        f"  force law from {report.force_law_source}: alpha {c.alpha:.4g}, k {c.spring_k_n_per_m:.4g} N/m, "
+        f"x0 {c.x0_m * 1e3:.4f} mm (run a free-mover sweep with --position-model to fit alpha and x0 "
+        f"with this surface)"
+    )
     return lines
 
 
-def equilibrium_curve(model: PositionModel, alpha: float, spring_k_n_per_m: float, x0_m: float,
-                      n: int = 400) -> tuple[np.ndarray, np.ndarray]:
+def equilibrium_curve(
+    model: PositionModel, alpha: float, spring_k_n_per_m: float, x0_m: float, n: int = 400
+) -> tuple[np.ndarray, np.ndarray]:
     """Static balance ``k (x0 - x) = (alpha/2)|dL/dx| I**2`` as ``(I (A), F_spr (N))`` on the stable branch.
 
     Parametric in ``x`` from ``x0`` toward the stop, up to the pull-in point (where ``I(x)``
@@ -665,8 +788,7 @@ def equilibrium_curve(model: PositionModel, alpha: float, spring_k_n_per_m: floa
     if i.size == 0:
         return i, f
     j = int(np.argmax(i))
-    return i[:j + 1], f[:j + 1]
-
+    return i[: j + 1], f[: j + 1]
 
 
 def summary_lines(report: FitReport) -> list[str]:
@@ -686,22 +808,24 @@ def summary_lines(report: FitReport) -> list[str]:
     if report.table is not None:
         s = report.saturation
         i_top = float(report.table.current_a[-1]) / 1.05
-        sd = (f" +- {s.saturation_sd_per_a2:.2g}" if s is not None and math.isfinite(s.saturation_sd_per_a2)
-              else "")
-        out.append(f"table x(L, |I_dc|): {report.table.current_a.size} x {report.table.inductance_h.size}, "
-                   f"residual {report.table_rms_m * 1e6:.2f} um RMS; saturation kappa = "
-                   f"{s.saturation_per_a2 if s else 0.0:.4g}{sd} 1/A^2 from {s.source if s else '-'} "
-                   f"(incremental L {100 * (s.drop_at(i_top) if s else 0.0):.2f} % lower at {i_top * 1e3:.0f} mA)")
+        sd = f" +- {s.saturation_sd_per_a2:.2g}" if s is not None and math.isfinite(s.saturation_sd_per_a2) else ""
+        out.append(
+            f"table x(L, |I_dc|): {report.table.current_a.size} x {report.table.inductance_h.size}, "
+            f"residual {report.table_rms_m * 1e6:.2f} um RMS; saturation kappa = "
+            f"{s.saturation_per_a2 if s else 0.0:.4g}{sd} 1/A^2 from {s.source if s else '-'} "
+            f"(incremental L {100 * (s.drop_at(i_top) if s else 0.0):.2f} % lower at {i_top * 1e3:.0f} mA)"
+        )
     if report.table_note:
         out.append(f"table: {report.table_note}")
     if math.isfinite(report.info_rms_m):
         out.append(f"INFO quadratic on the same points: {report.info_rms_m * 1e6:.1f} um RMS error")
     a = report.alpha
-    out.append(f"alpha = {a.alpha:.4f}, x0 = {a.x0_m * 1e3:.4f} mm (fitted together; force residual "
-               f"{a.residual_rms_n * 1e3:.3f} mN RMS over {a.n_points} points); with the INFO x0 "
-               f"{report.alpha_info_x0.x0_m * 1e3:.3f} mm: alpha = {report.alpha_info_x0.alpha:.4f}, "
-               f"{report.alpha_info_x0.residual_rms_n * 1e3:.3f} mN RMS")
+    out.append(
+        f"alpha = {a.alpha:.4f}, x0 = {a.x0_m * 1e3:.4f} mm (fitted together; force residual "
+        f"{a.residual_rms_n * 1e3:.3f} mN RMS over {a.n_points} points); with the INFO x0 "
+        f"{report.alpha_info_x0.x0_m * 1e3:.3f} mm: alpha = {report.alpha_info_x0.alpha:.4f}, "
+        f"{report.alpha_info_x0.residual_rms_n * 1e3:.3f} mN RMS"
+    )
     out.append(f"R_nom = {report.r_nominal_ohm:.4f} ohm at {report.r_reference_c:.1f} degC ({report.r_source})")
     out.append(f"model written: {report.model_kind} ({report.model_reason})")
     return out
-

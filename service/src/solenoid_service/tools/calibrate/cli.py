@@ -8,6 +8,7 @@ summary. Progress goes to stdout: a rich bar per sweep step on a terminal, plain
 Exit codes: 0 calibration written; 1 the procedure failed (no board, silent reference, fit
 failed); 2 bad arguments or configuration (one line on stderr); 130 interrupted.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -17,8 +18,8 @@ import logging
 import math
 import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from ... import __version__
 from ...config import ServiceConfig, load_config
@@ -27,8 +28,16 @@ from ...estimate.calfile import load_calibration, save_calibration
 from ...estimate.models import Calibration
 from ...extras import available, require
 from . import plots
-from .analysis import (BoardConstants, first_drive, fit_points, fit_positioner, positioner_summary_lines,
-                       predicted_pull_in, summary_lines, sweep_plan)
+from .analysis import (
+    BoardConstants,
+    first_drive,
+    fit_points,
+    fit_positioner,
+    positioner_summary_lines,
+    predicted_pull_in,
+    summary_lines,
+    sweep_plan,
+)
 from .procedure import CalibrateError, Calibrator, Options, UsageError
 
 log = logging.getLogger("solenoid_service.tools.calibrate")
@@ -55,13 +64,18 @@ class Display:
         self._overall = None
         self._task = None
 
-    def __enter__(self) -> "Display":
+    def __enter__(self) -> Display:
         if self.live:
             from rich.console import Console
             from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 
-            self._progress = Progress(TextColumn("{task.description}"), BarColumn(), TaskProgressColumn(),
-                                      TimeElapsedColumn(), console=Console(file=self.stream))
+            self._progress = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                TaskProgressColumn(),
+                TimeElapsedColumn(),
+                console=Console(file=self.stream),
+            )
             self._progress.start()
         return self
 
@@ -109,6 +123,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _float_arg(accept: Callable[[float], bool], requirement: str) -> Callable[[str], float]:
     """An argparse ``type`` for a float that must satisfy ``accept`` (NaN and inf never do)."""
+
     def parse(text: str) -> float:
         try:
             v = float(text)
@@ -117,6 +132,7 @@ def _float_arg(accept: Callable[[float], bool], requirement: str) -> Callable[[s
         if not (math.isfinite(v) and accept(v)):
             raise argparse.ArgumentTypeError(f"must be {requirement}, got {text}")
         return v
+
     return parse
 
 
@@ -142,66 +158,138 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=PROG,
         description="Calibrate a solenoid board as in Nagai et al. 2016, Sect. 5: sweep the DC drive up and "
-                    "down, average the board's carrier inductance and DC current and a reference position "
-                    "sensor at each level, fit x = aL^2 + bL + c (and a table x(L, I_dc)) and the force "
-                    "coefficient alpha, write a calibration file (TOML, SI units) and a PNG of the fits.",
+        "down, average the board's carrier inductance and DC current and a reference position "
+        "sensor at each level, fit x = aL^2 + bL + c (and a table x(L, I_dc)) and the force "
+        "coefficient alpha, write a calibration file (TOML, SI units) and a PNG of the fits.",
         epilog="Reference sensor: any node publishing TRUTH v1 payloads (solenoid_protocol.payloads, PROTOCOL.md) "
-               "on --reference-key works, e.g. a laser-sensor node; only t0_ns, dt_ns and position_m are read. "
-               "The simulator's ground truth (solenoid-sim, default tcp/127.0.0.1:7448) stands in for it. "
-               "Stop solenoid-service while calibrating; at the end every board the tool saw is switched off. "
-               "Exit status: 0 written, 1 procedure failed, 2 bad arguments or configuration.")
+        "on --reference-key works, e.g. a laser-sensor node; only t0_ns, dt_ns and position_m are read. "
+        "The simulator's ground truth (solenoid-sim, default tcp/127.0.0.1:7448) stands in for it. "
+        "Stop solenoid-service while calibrating; at the end every board the tool saw is switched off. "
+        "Exit status: 0 written, 1 procedure failed, 2 bad arguments or configuration.",
+    )
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    p.add_argument("--config", metavar="FILE",
-                   help="service configuration (TOML: CAN channels, zenoh, stream, limits); default: built-in")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="service configuration (TOML: CAN channels, zenoh, stream, limits); default: built-in",
+    )
     p.add_argument("--board", metavar="NAME", help="board to calibrate, e.g. sn1001 (default: the only board online)")
-    p.add_argument("--reference-key", metavar="KEY",
-                   help="Zenoh key of the reference position sensor's TRUTH v1 payloads "
-                        "(default: solenoid-truth/sn<serial>/truth, the simulator's ground truth)")
-    p.add_argument("--reference-connect", metavar="ENDPOINT", default=DEFAULT_REFERENCE_CONNECT,
-                   help="Zenoh endpoint to connect to for the reference sensor, added to the config's "
-                        "zenoh.connect ('none': add nothing) (default %(default)s)")
-    p.add_argument("--mode", choices=("current", "voltage"), default="current",
-                   help="DC drive mode of the sweep (default %(default)s)")
-    p.add_argument("--max-current-a", type=_positive_float, metavar="A",
-                   help="top of the current sweep (default: 90 %% of the pull-in current predicted from the "
-                        "board's INFO calibration)")
-    p.add_argument("--max-voltage-v", type=_positive_float, metavar="V",
-                   help="top of the voltage sweep (default: that current times INFO's R_nom)")
-    p.add_argument("--steps", type=_steps, default=8, metavar="N",
-                   help="levels above zero: 0, max/N, ..., max and back down (2N+1 points) (default %(default)s)")
-    p.add_argument("--settle-s", type=_non_negative_float, default=0.8, metavar="S",
-                   help="board time to wait at each level before averaging (default %(default)s)")
-    p.add_argument("--average-s", type=_positive_float, default=0.5, metavar="S",
-                   help="board time to average over at each level (default %(default)s)")
-    p.add_argument("--ramp-s", type=_non_negative_float, default=0.2, metavar="S",
-                   help="ramp time between levels (default %(default)s)")
-    p.add_argument("--positioner", action="store_true",
-                   help="positioner calibration: an external stage moves the mover slowly back and forth over "
-                        "the whole stroke (the reference sensor measures it) while the DC current is held at "
-                        "--steps + 1 levels from 0 to --max-current-a for --dwell-s each; fits a surface "
-                        "x(L, I_dc) valid over the whole stroke and current range (needs --mode current)")
-    p.add_argument("--dwell-s", type=_positive_float, default=10.0, metavar="S",
-                   help="--positioner: time held at each current (s; at least one full stroke of the stage; "
-                        "default 10)")
-    p.add_argument("--force-law", metavar="FILE",
-                   help="--positioner: take alpha, k, mass, x0 and R from this calibration file (an earlier "
-                        "sweep) instead of the board's INFO")
-    p.add_argument("--position-model", metavar="FILE",
-                   help="sweep: keep the position model of this calibration file (e.g. a --positioner "
-                        "surface) and fit only alpha and x0 with it")
+    p.add_argument(
+        "--reference-key",
+        metavar="KEY",
+        help="Zenoh key of the reference position sensor's TRUTH v1 payloads "
+        "(default: solenoid-truth/sn<serial>/truth, the simulator's ground truth)",
+    )
+    p.add_argument(
+        "--reference-connect",
+        metavar="ENDPOINT",
+        default=DEFAULT_REFERENCE_CONNECT,
+        help="Zenoh endpoint to connect to for the reference sensor, added to the config's "
+        "zenoh.connect ('none': add nothing) (default %(default)s)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("current", "voltage"),
+        default="current",
+        help="DC drive mode of the sweep (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-current-a",
+        type=_positive_float,
+        metavar="A",
+        help="top of the current sweep (default: 90 %% of the pull-in current predicted from the "
+        "board's INFO calibration)",
+    )
+    p.add_argument(
+        "--max-voltage-v",
+        type=_positive_float,
+        metavar="V",
+        help="top of the voltage sweep (default: that current times INFO's R_nom)",
+    )
+    p.add_argument(
+        "--steps",
+        type=_steps,
+        default=8,
+        metavar="N",
+        help="levels above zero: 0, max/N, ..., max and back down (2N+1 points) (default %(default)s)",
+    )
+    p.add_argument(
+        "--settle-s",
+        type=_non_negative_float,
+        default=0.8,
+        metavar="S",
+        help="board time to wait at each level before averaging (default %(default)s)",
+    )
+    p.add_argument(
+        "--average-s",
+        type=_positive_float,
+        default=0.5,
+        metavar="S",
+        help="board time to average over at each level (default %(default)s)",
+    )
+    p.add_argument(
+        "--ramp-s",
+        type=_non_negative_float,
+        default=0.2,
+        metavar="S",
+        help="ramp time between levels (default %(default)s)",
+    )
+    p.add_argument(
+        "--positioner",
+        action="store_true",
+        help="positioner calibration: an external stage moves the mover slowly back and forth over "
+        "the whole stroke (the reference sensor measures it) while the DC current is held at "
+        "--steps + 1 levels from 0 to --max-current-a for --dwell-s each; fits a surface "
+        "x(L, I_dc) valid over the whole stroke and current range (needs --mode current)",
+    )
+    p.add_argument(
+        "--dwell-s",
+        type=_positive_float,
+        default=10.0,
+        metavar="S",
+        help="--positioner: time held at each current (s; at least one full stroke of the stage; default 10)",
+    )
+    p.add_argument(
+        "--force-law",
+        metavar="FILE",
+        help="--positioner: take alpha, k, mass, x0 and R from this calibration file (an earlier "
+        "sweep) instead of the board's INFO",
+    )
+    p.add_argument(
+        "--position-model",
+        metavar="FILE",
+        help="sweep: keep the position model of this calibration file (e.g. a --positioner "
+        "surface) and fit only alpha and x0 with it",
+    )
     p.add_argument("--out", metavar="FILE", help="calibration file to write (default: <board>-calibration.toml)")
     p.add_argument("--plot", metavar="FILE", help="PNG to write (default: the --out file with .png)")
-    p.add_argument("--table", action="store_true",
-                   help="write the table x(L, I_dc) instead of the quadratic (chosen automatically when the "
-                        "quadratic's residual grows with current; both residuals are always reported). Sweeping "
-                        "past the pull-in current puts the top levels on the end stop: they are not fitted, but "
-                        "measure the coil's saturation at a fixed position for the table")
-    p.add_argument("--coil-temperature-c", type=_finite_float, metavar="DEGC",
-                   help="coil temperature at the start, for R_nom (default: INFO's reference temperature)")
-    p.add_argument("--online-timeout-s", type=_positive_float, default=10.0, metavar="S",
-                   help="how long to wait for the board (default %(default)s)")
-    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="warning",
-                   help="service log level on stderr (default %(default)s)")
+    p.add_argument(
+        "--table",
+        action="store_true",
+        help="write the table x(L, I_dc) instead of the quadratic (chosen automatically when the "
+        "quadratic's residual grows with current; both residuals are always reported). Sweeping "
+        "past the pull-in current puts the top levels on the end stop: they are not fitted, but "
+        "measure the coil's saturation at a fixed position for the table",
+    )
+    p.add_argument(
+        "--coil-temperature-c",
+        type=_finite_float,
+        metavar="DEGC",
+        help="coil temperature at the start, for R_nom (default: INFO's reference temperature)",
+    )
+    p.add_argument(
+        "--online-timeout-s",
+        type=_positive_float,
+        default=10.0,
+        metavar="S",
+        help="how long to wait for the board (default %(default)s)",
+    )
+    p.add_argument(
+        "--log-level",
+        choices=("debug", "info", "warning", "error"),
+        default="warning",
+        help="service log level on stderr (default %(default)s)",
+    )
     return p
 
 
@@ -218,8 +306,9 @@ def options_from_args(args: argparse.Namespace, cfg: ServiceConfig) -> Options:
         raise UsageError(f"--max-voltage-v {maximum} is above limits.voltage_v_max {cfg.limits.voltage_v_max}")
     ref = args.reference_connect.strip()
     if ref.lower() != "none" and not _ENDPOINT.match(ref):
-        raise UsageError(f"--reference-connect: expected a Zenoh endpoint like tcp/127.0.0.1:7448 or 'none', "
-                         f"got {ref!r}")
+        raise UsageError(
+            f"--reference-connect: expected a Zenoh endpoint like tcp/127.0.0.1:7448 or 'none', got {ref!r}"
+        )
     if args.reference_key is not None and (not args.reference_key or any(c in args.reference_key for c in " ?#$")):
         raise UsageError(f"--reference-key: not a Zenoh key expression: {args.reference_key!r}")
     out = Path(args.out) if args.out else None
@@ -244,22 +333,36 @@ def options_from_args(args: argparse.Namespace, cfg: ServiceConfig) -> Options:
             if not pth.is_file():
                 raise UsageError(f"{name}: no such file {val!r}")
             files[name] = pth
-    return Options(board=args.board, reference_key=args.reference_key,
-                   reference_connect=ref, mode=args.mode, maximum=maximum, steps=args.steps,
-                   settle_s=args.settle_s, average_s=args.average_s, ramp_s=args.ramp_s, out=out, plot=plot,
-                   table=args.table, online_timeout_s=args.online_timeout_s,
-                   coil_temperature_c=args.coil_temperature_c, positioner=bool(args.positioner),
-                   dwell_s=args.dwell_s, force_law=files.get("--force-law"),
-                   position_model=files.get("--position-model"))
+    return Options(
+        board=args.board,
+        reference_key=args.reference_key,
+        reference_connect=ref,
+        mode=args.mode,
+        maximum=maximum,
+        steps=args.steps,
+        settle_s=args.settle_s,
+        average_s=args.average_s,
+        ramp_s=args.ramp_s,
+        out=out,
+        plot=plot,
+        table=args.table,
+        online_timeout_s=args.online_timeout_s,
+        coil_temperature_c=args.coil_temperature_c,
+        positioner=bool(args.positioner),
+        dwell_s=args.dwell_s,
+        force_law=files.get("--force-law"),
+        position_model=files.get("--position-model"),
+    )
 
 
-def _sweep_maximum(opts: Options, cfg: ServiceConfig, info_cal: Calibration | None,
-                   constants: BoardConstants) -> float:
+def _sweep_maximum(opts: Options, cfg: ServiceConfig, info_cal: Calibration | None, constants: BoardConstants) -> float:
     if opts.maximum is not None:
         return opts.maximum
     if info_cal is None:
-        raise UsageError("the board's INFO calibration is unusable, so the pull-in current cannot be predicted; "
-                         f"give --max-{'current-a' if opts.mode == 'current' else 'voltage-v'}")
+        raise UsageError(
+            "the board's INFO calibration is unusable, so the pull-in current cannot be predicted; "
+            f"give --max-{'current-a' if opts.mode == 'current' else 'voltage-v'}"
+        )
     try:
         i_pull, _ = predicted_pull_in(info_cal)
     except ValueError as err:
@@ -331,8 +434,10 @@ def run(cfg: ServiceConfig, opts: Options, display: Display) -> int:
     cal_tool = Calibrator(cfg, opts, display)
     with display:
         try:
-            display.info(f"{PROG} {__version__}: waiting for {opts.board or 'the board'} on "
-                         f"{', '.join(c.label for c in cfg.can)} ...")
+            display.info(
+                f"{PROG} {__version__}: waiting for {opts.board or 'the board'} on "
+                f"{', '.join(c.label for c in cfg.can)} ..."
+            )
             cal_tool.open()
             cal_tool.find_board()
             board = cal_tool.board
@@ -346,14 +451,17 @@ def run(cfg: ServiceConfig, opts: Options, display: Display) -> int:
             if opts.positioner:
                 return _run_positioner(cal_tool, cfg, opts, display, info_cal, constants)
             maximum = _sweep_maximum(opts, cfg, info_cal, constants)
-            plan = sweep_plan(opts.mode, maximum, opts.steps, settle_s=opts.settle_s, average_s=opts.average_s,
-                              ramp_s=opts.ramp_s)
+            plan = sweep_plan(
+                opts.mode, maximum, opts.steps, settle_s=opts.settle_s, average_s=opts.average_s, ramp_s=opts.ramp_s
+            )
             f_carrier = float(cfg.stream.excitation_frequency_hz)
             duration_s = len(plan.setpoints) * (plan.ramp_s + plan.settle_s + plan.average_s)
-            display.info(f"board {board} (serial {cal_tool.serial}, node {cal_tool.view().node}) online; "
-                         f"excitation {cfg.stream.excitation_amplitude_v:g} V at {f_carrier:g} Hz; {opts.mode} "
-                         f"sweep 0 .. {maximum:.4g} {plan.unit} in {opts.steps} steps up and down "
-                         f"({len(plan.setpoints)} points, ~{duration_s:.0f} s)")
+            display.info(
+                f"board {board} (serial {cal_tool.serial}, node {cal_tool.view().node}) online; "
+                f"excitation {cfg.stream.excitation_amplitude_v:g} V at {f_carrier:g} Hz; {opts.mode} "
+                f"sweep 0 .. {maximum:.4g} {plan.unit} in {opts.steps} steps up and down "
+                f"({len(plan.setpoints)} points, ~{duration_s:.0f} s)"
+            )
             cal_tool.prepare()
             display.info(f"reference sensor: {cal_tool.ref.key}")
             points = cal_tool.sweep(plan)
@@ -362,25 +470,50 @@ def run(cfg: ServiceConfig, opts: Options, display: Display) -> int:
             cal_tool.close()
     step = maximum / opts.steps
     min_span = 0.5 * (step if opts.mode == "current" else step / max(constants.r_nominal_ohm, 1e-9))
-    now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     key = cal_tool.ref.key if cal_tool.ref is not None else "-"
-    desc = (f"{PROG} {__version__}, {now}: board {board}, {opts.mode} sweep 0..{maximum:.4g} {plan.unit} "
-            f"in {opts.steps} steps up and down, excitation {cfg.stream.excitation_amplitude_v:g} V "
-            f"{f_carrier:g} Hz, reference {key}")
+    desc = (
+        f"{PROG} {__version__}, {now}: board {board}, {opts.mode} sweep 0..{maximum:.4g} {plan.unit} "
+        f"in {opts.steps} steps up and down, excitation {cfg.stream.excitation_amplitude_v:g} V "
+        f"{f_carrier:g} Hz, reference {key}"
+    )
     given = None
     if opts.position_model is not None:
         given = load_calibration(opts.position_model).position
         desc += f", position model from {opts.position_model.name}"
-    report = fit_points(points, constants, info=info_cal, f_carrier_hz=f_carrier, force_table=opts.table,
-                        coil_temperature_c=opts.coil_temperature_c, stop_tol_m=opts.stop_tol_m,
-                        min_current_span_a=min_span, description=desc, position_model=given,
-                        position_model_source=str(opts.position_model) if given is not None else "")
-    return _write_outputs(opts, display, board, report.calibration, desc, lambda path, title: plots.plot_fit(
-        report, path, title=title), summary_lines(report))
+    report = fit_points(
+        points,
+        constants,
+        info=info_cal,
+        f_carrier_hz=f_carrier,
+        force_table=opts.table,
+        coil_temperature_c=opts.coil_temperature_c,
+        stop_tol_m=opts.stop_tol_m,
+        min_current_span_a=min_span,
+        description=desc,
+        position_model=given,
+        position_model_source=str(opts.position_model) if given is not None else "",
+    )
+    return _write_outputs(
+        opts,
+        display,
+        board,
+        report.calibration,
+        desc,
+        lambda path, title: plots.plot_fit(report, path, title=title),
+        summary_lines(report),
+    )
 
 
-def _write_outputs(opts: Options, display: Display, board: str, calibration: Calibration, desc: str,
-                   plot_fn: Callable[[Path, str], None], lines: list[str]) -> int:
+def _write_outputs(
+    opts: Options,
+    display: Display,
+    board: str,
+    calibration: Calibration,
+    desc: str,
+    plot_fn: Callable[[Path, str], None],
+    lines: list[str],
+) -> int:
     """Write the calibration file and its PNG, print the summary; exit code 0."""
     out = opts.out or Path(f"{board}-calibration.toml")
     plot = opts.plot or out.with_suffix(".png")
@@ -392,8 +525,14 @@ def _write_outputs(opts: Options, display: Display, board: str, calibration: Cal
     return 0
 
 
-def _run_positioner(cal_tool: "Calibrator", cfg: ServiceConfig, opts: Options, display: Display,
-                    info_cal: Calibration | None, constants: BoardConstants) -> int:
+def _run_positioner(
+    cal_tool: Calibrator,
+    cfg: ServiceConfig,
+    opts: Options,
+    display: Display,
+    info_cal: Calibration | None,
+    constants: BoardConstants,
+) -> int:
     """``--positioner``: hold current levels while the stage moves, fit the surface, write (inside ``run``)."""
     board = cal_tool.board
     force_law = load_calibration(opts.force_law) if opts.force_law is not None else None
@@ -402,19 +541,38 @@ def _run_positioner(cal_tool: "Calibrator", cfg: ServiceConfig, opts: Options, d
     levels = [lowest + (maximum - lowest) * k / opts.steps for k in range(opts.steps + 1)]
     f_carrier = float(cfg.stream.excitation_frequency_hz)
     duration_s = len(levels) * (opts.ramp_s + opts.settle_s + opts.dwell_s)
-    display.info(f"board {board} (serial {cal_tool.serial}, node {cal_tool.view().node}) online; excitation "
-                 f"{cfg.stream.excitation_amplitude_v:g} V at {f_carrier:g} Hz; positioner calibration at "
-                 f"{len(levels)} currents 0 .. {maximum * 1e3:.0f} mA, {opts.dwell_s:g} s each (~{duration_s:.0f} s)")
+    display.info(
+        f"board {board} (serial {cal_tool.serial}, node {cal_tool.view().node}) online; excitation "
+        f"{cfg.stream.excitation_amplitude_v:g} V at {f_carrier:g} Hz; positioner calibration at "
+        f"{len(levels)} currents 0 .. {maximum * 1e3:.0f} mA, {opts.dwell_s:g} s each (~{duration_s:.0f} s)"
+    )
     cal_tool.prepare()
     display.info(f"reference sensor: {cal_tool.ref.key}")
     held = cal_tool.positioner(levels, opts.settle_s, opts.dwell_s, opts.ramp_s)
     f_carrier = cal_tool.carrier_hz()
-    now = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     src = str(opts.force_law) if opts.force_law is not None else "board INFO"
-    desc = (f"{PROG} {__version__}, {now}: board {board}, positioner calibration at {len(levels)} currents "
-            f"0..{maximum:.4g} A, {opts.dwell_s:g} s each, excitation {cfg.stream.excitation_amplitude_v:g} V "
-            f"{f_carrier:g} Hz, reference {cal_tool.ref.key}, force law from {src}")
-    report = fit_positioner(held, constants, f_carrier_hz=f_carrier, info=info_cal, force_law=force_law,
-                            force_law_source=src, coil_temperature_c=opts.coil_temperature_c, description=desc)
-    return _write_outputs(opts, display, board, report.calibration, desc, lambda path, title: plots.plot_positioner(
-        report, path, title=title), positioner_summary_lines(report))
+    desc = (
+        f"{PROG} {__version__}, {now}: board {board}, positioner calibration at {len(levels)} currents "
+        f"0..{maximum:.4g} A, {opts.dwell_s:g} s each, excitation {cfg.stream.excitation_amplitude_v:g} V "
+        f"{f_carrier:g} Hz, reference {cal_tool.ref.key}, force law from {src}"
+    )
+    report = fit_positioner(
+        held,
+        constants,
+        f_carrier_hz=f_carrier,
+        info=info_cal,
+        force_law=force_law,
+        force_law_source=src,
+        coil_temperature_c=opts.coil_temperature_c,
+        description=desc,
+    )
+    return _write_outputs(
+        opts,
+        display,
+        board,
+        report.calibration,
+        desc,
+        lambda path, title: plots.plot_positioner(report, path, title=title),
+        positioner_summary_lines(report),
+    )

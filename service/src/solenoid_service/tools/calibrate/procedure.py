@@ -35,6 +35,7 @@ laser sensor. A reference on another host needs its clock synchronised with this
 NTP): samples are matched to estimates by host time; the levels are static, so a few ms of
 offset do not matter.
 """
+
 from __future__ import annotations
 
 import collections
@@ -43,9 +44,10 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Protocol, Sequence
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -64,8 +66,14 @@ log = logging.getLogger("solenoid_service.tools.calibrate")
 #: Flags that make an estimate's raw inductance or current unusable. OUT_OF_RANGE is *not*
 #: among them: it says the old position model does not cover this inductance, which is exactly
 #: what a calibration may find.
-BAD_FLAGS = (StateFlags.ADC_SATURATED | StateFlags.AFTER_GAP | StateFlags.STALE | StateFlags.IDC_TOO_SMALL
-             | StateFlags.BOARD_FAULT | StateFlags.WARMUP)
+BAD_FLAGS = (
+    StateFlags.ADC_SATURATED
+    | StateFlags.AFTER_GAP
+    | StateFlags.STALE
+    | StateFlags.IDC_TOO_SMALL
+    | StateFlags.BOARD_FAULT
+    | StateFlags.WARMUP
+)
 #: Setpoint update interval while ramping between levels (s of board time).
 RAMP_UPDATE_S = 0.02
 #: How long after a command a board's STATUS may still show the state before it (ns): the
@@ -252,8 +260,9 @@ def board_info_of(record: dict) -> BoardInfo:
     """The :class:`~solenoid_protocol.BoardInfo` in a board's info record (:meth:`Service.info`,
     ``solenoid/<board>/info``): the record carries it as ``BoardInfo.to_dict()``."""
     rec = record["info"]
-    return BoardInfo(InfoIdentity(**rec["identity"]), InfoScaling(**rec["scaling"]),
-                     InfoCalibration(**rec["calibration"]))
+    return BoardInfo(
+        InfoIdentity(**rec["identity"]), InfoScaling(**rec["scaling"]), InfoCalibration(**rec["calibration"])
+    )
 
 
 class Calibrator:
@@ -271,10 +280,10 @@ class Calibrator:
         self.collector = EstimateCollector(self._cond)
         self.svc: Service | None = None
         self.session = None
-        self.board: str | None = None          # the board's name, once found
+        self.board: str | None = None  # the board's name, once found
         self.board_info: BoardInfo | None = None
         self.ref: ReferenceSubscriber | None = None
-        self._view: BoardView | None = None    # the last snapshot taken by _check_board
+        self._view: BoardView | None = None  # the last snapshot taken by _check_board
         self._setpoint = 0.0
         self._last_command_ns = 0
         self._last_check = 0.0
@@ -289,8 +298,10 @@ class Calibrator:
         try:
             self.session = zenoh.open(zconf)
         except Exception as err:  # zenoh.ZError: endpoint in use or unreachable configuration
-            raise CalibrateError(f"cannot open the Zenoh session: {err} (is solenoid-service running with the "
-                                 f"same zenoh.listen endpoints? stop it while calibrating)") from err
+            raise CalibrateError(
+                f"cannot open the Zenoh session: {err} (is solenoid-service running with the "
+                f"same zenoh.listen endpoints? stop it while calibrating)"
+            ) from err
         self.svc = Service(self.cfg, zenoh_session=self.session, on_states=self.collector.on_states)
         self.svc.start()
 
@@ -324,8 +335,9 @@ class Calibrator:
         return float(f) if f else float(self.cfg.stream.excitation_frequency_hz)
 
     # ---------------------------------------------------------------- waiting
-    def _wait(self, predicate: Callable[[], bool], timeout_s: float, what: str,
-              on_tick: Callable[[], None] | None = None) -> None:
+    def _wait(
+        self, predicate: Callable[[], bool], timeout_s: float, what: str, on_tick: Callable[[], None] | None = None
+    ) -> None:
         """Block until ``predicate()`` (checked on every new estimate/reference block)."""
         deadline = time.monotonic() + timeout_s
         while True:
@@ -366,8 +378,10 @@ class Calibrator:
             # command clears it, so the level can be measured again.
             raise DriveInterrupted(f"board {self.board}'s watchdog cut the drive (keep-alives late)")
         if fresh and st is not None and st.state == int(BoardState.FAULT):
-            raise CalibrateError(f"board {self.board} stopped the drive: state {BoardState(st.state).name.lower()}, "
-                                 f"faults {', '.join(fault_names(st.fault_bits)) or 'none'}")
+            raise CalibrateError(
+                f"board {self.board} stopped the drive: state {BoardState(st.state).name.lower()}, "
+                f"faults {', '.join(fault_names(st.fault_bits)) or 'none'}"
+            )
 
     def _wait_board_time(self, t_ns: int, timeout_s: float, what: str, on_tick=None) -> None:
         c = self.collector
@@ -401,16 +415,18 @@ class Calibrator:
                 # INFO is still on its way a moment, so that "the only board" means it.
                 if not pending or now - first_seen > 1.0:
                     if len(online) > 1:
-                        raise UsageError(f"several boards online ({', '.join(sorted(online))}); "
-                                         f"choose one with --board")
+                        raise UsageError(
+                            f"several boards online ({', '.join(sorted(online))}); choose one with --board"
+                        )
                     found = online[0]
                     break
             if now > deadline:
                 seen = ", ".join(sorted(v.name for v in views)) or "none"
                 errs = "; ".join(svc.bus_errors())
-                raise CalibrateError(f"no board {want + ' ' if want else ''}online within "
-                                     f"{self.opts.online_timeout_s:.0f} s (boards seen: {seen})"
-                                     + (f"; CAN: {errs}" if errs else ""))
+                raise CalibrateError(
+                    f"no board {want + ' ' if want else ''}online within "
+                    f"{self.opts.online_timeout_s:.0f} s (boards seen: {seen})" + (f"; CAN: {errs}" if errs else "")
+                )
             with self._cond:
                 self._cond.wait(0.05)
         record = svc.info(found)
@@ -438,6 +454,7 @@ class Calibrator:
     def prepare(self) -> None:
         """Excitation as configured, streaming on, drive at zero, first good estimates and reference."""
         name = self.board
+
         # The board's state decides what the first command must do (a board left by its last
         # controller sits in WATCHDOG_TIMEOUT, which the service's first command to it clears),
         # so wait for its heartbeat rather than command blind. The service refuses every command
@@ -451,11 +468,12 @@ class Calibrator:
         st = self._view.status
         other = st.fault_bits & ~FaultCode.WATCHDOG_TIMEOUT.bit
         if other:
-            raise CalibrateError(f"board {name} has active faults ({', '.join(fault_names(other))}); "
-                                 f"clear their cause (and the faults) before calibrating")
+            raise CalibrateError(
+                f"board {name} has active faults ({', '.join(fault_names(other))}); "
+                f"clear their cause (and the faults) before calibrating"
+            )
         s = self.cfg.stream
-        self.command("excitation", {"amplitude_v": s.excitation_amplitude_v,
-                                    "frequency_hz": s.excitation_frequency_hz})
+        self.command("excitation", {"amplitude_v": s.excitation_amplitude_v, "frequency_hz": s.excitation_frequency_hz})
         self.command("stream", {"action": "start"})
         # Eq. 18 divides by I_dc: at zero drive there is no estimate to wait for, so start at the
         # smallest current it measures (the sweep's zero levels are then dropped, with a warning).
@@ -464,9 +482,12 @@ class Calibrator:
 
         def healthy():
             v = self._view
-            return (v is not None and v.status_ns > self._last_command_ns + STATUS_GRACE_NS
-                    and v.status is not None
-                    and v.status.state not in (int(BoardState.FAULT), int(BoardState.WATCHDOG_TIMEOUT)))
+            return (
+                v is not None
+                and v.status_ns > self._last_command_ns + STATUS_GRACE_NS
+                and v.status is not None
+                and v.status.state not in (int(BoardState.FAULT), int(BoardState.WATCHDOG_TIMEOUT))
+            )
 
         self._wait(healthy, 3.0, f"board {name} to accept the drive (STATUS without faults)")
 
@@ -488,8 +509,9 @@ class Calibrator:
 
     def measure(self, k: int, n: int, setpoint: float, direction: str, plan: SweepPlan) -> CalPoint:
         unit = plan.unit
-        self.ui.step_begin(k + 1, n, f"{direction:<4} {setpoint * (1e3 if unit == 'A' else 1):8.2f} "
-                                     f"{'mA' if unit == 'A' else 'V'}")
+        self.ui.step_begin(
+            k + 1, n, f"{direction:<4} {setpoint * (1e3 if unit == 'A' else 1):8.2f} {'mA' if unit == 'A' else 'V'}"
+        )
         t_begin = time.time_ns()
         total_ns = int((plan.ramp_s + plan.settle_s + plan.average_s) * 1e9)
         c = self.collector
@@ -506,8 +528,12 @@ class Calibrator:
         budget = plan.settle_s + plan.average_s + 5.0
         self._wait_board_time(t_b, budget, f"estimates at step {k + 1}", tick)
         ref = self.ref
-        self._wait(lambda: ref.newest_ns is not None and ref.newest_ns >= t_b, 5.0,
-                   f"the reference sensor on {ref.key!r} at step {k + 1}", tick)
+        self._wait(
+            lambda: ref.newest_ns is not None and ref.newest_ns >= t_b,
+            5.0,
+            f"the reference sensor on {ref.key!r} at step {k + 1}",
+            tick,
+        )
         lh, cur, volt, fault = c.window(t_a, t_b)
         if fault:
             # The reference saw whatever the mover did after the fault; the estimates flagged
@@ -516,19 +542,35 @@ class Calibrator:
         pos = ref.window(t_a, t_b)
         expected = plan.average_s * self.carrier_hz()
         if lh.size < max(3, 0.2 * expected) or pos.size == 0:
-            log.warning("step %d: only %d good estimates and %d reference samples; point dropped", k + 1,
-                        lh.size, pos.size)
+            log.warning(
+                "step %d: only %d good estimates and %d reference samples; point dropped", k + 1, lh.size, pos.size
+            )
             nan = float("nan")
-            point = CalPoint(k, direction, setpoint, nan, nan, nan, nan, nan, nan, int(lh.size), int(pos.size),
-                             t_a, t_b)
+            point = CalPoint(
+                k, direction, setpoint, nan, nan, nan, nan, nan, nan, int(lh.size), int(pos.size), t_a, t_b
+            )
             self.ui.step_end(f"dropped: {lh.size} good estimates, {pos.size} reference samples")
             return point
-        point = CalPoint(k, direction, setpoint, float(lh.mean()), float(lh.std()), float(cur.mean()),
-                         float(volt.mean()), float(pos.mean()), float(pos.std()), int(lh.size), int(pos.size),
-                         t_a, t_b)
-        self.ui.step_end(f"L = {point.inductance_h * 1e3:.5f} mH  I_dc = {point.current_a * 1e3:7.2f} mA  "
-                         f"V_dc = {point.voltage_v:6.3f} V  x_ref = {point.position_m * 1e3:.4f} mm  "
-                         f"({point.n_estimates} estimates, {point.n_reference} reference samples)")
+        point = CalPoint(
+            k,
+            direction,
+            setpoint,
+            float(lh.mean()),
+            float(lh.std()),
+            float(cur.mean()),
+            float(volt.mean()),
+            float(pos.mean()),
+            float(pos.std()),
+            int(lh.size),
+            int(pos.size),
+            t_a,
+            t_b,
+        )
+        self.ui.step_end(
+            f"L = {point.inductance_h * 1e3:.5f} mH  I_dc = {point.current_a * 1e3:7.2f} mA  "
+            f"V_dc = {point.voltage_v:6.3f} V  x_ref = {point.position_m * 1e3:.4f} mm  "
+            f"({point.n_estimates} estimates, {point.n_reference} reference samples)"
+        )
         return point
 
     def _ramp_to(self, setpoint: float, ramp_s: float, tick=None) -> None:
@@ -538,11 +580,11 @@ class Calibrator:
         for j in range(1, n_ramp + 1):
             self.set_drive(start + (setpoint - start) * j / n_ramp)
             if j < n_ramp:
-                self._wait_board_time(time.time_ns() + int(RAMP_UPDATE_S * 1e9), 5.0, "estimates while ramping",
-                                      tick)
+                self._wait_board_time(time.time_ns() + int(RAMP_UPDATE_S * 1e9), 5.0, "estimates while ramping", tick)
 
-    def hold_level(self, k: int, n: int, setpoint_a: float, settle_s: float, dwell_s: float,
-                   ramp_s: float) -> PositionerLevel:
+    def hold_level(
+        self, k: int, n: int, setpoint_a: float, settle_s: float, dwell_s: float, ramp_s: float
+    ) -> PositionerLevel:
         """Positioner mode: hold ``setpoint_a`` for ``dwell_s`` and keep every estimate and reference sample."""
         self.ui.step_begin(k + 1, n, f"hold {setpoint_a * 1e3:8.2f} mA")
         t_begin = time.time_ns()
@@ -558,22 +600,30 @@ class Calibrator:
         t_b = t_a + int(dwell_s * 1e9)
         self._wait_board_time(t_b, settle_s + dwell_s + 5.0, f"estimates at level {k + 1}", tick)
         ref = self.ref
-        self._wait(lambda: ref.newest_ns is not None and ref.newest_ns >= t_b + 20_000_000, 5.0,
-                   f"the reference sensor on {ref.key!r} at level {k + 1}", tick)
+        self._wait(
+            lambda: ref.newest_ns is not None and ref.newest_ns >= t_b + 20_000_000,
+            5.0,
+            f"the reference sensor on {ref.key!r} at level {k + 1}",
+            tick,
+        )
         t, lh, cur, fault = c.series(t_a, t_b)
         if fault:
             raise DriveInterrupted(f"board {self.board} reported a fault while holding level {k + 1}")
         rt, rx = ref.series(t_a - 20_000_000, t_b + 20_000_000)
         expected = dwell_s * self.carrier_hz()
         if t.size < 0.5 * expected or rt.size < 2:
-            raise DriveInterrupted(f"level {k + 1}: only {t.size} good estimates of ~{expected:.0f} and "
-                                   f"{rt.size} reference samples")
-        self.ui.step_end(f"{t.size} estimates, I_dc = {np.mean(cur) * 1e3:7.2f} mA, x_ref "
-                         f"{np.min(rx) * 1e3:.3f} .. {np.max(rx) * 1e3:.3f} mm")
+            raise DriveInterrupted(
+                f"level {k + 1}: only {t.size} good estimates of ~{expected:.0f} and {rt.size} reference samples"
+            )
+        self.ui.step_end(
+            f"{t.size} estimates, I_dc = {np.mean(cur) * 1e3:7.2f} mA, x_ref "
+            f"{np.min(rx) * 1e3:.3f} .. {np.max(rx) * 1e3:.3f} mm"
+        )
         return PositionerLevel(float(setpoint_a), t, lh, cur, rt, rx)
 
-    def positioner(self, levels_a: Sequence[float], settle_s: float, dwell_s: float, ramp_s: float,
-                   retries: int = 2) -> list[PositionerLevel]:
+    def positioner(
+        self, levels_a: Sequence[float], settle_s: float, dwell_s: float, ramp_s: float, retries: int = 2
+    ) -> list[PositionerLevel]:
         n = len(levels_a)
         self.ui.sweep_begin(n)
         out = []
@@ -637,8 +687,10 @@ def zenoh_config(cfg: ServiceConfig, reference_connect: str):
     except Exception:  # unset in a user's file: nothing to keep
         eps = []
     if not isinstance(eps, list):
-        raise UsageError("zenoh.config_file: connect/endpoints is not a plain list; add the reference sensor's "
-                         "endpoint there and pass --reference-connect none")
+        raise UsageError(
+            "zenoh.config_file: connect/endpoints is not a plain list; add the reference sensor's "
+            "endpoint there and pass --reference-connect none"
+        )
     if reference_connect not in eps:
         eps.append(reference_connect)
     zc.insert_json5("connect/endpoints", json.dumps(eps))
