@@ -126,10 +126,15 @@ def test_limits_lie_within_the_protocol(path):
 
 ENDPOINT = re.compile(r"\b(?:tcp|udp|tls|quic|ws)/(\[[0-9a-fA-F:]+\]|[\w.-]+):\d+")
 LOOPBACK = re.compile(r"127(?:\.\d{1,3}){3}|localhost|\[::1\]")
+# The multi-host files (deploy/README.md, "Multi-host") must name other hosts: they do so by
+# RFC 2606 names under .example, which resolve nowhere; only their routers listen on every interface.
+PLACEHOLDER = re.compile(r"[\w.-]+\.example")
+MULTIHOST_ROUTERS = {"router-host.json5", "router-site.json5"}
+WILDCARD = re.compile(r"0\.0\.0\.0|\[::\]")
 
 
 def test_every_configured_endpoint_is_loopback():
-    """No shipped file points a process at an address off this host, commented examples aside."""
+    """No shipped file points a process at a real address off this host, commented examples aside."""
     files = [
         p
         for p in list(DOCKER.rglob("*")) + list(DEPLOY.rglob("*"))
@@ -144,5 +149,11 @@ def test_every_configured_endpoint_is_loopback():
                 continue
             for m in ENDPOINT.finditer(line):
                 seen += 1
-                assert LOOPBACK.fullmatch(m.group(1)), f"{path.relative_to(REPO)}:{n}: {m.group(0)}"
+                host = m.group(1)
+                assert (
+                    LOOPBACK.fullmatch(host)
+                    or PLACEHOLDER.fullmatch(host)
+                    or path.name in MULTIHOST_ROUTERS
+                    and WILDCARD.fullmatch(host)
+                ), f"{path.relative_to(REPO)}:{n}: {m.group(0)}"
     assert seen, "found no endpoint at all: the pattern is wrong"
