@@ -30,7 +30,7 @@ from solenoid_protocol.payloads import State
 from .config import zenoh_config
 from .drive import Drive
 from .errors import BoardOffline, ClientConfigError, ClientTimeoutError, InvalidArgument, ServiceUnavailable
-from .replies import BoardInfo, CommandReply, command_body, parse_command_reply, parse_info_reply
+from .replies import BoardInfo, CommandReply, command_body, is_unknown_board, parse_command_reply, parse_info_reply
 from .stream import ErrorCallback, StateCallback, StateFanout, StateStream, Subscription
 
 log = logging.getLogger(__name__)
@@ -53,14 +53,25 @@ class PendingCommand:
 
 
 def _first_reply(replies: Any, key: str, timeout_s: float) -> tuple[bool, bytes]:
+    # The first reply that decides: an ok, or a refusal other than "unknown board". Services on
+    # other hosts answer "unknown board" for a board that is not theirs, often first: that reply
+    # stands only if no other service answers before the query ends (is_unknown_board).
+    unknown: bytes | None = None
     for r in replies:
         if r.ok is not None:
             return True, r.ok.payload.to_bytes()
         body = r.err.payload.to_bytes()
         if not body.lstrip().startswith(b"{"):
+            if unknown is not None:  # Zenoh's timeout after every service that answered disowned it
+                return False, unknown
             # Not the service's JSON refusal but Zenoh's own error (a query timeout, for one).
             raise ServiceUnavailable(f"{key}: {body.decode('utf-8', 'replace')}")
+        if is_unknown_board(body):
+            unknown = unknown or body
+            continue
         return False, body
+    if unknown is not None:
+        return False, unknown
     raise ServiceUnavailable(
         f"no service answered {key} within {timeout_s:g} s: is solenoid-service running "
         f"with this prefix, and reachable from this client?"

@@ -59,6 +59,23 @@ def _object(payload: bytes, what: str) -> dict:
     return obj
 
 
+def is_unknown_board(payload: bytes) -> bool:
+    """Whether an error reply says "unknown board" (reason code, or the words of an older service).
+
+    With services on several hosts every one answers a board's key, and those without the board
+    say so: that is the verdict only when no service has it (the client's query keeps waiting)."""
+    try:
+        obj = decode_json(payload)
+    except DecodeError:
+        return False
+    if not isinstance(obj, dict):
+        return False
+    code, reason = obj.get("reason"), obj.get("error")
+    if isinstance(code, str):
+        return code == UNKNOWN_BOARD_CODE
+    return isinstance(reason, str) and reason.startswith(UNKNOWN_BOARD_PREFIX)
+
+
 def rejection(board: str, verb: str, obj: Mapping[str, Any]) -> CommandRejected:
     """The exception for a refusal ``obj`` (the service's error reply)."""
     reason = obj.get("error")
