@@ -14,6 +14,7 @@ CLOCK_REALTIME, so the test compares them with its own) and its ``t_ns``. Reques
 - ``{"op": "info", "board": "sn100001"}``: the service's record (serial, node, channel).
 - ``{"op": "stats", "since_ns": t, "until_ns": u}``: per board, STATE arrivals in [t, u): count,
   first and last arrival, the longest gap between arrivals (from t), latency p50/p99 (arrival - t_ns).
+- ``{"op": "arrivals", "board": ..., "since_ns": t, "until_ns": u}``: the raw (t_ns, arrival) pairs.
 - ``{"op": "command", "board": ..., "verb": "current", "fields": {...}}``: the reply, or the refusal.
 - ``{"op": "hold", "board": ..., "current_a": 0.05}``, ``{"op": "release", "board": ...}``: a held
   drive (``Board.hold_current``) and, on release, whether it had stopped by itself and why.
@@ -107,6 +108,13 @@ def handle(rec: Recorder, req: dict) -> dict:
         return {"ok": True, "serial": info.serial_number, "node": info.node, "channel": info.channel}
     if op == "stats":
         return {"ok": True, "boards": rec.stats(int(req.get("since_ns", 0)), req.get("until_ns"))}
+    if op == "arrivals":
+        # Raw pairs for one board, so two controllers' arrivals of the same record can be compared.
+        with rec.lock:
+            arr = np.frombuffer(rec.arrival[req["board"]], dtype=np.int64).copy()
+            tns = np.frombuffer(rec.t_ns[req["board"]], dtype=np.int64).copy()
+        sel = (arr >= int(req["since_ns"])) & (arr < int(req["until_ns"]))
+        return {"ok": True, "t_ns": tns[sel].tolist(), "arrival_ns": arr[sel].tolist()}
     if op == "command":
         reply = c.board(req["board"]).command(req["verb"], req.get("fields"),
                                               timeout_s=float(req.get("timeout_s", 15.0)))
