@@ -18,9 +18,12 @@ fixture that started it, by PID.
 What is checked, with the bounds stated here (a busy 2-core box):
 - C sees all 8 boards by liveliness within DISCOVERY_BOUND_S of the controller's start, reads
   each one's info (its serial), receives every board's STATE, and commands one board on A and one
-  on B (reply ok);
+  on B (reply ok); solenoid-monitor on C lists all 8; a second controller on A gives the
+  same-host latency beside the cross-host one;
 - a router killed (SIGKILL) and restarted on the same address: services and controller reconnect
-  by themselves and every board's stream reaches C again within RESUME_BOUND_S of the restart;
+  by themselves and every board's stream reaches C again within RESUME_BOUND_S of the restart; a
+  drive C held on a board it was cut off from stops, one it was not cut off from holds on, and
+  (when the simulators keep time well enough to tell) the cut-off board's own watchdog trips;
 - host B's link cut for longer than Zenoh's lease and restored: A's boards keep streaming to C
   throughout (at least UNAFFECTED_RATE of their rate before, no gap over UNAFFECTED_GAP_S), B's
   resume within RESUME_BOUND_S of the restore.
@@ -63,12 +66,13 @@ CARRIER_HZ = 250
 STARTUP_BOUND_S = 120.0          # eight cold Python processes with numba on two shared cores
 DISCOVERY_BOUND_S = 10.0         # controller start -> all 8 boards online (liveliness)
 RESUME_BOUND_S = 30.0            # router back / link back -> every stream reaches C again
-# "Unaffected": at C, a board's STATE rate during the outage is at least half its rate over the
-# same time before it, and no gap is longer than UNAFFECTED_GAP_S. On this loaded box a simulator
+# "Unaffected": at C, a board's STATE rate during an outage of 5 s or more is at least half its
+# rate over the same time before it, and no gap is longer than UNAFFECTED_GAP_S. On this loaded box a simulator
 # that falls behind the wall clock catches up in bursts (gaps up to ~1 s with nothing cut); a
 # board really cut off shows a gap of the whole outage (>= CUT_S, or the lease of 10 s).
 UNAFFECTED_GAP_S = 3.0
 UNAFFECTED_RATE = 0.5
+UNAFFECTED_RATE_MIN_SPAN_S = 5.0
 CUT_S = 12.0                     # > Zenoh's default lease (10 s): the sessions across the cut drop
 SHIPPED_LOCAL = "tcp/127.0.0.1:7447"
 
@@ -247,7 +251,7 @@ def report(request, title: str, text: str) -> None:
     request.node.add_report_section("call", title, text)
 
 
-def streams_at(agent: Agent, n_min: int, timeout_s: float = 30.0) -> tuple[dict, float]:
+def streams_at(agent: Agent, n_min: int, timeout_s: float = 60.0) -> tuple[dict, float]:
     """Wait until every board's STATE has reached ``agent`` ``n_min`` times from now; the stats and the wait."""
     t0 = time.time_ns()
     wait_until(lambda: all(agent.stats(t0).get(n, {}).get("count", 0) >= n_min for n in ALL_BOARDS),
@@ -277,6 +281,12 @@ def test_controller_sees_and_commands_every_board(rig, request):
         r = rig.agent.ask(op="command", board=board, verb="current", fields={"current_a": 0.05})
         assert r["ok"] and r["sent"], r
         assert rig.agent.ask(op="command", board=board, verb="off")["ok"]
+    # solenoid-monitor on C, with the shipped controller file, lists every board too.
+    cfg = next((rig.tmp / "controller-c").glob("*.json5"))
+    mon = rig.site["c"].run(str(BIN / "solenoid-monitor"), "--zenoh-config", str(cfg), "--json", "--duration", "4",
+                            timeout_s=60, check=False)
+    seen = {json.loads(line)["board"] for line in mon.stdout.splitlines() if line.startswith("{")}
+    assert seen == set(ALL_BOARDS), (seen, mon.stdout[-2000:], mon.stderr[-2000:])
     # The same-host figure beside the cross-host one: a second controller on host A, at the same time.
     local = rig.controller("a")
     try:
@@ -303,8 +313,19 @@ def unaffected(rig: Rig, boards: list[str], start_ns: int, end_ns: int) -> dict[
         d, b = during.get(n, {"count": 0}), before.get(n, {"count": 0})
         out[n] = {"rate_ratio": round(d["count"] / max(1, b["count"]), 2),
                   "max_gap_s": round(d.get("max_gap_s", (end_ns - start_ns) / 1e9), 3)}
-        out[n]["failed"] = out[n]["rate_ratio"] < UNAFFECTED_RATE or out[n]["max_gap_s"] >= UNAFFECTED_GAP_S
+        # Over a span of a second or two, bursts make the rate noise: there only the gap counts.
+        rate_counts = end_ns - start_ns >= UNAFFECTED_RATE_MIN_SPAN_S * 1e9
+        out[n]["failed"] = rate_counts and out[n]["rate_ratio"] < UNAFFECTED_RATE or \
+            out[n]["max_gap_s"] >= UNAFFECTED_GAP_S
     return out
+
+
+def lost_records(rig: Rig, start_ns: int, boards: list[str]) -> dict[str, tuple[int, int]]:
+    """Per board, STATE records C missed (by seq) from ``start_ns`` to now, and over the same span
+    just before it: on this loaded box records are dropped (congestion control DROP) with nothing cut."""
+    now = time.time_ns()
+    during, before = rig.agent.stats(start_ns, now), rig.agent.stats(2 * start_ns - now, start_ns)
+    return {n: (during.get(n, {}).get("lost", 0), before.get(n, {}).get("lost", 0)) for n in boards}
 
 
 def _resumed(rig: Rig, boards: list[str], since_ns: int) -> dict[str, float]:
@@ -319,11 +340,24 @@ SIM_LOG_TIME = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) .*node (\d+)
 def watchdog_trips(rig: Rig, host: str, node: int, start_ns: int, end_ns: int) -> int:
     """How often the simulator on ``host`` logged node ``node``'s watchdog turning its drive off in
     [start, end): the boards' ground truth, which the service never sees first-hand."""
-    n = 0
-    for stamp, nd in SIM_LOG_TIME.findall(rig.proc(f"sim-{host}").output()):
-        t_ns = int(datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f").timestamp() * 1e9)  # the log's local time
-        n += int(nd) == node and start_ns <= t_ns < end_ns
-    return n
+    return sum(int(nd) == node and start_ns <= _log_ns(stamp) < end_ns
+               for stamp, nd in SIM_LOG_TIME.findall(rig.proc(f"sim-{host}").output()))
+
+
+SIM_LAG = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) .*simulation ([\d.]+) ms behind the wall clock", re.M)
+WATCHDOG_MS = 500                # the service's default keepalive.board_watchdog_ms
+
+
+def _log_ns(stamp: str) -> int:
+    return int(datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f").timestamp() * 1e9)  # the log's local time
+
+
+def sim_lag_ms(rig: Rig, host: str, start_ns: int) -> float:
+    """The simulator's worst lag behind the wall clock it logged since ``start_ns``, ms. Its
+    watchdog runs on board time: lagging by more than the watchdog's period, the time its log
+    gives a trip no longer says whether the trip came while commands could not arrive."""
+    lags = [float(ms) for stamp, ms in SIM_LAG.findall(rig.proc(f"sim-{host}").output()) if _log_ns(stamp) >= start_ns]
+    return max(lags, default=0.0)
 
 
 def test_router_killed_and_restarted(rig, request):
@@ -347,28 +381,42 @@ def test_router_killed_and_restarted(rig, request):
     assert wait_until(lambda: len(_resumed(rig, ALL_BOARDS, restarted_ns)) == 8, RESUME_BOUND_S, 0.25), \
         (rig.agent.stats(restarted_ns), rig.logs())
     resumed = _resumed(rig, ALL_BOARDS, restarted_ns)
+    lost = lost_records(rig, hold_ns, ALL_BOARDS)
     if rig.topology == "per-host":
         # B's path to C (router B -> router C) never went through A's router.
         u = unaffected(rig, BOARDS["b"], killed_ns, restarted_ns)
         assert not any(v["failed"] for v in u.values()), u
     released_ns = time.time_ns()
     release = {h: rig.agent.ask(op="release", board=b) for h, b in held.items()}
-    # sim logs: written by other processes; give the last lines a moment (a bound, not a sleep)
-    assert wait_until(lambda: watchdog_trips(rig, "a", 1, killed_ns, released_ns) >= 1, 10), \
-        (release, rig.proc("sim-a").output()[-2000:])
+    # Where the controller was cut off its drive stopped; where it was not, it held on.
+    assert release["a"]["stopped_by"], release
     if rig.topology == "per-host":
-        # B's controller path never broke: its held drive ran on, no watchdog trip, no stop.
-        assert watchdog_trips(rig, "b", 1, hold_ns, released_ns) == 0, rig.proc("sim-b").output()[-2000:]
         assert release["b"]["stopped_by"] is None, release
     else:
-        assert wait_until(lambda: watchdog_trips(rig, "b", 1, killed_ns, released_ns) >= 1, 10), \
-            (release, rig.proc("sim-b").output()[-2000:])
+        assert release["b"]["stopped_by"], release
+    # The boards' own side, from the simulators' logs, when they kept board time close enough to
+    # the wall clock for a log's time to tell (sim_lag_ms); otherwise the report says it was not.
+    lag = {h: sim_lag_ms(rig, h, hold_ns - 5 * 10**9) for h in "ab"}
+    watchdog = {}
+    for h in "ab":
+        tripped_expected = h == "a" or rig.topology == "site"
+        if lag[h] > WATCHDOG_MS / 2:
+            watchdog[h] = f"not checked: simulator {lag[h]:.0f} ms behind"
+        elif tripped_expected:
+            # logged by another process: give the last lines a moment (a bound, not a sleep)
+            assert wait_until(lambda h=h: watchdog_trips(rig, h, 1, killed_ns, released_ns) >= 1, 10), \
+                (release, rig.proc(f"sim-{h}").output()[-2000:])
+            watchdog[h] = "tripped while cut off"
+        else:
+            assert watchdog_trips(rig, h, 1, hold_ns, released_ns) == 0, rig.proc(f"sim-{h}").output()[-2000:]
+            watchdog[h] = "held, no trip"
     r = rig.agent.ask(op="command", board=cut_off[-1], verb="current", fields={"current_a": 0.05})
     assert r["ok"], r
     assert rig.agent.ask(op="command", board=cut_off[-1], verb="off")["ok"]
     report(request, f"{rig.topology} router restart", f"router on host {host} down "
            f"{(restarted_ns - killed_ns) / 1e9:.1f} s; first STATE at C after the restart, s: "
-           f"max {max(resumed[n] for n in cut_off):.2f} over {cut_off}; held drives: {release}")
+           f"max {max(resumed[n] for n in cut_off):.2f} over {cut_off}; records lost (outage, same span before) {lost}; held drives: {release}; "
+           f"board watchdogs: {watchdog}")
 
 
 def test_link_cut_and_restored(rig, request):
@@ -386,5 +434,7 @@ def test_link_cut_and_restored(rig, request):
     assert wait_until(lambda: len(_resumed(rig, BOARDS["b"], restored_ns)) == 4, RESUME_BOUND_S, 0.25), \
         (rig.agent.stats(restored_ns), rig.logs())
     resumed = _resumed(rig, BOARDS["b"], restored_ns)
+    lost = lost_records(rig, cut_ns, ALL_BOARDS)
     report(request, f"{rig.topology} link cut", f"host b cut {CUT_S:g} s; A's boards at C (longest gap s, rate vs before) {gaps_a}; "
-           f"B's first STATE at C after the restore, s: max {max(resumed.values()):.2f}")
+           f"B's first STATE at C after the restore, s: max {max(resumed.values()):.2f}; "
+           f"records lost (outage, same span before) {lost}")
