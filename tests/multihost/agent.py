@@ -13,7 +13,8 @@ CLOCK_REALTIME, so the test compares them with its own) and its ``t_ns``. Reques
   and the seconds since this process started.
 - ``{"op": "info", "board": "sn100001"}``: the service's record (serial, node, channel).
 - ``{"op": "stats", "since_ns": t, "until_ns": u}``: per board, STATE arrivals in [t, u): count,
-  first and last arrival, the longest gap between arrivals (from t), latency p50/p99 (arrival - t_ns).
+  first and last arrival, the longest gap between arrivals (from t), records missing by ``seq``
+  between the first and the last, latency p50/p99 (arrival - t_ns).
 - ``{"op": "arrivals", "board": ..., "since_ns": t, "until_ns": u}``: the raw (t_ns, arrival) pairs.
 - ``{"op": "command", "board": ..., "verb": "current", "fields": {...}}``: the reply, or the refusal.
 - ``{"op": "hold", "board": ..., "current_a": 0.05}``, ``{"op": "release", "board": ...}``: a held
@@ -43,6 +44,7 @@ class Recorder:
         self.lock = threading.Lock()
         self.arrival: dict[str, array] = {}
         self.t_ns: dict[str, array] = {}
+        self.seq: dict[str, array] = {}
         self.events: list[tuple[int, str, bool]] = []
         self.subs: list = []
         self.drives: dict[str, sc.Drive] = {}
@@ -54,7 +56,7 @@ class Recorder:
         with self.lock:
             self.events.append((time.time_ns(), name, online))
             if name not in self.arrival:
-                self.arrival[name], self.t_ns[name] = array("q"), array("q")
+                self.arrival[name], self.t_ns[name], self.seq[name] = array("q"), array("q"), array("q")
                 self._new.put(name)
 
     def _subscribe(self) -> None:
@@ -70,14 +72,16 @@ class Recorder:
         with self.lock:
             self.arrival[name].append(now)
             self.t_ns[name].append(s.t_ns)
+            self.seq[name].append(s.seq)
 
     def stats(self, since_ns: int, until_ns: int | None) -> dict:
         out = {}
         with self.lock:
             names = list(self.arrival)
             data = {n: (np.frombuffer(self.arrival[n], dtype=np.int64).copy(),
-                        np.frombuffer(self.t_ns[n], dtype=np.int64).copy()) for n in names}
-        for n, (arr, tns) in data.items():
+                        np.frombuffer(self.t_ns[n], dtype=np.int64).copy(),
+                        np.frombuffer(self.seq[n], dtype=np.int64).copy()) for n in names}
+        for n, (arr, tns, seq) in data.items():
             sel = (arr >= since_ns) & (arr < (until_ns if until_ns is not None else np.iinfo(np.int64).max))
             a, t = arr[sel], tns[sel]
             if a.size == 0:
@@ -85,8 +89,12 @@ class Recorder:
                 continue
             gaps = np.diff(np.concatenate([[since_ns], a]))
             lat_s = (a - t) / 1e9
+            # Records the service numbered but C never got, between the first and the last C got
+            # (seq is per board and 32-bit: a wrap needs 2**32 records, not within a test)
+            sq = seq[sel]
+            lost = int(max(0, sq.max() - sq.min() + 1 - np.unique(sq).size))
             out[n] = {"count": int(a.size), "first_ns": int(a[0]), "last_ns": int(a[-1]),
-                      "max_gap_s": float(gaps.max() / 1e9),
+                      "max_gap_s": float(gaps.max() / 1e9), "lost": lost,
                       "latency_p50_s": float(np.percentile(lat_s, 50)),
                       "latency_p99_s": float(np.percentile(lat_s, 99))}
         return out
