@@ -14,6 +14,7 @@ p50 and p99: A's boards on A (same host), A's boards on C and B's on C (across t
 hop alone: each of A's records as it arrived on C minus as it arrived on A (paired by board and
 ``t_ns``), p50/p99. Writes bench/results/multihost.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -65,21 +66,29 @@ def measure(topology: str, seconds: float) -> dict:
         p50_a, p99_a = latency_ms(at_a, BOARDS["a"])
         p50_ca, p99_ca = latency_ms(at_c, BOARDS["a"])
         p50_cb, p99_cb = latency_ms(at_c, BOARDS["b"])
-        return {"same_host_A_on_A": {"p50_ms": p50_a, "p99_ms": p99_a},
-                "cross_host_A_on_C": {"p50_ms": p50_ca, "p99_ms": p99_ca},
-                "cross_host_B_on_C": {"p50_ms": p50_cb, "p99_ms": p99_cb},
-                "hop_A_to_C_same_record": {"records": int(extra.size),
-                                           "p50_ms": round(float(np.percentile(extra, 50)), 2),
-                                           "p99_ms": round(float(np.percentile(extra, 99)), 2)},
-                "state_per_s_on_C": {n: round(c / seconds, 1) for n, c in counts.items()}}
+        return {
+            "same_host_A_on_A": {"p50_ms": p50_a, "p99_ms": p99_a},
+            "cross_host_A_on_C": {"p50_ms": p50_ca, "p99_ms": p99_ca},
+            "cross_host_B_on_C": {"p50_ms": p50_cb, "p99_ms": p99_cb},
+            "hop_A_to_C_same_record": {
+                "records": int(extra.size),
+                "p50_ms": round(float(np.percentile(extra, 50)), 2),
+                "p99_ms": round(float(np.percentile(extra, 99)), 2),
+            },
+            "state_per_s_on_C": {n: round(c / seconds, 1) for n, c in counts.items()},
+        }
     finally:
         rig.close()
 
 
 def main(seconds: float = 10.0, out: Path = REPO / "bench" / "results" / "multihost.json") -> dict:
-    result: dict = {"window_s": seconds, "stream_rate_sps": STREAM_RATE_SPS, "carrier_hz": CARRIER_HZ,
-                    "boards": len(ALL_BOARDS),
-                    "router": "router-mode session of the Zenoh Python binding (tests/security/zenoh_router.py)"}
+    result: dict = {
+        "window_s": seconds,
+        "stream_rate_sps": STREAM_RATE_SPS,
+        "carrier_hz": CARRIER_HZ,
+        "boards": len(ALL_BOARDS),
+        "router": "router-mode session of the Zenoh Python binding (tests/security/zenoh_router.py)",
+    }
     for topology in ("per-host", "site"):
         result[topology] = measure(topology, seconds)
     result["load_average_1min"] = os.getloadavg()[0]

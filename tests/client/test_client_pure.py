@@ -61,28 +61,38 @@ class _Reply:
     """What a Zenoh query yields: ``ok`` or ``err``, each with a payload."""
 
     def __init__(self, ok: bytes | None = None, err: bytes | None = None) -> None:
-        wrap = (lambda b: None if b is None else type("S", (), {"payload": zenoh.ZBytes(b)})())
+        def wrap(b):
+            return None if b is None else type("S", (), {"payload": zenoh.ZBytes(b)})()
+
         self.ok, self.err = wrap(ok), wrap(err)
 
 
 UNKNOWN = b'{"ok": false, "reason": "unknown_board", "error": "unknown board \'sn1\'"}'
 
 
-@pytest.mark.parametrize("replies, expect", [
-    # services on other hosts disown the board, often before its own service answers
-    ([_Reply(err=UNKNOWN), _Reply(ok=b'{"ok": true}')], (True, b'{"ok": true}')),
-    ([_Reply(err=UNKNOWN), _Reply(err=b'{"ok": false, "error": "busy"}')], (False, b'{"ok": false, "error": "busy"}')),
-    # no service has it: the disowning is the verdict, also when Zenoh's timeout ends the query
-    ([_Reply(err=UNKNOWN), _Reply(err=UNKNOWN)], (False, UNKNOWN)),
-    ([_Reply(err=UNKNOWN), _Reply(err=b"Timeout")], (False, UNKNOWN)),
-])
+@pytest.mark.parametrize(
+    "replies, expect",
+    [
+        # services on other hosts disown the board, often before its own service answers
+        ([_Reply(err=UNKNOWN), _Reply(ok=b'{"ok": true}')], (True, b'{"ok": true}')),
+        (
+            [_Reply(err=UNKNOWN), _Reply(err=b'{"ok": false, "error": "busy"}')],
+            (False, b'{"ok": false, "error": "busy"}'),
+        ),
+        # no service has it: the disowning is the verdict, also when Zenoh's timeout ends the query
+        ([_Reply(err=UNKNOWN), _Reply(err=UNKNOWN)], (False, UNKNOWN)),
+        ([_Reply(err=UNKNOWN), _Reply(err=b"Timeout")], (False, UNKNOWN)),
+    ],
+)
 def test_unknown_board_from_one_service_is_not_the_verdict(replies, expect):
     from solenoid_client.client import _first_reply
+
     assert _first_reply(iter(replies), "solenoid/sn1/info", 1.0) == expect
 
 
 def test_no_reply_or_only_zenohs_error_is_service_unavailable():
     from solenoid_client.client import _first_reply
+
     for replies in ([], [_Reply(err=b"Timeout")]):
         with pytest.raises(sc.ServiceUnavailable):
             _first_reply(iter(replies), "solenoid/sn1/info", 1.0)

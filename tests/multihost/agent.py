@@ -21,6 +21,7 @@ CLOCK_REALTIME, so the test compares them with its own) and its ``t_ns``. Reques
   drive (``Board.hold_current``) and, on release, whether it had stopped by itself and why.
 - ``{"op": "events"}``: every online/offline change seen, with its time.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,6 +33,7 @@ import time
 from array import array
 
 import numpy as np
+
 import solenoid_client as sc
 
 log = logging.getLogger("agent")
@@ -78,9 +80,14 @@ class Recorder:
         out = {}
         with self.lock:
             names = list(self.arrival)
-            data = {n: (np.frombuffer(self.arrival[n], dtype=np.int64).copy(),
-                        np.frombuffer(self.t_ns[n], dtype=np.int64).copy(),
-                        np.frombuffer(self.seq[n], dtype=np.int64).copy()) for n in names}
+            data = {
+                n: (
+                    np.frombuffer(self.arrival[n], dtype=np.int64).copy(),
+                    np.frombuffer(self.t_ns[n], dtype=np.int64).copy(),
+                    np.frombuffer(self.seq[n], dtype=np.int64).copy(),
+                )
+                for n in names
+            }
         for n, (arr, tns, seq) in data.items():
             sel = (arr >= since_ns) & (arr < (until_ns if until_ns is not None else np.iinfo(np.int64).max))
             a, t = arr[sel], tns[sel]
@@ -93,10 +100,15 @@ class Recorder:
             # (seq is per board and 32-bit: a wrap needs 2**32 records, not within a test)
             sq = seq[sel]
             lost = int(max(0, sq.max() - sq.min() + 1 - np.unique(sq).size))
-            out[n] = {"count": int(a.size), "first_ns": int(a[0]), "last_ns": int(a[-1]),
-                      "max_gap_s": float(gaps.max() / 1e9), "lost": lost,
-                      "latency_p50_s": float(np.percentile(lat_s, 50)),
-                      "latency_p99_s": float(np.percentile(lat_s, 99))}
+            out[n] = {
+                "count": int(a.size),
+                "first_ns": int(a[0]),
+                "last_ns": int(a[-1]),
+                "max_gap_s": float(gaps.max() / 1e9),
+                "lost": lost,
+                "latency_p50_s": float(np.percentile(lat_s, 50)),
+                "latency_p99_s": float(np.percentile(lat_s, 99)),
+            }
         return out
 
 
@@ -108,9 +120,12 @@ def handle(rec: Recorder, req: dict) -> dict:
         deadline = time.monotonic() + timeout_s
         while len(c.boards) < n and time.monotonic() < deadline:
             time.sleep(0.01)  # Client has no "wait for n boards"; poll its set
-        return {"ok": len(c.boards) >= n, "boards": list(c.boards),
-                "since_start_s": (time.time_ns() - T0_NS) / 1e9,
-                **({} if len(c.boards) >= n else {"error": f"{len(c.boards)} of {n} boards online"})}
+        return {
+            "ok": len(c.boards) >= n,
+            "boards": list(c.boards),
+            "since_start_s": (time.time_ns() - T0_NS) / 1e9,
+            **({} if len(c.boards) >= n else {"error": f"{len(c.boards)} of {n} boards online"}),
+        }
     if op == "info":
         info = c.board(req["board"]).info(timeout_s=float(req.get("timeout_s", 15.0)))
         return {"ok": True, "serial": info.serial_number, "node": info.node, "channel": info.channel}
@@ -124,8 +139,9 @@ def handle(rec: Recorder, req: dict) -> dict:
         sel = (arr >= int(req["since_ns"])) & (arr < int(req["until_ns"]))
         return {"ok": True, "t_ns": tns[sel].tolist(), "arrival_ns": arr[sel].tolist()}
     if op == "command":
-        reply = c.board(req["board"]).command(req["verb"], req.get("fields"),
-                                              timeout_s=float(req.get("timeout_s", 15.0)))
+        reply = c.board(req["board"]).command(
+            req["verb"], req.get("fields"), timeout_s=float(req.get("timeout_s", 15.0))
+        )
         return {"ok": True, "sent": list(reply.sent) if reply else []}
     if op == "hold":
         # Keep a board's drive commanded (re-sent every 0.1 s) until "release", as a controller does.
@@ -140,8 +156,11 @@ def handle(rec: Recorder, req: dict) -> dict:
             drive.__exit__(None, None, None)
         except sc.ClientError as err:  # the drive had stopped by itself (board offline): say why
             stopped_by = stopped_by or err
-        return {"ok": True, "resends": drive.resends,
-                "stopped_by": None if stopped_by is None else f"{type(stopped_by).__name__}: {stopped_by}"}
+        return {
+            "ok": True,
+            "resends": drive.resends,
+            "stopped_by": None if stopped_by is None else f"{type(stopped_by).__name__}: {stopped_by}",
+        }
     if op == "events":
         with rec.lock:
             return {"ok": True, "events": [list(e) for e in rec.events]}
@@ -158,7 +177,7 @@ def main(config_path: str) -> int:
                 continue
             try:
                 ans = handle(rec, json.loads(line))
-            except sc.ClientError as err:    # a refusal or no answer is a result the test checks
+            except sc.ClientError as err:  # a refusal or no answer is a result the test checks
                 ans = {"ok": False, "error": f"{type(err).__name__}: {err}"}
             except (KeyError, ValueError, TypeError) as err:
                 ans = {"ok": False, "error": f"bad request {line.strip()!r}: {err}"}

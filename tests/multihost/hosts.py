@@ -14,6 +14,7 @@ Every ``ip`` command runs either in the parent namespace, which :func:`require_p
 checks is not the machine's own, or in a host namespace this module created: no packet can leave
 the test's namespaces and the machine's real network is never touched.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -28,7 +29,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 NETNS_SETUP = REPO / "tools" / "netns_setup.py"
-DEFAULT_SUBNET = "10.77.0"      # private (RFC 1918) and only ever inside the test's namespaces
+DEFAULT_SUBNET = "10.77.0"  # private (RFC 1918) and only ever inside the test's namespaces
 _site_ids = itertools.count(1)
 
 
@@ -51,8 +52,10 @@ def require_private_netns() -> None:
     except PermissionError:
         return
     if ours == init:
-        raise HostsError("refusing to create links in the machine's own network namespace: "
-                         "run under tools/in-netns (as `make test` does)")
+        raise HostsError(
+            "refusing to create links in the machine's own network namespace: "
+            "run under tools/in-netns (as `make test` does)"
+        )
 
 
 def missing_tools() -> list[str]:
@@ -73,7 +76,7 @@ class Host:
 
     name: str
     addr: str
-    veth: str                      # the bridge-side end, in the parent namespace
+    veth: str  # the bridge-side end, in the parent namespace
     holder: subprocess.Popen
 
     @property
@@ -136,15 +139,21 @@ class Site:
     def _add_host(self, i: int, name: str) -> None:
         # The holder unshares, brings its lo up (netns_setup.py), then execs sleep: once its
         # command line is "sleep", the namespace is ready for the veth.
-        holder = subprocess.Popen(["unshare", "--net", "--", sys.executable, str(NETNS_SETUP), "sleep", "infinity"],
-                                  stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        holder = subprocess.Popen(
+            ["unshare", "--net", "--", sys.executable, str(NETNS_SETUP), "sleep", "infinity"],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
         host = Host(name, f"{self.subnet}.{i + 1}", f"{self._veth_prefix}{i}", holder)
         self.hosts[name] = host
         deadline = time.monotonic() + self.start_timeout_s
         while True:
             if holder.poll() is not None:
-                raise HostsError(f"host {name}: namespace holder exited {holder.returncode}: "
-                                 f"{holder.stderr.read().decode(errors='replace') if holder.stderr else ''}")
+                raise HostsError(
+                    f"host {name}: namespace holder exited {holder.returncode}: "
+                    f"{holder.stderr.read().decode(errors='replace') if holder.stderr else ''}"
+                )
             try:
                 if Path(f"/proc/{holder.pid}/cmdline").read_bytes().startswith(b"sleep\0"):
                     break

@@ -4,6 +4,7 @@ a restored one resumes it, and nothing is left behind.
 Two hosts, a TCP echo server on one and a client on the other (plain sockets: this tests the
 network the Zenoh tests stand on, not Zenoh).
 """
+
 from __future__ import annotations
 
 import os
@@ -26,14 +27,14 @@ while True:
     c, _ = s.accept()
     c.sendall(c.recv(64).upper()); c.close()
 """
-CLIENT = """
+CLIENT = f"""
 import socket, sys
 try:
-    with socket.create_connection((sys.argv[1], {port}), timeout=1.5) as c:
+    with socket.create_connection((sys.argv[1], {PORT}), timeout=1.5) as c:
         c.sendall(b"ping"); print(c.recv(64).decode())
 except OSError as err:
     print("failed:", type(err).__name__, err); sys.exit(1)
-""".format(port=PORT)
+"""
 
 
 def ping(site: Site, src: str, dst: str) -> tuple[bool, str]:

@@ -29,6 +29,7 @@ What is checked, with the bounds stated here (a busy 2-core box):
   resume within RESUME_BOUND_S of the restore.
 The measured times are printed (``-s``) and kept in the test's report sections.
 """
+
 from __future__ import annotations
 
 import json
@@ -53,7 +54,7 @@ DEPLOY = REPO / "deploy" / "zenoh"
 ROUTER = REPO / "tests" / "security" / "zenoh_router.py"
 AGENT = Path(__file__).with_name("agent.py")
 BIN = Path(sys.executable).parent
-PORT = 7447                      # every host has its own namespace: the shipped port fits everywhere
+PORT = 7447  # every host has its own namespace: the shipped port fits everywhere
 SERIAL_BASE = {"a": 100000, "b": 200000}
 NODES = (1, 2, 3, 4)
 BOARDS = {h: [f"sn{base + n}" for n in NODES] for h, base in SERIAL_BASE.items()}
@@ -63,9 +64,9 @@ ALL_BOARDS = sorted(BOARDS["a"] + BOARDS["b"])
 # real time; what crosses the hosts is the same kind of traffic, only less of it.
 STREAM_RATE_SPS = 5000
 CARRIER_HZ = 250
-STARTUP_BOUND_S = 120.0          # eight cold Python processes with numba on two shared cores
-DISCOVERY_BOUND_S = 10.0         # controller start -> all 8 boards online (liveliness)
-RESUME_BOUND_S = 30.0            # router back / link back -> every stream reaches C again
+STARTUP_BOUND_S = 120.0  # eight cold Python processes with numba on two shared cores
+DISCOVERY_BOUND_S = 10.0  # controller start -> all 8 boards online (liveliness)
+RESUME_BOUND_S = 30.0  # router back / link back -> every stream reaches C again
 # "Unaffected": at C, a board's STATE rate during an outage of 5 s or more is at least half its
 # rate over the same time before it, and no gap is longer than UNAFFECTED_GAP_S. On this loaded box a simulator
 # that falls behind the wall clock catches up in bursts (gaps up to ~1 s with nothing cut); a
@@ -73,7 +74,7 @@ RESUME_BOUND_S = 30.0            # router back / link back -> every stream reach
 UNAFFECTED_GAP_S = 3.0
 UNAFFECTED_RATE = 0.5
 UNAFFECTED_RATE_MIN_SPAN_S = 5.0
-CUT_S = 12.0                     # > Zenoh's default lease (10 s): the sessions across the cut drop
+CUT_S = 12.0  # > Zenoh's default lease (10 s): the sessions across the cut drop
 SHIPPED_LOCAL = "tcp/127.0.0.1:7447"
 
 
@@ -119,7 +120,9 @@ class Agent(Proc):
         try:
             return self._lines.get(timeout=timeout_s)
         except queue.Empty:
-            raise AssertionError(f"controller did not answer within {timeout_s:g} s:\n{self.output()[-3000:]}")
+            raise AssertionError(
+                f"controller did not answer within {timeout_s:g} s:\n{self.output()[-3000:]}"
+            ) from None
 
     def ask(self, answer_within_s: float = 60.0, **req) -> dict:
         self.p.stdin.write(json.dumps(req) + "\n")
@@ -171,32 +174,69 @@ class Rig:
                 others = json.dumps([self.addr(o) for o in "abc" if o != host])
                 cfg = shipped("router-host.json5", self._dir(f"router-{host}"), {peers_line: others})
                 self.start_router(host, cfg)
-            client_cfg = {host: {} for host in "abc"}          # the shipped 127.0.0.1 fits
+            client_cfg = {host: {} for host in "abc"}  # the shipped 127.0.0.1 fits
         else:
             self.start_router("r", DEPLOY / "router-site.json5")
             client_cfg = {host: {SHIPPED_LOCAL: self.addr("r")} for host in "abc"}
         for host in "ab":
-            group = "239.74.165.1"   # each host has its own lo: the same group cannot cross
-            sim = [str(BIN / "solenoid-sim"), "-i", "udp_multicast", "-c", group, "--bus-option", "hop_limit=0",
-                   "--boards", str(len(NODES)), "--serial-base", str(SERIAL_BASE[host]),
-                   "--stream-rate", str(STREAM_RATE_SPS), "--exc-frequency", str(CARRIER_HZ), "--tick-ms", "10",
-                   "--no-truth", "--log-level", "WARNING"]
+            group = "239.74.165.1"  # each host has its own lo: the same group cannot cross
+            sim = [
+                str(BIN / "solenoid-sim"),
+                "-i",
+                "udp_multicast",
+                "-c",
+                group,
+                "--bus-option",
+                "hop_limit=0",
+                "--boards",
+                str(len(NODES)),
+                "--serial-base",
+                str(SERIAL_BASE[host]),
+                "--stream-rate",
+                str(STREAM_RATE_SPS),
+                "--exc-frequency",
+                str(CARRIER_HZ),
+                "--tick-ms",
+                "10",
+                "--no-truth",
+                "--log-level",
+                "WARNING",
+            ]
             self.spawn(host, sim, f"sim-{host}")
             zcfg = shipped("service-client.json5", self._dir(f"service-{host}"), client_cfg[host])
             toml = h / f"service-{host}.toml"
-            toml.write_text("\n".join([
-                "[service]", f'name = "svc-{host}"',
-                "[[can]]", 'interface = "udp_multicast"', f'channel = "{group}"',
-                "[can.options]", "hop_limit = 0",
-                "[stream]", f"rate_sps = {STREAM_RATE_SPS}", f"excitation_frequency_hz = {CARRIER_HZ}",
-                "[zenoh]", f'config_file = "{zcfg}"', ""]))
+            toml.write_text(
+                "\n".join(
+                    [
+                        "[service]",
+                        f'name = "svc-{host}"',
+                        "[[can]]",
+                        'interface = "udp_multicast"',
+                        f'channel = "{group}"',
+                        "[can.options]",
+                        "hop_limit = 0",
+                        "[stream]",
+                        f"rate_sps = {STREAM_RATE_SPS}",
+                        f"excitation_frequency_hz = {CARRIER_HZ}",
+                        "[zenoh]",
+                        f'config_file = "{zcfg}"',
+                        "",
+                    ]
+                )
+            )
             self.spawn(host, [str(BIN / "solenoid-service"), "--config", str(toml)], f"service-{host}")
         # The controller starts once both services have found their boards, so the time it takes
         # to see all 8 is discovery, not the services' start-up.
         for host in "ab":
             svc = self.proc(f"service-{host}")
-            assert wait_until(lambda s=svc: s.output().count(" online") >= len(NODES) or s.p.poll() is not None,
-                              STARTUP_BOUND_S, 0.5) and svc.p.poll() is None, self.logs()
+            assert (
+                wait_until(
+                    lambda s=svc: s.output().count(" online") >= len(NODES) or s.p.poll() is not None,
+                    STARTUP_BOUND_S,
+                    0.5,
+                )
+                and svc.p.poll() is None
+            ), self.logs()
         self.client_cfg = client_cfg
         self.agent = self.controller("c")
 
@@ -254,8 +294,7 @@ def report(request, title: str, text: str) -> None:
 def streams_at(agent: Agent, n_min: int, timeout_s: float = 60.0) -> tuple[dict, float]:
     """Wait until every board's STATE has reached ``agent`` ``n_min`` times from now; the stats and the wait."""
     t0 = time.time_ns()
-    wait_until(lambda: all(agent.stats(t0).get(n, {}).get("count", 0) >= n_min for n in ALL_BOARDS),
-               timeout_s, 0.25)
+    wait_until(lambda: all(agent.stats(t0).get(n, {}).get("count", 0) >= n_min for n in ALL_BOARDS), timeout_s, 0.25)
     t1 = time.time_ns()
     return agent.stats(t0, t1), (t1 - t0) / 1e9
 
@@ -283,8 +322,16 @@ def test_controller_sees_and_commands_every_board(rig, request):
         assert rig.agent.ask(op="command", board=board, verb="off")["ok"]
     # solenoid-monitor on C, with the shipped controller file, lists every board too.
     cfg = next((rig.tmp / "controller-c").glob("*.json5"))
-    mon = rig.site["c"].run(str(BIN / "solenoid-monitor"), "--zenoh-config", str(cfg), "--json", "--duration", "4",
-                            timeout_s=60, check=False)
+    mon = rig.site["c"].run(
+        str(BIN / "solenoid-monitor"),
+        "--zenoh-config",
+        str(cfg),
+        "--json",
+        "--duration",
+        "4",
+        timeout_s=60,
+        check=False,
+    )
     seen = {json.loads(line)["board"] for line in mon.stdout.splitlines() if line.startswith("{")}
     assert seen == set(ALL_BOARDS), (seen, mon.stdout[-2000:], mon.stderr[-2000:])
     # The same-host figure beside the cross-host one: a second controller on host A, at the same time.
@@ -297,10 +344,14 @@ def test_controller_sees_and_commands_every_board(rig, request):
         at_a, at_c = local.stats(t0, t1), rig.agent.stats(t0, t1)
     finally:
         local.stop()
-    report(request, f"{rig.topology} discovery", f"all 8 boards online {got['since_start_s']:.2f} s after the "
-           f"controller started; 500 STATE from every board in {took_s:.2f} s; A's boards' STATE t_ns -> "
-           f"arrival p50/p99 ms, median over boards: on host A {latency_ms(at_a, BOARDS['a'])}, on host C "
-           f"{latency_ms(at_c, BOARDS['a'])} (B's boards on C {latency_ms(at_c, BOARDS['b'])})")
+    report(
+        request,
+        f"{rig.topology} discovery",
+        f"all 8 boards online {got['since_start_s']:.2f} s after the "
+        f"controller started; 500 STATE from every board in {took_s:.2f} s; A's boards' STATE t_ns -> "
+        f"arrival p50/p99 ms, median over boards: on host A {latency_ms(at_a, BOARDS['a'])}, on host C "
+        f"{latency_ms(at_c, BOARDS['a'])} (B's boards on C {latency_ms(at_c, BOARDS['b'])})",
+    )
 
 
 def unaffected(rig: Rig, boards: list[str], start_ns: int, end_ns: int) -> dict[str, dict]:
@@ -311,12 +362,15 @@ def unaffected(rig: Rig, boards: list[str], start_ns: int, end_ns: int) -> dict[
     out = {}
     for n in boards:
         d, b = during.get(n, {"count": 0}), before.get(n, {"count": 0})
-        out[n] = {"rate_ratio": round(d["count"] / max(1, b["count"]), 2),
-                  "max_gap_s": round(d.get("max_gap_s", (end_ns - start_ns) / 1e9), 3)}
+        out[n] = {
+            "rate_ratio": round(d["count"] / max(1, b["count"]), 2),
+            "max_gap_s": round(d.get("max_gap_s", (end_ns - start_ns) / 1e9), 3),
+        }
         # Over a span of a second or two, bursts make the rate noise: there only the gap counts.
         rate_counts = end_ns - start_ns >= UNAFFECTED_RATE_MIN_SPAN_S * 1e9
-        out[n]["failed"] = rate_counts and out[n]["rate_ratio"] < UNAFFECTED_RATE or \
-            out[n]["max_gap_s"] >= UNAFFECTED_GAP_S
+        out[n]["failed"] = (
+            rate_counts and out[n]["rate_ratio"] < UNAFFECTED_RATE or out[n]["max_gap_s"] >= UNAFFECTED_GAP_S
+        )
     return out
 
 
@@ -340,12 +394,14 @@ SIM_LOG_TIME = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) .*node (\d+)
 def watchdog_trips(rig: Rig, host: str, node: int, start_ns: int, end_ns: int) -> int:
     """How often the simulator on ``host`` logged node ``node``'s watchdog turning its drive off in
     [start, end): the boards' ground truth, which the service never sees first-hand."""
-    return sum(int(nd) == node and start_ns <= _log_ns(stamp) < end_ns
-               for stamp, nd in SIM_LOG_TIME.findall(rig.proc(f"sim-{host}").output()))
+    return sum(
+        int(nd) == node and start_ns <= _log_ns(stamp) < end_ns
+        for stamp, nd in SIM_LOG_TIME.findall(rig.proc(f"sim-{host}").output())
+    )
 
 
 SIM_LAG = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) .*simulation ([\d.]+) ms behind the wall clock", re.M)
-WATCHDOG_MS = 500                # the service's default keepalive.board_watchdog_ms
+WATCHDOG_MS = 500  # the service's default keepalive.board_watchdog_ms
 
 
 def _log_ns(stamp: str) -> int:
@@ -373,13 +429,18 @@ def test_router_killed_and_restarted(rig, request):
     router.stop(signal.SIGKILL)
     cut_off = BOARDS["a"] if rig.topology == "per-host" else ALL_BOARDS
     # The kill must be seen to bite: no STATE from the cut-off boards for a second.
-    assert wait_until(lambda: all(s.get("count", 0) == 0 for n, s in
-                                  rig.agent.stats(time.time_ns() - 1_000_000_000).items() if n in cut_off), 15), \
-        rig.agent.stats(time.time_ns() - 1_000_000_000)
+    assert wait_until(
+        lambda: all(
+            s.get("count", 0) == 0 for n, s in rig.agent.stats(time.time_ns() - 1_000_000_000).items() if n in cut_off
+        ),
+        15,
+    ), rig.agent.stats(time.time_ns() - 1_000_000_000)
     restarted_ns = time.time_ns()
     rig.start_router(host, rig.routers[host])
-    assert wait_until(lambda: len(_resumed(rig, ALL_BOARDS, restarted_ns)) == 8, RESUME_BOUND_S, 0.25), \
-        (rig.agent.stats(restarted_ns), rig.logs())
+    assert wait_until(lambda: len(_resumed(rig, ALL_BOARDS, restarted_ns)) == 8, RESUME_BOUND_S, 0.25), (
+        rig.agent.stats(restarted_ns),
+        rig.logs(),
+    )
     resumed = _resumed(rig, ALL_BOARDS, restarted_ns)
     lost = lost_records(rig, hold_ns, ALL_BOARDS)
     if rig.topology == "per-host":
@@ -404,8 +465,10 @@ def test_router_killed_and_restarted(rig, request):
             watchdog[h] = f"not checked: simulator {lag[h]:.0f} ms behind"
         elif tripped_expected:
             # logged by another process: give the last lines a moment (a bound, not a sleep)
-            assert wait_until(lambda h=h: watchdog_trips(rig, h, 1, killed_ns, released_ns) >= 1, 10), \
-                (release, rig.proc(f"sim-{h}").output()[-2000:])
+            assert wait_until(lambda h=h: watchdog_trips(rig, h, 1, killed_ns, released_ns) >= 1, 10), (
+                release,
+                rig.proc(f"sim-{h}").output()[-2000:],
+            )
             watchdog[h] = "tripped while cut off"
         else:
             assert watchdog_trips(rig, h, 1, hold_ns, released_ns) == 0, rig.proc(f"sim-{h}").output()[-2000:]
@@ -413,10 +476,15 @@ def test_router_killed_and_restarted(rig, request):
     r = rig.agent.ask(op="command", board=cut_off[-1], verb="current", fields={"current_a": 0.05})
     assert r["ok"], r
     assert rig.agent.ask(op="command", board=cut_off[-1], verb="off")["ok"]
-    report(request, f"{rig.topology} router restart", f"router on host {host} down "
-           f"{(restarted_ns - killed_ns) / 1e9:.1f} s; first STATE at C after the restart, s: "
-           f"max {max(resumed[n] for n in cut_off):.2f} over {cut_off}; records lost (outage, same span before) {lost}; held drives: {release}; "
-           f"board watchdogs: {watchdog}")
+    report(
+        request,
+        f"{rig.topology} router restart",
+        f"router on host {host} down "
+        f"{(restarted_ns - killed_ns) / 1e9:.1f} s; first STATE at C after the restart, s: "
+        f"max {max(resumed[n] for n in cut_off):.2f} over {cut_off}; "
+        f"records lost (outage, same span before) {lost}; held drives: {release}; "
+        f"board watchdogs: {watchdog}",
+    )
 
 
 def test_link_cut_and_restored(rig, request):
@@ -429,12 +497,19 @@ def test_link_cut_and_restored(rig, request):
     u = unaffected(rig, BOARDS["a"], cut_ns, restored_ns)
     assert not any(v["failed"] for v in u.values()), (u, rig.logs())
     gaps_a = {n: (v["max_gap_s"], v["rate_ratio"]) for n, v in u.items()}
-    assert all(during.get(n, {}).get("count", 0) == 0 or during[n]["last_ns"] < cut_ns + 2 * 10**9
-               for n in BOARDS["b"]), during
-    assert wait_until(lambda: len(_resumed(rig, BOARDS["b"], restored_ns)) == 4, RESUME_BOUND_S, 0.25), \
-        (rig.agent.stats(restored_ns), rig.logs())
+    assert all(
+        during.get(n, {}).get("count", 0) == 0 or during[n]["last_ns"] < cut_ns + 2 * 10**9 for n in BOARDS["b"]
+    ), during
+    assert wait_until(lambda: len(_resumed(rig, BOARDS["b"], restored_ns)) == 4, RESUME_BOUND_S, 0.25), (
+        rig.agent.stats(restored_ns),
+        rig.logs(),
+    )
     resumed = _resumed(rig, BOARDS["b"], restored_ns)
     lost = lost_records(rig, cut_ns, ALL_BOARDS)
-    report(request, f"{rig.topology} link cut", f"host b cut {CUT_S:g} s; A's boards at C (longest gap s, rate vs before) {gaps_a}; "
-           f"B's first STATE at C after the restore, s: max {max(resumed.values()):.2f}; "
-           f"records lost (outage, same span before) {lost}")
+    report(
+        request,
+        f"{rig.topology} link cut",
+        f"host b cut {CUT_S:g} s; A's boards at C (longest gap s, rate vs before) {gaps_a}; "
+        f"B's first STATE at C after the restore, s: max {max(resumed.values()):.2f}; "
+        f"records lost (outage, same span before) {lost}",
+    )
