@@ -19,6 +19,8 @@ import pytest
 
 from .conftest import free_port
 
+pytestmark = pytest.mark.slow  # four service processes started and stopped
+
 SERVICE = Path(sys.executable).with_name("solenoid-service")
 START_BOUND_S = 90.0  # a loaded 2-core box: numba, Zenoh and python-can imports take a while
 

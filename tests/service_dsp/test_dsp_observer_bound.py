@@ -42,6 +42,7 @@ DELAY = 39 / 2 / 20_000  # window centre to newest sample, 2-cycle window at 20 
 SIGMA = 10e-6
 
 
+@pytest.mark.slow
 def test_random_walk_delay_of_a_pure_delay_is_that_delay():
     # S = exp(-jwd): Delta = int 4 sin^2(wd/2) / w^2 dw / 2pi = d, and the best fit is d too.
     dt, d = 1e-5, 2e-3
@@ -67,6 +68,7 @@ def test_inertia_limit_is_the_third_order_butterworth():
     assert f.force_noise_n == pytest.approx(float(inertia_noise_bound(f.delay_s, M_KG, r)), rel=0.06)
 
 
+@pytest.mark.slow
 def test_frontier_is_a_lower_envelope():
     # Estimators outside the family (a white acceleration noise in the model; the direct method)
     # must not beat the frontier at their own random-walk delay. A small plant damping keeps the
@@ -103,6 +105,7 @@ def _rest_noise(est, n=20000, seed=1):
     return float(np.std(f[500:]))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("q_f", [0.05, 0.3])
 def test_published_kalman_noise_is_the_estimators(q_f):
     est = KalmanEstimator(CAL, position_noise_m=SIGMA, force_rate_noise_n_per_sqrt_s=q_f, lookahead_s=DELAY)
