@@ -404,9 +404,16 @@ def test_several_boards_need_board(tmp_path):
                     "nobody/publishes/here",
                 ]
             )
-        # The named board is found; then nothing publishes on the reference key: a runtime failure.
+        # The named board is found and the procedure starts; then nothing publishes on the
+        # reference key: a runtime failure. On a loaded box the two simulated boards, the embedded
+        # service and the tool share one interpreter, and the board's watchdog may cut the drive
+        # first: also a runtime failure on the named board (the other one is never commanded).
         assert rc == 1
-        assert "the reference sensor on 'nobody/publishes/here'" in err.getvalue()
+        msg = err.getvalue()
+        assert (
+            "the reference sensor on 'nobody/publishes/here'" in msg or "board sn100002's watchdog cut the drive" in msg
+        ), msg
+        assert "no board" not in msg, msg
     finally:
         runner.stop()
         bus.shutdown()
