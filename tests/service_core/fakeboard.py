@@ -92,24 +92,26 @@ class FakeBoard:
     def info(self) -> None:
         self._send(InfoIdentity(3, 1, 1, 0, 0, 12, 20, self.serial, 200000, self.fs, self.amp, float(self.f_exc)))
         self._send(InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6))
-        self._send(
-            InfoCalibration(
-                1,
-                A_CAL,
-                B_CAL,
-                C_CAL,
-                4.55,
-                50.0,
-                0.0048,
-                0.003,
-                20.0,
-                20.0,
-                0.0,
-                0.005,
-                l_of_x(0.005),
-                l_of_x(0.0),
-                1000.0,
-            )
+        self._send(self.info_calibration())
+
+    def info_calibration(self) -> InfoCalibration:
+        """INFO page 2 (a subclass states another calibration by overriding this)."""
+        return InfoCalibration(
+            1,
+            A_CAL,
+            B_CAL,
+            C_CAL,
+            4.55,
+            50.0,
+            0.0048,
+            0.003,
+            20.0,
+            20.0,
+            0.0,
+            0.005,
+            l_of_x(0.005),
+            l_of_x(0.0),
+            1000.0,
         )
 
     def waveform(self, k0: int, n: int) -> tuple[np.ndarray, np.ndarray]:

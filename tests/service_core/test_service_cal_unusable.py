@@ -7,6 +7,7 @@ STATE records flow with CAL_UNUSABLE, NaN position and forces and the coil's fin
 and both its health and the info query carry the reason.
 """
 
+import dataclasses
 import json
 import math
 import threading
@@ -15,12 +16,12 @@ import can
 import pytest
 import zenoh
 
-from solenoid_protocol import InfoCalibration, InfoIdentity, InfoScaling
+from solenoid_protocol import InfoCalibration
 from solenoid_protocol import payloads as pl
 from solenoid_service.config import parse_config
 from solenoid_service.runtime.service import Service
 
-from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, FakeBoard, l_of_x
+from .fakeboard import FakeBoard, l_of_x
 from .test_service_fakeboard import wait_for, zcfg
 
 PORT = 17533
@@ -31,28 +32,8 @@ L_MAX_NON_MONOTONE_H = 0.030
 class NonMonotoneBoard(FakeBoard):
     """A FakeBoard whose INFO page 2 states an L range that spans the parabola's vertex."""
 
-    def info(self) -> None:
-        self._send(InfoIdentity(3, 1, 1, 0, 0, 12, 20, self.serial, 200000, self.fs, self.amp, float(self.f_exc)))
-        self._send(InfoScaling(V_LSB, 2048.0, I_LSB, 2048.0, 12.0, 0.5, 20e-6))
-        self._send(
-            InfoCalibration(
-                1,
-                A_CAL,
-                B_CAL,
-                C_CAL,
-                4.55,
-                50.0,
-                0.0048,
-                0.003,
-                20.0,
-                20.0,
-                0.0,
-                0.005,
-                l_of_x(0.005),
-                L_MAX_NON_MONOTONE_H,
-                1000.0,
-            )
-        )
+    def info_calibration(self) -> InfoCalibration:
+        return dataclasses.replace(super().info_calibration(), l_max_h=L_MAX_NON_MONOTONE_H)
 
 
 @pytest.fixture
