@@ -14,17 +14,26 @@ REPO = Path(__file__).resolve().parents[3]
 
 
 def git_revision(repo: Path = REPO) -> str:
-    """HEAD's commit read from ``.git`` (works without a git binary and runs no process)."""
+    """HEAD's commit read from ``.git`` (works without a git binary and runs no process).
+
+    In a linked worktree ``.git`` is a file naming the worktree's own git directory (which holds
+    ``HEAD``); branches and ``packed-refs`` live in the main repository's, named by ``commondir``.
+    """
     git = repo / ".git"
     try:
+        if git.is_file():
+            git = (repo / git.read_text().strip().removeprefix("gitdir:").strip()).resolve()
+        common = git
+        if (git / "commondir").exists():
+            common = (git / (git / "commondir").read_text().strip()).resolve()
         head = (git / "HEAD").read_text().strip()
         if not head.startswith("ref: "):
             return head
         ref = head[5:]
-        loose = git / ref
-        if loose.exists():
-            return loose.read_text().strip()
-        packed = git / "packed-refs"
+        for loose in (git / ref, common / ref):
+            if loose.exists():
+                return loose.read_text().strip()
+        packed = common / "packed-refs"
         if packed.exists():
             for line in packed.read_text().splitlines():
                 if line.endswith(" " + ref):
