@@ -9,8 +9,10 @@ shaker, the board's own INFO calibration, the example surface calibration and a 
 with saturation and NaN corners), and random
 streams (hypothesis) with gaps short and long, board resets, saturated samples, a carrier that
 drops out, positions beyond the calibration, no DC current, board faults and a stale heartbeat,
-currents beyond a table's current grid, for each estimator, inductance method and position model
-the C chain supports; and a board's own stored table (INFO pages 3 and 4) through make_pipeline.
+currents beyond a table's current grid, carriers near the LOW_CARRIER threshold (the gate's noise
+average, ``noise_smoothing_windows``, across gaps, resets, rails and a noise burst), for each
+estimator, inductance method and position model the C chain supports; and a board's own stored
+table (INFO pages 3 and 4) through make_pipeline.
 """
 
 from __future__ import annotations
@@ -97,6 +99,9 @@ def saturating_table(
 TABLE = saturating_table(QUADRATIC)
 TABLE_RISING = saturating_table(QUADRATIC, rising=True, n_l=9)
 TABLE_MAX_I_A = 0.3
+# A carrier amplitude (V) at which synth's noise puts the predicted sigma_x near max_position_std_m
+# (16.7 um at 3 mm): windows fall on both sides of the LOW_CARRIER threshold.
+A_EDGE_V = 1.9
 
 
 # ------------------------------------------------------------------ driving both chains
@@ -302,7 +307,7 @@ def stream(draw):
         # a table: also currents between its rows, and one beyond its grid (no row: no position,
         # and the Kalman filter's force law has none either)
         i_dc = draw(st.sampled_from([0.1, 0.1, 0.0, 0.2] + ([0.127, 0.36] if table else [])))
-        amp = draw(st.sampled_from([3.0, 3.0, 0.02]))
+        amp = draw(st.sampled_from([3.0, 3.0, 0.02, A_EDGE_V]))
         x_span = draw(st.sampled_from([(0.5e-3, 4.5e-3), (-0.5e-3, 0.5e-3), (4.5e-3, 6e-3)]))
         i_model = min(i_dc, TABLE_MAX_I_A) if table else None
         vc, ic = synth(rng, n, cal, amp_v=amp, i_dc=i_dc, x_span=x_span, i_model_a=i_model)
@@ -336,12 +341,52 @@ def stream(draw):
     estimator=st.sampled_from(["kalman", "direct"]),
     method=st.sampled_from(["impedance", "eq18"]),
     cutoff=st.sampled_from([30.0, 80.0]),
+    noise_k=st.sampled_from([1, 8, 3]),
 )
-def test_random_streams_equal(s, estimator, method, cutoff):
+def test_random_streams_equal(s, estimator, method, cutoff, noise_k):
     cal, events = s
     opts = {"cutoff_hz": cutoff} if estimator == "direct" else {"force_rate_noise_n_per_sqrt_s": cutoff / 200}
-    py, c = pair(calibration=cal, force_estimator=estimator, inductance_method=method, estimator_options=opts)
+    py, c = pair(
+        calibration=cal,
+        force_estimator=estimator,
+        inductance_method=method,
+        estimator_options=opts,
+        noise_smoothing_windows=noise_k,
+    )
     assert_same(run(py, events), run(c, events))
+
+
+@pytest.mark.parametrize("noise_k", [1, 3, 8])
+@pytest.mark.parametrize("method", ["impedance", "eq18"])
+def test_the_noise_average_near_the_threshold_across_gaps_resets_and_rails(noise_k, method):
+    """LOW_CARRIER on the averaged residual noise (inductance.NoiseSmoother), with windows on both
+    sides of the threshold: a restart at every gap (lost frames, the service's hint), a reset,
+    saturated samples (kept out of the average), a noise burst (the clip), odd framings."""
+    rng = np.random.default_rng(60 + noise_k)
+    span = (2.9e-3, 3.1e-3)
+    vc, ic = synth(rng, 300 * SPF, QUADRATIC, amp_v=A_EDGE_V, x_span=span)
+    for j in (777, 2001, 4100):  # rails
+        vc[j] = 4095
+    vb, ib = synth(rng, 200 * SPF, QUADRATIC, amp_v=A_EDGE_V, x_span=span)
+    burst = slice(1500, 1700)  # ten cycles of ten times the noise
+    ib[burst] = np.clip(ib[burst].astype(np.int64) + np.round(rng.normal(0, 6.0, 200)), 0, 4095).astype(np.uint16)
+    vq, iq = synth(rng, 150 * SPF, QUADRATIC, amp_v=0.7 * A_EDGE_V, x_span=span)  # noisier: mostly LOW_CARRIER
+    events = (
+        frames(0, vc, ic, spf=7)
+        + frames(len(vc) + 37, vb, ib)  # a gap of 37 samples
+        + frames(len(vc) + 37 + len(vb), vq, iq, spf=45)
+        + [("reset",)]
+        + frames(0, vb, ib, spf=33)
+    )
+    k = next(n for n, e in enumerate(events) if e[0] == "feed" and e[1] >= 2 * len(vc) // 3)
+    e = events[k]
+    events[k] = (e[0], e[1], e[2], e[3], True, e[5], e[6])  # the service's after_gap hint
+    py, c = pair(inductance_method=method, noise_smoothing_windows=noise_k)
+    ref = run(py, events)
+    assert_same(ref, run(c, events))
+    recs = [s for step in ref if step[0] != "reset" for s in step[0]]
+    low = np.array([bool(s.flags & StateFlags.LOW_CARRIER) for s in recs])
+    assert 0.1 < low.mean() < 0.9, low.mean()  # near the threshold: both outcomes, many times
 
 
 @settings(max_examples=15, deadline=None)

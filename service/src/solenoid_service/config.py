@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError
+from .estimate.inductance import DEFAULT_NOISE_SMOOTHING_WINDOWS
 from .estimate.stream import CLOCK_MIN_SLOTS, CLOCK_MIN_WINDOW_S, CLOCK_SLOT_S
 
 DEFAULT_ZENOH_LISTEN = ("tcp/127.0.0.1:7447",)
@@ -126,6 +127,10 @@ class EstimationConfig:
     # ADC, or a predicted per-window position noise above this, is not a measurement.
     min_carrier_current_lsb: float = 16.0
     max_position_std_m: float = 1.6667e-5  # 50 um at 3 sigma
+    # ... judged on the fit's residual noise averaged over this many recent windows of the board
+    # (never below the window's own): one window's residual is good to ~13 % only, and the windows
+    # it under-reports would pass (estimate/inductance.py, "Noise of the inductance"). 1: per window.
+    noise_smoothing_windows: int = DEFAULT_NOISE_SMOOTHING_WINDOWS
     # Which implementation of the per-frame chain a board runs (estimate/chain.py): the compiled one
     # or the Python reference; each board's info says which it got (estimator.chain).
     chain: str = "auto"
@@ -458,6 +463,7 @@ def parse_config(data: Mapping[str, Any]) -> ServiceConfig:
             "stroke_tolerance_m": (float, {"check": _finite_non_negative}),
             "min_carrier_current_lsb": (float, {"check": _finite_non_negative}),
             "max_position_std_m": (float, {"check": _positive}),
+            "noise_smoothing_windows": (int, {"check": _positive}),
             "chain": (str, {"choices": ESTIMATION_CHAINS}),
         },
     )

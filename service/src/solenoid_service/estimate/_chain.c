@@ -74,6 +74,8 @@ typedef struct {
     double t_cur, t_lo, t_hi;
     double mass, spring_k, x0, alpha;
     double stroke_lo, stroke_hi, min_carrier_a, max_std;
+    int nsm_k;       /* the LOW_CARRIER gate's noise average over K windows (inductance.NoiseSmoother) */
+    double nsm_clip; /* NOISE_CLIP_RATIO */
     int estimator, predicts;
     double kr, kqa, kqf, kp0v, kp0f;
     int magstiff;
@@ -99,6 +101,8 @@ typedef struct {
     double last_valid;
     double *last_std;
     Py_ssize_t last_std_n, last_std_cap;
+    double nsm_v, nsm_i; /* averaged residual variances (V^2, A^2) */
+    long long nsm_n;     /* windows in the average since it (re)started */
     /* ---- Kalman state */
     int kinit;
     double ks[3], kP[9], kt, ki_last, kfmag_last;
@@ -602,8 +606,36 @@ static void chain_reset_state(Chain *c) {
     c->has_last_valid = 0;
     c->last_valid = NAN;
     c->last_std_n = 0;
+    c->nsm_v = 0.0;
+    c->nsm_i = 0.0;
+    c->nsm_n = 0;
     kf_reset(c);
     direct_reset(c);
+}
+
+/* One window through the gate's noise average: inductance.NoiseSmoother.update, the same
+ * operations in the same order. (vres, ires): the window's residual RMS; gv, gi: the variances the
+ * gate uses, max(average, own), or the own one while nothing is averaged or where it is not finite. */
+static void noise_update(Chain *c, double vres, double ires, int restart, int skip, double *gv, double *gi) {
+    double xv = vres * vres, xi = ires * ires;
+    if (restart) c->nsm_n = 0;
+    if (!skip && isfinite(xv) && isfinite(xi)) {
+        if (c->nsm_n == 0) {
+            c->nsm_v = xv;
+            c->nsm_i = xi;
+        } else {
+            long long n1 = c->nsm_n + 1;
+            double w = 1.0 / (double)(n1 < c->nsm_k ? n1 : c->nsm_k);
+            double cv = c->nsm_clip * c->nsm_v, ci = c->nsm_clip * c->nsm_i;
+            double ev = c->nsm_v > 0.0 ? (cv < xv ? cv : xv) : xv;
+            double ei = c->nsm_i > 0.0 ? (ci < xi ? ci : xi) : xi;
+            c->nsm_v = (1.0 - w) * c->nsm_v + w * ev;
+            c->nsm_i = (1.0 - w) * c->nsm_i + w * ei;
+        }
+        c->nsm_n++;
+    }
+    *gv = c->nsm_n == 0 || !isfinite(xv) ? xv : (xv > c->nsm_v ? xv : c->nsm_v);
+    *gi = c->nsm_n == 0 || !isfinite(xi) ? xi : (xi > c->nsm_i ? xi : c->nsm_i);
 }
 
 static void Chain_dealloc(Chain *c) {
@@ -655,6 +687,11 @@ static int Chain_init(Chain *c, PyObject *args, PyObject *kwds) {
     D("t_alpha_per_k", t_alpha) I("has_calibration", has_cal) I("model", model);
     D("stroke_lo_m", stroke_lo) D("stroke_hi_m", stroke_hi) D("min_carrier_current_a", min_carrier_a);
     D("max_position_std_m", max_std) I("estimator", estimator) I("predicts", predicts);
+    I("noise_smoothing_windows", nsm_k) D("noise_clip_ratio", nsm_clip);
+    if (c->nsm_k < 1 || !(c->nsm_clip >= 1.0)) {
+        PyErr_SetString(PyExc_ValueError, "Chain: noise_smoothing_windows must be >= 1 and noise_clip_ratio >= 1");
+        return -1;
+    }
     L("f_sat", f_sat) L("f_gap", f_gap) L("f_idc", f_idc) L("f_oor", f_oor) L("f_pred", f_pred);
     L("f_warm", f_warm) L("f_valid", f_valid) L("f_noest", f_noest) L("f_calbad", f_calbad);
     L("f_lowc", f_lowc) L("f_invalidating", f_invalidating) L("warmup_estimates", warmup_n);
@@ -1042,13 +1079,15 @@ static PyObject *Chain_feed(Chain *c, PyObject *args) {
             if (isfinite(r_dc)) r_cur = r_dc;
             double r_out = r_cur;
             double temp = c->temp_ok ? c->t_tref + (r_out / c->t_rref - 1.0) / c->t_alpha : NAN;
-            /* ---- predicted inductance noise (inductance.inductance_std_h) */
+            /* ---- predicted inductance noise (inductance.inductance_std_h), from the noise average */
+            int gap_here = w->after_gap || (j == 0 && pending);
+            double gv, gi;
+            noise_update(c, w->vres, w->ires, gap_here, satw[j], &gv, &gi);
             double sigma_l;
             if (ia == 0 || va == 0) {
                 sigma_l = INFINITY;
             } else {
-                double e1 = w->vres / va, e2 = w->ires / ia;
-                double rel2 = e1 * e1 + e2 * e2;
+                double rel2 = gv / (va * va) + gi / (ia * ia);
                 sigma_l = zmag / c->omega * sqrt(0.5 * c->k2 * rel2);
                 if (c->method == METHOD_EQ18) sigma_l = sigma_l * zmag / (c->omega * lh);
             }
@@ -1056,7 +1095,7 @@ static PyObject *Chain_feed(Chain *c, PyObject *args) {
             long long st = w->start, en = st + (W - 1);
             double center = (double)st + 0.5 * (double)(W - 1);
             if (satw[j]) flags |= c->f_sat;
-            if (w->after_gap || (j == 0 && pending)) flags |= c->f_gap;
+            if (gap_here) flags |= c->f_gap;
             if (c->method == METHOD_EQ18 && idc_small) flags |= c->f_idc;
             double report_index;
             if (c->predicts) {

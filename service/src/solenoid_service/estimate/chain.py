@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .dsp import StreamingDemodulator, _basis_and_pinv, _rotations
-from .inductance import phasor_noise_gain
+from .inductance import NOISE_CLIP_RATIO, phasor_noise_gain
 from .models import Calibration, QuadraticCalibration, SurfaceCalibration, TableCalibration
 from .observer import _GL_NODES, _GL_WEIGHTS, DirectEstimator, KalmanEstimator
 
@@ -93,6 +93,7 @@ def chain_params(
     stroke_m: tuple[float, float],
     min_carrier_current_a: float,
     max_position_std_m: float,
+    noise_smoothing_windows: int,
     flags: dict[str, int],
     warmup_estimates: int,
     f32_max: float,
@@ -140,6 +141,9 @@ def chain_params(
         "stroke_hi_m": float(stroke_m[1]),
         "min_carrier_current_a": float(min_carrier_current_a),
         "max_position_std_m": float(max_position_std_m),
+        # the LOW_CARRIER gate's noise average (inductance.NoiseSmoother)
+        "noise_smoothing_windows": int(noise_smoothing_windows),
+        "noise_clip_ratio": float(NOISE_CLIP_RATIO),
         "estimator": 0,
         "predicts": 1 if predicts else 0,
         "warmup_estimates": int(warmup_estimates),

@@ -64,12 +64,68 @@ amplitude ``A``: at 3 V the DS-05A simulator gives ``|I|`` ~ 30 mA (~130 LSB of 
 and ``sigma_x`` of a few um; at 0.05 V it is ~50 times more, and ``|I|`` is 2 LSB, where
 quantisation (not white, correlated with the signal) makes even ``sigma`` meaningless:
 hence also an absolute floor on ``|I|`` in LSB of the board's INFO scaling.
+
+*Why one window's residual is not enough.* The gate passes a window when its predicted
+``sigma_x`` is at most ``sigma_max`` (``[estimation] max_position_std_m``). Predicted from the
+window's own residual, ``s**2 = sigma**2 chi2_nu/nu`` with ``nu = 30``, and the residual is
+independent of the phasor's error (for white noise they are projections on orthogonal subspaces).
+So a window whose real noise is ``c sigma_max`` passes with probability
+``P(chi2_nu/nu <= 1/c**2)``, and once passed it has the error of the real noise, not of the noise
+it reported: for ``nu = 30`` that is 6.4 % at ``c = 1.25`` and still 0.4 % at ``c = 1.5``, and
+of the windows passed at ``c = 1.25``, 1.6 % are beyond ``3 sigma_max``. The threshold then bounds
+nothing: the fault suite's excitation sweep at 1.0 V (``c`` ~ 1.2) had 15 % of its estimates
+VALID, the worst 152 um off against a baseline of ~80 um.
+
+*The average.* The noise per sample is the board's front end (ADC, amplifier, quantisation): the
+same from window to window, while ``|V|``, ``|I|`` and ``dL/dx``, which change with the excitation
+and the position, are measured well in each window. So :class:`NoiseSmoother` averages the
+residual *variances* (voltage and current apart) over the board's recent windows, and the gate
+keeps each window's own ``|V|``, ``|I|`` and slope: a drop of the carrier shows in the same window.
+The average is an exponential one of weight ``a = 1/K`` (``[estimation] noise_smoothing_windows``),
+after a plain mean of the first ``K`` windows. Windows hop by half their length: neighbours share
+20 of their 40 samples, and their residual variances correlate by ``rho`` ~ 0.46 (1/2 for plain
+sums of squares; a little less after the fit's projection), windows two apart not at all
+(``tests/service_dsp/test_noise_smoother.py`` measures both). With only the lag-1 correlation, an
+exponential average of a series of variance ``v`` has variance ``v a (1 + 2 rho (1 - a)) / (2 - a)``,
+which for ``rho = 1/2`` is exactly ``v a``: the average is ``sigma**2 chi2_nu/nu`` with about
+``nu = 30 K`` degrees of freedom (249 for ``K = 8`` at ``rho = 0.46``; to the accuracy of the
+chi-square shape). A plain mean of ``n < K`` windows (after a start or a gap) has
+``nu`` ~ ``30 n**2/(2n - 1)``.
+
+*What the threshold now bounds.* A window passes only if the average does, so one whose real noise
+is ``c sigma_max`` passes with ``P(chi2_{30K}/(30K) <= 1/c**2)``. For the default ``K = 8``
+(``nu = 240``): 2.3 % at ``c = 1.1``, 0.2 % at 1.15, 1e-4 at 1.2, 7e-8 at 1.3 (against
+26 %, 17 %, 11 % and 3.8 % for one window). A VALID window's real noise is thus within ~20 % of
+``sigma_max`` but for a ~1e-4 chance per window, and its error within the calibration's static
+error plus ``3 x 1.2 sigma_max`` as often as a Gaussian's is within 3 sigma. Where the real noise
+is below the bound the average costs nothing: at ``c = 0.7`` a window passes with 99.93 % (only
+its own residual, the old gate, ever stops it). ``tests/service_core/test_carrier_gate_bound.py``
+measures it on a synthetic coil: at 1.09, 1.17 and 1.28 times the bound one window's residual let
+18 %, 10 % and 2.3 % of the windows through (1.2 % of those beyond ``3 sigma_max``), the average
+0.08 %, 0 and 0.
+
+*Guards.* The gate's variance is ``max(average, own)``: the average cannot hide a sudden rise of
+the noise (the window's own residual shows it at once), and a window's own low residual cannot
+pass it. The new gate is the old one *and* the average's, so it can only take VALID away. A
+window enters the average as at most :data:`NOISE_CLIP_RATIO` (4) times it: for pure noise that is
+``chi2_30 > 120``, a 1e-12 event, so the clip only cuts short an event (a step of the excitation, a
+knock of the mover) that would otherwise hold the average up for ``K ln(ratio)`` windows, and a
+lasting rise is believed within a few ``K`` windows (the average grows by at most ``1 + 3/K`` per
+window meanwhile; the windows are judged on their own residual anyway). A window holding a
+saturated sample does not enter it (its residual is the rail, not noise), nor a non-finite one.
+The average restarts with the stream (:meth:`NoiseSmoother.reset`) and at every gap, as the
+demodulator does: after a start WARMUP (20 measurements) outlasts the filling for ``K <= 20``;
+after a gap the first window is AFTER_GAP and the next ``K - 1`` have the plain mean of fewer
+windows. ``K`` trades the
+degrees of freedom (the bound above) against how long the average lags a *fall* of the noise and
+fills after a gap: 8 windows (8 ms at 1 kHz) gives ``nu = 240``; 16 would give 480, i.e.
+2e-5 at ``c = 1.15``, at twice the lag. ``K = 1`` is the per-window gate.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -86,6 +142,9 @@ __all__ = [
     "estimate_inductance",
     "phasor_noise_gain",
     "inductance_std_h",
+    "DEFAULT_NOISE_SMOOTHING_WINDOWS",
+    "NOISE_CLIP_RATIO",
+    "NoiseSmoother",
 ]
 
 ALPHA_COPPER_PER_K = 0.00393  # temperature coefficient of copper resistance near 20 degC (1/K)
@@ -376,6 +435,8 @@ def inductance_std_h(
     method: str = "impedance",
     trend_order: int = DEFAULT_TREND_ORDER,
     n_harmonics: int = DEFAULT_N_HARMONICS,
+    v_noise_var_v2=None,
+    i_noise_var_a2=None,
 ) -> np.ndarray:
     """Predicted standard deviation (H) of each window's inductance, from the fit's own residual.
 
@@ -391,6 +452,9 @@ def inductance_std_h(
     method : {"impedance", "eq18"}, optional
     trend_order, n_harmonics : int, optional
         The demodulator's configuration (the noise gain depends on it).
+    v_noise_var_v2, i_noise_var_a2 : array_like, optional
+        Per-sample noise variances (V**2, A**2) to use instead of the windows' own squared
+        residual RMS: :meth:`NoiseSmoother.update`'s, which the LOW_CARRIER gate uses.
 
     Returns
     -------
@@ -404,7 +468,9 @@ def inductance_std_h(
     ia = np.abs(np.asarray(demod.i_ac_a))
     with np.errstate(divide="ignore", invalid="ignore"):
         zmag = va / ia
-        rel2 = (np.asarray(demod.v_resid_rms_v) / va) ** 2 + (np.asarray(demod.i_resid_rms_a) / ia) ** 2
+        v2 = np.asarray(demod.v_resid_rms_v) ** 2 if v_noise_var_v2 is None else np.asarray(v_noise_var_v2)
+        i2 = np.asarray(demod.i_resid_rms_a) ** 2 if i_noise_var_a2 is None else np.asarray(i_noise_var_a2)
+        rel2 = v2 / va**2 + i2 / ia**2
         sigma = zmag / w * np.sqrt(0.5 * k2 * rel2)
         if method == "eq18":
             if inductance_h is None:
@@ -414,3 +480,95 @@ def inductance_std_h(
             raise ValueError(f"method must be 'impedance' or 'eq18', got {method!r}")
     # 0/0 (no carrier at all, noiseless) is NaN; nothing measured is as bad as infinite noise
     return np.where((ia == 0) | (va == 0), np.inf, sigma)
+
+
+# The default K of NoiseSmoother, ``[estimation] noise_smoothing_windows`` (module docstring).
+DEFAULT_NOISE_SMOOTHING_WINDOWS = 8
+# A window's residual variance enters the average as at most this multiple of it: for pure noise
+# that is chi2_30 > 120, a ~1e-12 event, so it only ever cuts an event (a step, a knock) short.
+NOISE_CLIP_RATIO = 4.0
+
+
+@dataclass
+class NoiseSmoother:
+    """One board's running average of its windows' residual variances, for the LOW_CARRIER gate.
+
+    Per window, separately for the voltage and the current residual ``s**2``: the average ``m``
+    starts at the first window after a start, a :meth:`reset` or a gap, is the plain mean of the
+    windows so far while it holds fewer than ``windows`` (K), and from then on an exponential
+    average with weight ``1/K``; a window enters it as ``min(s**2, NOISE_CLIP_RATIO * m)``, and a
+    saturated window or a non-finite residual not at all. The gate's variance is ``max(m, s**2)``
+    (a non-finite ``s**2`` stays itself): the average cannot hide a sudden rise of the noise, and a
+    window's own low residual cannot pass it. ``windows=1`` is the window's own residual (the gate
+    before the average). Derivation and figures: the module docstring, "Noise of the inductance".
+    (The compiled chain, ``_chain.c`` ``noise_update``, does the same arithmetic in the same order.)
+
+    Parameters
+    ----------
+    windows : int
+        K >= 1.
+    """
+
+    windows: int = DEFAULT_NOISE_SMOOTHING_WINDOWS
+    _v_var_v2: float = field(default=0.0, repr=False)
+    _i_var_a2: float = field(default=0.0, repr=False)
+    _n: int = field(default=0, repr=False)  # windows in the average since it (re)started
+
+    def __post_init__(self) -> None:
+        k = self.windows
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"noise smoothing windows must be an integer >= 1, got {k!r}")
+        self.windows = int(k)
+
+    def reset(self) -> None:
+        """Forget the average (board reset or stream restart)."""
+        self._v_var_v2 = self._i_var_a2 = 0.0
+        self._n = 0
+
+    def update(self, v_resid_rms_v, i_resid_rms_a, restart, skip) -> tuple[np.ndarray, np.ndarray]:
+        """Gate variances of consecutive windows, oldest first, updating the average.
+
+        Parameters
+        ----------
+        v_resid_rms_v, i_resid_rms_a : array_like, 1-D
+            The windows' residual RMS (V, A), :class:`~.dsp.Demodulated`'s.
+        restart : array_like of bool
+            The average starts afresh at this window (the window after a gap).
+        skip : array_like of bool
+            The window does not enter the average (a saturated sample in it: its residual is the
+            rail, not noise).
+
+        Returns
+        -------
+        v_var_v2, i_var_a2 : ndarray
+            Per window, the variances (V**2, A**2) for :func:`inductance_std_h`.
+        """
+        v2 = np.square(np.asarray(v_resid_rms_v, dtype=np.float64)).tolist()
+        i2 = np.square(np.asarray(i_resid_rms_a, dtype=np.float64)).tolist()
+        rs = np.asarray(restart, dtype=bool).tolist()
+        sk = np.asarray(skip, dtype=bool).tolist()
+        if not len(v2) == len(i2) == len(rs) == len(sk):
+            raise ValueError("update needs residuals, restart and skip of one length per window")
+        k, clip = self.windows, NOISE_CLIP_RATIO
+        mv, mi, n = self._v_var_v2, self._i_var_a2, self._n
+        gv, gi = [0.0] * len(v2), [0.0] * len(v2)
+        isfinite = math.isfinite
+        # A plain loop: the same operations in the same order as the C chain's, and one window per
+        # frame is the usual batch.
+        for j, (xv, xi) in enumerate(zip(v2, i2)):
+            if rs[j]:
+                n = 0
+            if not sk[j] and isfinite(xv) and isfinite(xi):
+                if n == 0:
+                    mv, mi = xv, xi
+                else:
+                    # (1 - w) m + w x, not m + w (x - m): exactly x at w = 1, so K = 1 is the window's own
+                    w = 1.0 / min(n + 1, k)
+                    mv = (1.0 - w) * mv + w * (min(xv, clip * mv) if mv > 0.0 else xv)
+                    mi = (1.0 - w) * mi + w * (min(xi, clip * mi) if mi > 0.0 else xi)
+                n += 1
+            # (nothing averaged yet, or a non-finite residual: the window's own)
+            gv[j] = xv if n == 0 or not isfinite(xv) else max(mv, xv)
+            gi[j] = xi if n == 0 or not isfinite(xi) else max(mi, xi)
+        self._v_var_v2, self._i_var_a2, self._n = mv, mi, n
+        return np.array(gv, dtype=np.float64), np.array(gi, dtype=np.float64)

@@ -65,7 +65,13 @@ from ..errors import CalibrationError, ConfigError
 from ..estimate import chain as cchain
 from ..estimate.calfile import load_calibration
 from ..estimate.dsp import StreamingDemodulator
-from ..estimate.inductance import ALPHA_COPPER_PER_K, estimate_inductance, inductance_std_h, temperature_from_resistance
+from ..estimate.inductance import (
+    ALPHA_COPPER_PER_K,
+    NoiseSmoother,
+    estimate_inductance,
+    inductance_std_h,
+    temperature_from_resistance,
+)
 from ..estimate.models import Calibration, TableCalibration
 from ..estimate.observer import EstimateBatch, estimator_figures, make_estimator, update_batch
 
@@ -121,6 +127,7 @@ class BoardPipeline:
         calibration_error: str | None = None,
         min_carrier_current_lsb: float = EstimationConfig.min_carrier_current_lsb,
         max_position_std_m: float = EstimationConfig.max_position_std_m,
+        noise_smoothing_windows: int = EstimationConfig.noise_smoothing_windows,
         estimator_options: dict | None = None,
         chain: str = "auto",
         calibration_fallback: str | None = None,
@@ -146,6 +153,9 @@ class BoardPipeline:
         if not 0.0 < max_std <= math.inf:
             raise ValueError(f"max_position_std_m must be > 0, got {max_position_std_m!r}")
         self.max_position_std_m = max_std
+        # LOW_CARRIER gates on the residual noise averaged over this board's recent windows, not on
+        # one window's (estimate/inductance.py, "Noise of the inductance"); ValueError if K < 1.
+        self.noise = NoiseSmoother(noise_smoothing_windows)
         # The floor in amperes, from the board's own ADC scaling (INFO page 1): a few LSB of
         # carrier is quantisation, not a measurement, whatever the residual says.
         self.min_carrier_current_a = floor_lsb * abs(float(info.scaling.current_scale_a_per_lsb))
@@ -242,6 +252,7 @@ class BoardPipeline:
             stroke_m=self._stroke_m,
             min_carrier_current_a=self.min_carrier_current_a,
             max_position_std_m=self.max_position_std_m,
+            noise_smoothing_windows=self.noise.windows,
             flags={
                 "sat": _SAT,
                 "gap": _GAP,
@@ -266,6 +277,7 @@ class BoardPipeline:
         if self._chain is not None:
             self._chain.reset()
         self.demod.reset()
+        self.noise.reset()
         if self.estimator is not None:
             self.estimator.reset()
         self._r_last = self._r_nominal_ohm
@@ -311,15 +323,6 @@ class BoardPipeline:
         if math.isfinite(r_last):
             self._r_last = r_last
         temp_c = self._temperature(est.resistance_ohm)
-        sigma_l = inductance_std_h(
-            d,
-            est.inductance_h,
-            method=self.method,
-            trend_order=self.demod.trend_order,
-            n_harmonics=self.demod.n_harmonics,
-        )
-        # not (>=): a NaN amplitude is no carrier either
-        low_carrier = ~(np.abs(d.i_ac_a) >= self.min_carrier_current_a)
 
         start = d.start_index.astype(np.int64)
         end = d.end_index.astype(np.int64)
@@ -335,6 +338,20 @@ class BoardPipeline:
             gap[0] = True
             self._gap_flag_pending = False
         flags[gap] |= _GAP
+        # the noise the gate believes: the board's recent windows' (restarted after a gap), never
+        # less than this window's own
+        v_var, i_var = self.noise.update(d.v_resid_rms_v, d.i_resid_rms_a, restart=gap, skip=satw)
+        sigma_l = inductance_std_h(
+            d,
+            est.inductance_h,
+            method=self.method,
+            trend_order=self.demod.trend_order,
+            n_harmonics=self.demod.n_harmonics,
+            v_noise_var_v2=v_var,
+            i_noise_var_a2=i_var,
+        )
+        # not (>=): a NaN amplitude is no carrier either
+        low_carrier = ~(np.abs(d.i_ac_a) >= self.min_carrier_current_a)
         if self.method == "eq18":
             flags[np.asarray(est.idc_too_small, dtype=bool)] |= _IDC
         if status is not None:
@@ -691,6 +708,7 @@ def make_pipeline(session) -> BoardPipeline:
         calibration_error=error,
         min_carrier_current_lsb=cfg.estimation.min_carrier_current_lsb,
         max_position_std_m=cfg.estimation.max_position_std_m,
+        noise_smoothing_windows=cfg.estimation.noise_smoothing_windows,
         estimator_options=estimator_options(cfg.estimation),
         chain=cfg.estimation.chain,
         calibration_fallback=fallback,
