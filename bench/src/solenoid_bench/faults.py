@@ -288,7 +288,7 @@ class FaultRig:
                 pass
 
     # ---------------------------------------------------------------- processes
-    def config(self, faulty: bool, limits: dict | None = None) -> Path:
+    def config(self, faulty: bool, limits: dict | None = None, estimation: dict | None = None) -> Path:
         lines = ["[service]", f"name = {json.dumps(self.name)}", f"prefix = {json.dumps(PREFIX)}", 'log_level = "info"']
         can_lines = can_table(self.bus)
         if faulty:
@@ -307,12 +307,16 @@ class FaultRig:
             f"max_command_rate_hz = {MAX_COMMAND_RATE_HZ}",
         ]
         lines += [f"{k} = {json.dumps(v)}" for k, v in (limits or {}).items()]
+        if estimation:
+            lines += ["[estimation]", *(f"{k} = {json.dumps(v)}" for k, v in estimation.items())]
         path = self.rig.workdir / f"{self.name}.toml"
         path.write_text("\n".join(lines) + "\n")
         return path
 
-    def start_service(self, faulty: bool = False, limits: dict | None = None, tag: str = "") -> Proc:
-        cfg = self.config(faulty, limits)
+    def start_service(
+        self, faulty: bool = False, limits: dict | None = None, tag: str = "", estimation: dict | None = None
+    ) -> Proc:
+        cfg = self.config(faulty, limits, estimation)
         if faulty:
             args = [sys.executable, "-m", "solenoid_bench.faultbus", "--config", str(cfg)]
         else:
@@ -807,11 +811,22 @@ def fault_collision(rig: Rig, k: int, timing: Timing, log: Callable) -> Outcome:
         fr.stop()
 
 
-def fault_excitation_sweep(rig: Rig, k: int, timing: Timing, log: Callable, short: bool = False) -> Outcome:
-    """Excitation amplitude 0 ... 3 V (through the service, lower bound configured to 0): LOW_CARRIER."""
+def fault_excitation_sweep(
+    rig: Rig,
+    k: int,
+    timing: Timing,
+    log: Callable,
+    short: bool = False,
+    amplitudes: tuple[float, ...] | None = None,
+    estimation: dict | None = None,
+) -> Outcome:
+    """Excitation amplitude 0 ... 3 V (through the service, lower bound configured to 0): LOW_CARRIER.
+
+    ``amplitudes`` replaces the sweep's (:data:`SWEEP_V`, :data:`SWEEP_V_SHORT`); ``estimation``
+    adds ``[estimation]`` keys to the service's config (``python -m solenoid_bench.faults``)."""
     fr = FaultRig(rig, k, log)
     try:
-        fr.start_service(limits={"min_excitation_v": 0.0})
+        fr.start_service(limits={"min_excitation_v": 0.0}, estimation=estimation)
         fr.start_sim()
         fr.online()
         hub = rig.hub
@@ -819,7 +834,7 @@ def fault_excitation_sweep(rig: Rig, k: int, timing: Timing, log: Callable, shor
         t_start = time.time_ns()
         time.sleep(timing.baseline_s)
         t_on = time.time_ns()
-        amps = SWEEP_V_SHORT if short else SWEEP_V
+        amps = amplitudes or (SWEEP_V_SHORT if short else SWEEP_V)
         for a in amps:
             fr.command("excitation", {"amplitude_v": a})
             t0 = time.time_ns()
@@ -1013,13 +1028,18 @@ def fault_interface(state: str, description: str) -> Callable[[Rig, int, Timing,
 FaultFn = Callable[[Rig, int, Timing, Callable], Outcome]
 
 
-def _sweep(short: bool) -> FaultFn:
-    return lambda rig, k, timing, log: fault_excitation_sweep(rig, k, timing, log, short=short)
+def _sweep(short: bool, amplitudes: tuple[float, ...] | None = None, estimation: dict | None = None) -> FaultFn:
+    return lambda rig, k, timing, log: fault_excitation_sweep(
+        rig, k, timing, log, short=short, amplitudes=amplitudes, estimation=estimation
+    )
 
 
-def faults(short: bool = False) -> dict[str, FaultFn]:
+def faults(
+    short: bool = False, amplitudes: tuple[float, ...] | None = None, estimation: dict | None = None
+) -> dict[str, FaultFn]:
+    """The faults by name; ``amplitudes`` and ``estimation`` go to the excitation sweep only."""
     return {
-        "excitation_sweep": _sweep(short),
+        "excitation_sweep": _sweep(short, amplitudes, estimation),
         "attack_samples": fault_attack("samples", "random 64-byte SAMPLES on the board's id, 5 kframes/s"),
         "attack_replay": fault_attack("replay", "its own SAMPLES replayed and reordered, 5 kframes/s"),
         "attack_status": fault_attack("status", "STATUS with a random boot_id, 5 kframes/s"),
@@ -1047,8 +1067,9 @@ def run_faults(
     short: bool = False,
     log: Callable[[str], None] = print,
     progress: Callable[[], None] = lambda: None,
+    table: dict[str, FaultFn] | None = None,
 ) -> list[Outcome]:
-    table = faults(short)
+    table = table or faults(short)
     timing = timing or (Timing.short() if short else Timing())
     out = []
     for k, name in enumerate(names or list(table)):
@@ -1233,3 +1254,58 @@ def _environment_note() -> dict:
         return {"loadavg_1min": os.getloadavg()[0]}
     except OSError:
         return {}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Some faults on their own, e.g. ``tools/in-netns .venv/bin/python -m solenoid_bench.faults
+    --only excitation_sweep --amplitudes 0,0.5,1,1.5,2,3 --set noise_smoothing_windows=1``: a
+    summary line per fault, the excitation sweep's rows per amplitude, and all of it as JSON
+    (``--json``). The ``faults`` bench row runs them all."""
+    import argparse
+    import tempfile
+
+    ap = argparse.ArgumentParser(prog="python -m solenoid_bench.faults", description=main.__doc__)
+    ap.add_argument("--only", default=",".join(faults()), help="comma-separated fault names (default: all)")
+    ap.add_argument("--short", action="store_true", help="the smoke test's timing")
+    ap.add_argument("--amplitudes", help="the excitation sweep's amplitudes, V, comma-separated")
+    ap.add_argument("--dwell-s", type=float, help="the excitation sweep's time per amplitude, s")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an [estimation] key (TOML value)")
+    ap.add_argument("--json", type=Path, help="write the outcomes here")
+    a = ap.parse_args(argv)
+    import tomllib
+
+    estimation = {}
+    for kv in a.set:
+        key, sep, value = kv.partition("=")
+        if not sep:
+            ap.error(f"--set needs KEY=VALUE, got {kv!r}")
+        estimation[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+    amps = tuple(float(v) for v in a.amplitudes.split(",")) if a.amplitudes else None
+    table = faults(a.short, amps, estimation or None)
+    names = [n.strip() for n in a.only.split(",") if n.strip()]
+    unknown = [n for n in names if n not in table]
+    if unknown:
+        ap.error(f"unknown fault(s) {unknown}; known: {', '.join(table)}")
+    timing = Timing.short() if a.short else Timing()
+    if a.dwell_s is not None:
+        timing.dwell_s = a.dwell_s
+    with tempfile.TemporaryDirectory(prefix="solenoid-faults-") as tmp:
+        with Rig(
+            Path(tmp), hub_port=HUB_PORT, board_watchdog_ms=WATCHDOG_MS, follow=[(PREFIX, BOARD), (PREFIX, TWIN)]
+        ) as rig:
+            outcomes = run_faults(rig, names, timing, a.short, table=table)
+    for o in outcomes:
+        b = o.baseline
+        print(f"  {o.fault}: baseline VALID {b.get('valid_share')}, worst VALID {b.get('worst_valid_um')} um")
+        for r in o.extra.get("per_amplitude", []):
+            print(
+                f"    {r['amplitude_v']:4.2f} V: VALID {r['valid_share']}, worst VALID {r['worst_valid_um']} um, "
+                f"LOW_CARRIER {r['low_carrier_share']}"
+            )
+    if a.json:
+        a.json.write_text(json.dumps([o.as_dict() for o in outcomes], indent=1, default=str))
+    return 1 if any(o.error for o in outcomes) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
