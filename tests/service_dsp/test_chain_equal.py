@@ -71,6 +71,8 @@ INFO = BoardInfo(
     ),
 )
 QUADRATIC = Calibration.from_info(INFO.calibration)
+# a self-calibration's viscous damping (the DS-05A's c = 0.05 N s/m: zeta 0.051)
+DAMPED = dataclasses.replace(QUADRATIC, damping_n_s_per_m=0.05)
 
 
 def saturating_table(
@@ -220,11 +222,12 @@ def recorded():
 @pytest.mark.slow  # (the simulator's 1.2 s and eight pairs of chains: ~1 min on the CI box)
 @pytest.mark.parametrize("estimator", ["kalman", "direct"])
 @pytest.mark.parametrize("method", ["impedance", "eq18"])
-@pytest.mark.parametrize("model", ["info", "surface", "table"])
+@pytest.mark.parametrize("model", ["info", "surface", "table", "damped"])
 def test_simulated_board_records_equal(recorded, estimator, method, model):
     info, fr = recorded
     quad = Calibration.from_info(info.calibration)
-    cal = {"info": quad, "surface": SURFACE, "table": saturating_table(quad)}[model]
+    damped = dataclasses.replace(quad, damping_n_s_per_m=0.05)
+    cal = {"info": quad, "surface": SURFACE, "table": saturating_table(quad), "damped": damped}[model]
     py, c = pair(info, cal, force_estimator=estimator, inductance_method=method)
     events = [("feed", k, v, i, False, None, False) for k, v, i in fr]
     # a lost stretch of 7 frames, then a board reset half-way through
@@ -298,7 +301,7 @@ def stream(draw):
     """Events: frames of random length, with gaps, resets, rails, faults, a lost carrier."""
     seed = draw(st.integers(0, 2**32 - 1))
     rng = np.random.default_rng(seed)
-    cal = draw(st.sampled_from([QUADRATIC, SURFACE, TABLE, TABLE_RISING]))
+    cal = draw(st.sampled_from([QUADRATIC, SURFACE, TABLE, TABLE_RISING, DAMPED]))
     table = isinstance(cal.position, TableCalibration)
     n_segments = draw(st.integers(1, 4))
     events, k = [], draw(st.integers(0, 3)) * 7
@@ -417,7 +420,9 @@ def test_warmup_counts_across_frames_and_restarts_on_reset():
         assert all(warm[:20]) and not any(warm[20:])
 
 
-@pytest.mark.parametrize("cal", [QUADRATIC, SURFACE, TABLE], ids=["quadratic", "surface", "table"])
+@pytest.mark.parametrize(
+    "cal", [QUADRATIC, SURFACE, TABLE, DAMPED, dataclasses.replace(QUADRATIC, damping_n_s_per_m=3.0)]
+)
 @pytest.mark.parametrize("gap_samples", [300, 4000, 40000])
 def test_a_long_gap_beyond_the_closed_form_step(cal, gap_samples):
     """A step with sqrt(k/m) dt > 1: the reference takes the general Van Loan expm, the C chain a

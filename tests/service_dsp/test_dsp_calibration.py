@@ -248,6 +248,22 @@ def test_toml_round_trip_quadratic(tmp_path):
     assert doc["spring_k_n_per_m"] == 50.0 and doc["x0_m"] == 0.004
 
 
+def test_toml_damping_is_optional_and_round_trips():
+    import dataclasses
+
+    cal = paper_calibration()
+    text = dumps_calibration(cal)
+    assert "damping" not in text  # a calibration that did not identify it says nothing
+    assert loads_calibration(text).damping_n_s_per_m == 0.0
+    damped = dataclasses.replace(cal, damping_n_s_per_m=0.049)
+    back = loads_calibration(dumps_calibration(damped))
+    assert back == damped and back.damping_n_s_per_m == 0.049
+    # c / (2 m): the free mover's decay rate zeta omega, 0.049 / 0.0096 = 5.104 1/s
+    assert back.damping_rate_per_s == pytest.approx(0.049 / (2 * 0.0048), rel=1e-15)
+    with pytest.raises(CalibrationError, match="damping_n_s_per_m"):
+        dataclasses.replace(cal, damping_n_s_per_m=-1e-3)
+
+
 def test_toml_round_trip_table(tmp_path):
     cal = paper_calibration(saturating_table())
     path = tmp_path / "table.toml"
@@ -280,6 +296,8 @@ def test_toml_string_escaping_round_trip():
         (lambda t: t.replace('model = "quadratic"', 'model = "table"'), "table"),
         (lambda t: t.replace("version = 1", "version = 2"), "version"),
         (lambda t: t.replace("alpha = 4.55", "alpha = -4.55"), "alpha"),
+        (lambda t: t.replace("alpha = 4.55", "alpha = 4.55\ndamping_n_s_per_m = -0.05"), "damping_n_s_per_m"),
+        (lambda t: t.replace("alpha = 4.55", 'alpha = 4.55\ndamping_n_s_per_m = "some"'), "damping_n_s_per_m"),
     ],
 )
 def test_toml_errors_name_the_key(edit, key):

@@ -49,7 +49,7 @@ def _surface():
     return fit_surface(lh.ravel(), ig.ravel(), xg.ravel()).model
 
 
-def cal(model="quadratic"):
+def cal(model="quadratic", damping_n_s_per_m=0.0):
     pos = _quadratic() if model == "quadratic" else _surface()
     return Calibration(
         pos,
@@ -62,6 +62,7 @@ def cal(model="quadratic"):
         stroke_min_m=0.0,
         stroke_max_m=0.005,
         cal_frequency_hz=1000.0,
+        damping_n_s_per_m=damping_n_s_per_m,
     )
 
 
@@ -79,13 +80,14 @@ def scenario(n=600, seed=3):
 
 @pytest.mark.parametrize("model", ["quadratic", "surface"])
 @pytest.mark.parametrize("stiff", [True, False])
-def test_compiled_batch_equals_python_steps(stiff, model):
+@pytest.mark.parametrize("damping", [0.0, 0.05])  # none (INFO), the DS-05A's c (a self-calibration)
+def test_compiled_batch_equals_python_steps(stiff, model, damping):
     t, x, i, valid, trep = scenario()
     if model == "surface":
         i = i * 2.5  # up to 0.25 A: beyond the surface's 0.2 A box, where the force law is held
-    ref = KalmanEstimator(cal(model), magnetic_stiffness=stiff)
+    ref = KalmanEstimator(cal(model, damping), magnetic_stiffness=stiff)
     py = [ref.update(t[j], x[j], i[j], bool(valid[j]), trep[j]) for j in range(len(t))]
-    kf = KalmanEstimator(cal(model), magnetic_stiffness=stiff)
+    kf = KalmanEstimator(cal(model, damping), magnetic_stiffness=stiff)
     assert kf.compiled_ok
     # in uneven chunks, as the pipeline would feed it
     parts = []
@@ -99,6 +101,17 @@ def test_compiled_batch_equals_python_steps(stiff, model):
     used = np.concatenate([p.measurement_used for p in parts])
     assert list(used) == [e.measurement_used for e in py]
     assert np.allclose(kf.state, ref.state, rtol=1e-9) and kf._t == ref._t
+
+
+def test_the_kernels_damped_series_is_the_observers():
+    from solenoid_service.estimate import _kf_kernel as K
+    from solenoid_service.estimate import observer
+
+    assert K.DAMPED_SERIES_TERMS == observer.DAMPED_SERIES_TERMS
+    for lam, beta, t in ((1.04e4, 5.2, 1e-3), (-2e4, 30.0, 5e-4), (0.0, 5.2, 1e-3)):
+        np.testing.assert_allclose(
+            K._damped_osc(lam, beta, t), observer._damped_oscillator_functions(lam, beta, t), rtol=1e-14
+        )
 
 
 def test_compiled_path_rejects_time_going_back():

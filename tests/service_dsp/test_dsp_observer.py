@@ -19,6 +19,8 @@ from solenoid_service.estimate.models import Calibration, QuadraticCalibration
 from solenoid_service.estimate.observer import (
     DirectEstimator,
     KalmanEstimator,
+    _damped_oscillator_functions,
+    _oscillator_functions,
     _spring_mass_discretize,
     direct_delay_noise,
     discretize,
@@ -99,6 +101,77 @@ def test_fast_discretization_equals_van_loan(lam, dt):
     fast = _spring_mass_discretize(lam, 1 / m, 3.0, 0.01, 0.09, dt)
     for r, f in zip(ref, fast):
         np.testing.assert_allclose(f, r, rtol=1e-9, atol=1e-12 * np.max(np.abs(r)))
+
+
+@pytest.mark.parametrize("beta", [5.2, 0.3, 400.0])
+@pytest.mark.parametrize("lam", [1e4, -1.5e4, 3e2, 9e5, 0.0, 1e-9])
+@pytest.mark.parametrize("dt", [1e-3, 2e-4])
+def test_damped_discretization_equals_van_loan(lam, beta, dt):
+    # A = [[0, 1, 0], [-lam, -2 beta, -1/m], [0, 0, 0]]: the viscous damping c = 2 beta m of a
+    # calibration (beta = 5.2 1/s is the DS-05A's zeta omega); lam = 0 and ~0 is a magnetic
+    # stiffness that cancels the spring's, where (1 - P00) / lam would cancel to nothing.
+    m = 0.0048
+    if max(math.sqrt(abs(lam)), 2 * beta) * dt > 1:
+        pytest.skip("beyond the series' reach: the general method's case")
+    a = np.array([[0, 1, 0], [-lam, -2 * beta, -1 / m], [0, 0, 0.0]])
+    ref = discretize(a, np.array([0, 3.0, 0]), np.diag([0, 0.01, 0.09]), dt)
+    fast = _spring_mass_discretize(lam, 1 / m, 3.0, 0.01, 0.09, dt, beta=beta)
+    for r, f in zip(ref, fast):
+        np.testing.assert_allclose(f, r, rtol=1e-9, atol=1e-12 * np.max(np.abs(r)))
+
+
+@pytest.mark.parametrize("lam", [1e4, -1.5e4, 3e2, 0.0])
+def test_damped_functions_without_damping_are_the_oscillators(lam):
+    for t in (1e-4, 1e-3, 0.9 / math.sqrt(max(abs(lam), 1.0))):
+        np.testing.assert_allclose(_damped_oscillator_functions(lam, 0.0, t), _oscillator_functions(lam, t), rtol=1e-13)
+
+
+def test_damped_functions_match_the_closed_form():
+    # underdamped: x = e^{-beta t} (cos(w_d t) + beta sin(w_d t) / w_d), w_d^2 = lam - beta^2
+    lam, beta, t = 1.04e4, 5.2, 0.8e-3
+    wd = math.sqrt(lam - beta**2)
+    e = math.exp(-beta * t)
+    p00 = e * (math.cos(wd * t) + beta * math.sin(wd * t) / wd)
+    p01 = e * math.sin(wd * t) / wd
+    np.testing.assert_allclose(_damped_oscillator_functions(lam, beta, t), [p00, p01, (1 - p00) / lam], rtol=1e-12)
+
+
+def test_kalman_with_the_calibrations_damping_follows_a_damped_ring_down():
+    # A free ring-down of a damped mover (zeta 0.051, the DS-05A's): with the calibration's
+    # damping the filter sees no external force; without it, the damping force c v shows as F_ext.
+    import dataclasses
+
+    c = 0.05
+    cal = dataclasses.replace(CAL, damping_n_s_per_m=c)
+    w0 = math.sqrt(CAL.spring_k_n_per_m / CAL.mass_kg)
+    beta = c / (2 * CAL.mass_kg)
+    wd = math.sqrt(w0**2 - beta**2)
+    t = 0.5 + DT * np.arange(400)
+    tr = t - t[0]
+    x = CAL.x0_m + 1e-3 * np.exp(-beta * tr) * np.cos(wd * tr)  # no current: x0 is the rest point
+    v = 1e-3 * np.exp(-beta * tr) * (-beta * np.cos(wd * tr) - wd * np.sin(wd * tr))
+    for calib, expect_zero in ((cal, True), (CAL, False)):
+        est = KalmanEstimator(calib, force_rate_noise_n_per_sqrt_s=0.15)
+        est.update(t[0] - DT, x[0], 0.0, True)
+        f = np.array([est.update(tt, xx, 0.0, True).force_ext_n for tt, xx in zip(t, x)])
+        tail = slice(150, None)  # after the filter's start-up
+        if expect_zero:
+            assert np.max(np.abs(f[tail])) < 0.2e-3
+        else:  # it reads the damping force, c v (a 1e-3 m * 102 rad/s * 0.05 N s/m ~ 5 mN amplitude)
+            assert np.max(np.abs(f[tail] - c * v[tail])) < 1.0e-3 < np.max(np.abs(f[tail]))
+
+
+def test_direct_subtracts_the_calibrations_damping():
+    import dataclasses
+
+    cal = dataclasses.replace(CAL, damping_n_s_per_m=0.05)
+    a, b = DirectEstimator(CAL), DirectEstimator(cal)
+    t = 0.5 + DT * np.arange(300)
+    x = 2.5e-3 + 0.5e-3 * np.sin(2 * np.pi * 5 * t)
+    for tt, xx in zip(t, x):
+        ea, eb = a.update(tt, xx, 0.1, True), b.update(tt, xx, 0.1, True)
+        assert eb.force_ext_n == pytest.approx(ea.force_ext_n - 0.05 * ea.velocity_m_s, abs=1e-15)
+    assert abs(ea.velocity_m_s) > 1e-3
 
 
 # ----------------------------------------------------------------------------- static

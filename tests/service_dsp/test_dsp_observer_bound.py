@@ -123,6 +123,61 @@ def test_published_direct_noise_is_the_estimators(cutoff_hz):
     assert figures["position_noise_m"] == pytest.approx(SIGMA)  # the measurement itself
 
 
+def _ou_run(est, cal, *, duration_s=40.0, sigma_f=0.03, tau_s=0.2, seed=5, fine_s=1e-4):
+    """A linear plant ``m x'' = k (x0 - x) - c x' - F`` (the calibration's m, k, c; no current) under
+    an OU force, seen as the pipeline sees it: each estimate the 2 ms window's mean position plus
+    white noise SIGMA, stamped at the window centre, reported DELAY later. Returns the report
+    instants, the estimates and the true force on the fine grid."""
+    from scipy.signal import lsim
+
+    rng = np.random.default_rng(seed)
+    n = int(duration_s / fine_s)
+    a = math.exp(-fine_s / tau_s)
+    w = rng.standard_normal(n) * sigma_f * math.sqrt(1 - a * a)
+    f = np.zeros(n)
+    for j in range(1, n):
+        f[j] = a * f[j - 1] + w[j]
+    t = fine_s * np.arange(n)
+    m, k, c = cal.mass_kg, cal.spring_k_n_per_m, cal.damping_n_s_per_m
+    # deviation from x0: m y'' + c y' + k y = -F
+    _, y, _ = lsim(([-1.0], [m, c, k]), f, t, interp=True)
+    x = cal.x0_m + y
+    per = int(round(DT / fine_s))
+    half = per  # 2 ms window = 2 cycles
+    centres = np.arange(half, n - half, per)
+    csum = np.concatenate([[0.0], np.cumsum(x)])
+    z = (csum[centres + half] - csum[centres - half]) / (2 * half) + SIGMA * rng.standard_normal(centres.size)
+    tc = t[centres] - 0.5 * fine_s  # the window [c - half, c + half) is centred half a step early
+    fh = np.array([est.update(tt, zz, 0.0, True, t_report_s=tt + DELAY).force_ext_n for tt, zz in zip(tc, z)])
+    return tc + DELAY, fh, t, f
+
+
+def _best_fit_delay(t_rep, fh, t, f, skip_s=1.0):
+    sel = t_rep > skip_s
+    ds = np.arange(-0.002, 0.015, 5e-5)
+    cost = [np.mean((fh[sel] - np.interp(t_rep[sel] - d, t, f)) ** 2) for d in ds]
+    j = int(np.argmin(cost))
+    c0, c1, c2 = cost[j - 1 : j + 2]
+    return float(ds[j] + 0.5 * (c0 - c2) / (c0 - 2 * c1 + c2) * (ds[1] - ds[0]))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("damping", [0.0, 0.05])
+def test_published_delay_is_the_estimators_on_a_simulated_plant(damping):
+    # The info's force_delay_s is the steady-state analysis of the filter on its own model; a
+    # filter run on that plant (an OU force, window averaging, white noise, prediction to the
+    # newest sample) must show it. With damping 0 the figures' plant is lightly damped (zeta 0.05)
+    # while this one is not: the Kalman filter's delay does not depend on it to the tolerance.
+    import dataclasses
+
+    cal = dataclasses.replace(CAL, damping_n_s_per_m=damping)
+    est = KalmanEstimator(cal, position_noise_m=SIGMA, force_rate_noise_n_per_sqrt_s=0.15, lookahead_s=DELAY)
+    figures = estimator_figures(est, position_noise_m=SIGMA, dt_s=DT, lookahead_s=DELAY)
+    t_rep, fh, t, f = _ou_run(est, cal)
+    # a 40 s OU path (200 time constants) fixes the best fit to ~0.1 ms
+    assert _best_fit_delay(t_rep, fh, t, f) == pytest.approx(figures["force_delay_s"], abs=0.3e-3)
+
+
 def test_faster_settings_are_fresher_and_noisier():
     slow, fast = (
         estimator_figures(KalmanEstimator(CAL, force_rate_noise_n_per_sqrt_s=q), position_noise_m=SIGMA)

@@ -42,6 +42,7 @@
 
 /* 6-point Gauss-Legendre on [0, 1], set from the dict (the same nodes as observer.py). */
 #define N_GL 6
+#define DAMPED_SERIES_TERMS 24 /* observer.DAMPED_SERIES_TERMS */
 
 typedef struct {
     double *c; /* row-major (np, nq) */
@@ -72,7 +73,7 @@ typedef struct {
     double *t_row, *t_rgrad;
     int t_cached, t_row_ok;
     double t_cur, t_lo, t_hi;
-    double mass, spring_k, x0, alpha;
+    double mass, spring_k, x0, alpha, damping, beta; /* damping c (N s/m), beta = c / (2 m) */
     double stroke_lo, stroke_hi, min_carrier_a, max_std;
     int nsm_k;       /* the LOW_CARRIER gate's noise average over K windows (inductance.NoiseSmoother) */
     double nsm_clip; /* NOISE_CLIP_RATIO */
@@ -384,6 +385,61 @@ static void osc(double lam, double t, double *c, double *s1, double *s2) {
     *s2 = (1.0 - *c) / lam;
 }
 
+/* observer._damped_oscillator_functions: P00, P01, S2 of x'' + 2 beta x' + lam x = u by their power
+ * series, within its reach (max(sqrt|lam|, 2|beta|) t <= 1). Beyond it (a long gap), by scaling and
+ * squaring: the augmented transition E(t) = [[P00, P01, S2], [-lam P01, P11, P01], [0, 0, 1]]
+ * (x, v and a unit constant input) obeys E(2h) = E(h)^2, so E at t / 2^s within reach is squared
+ * s times; the reference takes the general Van Loan expm there, the same matrix to rounding. */
+static void dosc_series(double lam, double beta, double t, double *p00, double *p01, double *s2) {
+    double bt = 2.0 * beta * t, lt = lam * t * t;
+    double p0 = 1.0, p1 = 0.0, q0 = 0.0, q1 = t, r0 = 0.0, r1 = 0.5 * t * t;
+    double sp = 1.0, sq = t, sr = r1;
+    for (int n = 0; n < DAMPED_SERIES_TERMS; n++) {
+        double d = 1.0 / ((double)(n + 2) * (n + 1)), dr = 1.0 / ((double)(n + 3) * (n + 2)), nx;
+        nx = -(bt * (n + 1) * p1 + lt * p0) * d;
+        p0 = p1;
+        p1 = nx;
+        nx = -(bt * (n + 1) * q1 + lt * q0) * d;
+        q0 = q1;
+        q1 = nx;
+        nx = -(bt * (n + 2) * r1 + lt * r0) * dr;
+        r0 = r1;
+        r1 = nx;
+        sp += p1;
+        sq += q1;
+        sr += r1;
+    }
+    *p00 = sp;
+    *p01 = sq;
+    *s2 = sr;
+}
+
+static void dosc(double lam, double beta, double t, double *p00, double *p01, double *s2) {
+    double reach = fmax(sqrt(fabs(lam)), 2.0 * fabs(beta)) * t;
+    if (!(reach > 1.0)) {
+        dosc_series(lam, beta, t, p00, p01, s2);
+        return;
+    }
+    int sq = (int)ceil(log2(reach));
+    double h = ldexp(t, -sq), a, b, g;
+    dosc_series(lam, beta, h, &a, &b, &g);
+    /* E = [[e00, e01, e02], [e10, e11, e12], [0, 0, 1]] */
+    double e00 = a, e01 = b, e02 = g, e10 = -lam * b, e11 = a - 2.0 * beta * b, e12 = b;
+    for (int k = 0; k < sq; k++) {
+        double n00 = e00 * e00 + e01 * e10, n01 = e00 * e01 + e01 * e11, n02 = e00 * e02 + e01 * e12 + e02;
+        double n10 = e10 * e00 + e11 * e10, n11 = e10 * e01 + e11 * e11, n12 = e10 * e02 + e11 * e12 + e12;
+        e00 = n00;
+        e01 = n01;
+        e02 = n02;
+        e10 = n10;
+        e11 = n11;
+        e12 = n12;
+    }
+    *p00 = e00;
+    *p01 = e01;
+    *s2 = e02;
+}
+
 /* out = a b a^T (3x3) */
 static void abat(const double *a, const double *b, double *out) {
     double t[9];
@@ -416,27 +472,38 @@ static void kf_predict(Chain *c, const double *s, const double *P, double dt, do
         c->kfmag_last = f_mag;
     }
     if (!(c->magstiff && isfinite(g))) g = 0.0;
-    double lam = (k + g) / m;
+    double lam = (k + g) / m, beta = c->beta;
     double c_in = (k * c->x0 - f_mag + g * x_hat) / m;
     double inv_m = 1.0 / m;
-    double cc, s1, s2;
-    osc(lam, dt, &cc, &s1, &s2);
-    double phi[9] = {cc, s1, -s2 * inv_m, -lam * s1, cc, -s1 * inv_m, 0.0, 0.0, 1.0};
+    double cc, s1, s2, c11;
+    if (beta == 0.0) {
+        osc(lam, dt, &cc, &s1, &s2);
+        c11 = cc;
+    } else {
+        dosc(lam, beta, dt, &cc, &s1, &s2);
+        c11 = cc - 2.0 * beta * s1;
+    }
+    double phi[9] = {cc, s1, -s2 * inv_m, -lam * s1, c11, -s1 * inv_m, 0.0, 0.0, 1.0};
     double gam0 = s2 * c_in, gam1 = s1 * c_in;
     for (int r = 0; r < 3; r++) so[r] = phi[r * 3 + 0] * s[0] + phi[r * 3 + 1] * s[1] + phi[r * 3 + 2] * s[2];
     so[0] += gam0;
     so[1] += gam1;
     abat(phi, P, Po);
     if (!with_noise) return;
-    double reach = sqrt(fabs(lam)) * dt;
+    double reach = fmax(sqrt(fabs(lam)), 2.0 * fabs(beta)) * dt;
     int n_int = reach <= 1.0 ? 1 : (int)ceil(reach);
     double h = dt / n_int;
     double q00 = 0, q01 = 0, q02 = 0, q11 = 0, q12 = 0, q22 = 0;
     double q_a = c->kqa, q_f = c->kqf;
     for (int seg = 0; seg < n_int; seg++) {
         for (int n = 0; n < N_GL; n++) {
-            double ca, a1, a2;
-            osc(lam, n_int == 1 ? c->gl_nodes[n] * dt : (seg + c->gl_nodes[n]) * h, &ca, &a1, &a2);
+            double ca, a1, a2, tn = n_int == 1 ? c->gl_nodes[n] * dt : (seg + c->gl_nodes[n]) * h;
+            if (beta == 0.0) {
+                osc(lam, tn, &ca, &a1, &a2);
+            } else {
+                dosc(lam, beta, tn, &ca, &a1, &a2);
+                ca -= 2.0 * beta * a1; /* P11, the v column's v */
+            }
             double fw = c->gl_weights[n] * (n_int == 1 ? dt : h);
             double fx = -a2 * inv_m, fv = -a1 * inv_m;
             q00 += fw * (q_a * a1 * a1 + q_f * fx * fx);
@@ -583,9 +650,10 @@ static int direct_update(Chain *c, double t, double x, double i, int valid, Est 
     force_law(c, x, i, &f, &g);
     double f_spr = c->spring_k * (c->x0 - x);
     double inertia = c->inertia ? c->mass * c->da : 0.0;
+    double damping = c->damping * c->dv;
     e->x = x;
     e->v = c->dv;
-    e->fe = f_spr - f - inertia;
+    e->fe = f_spr - f - inertia - damping;
     e->fm = f;
     e->used = 1;
     return 0;
@@ -698,6 +766,7 @@ static int Chain_init(Chain *c, PyObject *args, PyObject *kwds) {
     D("f32_max", f32max);
     if (c->has_cal) {
         D("mass_kg", mass) D("spring_k_n_per_m", spring_k) D("x0_m", x0) D("alpha", alpha);
+        D("damping_n_s_per_m", damping) D("damping_rate_per_s", beta);
         if (c->model == MODEL_QUADRATIC) {
             D("q_a", qa) D("q_b", qb) D("q_c", qc) D("q_l_min_h", lmin) D("q_l_max_h", lmax);
             D("q_x_lo_m", xlo) D("q_x_hi_m", xhi);

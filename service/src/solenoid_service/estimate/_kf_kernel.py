@@ -10,7 +10,8 @@ and ``d2L/dx2`` directly. It exists because a Python step costs ~35 µs and a
 service handles thousands of windows per second per core; the Python
 implementation stays the reference (tests compare the two to rounding).
 
-A step the closed form does not cover (``sqrt(|lam|) dt > 1``: a long gap) is
+A step the closed form does not cover (``sqrt(|lam|) dt > 1``: a long gap; with damping
+``beta = c / (2 m)``, also ``2 beta dt > 1``) is
 not taken: the kernel returns its index and the caller runs that one step in
 Python, then resumes.
 """
@@ -50,8 +51,11 @@ GL_WEIGHTS = 0.5 * _GL_W
     P_XS,
     P_IS,
     P_IMAX,
-) = range(20)
-N_PARAMS = 20
+    P_BETA,
+) = range(21)
+N_PARAMS = 21
+#: observer.DAMPED_SERIES_TERMS (a test holds them equal; no import: the kernel loads alone)
+DAMPED_SERIES_TERMS = 24
 MODEL_QUADRATIC, MODEL_SURFACE = 0.0, 1.0
 # meta layout: t_last, i_last, initialised
 M_T, M_I, M_INIT = range(3)
@@ -72,6 +76,27 @@ def _osc(lam, t):
     w = math.sqrt(-lam)
     c = math.cosh(w * t)
     return c, math.sinh(w * t) / w, (1.0 - c) / lam
+
+
+@njit(cache=True)
+def _damped_osc(lam, beta, t):
+    """``observer._damped_oscillator_functions``: ``P00, P01, S2`` by their power series."""
+    bt = 2.0 * beta * t
+    lt = lam * t * t
+    p0, p1 = 1.0, 0.0
+    q0, q1 = 0.0, t
+    r0, r1 = 0.0, 0.5 * t * t
+    sp, sq, sr = 1.0, t, r1
+    for n in range(DAMPED_SERIES_TERMS):
+        d = 1.0 / ((n + 2) * (n + 1))
+        p0, p1 = p1, -(bt * (n + 1) * p1 + lt * p0) * d
+        q0, q1 = q1, -(bt * (n + 1) * q1 + lt * q0) * d
+        dr = 1.0 / ((n + 3) * (n + 2))
+        r0, r1 = r1, -(bt * (n + 2) * r1 + lt * r0) * dr
+        sp += p1
+        sq += q1
+        sr += r1
+    return sp, sq, sr
 
 
 @njit(cache=True)
@@ -138,17 +163,23 @@ def _predict(p, cl, s, P, dt, i, nodes, weights, s_out, P_out, with_noise):
     if p[P_MAGSTIFF] == 0.0:
         g = 0.0
     lam = (k + g) / m
-    if not math.sqrt(abs(lam)) * dt <= 1.0:
+    beta = p[P_BETA]
+    if not max(math.sqrt(abs(lam)), 2.0 * abs(beta)) * dt <= 1.0:
         return False
     c_in = (k * p[P_X0] - f_mag + g * x_hat) / m
     inv_m = 1.0 / m
-    c, s1, s2 = _osc(lam, dt)
+    if beta == 0.0:
+        c, s1, s2 = _osc(lam, dt)
+        c11 = c
+    else:
+        c, s1, s2 = _damped_osc(lam, beta, dt)
+        c11 = c - 2.0 * beta * s1
     phi = np.empty((3, 3))
     phi[0, 0] = c
     phi[0, 1] = s1
     phi[0, 2] = -s2 * inv_m
     phi[1, 0] = -lam * s1
-    phi[1, 1] = c
+    phi[1, 1] = c11
     phi[1, 2] = -s1 * inv_m
     phi[2, 0] = 0.0
     phi[2, 1] = 0.0
@@ -165,7 +196,11 @@ def _predict(p, cl, s, P, dt, i, nodes, weights, s_out, P_out, with_noise):
         q_a, q_f = p[P_QA], p[P_QF]
         q00 = q01 = q02 = q11 = q12 = q22 = 0.0
         for n in range(nodes.shape[0]):
-            cc, a1, a2 = _osc(lam, nodes[n] * dt)
+            if beta == 0.0:
+                cc, a1, a2 = _osc(lam, nodes[n] * dt)
+            else:
+                c0, a1, a2 = _damped_osc(lam, beta, nodes[n] * dt)
+                cc = c0 - 2.0 * beta * a1
             fw = weights[n] * dt
             fx = -a2 * inv_m
             fv = -a1 * inv_m

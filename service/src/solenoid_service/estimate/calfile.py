@@ -44,7 +44,9 @@ _TOP_KEYS = (
     "stroke_max_m",
     "cal_frequency_hz",
 )
-_TOP_OPTIONAL = ("temp_coefficient_per_k", "description")
+# damping_n_s_per_m: optional (0 when absent), so that files written before it still load and a
+# file from a calibration that did not identify it says nothing it does not know
+_TOP_OPTIONAL = ("temp_coefficient_per_k", "damping_n_s_per_m", "description")
 _QUAD_KEYS = ("a_m_per_h2", "b_m_per_h", "c_m", "l_min_h", "l_max_h")
 _TABLE_KEYS = ("inductance_h", "current_a", "position_m")
 _SURFACE_ARRAYS = ("position_coef", "inductance_coef")
@@ -78,6 +80,9 @@ def dumps_calibration(cal: Calibration) -> str:
     ]
     for key in _TOP_KEYS + ("temp_coefficient_per_k",):
         out.append(f"{key} = {_toml_float(getattr(cal, key))}")
+    if cal.damping_n_s_per_m:
+        out.append("# viscous damping of the mover, m ddx = k (x0 - x) - c dx/dt - F_mag - F_ext")
+        out.append(f"damping_n_s_per_m = {_toml_float(cal.damping_n_s_per_m)}")
     out.append("")
     pos = cal.position
     if isinstance(pos, QuadraticCalibration):
@@ -114,7 +119,8 @@ def save_calibration(cal: Calibration, path: str | os.PathLike) -> None:
 
     The file has top-level keys ``format``, ``version``, ``model`` (``"quadratic"``,
     ``"table"`` or ``"surface"``), ``description``, the force-law constants (``alpha``,
-    ``spring_k_n_per_m``, ``mass_kg``, ``x0_m``, ...), and one of: a ``[quadratic]`` table
+    ``spring_k_n_per_m``, ``mass_kg``, ``x0_m``, ..., and the optional ``damping_n_s_per_m``,
+    written only when non-zero), and one of: a ``[quadratic]`` table
     (``a_m_per_h2``, ``b_m_per_h``, ``c_m``, ``l_min_h``, ``l_max_h``), a ``[table]``
     table (``inductance_h``, ``current_a``, ``position_m``), or a ``[surface]`` table
     (:class:`SurfaceCalibration`'s scalars and its two coefficient arrays).
@@ -208,8 +214,9 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
             raise
         raise CalibrationError(f"{source}: {model}.{err.key}: {err}", key=err.key) from err
     kwargs = {k: _number(source, "", k, data[k]) for k in _TOP_KEYS}
-    if "temp_coefficient_per_k" in data:
-        kwargs["temp_coefficient_per_k"] = _number(source, "", "temp_coefficient_per_k", data["temp_coefficient_per_k"])
+    for key in ("temp_coefficient_per_k", "damping_n_s_per_m"):
+        if key in data:
+            kwargs[key] = _number(source, "", key, data[key])
     if "description" in data:
         if not isinstance(data["description"], str):
             raise CalibrationError(f"{source}: description: expected a string", key="description")

@@ -157,6 +157,8 @@ def chain_params(
         spring_k_n_per_m=float(calibration.spring_k_n_per_m),
         x0_m=float(calibration.x0_m),
         alpha=float(calibration.alpha),
+        damping_n_s_per_m=float(calibration.damping_n_s_per_m),
+        damping_rate_per_s=float(calibration.damping_rate_per_s),
     )
     pos = calibration.position
     if isinstance(pos, QuadraticCalibration):

@@ -738,6 +738,11 @@ class Calibration:
         Temperature coefficient of the coil resistance (1/K), copper by default.
     description : str, optional
         Free text (where the calibration came from).
+    damping_n_s_per_m : float, optional
+        Viscous damping ``c`` of the mover (N s/m), ``F_damp = c dx/dt`` against the motion:
+        ``m ddx = k (x0 - x) - c dx/dt - F_mag - F_ext``. INFO carries none; a self-calibration
+        identifies it from the ring-down (``c = 2 zeta omega m``). 0 (the default) is the model
+        without damping; the observers then attribute the damping force to ``F_ext``.
     """
 
     position: PositionModel
@@ -752,6 +757,7 @@ class Calibration:
     cal_frequency_hz: float
     temp_coefficient_per_k: float = ALPHA_COPPER_PER_K
     description: str = ""
+    damping_n_s_per_m: float = 0.0
 
     _NUMERIC = (
         "alpha",
@@ -764,6 +770,7 @@ class Calibration:
         "stroke_max_m",
         "cal_frequency_hz",
         "temp_coefficient_per_k",
+        "damping_n_s_per_m",
     )
     _POSITIVE = ("alpha", "spring_k_n_per_m", "mass_kg", "r_nominal_ohm", "cal_frequency_hz", "temp_coefficient_per_k")
 
@@ -780,6 +787,10 @@ class Calibration:
         for name in self._POSITIVE:
             if not getattr(self, name) > 0:
                 raise CalibrationError(f"Calibration.{name}: must be > 0, got {getattr(self, name)!r}", key=name)
+        if not self.damping_n_s_per_m >= 0:
+            raise CalibrationError(
+                f"Calibration.damping_n_s_per_m: must be >= 0, got {self.damping_n_s_per_m!r}", key="damping_n_s_per_m"
+            )
         if not self.stroke_min_m < self.stroke_max_m:
             raise CalibrationError(
                 f"Calibration.stroke_min_m: need stroke_min_m < stroke_max_m, got "
@@ -889,6 +900,11 @@ class Calibration:
             g = 0.5 * self.alpha * math.copysign(1.0, d1) * float(pos.d2l_dx2_raw(xc, ic)) * i * i if inside else 0.0
             return f, g
         return float(self.force_mag_n(x, i)), float(self.magnetic_stiffness_n_per_m(x, i))
+
+    @property
+    def damping_rate_per_s(self) -> float:
+        """``c / (2 m)`` (1/s): the decay rate of the free mover's oscillation, ``zeta omega``."""
+        return self.damping_n_s_per_m / (2.0 * self.mass_kg)
 
     def force_spring_n(self, position_m) -> np.ndarray:
         """``F_spr = k (x0 - x)`` (N) (Eq. 3)."""

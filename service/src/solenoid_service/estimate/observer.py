@@ -7,7 +7,10 @@ velocity, external force and magnetic force (:class:`Estimate`). The force law c
 from :class:`~solenoid_service.estimate.models.Calibration` (the paper's Eqs. 2-4, with this
 project's sign convention: ``F_ext`` positive toward ``x = 0``)::
 
-    m ddx = k (x0 - x) - F_mag(x, I) - F_ext,      F_mag = (alpha/2) |dL/dx| I**2
+    m ddx = k (x0 - x) - c dx - F_mag(x, I) - F_ext,      F_mag = (alpha/2) |dL/dx| I**2
+
+with the viscous damping ``c`` the calibration's ``damping_n_s_per_m`` (0 unless a
+self-calibration identified it: INFO carries none; then the damping force shows in ``F_ext``).
 
 Two estimators share one interface (:meth:`update`, :meth:`reset`) and are chosen by
 name with :func:`make_estimator`:
@@ -72,9 +75,40 @@ lower (the spring carries the slow part of the force at no cost in noise) and sh
 report latency: with the 2-cycle window the data end 0.975 ms before the report.
 
 *Assumptions.* Linear dynamics (magnetic stiffness linearised, no end stops), white Gaussian
-position noise of known level, a steady state, the model's mass and stiffness exact, no
+position noise of known level, a steady state, the model's mass, stiffness and damping exact, no
 friction. An unseen board violates the last two: its points lie above the bound by what its
 model error costs.
+
+*Damping.* With viscous damping ``c`` the plant is ``m ddx = -k' x - c dx - F``; its bound is the
+Kalman family of that model (:func:`delay_noise_frontier` with ``model_damping_n_s_per_m``). ``c``
+moves the bound little (the inertia term sets it at 3-8 ms) but a filter that models none reads
+``F + c v`` as the force: ``F_eff / F = (k' - m w**2) / (k' - m w**2 + j c w)``, a lag below the
+resonance and a lead above it (-7.5 deg at 10 Hz, +11 deg at 20 Hz for the DS-05A: ``c`` = 0.05
+N s/m, ``k'`` = 42.7 N/m at 0.1 A), and a force error that grows toward the resonance, where the
+mover rings. INFO carries no damping; a self-calibration identifies it from the ring-down (the
+calibration's ``damping_n_s_per_m``, ``2 zeta omega m``), and both estimators then model it. On the
+bench's unseen board (``bench/bench_force_delay.py``, mechanics identified from one simulated free
+flight of the same board, no truth used) the default filter's random-walk delay away from the end
+stops falls from 6.5 to 4.8 ms at the same noise (3.1 mN), within 1.45x of the bound, and its
+10 Hz phase from -32 to -20 deg. What is left is Coulomb friction (2 mN on the simulated DS-05A,
+which the fit of a free flight partly reads as extra viscous damping): on a plant without it the
+phases are the exact model's to 1.5 deg (-1.7, -8.7, -17.5 deg at 1, 5, 10 Hz). The sign change of
+``F_c sgn(v)`` is a force step at each reversal that no linear model holds; a smooth friction
+term in the filter would turn the velocity noise at rest into force noise.
+
+*What else was checked.* The stiffness: swapping INFO's ``alpha`` (4.55) for the plant's (4.30),
+or the 0.3 % scale error of INFO's position curve, moves the 10 Hz phase by < 0.5 deg and the
+delay by < 0.1 ms: not a limit. The measurement noise: only the ratio ``q_F / r`` sets the steady
+state, so an adaptive or learned ``R`` moves a filter along its own family, not toward the
+bound; what sets the bound is the low-frequency density of the position error, ``r = N_w
+sigma_w**2 T`` (8.5-8.8 um white-equivalent on the bench's board), which the per-window std
+(6.8 um) understates because consecutive windows overlap. The configured ``measurement_noise_m``
+(10 um) stays, and the published figures are the filter's with it.
+
+*The issue's goal.* A best-fit delay of 4 ms at 3 mN is below this bound at the bench board's
+8.5 um: the exact-model family gives 3 mN at 5.4 ms (``Delta`` 4.25 ms) and needs 7.1 mN at 4 ms;
+3 mN at 4 ms needs < 4 um per 1 kHz estimate (white-equivalent), e.g. a carrier about twice as
+large. No estimator whose error is not concentrated at the resonance can meet it there.
 
 *Figures.* :func:`kalman_delay_noise` and :func:`direct_delay_noise` give each setting's
 noise, random-walk delay and best-fit delay from the same steady-state analysis; the pipeline
@@ -200,7 +234,8 @@ class DirectEstimator:
     acceleration noise is about ``sigma (2 pi f_c)**2 / sqrt(2)`` (0.25 m/s**2, 1.2 mN of
     ``m ddx``, at 30 Hz); the price is a group delay of ``2 tau`` (10.6 ms at 30 Hz) on the
     velocity and inertia terms only. The paper's experiment took ``m ddx = 0``
-    (``include_inertia=False``).
+    (``include_inertia=False``). A calibration with viscous damping ``c`` (its
+    ``damping_n_s_per_m``) also subtracts ``c dx/dt``, with the same filtered velocity.
 
     Parameters
     ----------
@@ -270,7 +305,9 @@ class DirectEstimator:
         f_mag, _ = cal.force_mag_and_stiffness(x, i_dc_a)
         f_spr = float(cal.force_spring_n(x))
         inertia = cal.mass_kg * self._a if self.include_inertia else 0.0
-        return Estimate(t, x, self._v, f_spr - f_mag - inertia, f_mag, f_spr, True)
+        # the calibration's viscous damping (0 unless identified) on the same filtered velocity
+        damping = cal.damping_n_s_per_m * self._v
+        return Estimate(t, x, self._v, f_spr - f_mag - inertia - damping, f_mag, f_spr, True)
 
 
 def discretize(a: np.ndarray, b: np.ndarray, qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -337,25 +374,83 @@ def _oscillator_functions(lam: float, t: float) -> tuple[float, float, float]:
     return c, math.sinh(w * t) / w, (1.0 - c) / lam
 
 
-def _spring_mass_discretize(
-    lam: float, inv_m: float, c_in: float, q_a: float, q_f: float, dt: float, with_noise: bool = True
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """``discretize`` specialised to ``A = [[0, 1, 0], [-lam, 0, -1/m], [0, 0, 0]]``, ``b = [0, c, 0]``.
+#: Terms of the power series in :func:`_damped_oscillator_functions`: within its reach (both
+#: ``sqrt(|lam|) t`` and ``2 beta t`` at most 1) the n-th term is below ``2**n / n!`` of the first,
+#: so 24 terms leave < 1e-16.
+DAMPED_SERIES_TERMS = 24
 
-    Closed form for ``Phi`` and ``gamma`` (see :func:`_oscillator_functions`); ``Q`` by
+
+def _damped_reach(lam: float, beta: float, t: float) -> float:
+    """How far ``t`` is into the damped power series' reach (<= 1: inside)."""
+    return max(math.sqrt(abs(lam)), 2.0 * abs(beta)) * t
+
+
+def _damped_oscillator_functions(lam: float, beta: float, t: float) -> tuple[float, float, float]:
+    """``P00, P01, S2`` solving ``x'' + 2 beta x' + lam x = u`` for ``_damped_reach(lam, beta, t) <= 1``.
+
+    ``x(t) = P00 x0 + P01 v0 + S2 u`` and ``v(t) = -lam P01 x0 + (P00 - 2 beta P01) v0 + P01 u``
+    (``d/dt P00 = -lam P01``; ``P00 - 2 beta P01`` and ``d/dt P01`` obey the same equation with the
+    same start; ``S2 = int_0^t P01``). With ``beta = 0`` these are :func:`_oscillator_functions`.
+    By the power series ``y = sum c_n``, ``c_n = a_n t**n``, whose coefficients follow from the
+    equation: ``c_{n+2} = -(2 beta t (n+1) c_{n+1} + lam t**2 c_n) / ((n+2)(n+1))``, started at
+    ``(1, 0)`` for ``P00``, ``(0, t)`` for ``P01`` and ``(0, 0, t**2/2)`` for ``S2`` (the forcing
+    enters at ``n = 0`` only). One formula for any sign of ``lam`` (a magnetic stiffness above the
+    spring's) and for ``lam`` near 0, where ``(1 - P00) / lam`` would cancel.
+    """
+    bt = 2.0 * beta * t
+    lt = lam * t * t
+    p0, p1 = 1.0, 0.0  # P00: c_n, c_{n+1}
+    q0, q1 = 0.0, t  # P01
+    r0, r1 = 0.0, 0.5 * t * t  # S2 from n = 1: c_1 = 0, c_2 = t^2 / 2
+    sp, sq, sr = 1.0, t, r1
+    for n in range(DAMPED_SERIES_TERMS):
+        d = 1.0 / ((n + 2) * (n + 1))
+        p0, p1 = p1, -(bt * (n + 1) * p1 + lt * p0) * d
+        q0, q1 = q1, -(bt * (n + 1) * q1 + lt * q0) * d
+        dr = 1.0 / ((n + 3) * (n + 2))
+        r0, r1 = r1, -(bt * (n + 2) * r1 + lt * r0) * dr
+        sp += p1
+        sq += q1
+        sr += r1
+    return sp, sq, sr
+
+
+def _spring_mass_discretize(
+    lam: float,
+    inv_m: float,
+    c_in: float,
+    q_a: float,
+    q_f: float,
+    dt: float,
+    with_noise: bool = True,
+    beta: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``discretize`` specialised to ``A = [[0, 1, 0], [-lam, -2 beta, -1/m], [0, 0, 0]]``, ``b = [0, c, 0]``.
+
+    Closed form for ``Phi`` and ``gamma`` (see :func:`_oscillator_functions`; with damping,
+    ``beta = c / (2 m) > 0``, :func:`_damped_oscillator_functions`); ``Q`` by
     6-point Gauss-Legendre quadrature of ``Phi(s) Qc Phi(s)^T`` (columns of ``Phi(s)``:
-    for ``v``, ``[S1, C, 0]``; for ``F``, ``[-S2/m, -S1/m, 1]``), exact to rounding while
-    ``sqrt(|lam|) dt <= 1``. About 10x faster than the general Van Loan expm.
+    for ``v``, ``[P01, P11, 0]``; for ``F``, ``[-S2/m, -P01/m, 1]``), exact to rounding while
+    ``sqrt(|lam|) dt <= 1`` (and ``2 beta dt <= 1``). About 10x faster than the general Van Loan expm.
     ``with_noise=False`` skips ``Q`` (returns None).
     """
-    c, s1, s2 = _oscillator_functions(lam, dt)
-    phi = np.array([[c, s1, -s2 * inv_m], [-lam * s1, c, -s1 * inv_m], [0.0, 0.0, 1.0]])
+    if beta == 0.0:
+        c, s1, s2 = _oscillator_functions(lam, dt)
+        c11 = c
+    else:
+        c, s1, s2 = _damped_oscillator_functions(lam, beta, dt)
+        c11 = c - 2.0 * beta * s1
+    phi = np.array([[c, s1, -s2 * inv_m], [-lam * s1, c11, -s1 * inv_m], [0.0, 0.0, 1.0]])
     gamma = np.array([s2 * c_in, s1 * c_in, 0.0])
     if not with_noise:
         return phi, gamma, None
     q00 = q01 = q02 = q11 = q12 = q22 = 0.0
     for node, weight in zip(_GL_NODES, _GL_WEIGHTS):
-        cc, a1, a2 = _oscillator_functions(lam, node * dt)
+        if beta == 0.0:
+            cc, a1, a2 = _oscillator_functions(lam, node * dt)
+        else:
+            c0, a1, a2 = _damped_oscillator_functions(lam, beta, node * dt)
+            cc = c0 - 2.0 * beta * a1  # P11, the v column's v
         fw = weight * dt
         fx, fv = -a2 * inv_m, -a1 * inv_m  # F column
         q00 += fw * (q_a * a1 * a1 + q_f * fx * fx)
@@ -368,13 +463,26 @@ def _spring_mass_discretize(
     return phi, gamma, q
 
 
+def _compose(
+    phi: np.ndarray, gamma: np.ndarray, q: np.ndarray | None, n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(Phi, gamma, Q)`` of ``n`` consecutive steps of one ``s' = Phi s + gamma + w``, ``E[w w'] = Q``."""
+    assert q is not None
+    phi_n, gamma_n, q_n = np.eye(3), np.zeros(3), np.zeros((3, 3))
+    for _ in range(n):
+        gamma_n = phi @ gamma_n + gamma
+        q_n = phi @ q_n @ phi.T + q
+        phi_n = phi @ phi_n
+    return phi_n, gamma_n, q_n
+
+
 class KalmanEstimator:
     """Kalman filter on ``s = [x, v, F_ext]`` driven by the measured current.
 
-    Model (continuous time; ``F_ext`` a random walk)::
+    Model (continuous time; ``F_ext`` a random walk; ``c`` the calibration's damping)::
 
         dx/dt = v
-        dv/dt = (k (x0 - x) - F_mag(x, I) - F_ext) / m + w_a      E[w_a**2] = q_a
+        dv/dt = (k (x0 - x) - c v - F_mag(x, I) - F_ext) / m + w_a      E[w_a**2] = q_a
         dF_ext/dt = w_F                                             E[w_F**2] = q_F
         z = x + n,   E[n**2] = position_noise_m**2
 
@@ -521,6 +629,7 @@ class KalmanEstimator:
             p[K.P_QA], p[K.P_QF], p[K.P_R] = self.qc[1, 1], self.qc[2, 2], self.r
             p[K.P_P0V], p[K.P_P0F] = self._p0_v, self._p0_f
             p[K.P_MAGSTIFF] = 1.0 if self.magnetic_stiffness else 0.0
+            p[K.P_BETA] = cal.damping_rate_per_s
             self._kparams = p
         return p
 
@@ -599,12 +708,23 @@ class KalmanEstimator:
         if not (self.magnetic_stiffness and math.isfinite(g)):
             g = 0.0
         lam = (k + g) / m
+        beta = cal.damping_rate_per_s
         c_in = (k * cal.x0_m - f_mag + g * x_hat) / m
-        if math.sqrt(abs(lam)) * dt <= 1.0:
-            phi, gamma, q = _spring_mass_discretize(lam, 1.0 / m, c_in, self._q_a, self._q_f, dt, process_noise)
-        else:  # long step (after a gap): the general method
+        reach = _damped_reach(lam, beta, dt)
+        if reach <= 1.0:
+            phi, gamma, q = _spring_mass_discretize(lam, 1.0 / m, c_in, self._q_a, self._q_f, dt, process_noise, beta)
+        elif beta == 0.0:  # long step (after a gap): the general method
             a = np.array([[0.0, 1.0, 0.0], [-lam, 0.0, -1.0 / m], [0.0, 0.0, 0.0]])
             phi, gamma, q = discretize(a, np.array([0.0, c_in, 0.0]), self.qc, dt)
+        else:
+            # Damped: Van Loan's block matrix holds expm(-A dt), which grows as exp(|eigenvalue| dt)
+            # (exp(121) for a strongly damped mover over 0.2 s), and its Q cancels to nothing.
+            # The step is instead n equal sub-steps of the same linear model, each exact.
+            phi, gamma, q = _compose(
+                *_spring_mass_discretize(lam, 1.0 / m, c_in, self._q_a, self._q_f, dt / math.ceil(reach), True, beta),
+                math.ceil(reach),
+            )
+            q = q if process_noise else None
         p_new = phi @ p @ phi.T
         return phi @ s + gamma, (p_new + q) if q is not None else p_new
 
@@ -848,9 +968,15 @@ def _figures(
     return noise_f, delta, d_best, noise_x, pos_delay
 
 
-#: Damping ratio assumed for the figures' plant (the estimators model none; a lightly damped
-#: spring-mass, so that the direct method's error at resonance stays finite).
+#: Damping ratio assumed for the figures' plant when the calibration gives no damping (the
+#: estimators then model none; a lightly damped spring-mass, so that the direct method's error at
+#: resonance stays finite). A calibration's ``damping_n_s_per_m`` replaces it, in plant and model.
 PLANT_DAMPING_RATIO = 0.05
+
+
+def damping_ratio_of(mass_kg: float, stiffness_n_per_m: float, damping_n_s_per_m: float) -> float:
+    """``zeta = c / (2 sqrt(k m))`` (``|k|``: a negative total stiffness has no resonance to damp)."""
+    return damping_n_s_per_m / (2.0 * math.sqrt(abs(stiffness_n_per_m) * mass_kg))
 
 
 def _plant_response(
@@ -870,11 +996,18 @@ def _kalman_responses(
     dt_s: float,
     lookahead_s: float,
     w: np.ndarray,
+    damping_n_s_per_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Steady-state Kalman filter (discrete algebraic Riccati equation) -> responses to the measurement."""
     from scipy.linalg import expm, solve_discrete_are
 
-    a = np.array([[0.0, 1.0, 0.0], [-stiffness_n_per_m / mass_kg, 0.0, -1.0 / mass_kg], [0.0, 0.0, 0.0]])
+    a = np.array(
+        [
+            [0.0, 1.0, 0.0],
+            [-stiffness_n_per_m / mass_kg, -damping_n_s_per_m / mass_kg, -1.0 / mass_kg],
+            [0.0, 0.0, 0.0],
+        ]
+    )
     phi, _, q = discretize(a, np.zeros(3), np.diag([0.0, q_a, q_f]), dt_s)
     h = np.array([[1.0, 0.0, 0.0]])
     p = solve_discrete_are(phi.T, h.T, q + 1e-30 * np.eye(3), np.array([[sigma_m**2]]))  # prior covariance
@@ -900,6 +1033,7 @@ def kalman_delay_noise(
     ou_tau_s: float = REFERENCE_FORCE_TAU_S,
     filter_noise_m: float | None = None,
     damping_ratio: float = PLANT_DAMPING_RATIO,
+    model_damping_n_s_per_m: float = 0.0,
     n_freq: int = 1024,
 ) -> DelayNoise:
     """Steady-state delay and noise of :class:`KalmanEstimator` on a linear plant.
@@ -917,7 +1051,9 @@ def kalman_delay_noise(
     filter_noise_m : float, optional
         Measurement noise the filter assumes (m); default ``position_noise_m``.
     damping_ratio : float, optional
-        Of the plant the figures assume (the filter models none).
+        Of the plant the figures assume.
+    model_damping_n_s_per_m : float, optional
+        The viscous damping the filter models (its calibration's ``damping_n_s_per_m``).
     n_freq : int, optional
         Frequency points up to Nyquist for the integrals.
     """
@@ -932,6 +1068,7 @@ def kalman_delay_noise(
         dt_s,
         lookahead_s,
         w,
+        model_damping_n_s_per_m,
     )
     return DelayNoise(
         *_figures(
@@ -958,6 +1095,7 @@ def direct_delay_noise(
     window_s: float = 2e-3,
     ou_tau_s: float = REFERENCE_FORCE_TAU_S,
     damping_ratio: float = PLANT_DAMPING_RATIO,
+    model_damping_n_s_per_m: float = 0.0,
     n_freq: int = 1024,
 ) -> DelayNoise:
     """Steady-state delay and noise of :class:`DirectEstimator` (stamped at the window centre).
@@ -970,8 +1108,9 @@ def direct_delay_noise(
     zinv = np.exp(-1j * w * dt_s)
     beta = -math.expm1(-dt_s * 2 * math.pi * cutoff_hz)
     l1 = beta / (1.0 - (1.0 - beta) * zinv)
-    acc = ((1.0 - zinv) / dt_s) ** 2 * l1 * l1  # z -> a: two sections, two backward differences
-    hz_f = -(stiffness_n_per_m + (mass_kg * acc if include_inertia else 0.0))
+    vel = (1.0 - zinv) / dt_s * l1 * l1  # z -> v: two sections, one backward difference
+    acc = (1.0 - zinv) / dt_s * vel  # z -> a: and a second one
+    hz_f = -(stiffness_n_per_m + (mass_kg * acc if include_inertia else 0.0) + model_damping_n_s_per_m * vel)
     return DelayNoise(
         *_figures(
             w,
@@ -991,11 +1130,13 @@ def delay_noise_frontier(
 ) -> DelayNoise:
     """The bound: :func:`kalman_delay_noise` for each ``sqrt(q_F)`` (arrays), the filter told the true noise.
 
-    The plant is the filter's own model (undamped, known mass and stiffness), so each point
+    The plant is the filter's own model (known mass, stiffness and damping: none unless
+    ``model_damping_n_s_per_m`` is given), so each point
     is the least force noise any linear estimator can have at its random-walk delay
     ``delay_s`` (module docstring); ``best_fit_delay_s`` places it in the bench's terms.
     """
-    kw.setdefault("damping_ratio", 0.0)  # the plant the filter models: each point is then optimal
+    # the plant the filter models: each point is then optimal
+    kw.setdefault("damping_ratio", damping_ratio_of(mass_kg, stiffness_n_per_m, kw.get("model_damping_n_s_per_m", 0.0)))
     figs = [
         kalman_delay_noise(mass_kg, stiffness_n_per_m, position_noise_m, float(q), **kw)
         for q in np.atleast_1d(force_rate_noise_n_per_sqrt_s)
@@ -1024,8 +1165,14 @@ def _cached_figures(
     dt_s: float,
     lookahead_s: float,
     window_s: float,
+    damping_n_s_per_m: float = 0.0,
 ) -> DelayNoise:
-    # boards with one calibration and config share the figures (tens of ms of numpy each)
+    # boards with one calibration and config share the figures (tens of ms of numpy each). A
+    # calibration that gives the damping is taken as the plant's; without it, the plant is the
+    # lightly damped default and the estimators model none.
+    plant = (
+        {"damping_ratio": damping_ratio_of(mass_kg, stiffness_n_per_m, damping_n_s_per_m)} if damping_n_s_per_m else {}
+    )
     if kind == "kalman":
         q_f, q_a = setting
         return kalman_delay_noise(
@@ -1037,10 +1184,20 @@ def _cached_figures(
             dt_s=dt_s,
             lookahead_s=lookahead_s,
             window_s=window_s,
+            model_damping_n_s_per_m=damping_n_s_per_m,
+            **plant,
         )
     cutoff_hz, inertia = setting
     return direct_delay_noise(
-        mass_kg, stiffness_n_per_m, position_noise_m, cutoff_hz, include_inertia=inertia, dt_s=dt_s, window_s=window_s
+        mass_kg,
+        stiffness_n_per_m,
+        position_noise_m,
+        cutoff_hz,
+        include_inertia=inertia,
+        dt_s=dt_s,
+        window_s=window_s,
+        model_damping_n_s_per_m=damping_n_s_per_m,
+        **plant,
     )
 
 
@@ -1051,13 +1208,15 @@ def estimator_figures(
 
     The operating point is the spring alone (no DC current: ``k' = k``); a DC current lowers
     ``k'`` by the magnetic stiffness, and a model error (an unseen board) adds to the delay.
+    The plant's damping is the calibration's ``damping_n_s_per_m`` when it gives one (the
+    estimators model it too), else :data:`PLANT_DAMPING_RATIO`.
     Delays are relative to the record's ``t_ns``.
     """
     cal = estimator.calibration
-    m, k = float(cal.mass_kg), float(cal.spring_k_n_per_m)
+    m, k, c = float(cal.mass_kg), float(cal.spring_k_n_per_m), float(cal.damping_n_s_per_m)
     if isinstance(estimator, KalmanEstimator):
         q_f, q_a = math.sqrt(estimator._q_f), math.sqrt(estimator._q_a)
-        f = _cached_figures("kalman", (q_f, q_a), m, k, float(position_noise_m), dt_s, lookahead_s, window_s)
+        f = _cached_figures("kalman", (q_f, q_a), m, k, float(position_noise_m), dt_s, lookahead_s, window_s, c)
         setting = {"force_rate_noise_n_per_sqrt_s": q_f}
     else:
         f = _cached_figures(
@@ -1069,6 +1228,7 @@ def estimator_figures(
             dt_s,
             0.0,
             window_s,
+            c,
         )
         setting = {"cutoff_hz": estimator.cutoff_hz}
     return {
