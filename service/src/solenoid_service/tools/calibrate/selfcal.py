@@ -9,7 +9,8 @@ The procedure, through the service's public API only (as :class:`~.procedure.Cal
 2. for each release current: pull onto the stop again, step the drive to ``I_r`` and keep every
    per-cycle estimate for ``flight_s``: the flight to the open stop and its ring-down;
 3. fit (:func:`~...estimate.selfcal.build_selfcal`) and build the calibration: the table
-   ``x(L, |I|)``, INFO's ``k`` and ``alpha``, the mass ``k / omega**2`` and ``x0`` from the motion.
+   ``x(L, |I|)``, INFO's ``k`` and ``alpha``, the mass ``k / omega**2``, ``x0`` and the viscous
+   damping ``2 zeta omega m`` from the motion (the observers model it).
 
 No reference sensor is used.
 """
@@ -194,6 +195,8 @@ class SelfCalibrator:
 
 def calibration_of(report: SelfCalReport, constants: BoardConstants, f_carrier_hz: float, description: str):
     k = constants.spring_k_n_per_m
+    # the ring-down's damping ratio, weighted as omega is; c = 2 zeta omega m with m = k / omega**2
+    zeta = float(np.average([f.zeta for f in report.flights], weights=[f.t_s.size for f in report.flights]))
     return Calibration(
         position=report.table,
         alpha=constants.alpha,
@@ -206,6 +209,7 @@ def calibration_of(report: SelfCalReport, constants: BoardConstants, f_carrier_h
         stroke_max_m=constants.stroke_max_m,
         cal_frequency_hz=float(f_carrier_hz),
         description=description,
+        damping_n_s_per_m=2.0 * zeta * k / report.omega_rad_s,
     )
 
 
