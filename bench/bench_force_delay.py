@@ -24,11 +24,22 @@ tau``): the middle panel. The left panel shows the issue's best-fit delay with t
 best-fit delays as a reference curve; that delay is not bounded by it (an estimator whose error
 sits near the resonance can fit a shorter delay), which the direct method shows.
 
+Two kinds of mechanics per estimator setting: **INFO** (mass and spring from the board, no
+damping: what the service runs without a calibration file) and **self-calibrated** (``+selfcal``:
+INFO with the mass, rest gap and viscous damping a free flight of the same board gives, as
+``solenoid-calibrate --self`` writes them). The flight is simulated in process too (an external
+push released at zero current); :func:`identify_mechanics` fits the self-calibration's flight ODE
+(:func:`solenoid_service.estimate.selfcal.simulate`) to the service's own position estimates, with
+no truth. The OU force pushes the mover onto the end stops now and then, where the contact force
+and INFO's least accurate part of its curve dominate the error; the random-walk delay is also
+given **mid-stroke** (true position 0.5 mm or more from either stop: a selection by the truth,
+the bench's only use of it besides the reference force).
+
 Writes ``bench/results/force_delay.json`` and ``bench/results/fig_force_delay.png``.
 
 Usage::
 
-    .venv/bin/python bench/bench_force_delay.py [--short] [--output-dir bench/results]
+    .venv/bin/python bench/bench_force_delay.py [--short] [--settings ...] [--output-dir bench/results]
 """
 
 from __future__ import annotations
@@ -39,6 +50,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
@@ -151,9 +163,10 @@ def simulate(force, duration_s: float, current_a: float, seed: int = 0) -> Recor
     )
 
 
-def run(rec: Recording, estimator: str, options: dict, settle_s: float = 0.5) -> Run:
-    """The recording through a fresh BoardPipeline built from the board's INFO alone."""
-    cal = Calibration.from_info(rec.info.calibration)
+def run(rec: Recording, estimator: str, options: dict, settle_s: float = 0.5, calibration=None) -> Run:
+    """The recording through a fresh BoardPipeline built from the board's INFO alone (or from
+    ``calibration``: INFO's with self-calibrated mechanics, :func:`identify_mechanics`)."""
+    cal = Calibration.from_info(rec.info.calibration) if calibration is None else calibration
     opts = dict(options)
     noise = opts.pop("measurement_noise_m", 10e-6)
     pipe = BoardPipeline(
@@ -176,11 +189,91 @@ def run(rec: Recording, estimator: str, options: dict, settle_s: float = 0.5) ->
     return Run(t_rec[keep], fe, xp, np.isfinite(fe), rec.truth_t_s, rec.truth_force_n, rec.truth_position_m)
 
 
-def best_fit_delay(r: Run, max_s: float = 0.03) -> tuple[float, float, float]:
+#: The free flight the mechanics are identified from: an external push holds the mover this far
+#: toward the closed end (0.08 N / 50 N/m = 1.6 mm off its rest gap), released at RELEASE_AT_S, no
+#: DC current. It rings down over ~0.5 s; no end stop is reached.
+RELEASE_PUSH_N, RELEASE_AT_S, FLIGHT_S = 0.08, 0.6, 0.6
+
+
+def simulate_release(seed: int = 3) -> Recording:
+    """The same unseen board, pushed and released (a free flight, as ``--self`` records one)."""
+    push = RELEASE_PUSH_N
+    return simulate(lambda t: np.where(t < RELEASE_AT_S, push, 0.0), RELEASE_AT_S + FLIGHT_S, 0.0, seed=seed)
+
+
+def identify_mechanics(rec: Recording) -> tuple[Calibration, dict]:
+    """INFO's calibration with the mechanics of a free flight: ``omega``, ``zeta``, ``x0`` and the
+    Coulomb friction fitted (least squares) to the service's own position estimates, by the
+    self-calibration's flight model (:func:`solenoid_service.estimate.selfcal.simulate`: the ODE
+    with viscous and Coulomb friction, no current here). No truth is used: only INFO, the estimates
+    and the release instant (the drive's step, which a self-calibration knows too). As
+    ``--self`` writes them: the mass ``k / omega**2`` (INFO's k) and ``c = 2 zeta omega m``."""
+    from scipy.optimize import least_squares
+
+    from solenoid_service.estimate.selfcal import simulate as flight
+
+    info_cal = Calibration.from_info(rec.info.calibration)
+    r = run(rec, "direct", {}, settle_s=RELEASE_AT_S + 0.003)  # the estimates themselves (window centre)
+    ok = np.isfinite(r.position_m)
+    t, x = r.t_s[ok], r.position_m[ok]
+    stroke = info_cal.stroke_max_m - info_cal.stroke_min_m
+    t0 = float(t[0])
+    no_current = (np.array([t0, t0 + 10.0]), np.zeros(2))
+
+    def model(th):
+        tt, xx, _ = flight(t0, float(t[-1]) + 1e-3, [*th[:4], 0.3, th[4], th[5]], stroke, *no_current, 0.0, None)
+        return np.interp(t, tt, xx)
+
+    om0 = math.sqrt(info_cal.spring_k_n_per_m / info_cal.mass_kg)
+    x_rest = float(np.mean(x[-100:]))
+    th0 = [om0, 0.05, x_rest, 20e-6, float(x[0]) - info_cal.stroke_min_m, float((x[3] - x[0]) / (t[3] - t[0]))]
+    fit = least_squares(
+        lambda th: (model(th) - (x - info_cal.stroke_min_m)) * 1e6,
+        th0,
+        bounds=([0.5 * om0, 0.0, 0.0, 0.0, -stroke, -1.0], [2 * om0, 0.5, stroke, 0.1 * stroke, 2 * stroke, 1.0]),
+        x_scale=[10.0, 0.01, 1e-4, 1e-5, 1e-4, 1e-2],
+    )
+    omega, zeta, x0, f_c = (float(v) for v in fit.x[:4])
+    k = info_cal.spring_k_n_per_m
+    mass = k / omega**2
+    cal = dataclasses.replace(
+        info_cal,
+        mass_kg=mass,
+        x0_m=x0 + info_cal.stroke_min_m,
+        damping_n_s_per_m=2.0 * zeta * omega * mass,
+        description="INFO with mechanics from a free flight (bench_force_delay.identify_mechanics)",
+    )
+    resid = float(np.sqrt(np.mean((fit.fun * 1e-6) ** 2)))
+    return cal, {
+        "omega_rad_s": omega,
+        "zeta": zeta,
+        "x0_m": x0 + info_cal.stroke_min_m,
+        "coulomb_friction_n": f_c * k,
+        "mass_kg": mass,
+        "damping_n_s_per_m": cal.damping_n_s_per_m,
+        "fit_residual_m": resid,
+        "estimates": int(t.size),
+    }
+
+
+#: Mid-stroke: the true position at least this far from either end stop (for the random-walk delay
+#: away from the stops: the OU force pushes the mover onto them, where the contact force and the
+#: INFO quadratic's worst part dominate the error; a bench-side selection by the truth).
+STOP_MARGIN_M = 0.5e-3
+
+
+def mid_stroke(r: Run, info_cal: Calibration) -> np.ndarray:
+    x = np.interp(r.t_s, r.truth_t_s, r.truth_position_m)
+    return (x > info_cal.stroke_min_m + STOP_MARGIN_M) & (x < info_cal.stroke_max_m - STOP_MARGIN_M)
+
+
+def best_fit_delay(r: Run, max_s: float = 0.03, mask: np.ndarray | None = None) -> tuple[float, float, float]:
     """Shift d minimising RMS(F_hat(t) - F(t - d)) (parabolic refinement on a 0.05 ms grid), that
-    RMS, and the standard deviation of the error at no shift."""
+    RMS, and the standard deviation of the error at no shift (over ``mask`` only, when given)."""
     ds = np.arange(-0.005, max_s, 5e-5)
     sel = (r.t_s > r.truth_t_s[0] + max_s) & np.isfinite(r.force_n)
+    if mask is not None:
+        sel &= mask
     t, y = r.t_s[sel], r.force_n[sel]
     cost = np.array([np.mean((y - np.interp(t - d, r.truth_t_s, r.truth_force_n)) ** 2) for d in ds])
     j = int(np.argmin(cost))
@@ -240,11 +333,6 @@ def position_noise_density(r: Run) -> tuple[float, float]:
     return float(np.mean(p[band]) / 2.0), float(np.std(x))
 
 
-SETTINGS = {
-    "before": [("kalman", {"force_rate_noise_n_per_sqrt_s": 0.1}, "kalman sqrt(q_F) = 0.1 (old default)")],
-}
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--short", action="store_true", help="shorter runs (smoke test)")
@@ -253,8 +341,9 @@ def main(argv=None) -> int:
     ap.add_argument("--plot-only", action="store_true", help="redraw the PNG from an existing force_delay.json")
     ap.add_argument(
         "--settings",
-        default="kalman:0.03,0.1,0.15,0.3,1;direct:15,30,45,60",
-        help="estimator:values;...  (kalman: sqrt(q_F) N/sqrt(s); direct: cutoff Hz)",
+        default="kalman:0.03,0.1,0.15,0.3,1;direct:15,30,45,60;kalman+selfcal:0.03,0.1,0.15,0.3,1;direct+selfcal:30,60",
+        help="estimator[+selfcal]:values;...  (kalman: sqrt(q_F) N/sqrt(s); direct: cutoff Hz; +selfcal: INFO "
+        "with the mechanics of a free flight, as --self writes them)",
     )
     args = ap.parse_args(argv)
     if args.plot_only:
@@ -269,10 +358,13 @@ def main(argv=None) -> int:
     t_start = time.time()
     settings = []
     for part in args.settings.split(";"):
-        name, vals = part.split(":")
+        spec, vals = part.split(":")
+        name, _, mech = spec.partition("+")
+        if name not in ("kalman", "direct") or mech not in ("", "selfcal"):
+            ap.error(f"--settings: unknown setting {spec!r} (kalman, direct, kalman+selfcal, direct+selfcal)")
         for v in vals.split(","):
             key = "force_rate_noise_n_per_sqrt_s" if name == "kalman" else "cutoff_hz"
-            settings.append((name, {key: float(v)}))
+            settings.append((name, {key: float(v)}, mech or "info"))
     from solenoid_service.estimate.observer import DirectEstimator, KalmanEstimator
 
     default_kf = KalmanEstimator.__init__.__kwdefaults__["force_rate_noise_n_per_sqrt_s"]
@@ -286,37 +378,57 @@ def main(argv=None) -> int:
         lambda t: SINE_AMPLITUDE_N * sum(np.sin(2 * np.pi * f * t + f) for f in SINE_FREQS_HZ), dur_sine, args.current_a
     )
     print(f"simulated in {time.time() - t_start:.0f} s", flush=True)
+    mechanics = None
+    if any(mech == "selfcal" for _, _, mech in settings):
+        t_id = time.time()
+        selfcal_cal, mechanics = identify_mechanics(simulate_release())
+        mechanics["wall_s"] = time.time() - t_id
+        print(
+            "mechanics from a free flight: "
+            + ", ".join(f"{k} {v:.4g}" for k, v in mechanics.items() if isinstance(v, float)),
+            flush=True,
+        )
     rest_direct = run(sim_rest, "direct", {})
     r_density, sigma_x = position_noise_density(rest_direct)
-    for name, opts in settings:
-        rest = run(sim_rest, name, opts)
+    info_cal = Calibration.from_info(sim_rest.info.calibration)
+    for name, opts, mech in settings:
+        cal_opt = {"calibration": selfcal_cal} if mech == "selfcal" else {}
+        rest = run(sim_rest, name, opts, **cal_opt)
         fin = np.isfinite(rest.force_n)
         noise = float(np.std(rest.force_n[fin]))
-        delay, rms_err, rms0 = best_fit_delay(run(sim_ou, name, opts))
+        ou_run = run(sim_ou, name, opts, **cal_opt)
+        delay, rms_err, rms0 = best_fit_delay(ou_run)
         # the random-walk delay the bound is stated in: E[(F_hat - F)^2] = N^2 + q Delta, with the
         # OU force's q = 2 sigma^2 / tau above 1/tau (the noise measured at rest)
         rw_delay = (rms0**2 - noise**2) / (2 * OU_SIGMA_N**2 / OU_TAU_S)
-        sines = phase_ef(run(sim_sine, name, opts), SINE_FREQS_HZ)
+        _, _, rms0_mid = best_fit_delay(ou_run, mask=mid_stroke(ou_run, info_cal))
+        rw_delay_mid = (rms0_mid**2 - noise**2) / (2 * OU_SIGMA_N**2 / OU_TAU_S)
+        sines = phase_ef(run(sim_sine, name, opts, **cal_opt), SINE_FREQS_HZ)
         value = opts.get("force_rate_noise_n_per_sqrt_s", opts.get("cutoff_hz"))
-        default = value == (default_kf if name == "kalman" else default_direct)
-        before = name == "kalman" and value == BEFORE_KALMAN
+        default = value == (default_kf if name == "kalman" else default_direct) and mech == "info"
+        selfcal_default = value == (default_kf if name == "kalman" else default_direct) and mech == "selfcal"
+        before = name == "kalman" and value == BEFORE_KALMAN and mech == "info"
         rows.append(
             {
                 "estimator": name,
+                "mechanics": mech,
                 "options": opts,
                 "default": default,
+                "selfcal_default": selfcal_default,
                 "before_default": before,
                 "force_noise_rest_n": noise,
                 "force_delay_s": delay,
                 "force_rms_error_ou_n": rms_err,
                 "force_rms_error_ou_no_shift_n": rms0,
                 "force_rw_delay_s": rw_delay,
+                "force_rms_error_ou_mid_stroke_n": rms0_mid,
+                "force_rw_delay_mid_stroke_s": rw_delay_mid,
                 "sines": sines,
             }
         )
         print(
-            f"{name:6s} {opts}: noise {noise * 1e3:.2f} mN  delay {delay * 1e3:.2f} ms  rw delay "
-            f"{rw_delay * 1e3:.2f} ms  "
+            f"{name:6s} {mech:7s} {opts}: noise {noise * 1e3:.2f} mN  delay {delay * 1e3:.2f} ms  rw delay "
+            f"{rw_delay * 1e3:.2f} ms (mid-stroke {rw_delay_mid * 1e3:.2f})  "
             + "  ".join(f"{f}: {s['phase_deg']:+.1f} deg {s['ef_db']:+.2f} dB" for f, s in sines.items()),
             flush=True,
         )
@@ -351,6 +463,10 @@ def main(argv=None) -> int:
             np.interp(row["force_rw_delay_s"], front.delay_s[::-1], front.force_noise_n[::-1])
         )
         row["noise_over_bound_rw"] = row["force_noise_rest_n"] / row["bound_noise_at_rw_delay_n"]
+        row["bound_noise_at_rw_delay_mid_stroke_n"] = float(
+            np.interp(row["force_rw_delay_mid_stroke_s"], front.delay_s[::-1], front.force_noise_n[::-1])
+        )
+        row["noise_over_bound_rw_mid_stroke"] = row["force_noise_rest_n"] / row["bound_noise_at_rw_delay_mid_stroke_n"]
         row["kalman_family_noise_at_delay_n"] = float(
             np.interp(row["force_delay_s"], front.best_fit_delay_s[::-1], front.force_noise_n[::-1])
         )
@@ -380,6 +496,8 @@ def main(argv=None) -> int:
             "position_std_per_estimate_m": sigma_x,
             "bound_stiffness_n_per_m": stiff,
             "bound_mass_kg": cal.mass_kg,
+            "mid_stroke": f"true position at least {STOP_MARGIN_M * 1e3:g} mm from either end stop",
+            "selfcal_mechanics": mechanics,
         },
         "rows": rows,
         "bound": bound,
@@ -395,12 +513,19 @@ def main(argv=None) -> int:
 
 
 def summary(result: dict) -> list[dict]:
-    """The issue's figures for the default and the former default, in the bench's result schema."""
+    """The issue's figures for the default (INFO mechanics, and self-calibrated mechanics) and the
+    former default, in the bench's result schema."""
     out = []
     for r in result["rows"]:
-        if not (r["default"] or r["before_default"]):
+        if not (r["default"] or r.get("selfcal_default") or r["before_default"]):
             continue
-        tag = f"{r['estimator']} {list(r['options'].values())[0]:g}" + (" (default)" if r["default"] else " (before)")
+        tag = f"{r['estimator']} {list(r['options'].values())[0]:g}" + (
+            " (default)"
+            if r["default"]
+            else " (default, self-calibrated mechanics)"
+            if r.get("selfcal_default")
+            else " (before)"
+        )
         sines = r["sines"]
         out += [
             {
@@ -432,6 +557,14 @@ def summary(result: dict) -> list[dict]:
                 "unit": "1",
                 "setting": tag,
                 "description": "force noise / bound at the measured random-walk delay",
+                "goal": "<= 1.5",
+            },
+            {
+                "name": "noise_over_bound_mid_stroke",
+                "value": r["noise_over_bound_rw_mid_stroke"],
+                "unit": "1",
+                "setting": tag,
+                "description": "the same, random-walk delay away from the end stops (true x 0.5 mm off each)",
                 "goal": "<= 1.5",
             },
             {
@@ -478,24 +611,40 @@ def plot(result: dict, path: Path) -> None:
         ),
         (
             axes[1],
-            "force_rw_delay_s",
-            "random-walk delay Delta = (MSE - N^2) / q (ms)",
+            "force_rw_delay_mid_stroke_s",
+            "random-walk delay Delta = (MSE - N^2) / q, mid-stroke (ms)",
             "bound (observer docstring), measured position noise",
         ),
     )
     for ax, key, xlabel, blabel in panels:
-        bkey = "rw_delay_s" if key == "force_rw_delay_s" else "force_delay_s"
+        bkey = "force_delay_s" if key == "force_delay_s" else "rw_delay_s"
         ax.plot([p[bkey] * 1e3 for p in b], [p["force_noise_n"] * 1e3 for p in b], "k-", lw=2, label=blabel)
         ax.plot([p[bkey] * 1e3 for p in b], [1.5 * p["force_noise_n"] * 1e3 for p in b], "k:", label="1.5 x that")
-        for name, marker in (("kalman", "o-"), ("direct", "s-")):
-            pts = sorted((r for r in result["rows"] if r["estimator"] == name), key=lambda r: r[key])
+        for name, mech, marker in (
+            ("kalman", "info", "o-"),
+            ("direct", "info", "s-"),
+            ("kalman", "selfcal", "o--"),
+            ("direct", "selfcal", "s--"),
+        ):
+            pts = sorted(
+                (r for r in result["rows"] if r["estimator"] == name and r.get("mechanics", "info") == mech),
+                key=lambda r: r[key],
+            )
             if not pts:
                 continue
-            ax.plot([r[key] * 1e3 for r in pts], [r["force_noise_rest_n"] * 1e3 for r in pts], marker, label=name)
+            label = name + (", INFO mechanics" if mech == "info" else ", self-calibrated mechanics")
+            ax.plot([r[key] * 1e3 for r in pts], [r["force_noise_rest_n"] * 1e3 for r in pts], marker, label=label)
             for r in pts:
                 v = list(r["options"].values())[0]
                 ax.annotate(
-                    ("default " if r["default"] else "before " if r["before_default"] else "") + f"{v:g}",
+                    (
+                        "default "
+                        if r["default"] or r.get("selfcal_default")
+                        else "before "
+                        if r["before_default"]
+                        else ""
+                    )
+                    + f"{v:g}",
                     (r[key] * 1e3, r["force_noise_rest_n"] * 1e3),
                     fontsize=8,
                 )
@@ -510,13 +659,19 @@ def plot(result: dict, path: Path) -> None:
         ax.legend(fontsize=7)
     ax2 = axes[2]
     for r in result["rows"]:
+        if r["estimator"] == "direct" and not (r["default"] or r.get("selfcal_default")):
+            continue  # (the direct family's other cutoffs are in the json)
         fs = [float(f) for f in r["sines"]]
+        selfcal = r.get("mechanics") == "selfcal"
         ax2.plot(
             fs,
             [r["sines"][k]["phase_deg"] for k in r["sines"]],
-            "o-" if r["estimator"] == "kalman" else "s--",
+            ("o" if r["estimator"] == "kalman" else "s") + ("--" if selfcal else "-"),
             label=f"{r['estimator']} {list(r['options'].values())[0]:g}"
-            + (" (default)" if r["default"] else " (before)" if r["before_default"] else ""),
+            + (" self-cal." if selfcal else "")
+            + (
+                " (default)" if r["default"] or r.get("selfcal_default") else " (before)" if r["before_default"] else ""
+            ),
         )
     ax2.axhspan(-15, 15, color="g", alpha=0.08)
     ax2.set_xscale("log")
