@@ -404,6 +404,17 @@ def main(argv=None) -> int:
         _, _, rms0_mid = best_fit_delay(ou_run, mask=mid_stroke(ou_run, info_cal))
         rw_delay_mid = (rms0_mid**2 - noise**2) / (2 * OU_SIGMA_N**2 / OU_TAU_S)
         sines = phase_ef(run(sim_sine, name, opts, **cal_opt), SINE_FREQS_HZ)
+        # what the board's info publishes for this setting (steady state at rest without current,
+        # the configured 10 um), beside what this run measures
+        pub_pipe = BoardPipeline(
+            sim_rest.info,
+            selfcal_cal if mech == "selfcal" else info_cal,
+            fs_hz=FS_HZ,
+            f_carrier_hz=F_CARRIER_HZ,
+            force_estimator=name,
+            estimator_options=opts,
+        )
+        published = {k: pub_pipe.estimator_dict()[k] for k in ("force_delay_s", "force_rw_delay_s", "force_noise_n")}
         value = opts.get("force_rate_noise_n_per_sqrt_s", opts.get("cutoff_hz"))
         default = value == (default_kf if name == "kalman" else default_direct) and mech == "info"
         selfcal_default = value == (default_kf if name == "kalman" else default_direct) and mech == "selfcal"
@@ -423,6 +434,7 @@ def main(argv=None) -> int:
                 "force_rw_delay_s": rw_delay,
                 "force_rms_error_ou_mid_stroke_n": rms0_mid,
                 "force_rw_delay_mid_stroke_s": rw_delay_mid,
+                "published": published,
                 "sines": sines,
             }
         )
