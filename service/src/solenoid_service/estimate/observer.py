@@ -89,8 +89,8 @@ mover rings. INFO carries no damping; a self-calibration identifies it from the 
 calibration's ``damping_n_s_per_m``, ``2 zeta omega m``), and both estimators then model it. On the
 bench's unseen board (``bench/bench_force_delay.py``, mechanics identified from one simulated free
 flight of the same board, no truth used) the default filter's random-walk delay away from the end
-stops falls from 6.5 to 4.8 ms at the same noise (3.1 mN), within 1.45x of the bound, and its
-10 Hz phase from -32 to -20 deg. What is left is Coulomb friction (2 mN on the simulated DS-05A,
+stops falls from 5.9 to 4.7 ms at the same noise (3.1 mN), from 2.5x to 1.3x the bound (over the
+whole run, end stops included, from 4.3x to 2.5x), and its 10 Hz phase from -32 to -20 deg. What is left is Coulomb friction (2 mN on the simulated DS-05A,
 which the fit of a free flight partly reads as extra viscous damping): on a plant without it the
 phases are the exact model's to 1.5 deg (-1.7, -8.7, -17.5 deg at 1, 5, 10 Hz). The sign change of
 ``F_c sgn(v)`` is a force step at each reversal that no linear model holds; a smooth friction
@@ -531,9 +531,13 @@ class KalmanEstimator:
     3 mN on the bench's unseen board (8.8 um white-equivalent position noise): 3.1 mN and a
     best-fit delay of 5.4 ms there, against 2.2 mN and 5.7 ms for the former 0.1, 5.2 mN and
     4.5 ms for 0.3 (``bench/results/force_delay.json``). Each setting is the optimal filter of
-    its model, i.e. on the delay-noise bound (module docstring) when the model is right; on an
-    unseen board the unmodelled damping and friction, and its stiffness error, add a delay near
-    the mover's resonance (the 10 Hz phase) that no ``q_F`` removes.
+    its model, i.e. on the delay-noise bound (module docstring) when the model is right. With
+    INFO's mechanics the unmodelled damping and friction add a delay near the mover's resonance
+    (the 10 Hz phase, -32 deg) that no ``q_F`` removes; with the damping of a self-calibration
+    (the calibration's ``damping_n_s_per_m``) the same setting gives 3.1 mN, 5.1 ms best-fit,
+    -20 deg at 10 Hz, 1.3x the bound away from the end stops. It stays the default: the
+    exact-model family reaches 3 mN at 5.4 ms best-fit on this board's position noise, so a
+    faster setting buys delay only with noise (0.3: 5.2 mN, 4.5 ms, -17 deg at 10 Hz).
 
     Parameters
     ----------
