@@ -90,9 +90,11 @@ calibration's ``damping_n_s_per_m``, ``2 zeta omega m``), and both estimators th
 bench's unseen board (``bench/bench_force_delay.py``, mechanics identified from one simulated free
 flight of the same board, no truth used) the default filter's random-walk delay away from the end
 stops falls from 5.9 to 4.7 ms at the same noise (3.1 mN), from 2.5x to 1.3x the bound (over the
-whole run, end stops included, from 4.3x to 2.5x), and its 10 Hz phase from -32 to -20 deg. What is left is Coulomb friction (2 mN on the simulated DS-05A,
-which the fit of a free flight partly reads as extra viscous damping): on a plant without it the
-phases are the exact model's to 1.5 deg (-1.7, -8.7, -17.5 deg at 1, 5, 10 Hz). The sign change of
+whole run, end stops included, from 4.3x to 2.5x), and its 10 Hz phase from -32 to -20 deg.
+What is left is Coulomb friction (2 mN on the simulated DS-05A, which the fit of a free flight
+partly reads as extra viscous damping: zeta 0.071 with 0.9 mN of friction, against the plant's
+0.051 and 2 mN): on a plant without it, and the filter told its true damping, the phases are the
+exact model's to 1.5 deg (-1.7, -8.7, -17.5 deg at 1, 5, 10 Hz). The sign change of
 ``F_c sgn(v)`` is a force step at each reversal that no linear model holds; a smooth friction
 term in the filter would turn the velocity noise at rest into force noise.
 
