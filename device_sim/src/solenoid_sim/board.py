@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from solenoid_protocol import codec
-from solenoid_protocol.codec import BoardState, DriveMode, RejectCode
+from solenoid_protocol.codec import SAMPLES_PER_FRAME, BoardState, DriveMode, RejectCode
 
 from .commands import CommandHandler
 from .firmware import BOOT_DURATION_S, Firmware
@@ -274,6 +274,17 @@ class Board:
         return self.commands.handle_frame(arbitration_id, data)
 
     # ------------------------------------------------------------------ time
+    def next_frame_tick(self) -> int | None:
+        """The ADC tick by which this board's next SAMPLES frame is complete (its newest sample
+        final, i.e. past the decimation filter's look-ahead), or None while it is not streaming.
+        A real board sends the frame then; the runner times its ticks by it."""
+        fw = self.firmware
+        if not fw.streaming:
+            return None
+        dec = fw.decimator
+        last = self.tx.next_frame_start(dec.next_k) + SAMPLES_PER_FRAME - 1
+        return last * dec.decimation + dec.half + 1
+
     def advance(self, target_tick: int) -> None:
         """Run the hardware up to ADC tick ``target_tick`` (rounded up to a DAC period)."""
         self.firmware.advance(target_tick)

@@ -8,6 +8,13 @@ between ticks the runner blocks in ``bus.recv(timeout=<time to next tick>)`` so 
 executed the moment it arrives (no polling delay, no extra thread). ``realtime=False`` runs ticks
 back to back (offline generation, deterministic tests), polling the bus between ticks.
 
+A tick ends where a board's SAMPLES frame becomes complete (``align_frames``): a real board
+sends a frame the moment its newest sample is final, while a tick grid of its own would hold
+each frame back by up to one tick (a phase that depends on when streaming started, and which a
+host's clock mapping cannot see). Ticks keep their length, so this costs no CPU; with several
+boards whose frames have different phases, the latest frame in the tick goes out at once and
+the others wait as before.
+
 Ground truth from the boards is stamped with host time (sample at tick ``t`` is
 ``t0_ns + t * 5 µs``), grouped into blocks of ~10 ms and handed to a
 :class:`~solenoid_sim.truth.TruthSink`. The bus is the caller's: the runner never shuts it down.
@@ -167,6 +174,8 @@ class SimRunner:
         ``gc.freeze()`` when the loop starts: the objects that exist by then (numba, scipy, the
         boards...) are never scanned again, so a full collection no longer stalls a tick for
         ~60 ms. Process-wide, hence off by default; the CLI turns it on in real-time mode.
+    align_frames : bool
+        In real-time mode, end ticks where a board's frame becomes complete (module docstring).
     """
 
     def __init__(
@@ -182,6 +191,7 @@ class SimRunner:
         max_catchup_s: float = 0.05,
         fd: bool = True,
         freeze_gc: bool = False,
+        align_frames: bool = True,
     ):
         self.bus = bus
         built = [b if isinstance(b, Board) else build_board(b) for b in boards]
@@ -205,6 +215,7 @@ class SimRunner:
         self._tick_ticks = max(self._ovs, round(self.tick_s * self.adc_rate) // self._ovs * self._ovs)
         self.lag_warn_s = lag_warn_s
         self.freeze_gc = freeze_gc
+        self.align_frames = bool(align_frames)
         self._truth_block_ticks = round(truth_block_s * self.adc_rate)
         self._max_catchup = max(self._tick_ticks, round(max_catchup_s * self.adc_rate))
         self.sender = FrameSender(bus, fd=fd)
@@ -354,6 +365,8 @@ class SimRunner:
     def _wait_next_tick(self, end_tick: int | None) -> int | None:
         """Receive commands until the next tick is due; the tick to run to (``None``: stopped)."""
         due_tick = self.tick + self._tick_ticks
+        if self.align_frames:
+            due_tick = self._frame_end_before(due_tick)
         if end_tick is not None:
             due_tick = min(due_tick, end_tick)
         deadline = self._tick_time(due_tick)
@@ -376,6 +389,19 @@ class SimRunner:
         if end_tick is not None:
             target = min(target, end_tick)
         return target
+
+    def _frame_end_before(self, due_tick: int) -> int:
+        """The latest tick in ``(tick, due_tick]`` at which a board's next frame is complete
+        (rounded up to a DAC period, as the boards advance), else ``due_tick``."""
+        best = None
+        for node, board in self.boards.items():
+            t = board.next_frame_tick() if node not in self._failed else None
+            if t is None:
+                continue
+            t = -(-t // self._ovs) * self._ovs
+            if self.tick < t <= due_tick and (best is None or t > best):
+                best = t
+        return due_tick if best is None else best
 
     def _recv(self, timeout: float) -> can.Message | None:
         try:

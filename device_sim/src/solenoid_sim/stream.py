@@ -436,6 +436,11 @@ class StreamEncoder:
         """Drop a partial SAMPLES frame: the next frame starts at the next sample made final."""
         self._pend = np.empty((2, 0))
 
+    def next_frame_start(self, next_k: int) -> int:
+        """Index of the first sample of the next SAMPLES frame, ``next_k`` being the decimator's
+        next sample: the partial frame's first, else (none pending) ``next_k``."""
+        return self._pend_k0 if self._pend.shape[1] else int(next_k)
+
     def push_samples(self, k0: int, out: np.ndarray) -> None:
         """Re-quantise samples ``k0 ..`` (``(2, m)`` float codes) to ADC codes and queue whole
         frames (encoded later, many at once); the rest waits for the next samples."""
