@@ -14,6 +14,15 @@ sample (flag PREDICTED). ``t_ns`` is that instant mapped onto the host clock by
 the board's :class:`~.ingest.ClockMapper`; ``sample_index`` is the same instant
 as a board sample index.
 
+Windows end on frame ends (``align_to_frames``, the default). A board's frames start wherever
+its stream happened to start, so a window on the demodulator's own grid (multiples of ``hop``)
+would end up to a frame minus one sample before the frame that completes it: its estimate
+would be that much older when it can first be computed (0.95 ms at 20 samples per frame and
+20 kS/s). So the grid is moved by ``phase`` samples, set by the first frame after a (re)start
+(:meth:`reset`), and each frame's newest sample is a window's newest. Both chains see indices
+less ``phase`` and the records get it back; the demodulator's phasors then refer to a carrier
+phase ``phase`` samples off, which cancels in everything published (``V/I`` ratios, magnitudes).
+
 Quality. Every estimate carries flags; VALID is set only when none of the
 invalidating ones is (see ``payloads.INVALIDATING``), so an estimate that
 cannot be trusted is published as such, with its numbers, never as a number
@@ -132,6 +141,7 @@ class BoardPipeline:
         chain: str = "auto",
         calibration_fallback: str | None = None,
         board_table: dict | None = None,
+        align_to_frames: bool = True,
     ) -> None:
         if (calibration is None) != (calibration_error is not None):
             raise ValueError("give either a calibration or the reason there is none (calibration_error)")
@@ -164,6 +174,10 @@ class BoardPipeline:
         self.method = inductance_method
         self.min_idc_a = float(min_idc_a)
         self.demod = StreamingDemodulator(fs_hz=self.fs_hz, f_carrier_hz=self.f_carrier_hz)
+        spf = int(getattr(info.identity, "samples_per_frame", 0) or 0)
+        #: Samples per SAMPLES frame when windows are aligned to frames (module docstring), else None.
+        self.frame_samples = spf if align_to_frames and spf > 0 else None
+        self.phase = 0  # samples the grid is moved by (the chains see index - phase); see reset()
         self.estimator_name = force_estimator
         # (without a calibration nothing is predicted: L, R, ... describe the window's centre)
         self.predicts = force_estimator == "kalman" and calibration is not None
@@ -285,6 +299,8 @@ class BoardPipeline:
         self._used_total = 0  # measurements used since the estimator last (re)started
         self._gap_flag_pending = False
         self._seq = 0
+        self._phase_set = self.frame_samples is None  # the next feed sets the phase when aligning
+        self.phase = 0
         self.last_valid_position_m: float | None = None
         self.last_position_std_m = np.zeros(0)  # predicted sigma_x of the last batch (m), for tools
         self._std_stale = False
@@ -301,7 +317,18 @@ class BoardPipeline:
         clock,
         stale: bool = False,
     ) -> list[State]:
-        """Estimates for every window the new samples complete (vectorised over windows)."""
+        """Estimates for every window the new samples complete (vectorised over windows).
+
+        ``first_index`` is the board's absolute index of the first sample; with frame alignment
+        the first call after :meth:`reset` must start on a frame (the session's runs do)."""
+        if not self._phase_set:
+            # The window whose newest sample is this frame's newest: W - 1 samples back from it.
+            spf, dm = int(self.frame_samples or 0), self.demod
+            phase = (int(first_index) + spf - dm.window_samples) % dm.hop
+            # (a shift the other way where this one would take the stream below index 0)
+            self.phase = phase if phase <= first_index else phase - dm.hop
+            self._phase_set = True
+        first_index = int(first_index) - self.phase
         if self._chain is not None:
             return self._feed_c(first_index, v_codes, i_codes, after_gap, status, clock, stale)
         v_codes = np.asarray(v_codes)
@@ -399,8 +426,10 @@ class BoardPipeline:
         flags[ok] |= _VALID
         if ok.any():
             self.last_valid_position_m = float(x[np.flatnonzero(ok)[-1]])
-        t_ns = clock.to_host_ns(report_index)
-        sidx = np.round(report_index).astype(np.int64)
+        # The board's own index again (rounded before the shift, as the compiled chain does: a
+        # centre at k + 0.5 rounds to even in the shifted numbering).
+        sidx = np.round(report_index).astype(np.int64) + self.phase
+        t_ns = clock.to_host_ns(report_index + self.phase)
         seq0 = self._seq
         self._seq = (self._seq + n) & 0xFFFFFFFF
         cols = (flags.tolist(), t_ns.tolist(), sidx.tolist(), *numbers.tolist())
@@ -426,11 +455,12 @@ class BoardPipeline:
         if last_valid is not None:
             self.last_valid_position_m = last_valid
         self._std_stale = True
+        ph = self.phase  # rows carry the shifted indices (report as float, sample_index as int)
         if len(rows) == 1:  # the usual frame: one window, the clock's scalar path
             r = rows[0]
-            return [State(r[0], r[1], clock.to_host_ns(r[2]), *r[3:])]
-        t_ns = clock.to_host_ns(np.array([r[2] for r in rows])).tolist()
-        return [State(r[0], r[1], t, *r[3:]) for r, t in zip(rows, t_ns)]
+            return [State(r[0], r[1], clock.to_host_ns(r[2] + ph), r[3] + ph, *r[4:])]
+        t_ns = clock.to_host_ns(np.array([r[2] for r in rows]) + ph).tolist()
+        return [State(r[0], r[1], t, r[3] + ph, *r[4:]) for r, t in zip(rows, t_ns)]
 
     @property
     def last_position_std_m(self) -> np.ndarray:
