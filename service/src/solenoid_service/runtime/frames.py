@@ -112,7 +112,8 @@ class FrameProcessor:
         self._trust_timestamps = trust_timestamps  # replay: recorded times are the arrival times
         self.sessions: dict[tuple[int, int], BoardSession] = {}
         self.channel_stats = [ChannelStats() for _ in cfg.can]
-        self._ids: dict[int, tuple[MessageType, int]] = {}  # arbitration id -> (type, node), known ids only
+        # arbitration id -> (type, node, a command?, SAMPLES?), known ids only
+        self._ids: dict[int, tuple[MessageType, int, bool, bool]] = {}
         # (channel, node) of expired sessions -> (not before ns, INFO back-off s): a node id that
         # never answered is not asked again sooner than its back-off, however often it is seen.
         self._retired: dict[tuple[int, int], tuple[int, float]] = {}
@@ -204,13 +205,15 @@ class FrameProcessor:
             split = ids.get(arb)
             if split is None:
                 try:
-                    split = ids[arb] = split_arbitration_id(arb)
+                    mtype, node = split_arbitration_id(arb)
                 except UnknownFrameError:
                     st.unknown_ids += 1
                     log.warning("CAN channel %s: unknown identifier 0x%03X", label, arb)
                     continue
-            mtype, node = split
-            if mtype in COMMAND_TYPES:
+                # (what each frame asks of an identifier, once: an enum's hash is a Python call)
+                split = ids[arb] = (mtype, node, mtype in COMMAND_TYPES, mtype is MessageType.SAMPLES)
+            mtype, node, is_command, is_samples = split
+            if is_command:
                 st.foreign_commands += 1  # another host commanding the bus (or our own, recorded)
                 continue
             t_ns = timestamp_us_ns(m.timestamp) if self._trust_timestamps else arrival_ns(m, arrival)
@@ -227,10 +230,12 @@ class FrameProcessor:
                     m.arbitration_id,
                 )
                 continue
-            if mtype is MessageType.SAMPLES:
-                d, t = samples.setdefault(node, ([], []))
-                d.append(bytes(m.data))
-                t.append(t_ns)
+            if is_samples:
+                pend = samples.get(node)
+                if pend is None:
+                    pend = samples[node] = ([], [])
+                pend[0].append(bytes(m.data))
+                pend[1].append(t_ns)
                 continue
             flush(node)
             try:

@@ -40,12 +40,12 @@ from solenoid_protocol import (
     InfoScaling,
     KeepAlive,
     RequestInfo,
-    SamplesBatch,
     SetDrive,
     SetExcitation,
     SetWatchdog,
     Status,
     StreamControl,
+    decode_samples,
     decode_samples_batch,
     fault_names,
 )
@@ -492,7 +492,14 @@ class BoardSession:
         self._heard(arrivals_ns[0], arrivals_ns[-1], arrivals_ns)
         self.counters.samples_frames += len(datas)
         try:
-            batch = decode_samples_batch(np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(len(datas), -1))
+            if len(datas) == 1:
+                # The usual batch at a few boards: one frame. The one-frame decoder (five array
+                # operations, proven equal to the batch one) costs a third of the batch path.
+                f = decode_samples(datas[0])
+                seqs, indices, v_codes, i_codes = [f.seq], [f.sample_index], f.v_codes[None], f.i_codes[None]
+            else:
+                b = decode_samples_batch(np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(len(datas), -1))
+                seqs, indices, v_codes, i_codes = b.seq.tolist(), b.sample_index.tolist(), b.v_codes, b.i_codes
         except (DecodeError, ValueError):
             # One bad frame must not cost the others: fall back to frame-by-frame.
             good = []
@@ -507,10 +514,13 @@ class BoardSession:
             return self.on_samples([g[0] for g in good], [g[1] for g in good])
         if not self.ready:
             return []  # no INFO yet: nothing can be estimated; frames counted above
-        return self._feed(batch, arrivals_ns)
+        return self._feed(seqs, indices, v_codes, i_codes, arrivals_ns)
 
-    def _feed(self, batch: SamplesBatch, arrivals_ns: list[int]) -> list[State]:
-        spf = batch.v_codes.shape[1]
+    def _feed(
+        self, seqs: list[int], indices: list[int], v_codes: np.ndarray, i_codes: np.ndarray, arrivals_ns: list[int]
+    ) -> list[State]:
+        """Decoded frames (``seq``, 24-bit first index, ``(n, 20)`` codes) -> estimates."""
+        spf = v_codes.shape[1]
         out: list[State] = []
         # The heartbeat is the board's word that it is alive and well; samples without it are suspect.
         heartbeat_stale = (
@@ -534,10 +544,10 @@ class BoardSession:
             if run_rows:
                 r0, r1 = run_rows[0], run_rows[-1] + 1
                 if r1 - r0 == len(run_rows):  # contiguous rows (the usual case): views, no copies
-                    v, i = batch.v_codes[r0:r1].ravel(), batch.i_codes[r0:r1].ravel()
+                    v, i = v_codes[r0:r1].ravel(), i_codes[r0:r1].ravel()
                 else:
                     rows = np.asarray(run_rows)
-                    v, i = batch.v_codes[rows].ravel(), batch.i_codes[rows].ravel()
+                    v, i = v_codes[rows].ravel(), i_codes[rows].ravel()
                 if seg_bounds:
                     clock_for_run = SegmentedClock(self.clock, seg_bounds, [*seg_maps, self.clock.mapping()])
                 out.extend(
@@ -555,7 +565,6 @@ class BoardSession:
             seg_bounds.clear()
             seg_maps.clear()
 
-        seqs, indices = batch.seq.tolist(), batch.sample_index.tolist()
         for r in range(len(seqs)):
             verdict, absolute = tracker.classify(seqs[r], indices[r], arrivals_ns[r])
             if verdict == CONFLICT:

@@ -28,10 +28,10 @@ but ``off`` (which board would obey is not known; zero drive is safe for both).
 
 The command handlers are the service's boundary with any client. Puts land in
 a Zenoh ring buffer (:data:`PUT_RING`, the newest kept), which costs Python
-nothing per put: one thread drains it every :data:`PUT_POLL_S`, drops a drive
-setpoint a later one in the same pass supersedes (counted through
-``on_coalesced``), and hands the rest to ``on_command`` (which validates and
-queues, never waits for the bus). So a client flooding puts cannot take the
+nothing per put: one thread waits on it (without the GIL), takes everything there,
+drops a drive setpoint a later one in the same pass supersedes (counted through
+``on_coalesced``), hands the rest to ``on_command`` (which validates and queues,
+never waits for the bus), and then lets the ring fill for :data:`PUT_POLL_S`. So a client flooding puts cannot take the
 interpreter away from ingest. Each query is handled in its callback and answered
 exactly once whatever happens. Refused puts are logged at a limited rate (a
 flooding client must not flood the log as well). :meth:`ZenohIO.close_commands`
@@ -65,7 +65,7 @@ STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(pl.STATE_SC
 JSON = zenoh.Encoding.APPLICATION_JSON
 CMD_LOG_PERIOD_S = 1.0  # at most one log line per this long about refused puts
 PUT_RING = 1024  # command puts buffered between drains; under a flood the oldest go
-PUT_POLL_S = 0.005  # how often the put thread drains the ring
+PUT_POLL_S = 0.005  # after a pass, the put thread lets the ring fill this long (a flood coalesces)
 DRIVE_VERBS = frozenset({"current", "force", "voltage", "off"})  # one setpoint: the newest wins
 _VALID = int(pl.StateFlags.VALID)
 _ID_CONFLICT = int(pl.StateFlags.ID_CONFLICT)
@@ -352,6 +352,11 @@ class ZenohIO:
 
     # -------------------------------------------------------------- boards
     def board(self, name: str) -> BoardChannel:
+        # Once per published batch: a board already declared is found without the lock (a dict
+        # read is atomic, and an entry only goes in close()).
+        ch = self._boards.get(name)
+        if ch is not None:
+            return ch
         with self._lock:
             ch = self._boards.get(name)
             if ch is None:
@@ -364,6 +369,8 @@ class ZenohIO:
     # -------------------------------------------------------------- owners
     def other_owners(self, board: str) -> list[str]:
         """The other services whose owner token for ``board`` is present now, sorted."""
+        if not self._owners.get(board):  # the usual answer, per published batch: no lock needed
+            return []
         with self._lock:
             return sorted(self._owners.get(board, ()))
 
@@ -433,15 +440,20 @@ class ZenohIO:
         )
 
     def _drain_puts(self) -> None:
-        sub = self._cmd_sub
+        # The handler, not the subscriber: its recv() waits without the GIL (no wake-ups while no
+        # command comes, where polling woke this thread 200 times a second) and ends with a
+        # ZError once close_commands() undeclares the subscriber (which a recv() on the
+        # subscriber object itself would refuse: "Already borrowed").
+        ring = self._cmd_sub.handler
         while self._cmd_open:
             try:
-                batch = []
-                while len(batch) < PUT_RING and (smp := sub.try_recv()) is not None:
+                first = ring.recv()
+            except zenoh.ZError:  # the subscriber is gone: stopping
+                return
+            try:
+                batch = [first]
+                while len(batch) < PUT_RING and (smp := ring.try_recv()) is not None:
                     batch.append(smp)
-                if not batch:
-                    time.sleep(PUT_POLL_S)
-                    continue
                 # Newest last: keep a drive verb's put only where no later one of the same key follows.
                 keep, seen, dropped = [], set(), {}
                 for smp in reversed(batch):
