@@ -34,6 +34,19 @@ whether the sender or the service limits:
 
     tools/in-netns .venv/bin/python bench/bench_service_path.py --breakdown \
         --output bench/results/latency_breakdown.json
+
+``--busy 2`` runs two busy-loop processes meanwhile (the loaded row) and ``--realtime fifo:50``
+runs the service, the player and the hub at that real-time policy, which is what that row needs.
+
+``--budget`` gives one board's CPU per frame by stage instead, each measured in this process: the
+udp_multicast receive and its parts (the select wake-up, the system call, msgpack, which SocketCAN
+does not have, ``can.Message``), the frame path (frame ids, decode, tracking and clock, the
+compiled chain, the records) and the publication (encode, Zenoh put on the calling thread and on
+Zenoh's own threads, to a subscriber in another process).
+
+``--before REV`` runs the service as it was at git revision ``REV`` too (its ``service/src``, on
+``PYTHONPATH``, with this tree's built extension when ``_chain.c`` is the same), first, in the same
+run: the steps, the in-process replay and the breakdown compare before and after.
 """
 
 from __future__ import annotations
@@ -293,16 +306,24 @@ class Player:
 # ---------------------------------------------------------------------------------- measuring
 def thread_cpu(pid: int) -> dict[str, float]:
     """CPU seconds (user+sys) per OS thread of ``pid``, keyed ``<tid>:<name>`` (``main``: tid == pid)."""
+    return {k: v[0] for k, v in thread_stats(pid).items()}
+
+
+def thread_stats(pid: int) -> dict[str, tuple[float, int]]:
+    """Per OS thread of ``pid``, keyed ``<tid>:<name>`` (``main``: tid == pid): CPU seconds
+    (user+sys) and context switches (voluntary + involuntary: each is a wake-up or a preemption)."""
     tck = os.sysconf("SC_CLK_TCK")
     out = {}
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
             raw = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+            status = Path(f"/proc/{pid}/task/{tid}/status").read_text()
         except OSError:
             continue
         name = "main" if int(tid) == pid else raw[raw.index("(") + 1 : raw.rindex(")")]
         f = raw.rsplit(")", 1)[1].split()
-        out[f"{tid}:{name}"] = (int(f[11]) + int(f[12])) / tck
+        switches = sum(int(ln.split()[1]) for ln in status.splitlines() if "ctxt_switches:" in ln)
+        out[f"{tid}:{name}"] = ((int(f[11]) + int(f[12])) / tck, switches)
     return out
 
 
@@ -322,12 +343,16 @@ def board_sums(h: dict) -> dict:
     return tot
 
 
-def replay_in_process(tpl: Template, chain: str, seconds: float = 4.0, per_call: int = 1) -> dict:
+def replay_in_process(
+    tpl: Template, chain: str, seconds: float = 4.0, per_call: int = 1, stages: dict | None = None
+) -> dict:
     """The service's frame path without its sockets: the template's frames (INFO, STATUS at 10 Hz,
     SAMPLES) as python-can messages through :class:`~solenoid_service.runtime.frames.FrameProcessor`
     (decode, sample tracking, clock mapping, the board's pipeline, STATE records), ``per_call``
     frames per call as the ingest loop hands them over. CPU seconds (``time.process_time``) per
-    frame, so a loaded machine inflates it little; CAN receive and the Zenoh put are not in it."""
+    frame, so a loaded machine inflates it little; CAN receive and the Zenoh put are not in it.
+    ``stages``: a dict to fill with CPU ns per stage (:func:`_stage_timers`; the timers cost a
+    little themselves)."""
     import can
 
     from solenoid_service.config import parse_config
@@ -364,15 +389,23 @@ def replay_in_process(tpl: Template, chain: str, seconds: float = 4.0, per_call:
     warm = 200  # INFO seen, the pipeline built, the first windows (and any kernel) done
     for k in range(0, warm, per_call):
         proc.process(0, frames[k : k + per_call], int(frames[k + per_call - 1].timestamp * 1e9))
-    n_states = 0
-    c0 = time.process_time()
-    for k in range(warm, len(frames) - per_call + 1, per_call):
-        for _sess, states in proc.process(0, frames[k : k + per_call], int(frames[k + per_call - 1].timestamp * 1e9)):
-            n_states += len(states)
-    cpu = time.process_time() - c0
     sess = next(iter(proc.sessions.values()))
+    undo = _stage_timers(sess, stages) if stages is not None else (lambda: None)
+    n_states = 0
+    try:
+        c0 = time.process_time()
+        for k in range(warm, len(frames) - per_call + 1, per_call):
+            batch = frames[k : k + per_call]
+            for _sess, states in proc.process(0, batch, int(frames[k + per_call - 1].timestamp * 1e9)):
+                n_states += len(states)
+        cpu = time.process_time() - c0
+    finally:
+        undo()
     n_samples = sum(1 for f in frames[warm:] if f.arbitration_id == pb.samples_arb)
     us = cpu / n_samples * 1e6
+    if stages is not None:
+        stages["frames"] = n_samples
+        stages["total_ns"] = int(cpu * 1e9)
     return {
         "chain": getattr(sess.pipeline, "chain", None),
         "frames_per_call": per_call,
@@ -382,6 +415,295 @@ def replay_in_process(tpl: Template, chain: str, seconds: float = 4.0, per_call:
         "states": n_states,
         "samples_frames": n_samples,
     }
+
+
+def _stage_timers(sess, acc: dict):
+    """Time (thread CPU ns) a board session's stages: ``on_samples`` (the session's part: decode,
+    tracking, clock, pipeline), the SAMPLES decode within it, the pipeline's ``feed`` and the
+    compiled chain's ``feed`` within that. Returns the function that takes the timers off."""
+    import solenoid_service.runtime.session as session_mod
+
+    clock = time.thread_time_ns
+    for k in ("session", "decode", "pipeline", "chain"):
+        acc.setdefault(k, 0)
+
+    def timed(key, fn):
+        def wrapper(*a, **k):
+            t0 = clock()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[key] += clock() - t0
+
+        return wrapper
+
+    saved = {name: getattr(session_mod, name) for name in ("decode_samples", "decode_samples_batch")}
+    for name, fn in saved.items():
+        setattr(session_mod, name, timed("decode", fn))
+    sess.on_samples = timed("session", sess.on_samples)
+    pipe = sess.pipeline
+    pipe.feed = timed("pipeline", pipe.feed)
+    real_chain = getattr(pipe, "_chain", None)
+    if real_chain is not None:
+
+        class _TimedChain:
+            def __getattr__(self, name):
+                return getattr(real_chain, name)
+
+            feed = staticmethod(timed("chain", real_chain.feed))
+
+        pipe._chain = _TimedChain()
+
+    def undo():
+        for name, fn in saved.items():
+            setattr(session_mod, name, fn)
+        del sess.on_samples, pipe.feed
+        if real_chain is not None:
+            pipe._chain = real_chain
+
+    return undo
+
+
+def receive_budget(n_frames: int = 5000) -> dict:
+    """python-can ``udp_multicast`` receive per frame, CPU of the reading thread (µs): the
+    service's reader (:func:`~solenoid_service.runtime.canbus.make_drainer`) one frame per read,
+    and its parts: ``recvmsg`` alone, msgpack's unpack, ``can.Message(check=True)``, and a
+    ``select`` that finds the frame. SocketCAN has the system call and ``can.Message``, not msgpack."""
+    import selectors
+
+    import can
+    import msgpack
+
+    from solenoid_service.runtime.canbus import make_drainer
+
+    group, port = "239.74.163.250", 43999
+    bus = can.Bus(interface="udp_multicast", channel=group, port=port, fd=True, hop_limit=0)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 0))
+    frame = _pack(0x201, bytes(range(64)))
+    drainer = make_drainer(bus)
+    sock = getattr(drainer, "_sock", None)
+    out: dict = {"reader": type(drainer).__name__}
+    sel = selectors.DefaultSelector()
+    sel.register(bus.fileno(), selectors.EVENT_READ)
+
+    def per_frame(read_one) -> float:
+        done, cpu = 0, 0
+        while done < n_frames:
+            for _ in range(200):  # (fewer than the default receive buffer holds)
+                tx.sendto(frame, (group, port))
+            time.sleep(0.02)
+            t0 = time.thread_time_ns()
+            while read_one():
+                done += 1
+            cpu += time.thread_time_ns() - t0
+        return cpu / done / 1e3
+
+    def raw_one() -> bool:
+        try:
+            sock.recvmsg(4096, 64, socket.MSG_DONTWAIT)
+            return True
+        except BlockingIOError:
+            return False
+
+    try:
+        out["service_reader_us"] = per_frame(lambda: bool(drainer.drain(1)))
+        if sock is not None:
+            out["recvmsg_us"] = per_frame(raw_one)
+        out["select_us"] = per_frame(lambda: bool(sel.select(0)) and raw_one())
+        if sock is not None:
+            out["select_us"] -= out["recvmsg_us"]
+        fields = msgpack.unpackb(frame, raw=False)
+        n = 20000
+        t0 = time.thread_time_ns()
+        for _ in range(n):
+            msgpack.unpackb(frame, raw=False)
+        out["msgpack_us"] = (time.thread_time_ns() - t0) / n / 1e3
+        fields["timestamp"] = 1.0
+        t0 = time.thread_time_ns()
+        for _ in range(n):
+            can.Message(check=True, **fields)
+        out["can_message_us"] = (time.thread_time_ns() - t0) / n / 1e3
+    finally:
+        sel.close()
+        drainer.close()
+        bus.shutdown()
+        tx.close()
+    return out
+
+
+def publish_budget(n_puts: int = 3000) -> dict:
+    """One STATE record's publication, µs of CPU: ``encode_state``, and the put on a publisher
+    declared as the service declares its STATE publishers, to a subscriber in another process,
+    paced at 1 per ms: the putting thread's CPU and the whole process's (Zenoh's own threads)."""
+    import subprocess
+
+    import zenoh
+
+    from solenoid_protocol.zenoh_config import loopback_config
+    from solenoid_service.runtime.zenoh_io import STATE_ENCODING
+
+    ep = "tcp/127.0.0.1:18799"
+    session = zenoh.open(loopback_config(listen=[ep]))
+    sub = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, threading, zenoh\n"
+            "from solenoid_protocol.zenoh_config import loopback_config\n"
+            f"s = zenoh.open(loopback_config(connect=[{ep!r}]))\n"
+            "n = [0]\n"
+            "sub = s.declare_subscriber('bench/budget/state', lambda smp: n.__setitem__(0, n[0] + 1))\n"
+            "print('ready', flush=True)\n"
+            "sys.stdin.read()\n"
+            "print(n[0], flush=True)\n",
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        sub.stdout.readline()
+        pub = session.declare_publisher(
+            "bench/budget/state",
+            encoding=STATE_ENCODING,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+        time.sleep(0.5)  # the subscriber's declaration reaches us
+        st = pl.State(1, 1, time.time_ns(), 1234, 1e-3, 0.0, 0.1, 0.1, 0.015, 5.0, 25.0, 0.08, 0.4)
+        t0 = time.thread_time_ns()
+        for _ in range(20000):
+            pl.encode_state(st)
+        encode_us = (time.thread_time_ns() - t0) / 20000 / 1e3
+        payload = pl.encode_state(st)
+        put_ns, sleep_ns = 0, 0
+        p0 = time.process_time_ns()
+        for _ in range(n_puts):
+            a = time.thread_time_ns()
+            pub.put(payload)
+            b = time.thread_time_ns()
+            time.sleep(0.001)
+            put_ns += b - a
+            sleep_ns += time.thread_time_ns() - b
+        process_ns = time.process_time_ns() - p0
+        time.sleep(0.3)
+        sub.stdin.close()
+        got = int(sub.stdout.readline() or 0)
+        pub.undeclare()
+    finally:
+        sub.kill()
+        sub.wait()
+        session.close()
+    return {
+        "encode_state_us": encode_us,
+        "put_caller_us": put_ns / n_puts / 1e3,
+        # the process less the putting thread's own sleeping and putting: Zenoh's threads sending
+        "put_zenoh_threads_us": (process_ns - put_ns - sleep_ns) / n_puts / 1e3,
+        "sleep_wakeup_us": sleep_ns / n_puts / 1e3,
+        "delivered": got,
+        "puts": n_puts,
+    }
+
+
+def main_budget(args, tpl: Template) -> int:
+    """``--budget``: one board's per-frame CPU by stage (see ``budget_table``)."""
+    from solenoid_bench.meta import cpu_model, git_revision
+
+    stages: dict = {}
+    r = replay_in_process(tpl, "auto", per_call=1, stages=stages)
+    n = stages["frames"]
+    us = {k: stages[k] / n / 1e3 for k in ("session", "decode", "pipeline", "chain")}
+    frame_path = stages["total_ns"] / n / 1e3
+    recv = receive_budget()
+    pub = publish_budget()
+    rows = [
+        ("receive: select wake-up", recv["select_us"]),
+        ("receive: recvmsg (system call)", recv.get("recvmsg_us", float("nan"))),
+        ("receive: msgpack unpack (udp_multicast only)", recv["msgpack_us"]),
+        ("receive: can.Message(check=True)", recv["can_message_us"]),
+        ("frame ids, sessions (FrameProcessor)", frame_path - us["session"]),
+        ("SAMPLES decode", us["decode"]),
+        ("tracking, clock mapping, session", us["session"] - us["decode"] - us["pipeline"]),
+        ("compiled chain (C)", us["chain"]),
+        ("STATE records, host time (pipeline)", us["pipeline"] - us["chain"]),
+        ("encode STATE", pub["encode_state_us"]),
+        ("Zenoh put, calling thread", pub["put_caller_us"]),
+        ("Zenoh put, Zenoh's threads", pub["put_zenoh_threads_us"]),
+    ]
+    total = sum(v for _, v in rows if v == v)
+    doc = {
+        "benchmark": "service_cpu_budget",
+        "unit": "us CPU per SAMPLES frame, one board, one frame per read",
+        "rows": [{"stage": k, "us": v} for k, v in rows],
+        "sum_us": total,
+        "sum_share_of_core_at_1000_frames_s": total * 1e-3,
+        "receive": recv,
+        "publish": pub,
+        "frame_path_us": frame_path,
+        "frame_path_untimed_us": r["cpu_us_per_frame"],
+        "chain": r["chain"],
+        "loadavg_1": psutil.getloadavg()[0],
+        "git_rev": git_revision(),
+        "cpu_model": cpu_model(),
+        "command": "bench/bench_service_path.py --budget",
+    }
+    for k, v in rows:
+        print(f"{k:48s} {v:7.2f} us")
+    print(f"{'sum (one board: x 1000 frames/s)':48s} {total:7.2f} us = {total / 10:.1f} % of a core")
+    print(
+        f"(frame path untimed: {r['cpu_us_per_frame']:.1f} us; timed {frame_path:.1f} us; load {doc['loadavg_1']:.1f})"
+    )
+    if args.output:
+        Path(args.output).write_text(json.dumps(doc, indent=1) + "\n")
+    return 0
+
+
+def replay_variants(tpl: Template, chains: list[str], trees: list[tuple[str, Path | None]], workdir: Path) -> list:
+    """:func:`replay_in_process` per chain, 1 and 10 frames per call, for each service tree:
+    ``(label, None)`` is the installed one, in this process; ``(label, src)`` runs a child
+    process on ``PYTHONPATH=src`` (``--before``) with the same template."""
+    import pickle
+    import subprocess
+
+    out = []
+    tpl_path = workdir / "template.pkl"
+    for label, src in trees:
+        for chain in chains:
+            for per_call in (1, 10):
+                if src is None:
+                    r = replay_in_process(tpl, chain, per_call=per_call)
+                else:
+                    if not tpl_path.exists():
+                        tpl_path.write_bytes(pickle.dumps(tpl))
+                    child = subprocess.run(
+                        [sys.executable, str(Path(__file__).resolve()), "--replay-child", str(tpl_path), chain]
+                        + [str(per_call)],
+                        capture_output=True,
+                        text=True,
+                        env={**os.environ, "PYTHONPATH": str(src)},
+                        check=True,
+                    )
+                    r = json.loads(child.stdout.strip().splitlines()[-1])
+                r["tree"] = label
+                out.append(r)
+                print(
+                    f"[{label} {chain}] in process, {per_call} frame(s) per call: {r['cpu_us_per_frame']:.1f} us CPU "
+                    f"per frame ({r['cpu_per_board'] * 100:.2f} % of a core per board, {r['boards_per_core']:.0f} "
+                    f"boards/core; chain {r['chain']}, {r['states']} states)",
+                    flush=True,
+                )
+    return out
+
+
+def service_trees(args, workdir: Path) -> list[tuple[str, Path | None]]:
+    """The service trees a run compares: this one alone, or ``--before REV``'s and this one."""
+    if not args.before:
+        return [("this tree", None)]
+    from bench_startup import before_tree  # (the script beside this one: one way to build a tree)
+
+    return [(f"before {args.before}", before_tree(args.before, workdir / "before")), ("after", None)]
 
 
 # ---------------------------------------------------------------------------------- breakdown
@@ -418,6 +740,9 @@ def serve_traced(config: str, trace_out: str) -> int:
 
     cfg = load_config(config)
     setup_logging(cfg.log_level)
+    from solenoid_service.runtime.realtime import apply_realtime
+
+    apply_realtime(cfg.realtime)  # as solenoid-service does, before any thread (--realtime)
     feed_ns = [0]
 
     def timed_pipeline(sess):
@@ -485,17 +810,25 @@ def sim_send_jitter(rig: Rig, bus: BusAddr, seconds: float) -> dict:
     return out
 
 
-def measure_breakdown(args, tpl: Template, workdir: Path) -> dict:
-    """One board, the player, the traced service, the hub: each estimate's latency by stage."""
+def measure_breakdown(args, tpl: Template, workdir: Path, src: Path | None = None, with_sim: bool = True) -> dict:
+    """One board, the player, the traced service, the hub: each estimate's latency by stage.
+    ``src``: the service tree to run (``PYTHONPATH``; default the installed one); ``with_sim``:
+    also measure a real simulator's send lateness."""
     from solenoid_bench.analysis import send_jitter_s
 
     board = pl.board_name(SERIAL_BASE + 1)
+    workdir.mkdir(parents=True, exist_ok=True)
     trace_path = workdir / "trace.npy"
     with Rig(workdir, hub_port=HUB_PORT + 2, follow=[(PREFIX, board)]) as rig:
         cfg = rig.service_config(ServiceSpec(name=SERVICE, prefix=PREFIX, buses=GROUPS[:1]))
+        rt = realtime_setting(args.realtime)
+        if rt is not None:
+            with cfg.open("a") as fh:
+                fh.write(f'[realtime]\nscheduling_policy = "{rt[0]}"\nscheduling_priority = {rt[1]}\n')
         svc = Proc(
             [sys.executable, str(Path(__file__).resolve()), "--serve-traced", str(cfg), "--trace", str(trace_path)],
             workdir / f"{SERVICE}.log",
+            env={"PYTHONPATH": str(src)} if src is not None else None,
             name=SERVICE,
         )
         rig.procs.append(svc)
@@ -520,7 +853,7 @@ def measure_breakdown(args, tpl: Template, workdir: Path) -> dict:
             rig.stop(svc)  # SIGTERM: the traced service writes its trace
         st = rig.hub.states(PREFIX, board, t0_ns)
         st = st[st["rx_ns"] < t1_ns]
-        sim = sim_send_jitter(rig, GROUPS[1], args.dwell)
+        sim = sim_send_jitter(rig, GROUPS[1], args.dwell) if with_sim else {}
     trace = np.load(trace_path)
     tr = {f: trace[:, j] for j, f in enumerate(TRACE_FIELDS)}
     if not st.size or not trace.size or not log:
@@ -596,30 +929,91 @@ def plot_breakdown(doc: dict, png: Path) -> None:
     plots.save(fig, png, "bench/bench_service_path.py --breakdown")
 
 
+def busy_loops(n: int) -> list:
+    """``n`` processes that each spin one core at normal priority (the "two busy background
+    processes" of the loaded latency row); the caller stops them by PID."""
+    import subprocess
+
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def realtime_setting(text: str | None) -> tuple[str, int] | None:
+    """``--realtime fifo:50`` -> ("fifo", 50); None for none."""
+    if not text:
+        return None
+    policy, _, prio = text.partition(":")
+    if policy not in ("fifo", "rr"):
+        raise SystemExit(f"--realtime: expected fifo:PRIO or rr:PRIO, got {text!r}")
+    return policy, int(prio or 50)
+
+
+def summary(doc: dict) -> dict:
+    """The figures of a breakdown that a before/after comparison keeps."""
+    return {
+        "stages": {k: {c: doc["stages"][k][c] for c in ("p50", "p99")} for k, _ in STAGES},
+        "total": doc["total"],
+        "service_only": doc["service_only"],
+        "estimates_joined": doc["estimates_joined"],
+    }
+
+
 def main_breakdown(args, tpl: Template, workdir: Path) -> int:
     from solenoid_bench.meta import cpu_model, git_revision
 
-    doc = measure_breakdown(args, tpl, workdir)
-    doc.update(git_rev=git_revision(), cpu_model=cpu_model(), command="bench/bench_service_path.py --breakdown")
+    rt = realtime_setting(args.realtime)
+    if rt is not None:
+        # The bench's player and hub (threads made from here on inherit it) as well as the service:
+        # a sender or subscriber left at normal priority would measure the busy loops, not us.
+        pol = {"fifo": os.SCHED_FIFO, "rr": os.SCHED_RR}[rt[0]]
+        os.sched_setscheduler(0, pol, os.sched_param(max(1, rt[1] - 1)))
+    loops = busy_loops(args.busy)
+    try:
+        docs = []
+        trees = service_trees(args, workdir)
+        for k, (label, src) in enumerate(trees):
+            d = measure_breakdown(args, tpl, workdir / f"tree{k}", src, with_sim=k == len(trees) - 1)
+            d["tree"] = label
+            docs.append(d)
+    finally:
+        for p in loops:
+            p.kill()
+            p.wait()
+    doc = docs[-1]
+    if len(docs) > 1:
+        doc["before"] = {"tree": docs[0]["tree"], **summary(docs[0])}
+    cmd = "bench/bench_service_path.py --breakdown" + (f" --before {args.before}" if args.before else "")
+    cmd += (f" --busy {args.busy}" if args.busy else "") + (f" --realtime {args.realtime}" if args.realtime else "")
+    doc.update(
+        git_rev=git_revision(),
+        cpu_model=cpu_model(),
+        command=cmd,
+        busy_loops=args.busy,
+        realtime=args.realtime,
+    )
     out = Path(args.output) if args.output else workdir / "latency_breakdown.json"
     png = Path(args.png) if args.png else out.with_name("fig_latency_breakdown.png")
     plot_breakdown(doc, png)
     doc["pngs"] = [png.name]
     out.write_text(json.dumps(doc, indent=1) + "\n")
-    for key, desc in STAGES:
-        q = doc["stages"][key]
-        print(f"{key:12s} p50 {q['p50']:7.3f}  p99 {q['p99']:7.3f}  max {q['max']:7.2f} ms   {desc}")
-    t, sj = doc["total"], doc["sender_jitter"]
-    print(
-        f"{'total':12s} p50 {t['p50']:7.3f}  p99 {t['p99']:7.3f}  max {t['max']:7.2f} ms "
-        f"({doc['estimates_joined']} estimates)"
-    )
+    for d in docs:
+        if len(docs) > 1:
+            print(f"--- {d['tree']}")
+        for key, desc in STAGES:
+            q = d["stages"][key]
+            print(f"{key:12s} p50 {q['p50']:7.3f}  p99 {q['p99']:7.3f}  max {q['max']:7.2f} ms   {desc}")
+        t = d["total"]
+        print(
+            f"{'total':12s} p50 {t['p50']:7.3f}  p99 {t['p99']:7.3f}  max {t['max']:7.2f} ms "
+            f"({d['estimates_joined']} estimates)"
+        )
+    sj = doc["sender_jitter"]
     for who in ("player", "simulator"):
         q = sj[who]
-        print(
-            f"sender lateness, {who}: p50 {q['p50']:.3f}  p99 {q['p99']:.3f}  max {q['max']:.2f} ms "
-            f"({q['frames']} frames)"
-        )
+        if q:
+            print(
+                f"sender lateness, {who}: p50 {q['p50']:.3f}  p99 {q['p99']:.3f}  max {q['max']:.2f} ms "
+                f"({q['frames']} frames)"
+            )
     print(f"wrote {out} and {png}")
     return 0
 
@@ -671,11 +1065,40 @@ def main(argv=None) -> int:
         "Zenoh put, subscriber) and the senders' pacing; JSON to --output, a stacked bar to --png",
     )
     ap.add_argument("--png", default=None, help="the breakdown's stacked bar PNG (default: beside --output)")
+    ap.add_argument(
+        "--budget",
+        action="store_true",
+        help="instead of the steps: one board's CPU per frame by stage (receive and its parts, decode, "
+        "tracking, chain, records, encode, Zenoh put), measured stage by stage in this process",
+    )
+    ap.add_argument(
+        "--before",
+        default=None,
+        metavar="REV",
+        help="also run the service as it was at git revision REV (its service/src, this tree's built "
+        "extension when _chain.c is the same), before this tree's, in the same run",
+    )
+    ap.add_argument("--busy", type=int, default=0, help="--breakdown: N busy-loop processes meanwhile")
+    ap.add_argument(
+        "--realtime",
+        default=None,
+        metavar="POLICY:PRIO",
+        help="--breakdown: run the service ([realtime] scheduling_policy/priority) and the bench's "
+        "player and hub (one below) at this real-time policy, e.g. fifo:50",
+    )
+    ap.add_argument("--replay-child", nargs=3, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--serve-traced", default=None, metavar="CONFIG", help=argparse.SUPPRESS)
     ap.add_argument("--trace", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.serve_traced:  # the child process of --breakdown
         return serve_traced(args.serve_traced, args.trace)
+    if args.replay_child:  # the child process of --before's replay
+        import pickle
+
+        path, chain, per_call = args.replay_child
+        r = replay_in_process(pickle.loads(Path(path).read_bytes()), chain, per_call=int(per_call))
+        print(json.dumps(r))
+        return 0
     require_private_netns()
     steps_n = [int(x) for x in args.boards.split(",")]
     import tempfile
@@ -684,39 +1107,52 @@ def main(argv=None) -> int:
     tpl = make_template()
     if args.breakdown:
         return main_breakdown(args, tpl, workdir)
+    if args.budget:
+        return main_budget(args, tpl)
     latency_board = pl.board_name(SERIAL_BASE + 1)
-    replay = []
-    for chain in args.chains.split(","):
-        for per_call in (1, 10):
-            r = replay_in_process(tpl, chain, per_call=per_call)
-            replay.append(r)
-            print(
-                f"[{chain}] in process, {per_call} frame(s) per call: {r['cpu_us_per_frame']:.1f} us CPU per frame "
-                f"({r['cpu_per_board'] * 100:.2f} % of a core per board, {r['boards_per_core']:.0f} boards/core; "
-                f"chain {r['chain']}, {r['states']} states)",
-                flush=True,
-            )
+    chains = args.chains.split(",")
+    trees = service_trees(args, workdir)
+    replay = replay_variants(tpl, chains, trees, workdir)
     if args.replay_only:
         if args.output:
-            Path(args.output).write_text(json.dumps({"replay_in_process": replay}, indent=1))
+            Path(args.output).write_text(json.dumps({"replay_in_process": replay, "before": args.before}, indent=1))
         return 0
     results = []
-    for chain in args.chains.split(","):
-        results += run_steps(args, tpl, steps_n, workdir / chain, latency_board, chain)
+    for k, (label, src) in enumerate(trees):
+        for chain in chains:
+            results += run_steps(args, tpl, steps_n, workdir / f"tree{k}" / chain, latency_board, chain, label, src)
     if args.output:
         Path(args.output).write_text(
-            json.dumps({"steps": results, "replay_in_process": replay, "service_cmd": args.service_cmd}, indent=1)
+            json.dumps(
+                {"steps": results, "replay_in_process": replay, "service_cmd": args.service_cmd, "before": args.before},
+                indent=1,
+            )
         )
     return 0
 
 
-def run_steps(args, tpl: Template, steps_n: list[int], workdir: Path, latency_board: str, chain: str) -> list[dict]:
-    """One service with ``[estimation] chain = chain``, boards added step by step."""
+def run_steps(
+    args,
+    tpl: Template,
+    steps_n: list[int],
+    workdir: Path,
+    latency_board: str,
+    chain: str,
+    tree: str = "this tree",
+    src: Path | None = None,
+) -> list[dict]:
+    """One service with ``[estimation] chain = chain``, boards added step by step; ``src``: the
+    service tree it runs (``PYTHONPATH``, ``--before``; default the installed one)."""
     results: list[dict] = []
     workdir.mkdir(parents=True, exist_ok=True)
     with Rig(workdir, hub_port=HUB_PORT, follow=[(PREFIX, latency_board)]) as rig:
         cfg = rig.service_config(ServiceSpec(name=SERVICE, prefix=PREFIX, buses=GROUPS, estimation={"chain": chain}))
-        svc = Proc(args.service_cmd.split() + ["--config", str(cfg)], workdir / f"{SERVICE}.log", name=SERVICE)
+        svc = Proc(
+            args.service_cmd.split() + ["--config", str(cfg)],
+            workdir / f"{SERVICE}.log",
+            env={"PYTHONPATH": str(src)} if src is not None else None,
+            name=SERVICE,
+        )
         rig.procs.append(svc)
         proc = psutil.Process(svc.pid)
         player = Player(tpl)
@@ -749,7 +1185,7 @@ def run_steps(args, tpl: Template, steps_n: list[int], workdir: Path, latency_bo
                 time.sleep(args.settle)
                 h0 = health(rig)
                 c0, w0, t0_ns = sum(proc.cpu_times()[:2]), time.monotonic(), time.time_ns()
-                th0 = thread_cpu(svc.pid) if args.threads else {}
+                th0 = thread_stats(svc.pid) if args.threads else {}
                 pc0 = time.process_time()
                 during = None
                 if args.during:
@@ -760,7 +1196,7 @@ def run_steps(args, tpl: Template, steps_n: list[int], workdir: Path, latency_bo
                 if during is not None:
                     during.wait()
                 c1, w1, t1_ns = sum(proc.cpu_times()[:2]), time.monotonic(), time.time_ns()
-                th1 = thread_cpu(svc.pid) if args.threads else {}
+                th1 = thread_stats(svc.pid) if args.threads else {}
                 pc1 = time.process_time()
                 h1 = health(rig)
                 s0, s1 = board_sums(h0), board_sums(h1)
@@ -769,6 +1205,7 @@ def run_steps(args, tpl: Template, steps_n: list[int], workdir: Path, latency_bo
                 lat = (st["rx_ns"] - st["t_ns"]) / 1e6
                 cores = (c1 - c0) / (w1 - w0)
                 step = {
+                    "tree": tree,
                     "chain": chain,
                     "boards": n,
                     "service_cpu_cores": cores,
@@ -788,9 +1225,21 @@ def run_steps(args, tpl: Template, steps_n: list[int], workdir: Path, latency_bo
                     **overload_figures(h0, h1, w1 - w0),
                 }
                 if args.threads:
-                    step["threads_cpu_cores"] = sorted(
-                        ((tid, (th1[tid] - th0.get(tid, 0.0)) / (w1 - w0)) for tid in th1), key=lambda x: -x[1]
-                    )[:6]
+                    frames = 1000.0 * n * (w1 - w0)  # SAMPLES frames sent meanwhile
+                    per_thread = [
+                        (
+                            tid,
+                            (th1[tid][0] - th0.get(tid, (0.0, 0))[0]) / (w1 - w0),
+                            (th1[tid][1] - th0.get(tid, (0.0, 0))[1]) / frames,
+                        )
+                        for tid in th1
+                    ]
+                    step["threads_cpu_cores"] = [(t, c) for t, c, _ in sorted(per_thread, key=lambda x: -x[1])[:8]]
+                    # context switches (wake-ups and preemptions) per SAMPLES frame, per thread
+                    step["threads_switches_per_frame"] = [
+                        (t, w) for t, _, w in sorted(per_thread, key=lambda x: -x[2])[:8]
+                    ]
+                    step["switches_per_frame"] = sum(w for _, _, w in per_thread)
                 player.late_s_max = 0.0
                 results.append(step)
                 lat_s = (
@@ -799,7 +1248,7 @@ def run_steps(args, tpl: Template, steps_n: list[int], workdir: Path, latency_bo
                     else "-"
                 )
                 print(
-                    f"[{chain}] {n:2d} boards: service {cores * 100:5.1f} % of a core "
+                    f"[{tree} {chain}] {n:2d} boards: service {cores * 100:5.1f} % of a core "
                     f"({cores / n * 100:5.1f} % per board, "
                     f"{1 / max(cores / n, 1e-9):5.1f} boards/core), lost {step['lost_frames']}, estimates "
                     f"{step['estimate_rate_hz']:.0f}/{step['expected_rate_hz']:.0f} /s, latency p50/p99/max "
@@ -816,6 +1265,10 @@ def run_steps(args, tpl: Template, steps_n: list[int], workdir: Path, latency_bo
                 if args.threads:
                     print(
                         "    threads (tid, cores): " + ", ".join(f"{t}:{c:.3f}" for t, c in step["threads_cpu_cores"])
+                    )
+                    print(
+                        f"    context switches per frame {step['switches_per_frame']:.2f}: "
+                        + ", ".join(f"{t}:{w:.2f}" for t, w in step["threads_switches_per_frame"])
                     )
         finally:
             player.stop()
