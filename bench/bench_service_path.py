@@ -35,6 +35,9 @@ whether the sender or the service limits:
     tools/in-netns .venv/bin/python bench/bench_service_path.py --breakdown \
         --output bench/results/latency_breakdown.json
 
+The played frames start at sample index 10 modulo 20 (``--frame-phase``): mid-cycle, as a
+board's frames do after its stream started at an arbitrary instant.
+
 ``--busy 2`` runs two busy-loop processes meanwhile (the loaded row) and ``--realtime fifo:50``
 runs the service, the player and the hub at that real-time policy, which is what that row needs.
 
@@ -138,6 +141,24 @@ def make_template(seconds: float = 3.0, keep_s: float = 1.0) -> Template:
         v_codes=np.asarray(batch.v_codes),
         i_codes=np.asarray(batch.i_codes),
         index_residue=int(batch.sample_index[0]) % SPF,
+    )
+
+
+def with_frame_phase(tpl: Template, phase: int) -> Template:
+    """The template's stream cut into frames whose first sample index is ``phase`` modulo 20.
+
+    A board's frames start wherever its stream started, so in general not on a carrier cycle
+    (the demodulator's own grid); the stream itself (its samples, their carrier phase) is the
+    same, only where the frames begin moves. The template loops on whole cycles, so the cut
+    stream is rolled, not shortened.
+    """
+    shift = (int(phase) - tpl.index_residue) % SPF
+    n = tpl.v_codes.shape[0]
+    return dataclasses.replace(
+        tpl,
+        v_codes=np.roll(tpl.v_codes.ravel(), -shift).reshape(n, SPF),
+        i_codes=np.roll(tpl.i_codes.ravel(), -shift).reshape(n, SPF),
+        index_residue=(tpl.index_residue + shift) % SPF,
     )
 
 
@@ -960,13 +981,13 @@ def summary(doc: dict) -> dict:
 def main_breakdown(args, tpl: Template, workdir: Path) -> int:
     from solenoid_bench.meta import cpu_model, git_revision
 
+    loops = busy_loops(args.busy)  # first: a child made after the policy change would inherit it
     rt = realtime_setting(args.realtime)
     if rt is not None:
         # The bench's player and hub (threads made from here on inherit it) as well as the service:
         # a sender or subscriber left at normal priority would measure the busy loops, not us.
         pol = {"fifo": os.SCHED_FIFO, "rr": os.SCHED_RR}[rt[0]]
         os.sched_setscheduler(0, pol, os.sched_param(max(1, rt[1] - 1)))
-    loops = busy_loops(args.busy)
     try:
         docs = []
         trees = service_trees(args, workdir)
@@ -1078,6 +1099,13 @@ def main(argv=None) -> int:
         help="also run the service as it was at git revision REV (its service/src, this tree's built "
         "extension when _chain.c is the same), before this tree's, in the same run",
     )
+    ap.add_argument(
+        "--frame-phase",
+        type=int,
+        default=10,
+        help="first sample index of the played frames, modulo 20 (default 10: frames starting mid-cycle, "
+        "as a board's do after its stream started at an arbitrary instant; 0: on the carrier cycle)",
+    )
     ap.add_argument("--busy", type=int, default=0, help="--breakdown: N busy-loop processes meanwhile")
     ap.add_argument(
         "--realtime",
@@ -1104,7 +1132,7 @@ def main(argv=None) -> int:
     import tempfile
 
     workdir = Path(args.workdir or tempfile.mkdtemp(prefix="svcpath-"))
-    tpl = make_template()
+    tpl = with_frame_phase(make_template(), args.frame_phase)
     if args.breakdown:
         return main_breakdown(args, tpl, workdir)
     if args.budget:
