@@ -439,12 +439,16 @@ def replay_in_process(
 
 
 def _stage_timers(sess, acc: dict):
-    """Time (thread CPU ns) a board session's stages: ``on_samples`` (the session's part: decode,
-    tracking, clock, pipeline), the SAMPLES decode within it, the pipeline's ``feed`` and the
-    compiled chain's ``feed`` within that. Returns the function that takes the timers off."""
+    """Time (ns) a board session's stages: ``on_samples`` (the session's part: decode, tracking,
+    clock, pipeline), the SAMPLES decode within it, the pipeline's ``feed`` and the compiled chain's
+    ``feed`` within that. Returns the function that takes the timers off.
+
+    Wall time inside each call (``perf_counter_ns``, ~50 ns a read): a thread CPU clock is a
+    system call, several µs a read on a loaded box, more than the stages it would time. A call
+    preempted meanwhile counts its wait too, so run this on a quiet machine."""
     import solenoid_service.runtime.session as session_mod
 
-    clock = time.thread_time_ns
+    clock = time.perf_counter_ns
     for k in ("session", "decode", "pipeline", "chain"):
         acc.setdefault(k, 0)
 
@@ -633,7 +637,8 @@ def main_budget(args, tpl: Template) -> int:
     from solenoid_bench.meta import cpu_model, git_revision
 
     stages: dict = {}
-    r = replay_in_process(tpl, "auto", per_call=1, stages=stages)
+    replay_in_process(tpl, "auto", per_call=1, stages=stages)
+    r = replay_in_process(tpl, "auto", per_call=1)  # the same without the stage timers
     n = stages["frames"]
     us = {k: stages[k] / n / 1e3 for k in ("session", "decode", "pipeline", "chain")}
     frame_path = stages["total_ns"] / n / 1e3
