@@ -24,7 +24,7 @@ from solenoid_client.bilateral.core import (
 from solenoid_client.errors import ClientConfigError
 from solenoid_protocol.payloads import State, StateFlags
 
-from .linear_model import Loop, simulate, spectral_radius
+from .linear_model import Loop, simulate, spectral_radius, state_size
 
 # The DS-05A's INFO page 2 (paper Table 1 in SI, as the simulated board stores it).
 DS05A = dict(
@@ -52,24 +52,76 @@ def state(x_m=2.5e-3, v=0.0, f=0.0, flags=VALID, t_ns=0, seq=0) -> State:
 
 
 # ------------------------------------------------------------------------------ the law
+#: the gains before issue 13's tuning: beta = 0.5 on both modes, 8 Hz, no command low-pass
+OLD_GAINS = Gains(
+    kp_1_s2=(2 * math.pi * 8.0) ** 2,
+    kv_1_s=2 * 0.8 * 2 * math.pi * 8.0,
+    kf=1.0,
+    dc_1_s=20.0,
+    dob=0.5,
+    dob_diff=0.5,
+    command_lp_hz=0.0,
+)
+
+
 @pytest.mark.parametrize("env", [(0.0, 0.0), (200.0, 0.05), (2000.0, 0.1)], ids=["free", "soft", "wall"])
 def test_default_gains_are_stable_on_the_two_mass_model(env):
-    """1-3 ms from state to command, the F_ext estimate lagging 2 ms, the magnet +-10 % off."""
-    for delay, force_gain in itertools.product((1, 2, 3), (0.9, 1.0, 1.1)):
+    """1-10 ms from state to command, the F_ext estimate lagging 2 or 5 ms, the magnet +-10 % off."""
+    for delay, lag_s, force_gain in itertools.product((1, 2, 3, 5, 7, 10), (0.002, 0.005), (0.9, 1.0, 1.1)):
         loop = Loop(
-            env_k_n_per_m=env[0], env_d_n_s_per_m=env[1], delay_samples=delay, force_lag_s=0.002, force_gain=force_gain
+            env_k_n_per_m=env[0],
+            env_d_n_s_per_m=env[1],
+            delay_samples=delay,
+            force_lag_s=lag_s,
+            force_gain=force_gain,
         )
-        assert spectral_radius(loop) < 0.996, (env, delay, force_gain)
+        assert spectral_radius(loop) < 0.999, (env, delay, lag_s, force_gain)
     # and a tracking error really decays: 100 um between the movers, 1 s later < 1 um
-    z0 = np.zeros(8 + 6 * 3)
+    loop = Loop(env_k_n_per_m=env[0], env_d_n_s_per_m=env[1])
+    z0 = np.zeros(state_size(loop))
     z0[0] = 100e-6
-    z = simulate(Loop(env_k_n_per_m=env[0], env_d_n_s_per_m=env[1]), z0, 1000)
+    z = simulate(loop, z0, 1000)
     assert abs(z[-1, 0] - z[-1, 2]) < 1e-6 and np.abs(z[:, 0] - z[:, 2]).max() < 200e-6
 
 
-def test_full_disturbance_cancellation_is_unstable_on_the_wall():
-    """Why dob < 1: cancelling all of a delayed 2000 N/m wall is a delayed positive feedback."""
-    assert spectral_radius(Loop(gains=Gains(dob=1.0), env_k_n_per_m=2000.0, env_d_n_s_per_m=0.1, delay_samples=3)) > 1.0
+def test_without_the_command_low_pass_the_wall_is_unstable_for_some_delays():
+    """Why Eq. 6: the wall's 103 Hz contact resonance, fed back through 5 ms of delay."""
+    wall = dict(env_k_n_per_m=2000.0, env_d_n_s_per_m=0.1, delay_samples=5, force_lag_s=0.005)
+    assert spectral_radius(Loop(gains=Gains(command_lp_hz=0.0), **wall)) > 1.0
+    assert spectral_radius(Loop(**wall)) < 0.999
+
+
+def _free_motion_rms_m(gains: Gains, delay: int) -> float:
+    """RMS x_m - x_s on the model, hand intent 1 mm at 1 Hz (after 1 s of start-up)."""
+    loop = Loop(gains=gains, delay_samples=delay, force_lag_s=0.005)
+    w = 2 * math.pi
+    z = simulate(
+        loop, np.zeros(state_size(loop)), 3000, lambda t: 1e-3 * math.sin(w * t), lambda t: 1e-3 * w * math.cos(w * t)
+    )
+    e = (z[:, 0] - z[:, 2])[1000:]
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def _contact_on_the_wall(gains: Gains, delay: int) -> tuple[float, float, float]:
+    """Hand intent 0.3 mm into the 2000 N/m wall (the model's origin is the wall's surface):
+    after it settles, (F_m + F_s, x_m - x_s, F_m)."""
+    loop = Loop(gains=gains, env_k_n_per_m=2000.0, env_d_n_s_per_m=0.1, delay_samples=delay, force_lag_s=0.005)
+    z = simulate(loop, np.zeros(state_size(loop)), 3000, lambda t: -0.3e-3 * min(1.0, t / 0.2))
+    x_m, v_m, x_s = z[-1, 0], z[-1, 1], z[-1, 2]
+    f_m = loop.hand_k_n_per_m * (x_m + 0.3e-3) + loop.hand_d_n_s_per_m * v_m
+    return f_m + 2000.0 * x_s, x_m - x_s, f_m
+
+
+def test_tuned_gains_track_where_the_old_ones_could_not():
+    """The issue's goals on the model (5 ms state-to-command, 5 ms force lag): free motion <= 20 um,
+    contact x_m - x_s <= 30 um with ~28 mN transmitted; the old beta = 0.5 missed both."""
+    assert _free_motion_rms_m(Gains(), 5) < 15e-6
+    assert _free_motion_rms_m(OLD_GAINS, 5) > 50e-6
+    f_sum, x_err, f_m = _contact_on_the_wall(Gains(), 5)
+    assert abs(f_sum) < 0.3e-3 and abs(x_err) < 10e-6 and f_m > 25e-3
+    # the old law: the uncancelled half of the force bent the soft position loop instead
+    _, x_err_old, f_m_old = _contact_on_the_wall(OLD_GAINS, 3)
+    assert abs(x_err_old) > 200e-6 and f_m_old < 5e-3
 
 
 def test_modal_law_signs():
@@ -112,12 +164,13 @@ def _active(core: BilateralCore, t0: float = 0.0) -> float:
 
 
 def test_saturation_is_clipped_and_reported():
-    core = BilateralCore(act(), act())
+    # without Eq. 6's low-pass, so that one step shows the whole jump
+    core = BilateralCore(act(), act(), Gains(command_lp_hz=0.0))
     t = _active(core)
     steps, sat = core.steps, core.ch["slave"].saturated
-    # the master dives at 1.5 m/s while the slave rises at 0.5 m/s (Gains(): K_v = 80.4/s, D_c = 20/s):
-    # a_diff = 80.4 * 2.0 = 161, a_com = 20 * 1.0 = 20 m/s^2; a_m = 90 asks F_mag = 25 mN - 4.8 g * 90
-    # < 0 (impossible: a solenoid cannot push), a_s = -70 asks 25 + 337 mN > the 0.3 N limit
+    # the master dives at 1.5 m/s while the slave rises at 0.5 m/s (Gains(): K_v = 88/s, D_c = 10/s):
+    # a_diff = 88 * 2.0 = 176, a_com = 10 * 1.0 = 10 m/s^2; a_m = 93 asks F_mag = 25 mN - 4.8 g * 93
+    # < 0 (impossible: a solenoid cannot push), a_s = -83 asks 25 + 398 mN > the 0.3 N limit
     t += 1e-3
     core.on_state("master", state(v=-1.5, t_ns=int(t * 1e9)), t, int(t * 1e9))
     res = core.on_state("slave", state(v=0.5, t_ns=int(t * 1e9)), t, int(t * 1e9))
@@ -127,6 +180,25 @@ def test_saturation_is_clipped_and_reported():
     assert core.ch["slave"].requested_n > res.commands["slave"].force_n
     assert core.ch["slave"].saturated == sat + 1 and core.snapshot()["boards"]["slave"]["saturated"] == sat + 1
     assert core.ch["master"].saturated == 1 and res.mode == "active"  # saturation never trips the loop
+
+
+def test_command_low_pass_smooths_a_jump_and_restarts_on_recovery():
+    """Eq. 6: a step of the law's demand reaches the command over a few periods, not at once; the
+    filter starts from the first demand after going active (no transient from an old state)."""
+    core = BilateralCore(act(), act())
+    t = _active(core)
+    first = core.ch["master"].sent.force_n  # the first step: the demand itself (equilibrium)
+    assert first == pytest.approx(core.act["master"].spring_n(2.5e-3))
+    sent = []
+    for _ in range(30):  # the master 50 um below the slave from now on: a_diff = +K_p 50 um
+        t += 1e-3
+        core.on_state("master", state(x_m=2.45e-3, t_ns=int(t * 1e9)), t, int(t * 1e9))
+        res = core.on_state("slave", state(t_ns=int(t * 1e9)), t, int(t * 1e9))
+        sent.append(res.commands["master"].force_n)
+    target = core.act["master"].spring_n(2.45e-3) - 4.8e-3 * 0.5 * core.gains.kp_1_s2 * 50e-6
+    assert sent[0] - target > 0.8 * (first - target)  # the first period moves it little
+    assert sent[-1] == pytest.approx(target, abs=0.02 * abs(first - target))  # 30 ms: settled
+    assert all(b <= a + 1e-12 for a, b in zip(sent, sent[1:]))  # two real poles: no overshoot
 
 
 def test_a_step_needs_a_new_state_from_both_boards():

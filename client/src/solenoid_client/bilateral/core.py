@@ -18,41 +18,56 @@ of the board's calibration, commanding::
 
 where F^_ext is the service's estimate of the external force (its observer is a reaction-force
 observer: it explains the measured motion by the modelled magnet and spring, and what is left is
-F^_ext), gives, for beta = 1, ``m x'' = m_n a_ref + (F^_ext - F_ext) + (model error)``: the
-disturbance-observer structure, which turns each mover into a mass that follows an acceleration
-reference. F^_ext arrives a few ms late, so with beta = 1 a stiff environment K_e comes back as
-``+K_e x(t - tau)`` against the physical ``-K_e x(t)``: near sqrt(K_e / m) (103 Hz on the 2000 N/m
-wall) that delayed positive feedback destabilises the loop. ``beta`` < 1 (default 0.5) cancels
-part of it; the rest is left to the physical contact and the position loop. The
-external force then acts on the loop only through F^_ext, and the two modes are set apart by the
-Hadamard transform (x_diff = x_m - x_s, F_sum = F_m + F_s, both goals are zero)::
+F^_ext, model errors of the magnet included), gives, for beta = 1, ``m x'' = m_n a_ref + (F^_ext -
+F_ext) + (model error)``: the disturbance-observer structure, which turns each mover into a mass
+that follows an acceleration reference. The cancellation is split into the two modes (Eq. 2')::
+
+    beta F^_ext  ->  beta_c (F^_m + F^_s) / 2  +-  beta_d (F^_m - F^_s) / 2             (2')
+
+The external forces are set apart by the Hadamard transform too (x_diff = x_m - x_s, F_sum =
+F_m + F_s, both goals are zero)::
 
     a_diff = -K_p x_diff - K_v x_diff'                     position: x_m -> x_s  (3)
     a_com  = -K_f F^_sum / m_n - D_c (x_m' + x_s')        force: F_m + F_s -> 0 (4)
     a_ref,m = (a_com + a_diff) / 2,   a_ref,s = (a_com - a_diff) / 2             (5)
 
-(m_n in (4) is the mean of the two boards' nominal masses.) With ideal estimates the
-differential mode is ``x_diff'' + K_v x_diff' + K_p x_diff = 0`` (natural frequency sqrt(K_p),
-damping ratio K_v / (2 sqrt(K_p))) and the common mode ``(m_n / K_f) (x_m'' + x_s'') = -F_sum -
-(m_n D_c / K_f)(x_m' + x_s')``: the operator moves one mass of 2 m_n / K_f with a damping of
-2 m_n D_c / K_f, and F_m = -F_s in every steady state (action-reaction). On a wall of stiffness
-K_e the common mode is a spring-mass of natural frequency sqrt(K_f K_e / (2 m_n)); with the
-service's estimate latency (a few ms) that loop is the one that limits K_f, and D_c is its
-damping. ``tests/bilateral`` checks the default gains on a linearised two-mass model with the
-operator's hand on the master and free air, the soft object or the wall on the slave: stable
-(spectral radius <= 0.995 per 1 ms period) for 1-3 ms from the instant a state describes to its
-command acting, a 2 ms lag of F^_ext and a +-10 % error of the magnet's force. At 5 ms the wall
-case is unstable with any gains of that search: latency, not gains, bounds the contact loop.
+(m_n in (4) is the mean of the two boards' nominal masses.) Each board's command beyond its
+spring, ``-(compensation) - m_n a_ref``, then passes a two-pole low-pass at ``command_lp_hz``
+(Eq. 6) before the actuator bounds.
+
+Tuning (issue 13; the defaults of :class:`Gains`)
+-------------------------------------------------
+- beta_d = 1. In a steady contact every board holds ``F_i = comp_i + m a_ref,i``, so the
+  differential force that is *not* cancelled, ``(1 - beta_d)(F_m - F_s)``, must be held by the
+  position loop, whose stiffness is m_n K_p (12 N/m at the earlier 8 Hz): with the earlier beta =
+  0.5 the hand's 30 mN on the wall would leave 0.27 mm between the movers (the operator feels
+  3 mN and the slave barely touches), and in free air the uncancelled half of the hand's force
+  left ~75 um of tracking error at 1 Hz. With beta_d = 1 only estimation errors reach the
+  position loop: a static difference of Delta F between the two boards' force errors costs
+  Delta F / (m_n K_p), 53 um per mN at 10 Hz.
+- K_f = beta_c + beta_d (1 with beta_c = 0). Then a board's command holds no share of its own
+  F^_ext (the coefficients -(beta_c + beta_d)/2 + K_f/2 vanish) and gets the other board's
+  F^_ext in full: force reflection. A slave's own delayed F^_ext on a stiff wall is a delayed
+  positive feedback of K_e, the instability that had made the earlier beta < 1 necessary.
+- Eq. 6 at 40 Hz. On the 2000 N/m wall the slave is a lightly damped resonance at 103 Hz
+  (zeta 0.016); the loop's delay (the state's age, the command path and the force estimate's own
+  ~5 ms lag: 5-15 ms together) turns any feedback there into a random phase, and without the
+  low-pass the wall loop is unstable in bands of delay (5-7 ms and above 13 ms on the model
+  below). With it, the model is stable on the wall for 1-20 ms.
+- 10 Hz, zeta 0.7 for the position mode; D_c = 10 /s. On the model, 1 mm at 1 Hz then tracks to
+  7-14 um RMS for 4-8 ms of delay (8 Hz: 10-21 um), and the free and soft cases stay stable up to
+  ~18 and ~10 ms.
+
+``tests/bilateral`` checks the default gains on a linearised two-mass model with the operator's
+hand on the master and free air, the soft object or the wall on the slave (its observer sees the
+magnet's force error, as the service's does): stable for 1-10 ms from the instant a state
+describes to its command acting, a 2 or 5 ms lag of F^_ext and a +-10 % error of the magnet's
+force.
 
 On the live pipeline (issue 13, sim -> udp_multicast -> service -> Zenoh -> controller, separate
-processes; ``solenoid_bench.bilateral``): the controller's own stage, state arrival -> both
-commands handed to Zenoh, is ~1.0 ms p50 (Python, the lock, two puts). The age of a state on
-arrival (its instant -> the controller) was ~23 ms p50 in the one run that went active on the
-loaded 2-core development box, most of it the simulator lagging the wall clock; that is close to
-``max_age_s`` (30 ms), which then trips the controller to ``safe`` (correctly: a 1 kHz loop cannot
-act on 100 ms old states). The gains are not re-tuned from live figures yet: the box never ran
-the simulator in real time long enough (two boards with truth take ~0.3 core, the service ~0.5,
-the controller ~0.25, against a load average of 7-19 from other jobs).
+processes; ``solenoid_bench.bilateral``) the controller's own stage, state arrival -> both
+commands handed to Zenoh, is ~1 ms p50 (Python, the lock, two puts). The bench row reports
+the other stages and marks a run invalid when the simulator does not keep real time.
 
 Actuator bounds and saturation
 ------------------------------
@@ -120,6 +135,8 @@ __all__ = [
     "BilateralCore",
     "load_gains_file",
     "modal_accelerations",
+    "modal_compensation",
+    "CommandFilter",
 ]
 
 ROLES = ("master", "slave")
@@ -139,7 +156,7 @@ def _finite_number(where: str, name: str, value: Any, *, positive: bool = False,
 
 @dataclass(frozen=True)
 class Gains:
-    """Gains of the law (module docstring, Eqs. 3-4).
+    """Gains of the law (module docstring, Eqs. 2-5).
 
     Attributes
     ----------
@@ -152,16 +169,27 @@ class Gains:
     dc_1_s : float
         D_c, velocity damping of the common mode (1/s).
     dob : float
-        beta, the share of the estimated external force the disturbance compensation cancels
-        (Eq. 2; 0..1). 1 is the textbook DOB; with the service's latency a stiff environment makes
-        full cancellation unstable (it is a delayed positive feedback of K_e), hence the default.
+        beta_c, the share of the *common* part of the estimated external forces,
+        (F^_m + F^_s) / 2, that the disturbance compensation cancels (Eq. 2'; 0..1).
+    dob_diff : float
+        beta_d, the share of the *differential* part, (F^_m - F^_s) / 2, it cancels (0..1). What
+        is not cancelled there acts on the position loop, whose stiffness is only m_n K_p
+        (19 N/m at the defaults): with beta_d = 0.5, 30 mN of contact force left 0.27 mm between
+        the movers (module docstring, "Tuning"). Hence 1.
+    command_lp_hz : float
+        Corner of the two-pole low-pass on each board's commanded force beyond its spring
+        (Eq. 6; 0: none). It keeps the loop's gain small at the wall's contact resonance
+        (sqrt(2000 N/m / 4.8 g) = 103 Hz), where the loop's 5-15 ms of delay turn any feedback
+        into a random phase.
     """
 
-    kp_1_s2: float = (2 * math.pi * 8.0) ** 2  # 8 Hz position bandwidth
-    kv_1_s: float = 2 * 0.8 * 2 * math.pi * 8.0  # damping ratio 0.8
+    kp_1_s2: float = (2 * math.pi * 10.0) ** 2  # 10 Hz position bandwidth
+    kv_1_s: float = 2 * 0.7 * 2 * math.pi * 10.0  # damping ratio 0.7
     kf: float = 1.0
-    dc_1_s: float = 20.0
-    dob: float = 0.5
+    dc_1_s: float = 10.0
+    dob: float = 0.0
+    dob_diff: float = 1.0
+    command_lp_hz: float = 40.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -332,6 +360,46 @@ def modal_accelerations(
     return 0.5 * (a_com + a_diff), 0.5 * (a_com - a_diff), a_diff, a_com
 
 
+def modal_compensation(gains: Gains, f_m: float, f_s: float) -> tuple[float, float]:
+    """Eq. 2': the estimated external force each board's command cancels (master, slave), in N.
+
+    beta_c of the common part and beta_d of the differential part:
+    ``beta_c (F_m + F_s) / 2 +- beta_d (F_m - F_s) / 2``. With beta_c = beta_d = beta this is the
+    per-board ``beta F^_ext`` of Eq. 2.
+    """
+    c, d = 0.5 * (f_m + f_s), 0.5 * (f_m - f_s)
+    return gains.dob * c + gains.dob_diff * d, gains.dob * c - gains.dob_diff * d
+
+
+class CommandFilter:
+    """Eq. 6: two cascaded first-order low-passes at ``corner_hz`` on one board's commanded force
+    beyond its spring, stepped once per estimate; ``corner_hz = 0`` passes it through.
+
+    The first value after :meth:`reset` initialises both stages (no transient from zero when the
+    loop starts or recovers). ``dt_s`` is the time since the previous step, taken from the states
+    themselves, so a missed estimate does not make the filter faster.
+    """
+
+    def __init__(self, corner_hz: float) -> None:
+        self.corner_hz = float(corner_hz)
+        self.reset()
+
+    def reset(self) -> None:
+        self._y1: float | None = None
+        self._y2 = 0.0
+
+    def step(self, u: float, dt_s: float) -> float:
+        if self.corner_hz <= 0:
+            return u
+        if self._y1 is None:
+            self._y1 = self._y2 = u
+            return u
+        a = 1.0 - math.exp(-2.0 * math.pi * self.corner_hz * dt_s)
+        self._y1 += a * (u - self._y1)
+        self._y2 += a * (self._y1 - self._y2)
+        return self._y2
+
+
 def _usable(s: State) -> bool:
     return (
         bool(s.flags & StateFlags.VALID)
@@ -389,6 +457,8 @@ class BilateralCore:
         self.x_error_m = math.nan
         self.f_sum_n = math.nan
         self.a_ref = (math.nan, math.nan)
+        self._filters = {r: CommandFilter(gains.command_lp_hz) for r in ROLES}
+        self._last_step_t_ns = 0
 
     # ------------------------------------------------------------------ inputs
     def on_state(self, role: str, state: State, now_s: float, wall_ns: int) -> StepResult:
@@ -460,6 +530,9 @@ class BilateralCore:
             self.mode, self.reason = MODE_ACTIVE, "told to recover" if not settled else "settled"
             for ch in self.ch.values():
                 ch.fresh = False  # the first step waits for a new pair
+            for flt in self._filters.values():
+                flt.reset()  # start from the first command, not from what was filtered before the trip
+            self._last_step_t_ns = 0
             return StepResult(self.mode, reason=self.reason)
         if self.mode == MODE_SAFE and now_s - self._last_off_s >= self.safety.off_period_s:
             self._last_off_s = now_s
@@ -498,11 +571,21 @@ class BilateralCore:
         self.a_ref = (a_m, a_s)
         self.x_error_m = m.position_m - s.position_m
         self.f_sum_n = m.force_ext_n + s.force_ext_n
+        comp = dict(zip(ROLES, modal_compensation(self.gains, m.force_ext_n, s.force_ext_n), strict=True))
+        # the states' own spacing (1 ms at the estimate rate), bounded: a gap longer than the
+        # missing-state rule allows has tripped the loop already
+        dt_s = (
+            min(max((m.t_ns - self._last_step_t_ns) * 1e-9, 1e-4), self.safety.max_gap_s)
+            if self._last_step_t_ns
+            else 1e-3
+        )
+        self._last_step_t_ns = m.t_ns
         cmds: dict[str, Command] = {}
         for role, st, a in (("master", m, a_m), ("slave", s, a_s)):
             act, ch = self.act[role], self.ch[role]
-            # Eq. 2, then the actuator's reachable range at this gap.
-            want = act.spring_n(st.position_m) - self.gains.dob * st.force_ext_n - act.mass_kg * a
+            # Eq. 2', the low-pass of Eq. 6 on what is not the spring, then the actuator's reachable
+            # range at this gap.
+            want = act.spring_n(st.position_m) + self._filters[role].step(-comp[role] - act.mass_kg * a, dt_s)
             hi = act.force_mag_max_n(st.position_m)
             f = min(max(want, 0.0), hi)
             ch.requested_n = want
