@@ -41,6 +41,9 @@ ORDER = [
     "Boards per core",
     "End-to-end latency",
     "solenoid-calibrate",
+    "free motion:",
+    "contact",
+    "stability with 0/2/5/10 ms",
     "faults:",
     "soak:",
 ]
@@ -315,6 +318,31 @@ def render(summary: dict, results: Path) -> str:
                 str(mh["throughput"]["boards_carried_without_loss"]),
             )
         )
+    bil = _load(results, "bilateral.json")
+    for f in (bil or {}).get("figures", []):
+        if f["name"].startswith("timing_") and isinstance(f.get("value"), dict):
+            v = f["value"]
+            key.append(
+                (
+                    f"bilateral loop timing: {f['description']} (p50 / p99 / max)",
+                    " / ".join(_fmt(None if v.get(k) is None else v[k] * 1e3, "ms") for k in ("p50", "p99", "max")),
+                )
+            )
+        elif f["name"] == "soft_force_transfer" and isinstance(f.get("value"), dict):
+            v = f["value"]
+            key.append(
+                (
+                    f"bilateral force tracking on the soft object at {f['frequency_hz']:g} Hz: -F_s / F_m (true)",
+                    f"{_fmt(v['ratio'])}, {_fmt(v['phase_deg'], 'deg')}",
+                )
+            )
+        elif f["name"] == "delay_oscillation_rms" and f.get("value") is not None:
+            key.append(
+                (
+                    f"bilateral, {f['delay_ms']:g} ms injected delay: RMS true x_m - x_s above 3 Hz",
+                    _fmt(f["value"] * 1e6, "um"),
+                )
+            )
     if key:
         lines += ["", "| key figure | value |", "|---|---:|"]
         lines += [f"| {_esc(k)} | {_esc(v)} |" for k, v in key]

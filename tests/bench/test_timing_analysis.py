@@ -80,7 +80,7 @@ def test_can_to_current_onset_recovers_a_known_dead_time():
         i[m] = i[m - 1] + a * (applied[m - 1] - i[m - 1])
     i += 5e-3 * np.sin(2 * np.pi * 1000.0 * np.arange(n) / FS_HZ)
     frames = np.column_stack([t_can.astype(np.float64), sp])
-    got = can_to_current_onset_ms(frames, {"t_ns": t_ns, "current_a": i})
+    got = can_to_current_onset_ms(frames, {"t_ns": t_ns, "current_a": i}, fs_hz=FS_HZ, carrier_samples=20)
     assert got.size >= 6  # 0.25 s windows over 2 s
     # the onset within one sample (50 us) of the dead time, in every window
     np.testing.assert_allclose(got, dead_s * 1e3, atol=0.051)

@@ -44,6 +44,9 @@ pytestmark = [
 
 MASTER, SLAVE = "sn100001", "sn100002"
 BOARDS = (MASTER, SLAVE)
+# 10 kS/s, as the bench row (solenoid_bench.bilateral: half the service's load of 20 kS/s)
+STREAM_RATE_SPS = 10000
+RATE = ("--stream-rate", str(STREAM_RATE_SPS))
 # the service's last keep-alive can precede the kill by one period; watchdog; ramp (PROTOCOL.md 4.6)
 OFF_BOUND_S = 0.1 + 0.5 + 0.1
 
@@ -114,8 +117,13 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
     request.addfinalizer(tsess.close)
     truth = Truth(tsess)
     to_truth = ("--zenoh-connect", f"tcp/127.0.0.1:{truth_port}")
-    sim = rig.start_sim("--nodes", "1,2", "--node-scenario", "1=hand_sine", "--node-scenario", "2=free", *to_truth)
-    svc = rig.start_service(rig.service_config())  # keepalive "controller", watchdog 500 ms: defaults
+    sim = rig.start_sim(
+        "--nodes", "1,2", "--node-scenario", "1=hand_sine", "--node-scenario", "2=free", *RATE, *to_truth
+    )
+    # keepalive "controller", watchdog 500 ms: defaults; the bench row's stream and command rates
+    svc = rig.start_service(
+        rig.service_config(stream={"rate_sps": STREAM_RATE_SPS}, limits={"max_command_rate_hz": 1000.0})
+    )
     col = rig.collector()
     alive = lambda c: all((f"solenoid/{b}/alive", zenoh.SampleKind.PUT) in c.alive for b in BOARDS)  # noqa: E731
     assert col.wait(alive, 240), rig.logs()
@@ -161,7 +169,7 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
     rig.procs.remove(sim)
     t_restart = time.time_ns()
     rig.start_sim(
-        "--nodes", "1,2", "--node-scenario", "1=hand_press", "--node-scenario", "2=wall", *to_truth, name="sim2"
+        "--nodes", "1,2", "--node-scenario", "1=hand_press", "--node-scenario", "2=wall", *RATE, *to_truth, name="sim2"
     )
     t_act = wait_active(tel, t_restart, 180)  # re-armed after its settle period
     assert t_act, rig.logs()
