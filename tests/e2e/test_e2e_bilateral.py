@@ -32,10 +32,11 @@ from solenoid_protocol.zenoh_config import loopback_config
 
 from .conftest import BIN, Proc, free_port
 
-# The loop needs about 1.2 cores in real time (simulator with truth ~0.5, service ~0.5, controller
-# ~0.25). On the shared 2-core CI box the simulator fell 3-124 s behind the wall clock in every run,
-# the service reported the boards offline and the controller tripped to safe, as designed, so the
-# goals could not be measured. Run it where the loop has its cores: SOLENOID_REALTIME_TESTS=1.
+# The loop needs about 1.2 cores in real time: at 10 kS/s the bench row measured the simulator with
+# truth at 0.44-0.55 cores, the service at 0.35-0.37 and the controller at ~0.2. On the shared
+# 2-core CI box (load 12-20 from other jobs) the simulator fell 0.1-7 s behind the wall clock in
+# every run, and the controller tripped to safe on late states, as designed, so the goals could
+# not be measured. Run it where the loop has its cores: SOLENOID_REALTIME_TESTS=1.
 REALTIME = os.environ.get("SOLENOID_REALTIME_TESTS") == "1"
 pytestmark = [
     pytest.mark.slow,
@@ -150,7 +151,7 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
     )
 
     # free motion: 4 s of the 1 Hz sine, from 1 s after the controller went active
-    t_act = wait_active(tel, 0, 180)
+    t_act = wait_active(tel, 0, 60)  # the controller settles 1 s after both boards stream
     assert t_act, rig.logs()
     t0, t1 = t_act + 1_000_000_000, t_act + 5_000_000_000
     assert truth.until(t1, 120), rig.logs()
@@ -171,7 +172,7 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
     rig.start_sim(
         "--nodes", "1,2", "--node-scenario", "1=hand_press", "--node-scenario", "2=wall", *RATE, *to_truth, name="sim2"
     )
-    t_act = wait_active(tel, t_restart, 180)  # re-armed after its settle period
+    t_act = wait_active(tel, t_restart, 60)  # re-armed after its settle period
     assert t_act, rig.logs()
     # hand_press: press from 1.0 s of board time, 0.2 s ramp, held 3 s: the first plateau
     t0, t1 = t_act, t_act + 5_000_000_000
