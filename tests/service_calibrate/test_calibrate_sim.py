@@ -52,14 +52,18 @@ def free_port() -> int:
 
 
 class Rig:
-    def __init__(self, tmp: Path, scenario: str | None = None, overrides: dict | None = None, seed: int = 11) -> None:
+    def __init__(
+        self, tmp: Path, scenario: str | None = None, overrides: dict | None = None, seed: int = 11, profile="ds05a"
+    ) -> None:
         self.tmp = tmp
         self.channel = f"calibrate-{uuid.uuid4().hex[:8]}"
         self.truth_port = free_port()
         self.bus = can.Bus(interface="virtual", channel=self.channel)
         self.truth = MemoryTruthSink()
         self.publisher = ZenohTruthPublisher(zenoh_config(listen=[f"tcp/127.0.0.1:{self.truth_port}"]))
-        board = BoardConfig(node_id=1, scenario=scenario, scenario_overrides=overrides or {}, seed=seed)
+        board = BoardConfig(
+            node_id=1, profile=profile, scenario=scenario, scenario_overrides=overrides or {}, seed=seed
+        )
         self.runner = SimRunner(self.bus, [board], realtime=True, truth=TeeTruthSink([self.publisher, self.truth]))
         self.runner.start()
 

@@ -56,7 +56,7 @@ def x_of_l(lh, i):
 
 
 def make_flight(
-    i_r, *, hold_a=0.2, tau_s=2e-3, duration_s=0.7, f_c=F_C, f_s=F_S, seed=1, noise_h=NOISE_H, stroke=STROKE
+    i_r, *, hold_a=0.2, tau_s=2e-3, duration_s=0.7, f_c=F_C, f_s=F_S, seed=1, noise_h=NOISE_H, stroke=STROKE, e=E
 ) -> Flight:
     rng = np.random.default_rng(seed)
     dt = 2e-6
@@ -84,9 +84,9 @@ def make_flight(
         v = vn
         x += v * dt
         if x > stroke:
-            x, v = stroke, -E * v
+            x, v = stroke, -e * v
         elif x < 0.0:
-            x, v = 0.0, -E * v
+            x, v = 0.0, -e * v
             if abs(v) < 1e-3:
                 v, stuck = 0.0, True
         xs[j], vs[j], cur[j] = x, v, i

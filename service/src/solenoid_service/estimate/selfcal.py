@@ -28,15 +28,46 @@ estimate's window (one carrier period), with ``L(., I_r)`` unknown but smooth an
 The fit is a separable least-squares problem (variable projection). For a given set of
 dynamic parameters ``theta = (omega, zeta, x0, f_c, e, t_r, g_scale)`` (``t_r``: the instant the
 mover leaves the stop, at rest at ``x = 0``; the magnetic pull of the decaying current after the
-step is modelled from the measured current) the ODE is integrated (RK4, 0.25 ms steps, the
-stops as walls with the impact resolved inside the step), giving ``x(t)``;
+step is modelled from the measured current) the ODE is integrated (exact steps of 0.5 ms, the
+stops as walls with the impact resolved inside the step: *Integration* below), giving ``x(t)``;
 the curve ``L(x) = sum_j c_j T_j(u)`` (Chebyshev, ``u`` spanning the stroke) is then linear in
 ``c`` and found by linear least squares from the window-averaged basis, together with an anchor
 row ``L(0) = L_stop(I_r)``: the closed-stop inductance, measured on the stop at several
 currents and carried to ``I_r`` by the saturation law ``L(0, I) = L00 / (1 + kappa I**2)``
 (the same law :func:`~.fit.fit_saturation` fits). ``theta`` minimises the inductance residual
 (:func:`scipy.optimize.least_squares`), with INFO's ``omega = sqrt(k/m)`` and ``x0`` as weak
-priors. The magnetic term uses ``L'(x)`` of the previous pass (three passes).
+priors. The magnetic term uses ``L'(x)`` of the previous pass (two to six passes, until it stops
+changing).
+
+Integration (the cost of every residual). Within one step the friction's sign is constant and the
+magnetic term ``m = g |L'(x)| I**2`` is held at its value at the step's predicted midpoint, so the
+ODE is the linear damped oscillator ``y'' + 2 zeta omega y' + omega**2 y = 0`` in
+``y = x - x_e``, ``x_e = x0 - f_c sgn(x') - m``, whose exact transition over ``h`` is the 2x2
+matrix (``sigma = zeta omega``, ``omega_d = omega sqrt(1 - zeta**2)``)
+
+    y(h) = e^(-sigma h) [(cos + sigma/omega_d sin) y0 + sin/omega_d v0]
+    v(h) = e^(-sigma h) [-omega**2/omega_d sin y0 + (cos - sigma/omega_d sin) v0]   (of omega_d h).
+
+The events are solved inside the step instead of being stepped over: a turning point at the root
+of ``v(tau) = 0``, ``tan(omega_d tau) = v0 omega_d / (omega**2 y0 + sigma v0)`` (there the friction
+reverses, or static friction holds), an impact at the root of ``x(tau) = wall`` (Newton on the
+exact ``x(tau)``), where ``v -> -e v``. The remaining error is the magnetic term's change within
+one step, second order in ``h`` and a few per cent of the spring's force: a 0.5 ms step agrees
+with a 1 us reference within ~1 um over a whole flight (tests/service_calibrate/
+test_selfcal_start.py), where the former RK4 needed 0.25 ms and four force evaluations a step.
+Positions inside a step (the estimate's window points) are the cubic Hermite interpolant of
+``x`` and ``v`` at the grid, and two straight segments at an impact's cusp.
+
+The start (the residual has local minima). A wrong restitution or release instant shifts every
+later turning point; the fit can trade that against omega and x0 and settle with ``e`` at a bound
+and the residual far above the scatter (seen on the simulator: 26 times). So the fit starts from
+the best of short fits (:data:`START_FITS`) from the best points of a grid: omega from the
+turning points of ``L(t)`` (:func:`omega_from_turning_points`: ``L`` is monotone in ``x``, so the
+maxima of ``L`` are the turning points nearest the closed stop, one damped period apart unless an
+impact cut the cycle short; the longest interval is a free one) and a scan of the prior's
++-20 %, times ``e`` in :data:`START_RESTITUTION` and ``t_r`` in :data:`START_RELEASE_S`; each
+grid point costs one residual (no fit). The final fit starts from the winner, and its residual is
+still bounded (refusal ``friction``): a start that found no good minimum is refused, not written.
 
 What anchors what:
 
@@ -88,9 +119,18 @@ import numpy as np
 from ..errors import CalibrationError
 from .models import TableCalibration
 
-#: ODE integration step (s): RK4 errs by ~(omega dt)**5/120 per step, 3e-9 at 0.5 ms and 100 rad/s;
-#: impacts are resolved inside the step, and a friction reversal inside one errs by < 0.1 um.
-STEP_S = 0.25e-3
+#: ODE integration step (s): each step is the exact linear solution (:func:`simulate_xv`), events
+#: (impacts, turning points) solved inside it; only the magnetic term is held over a step.
+STEP_S = 0.5e-3
+#: Below this impact speed a mover reaching a stop rests on it (no rebound, not counted as an impact).
+REST_SPEED_M_S = 1e-4
+#: The start grid of the fit (:func:`_best_start`): restitution, release instant before the first
+#: fitted estimate (s), how many short fits from the grid's best points, and their length
+#: (least_squares iterations).
+START_RESTITUTION = (0.1, 0.3, 0.5, 0.7, 0.9)
+START_RELEASE_S = (-0.5e-3, -2e-3, -4e-3, -7e-3)
+START_FITS = 3
+START_NFEV = 8
 #: Longest hole in a flight's estimates that the fit bridges, in estimate windows.
 MAX_GAP_CYCLES = 5.0
 #: Longest stretch of a flight fitted (s): the ring-down's later, small cycles add little.
@@ -254,6 +294,156 @@ def _cheb_power(curve: np.ndarray, stroke: float) -> np.ndarray:
     return poly_x.coef[::-1].copy()
 
 
+def _transition(omega: float, zeta: float, tau: float) -> tuple[float, float, float, float]:
+    """The damped oscillator's exact state transition over ``tau``: ``(a11, a12, a21, a22)`` with
+    ``y(tau) = a11 y + a12 v``, ``v(tau) = a21 y + a22 v`` for ``y'' + 2 zeta omega y' + omega**2 y = 0``
+    (``zeta < 1``)."""
+    sig = zeta * omega
+    wd = omega * math.sqrt(max(1e-12, 1.0 - zeta * zeta))
+    ex = math.exp(-sig * tau)
+    co, si = math.cos(wd * tau), math.sin(wd * tau)
+    return (
+        ex * (co + sig * si / wd),
+        ex * si / wd,
+        -ex * omega * omega * si / wd,
+        ex * (co - sig * si / wd),
+    )
+
+
+def _turn_time(omega: float, zeta: float, y: float, v: float) -> float:
+    """The first ``tau > 0`` at which the free oscillator from ``(y, v)`` has ``v = 0``:
+    ``v(tau) = e^(-sigma tau) (v cos(wd tau) - (omega**2 y + sigma v) / wd sin(wd tau))``, so
+    ``tan(wd tau) = v wd / (omega**2 y + sigma v)``, the smallest positive root."""
+    sig = zeta * omega
+    wd = omega * math.sqrt(max(1e-12, 1.0 - zeta * zeta))
+    den = omega * omega * y + sig * v
+    phi = math.atan(v * wd / den) if den != 0.0 else 0.5 * math.pi
+    if phi <= 0.0:
+        phi += math.pi
+    return phi / wd
+
+
+def simulate_xv(
+    t0_s: float,
+    t1_s: float,
+    theta: Sequence[float],
+    stroke_m: float,
+    current_t_s: np.ndarray,
+    current_a: np.ndarray,
+    g_m_per_h_a2: float,
+    dl_dx_power: np.ndarray | None,
+    step_s: float = STEP_S,
+    kappa: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[float, float]]]:
+    """``(t, x, v, hits)`` on a uniform grid of ``step_s`` from ``t0_s`` (see :func:`simulate`);
+    ``hits`` the impacts, ``(instant, wall position)`` each.
+
+    Exact piecewise propagation instead of a Runge-Kutta rule: within one step the friction's sign
+    and the magnetic term ``m`` are constant (``m`` at the step's predicted midpoint and mid-step
+    current), so the ODE is the linear oscillator about ``x_e = x0 - f_c sgn - m`` and one step is
+    its 2x2 transition matrix (computed once per call). The events inside a step are then solved,
+    not stepped over: a turning point (``v = 0``) at its closed-form instant (:func:`_turn_time`),
+    where the friction reverses or static friction holds; a wall at its crossing instant (Newton on
+    the exact ``x(tau)``), where the velocity reverses by ``-e``. What remains is the magnetic term's
+    variation within a step (a few per cent of the spring's force, held at its midpoint value: a
+    second-order error, < 0.1 um at 0.5 ms), so the step can be 0.5 ms where RK4 needed 0.25 ms and
+    each step costs a handful of float operations (the fit's residual is this call).
+    """
+    omega, zeta, x0, fc, e, x, v = (float(a) for a in theta[:7])
+    g_scale = float(theta[7]) if len(theta) > 7 else 1.0
+    n = max(2, int(math.ceil((t1_s - t0_s) / step_s)) + 1)
+    h = float(step_s)
+    t = t0_s + h * np.arange(n)
+    i2h = np.interp(t + 0.5 * h, current_t_s, current_a) ** 2
+    # I**2 / (1 + kappa I**2): the force of the incremental (saturated) slope.
+    i2h = (i2h / (1.0 + kappa * i2h)).tolist()
+    coef = [] if dl_dx_power is None else [float(c) for c in dl_dx_power]
+    g = float(g_m_per_h_a2) * g_scale
+    a11, a12, a21, a22 = _transition(omega, zeta, h)
+
+    def mag(xx: float, ii: float) -> float:
+        if not coef:
+            return 0.0
+        xx = min(max(xx, 0.0), stroke_m)
+        d = 0.0
+        for c in coef:
+            d = d * xx + c
+        return g * abs(d) * ii
+
+    def xv_at(y: float, vv: float, xe: float, tau: float) -> tuple[float, float]:
+        b11, b12, b21, b22 = _transition(omega, zeta, tau)
+        return xe + b11 * y + b12 * vv, b21 * y + b22 * vv
+
+    xs = np.empty(n)
+    vs = np.empty(n)
+    xs[0], vs[0] = x, v
+    stuck = False
+    hits: list[tuple[float, float]] = []
+    for k in range(1, n):
+        m = mag(x + 0.5 * h * v, i2h[k - 1])
+        if stuck:
+            # Static friction holds while the net force is within f_c (the fit ends before the
+            # mover sticks for good; this only keeps the tail of the model sane).
+            if abs(x0 - x - m) <= fc:
+                xs[k], vs[k] = x, 0.0
+                continue
+            stuck = False
+        left = h
+        for _ in range(6):  # events inside one step: a turning point, an impact, rarely both
+            net = x0 - x - m
+            if (x <= 0.0 and v <= 0.0 and net <= 0.0) or (x >= stroke_m and v >= 0.0 and net >= 0.0):
+                # Pressed against a stop (before the release the pull holds it on the closed one).
+                x, v = (0.0 if x <= 0.0 else stroke_m), 0.0
+                break
+            sgn = 1.0 if v > 0 else (-1.0 if v < 0 else (1.0 if net > 0 else -1.0))
+            if v == 0.0 and abs(net) <= fc:
+                stuck = True
+                break
+            xe = x0 - fc * sgn - m
+            y = x - xe
+            if left == h:
+                xn, vn = xe + a11 * y + a12 * v, a21 * y + a22 * v
+            else:
+                xn, vn = xv_at(y, v, xe, left)
+            # A turning point inside the step: v changes sign (from rest the sign above is the net
+            # force's, and the motion starts with it).
+            t_turn = _turn_time(omega, zeta, y, v) if vn * v < 0.0 else math.inf
+            wall = stroke_m if xn > stroke_m else (0.0 if xn < 0.0 else None)
+            t_wall = math.inf
+            if wall is not None:
+                # Newton on x(tau) = wall from the straight line between the step's ends.
+                tau = left * min(1.0, max(0.0, (wall - x) / (xn - x))) if xn != x else left
+                for _ in range(4):
+                    xt, vt = xv_at(y, v, xe, tau)
+                    if vt == 0.0:
+                        break
+                    tau = min(left, max(0.0, tau - (xt - wall) / vt))
+                t_wall = tau
+            if wall is None and t_turn >= left:
+                x, v = xn, vn
+                break
+            if t_turn < t_wall:
+                x, _ = xv_at(y, v, xe, t_turn)
+                v = 0.0
+                left -= t_turn
+                if abs(x0 - x - m) <= fc:
+                    stuck = True
+                    break
+                continue
+            _, vt = xv_at(y, v, xe, t_wall)
+            x, v = float(wall), -e * vt  # type: ignore[arg-type]
+            if abs(vt) > REST_SPEED_M_S:
+                hits.append((float(t[k - 1]) + (h - left) + t_wall, float(wall)))  # type: ignore[arg-type]
+            else:
+                v = 0.0  # a touch, not a bounce: at rest on the stop (the check above holds it)
+            left -= t_wall
+            if left <= 1e-12:
+                break
+        x = min(max(x, 0.0), stroke_m)
+        xs[k], vs[k] = x, v
+    return t, xs, vs, hits
+
+
 def simulate(
     t0_s: float,
     t1_s: float,
@@ -272,80 +462,40 @@ def simulate(
     ``g_scale g |L'(x)| I(t)**2`` with ``L'`` from ``dl_dx_power`` (None: left out), the coil's
     incremental inductance at ``I`` (the curve is de-saturated: ``L' = L_u' / (1 + kappa I**2)``).
     """
-    omega, zeta, x0, fc, e, x, v = (float(a) for a in theta[:7])
-    g_scale = float(theta[7]) if len(theta) > 7 else 1.0
-    n = max(2, int(math.ceil((t1_s - t0_s) / step_s)) + 1)
-    t = t0_s + step_s * np.arange(n)
-    i2 = np.interp(t, current_t_s, current_a) ** 2
-    i2h = np.interp(t + 0.5 * step_s, current_t_s, current_a) ** 2
-    # I**2 / (1 + kappa I**2): the force of the incremental (saturated) slope.
-    i2, i2h = i2 / (1.0 + kappa * i2), i2h / (1.0 + kappa * i2h)
-    w2, c2 = omega * omega, 2.0 * zeta * omega
-    coef = [] if dl_dx_power is None else [float(c) for c in dl_dx_power]
-    g = float(g_m_per_h_a2) * g_scale
-
-    def mag(xx: float, ii: float) -> float:
-        if not coef:
-            return 0.0
-        d = 0.0
-        for c in coef:
-            d = d * xx + c
-        return g * abs(d) * ii
-
-    def acc(xx: float, vv: float, ii: float, sgn: float) -> float:
-        return w2 * (x0 - xx - fc * sgn - mag(xx, ii)) - c2 * vv
-
-    out = np.empty(n)
-    out[0] = x
-    stuck = False
-    impacts = 0
-    h = step_s
-    for k in range(1, n):
-        ia, ib, ic = i2[k - 1], i2h[k - 1], i2[k]
-        if stuck:
-            # Static friction holds while the net force is within f_c (the same bound: the fit
-            # ends before the mover sticks, this only keeps the tail of the model sane).
-            if abs(x0 - x - mag(x, ic)) > fc:
-                stuck = False
-            else:
-                out[k] = x
-                continue
-        sgn = 1.0 if v > 0 else (-1.0 if v < 0 else (1.0 if x0 - x - mag(x, ia) > 0 else -1.0))
-        k1x, k1v = v, acc(x, v, ia, sgn)
-        k2x, k2v = v + 0.5 * h * k1v, acc(x + 0.5 * h * k1x, v + 0.5 * h * k1v, ib, sgn)
-        k3x, k3v = v + 0.5 * h * k2v, acc(x + 0.5 * h * k2x, v + 0.5 * h * k2v, ib, sgn)
-        k4x, k4v = v + h * k3v, acc(x + h * k3x, v + h * k3v, ic, sgn)
-        xn = x + h / 6.0 * (k1x + 2 * k2x + 2 * k3x + k4x)
-        vn = v + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
-        if vn * v < 0 and abs(x0 - xn - mag(xn, ic)) <= fc:
-            vn, stuck = 0.0, True
-        wall = stroke_m if xn > stroke_m else (0.0 if xn < 0.0 else None)
-        if wall is not None:
-            # The impact inside the step: back to the instant of contact (tau before the step's
-            # end), reverse the velocity there, and fly the rest of the step on the other side.
-            # A plain reflection of the end state would keep the deceleration of the part of the
-            # step beyond the stop, and err by (1 + e) a tau in the rebound speed: 40 um of the
-            # ring-down at 0.25 ms steps.
-            a_in = acc(wall, vn, ic, sgn)
-            d = xn - wall
-            tau = min(h, d / vn) if vn != 0 else 0.0
-            for _ in range(2):
-                den = vn - 0.5 * a_in * tau
-                tau = min(h, max(0.0, d / den)) if den != 0 else tau
-            v_r = -e * (vn - a_in * tau)
-            a_out = acc(wall, v_r, ic, -sgn)
-            xn, vn = wall + v_r * tau + 0.5 * a_out * tau * tau, v_r + a_out * tau
-            impacts += 1
-        x, v = xn, vn
-        out[k] = x
-    return t, out, impacts
+    t, x, _, hits = simulate_xv(
+        t0_s, t1_s, theta, stroke_m, current_t_s, current_a, g_m_per_h_a2, dl_dx_power, step_s, kappa
+    )
+    return t, x, len(hits)
 
 
-def _window_positions(t_grid, x_grid, t_s, window_s) -> np.ndarray:
-    """x at ``WINDOW_POINTS`` instants across each estimate's window (shape (n, WINDOW_POINTS))."""
-    off = (np.arange(WINDOW_POINTS) + 0.5) / WINDOW_POINTS - 0.5
-    q = t_s[:, None] + window_s * off[None, :]
-    return np.interp(q, t_grid, x_grid)
+def _positions_at(t_grid, x_grid, v_grid, hits, q: np.ndarray) -> np.ndarray:
+    """x(q) from the integrator's grid: cubic Hermite from x and v at the grid points (the grid is
+    0.5 ms, where a straight line between points would err by h**2 |x''| / 8 ~ 1 um at full swing);
+    on the stop (0) before the grid starts; and in a step holding an impact, the two straight
+    segments into and out of the wall at the impact's instant (a cusp no cubic follows)."""
+    h = float(t_grid[1] - t_grid[0])
+    n = t_grid.size
+    s = (q - float(t_grid[0])) / h
+    idx = np.clip(np.floor(s).astype(np.int64), 0, n - 2)
+    u = np.clip(s - idx, 0.0, 1.0)
+    x_a, x_b = x_grid[idx], x_grid[idx + 1]
+    v_a, v_b = v_grid[idx] * h, v_grid[idx + 1] * h
+    u2, u3 = u * u, u * u * u
+    out = (2 * u3 - 3 * u2 + 1) * x_a + (u3 - 2 * u2 + u) * v_a + (-2 * u3 + 3 * u2) * x_b + (u3 - u2) * v_b
+    for t_hit, wall in hits:
+        k = min(max(int((t_hit - float(t_grid[0])) // h), 0), n - 2)
+        ta, tb = float(t_grid[k]), float(t_grid[k + 1])
+        into = (q >= ta) & (q < t_hit)
+        outo = (q >= t_hit) & (q < tb)
+        if t_hit > ta:
+            out[into] = x_grid[k] + (wall - x_grid[k]) * (q[into] - ta) / (t_hit - ta)
+        if tb > t_hit:
+            out[outo] = wall + (x_grid[k + 1] - wall) * (q[outo] - t_hit) / (tb - t_hit)
+    return np.where(q < float(t_grid[0]), 0.0, out)
+
+
+def _window_offsets(window_s: float) -> np.ndarray:
+    return window_s * ((np.arange(WINDOW_POINTS) + 0.5) / WINDOW_POINTS - 0.5)
 
 
 def _basis(x_win: np.ndarray, stroke: float, degree: int) -> np.ndarray:
@@ -411,7 +561,7 @@ def _solve(st: _FitState, theta) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     # of the whole flight (without it, a flight scaled about the open stop fits as well).
     t_r = float(st.t[0]) + float(theta[5])
     sim_theta = (theta[0], theta[1], theta[2], theta[3], theta[4], 0.0, 0.0, theta[6])
-    tg, xg, imp = simulate(
+    tg, xg, vg, hits = simulate_xv(
         t_r,
         float(st.t[-1]) + st.window_s,
         sim_theta,
@@ -422,10 +572,9 @@ def _solve(st: _FitState, theta) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
         st.dl_power,
         kappa=st.kappa,
     )
-    # On the stop before the release (the first window may straddle it).
-    tg = np.concatenate([[tg[0] - 2.0 * st.window_s], tg])
-    xg = np.concatenate([[0.0], xg])
-    xw = _window_positions(tg, xg, st.t, st.window_s)
+    imp = len(hits)
+    # Before the release the mover is on the stop (the first window may straddle it).
+    xw = _positions_at(tg, xg, vg, hits, st.t[:, None] + _window_offsets(st.window_s)[None, :])
     b = _basis(xw, st.stroke, st.degree)
     a0 = np.polynomial.chebyshev.chebvander(np.array([-1.0]), st.degree)[0]
     a = np.vstack([b, st.anchor_w * a0[None, :]])
@@ -442,8 +591,133 @@ def _solve(st: _FitState, theta) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
             (theta[6] - 1.0) / 0.3,  # alpha / k within ~30 % of INFO's
         ]
     )
-    x_mid = np.interp(st.t, tg, xg)
+    x_mid = _positions_at(tg, xg, vg, hits, st.t)
     return np.concatenate([r, [ra], priors]), c, x_mid, model, imp
+
+
+def _vertex(t: np.ndarray, y: np.ndarray, j: int, half: int = 3) -> float:
+    """The instant of an extremum to a fraction of a sample: the vertex of a parabola through the
+    ``2 half + 1`` points around index ``j`` (the sample's own instant if that is not a vertex
+    inside them)."""
+    a, b = max(0, j - half), min(y.size, j + half + 1)
+    if b - a < 3:
+        return float(t[j])
+    tt = t[a:b] - t[j]
+    c2, c1, _ = np.polyfit(tt, y[a:b], 2)
+    if c2 == 0:
+        return float(t[j])
+    tv = -c1 / (2.0 * c2)
+    return float(t[j] + tv) if tt[0] <= tv <= tt[-1] else float(t[j])
+
+
+def turning_points(t_s: np.ndarray, inductance_h: np.ndarray, noise_h: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(instants, kinds)`` of the extrema of ``L(t)`` (kind +1 a maximum, -1 a minimum).
+
+    ``L`` is monotone in ``x``, so these are the mover's turning points (and its impacts, cusps).
+    Found with hysteresis on a 5-estimate moving average: an extremum counts once the signal has
+    left it by six of the average's scatters, so the scatter makes none of its own; its instant
+    is that of the averaged signal's extreme value.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    lh = np.asarray(inductance_h, dtype=np.float64)
+    w = 5
+    if lh.size < 3 * w:
+        return np.empty(0), np.empty(0, dtype=np.int64)
+    sm = np.convolve(lh, np.ones(w) / w, mode="valid")
+    ts = np.convolve(t, np.ones(w) / w, mode="valid")
+    thr = 6.0 * max(float(noise_h), 1e-15) / math.sqrt(w)
+    inst: list[float] = []
+    kinds: list[int] = []
+    # Until the first departure by thr the direction is unknown: the first extremum is not counted
+    # (the record starts mid-motion or on the stop).
+    j_hi = j_lo = 0
+    direction = 0
+    for j in range(1, sm.size):
+        if direction == 0:
+            j_hi = j if sm[j] > sm[j_hi] else j_hi
+            j_lo = j if sm[j] < sm[j_lo] else j_lo
+            if sm[j] < sm[j_hi] - thr:
+                direction, j_ext = -1, j
+            elif sm[j] > sm[j_lo] + thr:
+                direction, j_ext = 1, j
+            continue
+        if direction > 0:
+            if sm[j] > sm[j_ext]:
+                j_ext = j
+            elif sm[j] < sm[j_ext] - thr:
+                inst.append(_vertex(ts, sm, j_ext))
+                kinds.append(1)
+                direction, j_ext = -1, j
+        else:
+            if sm[j] < sm[j_ext]:
+                j_ext = j
+            elif sm[j] > sm[j_ext] + thr:
+                inst.append(_vertex(ts, sm, j_ext))
+                kinds.append(-1)
+                direction, j_ext = 1, j
+    return np.array(inst), np.array(kinds, dtype=np.int64)
+
+
+def omega_from_turning_points(t_s: np.ndarray, inductance_h: np.ndarray, noise_h: float) -> float | None:
+    """The natural frequency (rad/s) from the time between the flight's low-``x`` turning points.
+
+    Consecutive maxima of ``L`` (the mover nearest the closed stop, never an impact: the open
+    stop is the other side) are one damped period apart, ``2 pi / (omega sqrt(1 - zeta**2))``,
+    whatever the Coulomb friction (it only shifts each half-cycle's centre), unless an impact on
+    the open stop in between cut that cycle short: the longest such interval is the free one.
+    ``zeta`` of these solenoids is ~0.05, so the damped period gives ``omega`` to 0.13 %, but the
+    pull's negative stiffness lowers it by ~1 % at the release currents (a start, not a result). None when
+    the flight holds fewer than two maxima. The instants are parabola vertices (:func:`_vertex`),
+    and the period is the median of the free intervals.
+    """
+    inst, kinds = turning_points(t_s, inductance_h, noise_h)
+    tmax = inst[kinds > 0] if inst.size else inst
+    if tmax.size < 2:
+        return None
+    d = np.diff(tmax)
+    # The free cycles: the intervals within 10 % of the longest (an impact cuts a cycle by more).
+    period = float(np.median(d[d >= 0.9 * np.max(d)]))
+    return 2.0 * math.pi / period if period > 0 else None
+
+
+def _best_start(fun, theta, lo, hi, st: _FitState, om0: float, refine) -> list[np.ndarray]:
+    """Starts for the fit: short fits from the best points of a coarse grid, lowest cost first.
+
+    The inductance residual has local minima in the restitution ``e`` and the release instant
+    ``t_r`` (a wrong rebound speed shifts every later turning point; the fit can trade it against
+    omega and x0, and settle with ``e`` at a bound and the residual far above the scatter), and in
+    omega (a neighbouring ring-down phase). So: omega from the turning points (when the flight has
+    them) and a scan about the prior, times a grid in ``e`` and ``t_r``; the cost at every point
+    (no fit, ~2 ms each); short fits from the best few with distinct ``(e, t_r)``, ordered by
+    their cost.
+    """
+    omegas = list(om0 * np.linspace(0.8, 1.2, 9))
+    w_tp = omega_from_turning_points(st.t, st.lh, st.sigma)
+    if w_tp is not None and lo[0] < w_tp < hi[0]:
+        omegas += [0.98 * w_tp, w_tp, 1.02 * w_tp]
+    grid = []
+    for e in START_RESTITUTION:
+        for tr in START_RELEASE_S:
+            for w in omegas:
+                th = theta.copy()
+                th[0], th[4], th[5] = w, e, tr
+                cost = float(np.sum(fun(th) ** 2))
+                grid.append((cost if math.isfinite(cost) else math.inf, e, tr, th))
+    grid.sort(key=lambda g: g[0])
+    starts, seen = [], set()
+    for _, e, tr, th in grid:
+        if (e, tr) not in seen:
+            seen.add((e, tr))
+            starts.append(th)
+        if len(starts) == START_FITS:
+            break
+    fitted = []
+    for th in starts:
+        sol = refine(th, max_nfev=START_NFEV)
+        if np.isfinite(sol.cost):
+            fitted.append((float(sol.cost), np.asarray(sol.x)))
+    fitted.sort(key=lambda f: f[0])
+    return [x for _, x in fitted]
 
 
 def fit_flight(
@@ -457,6 +731,7 @@ def fit_flight(
     min_samples: int = 120,
     max_residual_sd: float = 3.0,
     stroke_tol_m: float = 20e-6,
+    multistart: bool = True,
 ) -> FlightFit:
     """Fit one flight (module docstring); ``l00_h`` and ``kappa_per_a2`` the closed stop's
     saturation law, ``noise_h`` the per-estimate inductance scatter (from the contacts).
@@ -517,53 +792,85 @@ def fit_flight(
     om0 = prior.omega_rad_s
     x0 = prior.x0_m - prior.stroke_min_m
     # The release: a few ms before the first estimate clearly off the stop.
-    lo = [0.5 * om0, 0.0, 0.2 * stroke, 0.0, 0.0, -0.015, 0.2]
-    hi = [2.0 * om0, 0.5, 0.95 * stroke, 0.1 * stroke, 0.95, 0.0, 3.0]
+    lo = np.array([0.5 * om0, 0.0, 0.2 * stroke, 0.0, 0.0, -0.015, 0.2])
+    hi = np.array([2.0 * om0, 0.5, 0.95 * stroke, 0.1 * stroke, 0.95, 0.0, 3.0])
     theta = np.array([om0, 0.05, x0, 0.005 * stroke, 0.3, -0.004, 1.0])
 
     def fun(th):
         return _solve(st, th)[0]
 
-    # omega sets the phase of every later turning point: start from the best of a coarse scan so
-    # that a prior off by 10-20 % does not leave the fit in a neighbouring minimum.
-    best_cost, best = math.inf, theta
+    # least_squares works on scaled parameters, all of order one: its finite-difference step is
+    # diff_step * max(1, |p|), which on the raw SI values would be 0.1 mm of x0 and f_c and 0.1 ms
+    # of t_r (a secant across a good part of the valley), and here is 0.5 um and 0.1 us.
+    scale = np.array([om0, 1.0, stroke, stroke, 1.0, 1e-3, 1.0])
+
+    def refine(th, max_nfev=None):
+        sol = least_squares(
+            lambda p: fun(p * scale),
+            np.clip(th, lo, hi) / scale,
+            bounds=(lo / scale, hi / scale),
+            x_scale=(hi - lo) / scale,
+            diff_step=1e-4,
+            max_nfev=max_nfev,
+            # Converged when the cost (a chi-square of ~n) changes by 1e-6 of itself: far below one
+            # unit of chi-square, the scale that matters; the default 1e-8 spent most of the fit
+            # on the last digits.
+            ftol=1e-6,
+            xtol=1e-6,
+        )
+        sol.x = sol.x * scale
+        return sol
+
+    # The former single start: the best omega of a coarse scan about the prior.
+    best_cost, plain = math.inf, theta
     for f in np.linspace(0.8, 1.2, 9):
         th = theta.copy()
         th[0] = om0 * f
         cost = float(np.sum(fun(th) ** 2))
         if cost < best_cost:
-            best_cost, best = cost, th
-    theta = best
-    st.dl_power = _cheb_power(_solve(st, theta)[1], stroke)
-    # The magnetic term's L'(x) is the previous pass's curve: passes until it stops changing
-    # (0.2 % of the slope: the force it makes is then right to 0.2 % of a term that is itself a
-    # few per cent of the spring's).
+            best_cost, plain = cost, th
+    # Multi-start: the short fits' results, best first, and the plain start last, so that the
+    # multi-start can only do better than the single start. The full fit runs from each in turn
+    # until one passes the checks below (almost always the first: one full fit).
+    starts = [*_best_start(fun, theta, lo, hi, st, om0, refine), plain] if multistart else [plain]
     xq = np.linspace(0.0, stroke, 101)
-    for _ in range(6):
-        sol = least_squares(fun, theta, bounds=(lo, hi), x_scale=np.array(hi) - np.array(lo), diff_step=1e-4)
-        theta = sol.x
-        old = np.abs(np.polyval(st.dl_power, xq))
-        st.dl_power = _cheb_power(_solve(st, theta)[1], stroke)
-        change = float(np.max(np.abs(np.abs(np.polyval(st.dl_power, xq)) - old)) / np.max(old))
-        if change < 2e-3:
-            break
-    res, c, xm, model, imp = _solve(st, theta)
-    resid = st.lh - model
-    rms = float(np.sqrt(np.mean(resid**2)))
-    x_hi = float(np.max(xm))
     name = f"the flight at {fl.release_current_a * 1e3:.0f} mA"
-    if imp == 0 or x_hi < stroke - stroke_tol_m - 0.3 * float(np.max(np.abs(np.diff(xm)))):
-        raise SelfCalError(
-            "friction",
-            f"{name} never reached the open stop (fitted reach {x_hi * 1e3:.3f} mm of {stroke * 1e3:.3f} mm): "
-            f"friction stalls it and the scale is not anchored",
-        )
-    if rms > max_residual_sd * sigma:
-        raise SelfCalError(
-            "friction",
-            f"{name} does not fit the spring-mass ODE: inductance residual {rms * 1e6:.3f} uH RMS, "
-            f"{rms / sigma:.1f} times the estimate scatter (too much friction, or a stuck mover)",
-        )
+    first_err: SelfCalError | None = None
+    for theta in starts[: START_FITS + 1]:
+        st.dl_power = None
+        st.dl_power = _cheb_power(_solve(st, theta)[1], stroke)
+        # The magnetic term's L'(x) is the previous pass's curve: passes until it stops changing
+        # (0.2 % of the slope: the force it makes is then right to 0.2 % of a term that is itself a
+        # few per cent of the spring's).
+        for _ in range(6):
+            theta = refine(theta).x
+            old = np.abs(np.polyval(st.dl_power, xq))
+            st.dl_power = _cheb_power(_solve(st, theta)[1], stroke)
+            change = float(np.max(np.abs(np.abs(np.polyval(st.dl_power, xq)) - old)) / np.max(old))
+            if change < 2e-3:
+                break
+        res, c, xm, model, imp = _solve(st, theta)
+        resid = st.lh - model
+        rms = float(np.sqrt(np.mean(resid**2)))
+        x_hi = float(np.max(xm))
+        if imp == 0 or x_hi < stroke - stroke_tol_m - 0.3 * float(np.max(np.abs(np.diff(xm)))):
+            first_err = first_err or SelfCalError(
+                "friction",
+                f"{name} never reached the open stop (fitted reach {x_hi * 1e3:.3f} mm of {stroke * 1e3:.3f} mm): "
+                f"friction stalls it and the scale is not anchored",
+            )
+            continue
+        if rms > max_residual_sd * sigma:
+            first_err = first_err or SelfCalError(
+                "friction",
+                f"{name} does not fit the spring-mass ODE: inductance residual {rms * 1e6:.3f} uH RMS, "
+                f"{rms / sigma:.1f} times the estimate scatter (too much friction, or a stuck mover)",
+            )
+            continue
+        first_err = None
+        break
+    if first_err is not None:
+        raise first_err
     return FlightFit(
         float(fl.release_current_a),
         float(theta[0]),

@@ -270,6 +270,12 @@ def build_parser() -> argparse.ArgumentParser:
         "inductance at 1 kHz; writes a table x(L, I_dc) over the whole stroke (README, calibration). "
         "--max-current-a sets the pull current",
     )
+    p.add_argument(
+        "--self-record",
+        metavar="FILE",
+        help="with --self: also save the measured closed-stop contacts and flights (and INFO's priors) as "
+        ".npz, before the fit, so that the fit can be repeated offline",
+    )
     p.add_argument("--out", metavar="FILE", help="calibration file to write (default: <board>-calibration.toml)")
     p.add_argument(
         "--store",
@@ -349,6 +355,10 @@ def options_from_args(args: argparse.Namespace, cfg: ServiceConfig) -> Options:
         raise UsageError(
             "--self is a calibration of its own, in current mode (no --positioner, --position-model, --table)"
         )
+    if args.self_record and not args.self_cal:
+        raise UsageError("--self-record needs --self")
+    if args.self_record and not Path(args.self_record).parent.is_dir():
+        raise UsageError(f"--self-record: directory {str(Path(args.self_record).parent)!r} does not exist")
     if args.force_law and not args.positioner:
         raise UsageError("--force-law needs --positioner (a sweep fits the force law itself)")
     files = {}
@@ -378,6 +388,7 @@ def options_from_args(args: argparse.Namespace, cfg: ServiceConfig) -> Options:
         force_law=files.get("--force-law"),
         position_model=files.get("--position-model"),
         self_cal=bool(args.self_cal),
+        self_record=Path(args.self_record) if args.self_record else None,
     )
 
 

@@ -246,6 +246,7 @@ class Options:
     force_law: Path | None = None
     position_model: Path | None = None
     self_cal: bool = False
+    self_record: Path | None = None  # --self-record: the raw contacts and flights (.npz)
 
 
 class Progress(Protocol):

@@ -23,6 +23,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -38,6 +39,8 @@ from .procedure import CalibrateError, Calibrator, DriveInterrupted
 #: Contact currents as multiples of the predicted pull-in current (held on the stop: above the
 #: release current, which is below pull-in).
 CONTACT_FACTORS = (2.0, 1.75, 1.5, 1.3, 1.15)
+#: Contact currents as fractions of the top current when the drive caps it below twice the pull-in.
+CAPPED_CONTACT_FACTORS = (1.0, 0.9, 0.8, 0.7)
 #: Release currents as fractions of the predicted pull-in current (low: the magnetic term, whose
 #: alpha is INFO's, stays small; three give the saturation axis a check).
 RELEASE_FACTORS = (0.15, 0.22, 0.3)
@@ -58,12 +61,53 @@ class SelfPlan:
 
 
 def self_plan(
-    i_pull_in_a: float, current_max_a: float, lowest_a: float, *, hold_s: float = 0.4, flight_s: float = 0.8
+    i_pull_in_a: float,
+    current_max_a: float,
+    lowest_a: float,
+    *,
+    hold_s: float = 0.4,
+    flight_s: float = 0.8,
+    drive_max_a: float = math.inf,
 ) -> SelfPlan:
-    top = min(CONTACT_FACTORS[0] * i_pull_in_a, 0.9 * current_max_a)
-    contacts = tuple(sorted({min(f * i_pull_in_a, top) for f in CONTACT_FACTORS}, reverse=True))
+    """The plan: contacts at :data:`CONTACT_FACTORS` of the pull-in current, releases at
+    :data:`RELEASE_FACTORS`; ``drive_max_a`` the largest current the drive can hold (voltage).
+
+    When the drive cannot reach twice the pull-in current (the TAU0730: 40 ohm, 0.175 A within
+    10 V less the excitation's 3 V, pull-in ~0.15 A), the contacts are spread below the top
+    instead, down to 70 % of it: once on the stop the mover is held by far less than the pull-in
+    current (the gap is closed), and :func:`~...estimate.selfcal.stop_contact` drops one that is not.
+    """
+    top = min(CONTACT_FACTORS[0] * i_pull_in_a, 0.9 * current_max_a, drive_max_a)
+    if top >= CONTACT_FACTORS[0] * i_pull_in_a:
+        contacts = tuple(sorted({min(f * i_pull_in_a, top) for f in CONTACT_FACTORS}, reverse=True))
+    else:
+        contacts = tuple(top * f for f in CAPPED_CONTACT_FACTORS)
     release = tuple(max(lowest_a, f * i_pull_in_a) for f in RELEASE_FACTORS)
     return SelfPlan(top, contacts, tuple(sorted(set(release))), hold_s, flight_s)
+
+
+def plan_pull_in(info_cal: Calibration) -> float:
+    """The pull-in current (A) the plan is scaled by, from INFO (:func:`~.analysis.predicted_pull_in`).
+
+    INFO's quadratic may end short of the spring's rest point (the TAU0730's ends at 4.40 mm, its
+    x0 is 4.5 mm): then the balance ``k (x0 - x) = (alpha/2) |dL/dx| I**2`` is followed from the
+    end of the range, with the spring's force still from ``x0``. Only the plan uses it (the
+    releases at 15-30 % of it, the contacts above it), so a few per cent do not matter.
+    """
+    try:
+        return predicted_pull_in(info_cal)[0]
+    except ValueError:
+        lo, hi = info_cal.position.position_range_m(0.0)
+        x0 = info_cal.x0_m
+        if not lo < hi < x0:
+            raise
+        x = np.linspace(hi, lo, 2000)
+        g = 0.5 * info_cal.alpha * np.abs(info_cal.position.dl_dx_h_per_m(x, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            i = np.sqrt(info_cal.spring_k_n_per_m * (x0 - x) / g)
+        i = np.where(np.isfinite(i), i, -np.inf)
+        falls = np.flatnonzero(np.diff(i) < 0)
+        return float(i[int(falls[0]) if falls.size else i.size - 1])
 
 
 def priors_of(constants: BoardConstants) -> Priors:
@@ -193,6 +237,37 @@ class SelfCalibrator:
         return contacts, flights
 
 
+def save_record(path: str | Path, contacts: Sequence[StopContact], flights: Sequence[Flight], prior: Priors) -> None:
+    """``--self-record``: the measured contacts and flights and INFO's priors, as ``.npz``, so that a
+    run's fit can be repeated offline (:func:`load_record`, :func:`~...estimate.selfcal.build_selfcal`)."""
+    arrays: dict[str, np.ndarray] = {
+        "contacts": np.array([[c.current_a, c.inductance_h, c.inductance_sd_h, c.n] for c in contacts], dtype=float),
+        "priors": np.array(
+            [prior.spring_k_n_per_m, prior.mass_kg, prior.x0_m, prior.alpha, prior.stroke_min_m, prior.stroke_max_m]
+        ),
+        "flights": np.array([[f.release_current_a, f.window_s, f.adc_saturated] for f in flights], dtype=float),
+    }
+    for k, f in enumerate(flights):
+        arrays[f"flight{k}"] = np.vstack([f.t_s, f.inductance_h, f.current_a])
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    savez: Any = np.savez  # numpy's stub reads **arrays as possibly its allow_pickle flag
+    savez(tmp, **arrays)
+    tmp.replace(path)
+
+
+def load_record(path: str | Path) -> tuple[list[StopContact], list[Flight], Priors]:
+    """What :func:`save_record` wrote: ``(contacts, flights, priors)``."""
+    with np.load(path) as z:
+        contacts = [StopContact(float(r[0]), float(r[1]), float(r[2]), int(r[3])) for r in z["contacts"]]
+        prior = Priors(*(float(v) for v in z["priors"]))
+        flights = []
+        for k, (i_r, win, sat) in enumerate(z["flights"]):
+            t, lh, cur = z[f"flight{k}"]
+            flights.append(Flight(t, lh, cur, float(i_r), float(win), adc_saturated=int(sat)))
+    return contacts, flights, prior
+
+
 def calibration_of(report: SelfCalReport, constants: BoardConstants, f_carrier_hz: float, description: str):
     k = constants.spring_k_n_per_m
     # the ring-down's damping ratio, weighted as omega is; c = 2 zeta omega m with m = k / omega**2
@@ -283,13 +358,19 @@ def run_self(cal_tool: Calibrator, cfg, opts, display, info_cal: Calibration | N
     if info_cal is None:
         raise CalibrateError("--self needs the board's INFO mechanics (the INFO calibration is unusable)")
     try:
-        i_pull, _ = predicted_pull_in(info_cal)
+        i_pull = plan_pull_in(info_cal)
     except ValueError as err:
         raise CalibrateError(f"cannot predict the pull-in current from INFO ({err})") from None
     if opts.maximum is not None:
         i_pull = opts.maximum / CONTACT_FACTORS[0]
     lowest = first_drive(cfg, "current", constants.r_nominal_ohm)
-    plan = self_plan(i_pull, cfg.limits.current_a_max, lowest)
+    # The largest current the drive can hold: the limit, and what the voltage limit drives through
+    # the coil's resistance (the TAU0730's 40 ohm at 12 V: 0.3 A, less once warm).
+    # The largest current the drive can hold: what the voltage limit, less the excitation's
+    # amplitude riding on it, drives through the coil's resistance (the TAU0730's 40 ohm:
+    # (10 - 3) V / 40 ohm = 0.175 A; above it the output clips and the current never settles).
+    drive_max = (cfg.limits.voltage_v_max - cfg.stream.excitation_amplitude_v) / max(constants.r_nominal_ohm, 1e-9)
+    plan = self_plan(i_pull, cfg.limits.current_a_max, lowest, drive_max_a=drive_max)
     display.info(
         f"self-calibration of board {cal_tool.board}: closed stop at "
         f"{', '.join(f'{i * 1e3:.0f}' for i in plan.contact_a)} mA, releases to "
@@ -298,7 +379,14 @@ def run_self(cal_tool: Calibrator, cfg, opts, display, info_cal: Calibration | N
     cal_tool.prepare(reference=False)
     contacts, flights = SelfCalibrator(cal_tool).run(plan)
     f_carrier = cal_tool.carrier_hz()
-    report = build_selfcal(flights, contacts, priors_of(constants))
+    prior = priors_of(constants)
+    if opts.self_record is not None:
+        save_record(opts.self_record, contacts, flights, prior)
+        display.info(f"recorded the contacts and flights in {opts.self_record}")
+    display.info(f"fitting {len(flights)} flights (no reference) ...")
+    t_fit = time.perf_counter()
+    report = build_selfcal(flights, contacts, prior)
+    display.info(f"  fitted in {time.perf_counter() - t_fit:.1f} s")
     now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     desc = (
         f"solenoid-calibrate {__version__}, {now}: board {cal_tool.board}, self-calibration (no reference): "
@@ -309,4 +397,13 @@ def run_self(cal_tool: Calibrator, cfg, opts, display, info_cal: Calibration | N
     return cal, desc, (lambda path, title: plot_selfcal(report, path, title=title)), summary_lines(report)
 
 
-__all__: Sequence[str] = ("SelfPlan", "SelfCalibrator", "self_plan", "run_self", "plot_selfcal", "summary_lines")
+__all__: Sequence[str] = (
+    "SelfPlan",
+    "SelfCalibrator",
+    "self_plan",
+    "run_self",
+    "plot_selfcal",
+    "summary_lines",
+    "save_record",
+    "load_record",
+)
