@@ -10,6 +10,7 @@ simulator's truth, through the service running with the written file (``static_e
 
 import os
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,23 +22,23 @@ from solenoid_service.tools.calibrate.selfcal import RELEASE_FACTORS
 
 from .test_calibrate_sim import Rig, rms, static_errors
 
-# Each profile: ~10 s of drive, the fit, and the static check (~10 s). The whole module takes
-# about TIME on a quiet 2-core box; it runs in `make test` only when asked:
+# Each profile: ~10 s of drive, the fit (10 s at load ~16), the static check (~10 s) and the
+# simulator catching up. The module took 117 s at load ~16 on the 2-core box, over the ~90 s a
+# test may take in `make test`, so it runs only when asked:
 # SOLENOID_SELFCAL_SIM_TESTS=1 make test PYTEST_ARGS=tests/service_calibrate/test_selfcal_sim.py
 pytestmark = [
     pytest.mark.skipif(
         os.environ.get("SOLENOID_SELFCAL_SIM_TESTS") != "1",
-        reason="--self on the simulator (two profiles, ~TIME); SOLENOID_SELFCAL_SIM_TESTS=1 runs it",
+        reason="--self on the simulator (two profiles, ~2 min); SOLENOID_SELFCAL_SIM_TESTS=1 runs it",
     ),
     pytest.mark.slow,
     pytest.mark.timeout(900),
 ]
 
 #: Free equilibria as fractions of the pull-in current INFO predicts (the releases were at
-#: 0.15-0.3 of it), and the closed stop held by currents between the tool's contact currents
-#: (1.15-2.0 of it).
+#: 0.15-0.3 of it); the closed stop is held by currents midway between the tool's first two and
+#: last two contact currents (the first pulls the mover in again, the second keeps it there).
 FREE = (0.21, 0.36, 0.54, 0.68, 0.82)
-HELD = (1.37, 1.62)
 
 
 @pytest.fixture(scope="module", params=["ds05a", "tau0730"])
@@ -71,7 +72,7 @@ def test_self_calibration_writes_a_table_over_the_stroke(self_run):
     assert lo <= 0.0 and hi >= cal.stroke_max_m  # the whole stroke, which a DC sweep cannot reach
     assert "self-calibration (no reference)" in cal.description
     out = self_run["stdout"]
-    assert "step  1/5 closed stop" in out and "release" in out and "residual" in out
+    assert re.search(r"step  1/[45] closed stop", out) and "release" in out and "residual" in out
     assert self_run["plot"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     fit_s = float(re.search(r"fitted in ([0-9.]+) s", out).group(1))
     print(f"\n--self on {self_run['profile']}: fit {fit_s:.1f} s")
@@ -82,9 +83,15 @@ def test_static_positions_that_were_no_calibration_points(self_run):
     assert self_run["rc"] == 0, self_run["stderr"] + self_run["stdout"]
     releases = re.search(r"releases to ([0-9, ]+) mA", self_run["stdout"]).group(1)
     i_pull = max(float(v) for v in releases.split(",")) * 1e-3 / RELEASE_FACTORS[-1]
+    stops = re.search(r"closed stop at ([0-9, ]+) mA", self_run["stdout"]).group(1)
+    c = [float(v) * 1e-3 for v in stops.split(",")]
     free = [f * i_pull for f in FREE]
-    held = [f * i_pull for f in HELD]
-    res = static_errors(self_run["rig"], self_run["out"], free + held)
+    held = [0.5 * (c[0] + c[1]), 0.5 * (c[-2] + c[-1])]
+    assert not set(held) & set(c)  # currents the calibration never used
+    # The fit ran in this process and held the GIL: the wall-clock-paced simulator may be behind.
+    rig = self_run["rig"]
+    assert rig.runner.wait_until(lambda r: r.t0_ns + r.t_s * 1e9 >= time.time_ns() - 0.2e9, 300)
+    res = static_errors(rig, self_run["out"], free + held)
     err, info = res["file_m"], res["info_m"]
     x_true = np.array([r["x_true_m"] for r in res["rows"]])
     print(
