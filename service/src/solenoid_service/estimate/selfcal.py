@@ -131,6 +131,8 @@ START_RESTITUTION = (0.1, 0.3, 0.5, 0.7, 0.9)
 START_RELEASE_S = (-0.5e-3, -2e-3, -4e-3, -7e-3)
 START_FITS = 3
 START_NFEV = 8
+#: least_squares iterations per pass of the full fit (it converges in 10-50 from a good start).
+PASS_NFEV = 60
 #: Longest hole in a flight's estimates that the fit bridges, in estimate windows.
 MAX_GAP_CYCLES = 5.0
 #: Longest stretch of a flight fitted (s): the ring-down's later, small cycles add little.
@@ -843,7 +845,11 @@ def fit_flight(
         # (0.2 % of the slope: the force it makes is then right to 0.2 % of a term that is itself a
         # few per cent of the spring's).
         for _ in range(6):
-            theta = refine(theta).x
+            # A cap on each pass: a later pass starts at the minimum of the one before, and where the
+            # model's events (a turning point at the static-friction bound) make the cost a little
+            # rough it would otherwise spend its 700 default evaluations without gaining (seen: a
+            # chi-square of 52.1 held for 700, 60 s of a 96 s fit).
+            theta = refine(theta, max_nfev=PASS_NFEV).x
             old = np.abs(np.polyval(st.dl_power, xq))
             st.dl_power = _cheb_power(_solve(st, theta)[1], stroke)
             change = float(np.max(np.abs(np.abs(np.polyval(st.dl_power, xq)) - old)) / np.max(old))
