@@ -23,8 +23,8 @@ from solenoid_service.tools.calibrate.selfcal import RELEASE_FACTORS
 from .test_calibrate_sim import Rig, rms, static_errors
 
 # Each profile: ~10 s of drive, the fit (10 s at load ~16), the static check (~10 s) and the
-# simulator catching up. The module took 117 s at load ~16 on the 2-core box, over the ~90 s a
-# test may take in `make test`, so it runs only when asked:
+# simulator catching up. The module took 117 s at load ~16 and 94 s at load ~10 on the 2-core
+# box, over the ~90 s a test may take in `make test`, so it runs only when asked:
 # SOLENOID_SELFCAL_SIM_TESTS=1 make test PYTEST_ARGS=tests/service_calibrate/test_selfcal_sim.py
 pytestmark = [
     pytest.mark.skipif(
