@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
 
-.PHONY: test test-fast lint demo bench venv clean certs
+.PHONY: test test-long test-fast lint demo bench venv clean certs
 
 venv: $(STAMP)
 
@@ -24,6 +24,12 @@ $(STAMP): protocol/pyproject.toml device_sim/pyproject.toml service/pyproject.to
 # never reach another machine.
 test: $(STAMP) lint
 	tools/in-netns $(PY) -m pytest -q -ra $(PYTEST_ARGS) tests
+
+# Everything, the tests marked `long` too (tests/conftest.py; README "The two commands" lists them):
+# the exhaustive fault suite, the bench's fault and soak smoke rows, the second multi-host layout,
+# the --self calibration on the simulator. 30 min or more on 2 cores; `make test` leaves them out.
+test-long: $(STAMP) lint
+	SOLENOID_LONG_TESTS=1 tools/in-netns $(PY) -m pytest -q -ra $(PYTEST_ARGS) tests
 
 # The inner loop: the pure layers (protocol, DSP and estimation, plant, the client's pure parts,
 # the service's stream/pipeline/command logic, the simulated firmware) without the tests marked

@@ -95,6 +95,10 @@ def faults_out(tmp_path_factory):
     return out
 
 
+# The fault and soak rows' smoke run takes 3-4 min of fresh processes (6+ min at load 20): `long`
+# (make test-long). The faults it runs are tests/e2e/test_e2e_faults.py's implementation, whose
+# bus-off case is in the default run.
+@pytest.mark.long
 def test_faults_row_reports_every_figure_per_fault(faults_out):
     doc = json.loads((faults_out / "faults.json").read_text())
     assert doc["benchmark"] == "faults" and doc["mode"] == "short"
@@ -108,6 +112,7 @@ def test_faults_row_reports_every_figure_per_fault(faults_out):
     assert (faults_out / "fig_faults.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.long
 def test_soak_row_samples_rss_losses_and_latency(faults_out):
     doc = json.loads((faults_out / "soak.json").read_text())
     assert doc["benchmark"] == "soak" and doc["settings"]["duration_s"] == 60.0

@@ -23,6 +23,13 @@ from solenoid_bench import faults
 from solenoid_bench.rig import Rig
 
 pytestmark = pytest.mark.slow
+#: ``make test`` runs one representative fault here, the service's own interface going bus-off (its
+#: e2e path, faultbus, has no in-process twin); the rest are ``long`` (``make test-long``): each has
+#: an in-process test in the default run (tests/service_core/test_ingest_hostile.py for the hostile
+#: frames and the identity collision, test_carrier_quality.py for the sweep,
+#: test_service_robustness.py for a vanishing interface), and random SAMPLES and SIGTERM in a flood
+#: run end to end in test_e2e_hostile_bus.py and test_e2e_command_flood.py.
+long = pytest.mark.long
 
 #: The bench's bound, and against the baseline's own worst error + 50 um (whichever is larger): a
 #: corrupt or mixed window gives errors of millimetres.
@@ -81,6 +88,7 @@ def _assert_kept(o: faults.Outcome) -> None:
     assert valid, f"{o.fault}: VALID {o.valid_share} vs {o.baseline}"
 
 
+@long
 @pytest.mark.parametrize(("name", "k"), [("attack_replay", 2), ("attack_status", 3), ("attack_ids", 5)])
 def test_hostile_frames_do_not_cost_estimates_or_make_wrong_ones(frig, name, k):
     o = _run(frig, name, k)
@@ -92,6 +100,7 @@ def test_hostile_frames_do_not_cost_estimates_or_make_wrong_ones(frig, name, k):
         assert o.extra["pending_sessions_gone"], o.extra
 
 
+@long
 def test_identity_collision_is_flagged_not_mixed(frig):
     o = _run(frig, "identity_collision", 4)
     # flagged: on health, and on the estimates under whichever name the session carries
@@ -108,6 +117,7 @@ def test_identity_collision_is_flagged_not_mixed(frig):
     assert o.recover_s is not None, o
 
 
+@long
 def test_excitation_sweep_flags_what_it_cannot_trust(frig):
     o = _run(frig, "excitation_sweep", 0)
     rows = {r["amplitude_v"]: r for r in o.extra["per_amplitude"]}
@@ -119,7 +129,7 @@ def test_excitation_sweep_flags_what_it_cannot_trust(frig):
     assert o.current_safe, o.extra
 
 
-@pytest.mark.parametrize(("name", "k"), [("interface_bus_off", 8), ("interface_down", 9)])
+@pytest.mark.parametrize(("name", "k"), [("interface_bus_off", 8), pytest.param("interface_down", 9, marks=long)])
 def test_the_service_survives_its_interface_failing(frig, name, k):
     o = _run(frig, name, k)
     assert o.extra["service_alive"], o.extra

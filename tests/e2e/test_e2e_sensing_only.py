@@ -23,7 +23,9 @@ from .test_e2e_estimation import BOARD, FS
 
 pytestmark = pytest.mark.slow
 
-SENSE_S = 30.0  # phase 1: seconds of stream measured with no command ever sent
+# phase 1: seconds of stream measured with no command ever sent (10 s are 10,000 estimates, and
+# the watchdog expires 0.5 s in: what the fractions below need; this was 30 s)
+SENSE_S = 10.0
 CURRENT_A = 0.15
 COMMAND_S = 1.0  # phase 2: how long the controller keeps commanding
 COMMAND_PERIOD_S = 0.1  # well inside controller_timeout_s, as a controller would

@@ -342,23 +342,28 @@ def test_end_stop_points_are_dropped_and_measure_saturation(rig, default_run):
 
 # ----------------------------------------------------------------------------- a stalled host
 def test_a_level_cut_by_the_watchdog_is_measured_again(rig, monkeypatch):
-    # Fault injection: no keep-alives for 0.9 s from the start of the third level, as when a
-    # loaded host stalls; the board's 500 ms watchdog ramps the drive to zero, the tool sees
-    # it in STATUS, and measures the level again (the next command clears the watchdog).
+    # Fault injection: no keep-alives from the start of the third level until the tool measures it
+    # again, as when a loaded host stalls; the board's 500 ms watchdog ramps the drive to zero, the
+    # tool sees it in STATUS, and measures the level again (the next command clears the watchdog).
+    # The stall ends on that condition, not after a fixed time: a fixed 0.9 s from the level's
+    # start was once over before a loaded simulator's board time had reached its watchdog. The
+    # longer settle keeps the level's window well past the cut (ramp 0.15 s + 0.5 s watchdog, then
+    # a STATUS 250 ms after the last command), so the cut falls into this level, not the next.
     from solenoid_service.runtime import session as session_mod
 
-    started = {}
+    begun: dict[int, int] = {}
+    level = [0]
     step_begin = calibrate.Display.step_begin
 
     def mark(self, k, n, text):
-        started.setdefault(k, time.monotonic())
+        begun[k] = begun.get(k, 0) + 1
+        level[0] = k
         return step_begin(self, k, n, text)
 
     keepalive = session_mod.BoardSession.keepalive
 
     def flaky_keepalive(self):
-        t3 = started.get(3)
-        if t3 is not None and time.monotonic() - t3 < 0.9:
+        if level[0] == 3 and begun[3] == 1:  # the third level's first attempt
             return None
         return keepalive(self)
 
@@ -369,11 +374,12 @@ def test_a_level_cut_by_the_watchdog_is_measured_again(rig, monkeypatch):
     # In voltage mode, which this run covers as well (levels 0, 1.24, 2.49 V from 90 % of the
     # INFO pull-in current times INFO's 20 ohm).
     rc, stdout, stderr = rig.calibrate(
-        "--config", str(cfg), "--mode", "voltage", "--steps", "2", *FAST, "--out", str(out)
+        "--config", str(cfg), "--mode", "voltage", "--steps", "2", *FAST, "--settle-s", "1.0", "--out", str(out)
     )
     assert rc == 0, stderr + stdout
     assert "voltage sweep 0 .. 2.486 V" in stdout
     assert "watchdog cut the drive" in stdout and "measuring this level again (retry 1/2)" in stdout
+    # (a late keep-alive on a loaded box may cut another level too: that one is measured again as well)
     assert stdout.count("step  3/5") == 2 and stdout.count("x_ref =") == 5
     load_calibration(out)
 

@@ -8,7 +8,6 @@ and the mover held on the closed stop by currents the tool never used. The error
 simulator's truth, through the service running with the written file (``static_errors``).
 """
 
-import os
 import re
 import time
 from pathlib import Path
@@ -24,13 +23,11 @@ from .test_calibrate_sim import Rig, rms, static_errors
 
 # Each profile: ~10 s of drive, the fit (10 s at load ~16), the static check (~10 s) and the
 # simulator catching up. The module took 117 s at load ~16 and 94 s at load ~10 on the 2-core
-# box, over the ~90 s a test may take in `make test`, so it runs only when asked:
+# box, over the ~90 s a test may take in `make test`, so it is a `long` test (tests/conftest.py):
+# `make test-long` runs it, and so does its own older switch alone:
 # SOLENOID_SELFCAL_SIM_TESTS=1 make test PYTEST_ARGS=tests/service_calibrate/test_selfcal_sim.py
 pytestmark = [
-    pytest.mark.skipif(
-        os.environ.get("SOLENOID_SELFCAL_SIM_TESTS") != "1",
-        reason="--self on the simulator (two profiles, ~2 min); SOLENOID_SELFCAL_SIM_TESTS=1 runs it",
-    ),
+    pytest.mark.long(env="SOLENOID_SELFCAL_SIM_TESTS"),
     pytest.mark.slow,
     pytest.mark.timeout(900),
 ]

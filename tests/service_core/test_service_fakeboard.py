@@ -115,18 +115,32 @@ def test_gap_is_counted_and_flagged(rig):
     states = []
     sub = client.declare_subscriber("solenoid/*/state", lambda s: states.append(pl.decode_state(s.payload.to_bytes())))
     board.status()
-    assert wait_for(lambda: svc.sessions and next(iter(svc.sessions.values())).ready, step=board.poll)
+    assert wait_for(lambda: svc.sessions and next(iter(svc.sessions.values())).ready, timeout=30.0, step=board.poll)
+    sess = next(iter(svc.sessions.values()))
+
+    def pre_roll():
+        board.status()
+        board.frames(10)
+        board.poll()
+        time.sleep(0.01)  # 10 frames are 10 ms of the board's stream: sent at about its own pace
+
+    # Until the first estimates arrive: the subscriber's declaration reaches the service
+    # asynchronously, and on a busy box the gap's estimates were once all published before it had
+    # (2 of 75 received). Only then the frames the test is about.
+    assert wait_for(lambda: len(states) > 0, timeout=30.0, step=pre_roll), "no estimate from the pre-roll"
+    n0 = len(states)
+    gaps0, lost0 = sess.tracker.counters.gaps, sess.tracker.counters.lost_frames
     board.status()
     board.frames(60)
     board.status()
     board.frames(20, skip=5)  # five frames lost on the wire
-    sess = next(iter(svc.sessions.values()))
-    # wait for the service to have taken in all 80 frames (a busy box is slow), then for the estimates
+    # wait for the service to have taken in the gap (a busy box is slow), then for the estimates
     # (DROP congestion control may shed a few of a burst, hence 60 of the 75 these frames make)
-    assert wait_for(lambda: sess.tracker.counters.gaps == 1, timeout=30.0)
-    assert wait_for(lambda: len(states) >= 60, timeout=30.0), len(states)
-    assert sess.tracker.counters.lost_frames == 5 and sess.tracker.counters.gaps == 1
-    flagged = [s for s in states if s.flags & pl.StateFlags.AFTER_GAP]
+    assert wait_for(lambda: sess.tracker.counters.gaps == gaps0 + 1, timeout=30.0)
+    assert wait_for(lambda: len(states) - n0 >= 60, timeout=30.0), len(states) - n0
+    assert sess.tracker.counters.lost_frames - lost0 == 5 and sess.tracker.counters.gaps - gaps0 == 1
+    assert gaps0 == 0 and lost0 == 0  # and the pre-roll itself was seamless
+    flagged = [s for s in states[n0:] if s.flags & pl.StateFlags.AFTER_GAP]
     assert len(flagged) >= 1 and not any(s.valid for s in flagged)
     assert any(s.valid for s in states[-10:])  # and the stream recovers
     sub.undeclare()
