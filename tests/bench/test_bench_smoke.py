@@ -33,7 +33,9 @@ def bench_out(tmp_path_factory):
         [str(BIN / "solenoid-bench"), "--short", "--rows", "kernel,latency", "--plain", "--out-dir", str(out)],
         capture_output=True,
         text=True,
-        timeout=120,
+        # a hang guard, not a goal: 99 s alone at load ~10; under make test at load ~20 the 120 s this
+        # had errored all three tests
+        timeout=600,
     )
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-4000:]
     return out, p.stdout
