@@ -40,6 +40,25 @@ def new_group() -> str:
     return f"239.74.163.{_next_group[0]}"
 
 
+#: SCHED_FIFO priority the real-time tests give their processes (below the kernel's own threads).
+RT_PRIORITY = 40
+
+
+def realtime_prefix() -> list[str] | None:
+    """``chrt -f RT_PRIORITY`` when this host lets us use SCHED_FIFO, else None.
+
+    A loop that must keep real time on a busy 2-core box (the bilateral e2e) is what a real-time
+    host runs at SCHED_FIFO (deploy/README.md, "A real-time host"); the test does the same. The
+    probe starts ``chrt`` on ``true``: it fails without root or CAP_SYS_NICE (or without chrt).
+    """
+    args = ["chrt", "-f", str(RT_PRIORITY)]
+    try:
+        ok = subprocess.run([*args, "true"], capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        ok = False
+    return args if ok else None
+
+
 def zcfg(connect: list[str]):
     return loopback_config(connect=connect)
 
@@ -149,8 +168,9 @@ class Rig:
     svc_port: int
     procs: list = field(default_factory=list)
 
-    def start_sim(self, *extra: str, name="sim") -> Proc:
+    def start_sim(self, *extra: str, name="sim", prefix: list[str] = ()) -> Proc:
         args = [
+            *prefix,
             str(BIN / "solenoid-sim"),
             "-i",
             "udp_multicast",
