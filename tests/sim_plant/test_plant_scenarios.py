@@ -10,7 +10,7 @@ from solenoid_sim.scenarios import KINDS
 
 from .plant_helpers import run
 
-BUILTINS = ("free", "weight", "stop", "contact", "modulated", "shaker", "push", "hand")
+BUILTINS = ("free", "weight", "stop", "contact", "modulated", "shaker", "push", "hand", "ou")
 G = 9.80665
 
 
@@ -70,6 +70,26 @@ def test_push_is_seeded_smooth_and_independent_of_the_call_pattern():
     assert np.abs(np.diff(whole)).max() < 1e-3  # smooth: < 1 mN per ms
     starts = np.flatnonzero((whole[1:] > 0) & (whole[:-1] == 0))
     assert len(starts) >= 8  # tens of pushes in 20 s
+
+
+def test_ou_is_seeded_has_its_sigma_and_tau_and_is_independent_of_the_call_pattern():
+    t = np.arange(0, 60.0, 1e-3)
+    whole = load_scenario("ou", seed=5, start_s=1.0).external(t).f_ext_n
+    sc = load_scenario("ou", seed=5, start_s=1.0)
+    pieces = np.concatenate([sc.external(t[a : a + 777]).f_ext_n for a in range(0, len(t), 777)])
+    np.testing.assert_allclose(whole, pieces, rtol=0, atol=1e-15)
+    assert not np.array_equal(whole, load_scenario("ou", seed=6, start_s=1.0).external(t).f_ext_n)
+    assert np.all(whole[t < 1.0] == 0.0)
+    f = whole[t > 3.0]  # past the ramp-in (10 tau)
+    # 57 s of a 0.2 s process: ~140 correlation times, so the sample std is within ~15 % of sigma
+    assert 0.025 < np.std(f) < 0.035
+    # lag-tau autocorrelation exp(-1) = 0.37 for an OU process (a white or a frozen force fails this)
+    lag = 200
+    rho = np.corrcoef(f[:-lag], f[lag:])[0, 1]
+    assert 0.2 < rho < 0.55
+    # continuous (interpolated, not held): at 10 us the steps are a tenth of the 0.1 ms grid's ~1 mN
+    fine = load_scenario("ou", seed=5, start_s=1.0).external(np.arange(2.0, 4.0, 1e-5)).f_ext_n
+    assert np.abs(np.diff(fine)).max() < 1e-3
 
 
 @pytest.mark.parametrize(

@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--scenario",
         default=None,
-        help="scenario name (free, weight, stop, contact, modulated, shaker, push, hand) or TOML path "
+        help="scenario name (free, weight, stop, contact, modulated, shaker, push, hand, ou) or TOML path "
         "(default: no external input)",
     )
     g.add_argument(

@@ -4,8 +4,8 @@ A :class:`Scenario` is a pure function of time: :meth:`Scenario.external` gives 
 :class:`~solenoid_sim.plant.ExternalInput` for any array of sample times (external force, contact
 object, prescribed motion) and :meth:`Scenario.drive_offset` the offset the firmware
 (:mod:`solenoid_sim.firmware`) adds to the commanded DC setpoint. Built-in kinds (``free``,
-``weight``, ``stop``, ``contact``, ``modulated``, ``shaker``, ``push``, ``hand``) are defined here with their default
-parameters; a TOML file (``scenarios/<name>.toml`` or any path) picks a kind and overrides
+``weight``, ``stop``, ``contact``, ``modulated``, ``shaker``, ``push``, ``hand``, ``ou``) are defined here with
+their default parameters; a TOML file (``scenarios/<name>.toml`` or any path) picks a kind and overrides
 parameters, and :func:`load_scenario` takes further overrides as keywords. Each scenario also
 carries a suggested drive (:class:`DriveSuggestion`) the runner may apply at start.
 
@@ -42,6 +42,11 @@ push
     Human-like pushes: ``sin^2`` force pulses (toward x = 0) with amplitude in
     [``force_min_n``, ``force_max_n``], duration in [``duration_min_s``, ``duration_max_s``] and
     pauses in [``gap_min_s``, ``gap_max_s``], drawn from ``seed``; the first starts at ``start_s``.
+ou
+    A random-walk external force: an Ornstein-Uhlenbeck process (toward x = 0 when positive) of
+    stationary standard deviation ``sigma_n`` and correlation time ``tau_s``, zero until
+    ``start_s`` and then starting from 0; sampled exactly on a ``dt_s`` grid (drawn in fixed
+    blocks from ``seed``, so any call pattern yields the same path) and linearly interpolated.
 hand
     An operator's hand holding the mover (the master of a bilateral pair): a mass-spring-damper
     impedance (``mass_kg``, ``k_n_per_m``, ``d_n_s_per_m``) that pulls the mover toward an intended
@@ -365,6 +370,48 @@ def _push_external(sc: Scenario, t: np.ndarray) -> ExternalInput:
     return ExternalInput(f)
 
 
+#: Samples of the ``ou`` grid drawn at a time: fixed, so the path does not depend on how the
+#: hardware slices time into calls.
+_OU_BLOCK = 4096
+
+
+def _ou_path(sc: Scenario, horizon_s: float) -> np.ndarray:
+    """The OU force on the grid ``start_s + k*dt_s`` up to ``horizon_s`` (grows lazily, never changes)."""
+    cache = sc._cache
+    prm = sc.parameters
+    if "ou_rng" not in cache:
+        cache["ou_rng"] = np.random.default_rng(int(prm["seed"]))
+        cache["ou_f"] = np.zeros(1)  # f(start_s) = 0: the first tau is a ramp-in
+    dt = prm["dt_s"]
+    a = math.exp(-dt / prm["tau_s"])
+    b = prm["sigma_n"] * math.sqrt(1.0 - a * a)  # exact discretisation: stationary std sigma_n
+    f = cache["ou_f"]
+    need = int(math.ceil((horizon_s - prm["start_s"]) / dt)) + 2
+    while f.size < need:
+        w = cache["ou_rng"].standard_normal(_OU_BLOCK) * b
+        block = np.empty(_OU_BLOCK)
+        last = f[-1]
+        for j in range(_OU_BLOCK):  # a first-order recursion: no vector form without scipy
+            last = a * last + w[j]
+            block[j] = last
+        f = np.concatenate((f, block))
+    cache["ou_f"] = f
+    return f
+
+
+def _ou_external(sc: Scenario, t: np.ndarray) -> ExternalInput:
+    if t.shape[0] == 0:
+        return ExternalInput(np.zeros(0))
+    prm = sc.parameters
+    f = _ou_path(sc, float(t.max()))
+    # Linear interpolation by index (the grid is uniform): O(len(t)), whatever the path's length.
+    u = np.maximum(t - prm["start_s"], 0.0) / prm["dt_s"]
+    k = np.minimum(u.astype(np.int64), f.size - 2)
+    frac = u - k
+    out = f[k] * (1.0 - frac) + f[k + 1] * frac
+    return ExternalInput(np.where(t < prm["start_s"], 0.0, out))
+
+
 #: The intended trajectories of the ``hand`` kind.
 HAND_TRAJECTORIES = ("sine", "step", "press")
 
@@ -479,6 +526,13 @@ def _check_push(prm: Mapping[str, Any]) -> None:
     _require(prm, prm["duration_min_s"] + prm["gap_min_s"] > 0, "gap_min_s", "> 0 or duration_min_s > 0")
 
 
+def _check_ou(prm: Mapping[str, Any]) -> None:
+    _require(prm, prm["sigma_n"] >= 0, "sigma_n", ">= 0")
+    _require(prm, prm["tau_s"] > 0, "tau_s", "> 0")
+    _require(prm, 0 < prm["dt_s"] <= prm["tau_s"], "dt_s", "in (0, tau_s]")
+    _require(prm, prm["start_s"] >= 0, "start_s", ">= 0")
+
+
 def _check_hand(prm: Mapping[str, Any]) -> None:
     _require(prm, prm["trajectory"] in HAND_TRAJECTORIES, "trajectory", f"one of {HAND_TRAJECTORIES}")
     for key in ("mass_kg", "k_n_per_m", "d_n_s_per_m", "amplitude_m", "ramp_s"):
@@ -561,6 +615,13 @@ KINDS: Mapping[str, _Kind] = MappingProxyType(
             _push_external,
             None,
             _check_push,
+        ),
+        "ou": _Kind(
+            {"seed": 0, "sigma_n": 0.030, "tau_s": 0.2, "start_s": 0.5, "dt_s": 1e-4},
+            30.0,
+            _ou_external,
+            None,
+            _check_ou,
         ),
         "hand": _Kind(
             {
