@@ -29,6 +29,8 @@ Rows run only when named (long):
 =============  ===============================================================================
 soak           30 min of one board and one service: RSS slope, lost frames, latency over time
                (:mod:`solenoid_bench.soak`, also ``bench/bench_soak.py``; ``--short``: 60 s)
+selfcal        issue 15: ``--self`` over the stroke (two profiles), stored on the board, unit spread,
+               random-walk force, hot coil (:mod:`solenoid_bench.selfcal_row`, also ``bench/bench_selfcal.py``)
 =============  ===============================================================================
 
 The accuracy rows (ep ... robustness) calibrate the board first (the paper's Sect. 5, through the
@@ -66,7 +68,7 @@ SUB_ROWS = ("kernel", "decode", "plant", "sim", "force_delay")
 NETNS_SUB_ROWS = ("multihost",)  # stand-alone scripts that need the private network namespace
 ALL_ROWS = SUB_ROWS + ACCURACY_ROWS + SCALE_ROWS + LOOP_ROWS + NETNS_SUB_ROWS + FAULT_ROWS
 #: rows that run only when named in ``--rows`` (the soak takes 30 min)
-EXTRA_ROWS = ("soak",)
+EXTRA_ROWS = ("soak", "selfcal")
 
 #: "Non-idealities off": every simulator switch except two. Viscous damping stays on: it is the
 #: model's only mechanical damping, and without it the mover rings at its natural frequency for
@@ -339,6 +341,14 @@ def _run_all(rows, tags, short, mode, out_dir, workdir, prog, written, errors, p
 
         prog.stage("soak (solenoid_bench.soak)")
         r = _guard("soak", errors, prog, soak.row, out_dir, workdir / "soak", short, prog.log)
+        prog.advance()
+        if r is not None:
+            written.append(r.write(out_dir))
+    if "selfcal" in rows:
+        from . import selfcal_row
+
+        prog.stage("selfcal (solenoid_bench.selfcal_row)")
+        r = _guard("selfcal", errors, prog, selfcal_row.row, out_dir, workdir / "selfcal", short, prog.log)
         prog.advance()
         if r is not None:
             written.append(r.write(out_dir))
