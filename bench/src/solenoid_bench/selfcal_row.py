@@ -709,14 +709,54 @@ def ou_run(bench: Bench, ctx: Ctx, profile: str) -> dict:
     return out
 
 
+def board_sized(src: Path, dst: Path) -> dict:
+    """The table of ``src`` resampled onto what a board stores (PROTOCOL.md 4.8: at most 32 x 8
+    cells, no NaN): the currents evenly picked from the file's own grid, the inductance evenly over
+    the range every picked row covers. Writes ``dst``; returns the shapes and the range kept."""
+    import dataclasses
+
+    from solenoid_protocol.calrecord import CAL_RECORD_MAX_N_I, CAL_RECORD_MAX_N_L
+    from solenoid_service.estimate.calfile import load_calibration, save_calibration
+    from solenoid_service.estimate.models import TableCalibration
+
+    cal = load_calibration(src)
+    t = cal.position
+    if not isinstance(t, TableCalibration):
+        raise ValueError(f"{src}: a {t.kind}, not a table")
+    rows = np.unique(np.round(np.linspace(0, t.current_a.size - 1, min(CAL_RECORD_MAX_N_I, t.current_a.size))))
+    ig = t.current_a[rows.astype(int)]
+    lo, hi = -np.inf, np.inf
+    for j in rows.astype(int):
+        fin = np.flatnonzero(np.isfinite(t.position_m_table[j]))
+        lo, hi = max(lo, t.inductance_h[fin[0]]), min(hi, t.inductance_h[fin[-1]])
+    lg = np.linspace(lo, hi, min(CAL_RECORD_MAX_N_L, t.inductance_h.size))
+    table = np.array([t.position_m(lg, np.full(lg.shape, i)) for i in ig])
+    small = TableCalibration(lg, ig, table)
+    desc = f"{cal.description} [resampled by the bench to {ig.size} x {lg.size} for the board]"
+    save_calibration(dataclasses.replace(cal, position=small, description=desc), dst)
+    return {
+        "from_shape": [int(t.current_a.size), int(t.inductance_h.size)],
+        "to_shape": [int(ig.size), int(lg.size)],
+        "inductance_range_h": [float(lo), float(hi)],
+    }
+
+
 def store_part(ctx: Ctx, profile: str, cals: dict[str, CalOutcome], cold_rows: list[dict]) -> dict:
     """Store a table on the board, power-cycle it (a new simulator process on the same NVRAM file)
     and verify a fresh service plugging and playing on it beside one running the file."""
     src_kind = "self" if cals["self"].ok else ("dcsweep" if cals["dcsweep"].ok else None)
     if src_kind is None:
         return {"skipped": "no table to store: " + "; ".join(f"{k}: {c.reason}" for k, c in cals.items())}
-    src = cals[src_kind].path
-    assert src is not None
+    full = cals[src_kind].path
+    assert full is not None
+    # The board holds at most 32 x 8 cells; the tool's tables are larger (--self: 257 inductance
+    # points) and `--store` sends them as they are, which the board refuses (bad_length). The bench
+    # resamples once, and the comparison below is against that file (its own error is in the row above).
+    src = ctx.workdir / f"{profile}-{src_kind}-board.toml"
+    try:
+        resampled = board_sized(full, src)
+    except Exception as err:  # a table that cannot be resampled: say so, do not stop the row
+        return {"source_kind": src_kind, "rc": None, "reason": f"cannot resample {full.name}: {err}"}
     nvram = ctx.workdir / f"{profile}-nvram.json"
     nvram.unlink(missing_ok=True)
     method = "self_calibration" if src_kind == "self" else "dc_sweep"
@@ -729,7 +769,17 @@ def store_part(ctx: Ctx, profile: str, cals: dict[str, CalOutcome], cold_rows: l
         ["--store", str(src), "--store-method", method],
         120.0,
     )
-    out: dict[str, Any] = {"source_kind": src_kind, "rc": rc, "reason": reason, "wall_s": wall}
+    out: dict[str, Any] = {"source_kind": src_kind, "rc": rc, "reason": reason, "wall_s": wall, "resampled": resampled}
+    # What the tool does with the file as written (the user's path): recorded, not used further.
+    rc_full, _, _, reason_full = run_tool(
+        ctx,
+        "store",
+        f"{profile}-store-as-written",
+        _sim_args(profile),
+        ["--store", str(full), "--store-method", method],
+        120.0,
+    )
+    out["as_written"] = {"rc": rc_full, "reason": reason_full}
     if rc != 0:
         ctx.log(f"  store refused: {reason}")
         return out
@@ -989,6 +1039,9 @@ def report_profile(ctx: Ctx, d: dict, kinds: Sequence[str]) -> None:
                 and diff_above <= GOAL_STORE_M
             )
             lim = [] if st["source_kind"] == "self" else [f"stored the DC-sweep table ({reason})"]
+            aw = st.get("as_written") or {}
+            if aw.get("rc") != 0:
+                lim.append(f"--store of the tool's file as written: {aw.get('reason')}; stored resampled to 32 x 8")
             if st.get("source") != "board_table":
                 lim.append(f"calibration.source = {st.get('source')!r} ({st.get('fallback_reason')})")
             res.goal(
