@@ -46,6 +46,7 @@ ORDER = [
     "stability with 0/2/5/10 ms",
     "faults:",
     "soak:",
+    "selfcal:",
 ]
 
 
@@ -356,6 +357,7 @@ def render(summary: dict, results: Path) -> str:
             lines.append(f"| {_esc(f['description'] or f['name'])} | {_esc(_fmt(f['value'], f['unit']))} |")
         for g in soak.get("goals", []):
             lines.append(f"| {_esc(g['row'])} ({_esc(g['goal'])}) | {_met(g.get('met'))} |")
+    lines += _selfcal_table(_load(results, "selfcal.json"))
     errors = summary.get("errors") or {}
     if errors:
         lines += [
@@ -401,6 +403,77 @@ def _faults_table(doc: dict | None) -> list[str]:
             f"{_fmt(o.get('worst_valid_um'), 'um')} | {_fmt(o.get('detect_s'), 's')} | {_fmt(o.get('recover_s'), 's')} "
             f"| {_fmt(o.get('current_safe'))} |"
         )
+    return lines
+
+
+def _selfcal_table(doc: dict | None) -> list[str]:
+    """Issue 15's rows (``selfcal.json``, :mod:`solenoid_bench.selfcal_row`): not a default row, its own file."""
+    if not doc:
+        return []
+    um = 1e6
+    lines = [
+        "",
+        f"Self-calibration (`bench/bench_selfcal.py`, {doc.get('mode', '?')} mode, "
+        f"{_fmt(doc.get('wall_s'), 's')}; errors against the simulator's truth, static positions that were no "
+        "calibration point):",
+        "",
+        "| figure | profile | nominal INFO | DC sweep | --self |",
+        "|---|---|---:|---:|---:|",
+    ]
+    figs = doc.get("figures", [])
+
+    def val(name: str, **tags):
+        for f in figs:
+            if f["name"] == name and all(f.get(k) == v for k, v in tags.items()):
+                return f["value"]
+        return None
+
+    def fmt_um(v):
+        return _fmt(None if v is None else v * um, "um")
+
+    profiles = sorted({f["profile"] for f in figs if "profile" in f})
+    for name, text in (
+        ("static_rms_stroke", "static RMS over the stroke"),
+        ("static_rms_held", "held on the closed stop, unused currents"),
+        ("ou_position_rms", "random walk: position RMS (VALID)"),
+    ):
+        for p in profiles:
+            cells = [fmt_um(val(name, profile=p, kind=k)) for k in ("nominal", "dcsweep", "self")]
+            lines.append(f"| {text} | {p} | " + " | ".join(cells) + " |")
+    for p in profiles:
+        cells = [
+            _fmt(None if (v := val("ou_force_rms", profile=p, kind=k)) is None else v * 1e3, "mN")
+            for k in ("nominal", "dcsweep", "self")
+        ]
+        lines.append(f"| random walk: force RMS (VALID) | {p} | " + " | ".join(cells) + " |")
+        cells = [
+            _fmt(None if (v := val("ou_valid_fraction", profile=p, kind=k)) is None else 100 * v, "%")
+            for k in ("nominal", "dcsweep", "self")
+        ]
+        lines.append(f"| random walk: VALID share | {p} | " + " | ".join(cells) + " |")
+        for m in ("impedance", "eq18"):
+            cells = [fmt_um(val("hot_shift_rms", profile=p, kind=k, method=m)) for k in ("nominal", "dcsweep", "self")]
+            lines.append(f"| hot coil +40 K: shift RMS ({m}) | {p} | " + " | ".join(cells) + " |")
+    lines += ["", "| goal | measured | met | limited by |", "|---|---:|---|---|"]
+    for g in doc.get("goals", []):
+        v = g.get("measured")
+        shown = _fmt(v * um, "um") if g.get("unit") == "m" and v is not None else _fmt(v, g.get("unit", ""))
+        lines.append(
+            f"| {_esc(g['row'])} ({_esc(g['goal'])}) | {_esc(shown)} | {_met(g.get('met'))} | "
+            f"{_esc(str(g.get('limited_by') or '')[:160])} |"
+        )
+    for n in doc.get("notes", []):
+        if n.startswith("unit spread"):
+            lines += ["", _esc(n)]
+    for kind, text in (("unit_nominal_rms", "nominal INFO"), ("unit_self_rms", "--self")):
+        v = sorted(f["value"] * um for f in figs if f["name"] == kind and f["value"] is not None)
+        if v:
+            lines.append(
+                f"- static RMS per unit, {text}: median {_fmt(v[len(v) // 2], 'um')}, "
+                f"{_fmt(v[0], 'um')} – {_fmt(v[-1], 'um')} over {len(v)} units"
+            )
+    if doc.get("pngs"):
+        lines += ["", "Figures: " + ", ".join(f"[{p}](bench/results/{p})" for p in doc["pngs"])]
     return lines
 
 
