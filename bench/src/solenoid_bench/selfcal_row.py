@@ -151,6 +151,7 @@ class Options:
     average_s: float = 0.5
     ramp_s: float = 0.25
     ou_s: float = 30.0
+    attempts: int = 2  # per calibration: a refused run is run once more (a timeout is not)
 
     @classmethod
     def for_mode(cls, short: bool, **kw: Any) -> Options:
@@ -180,6 +181,7 @@ class CalOutcome:
     reason: str
     wall_s: float
     output: str = ""
+    earlier: list[str] = field(default_factory=list)  # refusals of earlier attempts
 
     @property
     def ok(self) -> bool:
@@ -464,12 +466,27 @@ def calibrate(ctx: Ctx, kind: str, tag: str, sim_args: Sequence[str]) -> CalOutc
             args += ["--max-current-a", f"{min(2.0 * ipi, 0.9 * CURRENT_LIMIT_A):.5g}"]
         timeout = ctx.opts.self_timeout_s
     ctx.log(f"selfcal {tag}: solenoid-calibrate {'--self' if kind == 'self' else '--table (DC sweep)'}")
-    rc, text, wall, reason = run_tool(ctx, kind, f"{tag}-{kind}", sim_args, args, timeout, reference=kind == "dcsweep")
-    ok = rc == 0 and out.exists()
-    if rc == 0 and not out.exists():
-        reason = "exit 0 but no file written"
-    ctx.log(f"  {kind}: {'written' if ok else 'refused: ' + reason} ({wall:.0f} s)")
-    return CalOutcome(kind, out if ok else None, rc, reason, wall, text)
+    earlier: list[str] = []
+    total = 0.0
+    for attempt in range(ctx.opts.attempts):
+        rc, text, wall, reason = run_tool(
+            ctx, kind, f"{tag}-{kind}-{attempt}", sim_args, args, timeout, reference=kind == "dcsweep"
+        )
+        total += wall
+        ok = rc == 0 and out.exists()
+        if rc == 0 and not out.exists():
+            reason = "exit 0 but no file written"
+        ctx.log(f"  {kind}: {'written' if ok else 'refused: ' + reason} ({wall:.0f} s)")
+        if ok or rc is None:  # a timeout is not retried: it would only take as long again
+            break
+        # A user whose run is refused runs it once more: on a loaded box a gap in the estimates
+        # ("a hole") refuses a run that the next one passes. Every refusal is kept.
+        earlier.append(reason)
+    if ok:
+        reason = ""
+    if earlier:
+        reason = reason or earlier[-1]
+    return CalOutcome(kind, out if ok else None, rc, reason, total, text, earlier)
 
 
 # ----------------------------------------------------------------------------- verifying
@@ -580,7 +597,10 @@ def profile_part(ctx: Ctx, profile: str) -> dict:
     out: dict[str, Any] = {"profile": profile, "pull_in_a": pull_in_a(profile)}
     sim = _sim_args(profile)
     cals = {k: calibrate(ctx, k, profile, sim) for k in ("dcsweep", "self")}
-    out["calibrations"] = {k: {"ok": c.ok, "rc": c.rc, "reason": c.reason, "wall_s": c.wall_s} for k, c in cals.items()}
+    out["calibrations"] = {
+        k: {"ok": c.ok, "rc": c.rc, "reason": c.reason, "wall_s": c.wall_s, "earlier_refusals": c.earlier}
+        for k, c in cals.items()
+    }
     files = {k: c.path for k, c in cals.items() if c.path is not None}
     for k, c in cals.items():
         png = ctx.workdir / f"{profile}-{k}.png"
@@ -842,7 +862,13 @@ def units_part(ctx: Ctx) -> dict:
         files = {"self": cal.path} if cal.path is not None else {}
         variants = [CalVariant("impedance", "direct", kd) for kd in ("nominal", *files)]
         bench = Bench(ctx.rig, VERIFY_BUS, variants=variants, log=ctx.log)
-        rec: dict[str, Any] = {"unit": k, "self_ok": cal.ok, "reason": cal.reason, "self_wall_s": cal.wall_s}
+        rec: dict[str, Any] = {
+            "unit": k,
+            "self_ok": cal.ok,
+            "reason": cal.reason,
+            "self_wall_s": cal.wall_s,
+            "earlier_refusals": cal.earlier,
+        }
         try:
             start(bench, files)
             rows = levels_run(bench, ctx, tag, free_levels(p, UNIT_FREE_FRACTIONS, UNIT_HELD_FRACTIONS), sim)
