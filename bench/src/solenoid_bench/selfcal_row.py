@@ -745,10 +745,17 @@ def board_sized(src: Path, dst: Path) -> dict:
         raise ValueError(f"{src}: a {t.kind}, not a table")
     rows = np.unique(np.round(np.linspace(0, t.current_a.size - 1, min(CAL_RECORD_MAX_N_I, t.current_a.size))))
     ig = t.current_a[rows.astype(int)]
-    lo, hi = -np.inf, np.inf
-    for j in rows.astype(int):
-        fin = np.flatnonzero(np.isfinite(t.position_m_table[j]))
-        lo, hi = max(lo, t.inductance_h[fin[0]]), min(hi, t.inductance_h[fin[-1]])
+    # The board also refuses positions outside the stroke (out_of_range), and --self's table runs
+    # a little past both stops (-50 um .. 5.04 mm on the DS-05A): keep the inductance range where
+    # every picked row is finite and inside [stroke_min, stroke_max].
+    fine = np.linspace(t.inductance_h[0], t.inductance_h[-1], 4001)
+    xs = np.array([t.position_m(fine, np.full(fine.shape, i)) for i in ig])
+    tol = 1e-9
+    ok = np.all(np.isfinite(xs) & (xs >= cal.stroke_min_m - tol) & (xs <= cal.stroke_max_m + tol), axis=0)
+    if ok.sum() < 2:
+        raise ValueError("no inductance range where every row lies inside the stroke")
+    idx = np.flatnonzero(ok)
+    lo, hi = float(fine[idx[0]]), float(fine[idx[-1]])
     lg = np.linspace(lo, hi, min(CAL_RECORD_MAX_N_L, t.inductance_h.size))
     table = np.array([t.position_m(lg, np.full(lg.shape, i)) for i in ig])
     small = TableCalibration(lg, ig, table)
