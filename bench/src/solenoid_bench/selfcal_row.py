@@ -1168,12 +1168,14 @@ def fig_units(ctx: Ctx, u: dict) -> None:
         if not x["self_ok"]:
             axes[0].text(x["unit"] + 0.2, 1, "refused", rotation=90, fontsize=6, ha="center", va="bottom")
     axes[0].axhline(20, color="tab:green", ls="--", lw=1, label="goal 20 um")
-    axes[0].set(xlabel="unit", ylabel="static RMS error (um)", yscale="log", title=f"{u['profile']} lot {u['seed']}")
+    # log only with something to scale (every unit's verification may have failed on a loaded box)
+    scale = "log" if np.any(np.isfinite(nom) | np.isfinite(slf)) else "linear"
+    axes[0].set(xlabel="unit", ylabel="static RMS error (um)", yscale=scale, title=f"{u['profile']} lot {u['seed']}")
     axes[0].legend(fontsize=7)
     data = [a[np.isfinite(a)] for a in (nom, slf)]
     axes[1].boxplot([d if d.size else np.array([np.nan]) for d in data])
     axes[1].set_xticks([1, 2], ["nominal INFO", "--self"])
-    axes[1].set(ylabel="static RMS error (um)", yscale="log", title=u.get("summary", ""))
+    axes[1].set(ylabel="static RMS error (um)", yscale=scale, title=u.get("summary", ""))
     png = plots.save(fig, ctx.out_dir / "fig_selfcal_units.png", "solenoid_bench.selfcal_row")
     ctx.res.pngs.append(png.name)
 
@@ -1278,12 +1280,17 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print, **kw: Any) -> Resu
         res.series["profiles"] = profiles
         if units is not None:
             res.series["units"] = units
+        figs: list[tuple[Callable, Any]] = []
         if profiles:
-            fig_static(ctx, profiles)
-            fig_ou(ctx, profiles)
-            fig_hot(ctx, profiles)
+            figs += [(fig_static, profiles), (fig_ou, profiles), (fig_hot, profiles)]
         if units is not None:
-            fig_units(ctx, units)
+            figs.append((fig_units, units))
+        for fn, arg in figs:
+            try:
+                fn(ctx, arg)
+            except Exception as err:  # a figure of missing data must not lose the row's numbers
+                log(f"!! selfcal: {fn.__name__} failed: {type(err).__name__}: {err}")
+                res.note(f"{fn.__name__} not drawn: {type(err).__name__}: {err}")
     res.settings["wall_s"] = time.monotonic() - t0
     res.note(
         "errors are the service's published position minus the simulator's truth, averaged per level over "
