@@ -197,6 +197,8 @@ def smoke(tmp_path_factory):
     return json.loads((out / "selfcal.json").read_text()), out, p.stdout
 
 
+# About 5 min of processes (a --self run, services per calibration kind): `make test-long`.
+@pytest.mark.long
 @pytest.mark.slow
 @pytest.mark.timeout(960)
 def test_short_row_runs_end_to_end_and_says_what_it_refused(smoke):
