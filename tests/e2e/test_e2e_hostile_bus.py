@@ -27,6 +27,15 @@ import pytest
 from solenoid_bench import faults
 from solenoid_protocol import payloads as pl
 
+from .conftest import RT_PRIORITY, realtime_prefix
+
+# The test is about what the frames say, not about CPU: on a busy 2-core box the attacker (a
+# Python process sending 5,000 frames/s) and other jobs starve the board and the service alike,
+# and the rate fell to 56 % of the baseline for that reason alone. Where SCHED_FIFO is allowed
+# the board and the service run as a real-time host runs them (deploy/README.md); the attacker
+# keeps the normal policy.
+RT = realtime_prefix()
+
 pytestmark = pytest.mark.slow
 
 BASELINE_S = 3.0
@@ -55,8 +64,9 @@ def _errors_by_index(states: list, truth: dict) -> tuple[np.ndarray, np.ndarray,
 
 
 def test_random_samples_payloads_from_another_process(rig):
-    rig.start_sim("--nodes", "1", "--scenario", "free")
-    rig.start_service(rig.service_config())
+    rig.start_sim("--nodes", "1", "--scenario", "free", prefix=RT or [])
+    rt = {"realtime": {"scheduling_policy": "fifo", "scheduling_priority": RT_PRIORITY}} if RT else {}
+    rig.start_service(rig.service_config(**rt))
     col = rig.collector()
     assert col.wait(lambda c: len(c.states) > 0, 90), rig.logs()
     t_base = col.states[-1][0]

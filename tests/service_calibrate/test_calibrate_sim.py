@@ -417,11 +417,17 @@ def test_several_boards_need_board(tmp_path):
         # The named board is found and the procedure starts; then nothing publishes on the
         # reference key: a runtime failure. On a loaded box the two simulated boards, the embedded
         # service and the tool share one interpreter, and the board's watchdog may cut the drive
-        # first: also a runtime failure on the named board (the other one is never commanded).
+        # first, or the simulator thread, starved, falls silent past the stale bound and the board
+        # goes offline: each a runtime failure on the named board (the other is never commanded).
         assert rc == 1
         msg = err.getvalue()
-        assert (
-            "the reference sensor on 'nobody/publishes/here'" in msg or "board sn100002's watchdog cut the drive" in msg
+        assert any(
+            m in msg
+            for m in (
+                "the reference sensor on 'nobody/publishes/here'",
+                "board sn100002's watchdog cut the drive",
+                "board sn100002 went offline during the calibration",
+            )
         ), msg
         assert "no board" not in msg, msg
     finally:
