@@ -289,6 +289,15 @@ def build_parser() -> argparse.ArgumentParser:
         default="self_calibration",
         help="with --store: how the table was made, as the board will report it (default self_calibration)",
     )
+    p.add_argument(
+        "--store-max-resample-error-um",
+        type=float,
+        default=store.DEFAULT_MAX_RESAMPLE_ERROR_UM,
+        metavar="UM",
+        help="with --store: a table larger than the board holds (8 currents x 32 inductances) is "
+        "resampled; refuse to store it when that moves a position by more than UM micrometres "
+        f"(default {store.DEFAULT_MAX_RESAMPLE_ERROR_UM:g})",
+    )
     p.add_argument("--plot", metavar="FILE", help="PNG to write (default: the --out file with .png)")
     p.add_argument(
         "--table",
@@ -472,7 +481,12 @@ def _store(cfg: ServiceConfig, args: argparse.Namespace) -> int:
     try:
         with _service_logging(args.log_level):
             store.store_file(
-                cfg, args.store, board=args.board, method=args.store_method, online_timeout_s=args.online_timeout_s
+                cfg,
+                args.store,
+                board=args.board,
+                method=args.store_method,
+                online_timeout_s=args.online_timeout_s,
+                max_resample_error_um=args.store_max_resample_error_um,
             )
     except (CalibrateError, CalibrationError, ServiceError) as err:
         print(f"{PROG}: {err}", file=sys.stderr)

@@ -2,8 +2,16 @@
 
 The board keeps it across power cycles and reports it in INFO pages 3 and 4, so any later host
 plugs and plays on it (``calibration.source`` = ``board_table``). The file's position model must
-be a table ``x(L, I)`` with no NaN cells (what the protocol carries); the mechanics in the file
-(alpha, spring, mass) are not stored: hosts keep taking those from INFO page 2.
+be a table ``x(L, I)``; the mechanics in the file (alpha, spring, mass) are not stored: hosts keep
+taking those from INFO page 2.
+
+A record holds at most 8 currents x 32 inductances, finite, inside the stroke and strictly
+monotonic in L (PROTOCOL.md 4.8); ``--self`` and the DC sweep write larger tables, with NaN cells
+and positions a little past the stops. :func:`board_calibration` resamples such a table onto one
+the board accepts (:func:`~...estimate.board_table.board_sized`: NaN filled, positions clamped
+into the stroke with the closed-stop plateau kept, knots picked greedily), checks the record with
+the board's own rules, and reports the largest position difference from the file's table;
+:func:`store_file` refuses to store it when that exceeds ``max_resample_error_um``.
 
 Writing is local and privileged (the service offers it to programs through
 :meth:`~...runtime.service.Service.store_calibration`, not on Zenoh). Like the calibration run,
@@ -13,20 +21,62 @@ configuration with other Zenoh endpoints.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 from solenoid_protocol import CalMethod
+from solenoid_protocol.calrecord import CAL_RECORD_MAX_N_I, CAL_RECORD_MAX_N_L, CalRecord, check_record
+from solenoid_protocol.codec import CalRecordStatus
 
 from ...config import ServiceConfig
 from ...errors import BoardNotFound, CalibrationError, CommandRejected
+from ...estimate.board_table import BoardTable, board_sized
 from ...estimate.calfile import load_calibration
-from ...estimate.models import TableCalibration
+from ...estimate.models import Calibration, TableCalibration
 from .procedure import CalibrateError
 
-__all__ = ["METHODS", "store_file"]
+__all__ = ["METHODS", "DEFAULT_MAX_RESAMPLE_ERROR_UM", "board_calibration", "store_file"]
+
+#: ``--store-max-resample-error-um`` default: the largest position difference (um) between the
+#: file's table and the resampled one the board stores, beyond which ``--store`` refuses.
+DEFAULT_MAX_RESAMPLE_ERROR_UM = 5.0
 
 #: ``--store-method`` choices: how the table was made (INFO page 3 ``cal_rec_method``).
 METHODS = {m.name.lower(): m for m in CalMethod if m is not CalMethod.NONE}
+
+
+def board_calibration(cal: Calibration) -> tuple[Calibration, BoardTable]:
+    """``cal`` with its table resampled onto what a board's record holds, and the resampling.
+
+    The record is checked with the board's own rules (:func:`~solenoid_protocol.calrecord.check_record`)
+    before anything is sent. Raises :class:`~...errors.CalibrationError` (not a table, or a
+    table no resampling makes storable).
+    """
+    if not isinstance(cal.position, TableCalibration):
+        raise CalibrationError(f"the position model is a {cal.position.kind}; a board stores a table x(L, I) only")
+    sized = board_sized(
+        cal.position,
+        stroke_min_m=cal.stroke_min_m,
+        stroke_max_m=cal.stroke_max_m,
+        max_n_i=CAL_RECORD_MAX_N_I,
+        max_n_l=CAL_RECORD_MAX_N_L,
+    )
+    t = sized.table
+    record = CalRecord.table(
+        t.inductance_h.tolist(),
+        t.current_a.tolist(),
+        t.position_m_table.tolist(),
+        stroke_min_m=cal.stroke_min_m,
+        stroke_max_m=cal.stroke_max_m,
+        frequency_hz=cal.cal_frequency_hz,
+    )
+    status = check_record(record.begin(), record.words())
+    if status is not CalRecordStatus.OK:  # a bug here, or a file the board can never take
+        raise CalibrationError(f"the resampled table would be refused by the board: {status.name.lower()}")
+    if sized.unchanged:
+        return cal, sized
+    desc = f"{cal.description} [resampled to {sized.to_shape[0]} x {sized.to_shape[1]} for the board]"
+    return dataclasses.replace(cal, position=t, description=desc), sized
 
 
 def store_file(
@@ -36,21 +86,30 @@ def store_file(
     board: str | None = None,
     method: str = "self_calibration",
     online_timeout_s: float = 10.0,
+    max_resample_error_um: float = DEFAULT_MAX_RESAMPLE_ERROR_UM,
     say=print,
 ) -> dict:
-    """Store the table of calibration file ``path`` on ``board`` (default: the only board online).
+    """Store the table of calibration file ``path`` on ``board`` (default: the only board online),
+    resampled onto what the board holds (:func:`board_calibration`) unless it fits already.
 
-    Raises :class:`~...errors.CalibrationError` (a file the board cannot store),
+    Raises :class:`~...errors.CalibrationError` (a file the board cannot store, or one whose
+    resampling moves a position by more than ``max_resample_error_um``),
     :class:`~.procedure.CalibrateError` (no board, or the board refused it, with its reason).
     """
     import zenoh
 
     from ...runtime.service import Service
 
-    cal = load_calibration(path)
-    if not isinstance(cal.position, TableCalibration):
+    try:
+        cal, sized = board_calibration(load_calibration(path))
+    except CalibrationError as err:
+        raise CalibrationError(f"{path}: {err}") from err
+    say(f"{path}: {sized.summary()}")
+    if sized.max_error_m * 1e6 > max_resample_error_um:
         raise CalibrationError(
-            f"{path}: the position model is a {cal.position.kind}; a board stores a table x(L, I) only"
+            f"{path}: not stored: resampling to {sized.to_shape[0]} x {sized.to_shape[1]} moves a position by up "
+            f"to {sized.max_error_m * 1e6:.1f} um (RMS {sized.rms_error_m * 1e6:.1f} um), more than "
+            f"--store-max-resample-error-um {max_resample_error_um:g}; raise it to store this table anyway"
         )
     try:
         session = zenoh.open(cfg.zenoh.to_zenoh())
@@ -74,7 +133,14 @@ def store_file(
             f"stored on {name}: crc32 {done['crc32']}, {done['n_words']} words, method {done['method']}, "
             f"date {done['date_unix_s']}"
         )
-        return {"board": name, **done}
+        return {
+            "board": name,
+            **done,
+            "from_shape": list(sized.from_shape),
+            "to_shape": list(sized.to_shape),
+            "resample_max_error_m": sized.max_error_m,
+            "resample_rms_error_m": sized.rms_error_m,
+        }
     except BoardNotFound as err:
         raise CalibrateError(str(err)) from err
     finally:
