@@ -366,6 +366,74 @@ def test_solenoid_calibrate_store_writes_a_calibration_file_to_the_board(rig, ca
     assert "stores a table" in capsys.readouterr().err
 
 
+def self_sized_table(info: dict) -> TableCalibration:
+    """Shaped like what ``--self`` writes: 17 x 257 cells running 50 um past both stops, NaN
+    beyond that (each row leaves the measured region at its own L: saturation shifts it)."""
+    c = info["info"]["calibration"]
+    lo, hi, ov = c["stroke_min_m"], c["stroke_max_m"], 50e-6
+    lh = np.linspace(0.95 * c["l_min_h"], 1.05 * c["l_max_h"], 257)
+    ia = np.linspace(0.0, 0.3, 17)
+    u = (lh[None, :] / (1 - 0.5 * ia[:, None] ** 2) - c["l_min_h"]) / (c["l_max_h"] - c["l_min_h"])
+    x = hi + ov - (hi - lo + 2 * ov) * np.sign(u) * np.abs(u) ** 0.8
+    x[(x < lo - ov) | (x > hi + ov)] = np.nan
+    return TableCalibration(lh, ia, x)
+
+
+@slow
+def test_solenoid_calibrate_store_resamples_a_self_sized_table_the_board_then_holds(rig, capsys):
+    """The defect of issue 15's bench row: ``--store`` of a 17 x 257 table with NaN cells and
+    positions past the stops was refused by the board (bad_length, out_of_range)."""
+    tmp_path = rig.tmp
+    from solenoid_service.tools import calibrate
+    from solenoid_service.tools.calibrate.store import board_calibration
+
+    svc, _ = rig.service("reader")
+    try:
+        svc.wait_for_board(BOARD, ONLINE_S)
+        info = svc.info(BOARD)
+        board_cal = loads_calibration(info["calibration"]["toml"])
+    finally:
+        svc.stop()
+    big = self_sized_table(info)
+    path = tmp_path / "self.toml"
+    file_cal = Calibration(**{**board_cal.__dict__, "position": big, "description": "self-sized"})
+    save_calibration(file_cal, path)
+    config = tmp_path / "store.toml"
+    config.write_text(
+        "\n".join(
+            [
+                "[[can]]",
+                'interface = "virtual"',
+                f'channel = "{rig.channel}"',
+                'options = { protocol = "CAN_FD" }',
+                "[zenoh]",
+                f'listen = ["tcp/127.0.0.1:{free_port()}"]',
+            ]
+        )
+        + "\n"
+    )
+    args = ["--config", str(config), "--board", BOARD, "--online-timeout-s", str(ONLINE_S)]
+    _, expected = board_calibration(file_cal)
+    # a bound below the resampling's error refuses before anything is written ...
+    tight = f"{expected.max_error_m * 1e6 / 2:.3f}"
+    assert calibrate.main([*args, "--store", str(path), "--store-max-resample-error-um", tight]) == 1
+    assert "store-max-resample-error-um" in capsys.readouterr().err
+    assert Nvram(rig.nvram_path).get(100001) is None
+    # ... one above it stores the resampled table, and says how far it moved
+    loose = f"{expected.max_error_m * 1e6 * 2 + 1:.3f}"
+    assert calibrate.main([*args, "--store", str(path), "--store-max-resample-error-um", loose]) == 0
+    out = capsys.readouterr().out
+    assert "from 17 x 257 to 8 x 32" in out and f"{expected.max_error_m * 1e6:.2f} um" in out
+    assert "stored on sn100001" in out
+    stored = Nvram(rig.nvram_path).get(100001)
+    assert stored is not None
+    got = CalRecord.from_words(stored.header, stored.words)
+    assert (got.n_i, got.n_l) == (8, 32)
+    np.testing.assert_array_equal(np.array(got.position_m), expected.table.position_m_table.astype(np.float32))
+    # the closed-stop plateau is in the stored table: the highest L reads x = stroke_min (within 1 um)
+    assert np.all(np.array(got.position_m)[:, -1] - board_cal.stroke_min_m < 1e-6)
+
+
 def _page2(info: dict) -> codec.InfoCalibration:
     return codec.InfoCalibration(**info["info"]["calibration"])
 
