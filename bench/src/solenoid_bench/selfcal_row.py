@@ -730,41 +730,21 @@ def ou_run(bench: Bench, ctx: Ctx, profile: str) -> dict:
 
 
 def board_sized(src: Path, dst: Path) -> dict:
-    """The table of ``src`` resampled onto what a board stores (PROTOCOL.md 4.8: at most 32 x 8
-    cells, no NaN): the currents evenly picked from the file's own grid, the inductance evenly over
-    the range every picked row covers. Writes ``dst``; returns the shapes and the range kept."""
-    import dataclasses
-
-    from solenoid_protocol.calrecord import CAL_RECORD_MAX_N_I, CAL_RECORD_MAX_N_L
+    """The table of ``src`` resampled onto what a board stores (PROTOCOL.md 4.8), by the product's
+    own ``solenoid-calibrate --store`` resampling (tools/calibrate/store.py). Writes ``dst``;
+    returns the shapes, the inductance range kept and the resampling's position error."""
     from solenoid_service.estimate.calfile import load_calibration, save_calibration
-    from solenoid_service.estimate.models import TableCalibration
+    from solenoid_service.tools.calibrate.store import board_calibration
 
-    cal = load_calibration(src)
-    t = cal.position
-    if not isinstance(t, TableCalibration):
-        raise ValueError(f"{src}: a {t.kind}, not a table")
-    rows = np.unique(np.round(np.linspace(0, t.current_a.size - 1, min(CAL_RECORD_MAX_N_I, t.current_a.size))))
-    ig = t.current_a[rows.astype(int)]
-    # The board also refuses positions outside the stroke (out_of_range), and --self's table runs
-    # a little past both stops (-50 um .. 5.04 mm on the DS-05A): keep the inductance range where
-    # every picked row is finite and inside [stroke_min, stroke_max].
-    fine = np.linspace(t.inductance_h[0], t.inductance_h[-1], 4001)
-    xs = np.array([t.position_m(fine, np.full(fine.shape, i)) for i in ig])
-    tol = 1e-9
-    ok = np.all(np.isfinite(xs) & (xs >= cal.stroke_min_m - tol) & (xs <= cal.stroke_max_m + tol), axis=0)
-    if ok.sum() < 2:
-        raise ValueError("no inductance range where every row lies inside the stroke")
-    idx = np.flatnonzero(ok)
-    lo, hi = float(fine[idx[0]]), float(fine[idx[-1]])
-    lg = np.linspace(lo, hi, min(CAL_RECORD_MAX_N_L, t.inductance_h.size))
-    table = np.array([t.position_m(lg, np.full(lg.shape, i)) for i in ig])
-    small = TableCalibration(lg, ig, table)
-    desc = f"{cal.description} [resampled by the bench to {ig.size} x {lg.size} for the board]"
-    save_calibration(dataclasses.replace(cal, position=small, description=desc), dst)
+    small, sized = board_calibration(load_calibration(src))
+    save_calibration(small, dst)
+    lg = sized.table.inductance_h
     return {
-        "from_shape": [int(t.current_a.size), int(t.inductance_h.size)],
-        "to_shape": [int(ig.size), int(lg.size)],
-        "inductance_range_h": [float(lo), float(hi)],
+        "from_shape": list(sized.from_shape),
+        "to_shape": list(sized.to_shape),
+        "inductance_range_h": [float(lg[0]), float(lg[-1])],
+        "max_error_m": sized.max_error_m,
+        "rms_error_m": sized.rms_error_m,
     }
 
 
@@ -777,8 +757,9 @@ def store_part(ctx: Ctx, profile: str, cals: dict[str, CalOutcome], cold_rows: l
     full = cals[src_kind].path
     assert full is not None
     # The board holds at most 32 x 8 cells; the tool's tables are larger (--self: 257 inductance
-    # points) and `--store` sends them as they are, which the board refuses (bad_length). The bench
-    # resamples once, and the comparison below is against that file (its own error is in the row above).
+    # points). `--store` resamples them itself, but refuses beyond --store-max-resample-error-um;
+    # the bench resamples once with the same function and stores that file whatever its error
+    # (recorded in "resampled"), and the comparison below is against that file.
     src = ctx.workdir / f"{profile}-{src_kind}-board.toml"
     try:
         resampled = board_sized(full, src)
