@@ -164,8 +164,8 @@ def _active(core: BilateralCore, t0: float = 0.0) -> float:
 
 
 def test_saturation_is_clipped_and_reported():
-    # without Eq. 6's low-pass, so that one step shows the whole jump
-    core = BilateralCore(act(), act(), Gains(command_lp_hz=0.0))
+    # without Eq. 6's low-pass and the current's step limit, so that one step shows the whole jump
+    core = BilateralCore(act(), act(), Gains(command_lp_hz=0.0, current_step_a=0.0))
     t = _active(core)
     steps, sat = core.steps, core.ch["slave"].saturated
     # the master dives at 1.5 m/s while the slave rises at 0.5 m/s (Gains(): K_v = 88/s, D_c = 10/s):
@@ -182,10 +182,50 @@ def test_saturation_is_clipped_and_reported():
     assert core.ch["master"].saturated == 1 and res.mode == "active"  # saturation never trips the loop
 
 
+def test_current_step_limit_from_off_and_after_a_trip():
+    # The live loop (issue 13): started from off, the law asked ~85 mA at once; the board's DC
+    # drive stepped, the windows holding the step were LOW_CARRIER, and 3 of them tripped it.
+    # Each command may now move the coil current (Eq. 21 inverted at the state's gap) by at most
+    # current_step_a from the previous command's: from 0 after off, up to the law's request.
+    gains = Gains(command_lp_hz=0.0)
+    core = BilateralCore(act(), act(), gains, SafetyConfig(settle_s=0.05))
+    a = core.act["slave"]
+    t = _active(core)
+    x = 2.0e-3  # 1 mm below the spring's rest: the slave's spring alone asks k (x0 - x) = 50 mN
+    want_a = a.current_for_force_a(a.spring_n(x), x)
+    assert want_a > 20 * gains.current_step_a  # a jump the limit must spread over many commands
+    currents = [core.ch["slave"].current_a]
+    for _ in range(int(want_a / gains.current_step_a) + 5):
+        t += 1e-3
+        core.on_state("master", state(x_m=x, t_ns=int(t * 1e9)), t, int(t * 1e9))
+        res = core.on_state("slave", state(x_m=x, t_ns=int(t * 1e9)), t, int(t * 1e9))
+        assert res.mode == "active"
+        currents.append(a.current_for_force_a(res.commands["slave"].force_n, x))
+    steps = np.diff(currents)
+    assert steps.max() <= gains.current_step_a * (1 + 1e-9) and steps.min() >= 0
+    assert currents[-1] == pytest.approx(want_a)  # and it gets there: the limit only spreads it
+    assert core.snapshot()["boards"]["slave"]["step_limited"] >= int(want_a / gains.current_step_a) - 1
+    # a trip drops the drive: the next start steps up from zero again
+    core.on_state("slave", state(flags=0, t_ns=int(t * 1e9)), t, int(t * 1e9))
+    for _ in range(2):
+        core.on_state("slave", state(flags=0, t_ns=int(t * 1e9)), t, int(t * 1e9))
+    assert core.mode == "safe"
+    for _ in range(200):
+        t += 1e-3
+        # after re-arming the first pair completes on the master's state, then on the slave's
+        res = core.on_state("master", state(x_m=x, t_ns=int(t * 1e9)), t, int(t * 1e9))
+        if "slave" not in res.commands:
+            res = core.on_state("slave", state(x_m=x, t_ns=int(t * 1e9)), t, int(t * 1e9))
+        if "slave" in res.commands and res.commands["slave"].verb == "force":
+            break
+    assert core.mode == "active" and res.commands["slave"].verb == "force", core.reason
+    assert a.current_for_force_a(res.commands["slave"].force_n, x) == pytest.approx(gains.current_step_a)
+
+
 def test_command_low_pass_smooths_a_jump_and_restarts_on_recovery():
     """Eq. 6: a step of the law's demand reaches the command over a few periods, not at once; the
     filter starts from the first demand after going active (no transient from an old state)."""
-    core = BilateralCore(act(), act())
+    core = BilateralCore(act(), act(), Gains(current_step_a=0.0))  # Eq. 6 alone
     t = _active(core)
     first = core.ch["master"].sent.force_n  # the first step: the demand itself (equilibrium)
     assert first == pytest.approx(core.act["master"].spring_n(2.5e-3))
@@ -202,7 +242,7 @@ def test_command_low_pass_smooths_a_jump_and_restarts_on_recovery():
 
 
 def test_a_step_needs_a_new_state_from_both_boards():
-    core = BilateralCore(act(), act())
+    core = BilateralCore(act(), act(), Gains(current_step_a=0.0))  # the law's command, not its ramp
     t = _active(core) + 1e-3
     steps = core.steps
     assert core.on_state("master", state(t_ns=int(t * 1e9)), t, int(t * 1e9)).commands == {}

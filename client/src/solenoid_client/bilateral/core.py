@@ -79,6 +79,22 @@ of (2) is clipped to [0, F_max(x)]; the law has no integrator, so clipping winds
 the loop goes on; every clipped cycle is counted, per board, in the telemetry (``saturated``,
 the requested and the sent force).
 
+The current's step limit
+------------------------
+Each command is one step of the board's DC drive, and a demodulation window that holds a step of
+the drive is LOW_CARRIER (its fit residual is the step, not noise: PROTOCOL.md section 6). Live
+(issue 13) the loop's start from off asked ~85 mA at once and the slave's spring-and-position
+demand kept changing by several mA per command: every window for ~5 ms after each step was
+LOW_CARRIER, the third in a row tripped the loop, and the drive's fall to zero was another step.
+On the simulated board a step of 1 mA per 1 ms command is estimated in every window, 10 mA every
+5 ms is not (``tests/service_core/test_setpoint_steps_carrier.py``). So each command moves the
+coil current (Eq. 21 inverted at the state's gap, ``I = sqrt(2 F / (alpha |dL/dx|))``) by at most
+``Gains.current_step_a`` (1 mA) from the previous command's, zero after ``off``: the start ramps
+up in ~0.1 s (inside the settle period's scale) and a 1 Hz, 1 mm tracking needs ~0.2 mA per
+command. Commands so limited are counted in the telemetry (``step_limited``). It is a per-command
+limit, 1 A/s at the estimate rate: a faster demand (a force sine of more than ~1 A/s of current,
+e.g. 8 mA at 20 Hz) is followed with a lag.
+
 The safe-state machine and its deadline bound
 ---------------------------------------------
 Modes: ``starting`` (not yet both boards seen valid and fresh), ``active``, ``safe`` (both drives
@@ -181,6 +197,11 @@ class Gains:
         (Eq. 6; 0: none). It keeps the loop's gain small at the wall's contact resonance
         (sqrt(2000 N/m / 4.8 g) = 103 Hz), where the loop's 5-15 ms of delay turn any feedback
         into a random phase.
+    current_step_a : float
+        Largest change of each board's coil current from one command to the next (A; 0: none),
+        from the current of the previous command (zero after ``off``): module docstring, "The
+        current's step limit". Per command, not per second: each command is one step of the
+        board's DC drive, whatever time passed since the previous one.
     """
 
     kp_1_s2: float = (2 * math.pi * 10.0) ** 2  # 10 Hz position bandwidth
@@ -190,6 +211,7 @@ class Gains:
     dob: float = 0.0
     dob_diff: float = 1.0
     command_lp_hz: float = 40.0
+    current_step_a: float = 1e-3
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -329,6 +351,14 @@ class ActuatorModel:
         f = 0.5 * self.alpha * abs(self.dl_dx_h_per_m(x_m)) * self.current_max_a**2
         return min(f, self.force_max_n)
 
+    def current_for_force_a(self, force_n: float, x_m: float) -> float:
+        """The coil current (A, >= 0) that pulls ``force_n`` (>= 0) at gap x: Eq. 21 inverted."""
+        return math.sqrt(2.0 * max(force_n, 0.0) / (self.alpha * abs(self.dl_dx_h_per_m(x_m))))
+
+    def force_for_current_n(self, current_a: float, x_m: float) -> float:
+        """The magnetic force (N) of the coil current ``current_a`` at gap x (Eq. 21)."""
+        return 0.5 * self.alpha * abs(self.dl_dx_h_per_m(x_m)) * current_a**2
+
     def spring_n(self, x_m: float) -> float:
         """The nominal spring force along +x at gap x, k (x0 - x) (N): what holding x needs of F_mag."""
         return self.spring_k_n_per_m * (self.x0_m - x_m)
@@ -421,6 +451,8 @@ class _Channel:
     sent: Command | None = None
     saturated: int = 0
     requested_n: float = math.nan
+    current_a: float = 0.0  # the coil current the last command asked for (0 after off)
+    step_limited: int = 0
 
 
 class BilateralCore:
@@ -544,6 +576,7 @@ class BilateralCore:
         off = Command("off")
         for ch in self.ch.values():
             ch.sent = off
+            ch.current_a = 0.0  # the board ramps its drive to zero: the next start steps up from there
         return {r: off for r in ROLES}
 
     def _trip(self, now_s: float, reason: str) -> StepResult:
@@ -591,10 +624,23 @@ class BilateralCore:
             ch.requested_n = want
             if f != want:
                 ch.saturated += 1
+            f = self._limit_step(act, ch, f, st.position_m)
             ch.fresh = False
             ch.sent = cmds[role] = Command("force", f)
         self.steps += 1
         return StepResult(self.mode, cmds)
+
+    def _limit_step(self, act: ActuatorModel, ch: _Channel, force_n: float, x_m: float) -> float:
+        """``force_n`` with its coil current moved at most ``current_step_a`` from the previous
+        command's (module docstring, "The current's step limit")."""
+        i_want = act.current_for_force_a(force_n, x_m)
+        step = self.gains.current_step_a
+        if step <= 0 or not math.isfinite(i_want) or abs(i_want - ch.current_a) <= step:
+            ch.current_a = i_want if math.isfinite(i_want) else ch.current_a
+            return force_n
+        ch.current_a += step if i_want > ch.current_a else -step
+        ch.step_limited += 1
+        return act.force_for_current_n(ch.current_a, x_m)
 
     def snapshot(self) -> dict[str, Any]:
         """The core's figures for telemetry (plain JSON types)."""
@@ -613,6 +659,7 @@ class BilateralCore:
                 r: {
                     "online": ch.online,
                     "saturated": ch.saturated,
+                    "step_limited": ch.step_limited,
                     "requested_force_n": num(ch.requested_n),
                     "sent": None if ch.sent is None else {"verb": ch.sent.verb, "force_n": ch.sent.force_n},
                 }

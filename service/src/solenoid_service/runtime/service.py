@@ -216,6 +216,8 @@ class Service:
             on_coalesced=self.admission.coalesced,
             owns=self._owns_board,
             service_id=f"{self.cfg.name}@{self.cfg.host}",
+            # drain puts once per send period: the queue forwards no faster (zenoh_io docstring)
+            put_poll_s=1.0 / self.cfg.limits.max_command_rate_hz,
         )
         with self._lock:
             if self._stop.is_set():  # the router came up while the service was stopping

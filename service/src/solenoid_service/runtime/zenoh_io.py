@@ -31,8 +31,12 @@ a Zenoh ring buffer (:data:`PUT_RING`, the newest kept), which costs Python
 nothing per put: one thread waits on it (without the GIL), takes everything there,
 drops a drive setpoint a later one in the same pass supersedes (counted through
 ``on_coalesced``), hands the rest to ``on_command`` (which validates and queues,
-never waits for the bus), and then lets the ring fill for :data:`PUT_POLL_S`. So a client flooding puts cannot take the
-interpreter away from ingest. Each query is handled in its callback and answered
+never waits for the bus), and then lets the ring fill for ``put_poll_s``: one send period of
+``[limits] max_command_rate_hz``, at most :data:`PUT_POLL_S`. So a client flooding puts cannot take the
+interpreter away from ingest, and a controller's stream at the rate the service forwards is not
+coalesced into the drain's own period: at 1 kHz a 5 ms drain made the board apply every fifth
+setpoint, a DC step five times as large every 5 ms, and the windows holding those steps were
+LOW_CARRIER (issue 13, PROTOCOL.md section 5). Each query is handled in its callback and answered
 exactly once whatever happens. Refused puts are logged at a limited rate (a
 flooding client must not flood the log as well). :meth:`ZenohIO.close_commands`
 withdraws the command keys first on shutdown.
@@ -65,7 +69,7 @@ STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(pl.STATE_SC
 JSON = zenoh.Encoding.APPLICATION_JSON
 CMD_LOG_PERIOD_S = 1.0  # at most one log line per this long about refused puts
 PUT_RING = 1024  # command puts buffered between drains; under a flood the oldest go
-PUT_POLL_S = 0.005  # after a pass, the put thread lets the ring fill this long (a flood coalesces)
+PUT_POLL_S = 0.005  # after a pass, the put thread lets the ring fill at most this long (a flood coalesces)
 DRIVE_VERBS = frozenset({"current", "force", "voltage", "off"})  # one setpoint: the newest wins
 _VALID = int(pl.StateFlags.VALID)
 _ID_CONFLICT = int(pl.StateFlags.ID_CONFLICT)
@@ -322,8 +326,11 @@ class ZenohIO:
         on_coalesced: Callable[[str, int], None] | None = None,
         owns: Callable[[str], bool] | None = None,
         service_id: str | None = None,
+        put_poll_s: float = PUT_POLL_S,
     ) -> None:
         self.session = session
+        # waiting longer than one send period of the command queue only delays and coalesces
+        self._put_poll_s = min(max(float(put_poll_s), 0.0), PUT_POLL_S)
         self.prefix = prefix
         self.service_id = service_id
         self._owns = owns_session
@@ -477,10 +484,10 @@ class ZenohIO:
                     answer = self._handle(key, smp.payload.to_bytes())
                     if answer is not None and not answer[0]:
                         self._log_refused(key, answer[1])
-                time.sleep(PUT_POLL_S)  # let the ring fill: a flood is then coalesced, not parsed
+                time.sleep(self._put_poll_s)  # let the ring fill: a flood is then coalesced, not parsed
             except Exception:
                 log.exception("internal error handling a command put")
-                time.sleep(PUT_POLL_S)
+                time.sleep(self._put_poll_s)
 
     def _cmd_query(self, query: zenoh.Query) -> None:
         answer: tuple[bool, dict] | None
