@@ -44,10 +44,13 @@ RT = realtime_prefix()
 REALTIME = os.environ.get("SOLENOID_REALTIME_TESTS") == "1"
 pytestmark = [
     pytest.mark.slow,
-    # Found when the test first ran live (issue 13): both boards' states turn LOW_CARRIER within
-    # a second of the controller driving them at 1 kHz, the controller trips to safe, and free
-    # motion is 0.55 mm RMS. The same on the session's base revision, so not the new averaging.
-    pytest.mark.xfail(reason="LOW_CARRIER under the controller's 1 kHz setpoints (issue 13)", strict=False),
+    # Found when the test first ran live (issue 13): LOW_CARRIER trips, free motion 0.55 mm RMS.
+    # The cause, steps of the boards' DC drive (the controller's start from off in one command, and
+    # the service's fixed 5 ms put drain applying every fifth 1 kHz setpoint), is fixed: core.Gains
+    # current_step_a, the drain at the send rate (tests/service_core/test_setpoint_steps_carrier.py).
+    # On the shared 2-core box (load 4-9) it still trips, now on missing (10-35 ms) and late states
+    # while the simulator falls 30-55 ms behind the wall clock (sim.log's late ticks) under chrt -f.
+    pytest.mark.xfail(reason="missing/late-state trips while the simulator lags (issue 13)", strict=False),
     pytest.mark.skipif(
         RT is None and not REALTIME,
         reason="needs SCHED_FIFO (root or CAP_SYS_NICE) or ~1.2 idle cores: SOLENOID_REALTIME_TESTS=1",
