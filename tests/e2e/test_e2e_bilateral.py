@@ -61,7 +61,7 @@ SVC_RT = {"realtime": {"scheduling_policy": "fifo", "scheduling_priority": RT_PR
 
 MASTER, SLAVE = "sn100001", "sn100002"
 BOARDS = (MASTER, SLAVE)
-# 10 kS/s, as the bench row (solenoid_bench.bilateral: half the service's load of 20 kS/s)
+# The default 20 kS/s: at SCHED_FIFO the loop has the CPU (the bench row, at normal priority, uses 10 kS/s)
 STREAM_RATE_SPS = 20000
 RATE = ("--stream-rate", str(STREAM_RATE_SPS))
 # the service's last keep-alive can precede the kill by one period; watchdog; ramp (PROTOCOL.md 4.6)
