@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from conftest import samples_arrays
 from fakes import FakeHardware
+from scipy.stats import theilslopes
 
 from solenoid_protocol import codec
 from solenoid_protocol.codec import BoardState, DriveMode, FaultCode, MessageType, RejectCode
@@ -121,12 +122,15 @@ def test_paced_stream_continuity_and_frame_timing(buses, host):
     t_rx = np.array([t for t, _ in timed])
     seq, idx, _, _ = samples_arrays([m for _, m in timed])
     assert np.all(np.diff(seq) % 256 == 1) and np.all(np.diff(idx) == 20)
-    # Frame rate: 20 kS/s / 20 = 1000 frames/s of host time.
-    rate = (len(t_rx) - 1) / (t_rx[-1] - t_rx[0])
-    assert rate == pytest.approx(1000, rel=0.05)
     # A frame is final when tick (k + 19) * 10 + half has been produced; latency after that instant.
     half = runner.boards[1].firmware.decimator.half
     final_ns = runner.t0_ns + ((idx + 19) * 10 + half + 1) * 5000
+    # Frame rate: 20 kS/s / 20 = 1000 frames/s of host time. Measured as the robust (Theil-Sen)
+    # slope of arrival time against the frame's simulated time, so that one stall of a busy
+    # machine near either end (the runner then catches up in a burst) does not read as a slow
+    # stream; end-to-end spans did (890 frames/s after one 324 ms stall in CI).
+    slope = theilslopes(t_rx, final_ns / 1e9)[0]
+    assert 1.0 / slope == pytest.approx(1.0, rel=0.05)
     latency_s = t_rx - final_ns / 1e9
     # Typically ~1 ms (the 1 ms tick). On a loaded machine another process can stall this one for
     # a while; the runner must then catch up, not drift: the median, overall and over the last
