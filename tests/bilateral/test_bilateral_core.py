@@ -308,6 +308,32 @@ def test_invalid_states_trip_after_max_invalid():
     assert core.mode == "safe" and "invalid" in core.reason and "slave" in core.reason
 
 
+def test_the_reason_is_the_cause_kept_while_safe(caplog):
+    """What follows a trip (the drives' ramp to zero makes LOW_CARRIER windows) restarts the
+    settle period but does not replace the cause in the telemetry; the trip is logged once."""
+    cfg = SafetyConfig()
+    core = BilateralCore(act(), act(), safety=cfg)
+    t = _active(core)
+    with caplog.at_level("WARNING", logger="solenoid_bilateral"):
+        core.set_online("slave", False, t)
+        core.set_online("slave", True, t)
+        for _ in range(cfg.max_invalid + 2):
+            t += 1e-3
+            core.on_state("master", state(t_ns=int(t * 1e9)), t, int(t * 1e9))
+            core.on_state("slave", state(flags=int(StateFlags.WARMUP), t_ns=int(t * 1e9)), t, int(t * 1e9))
+            core.poll(t)
+    assert core.mode == "safe" and core.reason == "slave: board offline" and core.trips == 1
+    assert [r.getMessage() for r in caplog.records] == ["bilateral loop to safe: slave: board offline"]
+    # the invalid states restarted the settle period: good states for settle_s are needed again
+    t_good = t
+    while core.mode == "safe":
+        t += 1e-3
+        for role in ("master", "slave"):
+            core.on_state(role, state(t_ns=int(t * 1e9)), t, int(t * 1e9))
+        core.poll(t)
+    assert t - t_good >= cfg.settle_s - 2e-3 and core.reason == "settled"
+
+
 def test_late_state_trips_on_arrival():
     cfg = SafetyConfig()
     core = BilateralCore(act(), act(), safety=cfg)

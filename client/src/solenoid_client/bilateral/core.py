@@ -115,10 +115,13 @@ the last step (1 kHz: the estimate rate), using the newest of each. The rules, w
   its states stop: whichever comes first of *offline* and *missing*.
 
 On a trip the core returns ``off`` for both boards at once (fire-and-forget puts), and again every
-``off_period_s`` (0.1 s) while safe. Bound from the last good state to the controller in ``safe``:
-``max_gap_s + poll_period_s`` = 11 ms (plus the runtime's scheduling jitter). Bound to zero drive
-at the boards with the service alive: that + one put through Zenoh and the service (< 2 ms on
-loopback) + the board's 10 ms drive ramp (PROTOCOL.md section 4.6), ~23 ms. With the service
+``off_period_s`` (0.1 s) while safe. The telemetry's ``reason`` is the trip's cause, kept while
+safe (what follows a trip, such as the LOW_CARRIER windows of the drives' ramp to zero, restarts
+the settle period without replacing it), and each trip is logged once. Bound from the last good
+state to the controller in ``safe``: ``max_gap_s + poll_period_s`` = 11 ms (plus the runtime's
+scheduling jitter). Bound to zero drive at the boards with the service alive: that + one put
+through Zenoh and the service (< 2 ms on loopback) + the board's 10 ms drive ramp (PROTOCOL.md
+section 4.6), ~23 ms. With the service
 gone no command can reach the boards, and the board's command watchdog drops the drive:
 ``board_watchdog_ms + ramp`` (0.51 s with the service's defaults) after the service's last
 keep-alive (PROTOCOL.md section 4.6).
@@ -130,6 +133,7 @@ same settle period guards the first start. ``settle_s = 0`` means: only when tol
 
 from __future__ import annotations
 
+import logging
 import math
 import tomllib
 from collections.abc import Mapping
@@ -140,6 +144,8 @@ from typing import Any
 from solenoid_protocol.payloads import State, StateFlags
 
 from ..errors import ClientConfigError
+
+log = logging.getLogger("solenoid_bilateral")
 
 __all__ = [
     "ROLES",
@@ -582,7 +588,12 @@ class BilateralCore:
     def _trip(self, now_s: float, reason: str) -> StepResult:
         if self.mode != MODE_SAFE:
             self.trips += 1
-        self.mode, self.reason = MODE_SAFE, reason
+            # The reason is the cause, kept while safe: what follows a trip (the drives' ramp to
+            # zero makes a few LOW_CARRIER windows, a board resets) restarts the settle period but
+            # would otherwise hide why the loop stopped.
+            self.reason = reason
+            log.warning("bilateral loop to safe: %s", reason)
+        self.mode = MODE_SAFE
         self._good_since_s = None
         self._rearm = False
         self._last_off_s = now_s

@@ -1,0 +1,109 @@
+"""The info record's slow part never holds up ingest (issue 13, found by the bilateral row).
+
+A board's info record carries its estimator's delay and noise figures: scipy's import and a
+Riccati solve, a few hundred ms the first time. The first controller to ask used to compute them
+inside ``Service.info`` while holding the service lock, which ingest takes for every frame: the
+service stalled 0.3-0.5 s ("ingest lag 0.48 s") and the controller then tripped on the states that
+piled up. Now the figures are computed in the background when the pipeline is built, and
+``Service.info`` builds the calibration record outside the lock.
+"""
+
+import threading
+
+import can
+import pytest
+
+from solenoid_service.config import parse_config
+from solenoid_service.runtime.pipeline import make_pipeline
+from solenoid_service.runtime.service import Service
+
+from .fakeboard import FakeBoard
+from .test_service_fakeboard import wait_for
+
+PORT = 17613
+
+
+class SlowRecord:
+    """Wraps a pipeline; its calibration record blocks until released (the slow figures)."""
+
+    def __init__(self, pipe) -> None:
+        self._pipe = pipe
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def __getattr__(self, name):
+        return getattr(self._pipe, name)
+
+    def calibration_dict(self) -> dict:
+        self.entered.set()
+        assert self.release.wait(30.0)
+        return self._pipe.calibration_dict()
+
+
+@pytest.fixture
+def rig(request):
+    chan = f"fake-{request.node.name}"
+    board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
+    svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
+    cfg = parse_config(
+        {
+            "can": [{"interface": "virtual", "channel": chan}],
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
+            "keepalive": {"mode": "always"},
+        }
+    )
+    built = []
+
+    def factory(session):
+        p = request.param(make_pipeline(session))
+        built.append(p)
+        return p
+
+    svc = Service(cfg, buses=[svc_bus], pipeline_factory=factory)
+    svc.start()
+    board = FakeBoard(board_bus)
+    yield svc, board, built
+    svc.stop()
+    board_bus.shutdown()
+    svc_bus.shutdown()
+
+
+def _online(svc, board) -> object:
+    board.status()
+    assert wait_for(lambda: svc.sessions and next(iter(svc.sessions.values())).ready, timeout=30.0, step=board.poll)
+    return next(iter(svc.sessions.values()))
+
+
+@pytest.mark.parametrize("rig", [SlowRecord], indirect=True)
+def test_a_slow_info_record_does_not_hold_the_service_lock(rig):
+    svc, board, built = rig
+    sess = _online(svc, board)
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("info", svc.info(sess.name)), daemon=True)
+    t.start()
+    slow = built[-1]
+    try:
+        assert slow.entered.wait(30.0), "info never reached the calibration record"
+        # ingest's lock is free while the record is being built ...
+        assert svc._lock.acquire(timeout=10.0), "Service.info holds the service lock while it builds the record"
+        svc._lock.release()
+        # ... so frames sent meanwhile are taken in: ingest is not waiting on the info query
+        frames0 = sess.tracker.counters.frames
+        board.frames(20)
+        assert wait_for(lambda: sess.tracker.counters.frames >= frames0 + 20, timeout=30.0)
+        assert not slow.release.is_set() and t.is_alive()  # the info query is still in its slow part
+    finally:
+        slow.release.set()
+    t.join(30.0)
+    assert out["info"]["calibration"]["source"] == "INFO"
+    assert out["info"]["calibration"]["estimator"]["force_delay_s"] is not None
+
+
+@pytest.mark.parametrize("rig", [lambda p: p], indirect=True)
+def test_the_estimator_figures_are_computed_before_anyone_asks(rig):
+    svc, board, built = rig
+    _online(svc, board)
+    pipe = built[-1]
+    # nobody has asked for the info record: the background warm-up fills the pipeline's cache
+    assert wait_for(lambda: pipe.__dict__.get("_estimator_dict") is not None, timeout=60.0)
+    assert pipe.__dict__["_estimator_dict"]["force_delay_s"] > 0
