@@ -10,27 +10,56 @@ the stops). :func:`board_sized` turns such a table into a storable one:
 1. *Fill.* Each row's NaN cells are extended linearly in ``L`` from the row's two end cells
    (the row's own slope at that end). The cells are past a stop in practice, so step 2 makes
    them the stop; they are outside the original's valid domain and do not count in the error.
-2. *Clamp.* Positions are clipped into the stroke. A row then has a plateau at a stop (``x = 0``
-   at high ``L``, the closed stop: the region the bench used to cut away), and a plateau is not
-   strictly monotonic. The plateau is kept, tilted by ``step_m`` per cell: cell ``k`` of a row
-   (in its direction of increasing ``x``) is held in ``[lo + k step, hi - (n-1-k) step]``. The
-   maximum of a non-decreasing sequence and a strictly increasing one is strictly increasing,
-   so the row is strictly monotonic, and the tilt moves a position by at most
-   ``(n_l - 1) step_m`` (0.3 µm at the default 10 nm, 32 cells). 10 nm stays well above an f32's
-   resolution at 5 mm (0.47 nm), so the rows stay strictly monotonic once the record rounds them.
+2. *Clamp.* The reference is the filled table clipped into the stroke: a position past a stop
+   counts as that stop, where the mover is. A row then has a plateau at a stop (``x = 0`` at
+   high ``L``, the closed stop) and a kink where it meets it.
 3. *Pick knots.* ``L`` knots from the original's inductance grid and currents from its current
-   grid, greedily: starting from both ends of each axis, add the knot (an ``L`` or an ``I``,
-   whichever lowers the maximum error more) at the grid point of the largest error, until the
-   record is full. Knots on the original grid make the stored cells the original's own values
-   there, and both tables are bilinear between grid points, so the error is largest on the
-   original's grid points, where the greedy step measures it.
+   grid (both ends of each axis included, the record's full 8 x 32). First greedily: add the knot
+   (an ``L`` or an ``I``, whichever lowers the maximum interpolation error more) at the grid
+   point of the largest error, until the record is full. Then a coordinate descent: each inner
+   knot moved to the grid point within 4 of it that lowers that error (its maximum, then its sum
+   of squares) most, for up to 3 rounds. Both steps score a knot set by interpolating the
+   reference's own values at the knots: cheap (no fit), so they can try hundreds of sets.
+4. *Fit the cells.* With the knots fixed, the stored table's value at any point is a fixed
+   linear combination of its cells: bilinear weights ``w(L, I)``, the tensor product of the two
+   axes' linear-interpolation weights. So ``e = W c - x_ref`` at sample points is linear in the
+   cells ``c``, and every rule of the record is a linear constraint on them: the box
+   ``lo <= c <= hi`` (bounds), strict monotonicity ``c[j, k+1] - c[j, k] <= -step_m`` (rows
+   falling with ``L``; the other sign for rising rows). The cells are the solution of two linear
+   programmes (``scipy.optimize.linprog``, HiGHS, in um so its 1e-7 tolerance is 0.1 pm):
+
+   a. *minimax*: minimise ``t`` subject to ``-t <= (W c - x_ref)_s <= t`` at every sample ``s``
+      and the record's rules. The gate (``--store-max-resample-error-um``) is on the largest
+      error, so that is what this minimises, not the RMS; and bounds plus monotonicity are
+      plain linear constraints here, with no reparametrisation needed.
+   b. *mean error*: among the cells whose largest error is within 2 % of stage a's, minimise
+      the weighted mean absolute error (residual variables ``r_s >= |e_s|``, again an LP).
+      Stage a alone leaves every sample below the worst one free anywhere within ``t``; stage b
+      pulls the bulk of the table onto the reference (the bench's static RMS is what a user sees).
+
+   Samples: the points of the 4x finer grid where the original is valid, which is where the
+   error is measured. In a cell the clamp does not cut, both tables are bilinear (the stored
+   knots are on the original's grid lines), so their difference peaks at the cell's corners and
+   the original's grid points stand for the cell (weight 16, the fine points it holds); a cut
+   cell is sampled at all its fine points. Grid points outside the valid domain (filled) get
+   weight 1e-3 in stage b: they only pin cells no data reach.
+
+   The step margin: the tilt of the old plateau handling becomes the monotonicity margin
+   ``step_m`` (10 nm), which stays well above an f32's resolution at 5 mm (0.47 nm), so rows stay
+   strictly monotonic once the record rounds them; the fit accounts for the margin's cost.
+
+What limits the error on a real ``--self`` table is the kink at each stop: the row meets the
+stop at an ``L`` that moves with the current, and a tensor grid with shared ``L`` knots cannot put
+a knot on every row's kink. On a DS-05A table, stage a alone, measured at the original's grid
+points, still errs by 12.7 um with all 257 inductances kept and the best of four 8-current
+choices tried (15.2 um with the greedy's), at those kinks.
 
 The error reported (:attr:`BoardTable.max_error_m`) is the largest ``|stored - clip(original)|``
-over a grid 4x finer than the original's, inside the original's valid domain (its finite cells):
-a position past a stop counts as that stop, where the mover is. A table already storable as it
-is (small enough, finite, inside the stroke, strictly monotonic) is returned unchanged.
+over the 4x finer grid inside the original's valid domain (its finite cells), the stored table
+as the record holds it (f32). A table already storable as it is (small enough, finite, inside
+the stroke, strictly monotonic) is returned unchanged.
 
-Pure: numpy only; the record's limits are parameters (this layer does not import the protocol).
+Pure: numpy and scipy; the record's limits are parameters (this layer does not import the protocol).
 """
 
 from __future__ import annotations
@@ -38,13 +67,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import linprog
 
 from ..errors import CalibrationError
 from .models import TableCalibration
 
 __all__ = ["BoardTable", "board_sized", "DEFAULT_STEP_M"]
 
-#: The tilt given to a plateau at a stop, per cell (m): see the module docstring, step 2.
+#: The strict-monotonicity margin between neighbouring cells of a row (m): module docstring, step 4.
 DEFAULT_STEP_M = 10e-9
 
 
@@ -107,17 +138,6 @@ def _fill_rows(lg: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, int]:
     return out, filled
 
 
-def _strict_clamp(rows: np.ndarray, lo: float, hi: float, step_m: float, direction: float) -> np.ndarray:
-    """Rows clipped into ``[lo, hi]``, their plateaus tilted by ``step_m`` a cell (docstring, step 2)."""
-    n = rows.shape[1]
-    k = np.arange(n, dtype=np.float64)
-    if direction < 0:  # x falls with L: cell k is the (n-1-k)-th in the direction of increasing x
-        k = k[::-1]
-    floor = lo + k * step_m
-    ceil = hi - (n - 1 - k) * step_m
-    return np.minimum(np.maximum(np.clip(rows, lo, hi), floor), ceil)
-
-
 def _reconstruct(full: np.ndarray, lg: np.ndarray, ig: np.ndarray, li: list[int], ii: list[int]) -> np.ndarray:
     """The table on knots ``(ii, li)``, bilinearly interpolated back onto the full grid."""
     li_s, ii_s = sorted(li), sorted(ii)
@@ -167,6 +187,161 @@ def _worst_missing(full, ref, valid, lg, ig, li, ii, axis: int) -> int | None:
     return best if e[best] > 0 else None
 
 
+#: How far (grid points) :func:`_refine_knots` tries moving a knot, and its rounds at most.
+_REFINE_REACH = 4
+_REFINE_ROUNDS = 3
+#: The minimax fit's slack given to the second (mean error) stage: see the module docstring, step 4.
+_MINIMAX_SLACK = 0.02
+#: Fit weight of a cell outside the original's valid domain (filled): it only pins cells no data reach.
+_OUTSIDE_WEIGHT = 1e-3
+_UM = 1e6  # the fit works in um: HiGHS's tolerances (1e-7) are then 0.1 pm
+
+
+def _cut_cells(filled: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Cells of the original grid the clamp cuts: a corner past a stop (the mover at the stop's contact)."""
+    out = (filled < lo) | (filled > hi)
+    return out[:-1, :-1] | out[1:, :-1] | out[:-1, 1:] | out[1:, 1:]
+
+
+def _refine_knots(
+    ref: np.ndarray, valid: np.ndarray, lg: np.ndarray, ig: np.ndarray, li: list[int], ii: list[int]
+) -> tuple[list[int], list[int]]:
+    """Coordinate descent on the knots (module docstring, step 3): each inner knot moved to the
+    grid point within ``_REFINE_REACH`` that lowers the interpolation error (its maximum, then
+    its sum of squares) most, for a few rounds. Cheap (no fit), so it can try many moves."""
+
+    def cost(li_: list[int], ii_: list[int]) -> tuple[float, float]:
+        e = np.where(valid, np.abs(_reconstruct(ref, lg, ig, li_, ii_) - ref), 0.0)
+        return float(e.max()), float(np.sum(e * e))
+
+    li, ii = list(li), list(ii)
+    best = cost(li, ii)
+    for _ in range(_REFINE_ROUNDS):
+        moved = False
+        for knots in (ii, li):
+            for q in range(1, len(knots) - 1):
+                lo_k, hi_k = (
+                    max(knots[q - 1] + 1, knots[q] - _REFINE_REACH),
+                    min(knots[q + 1], knots[q] + _REFINE_REACH + 1),
+                )
+                for cand in range(lo_k, hi_k):
+                    if cand == knots[q]:
+                        continue
+                    old, knots[q] = knots[q], cand
+                    c = cost(li, ii)
+                    if c < best:
+                        best, moved = c, True
+                    else:
+                        knots[q] = old
+        if not moved:
+            break
+    return li, ii
+
+
+def _interp_matrix(grid: np.ndarray, knots: np.ndarray) -> sp.csr_matrix:
+    """Weights (``grid.size`` x ``knots.size``) of linear interpolation at ``grid`` from values at
+    ``knots`` (increasing, spanning ``grid``): the stored table's own interpolation along one axis."""
+    n = grid.size
+    k = np.clip(np.searchsorted(knots, grid, side="right") - 1, 0, knots.size - 2)
+    f = np.clip((grid - knots[k]) / (knots[k + 1] - knots[k]), 0.0, 1.0)
+    rows = np.r_[np.arange(n), np.arange(n)]
+    return sp.csr_matrix((np.r_[1.0 - f, f], (rows, np.r_[k, k + 1])), shape=(n, knots.size))
+
+
+def _fine_axes(orig: TableCalibration, factor: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The grid ``factor`` x finer than ``orig``'s on which the fit samples and the error is measured."""
+    lg, ig = orig.inductance_h, orig.current_a
+    lf = np.interp(np.linspace(0, lg.size - 1, factor * (lg.size - 1) + 1), np.arange(lg.size), lg)
+    i_f = np.interp(np.linspace(0, ig.size - 1, factor * (ig.size - 1) + 1), np.arange(ig.size), ig)
+    return lf, i_f
+
+
+def _fit_cells(
+    orig: TableCalibration,
+    filled: np.ndarray,
+    ref: np.ndarray,
+    li: list[int],
+    ii: list[int],
+    lo: float,
+    hi: float,
+    step_m: float,
+    direction: float,
+) -> np.ndarray:
+    """The stored cells on knots ``(ii, li)``: the two linear programmes of the module docstring, step 4."""
+    lg, ig = orig.inductance_h, orig.current_a
+    lk, ik = lg[li], ig[ii]
+    n_i, n_l = len(ii), len(li)
+    nc = n_i * n_l
+    # Sample points: the 4x finer grid where the original is valid (what _errors measures). In a
+    # cell wholly inside the stroke both tables are bilinear and their difference peaks at the
+    # cell's corners, so the original's grid points stand for it (weight 16: the fine points it
+    # holds); a cell the clamp cuts (a corner past a stop) is sampled at all its fine points.
+    lf, i_f = _fine_axes(orig)
+    lq, iq = np.meshgrid(lf, i_f)
+    x0 = orig.position_m(lq.ravel(), iq.ravel()).reshape(lq.shape)
+    cut = _cut_cells(filled, lo, hi)
+    a, b = np.meshgrid(np.arange(i_f.size), np.arange(lf.size), indexing="ij")
+    in_cut = cut[np.minimum(a // 4, ig.size - 2), np.minimum(b // 4, lg.size - 2)]
+    on_grid = (a % 4 == 0) & (b % 4 == 0)
+    # A grid point on a cut cell's edge is in a cut cell too: sample it once (as a fine point).
+    take = np.isfinite(x0) & (in_cut | on_grid)
+    w = np.where(in_cut, 1.0, 16.0)[take]
+    a_s = sp.kron(_interp_matrix(i_f, ik), _interp_matrix(lf, lk), format="csr")[np.flatnonzero(take.ravel())]
+    b_s = np.clip(x0[take], lo, hi) * _UM
+    # The original's grid points outside its valid domain (filled, clamped), weighted lightly.
+    out = ~np.isfinite(orig.position_m_table)
+    a_o = sp.kron(_interp_matrix(ig, ik), _interp_matrix(lg, lk), format="csr")[np.flatnonzero(out.ravel())]
+    b_o = ref[out] * _UM
+    # Strict monotonicity with the plateau margin: c[k+1] - c[k] <= -step (rows falling with L).
+    eye = sp.eye(n_l, format="csr")
+    d1 = (eye[1:] - eye[:-1]) if direction < 0 else (eye[:-1] - eye[1:])
+    mono = sp.kron(sp.eye(n_i), d1, format="csr")
+    mono_b = np.full(mono.shape[0], -step_m * _UM)
+    box = [(lo * _UM, hi * _UM)] * nc
+    ns = a_s.shape[0]
+    # Stage 1: minimise t subject to |A c - b| <= t at every sample.
+    col = sp.csr_matrix(np.ones((ns, 1)))
+    a1 = sp.vstack(
+        [sp.hstack([a_s, -col]), sp.hstack([-a_s, -col]), sp.hstack([mono, sp.csr_matrix((mono.shape[0], 1))])]
+    )
+    r1 = linprog(
+        np.r_[np.zeros(nc), 1.0],
+        A_ub=a1.tocsr(),
+        b_ub=np.r_[b_s, -b_s, mono_b],
+        bounds=box + [(0.0, None)],
+        method="highs",
+    )
+    if r1.status != 0:
+        raise CalibrationError(f"the board table's fit failed: {r1.message}")
+    t_max = float(r1.x[-1]) * (1.0 + _MINIMAX_SLACK) + 1e-4
+    # Stage 2: the weighted mean absolute error, with every sample still within t_max.
+    a_all = sp.vstack([a_s, a_o]).tocsr()
+    b_all = np.r_[b_s, b_o]
+    w_all = np.r_[w, np.full(b_o.size, _OUTSIDE_WEIGHT)]
+    n = a_all.shape[0]
+    eye_n = sp.eye(n, format="csr")
+    z_s, z_m = sp.csr_matrix((ns, n)), sp.csr_matrix((mono.shape[0], n))
+    a2 = sp.vstack(
+        [
+            sp.hstack([a_all, -eye_n]),
+            sp.hstack([-a_all, -eye_n]),
+            sp.hstack([a_s, z_s]),
+            sp.hstack([-a_s, z_s]),
+            sp.hstack([mono, z_m]),
+        ]
+    )
+    r2 = linprog(
+        np.r_[np.zeros(nc), w_all],
+        A_ub=a2.tocsr(),
+        b_ub=np.r_[b_all, -b_all, b_s + t_max, -b_s + t_max, mono_b],
+        bounds=box + [(0.0, None)] * n,
+        method="highs",
+    )
+    x = r2.x[:nc] if r2.status == 0 else r1.x[:nc]  # stage 1's cells are feasible: fall back on them
+    # HiGHS meets a bound to its tolerance (0.1 pm here): clip onto the box exactly.
+    return np.clip(x.reshape(n_i, n_l) / _UM, lo, hi)
+
+
 def board_sized(
     table: TableCalibration,
     *,
@@ -193,18 +368,22 @@ def board_sized(
     # A row's direction: every finite row of a TableCalibration runs the same way.
     direction = float(np.sign(np.nanmean(np.diff(pos, axis=1))))
     li, ii = _pick_knots(ref, ref, valid, lg, ig, max_n_i, max_n_l)
-    sub = _strict_clamp(ref[np.ix_(ii, li)], lo, hi, step_m, direction)
+    li, ii = _refine_knots(ref, valid, lg, ig, li, ii)
+    sub = _fit_cells(table, filled, ref, li, ii, lo, hi, step_m, direction)
     # Store what the record will hold (f32), so the error below is the board's table's own.
     small = TableCalibration(_f32(lg[li]), _f32(ig[ii]), _f32(sub))
+    if not _storable(small, lo, hi, max_n_i, max_n_l):  # the fit's constraints say it cannot happen
+        raise CalibrationError("the fitted table is not storable (a bug in the resampling)")
     worst, rms = _errors(table, small, lo, hi)
     return BoardTable(small, shape, (len(ii), len(li)), worst, rms, n_clamped, n_filled, False)
 
 
 def _errors(orig: TableCalibration, small: TableCalibration, lo: float, hi: float) -> tuple[float, float]:
-    """Largest and RMS ``|small - clip(orig)|`` on a grid 4x finer than ``orig``'s, where ``orig`` is valid."""
-    lg, ig = orig.inductance_h, orig.current_a
-    lf = np.interp(np.linspace(0, lg.size - 1, 4 * (lg.size - 1) + 1), np.arange(lg.size), lg)
-    i_f = np.interp(np.linspace(0, ig.size - 1, 4 * (ig.size - 1) + 1), np.arange(ig.size), ig)
+    """Largest and RMS ``|small - clip(orig)|`` on a grid 4x finer than ``orig``'s (the fit's own
+    samples), where ``orig`` is valid. Exact in a cell inside the stroke (the peak is at a corner);
+    in a cell the clamp cuts the peak lies on the curve where the original meets the stop and can
+    fall between the samples (by 0.3 um on the tests' table)."""
+    lf, i_f = _fine_axes(orig)
     l_q, i_q = (a.ravel() for a in np.meshgrid(lf, i_f))
     x0 = orig.position_m(l_q, i_q)
     ok = np.isfinite(x0)
