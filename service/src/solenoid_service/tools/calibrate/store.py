@@ -9,7 +9,8 @@ A record holds at most 8 currents x 32 inductances, finite, inside the stroke an
 monotonic in L (PROTOCOL.md 4.8); ``--self`` and the DC sweep write larger tables, with NaN cells
 and positions a little past the stops. :func:`board_calibration` resamples such a table onto one
 the board accepts (:func:`~...estimate.board_table.board_sized`: NaN filled, positions clamped
-into the stroke with the closed-stop plateau kept, knots picked greedily), checks the record with
+into the stroke with the plateaus at the stops kept, knots picked on the file's grid, the cells
+fitted by minimax and then mean error under the record's rules), checks the record with
 the board's own rules, and reports the largest position difference from the file's table;
 :func:`store_file` refuses to store it when that exceeds ``max_resample_error_um``.
 
