@@ -220,6 +220,9 @@ def test_store_refuses_a_resampling_beyond_the_bound_before_it_opens_anything(tm
     assert any("17 x 257 to 8 x 32" in s for s in said)
     small, b = store.board_calibration(cal)
     assert small.position is b.table and "resampled" in small.description
+    # ... and the default bound lets a --self-like table through (the stop kinks the record
+    # cannot follow cost it 12-20 um on real ones; a 5 um default refused every one of them)
+    assert 5.0 < b.max_error_m * 1e6 <= store.DEFAULT_MAX_RESAMPLE_ERROR_UM
     assert dataclasses.replace(small, position=cal.position, description=cal.description) == cal
     quad = dataclasses.replace(cal, position=QuadraticCalibration(0.0, -0.5, 0.01, 0.01, 0.02))
     with pytest.raises(CalibrationError, match="stores a table"):

@@ -39,8 +39,14 @@ from .procedure import CalibrateError
 __all__ = ["METHODS", "DEFAULT_MAX_RESAMPLE_ERROR_UM", "board_calibration", "store_file"]
 
 #: ``--store-max-resample-error-um`` default: the largest position difference (um) between the
-#: file's table and the resampled one the board stores, beyond which ``--store`` refuses.
-DEFAULT_MAX_RESAMPLE_ERROR_UM = 5.0
+#: file's table and the resampled one the board stores, beyond which ``--store`` refuses. 25, not
+#: tighter: the board's 8 x 32 record with shared inductance knots cannot follow the kink where
+#: each current's row meets a stop (``estimate.board_table``, "What limits the error"), and a real
+#: ``--self`` table keeps 12-20 um there however the cells are fitted, while away from the stops it
+#: agrees within 8 um, and at the bench's static levels within 0.25 um (selfcal row,
+#: ``store_same_run_diff_max``). A tighter bound refused every real ``--self`` table; 25 still
+#: refuses a table the record cannot hold at all.
+DEFAULT_MAX_RESAMPLE_ERROR_UM = 25.0
 
 #: ``--store-method`` choices: how the table was made (INFO page 3 ``cal_rec_method``).
 METHODS = {m.name.lower(): m for m in CalMethod if m is not CalMethod.NONE}
