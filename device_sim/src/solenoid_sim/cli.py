@@ -484,15 +484,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 signal.signal(s, h)
         st = runner.stats
         wall = time.monotonic() - t_wall
+        lags = sorted(st.lag_history)
         log.info(
             "stopped at board time %.3f s after %.3f s wall (x%.1f): %d frames sent, %d dropped, "
-            "max lag %.1f ms, %d late ticks",
+            "max lag %.1f ms, lag p99 %.1f ms, %d late ticks",
             runner.t_s,
             wall,
             runner.t_s / wall if wall > 0 else 0,
             st.frames_sent,
             st.frames_dropped,
             st.lag_max_s * 1e3,
+            (lags[min(len(lags) - 1, int(0.99 * len(lags)))] if lags else 0.0) * 1e3,
             st.late_ticks,
         )
         return 1 if runner.errors else 0
