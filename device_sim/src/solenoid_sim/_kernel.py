@@ -129,7 +129,11 @@ TRUTH_ROWS = (
 
 # ---------------------------------------------------------------- counters
 C_SUPPLY, C_SAT_V, C_SAT_I, C_IMPACT, C_BAD_INPUT = range(5)
-N_COUNTERS = 5
+#: The block's code extremes and current-code sum, which the firmware checks every block (fault
+#: thresholds, the current loop's mean): here in the pass that makes the codes, rather than five
+#: numpy reductions per block. Set by :func:`_adc_pass`, not incremented.
+C_VMAX, C_IMAX, C_VMIN, C_IMIN, C_ISUM = range(5, 10)
+N_COUNTERS = 10
 
 # ---------------------------------------------------------------- inputs of plant_rhs
 U_VCOIL, U_FEXT, U_MADD, U_FRIC_SIGN, U_HOLD, U_CONTACT, U_KE, U_DE, U_XE = range(9)
@@ -484,6 +488,11 @@ def _adc_pass(out, codes, n, p, counters):
     # Vectorisable: analog value in LSB plus the pre-generated noise, round half up, clip.
     nsv = 0
     nsi = 0
+    vmax = 0.0
+    imax = 0.0
+    vmin = cmax
+    imin = cmax
+    isum = 0.0  # whole numbers below 2^53: exact in float64
     for j in range(n):
         av = out[R_VOLT, j] * inv_vlsb
         ai = out[R_CUR, j] * inv_ilsb
@@ -496,6 +505,11 @@ def _adc_pass(out, codes, n, p, counters):
         nsi += (ci < 0.0) | (ci > cmax)
         cv = min(max(cv, 0.0), cmax)
         ci = min(max(ci, 0.0), cmax)
+        vmax = max(vmax, cv)
+        imax = max(imax, ci)
+        vmin = min(vmin, cv)
+        imin = min(imin, ci)
+        isum += ci
         codes[0, j] = np.uint16(cv)
         codes[1, j] = np.uint16(ci)
         if quant:
@@ -506,6 +520,11 @@ def _adc_pass(out, codes, n, p, counters):
             out[R_IADC, j] = min(max(ai, -off), cmax - off) * ilsb
     counters[C_SAT_V] += nsv
     counters[C_SAT_I] += nsi
+    counters[C_VMAX] = int64(vmax)
+    counters[C_IMAX] = int64(imax)
+    counters[C_VMIN] = int64(vmin)
+    counters[C_IMIN] = int64(imin)
+    counters[C_ISUM] = int64(isum)
 
 
 @njit(**_JIT)

@@ -48,6 +48,14 @@ _FAULT_STATE_FAULTS = 0xFFFF & ~FaultCode.WATCHDOG_TIMEOUT.bit
 #: Margin the current loop keeps below the amplifier limit.
 LOOP_HEADROOM_V = 0.2
 _FAULT_ORDER = tuple(FaultCode)
+#: Plain-int bits, looked up once: ``FaultCode.bit`` is a property (an enum attribute and a
+#: shift on every access), and the hot path tests them every pass.
+_WATCHDOG_BIT = FaultCode.WATCHDOG_TIMEOUT.bit
+_SUPPLY_LIMIT_BIT = FaultCode.SUPPLY_LIMIT.bit
+_OVER_CURRENT_BIT = FaultCode.OVER_CURRENT.bit
+_OVER_TEMPERATURE_BIT = FaultCode.OVER_TEMPERATURE.bit
+_ADC_SATURATION_BIT = FaultCode.ADC_SATURATION.bit
+_ALL_FAULT_BITS = sum({c.bit for c in _FAULT_ORDER})
 
 
 # --------------------------------------------------------------------------- current loop
@@ -206,6 +214,7 @@ class Firmware:
         self._reported_state: BoardState | None = None
         self._offset_cache: tuple[int, int, np.ndarray] | None = None
         self._exc_table = np.zeros(1)
+        self._exc_table2 = np.zeros(2)
         self._compile_thresholds()
 
     # ------------------------------------------------------------------ derived state
@@ -215,7 +224,7 @@ class Firmware:
             return BoardState.BOOTING
         if self.fault_bits & _FAULT_STATE_FAULTS:
             return BoardState.FAULT
-        if self.fault_bits & FaultCode.WATCHDOG_TIMEOUT.bit:
+        if self.fault_bits & _WATCHDOG_BIT:
             return BoardState.WATCHDOG_TIMEOUT
         return BoardState.STREAMING if self.streaming else BoardState.IDLE
 
@@ -445,7 +454,7 @@ class Firmware:
             v = self._loop_v + exc
             blk = step(v, None)
             i_codes = blk.i_codes
-            self._loop_acc = (tick, float(np.add.reduce(i_codes, dtype=np.int64)), i_codes.shape[0])
+            self._loop_acc = (tick, _i_code_sum(blk), i_codes.shape[0])
             tick += p
             self.tick = tick
             blocks.append(blk)
@@ -467,7 +476,7 @@ class Firmware:
             self._wd_deadline is not None
             and self._wd_armed
             and self._wd_deadline > self.tick
-            and not self.fault_bits & FaultCode.WATCHDOG_TIMEOUT.bit
+            and not self.fault_bits & _WATCHDOG_BIT
         ):
             end = min(end, self._dac_align(self._wd_deadline))
         if self.drive_mode is DriveMode.CURRENT and self._ramp is None and self.output_enabled:
@@ -492,7 +501,7 @@ class Firmware:
             self._wd_armed
             and self._wd_deadline is not None
             and self.tick >= self._wd_deadline
-            and not self.fault_bits & FaultCode.WATCHDOG_TIMEOUT.bit
+            and not self.fault_bits & _WATCHDOG_BIT
         ):
             self._wd_deadline = None
             self._set_fault(FaultCode.WATCHDOG_TIMEOUT, True)
@@ -524,11 +533,15 @@ class Firmware:
             n_tab = self._control_period_ticks() // self._ovs
             phase = (np.arange(n_tab, dtype=np.int64) * self._ovs * self.exc_frequency_hz) % self._adc_rate
             self._exc_table = self.exc_amplitude_v * np.sin(2 * np.pi * phase / self._adc_rate)
+            # Two periods back to back: any window of up to one period is a slice (no index array).
+            self._exc_table2 = np.concatenate((self._exc_table, self._exc_table))
             self._exc_key = key
         table = self._exc_table
         start = (t0 // self._ovs) % table.size
         if start == 0 and n_dac == table.size:
             return table
+        if n_dac <= table.size:
+            return self._exc_table2[start : start + n_dac]
         return np.take(table, (start + np.arange(n_dac)) % table.size)
 
     def _step_chunk(self, n_ticks: int, ext: Any) -> Any:
@@ -557,8 +570,7 @@ class Firmware:
         self.tick = t0 + n_ticks
         if self.drive_mode is DriveMode.CURRENT and self._ramp is None:
             start, acc, cnt = self._loop_acc
-            i_codes = blk.i_codes
-            self._loop_acc = (start, acc + float(i_codes.sum(dtype=np.int64)), cnt + i_codes.shape[0])
+            self._loop_acc = (start, acc + _i_code_sum(blk), cnt + blk.i_codes.shape[0])
         if self._ramp is not None and self.tick >= self._ramp[0] + self._ramp_ticks:
             self._ramp = None
             self.set_drive(DriveMode.OFF, 0.0, 0.0)
@@ -627,18 +639,25 @@ class Firmware:
             v_codes = np.concatenate([b.v_codes for b in blocks])
             i_codes = np.concatenate([b.i_codes for b in blocks])
         dec.append(v_codes, i_codes, t0)
-        hi = (int(v_codes.max()), int(i_codes.max()))
-        lo = (int(v_codes.min()), int(i_codes.min()))
+        if len(blocks) == 1 and getattr(blocks[0], "code_max", None) is not None:  # from the plant's kernel
+            hi, lo = blocks[0].code_max, blocks[0].code_min
+        elif all(getattr(b, "code_max", None) is not None for b in blocks):
+            hi = (max(b.code_max[0] for b in blocks), max(b.code_max[1] for b in blocks))
+            lo = (min(b.code_min[0] for b in blocks), min(b.code_min[1] for b in blocks))
+        else:
+            hi = (int(v_codes.max()), int(i_codes.max()))
+            lo = (int(v_codes.min()), int(i_codes.min()))
         self.board_temperature_c = s.ambient_c + s.board_thermal_coupling * (
             self._coil_temperature(blocks) - s.ambient_c
         )
         raised = self._fault_conditions(hi, lo, self.output_enabled)
         if self._clipped or any(getattr(b, "n_supply_limited", 0) for b in blocks):  # amplifier clip flag
-            raised |= FaultCode.SUPPLY_LIMIT.bit
-        self._clipped_last, self._clipped = bool(raised & FaultCode.SUPPLY_LIMIT.bit), False
-        for code in _FAULT_ORDER:  # several at once: one FAULT frame each, in code order
-            if raised & code.bit:
-                self._set_fault(code, True)
+            raised |= _SUPPLY_LIMIT_BIT
+        self._clipped_last, self._clipped = bool(raised & _SUPPLY_LIMIT_BIT), False
+        if raised & ~self.fault_bits & _ALL_FAULT_BITS:  # a new one: _set_fault ignores latched ones
+            for code in _FAULT_ORDER:  # several at once: one FAULT frame each, in code order
+                if raised & code.bit:
+                    self._set_fault(code, True)
         k0, out = dec.process(compute=self.streaming)
         if out is not None and out.shape[1]:
             self.tx.push_samples(k0, out)
@@ -657,11 +676,11 @@ class Firmware:
         """Fault bits whose condition holds for ADC code extremes ``hi``, ``lo`` (v, i)."""
         bits = 0
         if output_on and (hi[1] > self._oc_hi or lo[1] < self._oc_lo):
-            bits |= FaultCode.OVER_CURRENT.bit
+            bits |= _OVER_CURRENT_BIT
         if self.board_temperature_c > self.spec.over_temperature_c:
-            bits |= FaultCode.OVER_TEMPERATURE.bit
+            bits |= _OVER_TEMPERATURE_BIT
         if hi[0] >= ADC_CODE_MAX or hi[1] >= ADC_CODE_MAX or lo[0] <= 0 or lo[1] <= 0:
-            bits |= FaultCode.ADC_SATURATION.bit
+            bits |= _ADC_SATURATION_BIT
         return bits
 
     def _coil_temperature(self, blocks: list) -> float:
@@ -669,6 +688,12 @@ class Firmware:
         if temp is not None and len(temp):
             self.coil_temperature_c = float(temp[-1])
         return self.coil_temperature_c
+
+
+def _i_code_sum(blk: Any) -> float:
+    """Sum of a block's current codes (the plant's kernel computes it; a stand-in may not)."""
+    total = getattr(blk, "i_code_sum", None)
+    return float(total) if total is not None else float(np.add.reduce(blk.i_codes, dtype=np.int64))
 
 
 _EXT_FIELDS: dict[type, tuple[str, ...]] = {}

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -216,6 +217,14 @@ class HardwareBlock:
         Samples clipped to code 0 or 4095 on each channel.
     n_end_stop_impacts : int
         Impacts on an end stop during the block.
+    code_max, code_min : (int, int) or None
+        Largest and smallest (voltage, current) code of the block.
+    i_code_sum : int or None
+        Sum of the current codes (the current loop's measurement).
+    rows : ndarray or None
+        The kernel's whole ``(N_ROWS, n)`` output that ``truth`` and the ADC readings are views
+        of (``_kernel.R_*`` rows): the firmware picks the stream-rate truth from it in one
+        indexing operation instead of one per field.
     """
 
     sample_index: int
@@ -229,6 +238,12 @@ class HardwareBlock:
     n_adc_saturated_v: int
     n_adc_saturated_i: int
     n_end_stop_impacts: int
+    code_max: tuple[int, int] | None = None
+    code_min: tuple[int, int] | None = None
+    i_code_sum: int | None = None
+    rows: np.ndarray | None = None
+    #: Names of the first rows of ``rows`` (the ground truth), in order.
+    ROW_NAMES: ClassVar[tuple[str, ...]] = K.TRUTH_ROWS
 
     @property
     def n(self) -> int:
@@ -482,6 +497,9 @@ class Hardware:
         self._zeros: dict[int, np.ndarray] = {}
         self._empty = np.zeros(0)
         self._no_contact = np.zeros(4)
+        self._contact_key: Contact | None = None
+        self._contact = self._no_contact
+        self._madd_checked: np.ndarray | None = None
         self._scratch = np.zeros((2, 2 * self.dac_oversample // self.substeps + 1))
         self._counters = np.zeros(K.N_COUNTERS, dtype=np.int64)
         self.reset()
@@ -610,11 +628,18 @@ class Hardware:
             f = self._array(ext.f_ext_n, n, "f_ext_n")
             if ext.contact is not None:
                 c = ext.contact
-                contact = np.array([c.kernel_flag, c.k_n_per_m, c.d_n_s_per_m, c.x_e_m])
+                if c is not self._contact_key:  # a scenario hands the same Contact every block
+                    self._contact = np.array([c.kernel_flag, c.k_n_per_m, c.d_n_s_per_m, c.x_e_m])
+                    self._contact_key = c
+                contact = self._contact
             if ext.added_mass_kg is not None:
                 madd = self._array(ext.added_mass_kg, n, "added_mass_kg")
-                if madd.min() < 0.0:
-                    raise ValueError(f"ExternalInput.added_mass_kg must be >= 0, got min {madd.min()!r}")
+                # A read-only array checked before cannot have changed (scenarios share theirs).
+                if madd is not self._madd_checked:
+                    if madd.min() < 0.0:
+                        raise ValueError(f"ExternalInput.added_mass_kg must be >= 0, got min {madd.min()!r}")
+                    if not madd.flags.writeable:
+                        self._madd_checked = madd
             if ext.x_prescribed_m is not None:
                 xp, vp, ap = self._prescribed(self._array(ext.x_prescribed_m, n, "x_prescribed_m"))
             else:
@@ -624,7 +649,7 @@ class Hardware:
         cnt = self._counters
         cnt.fill(0)
         K.run_block(self._st, self._p, v, f, madd, contact, xp, vp, ap, self._rng, self._scratch, out, codes, cnt)
-        s, sv, si, imp, bad = cnt.tolist()
+        s, sv, si, imp, bad, vmax, imax, vmin, imin, isum = cnt.tolist()
         if bad:
             raise ValueError("v_dac_v and the ExternalInput arrays must be finite")
         index = self._index
@@ -641,6 +666,10 @@ class Hardware:
             sv,
             si,
             imp,
+            (vmax, imax),
+            (vmin, imin),
+            isum,
+            out,
         )
 
     def _prescribed(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -548,7 +548,11 @@ class SimRunner:
         """One TRUTH block per ``truth_block_s`` of contiguous samples (at most 65535: a u16 count)."""
         first = group[0]
         d = first.decimation
-        data = {k: np.concatenate([c.data[k] for c in group]) for k in first.data}
+        if all(c.array is not None for c in group):  # the plant's chunks: one join for every field
+            arr = first.array if len(group) == 1 else np.concatenate([c.array for c in group], axis=1)
+            data = dict(zip(first.data, arr))
+        else:
+            data = {k: np.concatenate([c.data[k] for c in group]) for k in first.data}
         n = len(next(iter(data.values())))
         per_block = max(1, min(65535, self._truth_block_ticks // d))
         name = self.board_name(node)

@@ -478,7 +478,10 @@ def _hand_external(sc: Scenario, t: np.ndarray) -> ExternalInput:
         mass = np.full(t.shape[0], prm["mass_kg"])
         mass.flags.writeable = False
         sc._cache[("hand_mass", t.shape[0])] = mass
-    return ExternalInput(f, contact=Contact(k_h, d_h, _HAND_ANCHOR_M), added_mass_kg=mass)
+    contact = sc._cache.get("hand_contact")
+    if contact is None:  # one (immutable) object for every call: its checks run once
+        contact = sc._cache["hand_contact"] = Contact(k_h, d_h, _HAND_ANCHOR_M)
+    return ExternalInput(f, contact=contact, added_mass_kg=mass)
 
 
 def _require(prm: Mapping[str, Any], cond: bool, key: str, text: str) -> None:

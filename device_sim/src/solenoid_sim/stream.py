@@ -255,11 +255,16 @@ class SamplesOut:
 
 @dataclass(frozen=True)
 class TruthChunk:
-    """Ground truth at the stream rate: sample ``k0 + j`` is the state at ADC tick ``(k0 + j) * D``."""
+    """Ground truth at the stream rate: sample ``k0 + j`` is the state at ADC tick ``(k0 + j) * D``.
+
+    ``array``, when given, is the ``(len(data), n)`` array whose rows ``data``'s values are (in
+    ``data``'s order): the runner joins chunks with one concatenation instead of one per field.
+    """
 
     k0: int
     decimation: int
     data: dict[str, np.ndarray]
+    array: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(next(iter(self.data.values()))) if self.data else 0
@@ -294,6 +299,8 @@ def pick_truth(t0: int, end_tick: int, decimation: int, blocks: list) -> TruthCh
     k_first = -(-t0 // d)
     if k_first * d >= end_tick:
         return None
+    if all(getattr(b, "rows", None) is not None for b in blocks):
+        return _pick_rows(t0, k_first, d, blocks)
     names = [n for n in TRUTH_NAMES if truth_field(blocks[0].truth, n) is not None]
     picked: dict[str, list] = {n: [] for n in names}
     start = t0
@@ -307,6 +314,28 @@ def pick_truth(t0: int, end_tick: int, decimation: int, blocks: list) -> TruthCh
         start += n
     data = {n: (parts[0] if len(parts) == 1 else np.concatenate(parts)) for n, parts in picked.items()}
     return TruthChunk(k_first, d, data)
+
+
+@lru_cache(maxsize=8)
+def _truth_row_index(row_names: tuple[str, ...]) -> np.ndarray:
+    """Rows of a block's ``rows`` (named ``row_names``) holding :data:`TRUTH_NAMES`, in order."""
+    return np.array([row_names.index(n) for n in TRUTH_NAMES])
+
+
+def _pick_rows(t0: int, k_first: int, d: int, blocks: list) -> TruthChunk:
+    """:func:`pick_truth` for the plant's blocks: one fancy index per block on its kernel output
+    (the same float64 values as field by field, at a fraction of the calls)."""
+    index = _truth_row_index(type(blocks[0]).ROW_NAMES)
+    parts = []
+    start = t0
+    for blk in blocks:
+        rows = blk.rows
+        first = (-start) % d
+        if first < rows.shape[1]:
+            parts.append(rows[index, first::d])
+        start += rows.shape[1]
+    arr = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
+    return TruthChunk(k_first, d, dict(zip(TRUTH_NAMES, arr)), arr)
 
 
 # --------------------------------------------------------------------------- STATUS and INFO
