@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import argparse
 import copy
+import ctypes
 import logging
+import socket
+import struct
+import sys
 import time
 from collections.abc import Iterable
 from typing import Any
@@ -96,13 +100,115 @@ _NATIVE_FILTER_BACKENDS = ("SocketcanBus", "KvaserBus", "PcanBus", "VectorBus", 
 
 
 def install_command_filters(bus: can.BusABC) -> bool:
-    """Keep only protocol v1 command frames if the backend filters natively; report whether it did."""
+    """Keep only protocol v1 command frames if the backend filters natively; report whether it did.
+
+    ``udp_multicast`` filters in software only, after decoding every datagram into a
+    ``can.Message``, and multicast loopback hands the simulator each frame it sends: most of
+    what it receives is its own SAMPLES. On Linux a socket filter drops those in the kernel
+    (:func:`udp_command_filter`).
+    """
+    if type(bus).__name__ == "UdpMulticastBus":
+        return attach_udp_command_filter(bus)
     if type(bus).__name__ not in _NATIVE_FILTER_BACKENDS:
         return False
     try:
         bus.set_filters(COMMAND_FILTERS)
     except (can.CanError, NotImplementedError, OSError) as err:  # pragma: no cover - adapter specific
         log.debug("command filters not installed: %s", err)
+        return False
+    return True
+
+
+#: Identifier range of the protocol's commands (CMD_SET_DRIVE .. CMD_CAL_COMMIT, every node id).
+_CMD_BASES = sorted(int(t) for t in MessageType if t.name.startswith("CMD_"))
+COMMAND_ID_RANGE = (_CMD_BASES[0], _CMD_BASES[-1] | 0x1F)
+assert _CMD_BASES == list(range(_CMD_BASES[0], _CMD_BASES[-1] + 1, 0x20)), "command bases must be contiguous"
+
+# Classic BPF (linux/filter.h): opcodes used below.
+_BPF_LDB, _BPF_LDH, _BPF_LDW = 0x30, 0x28, 0x20  # ld{b,h,w} [k], absolute
+_BPF_JEQ, _BPF_JGE, _BPF_JGT = 0x15, 0x35, 0x25  # if A ==/>=/> k goto jt else jf
+_BPF_RET = 0x06
+_SO_ATTACH_FILTER = 26
+_UDP_HEADER = 8  # a UDP socket's filter sees the datagram from its UDP header on
+
+
+def udp_command_filter(id_range: tuple[int, int] = COMMAND_ID_RANGE) -> list[tuple[int, int, int, int]]:
+    """A classic BPF program (``(code, jt, jf, k)`` rows) that drops a python-can
+    ``udp_multicast`` datagram whose frame identifier lies outside ``id_range``.
+
+    python-can packs a frame as a msgpack map whose first two entries are ``timestamp`` (a
+    float64) and ``arbitration_id``, so the identifier sits at a fixed offset. The program checks
+    that layout byte for byte and drops only a datagram that has it and an identifier outside
+    the range; anything else (another layout, another python-can version) is accepted and left to
+    the software check in :meth:`SimRunner._dispatch <solenoid_sim.runner.SimRunner>`. So the
+    filter can only take away frames the simulator would ignore.
+    """
+    lo, hi = id_range
+    layout = [  # (load, payload offset, value): b"\x8b\xa9timestamp\xcb" <8 bytes> b"\xaearbitration_id"
+        (_BPF_LDB, 0, 0x8B),
+        (_BPF_LDW, 1, 0xA974696D),
+        (_BPF_LDW, 5, 0x65737461),
+        (_BPF_LDH, 9, 0x6D70),
+        (_BPF_LDB, 11, 0xCB),
+        (_BPF_LDW, 20, 0xAE617262),
+        (_BPF_LDW, 24, 0x69747261),
+        (_BPF_LDW, 28, 0x74696F6E),
+        (_BPF_LDH, 32, 0x5F69),
+        (_BPF_LDB, 34, 0x64),
+    ]
+    code: list[tuple[int, str | None, str | None, int]] = []  # jump targets by label; None: next
+    labels: dict[str, int] = {}
+
+    def load(op: int, offset: int) -> None:
+        code.append((op, None, None, _UDP_HEADER + offset))
+
+    for op, offset, value in layout:
+        load(op, offset)
+        code.append((_BPF_JEQ, None, "accept", value))
+    load(_BPF_LDB, 35)  # the identifier: a positive fixint, or uint8 (0xcc) / uint16 (0xcd) + value
+    code.append((_BPF_JGE, None, "range", 0x80))
+    code.append((_BPF_JEQ, None, "uint16", 0xCC))
+    load(_BPF_LDB, 36)
+    code.append((_BPF_JGE, "range", "range", 0))  # always true: on to the range test
+    labels["uint16"] = len(code)
+    code.append((_BPF_JEQ, None, "accept", 0xCD))
+    load(_BPF_LDH, 36)
+    labels["range"] = len(code)
+    code.append((_BPF_JGE, None, "drop", lo))
+    code.append((_BPF_JGT, "drop", "accept", hi))
+    labels["accept"] = len(code)
+    code.append((_BPF_RET, None, None, 0xFFFFFFFF))  # the whole datagram
+    labels["drop"] = len(code)
+    code.append((_BPF_RET, None, None, 0))
+
+    def rel(i: int, target: str | None) -> int:
+        return 0 if target is None else labels[target] - i - 1
+
+    return [(op, rel(i, jt), rel(i, jf), k) for i, (op, jt, jf, k) in enumerate(code)]
+
+
+def attach_udp_command_filter(bus: can.BusABC) -> bool:
+    """Attach :func:`udp_command_filter` to a ``udp_multicast`` bus's socket (Linux); report
+    whether it was. The socket stays python-can's: only a duplicate of its descriptor is used."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        fd = bus.fileno()
+    except (AttributeError, NotImplementedError, OSError):
+        return False
+    if fd < 0:
+        return False
+    rows = udp_command_filter()
+    prog = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *r) for r in rows))
+    fprog = struct.pack("HL", len(rows), ctypes.addressof(prog))
+    try:
+        sock = socket.socket(fileno=socket.dup(fd))
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)
+        finally:
+            sock.close()
+    except OSError as err:  # an old or unusual kernel: the software check still runs
+        log.debug("udp_multicast command filter not attached: %s", err)
         return False
     return True
 
