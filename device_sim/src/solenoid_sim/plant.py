@@ -634,12 +634,14 @@ class Hardware:
                 contact = self._contact
             if ext.added_mass_kg is not None:
                 madd = self._array(ext.added_mass_kg, n, "added_mass_kg")
-                # A read-only array checked before cannot have changed (scenarios share theirs).
-                if madd is not self._madd_checked:
+                # A read-only array checked before cannot have changed: scenarios share theirs,
+                # and the firmware hands slices of it (whose base is that array).
+                root = madd.base if isinstance(madd.base, np.ndarray) else madd
+                if root is not self._madd_checked or root.flags.writeable:
                     if madd.min() < 0.0:
                         raise ValueError(f"ExternalInput.added_mass_kg must be >= 0, got min {madd.min()!r}")
-                    if not madd.flags.writeable:
-                        self._madd_checked = madd
+                    if not root.flags.writeable and (root is madd or root.min() >= 0.0):
+                        self._madd_checked = root
             if ext.x_prescribed_m is not None:
                 xp, vp, ap = self._prescribed(self._array(ext.x_prescribed_m, n, "x_prescribed_m"))
             else:

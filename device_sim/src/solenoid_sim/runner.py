@@ -228,6 +228,11 @@ class SimRunner:
         self.t0_ns: int | None = None  # host time of board time 0
         self._anchor: tuple[int, float] | None = None  # (tick, monotonic) for pacing
         self._truth_buf: dict[int, list[TruthChunk]] = {n: [] for n in self.boards}
+        # What each buffer holds, kept as chunks arrive, so that a tick which completes no TRUTH
+        # block costs no pass over the buffer: its length in ADC ticks, and whether it has a
+        # discontinuity (then the part before it is due at once).
+        self._truth_ticks: dict[int, int] = {n: 0 for n in self.boards}
+        self._truth_split: set[int] = set()
         self._deferred: list = []  # (arrival tick, seq, board, frame): commands received while behind
         self._deferred_seq = itertools.count()
         self._lock = threading.RLock()
@@ -465,7 +470,9 @@ class SimRunner:
             self._send_pending()
             if self.truth is not None:
                 for node, board in self.boards.items():
-                    self._truth_buf[node].extend(board.pop_truth())
+                    new = board.pop_truth()
+                    if new:
+                        self._buffer_truth(node, new)
                 self._flush_truth()
             else:
                 for board in self.boards.values():
@@ -517,20 +524,25 @@ class SimRunner:
             self.stats.frames_dropped += 1
 
     # ------------------------------------------------------------------ truth
+    def _buffer_truth(self, node: int, new: list[TruthChunk]) -> None:
+        buf = self._truth_buf[node]
+        for c in new:
+            if buf and not _contiguous(buf[-1], c):
+                self._truth_split.add(node)
+            buf.append(c)
+            self._truth_ticks[node] += len(c) * c.decimation
+
     def _flush_truth(self, force: bool = False) -> None:
         if self.truth is None:
             return
         for node, chunks in self._truth_buf.items():
             if not chunks:
                 continue
+            if not force and node not in self._truth_split and self._truth_ticks[node] < self._truth_block_ticks:
+                continue  # one contiguous run, shorter than a block: what the grouping below keeps
             groups: list[list[TruthChunk]] = [[chunks[0]]]
             for c in chunks[1:]:
-                prev = groups[-1][-1]
-                if (
-                    c.decimation == prev.decimation
-                    and c.k0 == prev.k0 + len(prev)
-                    and c.data.keys() == prev.data.keys()
-                ):
+                if _contiguous(groups[-1][-1], c):
                     groups[-1].append(c)
                 else:
                     groups.append([c])
@@ -543,6 +555,8 @@ class SimRunner:
                     break
                 self._publish_truth(node, g)
             self._truth_buf[node] = keep
+            self._truth_ticks[node] = sum(len(c) * c.decimation for c in keep)
+            self._truth_split.discard(node)
 
     def _publish_truth(self, node: int, group: list[TruthChunk]) -> None:
         """One TRUTH block per ``truth_block_s`` of contiguous samples (at most 65535: a u16 count)."""
@@ -568,6 +582,11 @@ class SimRunner:
                 self.truth.publish(name, block)  # type: ignore[union-attr]
             except Exception as err:  # truth is for tests/benchmarks: never stop the boards for it
                 log.warning("truth publish failed: %s", err)
+
+
+def _contiguous(prev: TruthChunk, c: TruthChunk) -> bool:
+    """``c`` continues ``prev``: same decimation and fields, the next sample index."""
+    return c.decimation == prev.decimation and c.k0 == prev.k0 + len(prev) and c.data.keys() == prev.data.keys()
 
 
 #: A frame stamped further ahead of board time than this has a clock we do not trust: run it now.

@@ -267,6 +267,8 @@ class TruthChunk:
     array: np.ndarray | None = None
 
     def __len__(self) -> int:
+        if self.array is not None:
+            return int(self.array.shape[1])
         return len(next(iter(self.data.values()))) if self.data else 0
 
 
