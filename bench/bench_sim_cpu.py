@@ -177,6 +177,8 @@ def run_case(
     m = _STOP_RE.search(text)
     wall = w1 - w0
     cores = (c1 - c0) / wall
+    got = [s1.get(b, 0) - s0.get(b, 0) for b in boards]
+    sim_s = min(got) / rate_sps if truth_on else wall
     row: dict = {
         "boards": n_boards,
         "stream_rate_sps": rate_sps,
@@ -184,6 +186,9 @@ def run_case(
         "cpu_cores": round(cores, 3),
         "cpu_cores_per_board": round(cores / n_boards, 3),
         "truth_rate_sps": {b: round((s1.get(b, 0) - s0.get(b, 0)) / wall) for b in boards},
+        # CPU per second of board time (from the truth received): on a loaded box a starved
+        # simulator falls behind and uses fewer cores than it needs, which this does not hide.
+        "cpu_s_per_board_s": round((c1 - c0) / sim_s, 3) if sim_s > 0 else None,
         "loadavg_1min": [round(load0[0], 2), round(load1[0], 2)],
         "exit_code": p.returncode,
     }
@@ -240,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(row)
                 print(
                     f"{nb} board(s) at {rate} S/s: {row['cpu_cores']:.3f} cores "
-                    f"({row['cpu_cores_per_board']:.3f}/board), late ticks {row.get('late_ticks')}, "
+                    f"({row['cpu_cores_per_board']:.3f}/board; {row['cpu_s_per_board_s']} cpu-s per board-time s), "
+                    f"late ticks {row.get('late_ticks')}, "
                     f"lag p99 {row.get('lag_p99_ms')} ms max {row.get('lag_max_ms')} ms, "
                     f"truth {row['truth_rate_sps']} S/s, load {row['loadavg_1min']}",
                     flush=True,
