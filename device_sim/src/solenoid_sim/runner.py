@@ -375,6 +375,7 @@ class SimRunner:
         if end_tick is not None:
             due_tick = min(due_tick, end_tick)
         deadline = self._tick_time(due_tick)
+        drained = False  # the last wait ran to the deadline with nothing received
         while not self._stop.is_set():
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -384,9 +385,13 @@ class SimRunner:
                 with self._lock:
                     self._dispatch(msg)
                     self._send_pending()
+                drained = False
+            else:
+                drained = remaining <= 0.05
         if self._stop.is_set():
             return None
-        self._poll_rx()
+        if not drained:  # behind the clock (no wait at all) or woken by a frame: take what came since
+            self._poll_rx()
         a_tick, a_mono = self._anchor  # type: ignore[misc]
         now_tick = a_tick + math.floor((time.monotonic() - a_mono) * self.adc_rate)
         target = max(due_tick, now_tick // self._ovs * self._ovs)

@@ -435,7 +435,8 @@ def hand_target(parameters: Mapping[str, Any], t_s: np.ndarray) -> tuple[np.ndar
     c, a, traj = prm["center_m"], prm["amplitude_m"], prm["trajectory"]
     if traj == "sine":
         w = 2.0 * np.pi * prm["frequency_hz"]
-        return c + a * np.sin(w * t), a * w * np.cos(w * t)
+        wt = w * t  # once for both (the same values, one array operation fewer per block)
+        return c + a * np.sin(wt), a * w * np.cos(wt)
     ramp = prm["ramp_s"]
     if traj == "step":
         # Level +1 for the first half period, -1 for the second; each edge starts at the half period.
