@@ -567,9 +567,11 @@ class SimRunner:
         """One TRUTH block per ``truth_block_s`` of contiguous samples (at most 65535: a u16 count)."""
         first = group[0]
         d = first.decimation
-        if all(c.array is not None for c in group):  # the plant's chunks: one join for every field
-            arr = first.array if len(group) == 1 else np.concatenate([c.array for c in group], axis=1)
-            data = dict(zip(first.data, arr))
+        arrays = [c.array for c in group if c.array is not None and c.array_rows == first.array_rows]
+        if len(arrays) == len(group):  # the plant's chunks: one join for every field
+            arr = arrays[0] if len(arrays) == 1 else np.concatenate(arrays, axis=1)
+            at = first.array_rows if first.array_rows is not None else range(len(first.data))
+            data = {k: arr[i] for k, i in zip(first.data, at)}
         else:
             data = {k: np.concatenate([c.data[k] for c in group]) for k in first.data}
         n = len(next(iter(data.values())))

@@ -257,14 +257,16 @@ class SamplesOut:
 class TruthChunk:
     """Ground truth at the stream rate: sample ``k0 + j`` is the state at ADC tick ``(k0 + j) * D``.
 
-    ``array``, when given, is the ``(len(data), n)`` array whose rows ``data``'s values are (in
-    ``data``'s order): the runner joins chunks with one concatenation instead of one per field.
+    ``array``, when given, is a ``(rows, n)`` array whose rows ``data``'s values are: field ``j``
+    of ``data`` is row ``array_rows[j]`` (default ``j``). The runner joins chunks with one
+    concatenation instead of one per field.
     """
 
     k0: int
     decimation: int
     data: dict[str, np.ndarray]
     array: np.ndarray | None = None
+    array_rows: tuple[int, ...] | None = None
 
     def __len__(self) -> int:
         if self.array is not None:
@@ -301,7 +303,8 @@ def pick_truth(t0: int, end_tick: int, decimation: int, blocks: list) -> TruthCh
     k_first = -(-t0 // d)
     if k_first * d >= end_tick:
         return None
-    if all(getattr(b, "rows", None) is not None for b in blocks):
+    # The blocks of one pass come from one hardware: the plant's all have their kernel rows.
+    if getattr(blocks[0], "rows", None) is not None and getattr(blocks[-1], "rows", None) is not None:
         return _pick_rows(t0, k_first, d, blocks)
     names = [n for n in TRUTH_NAMES if truth_field(blocks[0].truth, n) is not None]
     picked: dict[str, list] = {n: [] for n in names}
@@ -325,19 +328,21 @@ def _truth_row_index(row_names: tuple[str, ...]) -> np.ndarray:
 
 
 def _pick_rows(t0: int, k_first: int, d: int, blocks: list) -> TruthChunk:
-    """:func:`pick_truth` for the plant's blocks: one fancy index per block on its kernel output
-    (the same float64 values as field by field, at a fraction of the calls)."""
+    """:func:`pick_truth` for the plant's blocks: a strided view of the kernel output's first rows
+    per block, no copy (the same float64 values as field by field, at a fraction of the calls)."""
     index = _truth_row_index(type(blocks[0]).ROW_NAMES)
+    span = int(index.max()) + 1
     parts = []
     start = t0
     for blk in blocks:
         rows = blk.rows
         first = (-start) % d
         if first < rows.shape[1]:
-            parts.append(rows[index, first::d])
+            parts.append(rows[:span, first::d])
         start += rows.shape[1]
     arr = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
-    return TruthChunk(k_first, d, dict(zip(TRUTH_NAMES, arr)), arr)
+    at = tuple(int(i) for i in index)
+    return TruthChunk(k_first, d, {name: arr[i] for name, i in zip(TRUTH_NAMES, at)}, arr, at)
 
 
 # --------------------------------------------------------------------------- STATUS and INFO
