@@ -228,6 +228,11 @@ class SimRunner:
         self.t0_ns: int | None = None  # host time of board time 0
         self._anchor: tuple[int, float] | None = None  # (tick, monotonic) for pacing
         self._truth_buf: dict[int, list[TruthChunk]] = {n: [] for n in self.boards}
+        # What each buffer holds, kept as chunks arrive, so that a tick which completes no TRUTH
+        # block costs no pass over the buffer: its length in ADC ticks, and whether it has a
+        # discontinuity (then the part before it is due at once).
+        self._truth_ticks: dict[int, int] = {n: 0 for n in self.boards}
+        self._truth_split: set[int] = set()
         self._deferred: list = []  # (arrival tick, seq, board, frame): commands received while behind
         self._deferred_seq = itertools.count()
         self._lock = threading.RLock()
@@ -370,6 +375,7 @@ class SimRunner:
         if end_tick is not None:
             due_tick = min(due_tick, end_tick)
         deadline = self._tick_time(due_tick)
+        drained = False  # the last wait ran to the deadline with nothing received
         while not self._stop.is_set():
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -379,9 +385,13 @@ class SimRunner:
                 with self._lock:
                     self._dispatch(msg)
                     self._send_pending()
+                drained = False
+            else:
+                drained = remaining <= 0.05
         if self._stop.is_set():
             return None
-        self._poll_rx()
+        if not drained:  # behind the clock (no wait at all) or woken by a frame: take what came since
+            self._poll_rx()
         a_tick, a_mono = self._anchor  # type: ignore[misc]
         now_tick = a_tick + math.floor((time.monotonic() - a_mono) * self.adc_rate)
         target = max(due_tick, now_tick // self._ovs * self._ovs)
@@ -465,7 +475,9 @@ class SimRunner:
             self._send_pending()
             if self.truth is not None:
                 for node, board in self.boards.items():
-                    self._truth_buf[node].extend(board.pop_truth())
+                    new = board.pop_truth()
+                    if new:
+                        self._buffer_truth(node, new)
                 self._flush_truth()
             else:
                 for board in self.boards.values():
@@ -517,20 +529,25 @@ class SimRunner:
             self.stats.frames_dropped += 1
 
     # ------------------------------------------------------------------ truth
+    def _buffer_truth(self, node: int, new: list[TruthChunk]) -> None:
+        buf = self._truth_buf[node]
+        for c in new:
+            if buf and not _contiguous(buf[-1], c):
+                self._truth_split.add(node)
+            buf.append(c)
+            self._truth_ticks[node] += len(c) * c.decimation
+
     def _flush_truth(self, force: bool = False) -> None:
         if self.truth is None:
             return
         for node, chunks in self._truth_buf.items():
             if not chunks:
                 continue
+            if not force and node not in self._truth_split and self._truth_ticks[node] < self._truth_block_ticks:
+                continue  # one contiguous run, shorter than a block: what the grouping below keeps
             groups: list[list[TruthChunk]] = [[chunks[0]]]
             for c in chunks[1:]:
-                prev = groups[-1][-1]
-                if (
-                    c.decimation == prev.decimation
-                    and c.k0 == prev.k0 + len(prev)
-                    and c.data.keys() == prev.data.keys()
-                ):
+                if _contiguous(groups[-1][-1], c):
                     groups[-1].append(c)
                 else:
                     groups.append([c])
@@ -543,12 +560,20 @@ class SimRunner:
                     break
                 self._publish_truth(node, g)
             self._truth_buf[node] = keep
+            self._truth_ticks[node] = sum(len(c) * c.decimation for c in keep)
+            self._truth_split.discard(node)
 
     def _publish_truth(self, node: int, group: list[TruthChunk]) -> None:
         """One TRUTH block per ``truth_block_s`` of contiguous samples (at most 65535: a u16 count)."""
         first = group[0]
         d = first.decimation
-        data = {k: np.concatenate([c.data[k] for c in group]) for k in first.data}
+        arrays = [c.array for c in group if c.array is not None and c.array_rows == first.array_rows]
+        if len(arrays) == len(group):  # the plant's chunks: one join for every field
+            arr = arrays[0] if len(arrays) == 1 else np.concatenate(arrays, axis=1)
+            at = first.array_rows if first.array_rows is not None else range(len(first.data))
+            data = {k: arr[i] for k, i in zip(first.data, at)}
+        else:
+            data = {k: np.concatenate([c.data[k] for c in group]) for k in first.data}
         n = len(next(iter(data.values())))
         per_block = max(1, min(65535, self._truth_block_ticks // d))
         name = self.board_name(node)
@@ -564,6 +589,11 @@ class SimRunner:
                 self.truth.publish(name, block)  # type: ignore[union-attr]
             except Exception as err:  # truth is for tests/benchmarks: never stop the boards for it
                 log.warning("truth publish failed: %s", err)
+
+
+def _contiguous(prev: TruthChunk, c: TruthChunk) -> bool:
+    """``c`` continues ``prev``: same decimation and fields, the next sample index."""
+    return c.decimation == prev.decimation and c.k0 == prev.k0 + len(prev) and c.data.keys() == prev.data.keys()
 
 
 #: A frame stamped further ahead of board time than this has a clock we do not trust: run it now.

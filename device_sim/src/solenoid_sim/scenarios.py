@@ -435,7 +435,8 @@ def hand_target(parameters: Mapping[str, Any], t_s: np.ndarray) -> tuple[np.ndar
     c, a, traj = prm["center_m"], prm["amplitude_m"], prm["trajectory"]
     if traj == "sine":
         w = 2.0 * np.pi * prm["frequency_hz"]
-        return c + a * np.sin(w * t), a * w * np.cos(w * t)
+        wt = w * t  # once for both (the same values, one array operation fewer per block)
+        return c + a * np.sin(wt), a * w * np.cos(wt)
     ramp = prm["ramp_s"]
     if traj == "step":
         # Level +1 for the first half period, -1 for the second; each edge starts at the half period.
@@ -478,7 +479,10 @@ def _hand_external(sc: Scenario, t: np.ndarray) -> ExternalInput:
         mass = np.full(t.shape[0], prm["mass_kg"])
         mass.flags.writeable = False
         sc._cache[("hand_mass", t.shape[0])] = mass
-    return ExternalInput(f, contact=Contact(k_h, d_h, _HAND_ANCHOR_M), added_mass_kg=mass)
+    contact = sc._cache.get("hand_contact")
+    if contact is None:  # one (immutable) object for every call: its checks run once
+        contact = sc._cache["hand_contact"] = Contact(k_h, d_h, _HAND_ANCHOR_M)
+    return ExternalInput(f, contact=contact, added_mass_kg=mass)
 
 
 def _require(prm: Mapping[str, Any], cond: bool, key: str, text: str) -> None:
