@@ -310,6 +310,18 @@ def test_no_service_at_all_fails_fast():
         assert time.monotonic() - t0 < 1.0
 
 
+def test_a_closed_client_raises_its_own_error_not_zenohs():
+    """A command, a query or an info after the session closed (a callback racing a shutdown, as
+    the bilateral controller's did) raise ClientClosed, a ClientError and a ConnectionError."""
+    c = sc.Client(f"tcp/127.0.0.1:{free_port()}")
+    board = c.board("sn1")
+    c.close()
+    for call in (lambda: board.off(reply=False), lambda: board.set_current(0.01), board.info):
+        with pytest.raises(sc.ClientClosed, match="sn1") as ei:
+            call()
+        assert isinstance(ei.value, sc.ClientError) and isinstance(ei.value, ConnectionError)
+
+
 # ---------------------------------------------------------------- held drive
 def test_held_drive_resends_and_is_turned_off_on_exit(client, rig):
     board = client.board(BOARD)

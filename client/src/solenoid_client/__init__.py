@@ -22,6 +22,7 @@ from .config import DEFAULT_ENDPOINT, zenoh_config
 from .drive import Drive
 from .errors import (
     BoardOffline,
+    ClientClosed,
     ClientConfigError,
     ClientError,
     ClientTimeoutError,
@@ -54,6 +55,7 @@ __all__ = [
     "BoardInfo",
     "BoardOffline",
     "Client",
+    "ClientClosed",
     "ClientConfigError",
     "ClientError",
     "ClientTimeoutError",

@@ -29,7 +29,14 @@ from solenoid_protocol.payloads import State, encode_json
 
 from .config import zenoh_config
 from .drive import Drive
-from .errors import BoardOffline, ClientConfigError, ClientTimeoutError, InvalidArgument, ServiceUnavailable
+from .errors import (
+    BoardOffline,
+    ClientClosed,
+    ClientConfigError,
+    ClientTimeoutError,
+    InvalidArgument,
+    ServiceUnavailable,
+)
 from .replies import (
     UNKNOWN_BOARD_CODE,
     BoardInfo,
@@ -173,7 +180,11 @@ class Board:
         """The service's record of this board (INFO, calibration in use, config, health)."""
         key = pl.info_key(self.name, self.prefix)
         t = self._client.query_timeout_s if timeout_s is None else timeout_s
-        ok, payload = _first_reply(self._session.get(key, timeout=t), key, t, self._silence)
+        try:
+            replies = self._session.get(key, timeout=t)
+        except zenoh.ZError as err:
+            raise ClientClosed(f"{self.name}: info not asked: {err}") from err
+        ok, payload = _first_reply(replies, key, t, self._silence)
         return parse_info_reply(self.name, ok, payload)
 
     # ------------------------------------------------------------ commands
@@ -188,7 +199,10 @@ class Board:
         if reply:
             return self.start_command(verb, fields, timeout_s).result()
         body = command_body(verb, fields)
-        self._session.put(pl.cmd_key(self.name, verb, self.prefix), body)
+        try:
+            self._session.put(pl.cmd_key(self.name, verb, self.prefix), body)
+        except zenoh.ZError as err:  # the only failure of a put: the session is closed
+            raise ClientClosed(f"{self.name}: {verb} not sent: {err}") from err
         return None
 
     def start_command(
@@ -198,7 +212,11 @@ class Board:
         body = command_body(verb, fields)
         key = pl.cmd_key(self.name, verb, self.prefix)
         t = self._client.query_timeout_s if timeout_s is None else timeout_s
-        return PendingCommand(self.name, verb, key, self._session.get(key, payload=body, timeout=t), t, self._silence)
+        try:
+            replies = self._session.get(key, payload=body, timeout=t)
+        except zenoh.ZError as err:
+            raise ClientClosed(f"{self.name}: {verb} not sent: {err}") from err
+        return PendingCommand(self.name, verb, key, replies, t, self._silence)
 
     def set_current(self, current_a: float, *, reply: bool = True) -> CommandReply | None:
         """DC current mode, setpoint ``current_a`` (A)."""

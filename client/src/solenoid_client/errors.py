@@ -86,6 +86,10 @@ class BoardOffline(ClientError, ConnectionError):
         self.board = board
 
 
+class ClientClosed(ClientError, ConnectionError):
+    """This client's Zenoh session is closed (by :meth:`Client.close`, or Zenoh shut it): nothing can be sent."""
+
+
 class StreamClosed(ClientError):
     """The stream was closed on this side (by its owner, or by closing the client); iteration just stops."""
 

@@ -24,7 +24,7 @@ from solenoid_protocol import payloads as pl
 from solenoid_protocol.payloads import State
 
 from ..client import Board, Client
-from ..errors import BoardOffline, ClientError
+from ..errors import BoardOffline, ClientClosed, ClientError
 from .core import ROLES, ActuatorModel, BilateralCore, Command, Gains, SafetyConfig, StepResult
 
 log = logging.getLogger(__name__)
@@ -217,6 +217,8 @@ class BilateralRuntime:
                 board.command("force", {"force_n": cmd.force_n}, reply=False)
         except BoardOffline:
             pass  # the liveliness callback trips the core
+        except ClientClosed:
+            pass  # stopping: a state that raced the session's close; the boards' watchdogs hold them safe
         except ClientError as err:
             self._send_errors += 1
             if self._send_errors in (1, 10, 100) or self._send_errors % 1000 == 0:
