@@ -4,8 +4,9 @@ A board's info record carries its estimator's delay and noise figures: scipy's i
 Riccati solve, a few hundred ms the first time. The first controller to ask used to compute them
 inside ``Service.info`` while holding the service lock, which ingest takes for every frame: the
 service stalled 0.3-0.5 s ("ingest lag 0.48 s") and the controller then tripped on the states that
-piled up. Now the figures are computed in the background when the pipeline is built, and
-``Service.info`` builds the calibration record outside the lock.
+piled up. Now ``Service.info`` builds the calibration record outside the lock. (The figures are
+not computed ahead of the first query: the compiled chain's start loads no scipy,
+tests/architecture/test_lazy_imports.py.)
 """
 
 import threading
@@ -97,13 +98,3 @@ def test_a_slow_info_record_does_not_hold_the_service_lock(rig):
     t.join(30.0)
     assert out["info"]["calibration"]["source"] == "INFO"
     assert out["info"]["calibration"]["estimator"]["force_delay_s"] is not None
-
-
-@pytest.mark.parametrize("rig", [lambda p: p], indirect=True)
-def test_the_estimator_figures_are_computed_before_anyone_asks(rig):
-    svc, board, built = rig
-    _online(svc, board)
-    pipe = built[-1]
-    # nobody has asked for the info record: the background warm-up fills the pipeline's cache
-    assert wait_for(lambda: pipe.__dict__.get("_estimator_dict") is not None, timeout=60.0)
-    assert pipe.__dict__["_estimator_dict"]["force_delay_s"] > 0

@@ -478,9 +478,11 @@ class Service:
             pipe = sess.pipeline
             status = sess.calibration_status() if pipe is None else None
         # Outside the lock: the pipeline's calibration record (its estimator figures are a few
-        # hundred ms of scipy the first time, unless the background warm-up has run) must not hold
-        # up ingest, which takes the same lock for every frame. A pipeline replaced meanwhile is
-        # still a consistent record of the one this query found.
+        # hundred ms of scipy's import and a Riccati solve the first time) must not hold up ingest,
+        # which takes the same lock for every frame (it did: a 0.3-0.5 s stall when the first
+        # controller asked, issue 13). They are not computed ahead: the compiled chain's start
+        # loads no scipy (tests/architecture/test_lazy_imports.py). A pipeline replaced meanwhile
+        # is still a consistent record of the one this query found.
         calibration = pipe.calibration_dict() if pipe is not None else status
         with self._lock:
             return {
@@ -510,19 +512,7 @@ def _starting_kernels_for_python_chains(factory: Callable, cfg) -> Callable:
         pipeline = factory(session)
         if getattr(pipeline, "chain", "c") != "c":
             kernels.start_background(kalman=cfg.estimation.force_estimator == "kalman")
-        warm = getattr(pipeline, "estimator_dict", None)
-        if warm is not None:
-            # The info record's estimator figures (scipy's import and a Riccati solve, a few hundred
-            # ms) are computed now, off the ingest thread, not by the first controller that asks:
-            # that query used to stall ingest for 0.3-0.5 s (issue 13, the bilateral row).
-            threading.Thread(target=_warm, args=(warm,), name="estimator-figures", daemon=True).start()
         return pipeline
 
     return build
 
-
-def _warm(compute: Callable) -> None:
-    try:
-        compute()
-    except Exception:  # the info query computes (and reports) it again; never kill a thread silently
-        log.debug("estimator figures warm-up failed", exc_info=True)
