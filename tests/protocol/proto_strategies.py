@@ -19,14 +19,16 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
 from solenoid_protocol import codec
+from tests.hypothesis_budget import examples
 
 REPO = Path(__file__).resolve().parents[2]
 PROTOCOL_DIR = REPO / "protocol"
 
 # Hypothesis settings for this directory: no deadline (CI machines stall), a fixed
-# example budget that keeps the whole protocol suite well under a minute.
-SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-FEW = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# example budget that keeps the whole protocol suite well under a minute (a quarter of it in
+# `make test`: tests/hypothesis_budget.py).
+SETTINGS = settings(max_examples=examples(150), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FEW = settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 DB = codec.load_dbc()
 

@@ -16,6 +16,7 @@ from solenoid_protocol.payloads import COMMAND_VERBS
 from solenoid_service.config import parse_config
 from solenoid_service.runtime.commands import REASONS
 from solenoid_service.runtime.service import Service
+from tests.hypothesis_budget import examples
 
 from .fakeboard import FakeBoard
 from .test_service_fakeboard import wait_for, zcfg
@@ -102,7 +103,9 @@ verbs = st.sampled_from([*COMMAND_VERBS, "launch"])
 
 
 @pytest.mark.slow
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(
+    max_examples=examples(80), deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large]
+)
 @given(verb=verbs, body=bodies, board=st.sampled_from([BOARD, BOARD, "sn1"]))
 def test_every_query_gets_exactly_one_reply(rig, verb, body, board):
     svc, client, states = rig

@@ -41,6 +41,7 @@ from solenoid_service.estimate.models import Calibration
 from solenoid_service.estimate.stream import ClockMapper
 from solenoid_service.runtime.pipeline import make_pipeline
 from solenoid_service.runtime.session import BoardSession
+from tests.hypothesis_budget import examples
 
 from .fakeboard import A_CAL, B_CAL, C_CAL, I_LSB, V_LSB, l_of_x
 
@@ -258,7 +259,7 @@ def usable(cal_info: InfoCalibration) -> Calibration | None:
 
 # ------------------------------------------------------------------ the invariants
 @pytest.mark.slow
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     cal_info=info_calibrations(),
     chunks=streams(),
@@ -311,7 +312,7 @@ def test_the_paper_calibration_gives_valid_records_on_a_clean_stream():
     assert all(abs(s.position_m - 0.003) < 20e-6 for s in states[-15:])
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(cal_info=info_calibrations())
 def test_a_session_with_any_info_comes_online_and_reports_its_calibration(cal_info):
     """Through the BoardSession: INFO in, the board is ready, health says whether and why not."""

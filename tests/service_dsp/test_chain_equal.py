@@ -38,6 +38,7 @@ from solenoid_service.estimate.calfile import load_calibration
 from solenoid_service.estimate.models import Calibration, TableCalibration
 from solenoid_service.estimate.stream import ClockMapper
 from solenoid_service.runtime.pipeline import BOARD_TABLE_SOURCE, BoardPipeline, make_pipeline
+from tests.hypothesis_budget import examples
 
 pytestmark = pytest.mark.skipif(not cchain.available(), reason=f"compiled chain not built: {cchain.import_error()}")
 
@@ -338,7 +339,9 @@ def stream(draw):
 
 
 @pytest.mark.slow
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(
+    max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large]
+)
 @given(
     s=stream(),
     estimator=st.sampled_from(["kalman", "direct"]),
@@ -392,7 +395,7 @@ def test_the_noise_average_near_the_threshold_across_gaps_resets_and_rails(noise
     assert 0.1 < low.mean() < 0.9, low.mean()  # near the threshold: both outcomes, many times
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=examples(15), deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), method=st.sampled_from(["impedance", "eq18"]))
 def test_no_calibration_records_equal(seed, method):
     """CAL_UNUSABLE: inductance, resistance, temperature from INFO's constants; NaN elsewhere."""

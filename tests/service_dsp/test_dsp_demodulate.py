@@ -19,6 +19,7 @@ from solenoid_service.estimate.dsp import (
     projection_matrix,
     samples_per_cycle,
 )
+from tests.hypothesis_budget import examples
 
 FS = 20_000.0
 FC = 1_000.0
@@ -339,7 +340,7 @@ _V_PROP, _I_PROP = _signal(600, seed=9)
 _BATCH_PROP = demodulate(_V_PROP, _I_PROP, FS, FC)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(st.lists(st.integers(min_value=1, max_value=600), min_size=1, max_size=40))
 def test_streaming_any_chunking_equals_batch(cuts):
     """Whatever the chunk boundaries, the windows are the batch's windows."""
