@@ -21,7 +21,13 @@ import pytest
 from .hosts import Site, missing_tools
 from .test_multihost import BIN, CARRIER_HZ, DEPLOY, ROUTER, STARTUP_BOUND_S, STREAM_RATE_SPS, Proc, wait_until
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(bool(missing_tools()), reason=f"needs {missing_tools()}")]
+# `long` (make test-long): four processes and a router across namespaces, half a minute on 2 cores;
+# `make test` keeps duplicate detection across two services in test_duplicate_board.py.
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.long,
+    pytest.mark.skipif(bool(missing_tools()), reason=f"needs {missing_tools()}"),
+]
 
 SERIAL_BASE = 300000
 BOARD = f"sn{SERIAL_BASE + 1}"

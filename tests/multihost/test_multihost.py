@@ -47,7 +47,15 @@ import pytest
 
 from .hosts import Site, missing_tools
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(bool(missing_tools()), reason=f"needs {missing_tools()}")]
+# `long` (make test-long): both layouts are two minutes or more of eight cold processes' start-up and
+# two outages on 2 cores. `make test` keeps multi-host routing in tests/deploy/test_deploy_multihost.py
+# (two host routers carry a service's STATE to a viewer on the other) and who-answers/duplicates in
+# test_duplicate_board.py.
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.long,
+    pytest.mark.skipif(bool(missing_tools()), reason=f"needs {missing_tools()}"),
+]
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy" / "zenoh"
@@ -278,10 +286,8 @@ class Rig:
         self.site.close()
 
 
-# The second layout (one site router) is `long` (make test-long): the same services, controller
-# and checks once more, a minute or two of eight processes' start-up and outages; the per-host
-# layout runs every check in `make test`.
-@pytest.fixture(scope="module", params=["per-host", pytest.param("site", marks=pytest.mark.long)])
+# Two layouts, the same services, controller and checks (the whole module is `long`, see pytestmark).
+@pytest.fixture(scope="module", params=["per-host", "site"])
 def rig(request, tmp_path_factory):
     r = Rig(request.param, tmp_path_factory.mktemp(request.param))
     try:
