@@ -220,10 +220,21 @@ def recorded():
     return info, out
 
 
+# Four corners of the 16 (model, method, estimator) cases run in `make test`: every model once,
+# every method and every estimator twice, every method x estimator pair once. The other twelve are
+# `long` (make test-long): the same chains on the same frames, a minute or more on 2 cores.
+CORNERS = {("info", "impedance", "kalman"), ("surface", "eq18", "kalman"), ("table", "impedance", "direct")}
+CORNERS |= {("damped", "eq18", "direct")}
+GRID = [
+    pytest.param(model, method, estimator, marks=() if (model, method, estimator) in CORNERS else pytest.mark.long)
+    for model in ("info", "surface", "table", "damped")
+    for method in ("impedance", "eq18")
+    for estimator in ("kalman", "direct")
+]
+
+
 @pytest.mark.slow  # (the simulator's 1.2 s and eight pairs of chains: ~1 min on the CI box)
-@pytest.mark.parametrize("estimator", ["kalman", "direct"])
-@pytest.mark.parametrize("method", ["impedance", "eq18"])
-@pytest.mark.parametrize("model", ["info", "surface", "table", "damped"])
+@pytest.mark.parametrize(("model", "method", "estimator"), GRID)
 def test_simulated_board_records_equal(recorded, estimator, method, model):
     info, fr = recorded
     quad = Calibration.from_info(info.calibration)

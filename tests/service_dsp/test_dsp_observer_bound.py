@@ -162,7 +162,9 @@ def _best_fit_delay(t_rep, fh, t, f, skip_s=1.0):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("damping", [0.0, 0.05])
+# 40 s of simulated plant each; the damped case runs in `make test`, the undamped one is `long`
+# (make test-long): the same filter and figures code on a plant without the damping term.
+@pytest.mark.parametrize("damping", [pytest.param(0.0, marks=pytest.mark.long), 0.05])
 def test_published_delay_is_the_estimators_on_a_simulated_plant(damping):
     # The info's force_delay_s is the steady-state analysis of the filter on its own model; a
     # filter run on that plant (an OU force, window averaging, white noise, prediction to the
