@@ -3,7 +3,8 @@
 The shell block under "Without vcan" is taken from README.md itself and run with bash. Two lines
 are dropped because the test already stands where they lead: ``make venv`` (the suite runs from
 the venv) and ``tools/in-netns bash`` (the suite already runs inside that namespace). Everything
-else, sim, service config, service, monitor, controller and the final ``kill``, runs verbatim, from
+else, sim, service config, service, monitor, controller and the final ``kill``, runs verbatim (only
+the monitor's and the controller's dwell times shortened, SHORTENED), from
 the repository root, so a README edit that breaks a command breaks this test.
 """
 
@@ -20,6 +21,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 README = REPO / "README.md"
 SKIPPED = ("make venv", "tools/in-netns bash")
+SHORTENED = {"--duration 40": "--duration 25", "--hold 10": "--hold 4"}
 
 
 def quickstart_block() -> str:
@@ -46,6 +48,14 @@ def test_block_is_what_the_test_expects():
 @pytest.mark.slow
 def test_vcan_free_quick_start_runs_as_written(tmp_path):
     lines = [ln for ln in quickstart_block().splitlines() if not ln.strip().startswith(SKIPPED)]
+    # The block's two dwell times, shortened (each asserted present once, so the README's commands
+    # still run as written otherwise): 40 s of monitor and 10 s of holding are for a reader to watch;
+    # the assertions need one board line and one accepted command. 25 s keeps room for a cold start.
+    text = "\n".join(lines)
+    for old, new in SHORTENED.items():
+        assert text.count(old) == 1, f"README quick start: expected {old!r} once; update SHORTENED"
+        text = text.replace(old, new)
+    lines = text.splitlines()
     script = tmp_path / "quickstart.sh"
     # No `set -e`: a failing step must not skip the block's final kill and leave its background jobs
     # running; `wait` then lets the script end only when both jobs have exited.
@@ -61,7 +71,7 @@ def test_vcan_free_quick_start_runs_as_written(tmp_path):
         start_new_session=True,
     )
     try:
-        # the block's own durations: monitor 40 s, controller 10 s; the rest is start-up on a busy box
+        # the block's own durations (as shortened): monitor 25 s, controller 4 s; the rest is start-up
         out, _ = p.communicate(timeout=240)
     except subprocess.TimeoutExpired:
         os.killpg(p.pid, signal.SIGKILL)  # the session is ours alone (start_new_session)

@@ -42,8 +42,13 @@ def _codec_values(msg: codec.Message) -> dict:
 
 @pytest.mark.slow
 def test_all_nodes_file_is_what_the_tool_derives():
-    # --check compares message by message (not text), so a cantools version's formatting does not matter.
-    assert load_tool("make_all_nodes_dbc").main(["--check"]) == 0, "run protocol/tools/make_all_nodes_dbc.py"
+    # What --check does (message by message, not text, so a cantools version's formatting does not
+    # matter), against the shipped file this module already loaded: loading it again is ~10 s on 2 cores.
+    tool = load_tool("make_all_nodes_dbc")
+    want = tool.build_database()
+    stale = "stale: run protocol/tools/make_all_nodes_dbc.py"
+    assert [tool.message_key(m) for m in ALL_NODES.messages] == [tool.message_key(m) for m in want.messages], stale
+    assert ALL_NODES.version == want.version, stale
 
 
 def test_all_nodes_file_has_every_message_at_every_node():
