@@ -34,8 +34,15 @@ def test_silent_board_and_restart_are_survived(rig):
     assert svc.p.poll() is None
 
 
-def test_invalid_commands_are_rejected(rig):
+def test_invalid_commands_are_rejected_then_sigterm_leaves_board_at_zero_drive(rig):
+    # One simulator and service for both checks (a cold start of each is seconds on 2 cores): the
+    # rejected commands first, then the SIGTERM that ends the service.
     sim, svc, col = start(rig, "--scenario", "free")
+    invalid_commands_are_rejected(rig, svc, col)
+    sigterm_leaves_board_at_zero_drive(rig, svc, col)
+
+
+def invalid_commands_are_rejected(rig, svc, col):
     for payload, why in [
         ({"current_a": 5.0}, "outside"),
         ({"current_a": "lots"}, "number"),
@@ -54,8 +61,7 @@ def test_invalid_commands_are_rejected(rig):
     assert svc.p.poll() is None
 
 
-def test_sigterm_leaves_board_at_zero_drive(rig):
-    sim, svc, col = start(rig, "--scenario", "free")
+def sigterm_leaves_board_at_zero_drive(rig, svc, col):
     ok, reply = rig.command(col.session, BOARD, "current", {"current_a": 0.1})
     assert ok, reply
 

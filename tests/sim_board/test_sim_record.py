@@ -10,7 +10,9 @@ from solenoid_protocol import MessageType, split_arbitration_id
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("suffix", [".log", ".blf"])
+# python-can picks the writer by suffix; the binary .blf runs in `make test`, the text .log is
+# `long` (make test-long): the same simulator run, a cold subprocess each.
+@pytest.mark.parametrize("suffix", [pytest.param(".log", marks=pytest.mark.long), ".blf"])
 def test_sim_records_its_traffic(tmp_path, suffix):
     rec = tmp_path / f"sim{suffix}"
     p = subprocess.run(
