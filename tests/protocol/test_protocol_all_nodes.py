@@ -129,27 +129,30 @@ def _candump_lines(fmt: str) -> tuple[str, list[tuple[int, codec.Message]]]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fmt", ["log", "default"])
-def test_cantools_decode_cli_reads_candump_output(fmt):
-    # The command PROTOCOL.md gives: candump ... | python -m cantools decode <all-nodes DBC>.
+# Each candump format once and each way of naming the nodes once (all-nodes file, or the mask on
+# the single file): a cold cantools process per case that loads the DBC, seconds on 2 cores.
+@pytest.mark.parametrize("fmt, how", [("log", "all-nodes"), ("default", "mask")])
+def test_cantools_decode_cli_reads_candump_output(fmt, how):
+    # The commands PROTOCOL.md gives: candump ... | python -m cantools decode <all-nodes DBC>, or
+    # python -m cantools decode -m 0x7E0 <DBC>.
     text, frames = _candump_lines(fmt)
-    for args in ([codec.all_nodes_dbc_path()], ["-m", hex(MASK), codec.dbc_path()]):
-        r = subprocess.run(
-            [sys.executable, "-m", "cantools", "decode", "--single-line", *args],
-            input=text,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert r.returncode == 0, r.stderr
-        out = r.stdout.splitlines()
-        assert len(out) == len(frames)
-        suffix = args[0] == codec.all_nodes_dbc_path()
-        for line, (node, msg) in zip(out, frames):
-            name = f"{msg.DBC_NAME}_N{node}" if suffix else msg.DBC_NAME
-            assert f" :: {name}(" in line, line
-        assert "current_setpoint_a: 0.1 A" in out[0] and "stream_rate_sps: 20000 S/s" in out[1]
-        assert "board_temperature_c: 25.5 degC" in out[2] and "i_19: 295" in out[3]  # 4095 - 19 * 200
+    args = [codec.all_nodes_dbc_path()] if how == "all-nodes" else ["-m", hex(MASK), codec.dbc_path()]
+    r = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", "--single-line", *args],
+        input=text,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    out = r.stdout.splitlines()
+    assert len(out) == len(frames)
+    suffix = args[0] == codec.all_nodes_dbc_path()
+    for line, (node, msg) in zip(out, frames):
+        name = f"{msg.DBC_NAME}_N{node}" if suffix else msg.DBC_NAME
+        assert f" :: {name}(" in line, line
+    assert "current_setpoint_a: 0.1 A" in out[0] and "stream_rate_sps: 20000 S/s" in out[1]
+    assert "board_temperature_c: 25.5 degC" in out[2] and "i_19: 295" in out[3]  # 4095 - 19 * 200
 
 
 def test_protocol_md_shows_these_commands():
