@@ -38,6 +38,9 @@ def test_invalid_commands_are_rejected_then_sigterm_leaves_board_at_zero_drive(r
     # One simulator and service for both checks (a cold start of each is seconds on 2 cores): the
     # rejected commands first, then the SIGTERM that ends the service.
     sim, svc, col = start(rig, "--scenario", "free")
+    # Online is not yet streaming: a board still BOOTING refuses every command before its payload
+    # is looked at (seen at load 12). The first estimate means it has left BOOTING.
+    assert col.wait(lambda c: len(c.states) > 0, 60), rig.logs()
     invalid_commands_are_rejected(rig, svc, col)
     sigterm_leaves_board_at_zero_drive(rig, svc, col)
 
