@@ -38,6 +38,7 @@ from solenoid_service.estimate.calfile import load_calibration
 from solenoid_service.estimate.models import Calibration, TableCalibration
 from solenoid_service.estimate.stream import ClockMapper
 from solenoid_service.runtime.pipeline import BOARD_TABLE_SOURCE, BoardPipeline, make_pipeline
+from tests.hypothesis_budget import examples
 
 pytestmark = pytest.mark.skipif(not cchain.available(), reason=f"compiled chain not built: {cchain.import_error()}")
 
@@ -219,10 +220,21 @@ def recorded():
     return info, out
 
 
+# Four corners of the 16 (model, method, estimator) cases run in `make test`: every model once,
+# every method and every estimator twice, every method x estimator pair once. The other twelve are
+# `long` (make test-long): the same chains on the same frames, a minute or more on 2 cores.
+CORNERS = {("info", "impedance", "kalman"), ("surface", "eq18", "kalman"), ("table", "impedance", "direct")}
+CORNERS |= {("damped", "eq18", "direct")}
+GRID = [
+    pytest.param(model, method, estimator, marks=() if (model, method, estimator) in CORNERS else pytest.mark.long)
+    for model in ("info", "surface", "table", "damped")
+    for method in ("impedance", "eq18")
+    for estimator in ("kalman", "direct")
+]
+
+
 @pytest.mark.slow  # (the simulator's 1.2 s and eight pairs of chains: ~1 min on the CI box)
-@pytest.mark.parametrize("estimator", ["kalman", "direct"])
-@pytest.mark.parametrize("method", ["impedance", "eq18"])
-@pytest.mark.parametrize("model", ["info", "surface", "table", "damped"])
+@pytest.mark.parametrize(("model", "method", "estimator"), GRID)
 def test_simulated_board_records_equal(recorded, estimator, method, model):
     info, fr = recorded
     quad = Calibration.from_info(info.calibration)
@@ -338,7 +350,9 @@ def stream(draw):
 
 
 @pytest.mark.slow
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(
+    max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large]
+)
 @given(
     s=stream(),
     estimator=st.sampled_from(["kalman", "direct"]),
@@ -392,7 +406,7 @@ def test_the_noise_average_near_the_threshold_across_gaps_resets_and_rails(noise
     assert 0.1 < low.mean() < 0.9, low.mean()  # near the threshold: both outcomes, many times
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=examples(15), deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), method=st.sampled_from(["impedance", "eq18"]))
 def test_no_calibration_records_equal(seed, method):
     """CAL_UNUSABLE: inductance, resistance, temperature from INFO's constants; NaN elsewhere."""
