@@ -515,4 +515,3 @@ def _starting_kernels_for_python_chains(factory: Callable, cfg) -> Callable:
         return pipeline
 
     return build
-
