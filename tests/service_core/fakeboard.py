@@ -10,6 +10,7 @@ not the estimator's accuracy (that is the simulator's and the bench's job).
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import can
@@ -167,3 +168,30 @@ class FakeBoard:
             elif name == "SetDrive":
                 self.drive = msg
         return got
+
+
+@contextlib.contextmanager
+def service_on_virtual_bus(chan: str, port: int | None = None, board_cls=None, **service_kw):
+    """A started Service and a fake board (``board_cls``, default :class:`FakeBoard`) on python-can
+    virtual channel ``chan``; Zenoh listening on ``127.0.0.1:port`` (none without a port), the
+    keep-alive always on. Yields ``(service, board)``; stops the service and both buses after."""
+    from solenoid_service.config import parse_config
+    from solenoid_service.runtime.service import Service
+
+    board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
+    svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
+    cfg = parse_config(
+        {
+            "can": [{"interface": "virtual", "channel": chan}],
+            "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"] if port else []},
+            "keepalive": {"mode": "always"},
+        }
+    )
+    svc = Service(cfg, buses=[svc_bus], **service_kw)
+    svc.start()
+    try:
+        yield svc, (board_cls or FakeBoard)(board_bus)
+    finally:
+        svc.stop()
+        board_bus.shutdown()
+        svc_bus.shutdown()

@@ -11,14 +11,11 @@ tests/architecture/test_lazy_imports.py.)
 
 import threading
 
-import can
 import pytest
 
-from solenoid_service.config import parse_config
 from solenoid_service.runtime.pipeline import make_pipeline
-from solenoid_service.runtime.service import Service
 
-from .fakeboard import FakeBoard
+from .fakeboard import service_on_virtual_bus
 from .test_service_fakeboard import wait_for
 
 PORT = 17613
@@ -43,16 +40,6 @@ class SlowRecord:
 
 @pytest.fixture
 def rig(request):
-    chan = f"fake-{request.node.name}"
-    board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    cfg = parse_config(
-        {
-            "can": [{"interface": "virtual", "channel": chan}],
-            "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
-            "keepalive": {"mode": "always"},
-        }
-    )
     built = []
 
     def factory(session):
@@ -60,13 +47,8 @@ def rig(request):
         built.append(p)
         return p
 
-    svc = Service(cfg, buses=[svc_bus], pipeline_factory=factory)
-    svc.start()
-    board = FakeBoard(board_bus)
-    yield svc, board, built
-    svc.stop()
-    board_bus.shutdown()
-    svc_bus.shutdown()
+    with service_on_virtual_bus(f"fake-{request.node.name}", PORT, pipeline_factory=factory) as (svc, board):
+        yield svc, board, built
 
 
 def _online(svc, board) -> object:

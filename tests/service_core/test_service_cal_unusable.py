@@ -12,16 +12,13 @@ import json
 import math
 import threading
 
-import can
 import pytest
 import zenoh
 
 from solenoid_protocol import InfoCalibration
 from solenoid_protocol import payloads as pl
-from solenoid_service.config import parse_config
-from solenoid_service.runtime.service import Service
 
-from .fakeboard import FakeBoard, l_of_x
+from .fakeboard import FakeBoard, l_of_x, service_on_virtual_bus
 from .test_service_fakeboard import wait_for, zcfg
 
 PORT = 17533
@@ -38,25 +35,10 @@ class NonMonotoneBoard(FakeBoard):
 
 @pytest.fixture
 def rig(request):
-    chan = f"fake-{request.node.name}"
-    board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    cfg = parse_config(
-        {
-            "can": [{"interface": "virtual", "channel": chan}],
-            "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
-            "keepalive": {"mode": "always"},
-        }
-    )
-    svc = Service(cfg, buses=[svc_bus])
-    svc.start()
-    client = zenoh.open(zcfg(connect=[f"tcp/127.0.0.1:{PORT}"]))
-    board = NonMonotoneBoard(board_bus)
-    yield svc, board, client
-    client.close()
-    svc.stop()
-    board_bus.shutdown()
-    svc_bus.shutdown()
+    with service_on_virtual_bus(f"fake-{request.node.name}", PORT, board_cls=NonMonotoneBoard) as (svc, board):
+        client = zenoh.open(zcfg(connect=[f"tcp/127.0.0.1:{PORT}"]))
+        yield svc, board, client
+        client.close()
 
 
 def test_unusable_info_calibration_is_reported_and_the_board_keeps_publishing(rig):

@@ -4,17 +4,14 @@ import json
 import threading
 import time
 
-import can
 import pytest
 import zenoh
 
 from solenoid_protocol import DriveMode, SetDrive, SetExcitation, SetWatchdog, StreamControl
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.zenoh_config import loopback_config
-from solenoid_service.config import parse_config
-from solenoid_service.runtime.service import Service
 
-from .fakeboard import FakeBoard
+from .fakeboard import service_on_virtual_bus
 
 PORT = 17461
 
@@ -25,25 +22,10 @@ def zcfg(listen=None, connect=None):
 
 @pytest.fixture
 def rig(request):
-    chan = f"fake-{request.node.name}"
-    board_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    svc_bus = can.Bus(interface="virtual", channel=chan, receive_own_messages=False)
-    cfg = parse_config(
-        {
-            "can": [{"interface": "virtual", "channel": chan}],
-            "zenoh": {"listen": [f"tcp/127.0.0.1:{PORT}"]},
-            "keepalive": {"mode": "always"},
-        }
-    )
-    svc = Service(cfg, buses=[svc_bus])
-    svc.start()
-    client = zenoh.open(zcfg(connect=[f"tcp/127.0.0.1:{PORT}"]))
-    board = FakeBoard(board_bus)
-    yield svc, board, client
-    client.close()
-    svc.stop()
-    board_bus.shutdown()
-    svc_bus.shutdown()
+    with service_on_virtual_bus(f"fake-{request.node.name}", PORT) as (svc, board):
+        client = zenoh.open(zcfg(connect=[f"tcp/127.0.0.1:{PORT}"]))
+        yield svc, board, client
+        client.close()
 
 
 def wait_for(pred, timeout=5.0, step=None):
