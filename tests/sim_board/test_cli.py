@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 
 import can
 import numpy as np
@@ -196,8 +197,14 @@ def test_short_run_over_udp_multicast_with_zenoh_truth(mcast_channel):
         idx = np.array([f.sample_index for f in frames])
         assert np.all(np.diff(seq) % 256 == 1) and np.all(np.diff(idx) == 20)
         assert got_truth.wait(15), "no truth on Zenoh"
+        # Both boards' truth, each as it comes: the first block to arrive may be either node's
+        # (CI once saw only node 4's at the first block), so wait for node 3's, with a bound.
+        deadline = time.monotonic() + 15
+        while payloads.truth_key("sn100003") not in {k for k, _ in truth_blocks} and time.monotonic() < deadline:
+            got_truth.clear()
+            got_truth.wait(0.5)
         keys = {k for k, _ in truth_blocks}
-        assert payloads.truth_key("sn100003") in keys
+        assert payloads.truth_key("sn100003") in keys, keys
         blk = truth_blocks[-1][1]
         assert blk.dt_ns == 50_000 and len(blk.data["position_m"]) > 0
         sub.undeclare()
