@@ -41,17 +41,19 @@ DWELL_S = 0.4
 SETTLE_S = 0.01
 
 
-def sweep(amplitudes=SWEEP_V, dwell_s=DWELL_S, seed=5):
+def board_and_pipeline(seed: int, scenario: str, initial_drive, **board_kw):
+    """A simulated board (streaming, no watchdog, 3 V carrier) and the service's pipeline for it,
+    built from the board's own INFO and the example calibration, on a clock that starts at once."""
     board = build_board(
         BoardConfig(
             node_id=1,
             seed=seed,
             autostream=True,
             watchdog_timeout_ms=0,
-            scenario="shaker",
-            scenario_overrides={"center_m": 2.5e-3, "amplitude_m": 0.0},
-            initial_drive=(DriveMode.CURRENT, 0.1),
+            scenario=scenario,
+            initial_drive=initial_drive,
             exc_amplitude_v=3.0,
+            **board_kw,
         )
     )
     asm, info = InfoAssembler(), None
@@ -60,6 +62,16 @@ def sweep(amplitudes=SWEEP_V, dwell_s=DWELL_S, seed=5):
     pipe = BoardPipeline(info, load_calibration(EXAMPLE), fs_hz=FS_HZ, f_carrier_hz=1000)
     clock = ClockMapper(fs_hz=FS_HZ)
     clock.observe(19, 10**18)
+    return board, pipe, clock
+
+
+def sweep(amplitudes=SWEEP_V, dwell_s=DWELL_S, seed=5):
+    board, pipe, clock = board_and_pipeline(
+        seed,
+        "shaker",
+        (DriveMode.CURRENT, 0.1),
+        scenario_overrides={"center_m": 2.5e-3, "amplitude_m": 0.0},
+    )
     limits = LimitsConfig(min_excitation_v=0.0)
     ctx = CommandContext(stream_rate_sps=FS_HZ, excitation_frequency_hz=1000)
     states, t_idx, t_x, segments = [], [], [], []

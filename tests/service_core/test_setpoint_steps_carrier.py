@@ -13,44 +13,22 @@ same ramp as one step every 5 ms (what the board saw before) does not. The servi
 board from its INFO pages and the example calibration file, not from the simulator's model.
 """
 
-from pathlib import Path
-
 import numpy as np
 
 from solenoid_client.bilateral.core import Gains
-from solenoid_protocol import DriveMode, InfoAssembler, encode
+from solenoid_protocol import DriveMode, encode
 from solenoid_protocol.payloads import StateFlags
 from solenoid_service.config import LimitsConfig
-from solenoid_service.estimate.calfile import load_calibration
-from solenoid_service.estimate.stream import ClockMapper
 from solenoid_service.runtime.commands import CommandContext, build_commands
-from solenoid_service.runtime.pipeline import BoardPipeline
-from solenoid_sim.runner import BoardConfig, build_board
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "calibration" / "ds05a-sim-sn100001.toml"
-FS_HZ = 20000
+from .test_carrier_quality import FS_HZ, board_and_pipeline
+
 TARGET_A = 0.06  # about the current the live loop's start asked for the master
 
 
 def ramp_flags(step_a: float, period_s: float, seed: int = 3) -> np.ndarray:
     """STATE flags while a current-mode board is ramped 0 -> TARGET_A by ``step_a`` every ``period_s``."""
-    board = build_board(
-        BoardConfig(
-            node_id=1,
-            seed=seed,
-            autostream=True,
-            watchdog_timeout_ms=0,
-            scenario="free",
-            initial_drive=(DriveMode.CURRENT, 0.0),
-            exc_amplitude_v=3.0,
-        )
-    )
-    asm, info = InfoAssembler(), None
-    for page in board.info_pages():
-        info = asm.add(page) or info
-    pipe = BoardPipeline(info, load_calibration(EXAMPLE), fs_hz=FS_HZ, f_carrier_hz=1000)
-    clock = ClockMapper(fs_hz=FS_HZ)
-    clock.observe(19, 10**18)
+    board, pipe, clock = board_and_pipeline(seed, "free", (DriveMode.CURRENT, 0.0))
     limits, ctx = LimitsConfig(), CommandContext(stream_rate_sps=FS_HZ, excitation_frequency_hz=1000)
     states: list = []
 
