@@ -373,6 +373,20 @@ def test_random_streams_equal(s, estimator, method, cutoff, noise_k):
     assert_same(run(py, events), run(c, events))
 
 
+@pytest.mark.parametrize("method", ["impedance", "eq18"])
+def test_a_long_gap_near_the_closed_end_restarts_both_kalman_filters(method):
+    """Hypothesis's find: the mover near the closed end (the magnetic stiffness beyond the spring's),
+    a 152 ms gap, then mid-stroke. The prediction over the gap grows ~1e11 to a covariance singular
+    to double precision, and the two chains' gains for v and F_ext were rounding (1e-8 m apart
+    within six records); both now restart the filter on the next measurement (KalmanEstimator)."""
+    rng = np.random.default_rng(7)
+    va, ia = synth(rng, 60 * SPF, QUADRATIC, x_span=(0.1e-3, 0.2e-3))
+    vb, ib = synth(rng, 60 * SPF, QUADRATIC, x_span=(3.9e-3, 4.1e-3))
+    events = frames(0, va, ia) + frames(len(va) + 3040, vb, ib)
+    py, c = pair(force_estimator="kalman", inductance_method=method)
+    assert_same(run(py, events), run(c, events))
+
+
 @pytest.mark.parametrize("noise_k", [1, 3, 8])
 @pytest.mark.parametrize("method", ["impedance", "eq18"])
 def test_the_noise_average_near_the_threshold_across_gaps_resets_and_rails(noise_k, method):

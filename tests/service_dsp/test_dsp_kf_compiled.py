@@ -103,6 +103,34 @@ def test_compiled_batch_equals_python_steps(stiff, model, damping):
     assert np.allclose(kf.state, ref.state, rtol=1e-9) and kf._t == ref._t
 
 
+@pytest.mark.parametrize("model", ["quadratic", "surface"])
+def test_compiled_batch_restarts_where_python_does(model):
+    """An unstable linearisation near the closed end, a 150 ms gap, a prediction past the stroke:
+    the kernel restarts the filter on the next measurement exactly as the reference does."""
+    n = 200
+    rng = np.random.default_rng(5)
+    t = 0.001 * np.arange(1, n + 1) + 0.0004875
+    t[100:] += 0.15
+    x = 0.0003 + rng.normal(0, 10e-6, n)
+    i = np.full(n, 0.15)
+    valid = np.ones(n, dtype=bool)
+    valid[100:103] = False  # predict-only steps first: the restart waits for a measurement
+    trep = t + 0.0005
+    ref = KalmanEstimator(cal(model))
+    py = []
+    restarted = []
+    for j in range(n):
+        py.append(ref.update(t[j], x[j], i[j], bool(valid[j]), trep[j]))
+        restarted.append(ref.state[1] == 0.0 and ref.covariance[1, 1] == ref._p0_v)
+    assert restarted[103] and not any(restarted[1:103]) and not any(restarted[104:])
+    kf = KalmanEstimator(cal(model))
+    parts = [update_batch(kf, t[a:b], x[a:b], i[a:b], valid[a:b], trep[a:b]) for a, b in ((0, 90), (90, n))]
+    for f in ("position_m", "velocity_m_s", "force_ext_n", "force_mag_n"):
+        got = np.concatenate([getattr(p, f) for p in parts])
+        want = np.array([getattr(e, f) for e in py])
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-15, equal_nan=True, err_msg=f)
+
+
 def test_the_kernels_damped_series_is_the_observers():
     from solenoid_service.estimate import _kf_kernel as K
     from solenoid_service.estimate import observer

@@ -357,6 +357,36 @@ def test_long_gap_uses_general_discretization():
     assert math.isfinite(e.force_ext_n) and math.isfinite(e.position_std_m)
 
 
+def test_a_prior_that_knows_less_than_the_stroke_restarts_the_filter():
+    """Near the closed end the magnetic stiffness outweighs the spring (lam < 0): a 150 ms gap grows
+    the prediction's variance as cosh(sqrt(-lam) dt)**2 past the stroke's square, to a covariance
+    singular to double precision. The next measurement restarts the filter as the first one did
+    (state at rest on the measurement, the initial covariance); a stable gap does not."""
+    kf = KalmanEstimator(CAL)
+    x, i = 0.3e-3, 0.15
+    assert CAL.spring_k_n_per_m + CAL.force_mag_and_stiffness(x, i)[1] < 0  # the premise: unstable
+    for n in range(20):
+        kf.update(n * DT, x + 1e-6 * n, i, True)
+    p_pred = kf._predict(kf.state, kf.covariance, 0.15, i)[1]
+    assert p_pred[0, 0] > 0.005**2  # beyond the stroke
+    e = kf.update(19 * DT + 0.15, 0.25e-3, i, True)
+    f0 = float(CAL.force_spring_n(0.25e-3)) - CAL.force_mag_and_stiffness(0.25e-3, i)[0]
+    np.testing.assert_array_equal(kf.state, [0.25e-3, 0.0, f0])
+    np.testing.assert_array_equal(kf.covariance, np.diag([kf.r, kf._p0_v, kf._p0_f]))
+    assert e.measurement_used and abs(e.position_m - 0.25e-3) < 1e-6
+    # invalid windows across the same gap predict only; the restart waits for a measurement
+    kf2 = KalmanEstimator(CAL)
+    kf2.update(0.0, x, i, True)
+    e2 = kf2.update(0.15, float("nan"), i, False)
+    assert not e2.measurement_used and kf2.covariance[0, 0] > 0.005**2
+    # a stable gap of 0.5 s at mid-stroke: the prior still carries information, no restart
+    kf3 = KalmanEstimator(CAL)
+    kf3.update(0.0, 2.5e-3, 0.15, True)
+    kf3.update(0.001, 2.51e-3, 0.15, True)
+    kf3.update(0.5, 2.5e-3, 0.15, True)
+    assert kf3.covariance[1, 1] != kf3._p0_v and kf3.state[1] != 0.0
+
+
 def test_time_and_option_checks():
     for est in (KalmanEstimator(CAL), DirectEstimator(CAL)):
         est.update(1.0, 2e-3, 0.1, True)

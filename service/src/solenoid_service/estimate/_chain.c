@@ -78,7 +78,7 @@ typedef struct {
     int nsm_k;       /* the LOW_CARRIER gate's noise average over K windows (inductance.NoiseSmoother) */
     double nsm_clip; /* NOISE_CLIP_RATIO */
     int estimator, predicts;
-    double kr, kqa, kqf, kp0v, kp0f;
+    double kr, kqa, kqf, kp0v, kp0f, krestart;
     int magstiff;
     double tau;
     int inertia;
@@ -562,7 +562,13 @@ static int kf_update(Chain *c, double t, double x, double i, int valid, double t
     }
     int use = valid && isfinite(x) && isfinite(i);
     if (!isfinite(i)) i = c->ki_last;
-    if (!c->kinit) {
+    double s[3], P[9];
+    int restart = 0;
+    if (c->kinit) {
+        kf_predict(c, c->ks, c->kP, t - c->kt, i, s, P, 1);
+        restart = use && P[0] > c->krestart; /* an uninformative prior (KalmanEstimator.__init__) */
+    }
+    if (!c->kinit || restart) {
         if (!use) {
             nan_est(e);
             return 0;
@@ -583,8 +589,6 @@ static int kf_update(Chain *c, double t, double x, double i, int valid, double t
         kf_report(c, t_rep, i, 1, e);
         return 0;
     }
-    double s[3], P[9];
-    kf_predict(c, c->ks, c->kP, t - c->kt, i, s, P, 1);
     if (use) {
         double innov = x - s[0];
         double s_var = P[0] + c->kr;
@@ -799,7 +803,8 @@ static int Chain_init(Chain *c, PyObject *args, PyObject *kwds) {
             return -1;
         }
         if (c->estimator == EST_KALMAN) {
-            D("k_r", kr) D("k_q_a", kqa) D("k_q_f", kqf) D("k_p0_v", kp0v) D("k_p0_f", kp0f) I("k_magnetic_stiffness", magstiff);
+            D("k_r", kr) D("k_q_a", kqa) D("k_q_f", kqf) D("k_p0_v", kp0v) D("k_p0_f", kp0f) D("k_restart_var", krestart);
+            I("k_magnetic_stiffness", magstiff);
             double *nodes = get_array(d, "gl_nodes", N_GL), *weights;
             if (nodes == NULL) return -1;
             weights = get_array(d, "gl_weights", N_GL);

@@ -52,8 +52,9 @@ GL_WEIGHTS = 0.5 * _GL_W
     P_IS,
     P_IMAX,
     P_BETA,
-) = range(21)
-N_PARAMS = 21
+    P_RESTART,
+) = range(22)
+N_PARAMS = 22
 #: observer.DAMPED_SERIES_TERMS (a test holds them equal; no import: the kernel loads alone)
 DAMPED_SERIES_TERMS = 24
 MODEL_QUADRATIC, MODEL_SURFACE = 0.0, 1.0
@@ -242,7 +243,13 @@ def kf_batch(params, cl, state, P, meta, t, x, i, valid, t_rep, out, nodes, weig
         use = valid[j] and math.isfinite(xj) and math.isfinite(ij)
         if not math.isfinite(ij):
             ij = meta[M_I]
-        if meta[M_INIT] == 0.0:
+        restart = False
+        if meta[M_INIT] != 0.0:
+            if not _predict(params, cl, state, P, t[j] - meta[M_T], ij, nodes, weights, s_pred, P_pred, True):
+                return j
+            # an uninformative prior (KalmanEstimator.__init__): start again from the measurement
+            restart = use and P_pred[0, 0] > params[P_RESTART]
+        if meta[M_INIT] == 0.0 or restart:
             if not use:
                 for q in range(8):
                     out[j, q] = math.nan
@@ -260,8 +267,6 @@ def kf_batch(params, cl, state, P, meta, t, x, i, valid, t_rep, out, nodes, weig
             meta[M_I] = ij
             meta[M_INIT] = 1.0
         else:
-            if not _predict(params, cl, state, P, t[j] - meta[M_T], ij, nodes, weights, s_pred, P_pred, True):
-                return j
             if use:
                 innov = xj - s_pred[0]
                 s_var = P_pred[0, 0] + r

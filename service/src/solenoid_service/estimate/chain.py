@@ -210,6 +210,7 @@ def chain_params(
             k_q_f=estimator._q_f,
             k_p0_v=estimator._p0_v,
             k_p0_f=estimator._p0_f,
+            k_restart_var=estimator._restart_var,
             k_magnetic_stiffness=1 if estimator.magnetic_stiffness else 0,
             gl_nodes=np.array(_GL_NODES, dtype=np.float64),
             gl_weights=np.array(_GL_WEIGHTS, dtype=np.float64),

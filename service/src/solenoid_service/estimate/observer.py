@@ -380,6 +380,8 @@ def _oscillator_functions(lam: float, t: float) -> tuple[float, float, float]:
 #: ``sqrt(|lam|) t`` and ``2 beta t`` at most 1) the n-th term is below ``2**n / n!`` of the first,
 #: so 24 terms leave < 1e-16.
 DAMPED_SERIES_TERMS = 24
+#: KalmanEstimator's restart bound (a std, m) for a calibration without a stroke span
+DEFAULT_RESTART_STD_M = 0.01
 
 
 def _damped_reach(lam: float, beta: float, t: float) -> float:
@@ -500,7 +502,9 @@ class KalmanEstimator:
     to the reporting instant (``t_report_s``, default ``t_s + lookahead_s``), using the
     current that is flowing; the report is that prediction, and the caller sets the
     PREDICTED flag. The filter's own state stays at ``t_s``. An invalid measurement
-    advances the filter by prediction only.
+    advances the filter by prediction only. A prediction whose position variance exceeds the
+    stroke's square (only an unstable linearisation, predicted long, gets there) is dropped: the
+    next valid measurement restarts the filter as its first one did.
 
     Tuning. ``position_noise_m`` is the per-cycle position noise (about 10 um for this
     hardware: L noise ~1e-3 relative per window times ``|dx/dL|``). ``q_F`` sets how fast
@@ -596,6 +600,16 @@ class KalmanEstimator:
         self.magnetic_stiffness = bool(magnetic_stiffness)
         self._p0_v = float(initial_velocity_std_m_s) ** 2
         self._p0_f = float(initial_force_std_n) ** 2
+        # A prior whose position variance exceeds the stroke's square knows nothing the measurement
+        # does not (its weight is r / P00 < 1e-5 of the measurement's), and such a prior comes only
+        # from a long prediction of an unstable linearisation (the magnetic stiffness beyond the
+        # spring's near the closed end: lam < 0, P grows as cosh(sqrt(-lam) dt)**2, 1e11 over a
+        # 150 ms gap). Its covariance is then singular to double precision (condition ~1e16), so
+        # the update's gains for v and F_ext are rounding, and two exact implementations part by
+        # 1e-6 relative within a few steps. The filter restarts from the measurement instead, as
+        # at its first one (update).
+        span_m = float(calibration.stroke_max_m) - float(calibration.stroke_min_m)
+        self._restart_var = (span_m if math.isfinite(span_m) and span_m > 0 else DEFAULT_RESTART_STD_M) ** 2
         self.reset()
 
     def reset(self) -> None:
@@ -636,6 +650,7 @@ class KalmanEstimator:
             p[K.P_P0V], p[K.P_P0F] = self._p0_v, self._p0_f
             p[K.P_MAGSTIFF] = 1.0 if self.magnetic_stiffness else 0.0
             p[K.P_BETA] = cal.damping_rate_per_s
+            p[K.P_RESTART] = self._restart_var
             self._kparams = p
         return p
 
@@ -755,6 +770,14 @@ class KalmanEstimator:
             math.sqrt(max(p[2, 2], 0.0)),
         )
 
+    def _start(self, t: float, t_rep: float, x: float, i: float) -> Estimate:
+        """(Re)initialise on the measurement ``x``: at rest, ``F_ext`` the rest model's balance."""
+        f0 = float(self.calibration.force_spring_n(x)) - self.calibration.force_mag_and_stiffness(x, i)[0]
+        self.state = np.array([x, 0.0, f0])
+        self.covariance = np.diag([self.r, self._p0_v, self._p0_f])
+        self._t, self._i_last = t, i
+        return self._report(t_rep, i, True)
+
     def update(
         self, t_s: float, x_meas_m: float, i_dc_a: float, valid: bool, t_report_s: float | None = None
     ) -> Estimate:
@@ -788,16 +811,13 @@ class KalmanEstimator:
         use = bool(valid) and math.isfinite(x) and math.isfinite(i)
         if not math.isfinite(i):
             i = self._i_last  # no current reading: assume it unchanged
-        cal = self.calibration
         if self.state is None:
             if not use:
                 return _nan_estimate(t_rep)
-            f0 = float(cal.force_spring_n(x)) - cal.force_mag_and_stiffness(x, i)[0]
-            self.state = np.array([x, 0.0, f0])
-            self.covariance = np.diag([self.r, self._p0_v, self._p0_f])
-            self._t, self._i_last = t, i
-            return self._report(t_rep, i, True)
+            return self._start(t, t_rep, x, i)
         s, p = self._predict(self.state, self.covariance, t - self._t, i)
+        if use and p[0, 0] > self._restart_var:  # an uninformative prior (__init__)
+            return self._start(t, t_rep, x, i)
         if use:
             # Scalar measurement z = H s + n, H = [1, 0, 0]; Joseph form keeps P symmetric PSD.
             innov = x - s[0]
