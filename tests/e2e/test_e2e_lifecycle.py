@@ -22,13 +22,15 @@ STOP_TIMEOUT_S = float(re.search(r"^TimeoutStopSec=(\d+)s$", UNIT.read_text(), r
 
 
 def test_silent_board_and_restart_are_survived(rig):
-    sim, svc, col = start(rig, "--scenario", "free")
+    # The restart draws the boot_id it had, the case a random boot_id hits once in 256 (and CI did):
+    # only the STATUS counter and the sample index going back tell the service it rebooted.
+    sim, svc, col = start(rig, "--scenario", "free", "--boot-id", "7")
     assert col.wait(lambda c: len(c.states) > 50, 20)
     sim.stop()  # the board goes silent
     assert col.wait(lambda c: (ALIVE, DELETE) in c.alive, 10), rig.logs()
     assert svc.p.poll() is None, "service must survive a silent board"
     n_before = len(col.states)
-    rig.start_sim("--nodes", "1", "--scenario", "free", name="sim2")  # the board restarts (new boot_id)
+    rig.start_sim("--nodes", "1", "--scenario", "free", "--boot-id", "7", name="sim2")  # the board restarts
     assert col.wait(lambda c: c.alive.count((ALIVE, PUT)) >= 2, 60), rig.logs()
     assert col.wait(lambda c: sum(1 for _, _, s in c.states[n_before:] if s.valid) > 50, 30), rig.logs()
     assert svc.p.poll() is None

@@ -400,3 +400,84 @@ def test_a_real_reboot_under_the_status_flood_is_confirmed_within_its_bound():
     assert sess.tracker.counters.resets == 1 and sess.needs_info
     # the new boot's STATUS frames arrive at 1.05 s and 1.15 s (batches of 16 frames: +16 ms)
     assert confirmed_at and T0 + 1.1 < confirmed_at[0] <= T0 + 1.15 + 0.02
+
+
+def rebooted_board(t_start: float, boot_id: int, n_frames: int = 1000, samples_first: bool = False) -> list:
+    """The board after a reboot at ``t_start``: STATUS every 100 frames from heartbeat_seq 0 and a
+    sample index from 0, and its INFO pages 150 ms in (the service asks from when it confirmed the
+    reboot, and backs off). ``samples_first``: a board that streams at boot, its first STATUS 50 ms
+    in."""
+    col = Collector()
+    b = FakeBoard(col, node=1, serial=4242, boot_id=boot_id)
+    out = []
+    for f in range(n_frames):
+        if f % 100 == (50 if samples_first else 0):
+            b.status()
+        if f == 150:
+            b.info()
+        b.frames(1)
+        out += [fd(m.arbitration_id, bytes(m.data), t_start + 0.001 * f) for m in col.sent]
+        col.sent.clear()
+    return out
+
+
+@pytest.mark.parametrize("samples_first", [False, True])
+def test_a_reboot_that_draws_the_same_boot_id_is_seen(samples_first):
+    """The board ran 1 s, fell silent for 0.8 s and rebooted with the boot_id it had (1 in 256):
+    its STATUS counter and its sample index start again below the old ones. Neither is a replay
+    or a late frame: the reboot is confirmed (from STATUS, or from the index and then the STATUS
+    that matches it), INFO is read again and the new boot's estimates come out VALID. The seen
+    failure: every STATUS of the new boot refused as "going back", the board never again online."""
+    before = board_stream(n_frames=1000)
+    after = rebooted_board(T0 + 1.8, boot_id=7, samples_first=samples_first)
+    sent = []
+    proc, states = run(merge(before, after), sent=sent)
+    sess = proc.sessions[(0, 1)]
+    assert sess.tracker.counters.resets == 1
+    assert sum(1 for _, m in sent if type(m).__name__ == "RequestInfo") >= 2  # INFO read again
+    new = [s for s in states["sn4242"] if s.t_ns > (T0 + 2.2) * 1e9]
+    assert len(new) > 500 and all(s.valid for s in new)
+    assert sess.health()["node_conflict"]["events"] == 0
+    # the board's STATUS is used again (not refused as a replay): the heartbeat is not stale
+    assert sess.status is not None and sess.status_ns > (T0 + 2.5) * 1e9
+
+
+def idle_board(n_status=30) -> list[can.Message]:
+    """A board that does not stream: STATUS every 100 ms and INFO, nothing else."""
+    col = Collector()
+    b = FakeBoard(col, node=1, serial=4242, boot_id=7)
+    out = []
+    for k in range(n_status):
+        b.status()
+        if k == 0:
+            b.info()
+        b.k += 2000  # the sample counter runs whether it streams or not
+        out += [fd(m.arbitration_id, bytes(m.data), T0 + 0.1 * k) for m in col.sent]
+        col.sent.clear()
+    return out
+
+
+@pytest.mark.parametrize("streaming", [True, False])
+def test_replayed_own_status_is_neither_a_reboot_nor_a_conflict(clean, streaming):
+    """Two consecutive STATUS frames of the board's own boot, captured early and replayed in a pair
+    between two heartbeats (60 ms apart, as far as their counters say), again and again: they
+    progress and go back, as a same-boot_id reboot's would, but the board's own STATUS (and stream)
+    go on, so nothing is confirmed or flagged. On an idle board no stream says so: the old boot's
+    STATUS must have been missing 0.35 s first."""
+    honest = board_stream() if streaming else idle_board()
+    status = [m for m in honest if m.arbitration_id == STATUS_ID]
+    pair = status[1:3]
+    attack = []
+    for k in range(5, 25):  # 10 ms and 70 ms after a heartbeat: both before the next one
+        t = T0 + 0.1 * k + 0.01
+        attack += [fd(m.arbitration_id, bytes(m.data), t + 0.06 * j) for j, m in enumerate(pair)]
+    sent = []
+    proc, states = run(merge(honest, attack), sent=sent)
+    sess = proc.sessions[(0, 1)]
+    assert sess.tracker.counters.resets == 0 and not sess.needs_info
+    assert sum(1 for _, m in sent if type(m).__name__ == "RequestInfo") == 1
+    assert sess.health()["node_conflict"]["events"] == 0
+    assert sess.counters.implausible_status >= len(attack)
+    if streaming:
+        kept, wrong = score(states["sn4242"], clean)
+        assert kept >= 0.99 and wrong == 0

@@ -215,6 +215,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--autostream", action="store_true", help="start streaming at boot (demo without a host)")
     g.add_argument(
+        "--boot-id",
+        type=int,
+        choices=range(256),
+        default=None,
+        metavar="0..255",
+        help="STATUS boot_id of this boot (default random, as a board's): a host must also see a reboot"
+        " that drew the same one (1 in 256)",
+    )
+    g.add_argument(
         "--drive",
         type=_drive,
         default=None,
@@ -384,6 +393,7 @@ def _board_configs(args: argparse.Namespace) -> list:
             exc_frequency_hz=args.exc_frequency,
             watchdog_timeout_ms=args.watchdog_ms,
             autostream=args.autostream,
+            boot_id=args.boot_id,
             initial_drive=args.drive,
             scenario_drive=args.scenario_drive,
             nvram=nvram,

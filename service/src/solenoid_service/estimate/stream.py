@@ -9,8 +9,9 @@ each SAMPLES frame into an absolute (64-bit) index and classifies the frame:
                      is told so that it resumes on the carrier phase (phase is a function of the
                      absolute index, so it survives);
 * ``duplicate``   -- a frame seen before (same index: repeated or replayed); dropped;
-* ``late``        -- an older frame arriving out of order; dropped (the window it belonged to
-                     was already closed as a gap);
+* ``late``        -- an older frame arriving out of order, within the reorder window of delay
+                     (how far behind it is plus the time since the newest frame); dropped (the
+                     window it belonged to was already closed as a gap);
 * ``implausible`` -- fits neither: held as a candidate and dropped until confirmed;
 * ``reset``       -- a run of consistent candidates confirmed while the stream was silent (the
                      board restarted); the pipeline restarts from this frame;
@@ -96,7 +97,8 @@ class SampleTracker:
     samples_per_frame : int
         Sample pairs per SAMPLES frame (20 in protocol v1).
     reset_threshold : int
-        Reorder window in samples: a frame further back than this is not a late frame.
+        Reorder window in samples: a frame whose implied delay (how far behind the stream it is,
+        plus the time since the newest accepted frame) exceeds this is not a late frame.
     fs_hz : float
         Stream rate, for the largest gap the elapsed time can explain.
     confirm_frames : int
@@ -157,7 +159,7 @@ class SampleTracker:
             if absolute in self._recent:
                 c.duplicates += 1
                 return DUPLICATE, absolute
-            if -delta <= self.reset_threshold:
+            if self._late_plausible(-delta, arrival_ns):
                 c.late += 1
                 return LATE, absolute
         elif self._gap_plausible(seq, delta, arrival_ns):
@@ -166,6 +168,20 @@ class SampleTracker:
             self._accept(seq, absolute, arrival_ns)
             return GAP, absolute
         return self._candidate(seq, index24, arrival_ns)
+
+    def _late_plausible(self, behind: int, arrival_ns: int | None) -> bool:
+        """A frame ``behind`` samples behind the stream is a late one only if the delay that implies
+        is within the reorder window: it was produced ``behind`` samples before the newest accepted
+        frame and arrives the time since that one later still. A frame further back than time
+        allows is a candidate (a restart, or noise): a board that reboots with the same boot_id (1
+        in 256) after a short run starts below the old index, and must not be taken for late
+        frames until its index catches up."""
+        if behind > self.reset_threshold:
+            return False
+        if arrival_ns is None or self._last_arrival_ns is None:
+            return True
+        silent_s = max(0.0, (arrival_ns - self._last_arrival_ns) * 1e-9)
+        return behind + silent_s * self.fs_hz <= self.reset_threshold
 
     def _gap_plausible(self, seq: int, delta: int, arrival_ns: int | None) -> bool:
         spf = self.samples_per_frame

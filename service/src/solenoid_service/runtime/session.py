@@ -84,6 +84,13 @@ BOOT_CONFIRM_STATUS = 2
 BOOT_MAX_SEQ_STEP = 16  # STATUS frames lost between two of a chain (1.6 s of heartbeats)
 BOOT_CHAINS_PER_ID = 8  # chains kept per foreign boot_id: a flood on that boot_id cannot evict a real one
 BOOT_CHAIN_MAX_AGE_S = 1.0  # a chain not extended within this is dropped (STATUS comes every 100 ms)
+#: A reboot that drew the board's own boot_id again (1 in 256) shows as its STATUS going back: a
+#: chain of those confirms it only once the old boot's STATUS has been missing this long (more
+#: than three heartbeats), so two replayed STATUS frames between a live board's heartbeats are not one.
+SAME_BOOT_QUIET_S = 0.35
+#: After the sample index restarted, a STATUS of the same boot whose counter is within this of the
+#: new stream's index is the board's new baseline (its counter went back with the stream's).
+RESYNC_MATCH_S = 0.5
 _VALID = int(StateFlags.VALID)
 _ID_CONFLICT = int(StateFlags.ID_CONFLICT)  # a plain int: IntFlag arithmetic goes through enum machinery
 _WD_BIT = FaultCode.WATCHDOG_TIMEOUT.bit
@@ -171,6 +178,7 @@ class BoardSession:
     _boot_id: int | None = None
     _boot_chains: dict[int, list[_BootChain]] = field(default_factory=dict)  # foreign boot_id -> chains
     _boot_resets_at: int | None = None  # tracker resets when the last boot_id change was confirmed
+    _resync_status: bool = False  # the sample index restarted: the next matching STATUS is the baseline
     conflict: NodeConflict | None = None
     _conflict_seen_ns: int = 0  # last evidence of the conflict whose end was handled
     _reverify: bool = False  # a conflict ended: flagged until INFO says who is on the node now
@@ -306,7 +314,11 @@ class BoardSession:
             self._want_info()
         if confirmed:
             log.warning(
-                "board %s reset (boot_id %d -> %d); restarting its pipeline", self.name, self._boot_id, st.boot_id
+                "board %s reset (boot_id %d -> %d%s); restarting its pipeline",
+                self.name,
+                self._boot_id,
+                st.boot_id,
+                ", its sample counter went back" if st.boot_id == self._boot_id else "",
             )
             if self.tracker.counters.resets == self._boot_resets_at:
                 self.tracker.counters.resets += 1  # one reset, whether the index or the boot_id saw it first
@@ -334,6 +346,17 @@ class BoardSession:
         fs = max(self.stream_rate_sps, int(st.stream_rate_sps))
         return d <= (1.5 * elapsed_s + 0.05) * fs + 20
 
+    def _counter_matches_stream(self, st: Status) -> bool:
+        """``st.sample_counter`` (the next sample the board makes) is near the restarted stream's
+        next index, within :data:`RESYNC_MATCH_S`: the low 24 bits count the same samples."""
+        nxt = self.tracker.next_index
+        if nxt is None:
+            return False
+        m = self.tracker.index_modulo
+        d = (int(st.sample_counter) - int(nxt)) % m
+        d = d - m if d >= m // 2 else d
+        return abs(d) <= RESYNC_MATCH_S * max(self.stream_rate_sps, int(st.stream_rate_sps))
+
     def _boot_plausible(self, st: Status, arrival_ns: int) -> bool | None:
         """Whether ``st`` is used: False for the confirmed boot's STATUS, True for the STATUS that
         confirms a new boot (the caller restarts the board), None for one not to be used.
@@ -345,17 +368,32 @@ class BoardSession:
         ``sample_counter`` forward as the time between them allows), with the old boot quiet since
         the first: no STATUS of it used, and no SAMPLES frame taken into its stream unless the
         sample index itself restarted. Random or replayed boot_ids never progress; a progressing
-        chain beside a live old boot is a second board (a node id conflict).
+        chain beside a live old boot is a second board (a node id conflict). A STATUS of the
+        board's own boot_id whose counter went back is a reboot that drew the same boot_id, or a
+        replay: it starts such a chain too, confirmed only once the old STATUS has been missing
+        :data:`SAME_BOOT_QUIET_S`, and never a conflict. After the sample index restarted, the
+        first STATUS that matches the new stream is taken as the baseline (PROTOCOL.md 4.1).
         """
         prev = self.status
+        same = False
         if self._boot_id is None or st.boot_id == self._boot_id:
             if prev is not None and self._boot_id is not None:
                 if st == prev:
                     return None  # the same STATUS again (heartbeat_seq too): a replay says nothing new
                 if not self._counter_plausible(int(prev.sample_counter), self.status_ns, st, arrival_ns):
-                    return None  # backwards, or further than the time allows: not this boot's next
-            return False
-        self.counters.boot_id_flaps += 1
+                    if self._resync_status and self._counter_matches_stream(st):
+                        self._resync_status = False
+                        return False  # the stream restarted (same boot_id) and this STATUS with it
+                    if ((int(st.sample_counter) - int(prev.sample_counter)) & 0xFFFFFFFF) < 1 << 31:
+                        return None  # further ahead than the time allows: not this boot's next
+                    # Backwards: a replay, or a reboot that drew the same boot_id (1 in 256). A
+                    # chain decides, as for a new boot_id (once the old STATUS is quiet long enough).
+                    same = True
+            if not same:
+                self._resync_status = False
+                return False
+        if not same:
+            self.counters.boot_id_flaps += 1
         boot = int(st.boot_id)
         hb, sc = int(st.heartbeat_seq), int(st.sample_counter)
         max_age_ns = int(BOOT_CHAIN_MAX_AGE_S * 1e9)
@@ -375,9 +413,15 @@ class BoardSession:
                 return None
             resets, accepted = self.tracker.counters.resets, self.tracker.accepted_frames
             stream_quiet = resets != c.stream_mark[0] or accepted == c.stream_mark[1]
-            if self.counters.status_used == c.status_mark and stream_quiet:
+            old_quiet = self.counters.status_used == c.status_mark and stream_quiet
+            if same and not (old_quiet and arrival_ns - self.status_ns >= SAME_BOOT_QUIET_S * 1e9):
+                # Not (yet) a reboot: the old boot may still be heard. Never a conflict: the same
+                # boot_id going back beside a live stream is what a replay of its own STATUS is.
+                return None
+            if old_quiet:
                 self._boot_resets_at = c.stream_mark[0]
-                self.counters.boot_id_flaps -= c.frames  # the chain was the new boot's, not noise
+                if not same:
+                    self.counters.boot_id_flaps -= c.frames  # the chain was the new boot's, not noise
                 self.counters.implausible_status -= c.frames - 1
                 return True
             # The old boot went on while this one progressed: two boards on one node id.
@@ -577,6 +621,12 @@ class BoardSession:
                 log.warning("board %s: sample index went back; board reset assumed", self.name)
                 clock.reset()
                 pipeline.reset()
+                # PROTOCOL.md 4.1: after a reset, INFO again and resynchronise from the next STATUS
+                # (a reboot that drew the same boot_id sends STATUS whose counter went back too).
+                self._configured = False
+                self._want_info()
+                self._assembler.reset()
+                self._resync_status = True
             if verdict == GAP:
                 flush()
                 self._pending_gap = True
