@@ -106,3 +106,30 @@ def test_invalid_runs_are_not_measurable_and_the_row_gives_up(tmp_path, monkeypa
     skipped = [f for f in res.figures if f["name"] == "run" and f["attempt"] == 0]
     assert skipped and all("not run" in f["invalid_reason"] for f in skipped)
     assert not res.pngs
+
+
+def test_the_window_waits_for_a_steady_active_streak_and_counts_the_trips_before_it():
+    modes = ["starting", "active", "active", "safe", "safe", "active", "safe", "active", "active", "active"]
+    tel = [{"mode": m, "rx_ns": T0 + k * 10**7, "reason": f"r{k}"} for k, m in enumerate(modes)]
+    assert bl.active_streak_start(tel) == T0 + 7 * 10**7  # the current run of active records
+    assert bl.active_streak_start(tel[:7]) is None  # the newest is not active
+    assert bl.startup_trips(tel) == ["r3", "r6"]  # each trip once, not each safe record
+    assert bl.startup_trips(tel[:3]) == [] and bl.active_streak_start([]) is None
+
+
+def test_estimate_split_tells_the_estimates_error_from_the_controls():
+    n = 4000
+    t = np.arange(n) / 1000.0
+    x = 2.0e-3 + 1e-3 * np.sin(2 * np.pi * t)
+    truth = {"master": _truth(x, np.zeros(n)), "slave": _truth(x - 5e-6, np.zeros(n))}
+    states = {k: _states(v) for k, v in truth.items()}
+    states["master"]["position_m"] = states["master"]["position_m"] + 30e-6  # a biased estimate
+    states["slave"]["position_m"] = states["slave"]["position_m"] + 5e-6 + 30e-6  # tracks it exactly
+    r = bl.RunResult("free", truth, states, TELEMETRY, T0)
+    g = bl.on_grid(r, ["position_m", "force_ext_n"])
+    sp = bl.estimate_split(r, g)
+    # the controller's own error is nil; the true 5 um error and the 30 um biases are the estimates'
+    assert sp["estimated_error"] < 1e-6
+    assert sp["master_estimate_error"] == pytest.approx(30e-6, rel=0.05)
+    assert sp["slave_estimate_error"] == pytest.approx(35e-6, rel=0.05)
+    assert "estimated x_m - x_s" in bl._split_text(sp, 1e6, "um")

@@ -9,13 +9,20 @@ estimates: position tracking from the true gaps, force from the true external fo
 
 Runs (each a fresh simulator, service and controller):
 
-- ``free``: hand_sine (1 mm at 1 Hz) on the master, free air on the slave: RMS of x_m - x_s.
+- ``free``: an operator's hand, 1 mm peak at 1 Hz around 1.8 mm (:data:`HAND_FREE_TOML`: inside
+  the slave's reach, which ends at its rest gap) on the master, free air on the slave: RMS of
+  x_m - x_s.
 - ``contact``: hand_press on the master (about 30 mN of press), the 2000 N/m wall on the slave:
   RMS of F_m + F_s and of x_m - x_s over the press plateaus (in contact).
 - ``delay_<ms>``: free motion again with ``--inject-delay-ms`` 0, 2, 5, 10: the residual oscillation
   (RMS of the band-passed true x_m - x_s above 3 Hz, where the 1 Hz sine is not) and the trips.
 - ``soft_<hz>``: a sine of operator force on the soft object (200 N/m): the transfer -F_s / F_m
   (ratio and phase) at each frequency, from the true forces.
+
+A run's window starts once the controller has been active for 1.5 s in a row: its first seconds
+(its imports, the service's first info query and first commands, both on the same 2 cores) can
+trip it, and the figures are the loop's in its steady state. The trips before the window are
+counted and reported with the run (``startup_trips``).
 
 Every run is checked before its figures count: it is *invalid* (its goals then say "not
 measurable" and why, instead of reporting a broken loop as the controller's error) when the
@@ -56,7 +63,7 @@ from solenoid_protocol import DecodeError
 from solenoid_protocol import payloads as pl
 
 from .analysis import percentiles
-from .rig import BIN, BusAddr, CanSniffer, Proc, Rig, ServiceSpec
+from .rig import BIN, BusAddr, CanSniffer, Proc, Rig, ServiceSpec, gc_paused
 
 MASTER, SLAVE = "sn100001", "sn100002"
 PREFIX = "solenoid"
@@ -70,9 +77,13 @@ COMMAND_RATE_HZ = 1000.0
 #: (99th percentile over the window): the state's age bound of the controller is 30 ms, and a few
 #: ms of lateness already add to the loop's own 5-10 ms of delay
 LATE_LIMIT_S = 0.010
-ATTEMPTS = 2
+#: The simulator's scheduling priority, relative to the bench's (rig.start_sim): two boards are
+#: two boards' hardware, with CPUs of their own; the software under test keeps the normal
+#: priority and gets what is left.
+SIM_NICE = -10
+ATTEMPTS = 3
 #: after this many invalid runs in a row the row stops trying (each would wait minutes)
-GIVE_UP_AFTER = 3
+GIVE_UP_AFTER = 4
 
 
 @dataclass
@@ -216,6 +227,8 @@ class RunResult:
     #: CPU used over the window by each process, in cores (1.0 = one core busy)
     cpu_cores: dict = field(default_factory=dict)
     attempts: int = 1
+    #: trips between the first active record and the window (the loop's start-up), with reasons
+    startup_trips: list = field(default_factory=list)
 
     def limits(self) -> str:
         """What the run's figures are limited by, in numbers (for a goal that is not met)."""
@@ -229,6 +242,9 @@ class RunResult:
             parts.append(f"state age at the controller p50 {age['p50'] * 1e3:.1f} ms, max {age['max'] * 1e3:.1f} ms")
         if trips:
             parts.append(f"{len(trips)} distinct trip reasons, e.g. {trips[0]!r}")
+        gcs = [r["window"].get("gc_pause_max_s") or 0.0 for r in self.telemetry if isinstance(r.get("window"), dict)]
+        if gcs:
+            parts.append(f"the controller's longest GC pause {max(gcs) * 1e3:.1f} ms")
         return "; ".join(parts)
 
 
@@ -327,7 +343,9 @@ def run_case(
     cmds = CommandLog()
     stages: dict[str, np.ndarray] = {}
     empty = {"t_ns": np.zeros(0, np.int64), "position_m": np.zeros(0), "force_ext_n": np.zeros(0)}
-    with Rig(workdir / name, hub_port=hub_port, board_watchdog_ms=500) as rig:
+    # the hub measures (the truth's lateness among others) without the cyclic GC's pauses: what it
+    # reports is the loop's, not its own waits
+    with gc_paused(), Rig(workdir / name, hub_port=hub_port, board_watchdog_ms=500) as rig:
         sub = rig.hub.session.declare_subscriber(pl.bilateral_key("default", PREFIX), tel)
         # passive observers of the loop: the controller's command puts, and the bus (as candump would)
         cmd_sub = rig.hub.session.declare_subscriber(f"{PREFIX}/*/cmd/*", cmds) if timing else None
@@ -357,6 +375,7 @@ def run_case(
                 *sim_args,
                 nodes=(1, 2),
                 name="sim",
+                nice=SIM_NICE,
             )
             svc = start_service(rig, ServiceSpec("svc", PREFIX, [bus]), hub_port + 1)
             ok = rig.hub.wait(lambda: rig.hub.alive(PREFIX, MASTER) and rig.hub.alive(PREFIX, SLAVE), 240.0)
@@ -367,16 +386,23 @@ def run_case(
             ctrl = start_controller(
                 rig, f"tcp/127.0.0.1:{hub_port + 1}", "--connect", rig.hub.endpoint, *controller_args
             )
-            ok = rig.hub.wait(lambda: any(r.get("mode") == "active" for r in tel.since(0)), 60.0)
+            # The window starts once the loop has stayed active for settle_s: the controller's and
+            # the service's first seconds (imports, the first info query, the first commands) can
+            # trip it, and a run measures the loop in its steady state. Those trips are counted.
+            ok = rig.hub.wait(
+                lambda: (s := active_streak_start(tel.since(0))) is not None and time.time_ns() - s >= settle_s * 1e9,
+                60.0,
+            )
             if not ok:
                 last = (tel.since(0)[-1:] or [{}])[0]
                 return invalid(
-                    f"controller never active in 60 s (mode {last.get('mode')!r}: {last.get('reason', '')!r})"
+                    f"controller never active for {settle_s:g} s in a row in 60 s (mode {last.get('mode')!r}:"
+                    f" {last.get('reason', '')!r})"
                 )
             t_active = next(r["rx_ns"] for r in tel.since(0) if r.get("mode") == "active")
-            t0 = t_active + int(settle_s * 1e9)
+            start_trips = startup_trips(tel.since(0))
+            t0 = time.time_ns()
             t_end = t0 + int(duration_s * 1e9)
-            rig.hub.wait(lambda: time.time_ns() >= t0, settle_s + 5.0, poll_s=0.05)
             cpu0 = {p.name: _cpu_s(p.pid) for p in (sim, svc, ctrl)}
             w0 = time.monotonic()
             rig.hub.wait(
@@ -405,7 +431,19 @@ def run_case(
                 cmd_sub.undeclare()
             if sniffer is not None:
                 sniffer.close()
-    res = RunResult(name, truth, states, tel.since(0), t_active, logs, lag, stages, lateness_s=late, cpu_cores=cpu)
+    res = RunResult(
+        name,
+        truth,
+        states,
+        tel.since(0),
+        t_active,
+        logs,
+        lag,
+        stages,
+        lateness_s=late,
+        cpu_cores=cpu,
+        startup_trips=start_trips,
+    )
     why = []
     if min(truth["master"]["t_ns"].size, truth["slave"]["t_ns"].size) < duration_s * FS_HZ * 0.5:
         why.append("less than half the window's truth arrived")
@@ -420,6 +458,30 @@ def run_case(
     if why:
         res.valid, res.invalid_reason = False, "; ".join(why)
     return res
+
+
+def active_streak_start(tel: list) -> int | None:
+    """Arrival of the first record of the current run of ``active`` telemetry, or None if the
+    newest record is not active."""
+    start = None
+    for r in tel:
+        if r.get("mode") == "active":
+            start = r["rx_ns"] if start is None else start
+        else:
+            start = None
+    return start
+
+
+def startup_trips(tel: list) -> list[str]:
+    """The reasons of the trips after the loop first went active (each trip once: its first
+    non-active record after an active one)."""
+    out, was_active = [], False
+    for r in tel:
+        active = r.get("mode") == "active"
+        if was_active and not active:
+            out.append(str(r.get("reason", "")))
+        was_active = was_active and active or active
+    return out
 
 
 def _cut(tr: dict[str, np.ndarray], t0: int, t1: int) -> dict[str, np.ndarray]:
@@ -441,21 +503,47 @@ def on_grid(res: RunResult, fields: Sequence[str], step_s: float = 1e-3) -> dict
     return out
 
 
+def estimate_split(res: RunResult, g: dict, field: str = "position_m", mask=None) -> dict[str, float]:
+    """Where a tracking error comes from: the RMS of the *estimated* x_m - x_s (what the controller
+    closes its loop on) and of each board's estimate against its truth, on the grid of
+    :func:`on_grid` (``mask``: its samples to count). If the first is small and the true error is
+    not, the estimates limit the figure, not the control."""
+    lo = max(res.truth["master"]["t_ns"][0], res.truth["slave"]["t_ns"][0])
+    t = lo + (g["t_s"] * 1e9).astype(np.int64)
+    est = {}
+    for role, suf in (("master", "m"), ("slave", "s")):
+        st = res.states[role]
+        ok = np.isfinite(st[field])
+        est[suf] = np.interp(t, st["t_ns"][ok], st[field][ok]) if ok.sum() > 1 else np.full(t.size, np.nan)
+    m = np.ones(t.size, bool) if mask is None else mask
+    return {
+        "estimated_error": rms((est["m"] - est["s"])[m]),
+        "master_estimate_error": rms((est["m"] - g[f"{field}_m"])[m]),
+        "slave_estimate_error": rms((est["s"] - g[f"{field}_s"])[m]),
+    }
+
+
+def _split_text(sp: dict[str, float], scale: float, unit: str) -> str:
+    return (
+        f"estimated x_m - x_s (what the controller closes on) {sp['estimated_error'] * scale:.1f} {unit} RMS; "
+        f"the estimates' own errors {sp['master_estimate_error'] * scale:.1f} (master) and "
+        f"{sp['slave_estimate_error'] * scale:.1f} {unit} (slave) RMS"
+    )
+
+
 def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else math.nan
 
 
-# The intent stays below the object's surface (2.0 mm), so the slave never leaves it: the hand's
-# 100 N/m in series with the object's 200 N/m give 67 N/m * (2.0 mm - x_d), 10-30 mN.
-HAND_SOFT_TOML = """# written by solenoid_bench.bilateral: operator hand, a sine of intent pressing into the soft object
+HAND_TOML = """# written by solenoid_bench.bilateral: {comment}
 kind = "hand"
-description = "operator hand, sine {f} Hz around 1.7 mm (soft object at 2.0 mm)"
+description = "{description}"
 duration_s = 60.0
 
 [parameters]
 trajectory = "sine"
-center_m = 1.7e-3
-amplitude_m = 0.15e-3
+center_m = {center_m}
+amplitude_m = {amplitude_m}
 frequency_hz = {f}
 mass_kg = 5.0e-3
 k_n_per_m = 100.0
@@ -467,6 +555,32 @@ current_setpoint_a = 0.08
 exc_amplitude_v = 3.0
 exc_frequency_hz = 1000.0
 """
+
+#: The free-motion operator: 1 mm peak at 1 Hz, as the simulator's hand_sine, but around 1.8 mm
+#: instead of 2.5 mm. hand_sine reaches 3.5 mm, beyond the slave's rest gap (~2.95 mm, where its
+#: spring holds it with no current): a solenoid only pulls, so nothing can open the slave further,
+#: and the first run of the row (hand_sine) measured 184 um RMS, nearly all of it that clipping (its
+#: harmonics also read as a 40-51 um "oscillation" above 3 Hz at every injected delay).
+HAND_FREE_TOML = HAND_TOML.format(
+    comment="operator hand, 1 mm peak at 1 Hz inside both strokes",
+    description="operator hand, intended gap 1.8 mm + 1 mm sin(2 pi 1 Hz t)",
+    center_m=1.8e-3,
+    amplitude_m=1.0e-3,
+    f=1.0,
+)
+
+
+def hand_soft_toml(f_hz: float) -> str:
+    """The soft-object operator: a sine of intent at ``f_hz`` pressing into the object. The intent
+    stays below the object's surface (2.0 mm), so the slave never leaves it: the hand's 100 N/m in
+    series with the object's 200 N/m give 67 N/m * (2.0 mm - x_d), 10-30 mN."""
+    return HAND_TOML.format(
+        comment="operator hand, a sine of intent pressing into the soft object",
+        description=f"operator hand, sine {f_hz:g} Hz around 1.7 mm (soft object at 2.0 mm)",
+        center_m=1.7e-3,
+        amplitude_m=0.15e-3,
+        f=f_hz,
+    )
 
 
 def sine_fit(t_s: np.ndarray, y: np.ndarray, f_hz: float) -> complex:
@@ -511,6 +625,7 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
         give_up_after=GIVE_UP_AFTER,
         stream_rate_sps=STREAM_RATE_SPS,
         max_command_rate_hz=COMMAND_RATE_HZ,
+        sim_nice=SIM_NICE,
         late_limit_s=LATE_LIMIT_S,
         attempts=ATTEMPTS,
         gains={k: v for k, v in vars(Gains()).items()},
@@ -562,35 +677,65 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
                 truth_lateness_s=r.lateness_s,
                 sim_lag_s=r.sim_lag_s,
                 cpu_cores=r.cpu_cores,
+                startup_trips=r.startup_trips,
             )
+            if r.startup_trips:
+                log(f"bilateral: {name}: {len(r.startup_trips)} trip(s) before the window: {r.startup_trips[0]}")
             if r.valid:
                 failed_in_a_row[0] = 0
                 break
             failed_in_a_row[0] += 1
         return r
 
-    def goal(r: RunResult, row_: str, value_si: float, scale: float, unit: str, text: str, limit: float) -> None:
+    def goal(
+        r: RunResult, row_: str, value_si: float, scale: float, unit: str, text: str, limit: float, why: str = ""
+    ) -> None:
         if not r.valid:
             res.goal(row_, None, unit, text, None, limit=limit, limited_by=f"run invalid: {r.invalid_reason}")
             return
         v = value_si * scale
         met = v <= limit
-        res.goal(row_, v, unit, text, met, limit=limit, limited_by="" if met else r.limits())
+        res.goal(
+            row_,
+            v,
+            unit,
+            text,
+            met,
+            limit=limit,
+            limited_by="" if met else "; ".join(p for p in (why, r.limits()) if p),
+        )
 
-    free = case("free", "hand_sine", "free", timing=True)
+    workdir.mkdir(parents=True, exist_ok=True)
+    hand_free = workdir / "hand_free.toml"
+    hand_free.write_text(HAND_FREE_TOML)
+    free = case("free", str(hand_free), "free", timing=True)
     if free.valid:
         g = on_grid(free, ["position_m", "force_ext_n"])
         x_free = rms(g["position_m_m"] - g["position_m_s"])
         res.add("free_x_error_rms", x_free, "m", "free motion, hand 1 mm at 1 Hz: RMS true x_m - x_s")
         res.add("free_master_travel_pp", float(np.ptp(g["position_m_m"])), "m", "master's true travel, peak to peak")
-        _plot_run(plots, free, g, out_dir / "fig_bilateral_free.png", "free motion (hand_sine / free air)")
+        free_split = estimate_split(free, g)
+        res.add("free_error_split", free_split, "m", "RMS: estimated x_m - x_s, each estimate against its truth")
+        _plot_run(
+            plots, free, g, out_dir / "fig_bilateral_free.png", "free motion (hand 1.8 mm + 1 mm sine / free air)"
+        )
         res.pngs.append("fig_bilateral_free.png")
     else:
         x_free = math.nan
-    goal(free, "free motion: RMS true x_m - x_s", x_free, 1e6, "um", "<= 20 um", 20.0)
+    goal(
+        free,
+        "free motion: RMS true x_m - x_s",
+        x_free,
+        1e6,
+        "um",
+        "<= 20 um",
+        20.0,
+        _split_text(free_split, 1e6, "um") if free.valid else "",
+    )
 
     con = case("contact", "hand_press", "wall")
     f_sum = x_con = math.nan
+    con_why = ""
     if con.valid:
         g = on_grid(con, ["position_m", "force_ext_n"])
         m = g["force_ext_n_s"] < -5e-3  # in contact: the wall pushes the slave up (F_ext < 0)
@@ -601,15 +746,18 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
             f_sum = rms((g["force_ext_n_m"] + g["force_ext_n_s"])[m])
             x_con = rms((g["position_m_m"] - g["position_m_s"])[m])
             res.add("contact_force_mean", float(np.mean(g["force_ext_n_m"][m])), "N", "mean true F_m in contact")
+            con_split = estimate_split(con, g, mask=m)
+            res.add("contact_error_split", con_split, "m", "in contact, RMS: estimated x_m - x_s, estimates vs truth")
+            con_why = _split_text(con_split, 1e6, "um")
         _plot_run(plots, con, g, out_dir / "fig_bilateral_contact.png", "contact (hand_press / 2000 N/m wall)")
         res.pngs.append("fig_bilateral_contact.png")
     goal(con, "contact (2000 N/m wall): RMS true F_m + F_s", f_sum, 1e3, "mN", "<= 3 mN", 3.0)
-    goal(con, "contact: RMS true x_m - x_s", x_con, 1e6, "um", "<= 30 um", 30.0)
+    goal(con, "contact: RMS true x_m - x_s", x_con, 1e6, "um", "<= 30 um", 30.0, con_why)
 
     fails_at = None
     measured = []
     for d_ms in (0, 2, 5, 10):
-        r = free if d_ms == 0 else case(f"delay_{d_ms}", "hand_sine", "free", ("--inject-delay-ms", str(d_ms)))
+        r = free if d_ms == 0 else case(f"delay_{d_ms}", str(hand_free), "free", ("--inject-delay-ms", str(d_ms)))
         if not r.valid:
             res.add("delay_oscillation_rms", None, "m", "RMS of true x_m - x_s above 3 Hz", delay_ms=d_ms)
             continue
@@ -667,7 +815,7 @@ def row(out_dir: Path, workdir: Path, short: bool, log=print):
     for f in freqs:
         toml = workdir / f"hand_soft_{f:g}.toml"
         workdir.mkdir(parents=True, exist_ok=True)
-        toml.write_text(HAND_SOFT_TOML.format(f=f))
+        toml.write_text(hand_soft_toml(f))
         r = case(f"soft_{f:g}", str(toml), "soft", duration=max(dur, 4.0 / f))
         if not r.valid:
             res.add("soft_force_transfer", None, "", "-F_s / F_m (true)", frequency_hz=f)

@@ -18,6 +18,8 @@ Every process started here is stopped here, by PID (SIGTERM, then SIGKILL after 
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import os
 import signal
@@ -81,6 +83,48 @@ def require_private_netns() -> None:
             f"(interfaces here: {', '.join(ifaces)}); run them as `make bench` or "
             "`tools/in-netns .venv/bin/solenoid-bench ...`"
         )
+
+
+_NICE_OK: dict[int, bool] = {}
+
+
+def _nice_prefix(nice: int) -> list[str]:
+    """``nice -n N`` if this process may start children at priority ``N`` (a lower, or raising
+    one needs CAP_SYS_NICE), else nothing; checked once per value."""
+    if nice == 0:
+        return []
+    if nice not in _NICE_OK:
+        try:
+            # `nice` alone prints the niceness it runs at: the asked one only where it was allowed
+            r = subprocess.run(["nice", "-n", str(nice), "nice"], capture_output=True, text=True, timeout=10)
+            ok = r.returncode == 0 and r.stdout.strip() == str(nice)
+        except (OSError, subprocess.SubprocessError):
+            ok = False
+        _NICE_OK[nice] = ok
+        if not ok:
+            print(f"bench: cannot start processes at nice {nice} here (CAP_SYS_NICE); at the normal priority")
+    return ["nice", "-n", str(nice)] if _NICE_OK[nice] else []
+
+
+@contextlib.contextmanager
+def gc_paused():
+    """No cyclic garbage collection in this process while held (the hub records thousands of
+    estimates a second). Its full collections scan every tracked object, and with numba and scipy
+    imported (solenoid-bench's calibration rows import the service's estimation) the hub's ~100k
+    objects plus a run's records made 85-120 ms pauses of its Zenoh callbacks, which read as the
+    simulator's truth arriving late and invalidated most ``bilateral`` runs. Reference counting
+    still frees everything acyclic; one collection runs on exit."""
+    was = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was:
+            gc.enable()
+        gc.collect()
 
 
 class Proc:
@@ -425,8 +469,13 @@ class Rig:
         serial_base: int = 100000,
         name: str = "sim",
         truth: bool = True,
+        nice: int = 0,
     ) -> Proc:
+        """``nice`` < 0: the simulator at that scheduling priority (the boards' hardware, which has
+        CPUs of its own, must keep real time beside the software under test), where the bench may
+        raise a priority (CAP_SYS_NICE); else at the normal one, said once in the log."""
         args = [
+            *_nice_prefix(nice),
             str(BIN / "solenoid-sim"),
             "-i",
             "udp_multicast",
