@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import logging
 import os
 import signal
@@ -94,6 +95,12 @@ def run(cfg) -> int:
 
         svc = Service(cfg)
         svc.start()
+        # What start-up made (modules, sessions, the config) lives as long as the process: out of
+        # the cyclic collector's sight, its full collections scan only what the running service
+        # makes (numba and scipy alone are ~75k objects), and each is that much shorter a pause
+        # of ingest and publishing.
+        gc.collect()
+        gc.freeze()
     except ServiceError as err:
         print(f"solenoid-service: {err}", file=sys.stderr)
         return 2

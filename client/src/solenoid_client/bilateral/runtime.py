@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import gc
 import json
 import logging
 import math
@@ -56,6 +57,7 @@ class _Window:
         self.n = 0
         self.x_err_max = 0.0
         self.loop_s: list[float] = []  # state arrival -> last command handed to Zenoh
+        self.gc_pause_max_s = 0.0  # the longest cyclic garbage collection in this process
         self.age_s: list[float] = []  # physical instant of the state -> its arrival
         self.saturated = {r: 0 for r in ROLES}
 
@@ -79,6 +81,7 @@ class _Window:
             "loop_s": _quantiles(self.loop_s),
             "state_age_s": _quantiles(self.age_s),
             "saturated_steps": dict(self.saturated),
+            "gc_pause_max_s": self.gc_pause_max_s,
         }
 
 
@@ -131,6 +134,7 @@ class BilateralRuntime:
         self._delayed: collections.deque[tuple[float, str, Command]] = collections.deque()
         self._delayed_cond = threading.Condition()
         self._sender: threading.Thread | None = None
+        self._gc_t0: float | None = None
 
     # ------------------------------------------------------------------ setup
     def connect(self, timeout_s: float = 10.0) -> BilateralCore:
@@ -146,7 +150,23 @@ class BilateralRuntime:
             self._subs.append(
                 board.on_state(functools.partial(self._on_state, role), functools.partial(self._on_bad_payload, role))
             )
+        # Everything made so far (modules, the session, the models) lives as long as the process:
+        # out of the cyclic collector's sight, its full collections scan only what the loop makes,
+        # a few ms shorter each, and a pause is a missing state at 1 kHz (the 10 ms bound).
+        gc.collect()
+        gc.freeze()
         return self.core
+
+    def _gc_timer(self, phase: str, info: dict) -> None:
+        # gc.callbacks: runs in whichever thread collects, possibly inside _on_state (self._lock
+        # held), so no lock here; a float's max under the GIL is enough for a diagnostic.
+        if phase == "start":
+            self._gc_t0 = time.perf_counter()
+        elif self._gc_t0 is not None:
+            d = time.perf_counter() - self._gc_t0
+            self._gc_t0 = None
+            if d > self._window.gc_pause_max_s:
+                self._window.gc_pause_max_s = d
 
     # ------------------------------------------------------------------ events
     def _on_state(self, role: str, state: State) -> None:
@@ -241,6 +261,7 @@ class BilateralRuntime:
         end = math.inf if duration_s is None else time.monotonic() + duration_s
         next_tel = time.monotonic() + self.telemetry_period_s
         pub = self.client.session.declare_publisher(self.telemetry_key, encoding=pl.JSON_ENCODING)
+        gc.callbacks.append(self._gc_timer)
         if self.inject_delay_s > 0:
             self._sender = threading.Thread(target=self._delayed_sender, name="bilateral-delay", daemon=True)
             self._sender.start()
@@ -260,6 +281,8 @@ class BilateralRuntime:
                 if body is not None:
                     pub.put(body)
         finally:
+            if self._gc_timer in gc.callbacks:
+                gc.callbacks.remove(self._gc_timer)
             for s in self._subs:
                 s.close()
             self._subs.clear()
