@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from solenoid_bench.bilateral import HAND_FREE_TOML
 from solenoid_protocol import payloads as pl
 from solenoid_protocol.zenoh_config import loopback_config
 
@@ -50,7 +51,9 @@ pytestmark = [
     # current_step_a, the drain at the send rate (tests/service_core/test_setpoint_steps_carrier.py).
     # On the shared 2-core box (load 4-9) it still trips, now on missing (10-35 ms) and late states
     # while the simulator falls 30-55 ms behind the wall clock (sim.log's late ticks) under chrt -f.
-    pytest.mark.xfail(reason="missing/late-state trips while the simulator lags (issue 13)", strict=False),
+    # Where it runs, the loop itself is short of 3x the goals: the bench row (session 8, idle box)
+    # measured 79 um RMS in free motion and 179 um / 4.3 mN in contact (README, "What limits").
+    pytest.mark.xfail(reason="trips on a busy box; the loop's tracking short of 3x the goals (issue 13)", strict=False),
     pytest.mark.skipif(
         RT is None and not REALTIME,
         reason="needs SCHED_FIFO (root or CAP_SYS_NICE) or ~1.2 idle cores: SOLENOID_REALTIME_TESTS=1",
@@ -134,8 +137,12 @@ def test_bilateral_free_contact_and_service_killed(rig, request):
     request.addfinalizer(tsess.close)
     truth = Truth(tsess)
     to_truth = ("--zenoh-connect", f"tcp/127.0.0.1:{truth_port}")
+    # the bench row's free-motion hand (1 mm peak at 1 Hz around 1.8 mm): hand_sine's 2.5 mm centre
+    # takes the master beyond the slave's rest gap, where no current can open the slave
+    hand = rig.tmp / "hand_free.toml"
+    hand.write_text(HAND_FREE_TOML)
     sim = rig.start_sim(
-        "--nodes", "1,2", "--node-scenario", "1=hand_sine", "--node-scenario", "2=free", *RATE, *to_truth, prefix=PREFIX
+        "--nodes", "1,2", "--node-scenario", f"1={hand}", "--node-scenario", "2=free", *RATE, *to_truth, prefix=PREFIX
     )
     # keepalive "controller", watchdog 500 ms: defaults; the bench row's stream and command rates
     svc = rig.start_service(
