@@ -324,13 +324,7 @@ class BoardSession:
                 self.tracker.counters.resets += 1  # one reset, whether the index or the boot_id saw it first
             self.tracker.board_reset()
             self._boot_chains.clear()
-            self._configured = False
-            self._want_info()
-            self._assembler.reset()
-            if self.clock is not None:
-                self.clock.reset()
-            if self.pipeline is not None:
-                self.pipeline.reset()
+            self._restart_board()
         self._boot_id = st.boot_id
         self.tracker.seed_high_bits(st.sample_counter)
         if self.needs_info:
@@ -345,6 +339,17 @@ class BoardSession:
         elapsed_s = max(0.0, (arrival_ns - prev_ns) * 1e-9)
         fs = max(self.stream_rate_sps, int(st.stream_rate_sps))
         return d <= (1.5 * elapsed_s + 0.05) * fs + 20
+
+    def _restart_board(self) -> None:
+        """After a reset, whether the boot_id or the sample index showed it (PROTOCOL.md 4.1): INFO
+        again, the board configured again, clock mapping and pipeline from scratch."""
+        self._configured = False
+        self._want_info()
+        self._assembler.reset()
+        if self.clock is not None:
+            self.clock.reset()
+        if self.pipeline is not None:
+            self.pipeline.reset()
 
     def _counter_matches_stream(self, st: Status) -> bool:
         """``st.sample_counter`` (the next sample the board makes) is near the restarted stream's
@@ -619,13 +624,9 @@ class BoardSession:
             if verdict == RESET:
                 flush()
                 log.warning("board %s: sample index went back; board reset assumed", self.name)
-                clock.reset()
-                pipeline.reset()
-                # PROTOCOL.md 4.1: after a reset, INFO again and resynchronise from the next STATUS
-                # (a reboot that drew the same boot_id sends STATUS whose counter went back too).
-                self._configured = False
-                self._want_info()
-                self._assembler.reset()
+                self._restart_board()
+                # and resynchronise from the next STATUS that matches the new stream (a reboot
+                # that drew the same boot_id sends STATUS whose counter went back too)
                 self._resync_status = True
             if verdict == GAP:
                 flush()
