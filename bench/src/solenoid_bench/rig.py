@@ -89,15 +89,17 @@ _NICE_OK: dict[int, bool] = {}
 
 
 def _nice_prefix(nice: int) -> list[str]:
-    """``nice -n N`` if this process may start children at priority ``N`` (a lower, or raising
-    one needs CAP_SYS_NICE), else nothing; checked once per value."""
+    """``nice -n N`` if this process may start children ``N`` below (or above) its own niceness
+    (raising a priority needs CAP_SYS_NICE), else nothing; checked once per value."""
     if nice == 0:
         return []
     if nice not in _NICE_OK:
         try:
-            # `nice` alone prints the niceness it runs at: the asked one only where it was allowed
+            # `nice` alone prints the niceness it runs at: ours plus N (clamped to -20..19) only
+            # where raising it was allowed
+            want = max(-20, min(19, os.nice(0) + nice))
             r = subprocess.run(["nice", "-n", str(nice), "nice"], capture_output=True, text=True, timeout=10)
-            ok = r.returncode == 0 and r.stdout.strip() == str(nice)
+            ok = r.returncode == 0 and r.stdout.strip() == str(want)
         except (OSError, subprocess.SubprocessError):
             ok = False
         _NICE_OK[nice] = ok
@@ -471,9 +473,9 @@ class Rig:
         truth: bool = True,
         nice: int = 0,
     ) -> Proc:
-        """``nice`` < 0: the simulator at that scheduling priority (the boards' hardware, which has
-        CPUs of its own, must keep real time beside the software under test), where the bench may
-        raise a priority (CAP_SYS_NICE); else at the normal one, said once in the log."""
+        """``nice`` < 0: the simulator that much above the bench's scheduling priority (the boards'
+        hardware, which has CPUs of its own, must keep real time beside the software under test),
+        where the bench may raise a priority (CAP_SYS_NICE); else at the bench's, said once."""
         args = [
             *_nice_prefix(nice),
             str(BIN / "solenoid-sim"),
