@@ -95,6 +95,20 @@ _RECORD = calrecord.CalRecord.table(
     date_unix_s=1_765_000_000,
 )
 
+# A de-saturated curve (PROTOCOL.md 4.8, model 2): 3 knots of (L_u, x), kappa 1.5 1/A^2 up to 0.3 A:
+# 1 + 3 + 3 = 7 data words.
+_CURVE = calrecord.CalRecord.curve(
+    [0.010, 0.015, 0.020],
+    [0.0051, 0.002, -0.0001],
+    1.5,
+    i_max_a=0.3,
+    stroke_min_m=0.0,
+    stroke_max_m=0.005,
+    frequency_hz=1000.0,
+    method=2,
+    date_unix_s=1_765_000_000,
+)
+
 # (description, node id, message). A few per message: a typical value, the extremes
 # of each range, and negative values where a field is signed.
 VECTORS: list[tuple[str, int, codec.Message]] = [
@@ -126,6 +140,8 @@ VECTORS: list[tuple[str, int, codec.Message]] = [
     ("erase the stored record", 2, CalCommit(CalAction.ERASE, 0)),
     ("record refused: not monotone", 1, CalStatus(CalStage.COMMIT, CalRecordStatus.NOT_MONOTONE, 11, _RECORD.crc32())),
     ("chunk accepted", 1, CalStatus(CalStage.DATA, CalRecordStatus.OK, 11, _RECORD.crc32())),
+    ("curve record header (model 2)", 1, _CURVE.begin()),
+    ("curve record data: kappa, then 3 L_u and 3 x knots", 1, _CURVE.data_frames()[0]),
     ("ramp of codes", 1, SamplesFrame(7, 0x123456, np.arange(20) * 200, 4095 - np.arange(20) * 200)),
     (
         "all ones, index and seq at their maxima",
@@ -215,6 +231,7 @@ VECTORS: list[tuple[str, int, codec.Message]] = [
     ("stored calibration record header", 1, _RECORD.info_page()),
     ("no calibration record stored", 4, InfoCalRecord(0, cal_last_write_status=CalRecordStatus.CRC_MISMATCH)),
     ("stored calibration record data", 1, InfoCalData.of(0, _RECORD.words())),
+    ("stored curve record header", 2, _CURVE.info_page()),
 ]
 
 

@@ -223,9 +223,11 @@ def test_short_row_runs_end_to_end_and_says_what_it_refused(smoke):
         assert g["met"] is False and cal["self"]["reason"] in g["limited_by"]
     assert "earlier_refusals" in cal["self"]
     st = prof["store"]
-    assert st["resampled"]["to_shape"][0] <= 8 and st["resampled"]["to_shape"][1] <= 32
-    assert st["rc"] == 0, st  # the board-sized copy is stored (the file as written: st["as_written"])
-    assert st["as_written"]["rc"] is not None
+    if st["source_kind"] == "self":  # a --self file goes as a curve record, anything else as a table
+        assert st["resampled"]["record"] == "curve" and st["resampled"]["to_shape"][1] <= 128, st
+    else:
+        assert st["resampled"]["to_shape"][0] <= 8 and st["resampled"]["to_shape"][1] <= 32
+    assert st["rc"] == 0, st  # the file as the tool wrote it is stored
     assert st["source"] == "board_table", st  # the fresh service plugged and played on the stored table
     assert st["same_run_diff_max_m"] is not None
     (unit,) = doc["series"]["units"]["units"]

@@ -143,7 +143,7 @@ def test_bad_lengths_and_unknown_models_are_refused():
     assert _refusal(rec, cal_rec_n_words=rec.n_words + 1) is S.BAD_LENGTH
     assert _check(_record(n_l=33, n_i=2)) is S.BAD_LENGTH
     assert _check(_record(n_l=4, n_i=1)) is S.BAD_LENGTH
-    assert _check(dataclasses.replace(rec, model=2)) is S.UNSUPPORTED
+    assert _check(dataclasses.replace(rec, model=3)) is S.UNSUPPORTED
     assert _check(dataclasses.replace(rec, method=9)) is S.UNSUPPORTED
 
 
@@ -196,3 +196,51 @@ def test_assembler_collects_the_record_in_any_order_and_gives_up_on_request():
     # a BoardInfo gives back the pages it was made of
     assert [_wire(p) for p in info.pages()[3:]] == info.pages()[3:]
     assert info.pages()[3:] == pages[3:]
+
+
+# ----------------------------------------------------------------------------- curve records
+def _curve(n=40, kappa=1.5, **kw) -> CalRecord:
+    # x falls from 5.2 mm (0.2 mm past the open stop) to -0.1 mm as L_u rises over 10..20 mH
+    lh = np.linspace(0.010, 0.020, n)
+    xs = np.linspace(0.0052, -0.0001, n)
+    args = {"i_max_a": 0.3, "stroke_min_m": STROKE[0], "stroke_max_m": STROKE[1], "frequency_hz": 1000.0}
+    args.update(kw)
+    return CalRecord.curve(lh, xs, kappa, date_unix_s=1_765_000_000, **args)
+
+
+def test_a_curve_record_is_kappa_then_the_knots_and_round_trips_through_the_codec():
+    rec = _curve(n=128)  # the largest curve: 2 x 128 + 1 = 257 words, 18 chunks
+    assert rec.model == codec.CAL_RECORD_MODEL_CURVE == 2
+    assert rec.n_words == n_words_for(128, 1, rec.model) == 257 and rec.n_i == 1
+    assert rec.words()[0] == pytest.approx(1.5) and rec.words()[1:129] == rec.inductance_h
+    header = _wire(rec.begin())
+    words = [w for f in rec.data_frames() for w in _wire(f).words]
+    assert len(rec.data_frames()) == 18
+    assert check_record(header, words) is S.OK
+    assert CalRecord.from_words(header, words) == rec
+    assert check_record(_wire(rec.info_page()), words) is S.OK
+
+
+def test_a_curve_record_keeps_its_own_rules():
+    rec = _curve()
+    assert _check(rec) is S.OK
+    assert _check(_curve(n=129)) is S.BAD_LENGTH
+    assert _refusal(rec, cal_rec_n_i=2) is S.BAD_LENGTH
+    assert _refusal(rec, cal_rec_n_words=82) is S.BAD_LENGTH
+    # past a stop by more than 5 % of the stroke (0.25 mm): refused; within it: kept
+    assert _check(_curve(stroke_max_m=0.00496)) is S.OK
+    assert _check(_curve(stroke_max_m=0.00496, stroke_min_m=0.00005)) is S.OK
+    assert _check(_curve(stroke_max_m=0.0049)) is S.OUT_OF_RANGE
+    assert _check(_curve(kappa=-0.1)) is S.OUT_OF_RANGE
+    assert _check(_curve(kappa=4.0 / 0.3**2 * 1.01)) is S.OUT_OF_RANGE
+    assert _check(_curve(kappa=float("nan"))) is S.OUT_OF_RANGE
+    xs = list(rec.position_m[0])
+    xs[10], xs[11] = xs[11], xs[10]
+    assert _check(dataclasses.replace(rec, position_m=(tuple(xs),))) is S.NOT_MONOTONE
+    lh = list(rec.inductance_h)
+    lh[3], lh[4] = lh[4], lh[3]
+    assert _check(dataclasses.replace(rec, inductance_h=tuple(lh))) is S.NOT_MONOTONE
+    assert _check(dataclasses.replace(rec, l_min_h=0.011)) is S.OUT_OF_RANGE
+    words = list(rec.words())
+    words[0] = float(np.nextafter(np.float32(words[0]), np.float32(10)))  # kappa is covered by the CRC
+    assert _refusal(rec, words) is S.CRC_MISMATCH

@@ -22,7 +22,7 @@ def test_the_calibration_carries_two_zeta_omega_m():
         np.linspace(0.0106, 0.02, 5), np.array([0.0, 0.2]), np.tile(np.linspace(5e-3, 0.0, 5), (2, 1))
     )
     flights = (SimpleNamespace(zeta=0.05, t_s=np.zeros(300)), SimpleNamespace(zeta=0.06, t_s=np.zeros(100)))
-    report = SimpleNamespace(table=table, omega_rad_s=100.0, x0_m=2.95e-3, flights=flights)
+    report = SimpleNamespace(table=table, omega_rad_s=100.0, x0_m=2.95e-3, flights=flights, curve=None)
     constants = BoardConstants(50.0, 4.8e-3, 3e-3, 4.55, 20.0, 20.0, 0.0, 5e-3)
     cal = calibration_of(report, constants, 1000.0, "self-calibration (no reference)")
     assert cal.mass_kg == pytest.approx(0.005, rel=1e-12)

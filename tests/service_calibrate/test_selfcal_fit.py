@@ -157,6 +157,20 @@ def test_the_flights_agree_after_desaturation(report):
     assert report.saturation_per_a2 == pytest.approx(KAPPA, rel=0.05)
 
 
+def test_a_mover_resting_on_either_stop_is_in_range_at_every_current(report):
+    # PROTOCOL.md section 6: inside the stroke plus stroke_tolerance_m (25 um by default) is in
+    # range. The table's L grid is coarse at the open end (|dL/dx| smallest), so a row that ended
+    # at its last grid point inside the curve stopped short of the open stop at some currents.
+    tol = 25e-6
+    i_max = float(report.table.current_a[-1])
+    for i in np.linspace(0.0, i_max, 97):
+        lo, hi = report.table.position_range_m(float(i))
+        assert lo <= -tol and hi >= STROKE + tol, (i, lo, hi)
+        # ... and the true inductance on each stop gives the stop, not an extrapolation far off it
+        xs = report.table.position_m(l_true(np.array([0.0, STROKE]), i), np.full(2, i))
+        assert np.all(np.abs(xs - [0.0, STROKE]) < 10e-6), (i, xs)
+
+
 # ----------------------------------------------------------------------------- refusals
 def test_no_contact_is_refused():
     # A mover still moving (or creeping) while "held": the inductance drifts.

@@ -217,6 +217,7 @@ def test_stored_table_survives_a_power_cycle_and_a_fresh_service_uses_it(rig, tm
             "method": "self_calibration",
             "n_l": 24,
             "n_i": 5,
+            "model": "table",
         }
         health = fresh.info(BOARD)["health"]["calibration"]
         assert health["source"] == "board_table" and health["board_table"]["crc32"] == done["crc32"]
@@ -432,6 +433,73 @@ def test_solenoid_calibrate_store_resamples_a_self_sized_table_the_board_then_ho
     np.testing.assert_array_equal(np.array(got.position_m), expected.table.position_m_table.astype(np.float32))
     # the closed-stop plateau is in the stored table: the highest L reads x = stroke_min (within 1 um)
     assert np.all(np.array(got.position_m)[:, -1] - board_cal.stroke_min_m < 1e-6)
+
+
+@slow
+def test_a_self_calibration_goes_as_a_curve_and_a_fresh_host_reads_what_the_file_reads(rig, capsys):
+    """``--store`` of a file holding a de-saturated curve (what ``--self`` writes) stores the curve
+    record (model 2); after a power cycle a fresh service expands it into the file's table."""
+    tmp_path = rig.tmp
+    from solenoid_service.estimate.models import DesaturatedCurve
+    from solenoid_service.tools import calibrate
+
+    svc, _ = rig.service("reader")
+    try:
+        svc.wait_for_board(BOARD, ONLINE_S)
+        info = svc.info(BOARD)
+        board_cal = loads_calibration(info["calibration"]["toml"])
+    finally:
+        svc.stop()
+    c = info["info"]["calibration"]
+    lo, hi = c["stroke_min_m"], c["stroke_max_m"]
+    # made up: L_u falls from 1.05 x l_max at 50 um before the closed stop to 0.95 x l_min 50 um
+    # past the open one, curved; kappa 0.5 1/A^2 up to 0.3 A
+    x = np.linspace(hi + 50e-6, lo - 50e-6, 801)
+    s = (hi + 50e-6 - x) / (hi - lo + 100e-6)
+    lu = 0.95 * c["l_min_h"] + (1.05 * c["l_max_h"] - 0.95 * c["l_min_h"]) * s**1.25
+    curve = DesaturatedCurve(tuple(lu), tuple(x), 0.5, 0.3)
+    file_cal = Calibration(
+        **{**board_cal.__dict__, "position": curve.table(), "desaturated": curve, "description": "self-like"}
+    )
+    path = tmp_path / "self-curve.toml"
+    save_calibration(file_cal, path)
+    config = tmp_path / "store.toml"
+    config.write_text(
+        "\n".join(
+            [
+                "[[can]]",
+                'interface = "virtual"',
+                f'channel = "{rig.channel}"',
+                'options = { protocol = "CAN_FD" }',
+                "[zenoh]",
+                f'listen = ["tcp/127.0.0.1:{free_port()}"]',
+            ]
+        )
+        + "\n"
+    )
+    args = ["--config", str(config), "--board", BOARD, "--online-timeout-s", str(ONLINE_S)]
+    assert calibrate.main([*args, "--store", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "curve record" in out and "stored on sn100001" in out
+    stored = Nvram(rig.nvram_path).get(100001)
+    assert stored is not None and stored.header.cal_rec_model == codec.CAL_RECORD_MODEL_CURVE
+    assert stored.header.cal_rec_n_l <= 128 and stored.header.cal_rec_n_words == 2 * stored.header.cal_rec_n_l + 1
+
+    rig.runner.power_cycle(1)
+    fresh, states = rig.service("fresh")
+    try:
+        assert wait_for(lambda: calibration_of(fresh).get("source") == "board_table", ONLINE_S)
+        cal = calibration_of(fresh)
+        assert cal["board_table"]["model"] == "curve" and cal["fallback_reason"] is None, cal
+        got = valid_positions(states, 40, ONLINE_S)[-40:]
+        lh = np.array([s.inductance_h for s in got])
+        i_dc = np.array([s.current_dc_a for s in got])
+        x_published = np.array([s.position_m for s in got])
+        x_file = load_calibration(path).position.position_m(lh, i_dc)
+        # the curve's resampling onto <= 128 knots, well under a micrometre, and f32 on the wire
+        np.testing.assert_allclose(x_published, x_file, rtol=0, atol=0.5e-6)
+    finally:
+        fresh.stop()
 
 
 def _page2(info: dict) -> codec.InfoCalibration:

@@ -734,12 +734,15 @@ def board_sized(src: Path, dst: Path) -> dict:
     own ``solenoid-calibrate --store`` resampling (tools/calibrate/store.py). Writes ``dst``;
     returns the shapes, the inductance range kept and the resampling's position error."""
     from solenoid_service.estimate.calfile import load_calibration, save_calibration
+    from solenoid_service.estimate.models import TableCalibration
     from solenoid_service.tools.calibrate.store import board_calibration
 
     small, sized = board_calibration(load_calibration(src))
     save_calibration(small, dst)
-    lg = sized.table.inductance_h
+    assert isinstance(small.position, TableCalibration)  # board_calibration returns tables only
+    lg = small.position.inductance_h
     return {
+        "record": "curve" if small.desaturated is not None else "table",
         "from_shape": list(sized.from_shape),
         "to_shape": list(sized.to_shape),
         "inductance_range_h": [float(lg[0]), float(lg[-1])],
@@ -756,10 +759,11 @@ def store_part(ctx: Ctx, profile: str, cals: dict[str, CalOutcome], cold_rows: l
         return {"skipped": "no table to store: " + "; ".join(f"{k}: {c.reason}" for k, c in cals.items())}
     full = cals[src_kind].path
     assert full is not None
-    # The board holds at most 32 x 8 cells; the tool's tables are larger (--self: 257 inductance
-    # points). `--store` resamples them itself, but refuses beyond --store-max-resample-error-um;
-    # the bench resamples once with the same function and stores that file whatever its error
-    # (recorded in "resampled"), and the comparison below is against that file.
+    # `--store` writes a --self file as a curve record (its de-saturated curve on up to 128 knots)
+    # and resamples any other table onto the 8 x 32 a table record holds, refusing beyond
+    # --store-max-resample-error-um. The bench stores the file as the tool wrote it (the user's
+    # path), records what the tool's resampling does to it ("resampled", the same function), and
+    # compares with that file (what the row above ran on): so the figure includes what storing costs.
     src = ctx.workdir / f"{profile}-{src_kind}-board.toml"
     try:
         resampled = board_sized(full, src)
@@ -774,20 +778,10 @@ def store_part(ctx: Ctx, profile: str, cals: dict[str, CalOutcome], cold_rows: l
         "store",
         f"{profile}-store",
         _sim_args(profile, ["--nvram", str(nvram)]),
-        ["--store", str(src), "--store-method", method],
-        120.0,
-    )
-    out: dict[str, Any] = {"source_kind": src_kind, "rc": rc, "reason": reason, "wall_s": wall, "resampled": resampled}
-    # What the tool does with the file as written (the user's path): recorded, not used further.
-    rc_full, _, _, reason_full = run_tool(
-        ctx,
-        "store",
-        f"{profile}-store-as-written",
-        _sim_args(profile),
         ["--store", str(full), "--store-method", method],
         120.0,
     )
-    out["as_written"] = {"rc": rc_full, "reason": reason_full}
+    out: dict[str, Any] = {"source_kind": src_kind, "rc": rc, "reason": reason, "wall_s": wall, "resampled": resampled}
     if rc != 0:
         ctx.log(f"  store refused: {reason}")
         return out
@@ -803,7 +797,7 @@ def store_part(ctx: Ctx, profile: str, cals: dict[str, CalOutcome], cold_rows: l
         seen["board_table"] = (cal or {}).get("board_table")
 
     try:
-        start(bench, {src_kind: src})
+        start(bench, {src_kind: full})
         rows = levels_run(
             bench,
             ctx,
@@ -1036,31 +1030,41 @@ def report_profile(ctx: Ctx, d: dict, kinds: Sequence[str]) -> None:
                 profile=p,
             )
         else:
-            a, b = st.get("board_table_rms_m"), st.get("row_above_rms_m")
+            # "Equal to the row above" is judged on one motion: the row above's calibration (the
+            # file, a service of its own) and the stored table (a fresh service, the board after a
+            # power cycle) estimate the same levels side by side. Across two runs the same level,
+            # same true position and same file differ by up to ~3 um (selfcal_store_rerun.json at
+            # 952beb5: the bench's run-to-run repeatability, not the store), so the earlier run's
+            # figure is recorded beside it, not judged.
+            a, f_rms, b = st.get("board_table_rms_m"), st.get("file_rms_m"), st.get("row_above_rms_m")
+            diff_same = abs(a - f_rms) if a is not None and f_rms is not None else None
             diff_above = abs(a - b) if a is not None and b is not None else None
             same = st.get("same_run_diff_max_m")
             res.add("store_board_table_rms", a, "m", "static RMS with the stored table (plug and play)", profile=p)
+            res.add("store_file_rms", f_rms, "m", "the same levels with the file, same motion", profile=p)
             res.add("store_row_above_rms", b, "m", "the same levels with the file, earlier run", profile=p)
             res.add(
                 "store_same_run_diff_max", same, "m", "largest |board table - file| per level, same motion", profile=p
             )
-            res.add("store_vs_row_above", diff_above, "m", "|RMS stored - RMS row above|", profile=p)
+            res.add("store_vs_file_same_run", diff_same, "m", "|RMS stored - RMS file|, same motion", profile=p)
+            res.add("store_vs_row_above", diff_above, "m", "|RMS stored - RMS row above|, earlier run", profile=p)
             met = (
                 st.get("source") == "board_table"
                 and same is not None
                 and same <= GOAL_STORE_M
-                and diff_above is not None
-                and diff_above <= GOAL_STORE_M
+                and diff_same is not None
+                and diff_same <= GOAL_STORE_M
             )
             lim = [] if st["source_kind"] == "self" else [f"stored the DC-sweep table ({reason})"]
-            aw = st.get("as_written") or {}
-            if aw.get("rc") != 0:
-                lim.append(f"--store of the tool's file as written: {aw.get('reason')}; stored resampled to 32 x 8")
+            rs = st.get("resampled") or {}
+            if rs.get("record") != "curve":
+                worst_um = rs.get("max_error_m", 0) * 1e6
+                lim.append(f"stored as an 8 x 32 table record (largest difference {worst_um:.1f} um)")
             if st.get("source") != "board_table":
                 lim.append(f"calibration.source = {st.get('source')!r} ({st.get('fallback_reason')})")
             res.goal(
                 f"selfcal: stored on the board, power cycle, plug and play, {p}",
-                diff_above,
+                diff_same,
                 "m",
                 "equal to the row above within 1 um",
                 met and st["source_kind"] == "self",

@@ -58,6 +58,7 @@ __all__ = [
     "INFO_ALL_PAGES",
     "CAL_MODEL_QUADRATIC",
     "CAL_RECORD_MODEL_TABLE",
+    "CAL_RECORD_MODEL_CURVE",
     "CAL_DATA_WORDS_PER_FRAME",
     "CalMethod",
     "CalRecordStatus",
@@ -204,8 +205,11 @@ class InfoPage(enum.IntEnum):
 
 INFO_ALL_PAGES = 255
 CAL_MODEL_QUADRATIC = 1
-#: ``cal_rec_model`` of a table x(L, I) (the only record model of protocol v1).
+#: ``cal_rec_model`` of a table x(L, I) (PROTOCOL.md 4.8).
 CAL_RECORD_MODEL_TABLE = 1
+#: ``cal_rec_model`` of a de-saturated curve x(L_u) with a saturation law L = L_u / (1 + kappa I**2)
+#: (PROTOCOL.md 4.8; what ``solenoid-calibrate --self`` measures, stored without resampling loss).
+CAL_RECORD_MODEL_CURVE = 2
 #: f32 words of record data in one CMD_CAL_DATA frame or INFO page 4 frame.
 CAL_DATA_WORDS_PER_FRAME = 15
 

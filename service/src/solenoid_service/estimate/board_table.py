@@ -59,6 +59,11 @@ over the 4x finer grid inside the original's valid domain (its finite cells), th
 as the record holds it (f32). A table already storable as it is (small enough, finite, inside
 the stroke, strictly monotonic) is returned unchanged.
 
+A self-calibration's table is the expansion of a de-saturated curve and ``kappa``
+(:class:`~.models.DesaturatedCurve`); such a table is stored as a *curve record* instead
+(:func:`board_curve`): up to 128 of the curve's own knots, which hold it to well under a
+micrometre where the 8 x 32 table errs by 12-20 um at the stops' kinks.
+
 Pure: numpy and scipy; the record's limits are parameters (this layer does not import the protocol).
 """
 
@@ -71,9 +76,9 @@ import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from ..errors import CalibrationError
-from .models import TableCalibration
+from .models import DesaturatedCurve, TableCalibration
 
-__all__ = ["BoardTable", "board_sized", "DEFAULT_STEP_M"]
+__all__ = ["BoardTable", "BoardCurve", "board_sized", "board_curve", "DEFAULT_STEP_M"]
 
 #: The strict-monotonicity margin between neighbouring cells of a row (m): module docstring, step 4.
 DEFAULT_STEP_M = 10e-9
@@ -396,3 +401,70 @@ def _errors(orig: TableCalibration, small: TableCalibration, lo: float, hi: floa
     )
     e = np.abs(x1 - np.clip(x0[ok], lo, hi))
     return float(np.max(e)), float(np.sqrt(np.mean(e**2)))
+
+
+# ----------------------------------------------------------------------------- curve records
+@dataclass(frozen=True)
+class BoardCurve:
+    """A de-saturated curve as a board's curve record holds it (PROTOCOL.md 4.8), and its cost.
+
+    Knots picked from the original's own (``greedy``: the knot of the largest interpolation
+    error added until the record is full or the error is below 1 nm), every value rounded to
+    f32 as the record carries it. The curve is piecewise linear on both sides, so the largest
+    difference of the two curves lies at a knot of one of them: measured at the original's
+    knots it is exact, and it bounds the position difference of the two expansions at any
+    ``(L, I)`` (both expand the same way, :meth:`~.models.DesaturatedCurve.table`; their grids
+    differ by the f32 rounding of the ends only).
+    """
+
+    curve: DesaturatedCurve
+    from_knots: int
+    to_knots: int
+    max_error_m: float
+    rms_error_m: float
+
+    # the BoardTable interface store.py prints and checks
+    @property
+    def from_shape(self) -> tuple[int, int]:
+        return (1, self.from_knots)
+
+    @property
+    def to_shape(self) -> tuple[int, int]:
+        return (1, self.to_knots)
+
+    @property
+    def unchanged(self) -> bool:
+        return self.from_knots == self.to_knots and self.max_error_m == 0.0
+
+    def summary(self) -> str:
+        return (
+            f"de-saturated curve (kappa {self.curve.saturation_per_a2:.4g} 1/A^2) stored as a curve record: "
+            f"{self.from_knots} knots -> {self.to_knots}; largest position difference "
+            f"{self.max_error_m * 1e6:.3f} um (RMS {self.rms_error_m * 1e6:.3f} um)"
+        )
+
+
+def board_curve(curve: DesaturatedCurve, *, max_knots: int, tol_m: float = 1e-9) -> BoardCurve:
+    """``curve`` on at most ``max_knots`` of its own knots, in f32 (class docstring)."""
+    if max_knots < 2:
+        raise CalibrationError(f"a curve record needs at least 2 knots, got max_knots={max_knots}")
+    lh, xs = np.asarray(curve.inductance_h), np.asarray(curve.position_m)
+    chosen = {0, lh.size - 1}
+    while True:
+        k = np.array(sorted(chosen))
+        err = np.abs(np.interp(lh, lh[k], xs[k]) - xs)
+        j = int(np.argmax(err))
+        if err[j] <= tol_m or len(chosen) >= max_knots:
+            break
+        chosen.add(j)
+    k = np.array(sorted(chosen))
+    small = DesaturatedCurve(
+        tuple(_f32(lh[k])),
+        tuple(_f32(xs[k])),
+        float(_f32(curve.saturation_per_a2)),
+        float(_f32(curve.current_max_a)),
+        curve.n_current,
+        curve.n_inductance,
+    )
+    e = np.interp(lh, np.asarray(small.inductance_h), np.asarray(small.position_m)) - xs
+    return BoardCurve(small, int(lh.size), int(k.size), float(np.max(np.abs(e))), float(np.sqrt(np.mean(e**2))))

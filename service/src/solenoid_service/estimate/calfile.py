@@ -18,7 +18,14 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import CalibrationError
-from .models import Calibration, PositionModel, QuadraticCalibration, SurfaceCalibration, TableCalibration
+from .models import (
+    Calibration,
+    DesaturatedCurve,
+    PositionModel,
+    QuadraticCalibration,
+    SurfaceCalibration,
+    TableCalibration,
+)
 
 __all__ = [
     "load_calibration",
@@ -49,6 +56,9 @@ _TOP_KEYS = (
 _TOP_OPTIONAL = ("temp_coefficient_per_k", "damping_n_s_per_m", "description")
 _QUAD_KEYS = ("a_m_per_h2", "b_m_per_h", "c_m", "l_min_h", "l_max_h")
 _TABLE_KEYS = ("inductance_h", "current_a", "position_m")
+# A self-calibration's table is the expansion of a de-saturated curve (models.DesaturatedCurve);
+# the file keeps the curve too, so that --store can put it on the board as it is.
+_CURVE_KEYS = ("saturation_per_a2", "curve_inductance_h", "curve_position_m")
 _SURFACE_ARRAYS = ("position_coef", "inductance_coef")
 _MODELS = ("quadratic", "table", "surface")
 
@@ -111,6 +121,13 @@ def dumps_calibration(cal: Calibration) -> str:
         for row in pos.position_m_table:
             out.append("    [" + ", ".join(_toml_float(v) for v in row) + "],")
         out.append("]")
+        cur = cal.desaturated
+        if cur is not None:
+            out.append("# the table expands this curve: x(L, I) = x_u(L (1 + saturation_per_a2 I^2)), x_u")
+            out.append("# linear between the knots (curve_inductance_h: L_u, H; curve_position_m: x, m)")
+            out.append(f"saturation_per_a2 = {_toml_float(cur.saturation_per_a2)}")
+            out.append("curve_inductance_h = [" + ", ".join(_toml_float(v) for v in cur.inductance_h) + "]")
+            out.append("curve_position_m = [" + ", ".join(_toml_float(v) for v in cur.position_m) + "]")
     return "\n".join(out) + "\n"
 
 
@@ -122,7 +139,9 @@ def save_calibration(cal: Calibration, path: str | os.PathLike) -> None:
     ``spring_k_n_per_m``, ``mass_kg``, ``x0_m``, ..., and the optional ``damping_n_s_per_m``,
     written only when non-zero), and one of: a ``[quadratic]`` table
     (``a_m_per_h2``, ``b_m_per_h``, ``c_m``, ``l_min_h``, ``l_max_h``), a ``[table]``
-    table (``inductance_h``, ``current_a``, ``position_m``), or a ``[surface]`` table
+    table (``inductance_h``, ``current_a``, ``position_m``; a self-calibration's also holds the
+    de-saturated curve it expands: ``saturation_per_a2``, ``curve_inductance_h``,
+    ``curve_position_m``, and must equal that curve's expansion), or a ``[surface]`` table
     (:class:`SurfaceCalibration`'s scalars and its two coefficient arrays).
     """
     path = Path(path)
@@ -175,6 +194,7 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
     if model not in data or not isinstance(data[model], dict):
         raise CalibrationError(f"{source}: model = {model!r} needs a [{model}] table", key=model)
     sec = data[model]
+    curve: DesaturatedCurve | None = None
     try:
         if model == "quadratic":
             _check_keys(source, "quadratic.", sec, _QUAD_KEYS)
@@ -193,7 +213,7 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
                 vals[key] = arr
             pos = SurfaceCalibration(**vals)
         else:
-            _check_keys(source, "table.", sec, _TABLE_KEYS)
+            _check_keys(source, "table.", sec, _TABLE_KEYS, _CURVE_KEYS)
             grids = {}
             for key in ("inductance_h", "current_a"):
                 arr = sec[key]
@@ -209,6 +229,7 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
             if len({len(r) for r in table}) > 1:
                 raise CalibrationError(f"{source}: table.position_m: rows differ in length", key="position_m")
             pos = TableCalibration(grids["inductance_h"], grids["current_a"], table)
+            curve = _curve_of(source, sec, pos)
     except CalibrationError as err:
         if err.args and str(err.args[0]).startswith(source):
             raise
@@ -221,10 +242,36 @@ def loads_calibration(text: str, source: str = "<string>") -> Calibration:
         if not isinstance(data["description"], str):
             raise CalibrationError(f"{source}: description: expected a string", key="description")
         kwargs["description"] = data["description"]
+    if curve is not None:
+        kwargs["desaturated"] = curve
     try:
         return Calibration(position=pos, **kwargs)
     except CalibrationError as err:
         raise CalibrationError(f"{source}: {err.key}: {err}", key=err.key) from err
+
+
+def _curve_of(source: str, sec: dict, table: TableCalibration) -> DesaturatedCurve | None:
+    """The ``[table]``'s de-saturated curve, or None when the file has none (all three keys or none)."""
+    present = [k for k in _CURVE_KEYS if k in sec]
+    if not present:
+        return None
+    if len(present) < len(_CURVE_KEYS):
+        missing = next(k for k in _CURVE_KEYS if k not in sec)
+        need = ", ".join(_CURVE_KEYS)
+        raise CalibrationError(f"{source}: missing key table.{missing} (the curve needs all of {need})", key=missing)
+    arrays = {}
+    for key in ("curve_inductance_h", "curve_position_m"):
+        if not isinstance(sec[key], list):
+            raise CalibrationError(f"{source}: table.{key}: expected an array of numbers", key=key)
+        arrays[key] = [_number(source, "table.", key, v) for v in sec[key]]
+    return DesaturatedCurve(
+        tuple(arrays["curve_inductance_h"]),
+        tuple(arrays["curve_position_m"]),
+        _number(source, "table.", "saturation_per_a2", sec["saturation_per_a2"]),
+        float(table.current_a[-1]),
+        int(table.current_a.size),
+        int(table.inductance_h.size),
+    )
 
 
 def load_calibration(path: str | os.PathLike) -> Calibration:

@@ -59,6 +59,7 @@ __all__ = [
     "QuadraticCalibration",
     "TableCalibration",
     "SurfaceCalibration",
+    "DesaturatedCurve",
     "PositionModel",
     "Calibration",
 ]
@@ -434,6 +435,107 @@ class TableCalibration:
         return PositionEstimate(x.reshape(shape), good.reshape(shape), dldx.reshape(shape))
 
 
+# ----------------------------------------------------------------------------- curve
+@dataclass(frozen=True)
+class DesaturatedCurve:
+    """A coil whose saturation scales its inductance: ``L(x, I) = L_u(x) / (1 + kappa I**2)``.
+
+    Then ``x(L, I) = x_u(L (1 + kappa I**2))``: one curve ``x_u`` of the de-saturated inductance
+    ``L_u`` and one number ``kappa``. It is what ``solenoid-calibrate --self`` measures
+    (:mod:`.selfcal`: the flights give ``L_u(x)``, the closed stop ``kappa``) and what a board's
+    curve record holds (PROTOCOL.md 4.8). The service runs on its expansion, :meth:`table`.
+
+    Parameters
+    ----------
+    inductance_h : sequence of float
+        Knots of ``L_u`` (H), strictly increasing, at least 2.
+    position_m : sequence of float
+        ``x`` at each knot (m), strictly monotonic; linear in between. The curve may run past the
+        stops (:meth:`table` keeps a mover resting on a stop in range).
+    saturation_per_a2 : float
+        ``kappa`` (1/A**2), >= 0.
+    current_max_a : float
+        Largest ``|I_dc|`` the curve was calibrated to (A), > 0.
+    n_current, n_inductance : int
+        The expansion's grid (:meth:`table`): currents ``0 .. current_max_a`` and inductances over
+        the rows' whole range, evenly spaced.
+    """
+
+    inductance_h: tuple[float, ...]
+    position_m: tuple[float, ...]
+    saturation_per_a2: float
+    current_max_a: float
+    n_current: int = 17
+    n_inductance: int = 257
+
+    def __post_init__(self) -> None:
+        lh = np.asarray(self.inductance_h, dtype=np.float64)
+        xs = np.asarray(self.position_m, dtype=np.float64)
+        if lh.ndim != 1 or lh.shape != xs.shape or lh.size < 2:
+            raise CalibrationError("DesaturatedCurve: need as many positions as inductances, at least 2")
+        if not (np.all(np.isfinite(lh)) and np.all(np.isfinite(xs))):
+            raise CalibrationError("DesaturatedCurve: knots must be finite")
+        if not np.all(np.diff(lh) > 0):
+            raise CalibrationError("DesaturatedCurve.inductance_h: must be strictly increasing", key="inductance_h")
+        d = np.diff(xs)
+        if not (np.all(d > 0) or np.all(d < 0)):
+            raise CalibrationError("DesaturatedCurve.position_m: must be strictly monotonic in L", key="position_m")
+        k, imax = float(self.saturation_per_a2), float(self.current_max_a)
+        if not (math.isfinite(k) and k >= 0):
+            raise CalibrationError(f"DesaturatedCurve.saturation_per_a2: must be >= 0, got {k!r}")
+        if not (math.isfinite(imax) and imax > 0):
+            raise CalibrationError(f"DesaturatedCurve.current_max_a: must be > 0, got {imax!r}")
+        if int(self.n_current) < 2 or int(self.n_inductance) < 2:
+            raise CalibrationError("DesaturatedCurve: the expansion needs at least 2 x 2 points")
+        object.__setattr__(self, "inductance_h", tuple(float(v) for v in lh))
+        object.__setattr__(self, "position_m", tuple(float(v) for v in xs))
+        object.__setattr__(self, "saturation_per_a2", k)
+        object.__setattr__(self, "current_max_a", imax)
+        object.__setattr__(self, "n_current", int(self.n_current))
+        object.__setattr__(self, "n_inductance", int(self.n_inductance))
+
+    def table(self) -> TableCalibration:
+        """The curve on a grid, ``x(L, |I|)`` (:class:`TableCalibration`).
+
+        Row ``j`` (current ``I_j``) is the curve at ``L = L_u / (1 + kappa I_j**2)``, linearly
+        interpolated onto the inductance grid where the row reaches. The row's first finite cell
+        can lie up to one grid step inside the curve's end, and at the open end, where ``|dL/dx|``
+        is smallest, one step is tens of um of ``x`` (~70 um, TAU0730): a mover resting on the
+        open stop read OUT_OF_RANGE there, against PROTOCOL.md section 6. So one more cell on each
+        end, on the end segment's line, makes every row reach as far as the curve does.
+        """
+        lu = np.asarray(self.inductance_h)
+        xo = np.asarray(self.position_m)
+        igrid = np.linspace(0.0, self.current_max_a, self.n_current)
+        rows_l = lu[None, :] / (1.0 + self.saturation_per_a2 * igrid[:, None] ** 2)
+        lgrid = np.linspace(float(rows_l.min()), float(rows_l.max()), self.n_inductance)
+        table = np.full((igrid.size, lgrid.size), np.nan)
+        for j in range(igrid.size):
+            rl = rows_l[j]
+            inside = (lgrid >= rl[0]) & (lgrid <= rl[-1])
+            table[j, inside] = np.interp(lgrid[inside], rl, xo)
+            k = np.flatnonzero(inside)
+            if k.size:
+                lo, hi = int(k[0]) - 1, int(k[-1]) + 1
+                if lo >= 0:
+                    table[j, lo] = xo[0] + (xo[1] - xo[0]) / (rl[1] - rl[0]) * (lgrid[lo] - rl[0])
+                if hi < lgrid.size:
+                    table[j, hi] = xo[-1] + (xo[-1] - xo[-2]) / (rl[-1] - rl[-2]) * (lgrid[hi] - rl[-1])
+        return TableCalibration(lgrid, igrid, table)
+
+    def matches(self, table: TableCalibration, tol_m: float = 1e-12) -> bool:
+        """Is ``table`` this curve's expansion (same grid, same NaN cells, positions within ``tol_m``)?"""
+        mine = self.table()
+        a, b = mine.position_m_table, np.asarray(table.position_m_table)
+        if a.shape != b.shape or not np.array_equal(np.isnan(a), np.isnan(b)):
+            return False
+        ok = np.isfinite(a)
+        grids = np.allclose(mine.inductance_h, table.inductance_h, rtol=0, atol=1e-15) and np.allclose(
+            mine.current_a, table.current_a, rtol=0, atol=1e-15
+        )
+        return bool(grids and np.all(np.abs(a[ok] - b[ok]) <= tol_m))
+
+
 # ----------------------------------------------------------------------------- surface
 def _horner2_np(coef: np.ndarray, s: np.ndarray, u: np.ndarray) -> np.ndarray:
     """:func:`._surface_kernel._horner2` on arrays, in the same order of operations (so equal to it to rounding): the
@@ -743,6 +845,10 @@ class Calibration:
         ``m ddx = k (x0 - x) - c dx/dt - F_mag - F_ext``. INFO carries none; a self-calibration
         identifies it from the ring-down (``c = 2 zeta omega m``). 0 (the default) is the model
         without damping; the observers then attribute the damping force to ``F_ext``.
+    desaturated : DesaturatedCurve, optional
+        The curve a table ``position`` is the expansion of (a self-calibration's): a board can
+        store it as it is (PROTOCOL.md 4.8, curve record). ``position`` must then be exactly
+        ``desaturated.table()``.
     """
 
     position: PositionModel
@@ -758,6 +864,7 @@ class Calibration:
     temp_coefficient_per_k: float = ALPHA_COPPER_PER_K
     description: str = ""
     damping_n_s_per_m: float = 0.0
+    desaturated: DesaturatedCurve | None = None
 
     _NUMERIC = (
         "alpha",
@@ -799,6 +906,14 @@ class Calibration:
             )
         if not isinstance(self.description, str):
             raise CalibrationError("Calibration.description: expected a string", key="description")
+        if self.desaturated is not None:
+            if not isinstance(self.desaturated, DesaturatedCurve):
+                raise CalibrationError("Calibration.desaturated: expected a DesaturatedCurve", key="desaturated")
+            if not (isinstance(self.position, TableCalibration) and self.desaturated.matches(self.position)):
+                raise CalibrationError(
+                    "Calibration.desaturated: the position table is not this curve's expansion (edited by hand?)",
+                    key="desaturated",
+                )
         if isinstance(self.position, QuadraticCalibration):
             # A curve whose whole valid L range lies off the stroke could never give a position the
             # mover can have: every estimate would be OUT_OF_RANGE. That is a calibration to refuse

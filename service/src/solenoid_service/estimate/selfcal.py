@@ -90,7 +90,11 @@ What anchors what:
 
 The saturation axis: each flight gives ``L(x, I_r)``; de-saturated, ``L(x, I_r) (1 + kappa I_r**2)``
 must be one curve (their spread is reported), and the table ``x(L, I)`` is that curve's inverse at
-``L (1 + kappa I**2)`` over ``0 <= I <= I_max`` (the largest contact current).
+``L (1 + kappa I**2)`` over ``0 <= I <= I_max`` (the largest contact current). The curve runs
+``margin_m`` past both stops, and every row of the table reaches at least that far
+(:meth:`~.models.DesaturatedCurve.table`), so that a mover resting on a stop, with its noise, is
+in range at every current. The curve and ``kappa`` are kept (:attr:`SelfCalReport.curve`): a board
+stores them as they are (PROTOCOL.md 4.8, curve record).
 
 Error budget (simulated DS-05A, 1 kHz, per-estimate inductance scatter ~20 uH, i.e. ~10 um of
 position): the curve from the ~350 estimates of each flight is good to a few um, and two flights
@@ -117,7 +121,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import CalibrationError
-from .models import TableCalibration
+from .models import DesaturatedCurve, TableCalibration
 
 #: ODE integration step (s): each step is the exact linear solution (:func:`simulate_xv`), events
 #: (impacts, turning points) solved inside it; only the magnetic term is held over a step.
@@ -237,8 +241,9 @@ class SelfCalReport:
     omega_rad_s: float
     x0_m: float
     friction_m: float
-    table: TableCalibration
+    table: TableCalibration  # curve.table()
     dropped: tuple[str, ...] = ()  # flights not used, with the reason
+    curve: DesaturatedCurve | None = None  # the de-saturated curve and kappa the table expands
 
 
 # ============================================================================ contacts
@@ -982,16 +987,11 @@ def build_selfcal(
             f"(bound {max_spread_m * 1e6:.0f} um): the saturation law or the flights are wrong",
         )
     i_max = max([c.current_a for c in contacts] + [f.release_current_a for f in fits])
-    igrid = np.linspace(0.0, i_max, n_current)
-    rows_l = lu[None, :] / (1.0 + kappa * igrid[:, None] ** 2)
-    lgrid = np.linspace(float(rows_l.min()), float(rows_l.max()), n_inductance)
     order = np.argsort(lu)  # increasing L (L falls with x)
-    table = np.full((igrid.size, lgrid.size), np.nan)
-    for j in range(igrid.size):
-        rl = rows_l[j][order]
-        inside = (lgrid >= rl[0]) & (lgrid <= rl[-1])
-        table[j, inside] = np.interp(lgrid[inside], rl, xg[order]) + prior.stroke_min_m
-    model = TableCalibration(lgrid, igrid, table)
+    curve = DesaturatedCurve(
+        tuple(lu[order]), tuple(xg[order] + prior.stroke_min_m), kappa, i_max, n_current, n_inductance
+    )
+    model = curve.table()
     return SelfCalReport(
         fits,
         tuple(contacts),
@@ -1005,4 +1005,5 @@ def build_selfcal(
         float(np.average([f.friction_m for f in fits], weights=weights)),
         model,
         tuple(dropped),
+        curve,
     )

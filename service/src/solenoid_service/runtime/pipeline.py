@@ -67,6 +67,7 @@ from solenoid_protocol import (
     calrecord,
     codes_to_si,
 )
+from solenoid_protocol.codec import CAL_RECORD_MODEL_CURVE
 from solenoid_protocol.payloads import INVALIDATING, State, StateFlags
 
 from ..config import ESTIMATION_CHAINS, EstimationConfig
@@ -81,7 +82,7 @@ from ..estimate.inductance import (
     inductance_std_h,
     temperature_from_resistance,
 )
-from ..estimate.models import Calibration, TableCalibration
+from ..estimate.models import Calibration, DesaturatedCurve, TableCalibration
 from ..estimate.observer import EstimateBatch, estimator_figures, make_estimator, update_batch
 
 log = logging.getLogger(__name__)
@@ -663,6 +664,7 @@ def board_table_calibration(info: BoardInfo) -> tuple[Calibration | None, dict |
         else int(rec.cal_rec_method),
         "n_l": int(rec.cal_rec_n_l),
         "n_i": int(rec.cal_rec_n_i),
+        "model": "curve" if int(rec.cal_rec_model) == CAL_RECORD_MODEL_CURVE else "table",
     }
     if info.cal_data is None:
         return None, ident, "board table incomplete: not every INFO page 4 chunk arrived"
@@ -672,8 +674,17 @@ def board_table_calibration(info: BoardInfo) -> tuple[Calibration | None, dict |
     table = calrecord.CalRecord.from_words(rec, info.cal_data)
     c = info.calibration
     try:
+        curve = None
+        if table.model == CAL_RECORD_MODEL_CURVE:
+            # expanded onto the grid a --self file's table has, so that plug and play runs on the
+            # table the file would give (estimate.models.DesaturatedCurve.table)
+            curve = DesaturatedCurve(table.inductance_h, table.position_m[0], table.saturation_per_a2, table.i_max_a)
+            position = curve.table()
+        else:
+            position = TableCalibration(table.inductance_h, table.current_a, table.position_m)
         cal = Calibration(
-            position=TableCalibration(table.inductance_h, table.current_a, table.position_m),
+            position=position,
+            desaturated=curve,
             alpha=c.alpha,
             spring_k_n_per_m=c.spring_k_n_per_m,
             mass_kg=c.mass_kg,

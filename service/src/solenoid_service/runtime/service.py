@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from solenoid_protocol import CalMethod, CalRecordStatus, CalStage, CalStatus, Status
-from solenoid_protocol.calrecord import CalRecord
+from solenoid_protocol.calrecord import CAL_RECORD_MAX_N_CURVE, CalRecord
 from solenoid_protocol.payloads import encode_state
 
 from .. import __version__
@@ -366,11 +366,13 @@ class Service:
         """Write a table ``x(L, I)`` to ``board``'s calibration record (PROTOCOL.md 4.8) and wait
         for the board to store it; then ask for INFO again, so the service runs on it.
 
-        ``table`` is a :class:`~..estimate.models.TableCalibration` or a
-        :class:`~..estimate.models.Calibration` holding one (its stroke and frequency are then the
-        defaults). Stroke and frequency default to the board's INFO page 2. The values go to the
-        board as f32. A local, privileged operation: it is not offered on Zenoh (a controller's
-        ``cmd/**`` cannot reach it); ``solenoid-calibrate store`` is its command line.
+        ``table`` is a :class:`~..estimate.models.TableCalibration` (a table record), a
+        :class:`~..estimate.models.DesaturatedCurve` (a curve record) or a
+        :class:`~..estimate.models.Calibration` holding one (its curve when it has one; its stroke
+        and frequency are then the defaults). Stroke and frequency default to the board's INFO
+        page 2. The values go to the board as f32. A local, privileged operation: it is not
+        offered on Zenoh (a controller's ``cmd/**`` cannot reach it); ``solenoid-calibrate
+        store`` is its command line.
 
         Returns ``{"crc32", "n_words", "date_unix_s", "method"}``. Raises
         :class:`~..errors.BoardNotFound` (no such board with INFO), ``ValueError`` (a table the
@@ -379,7 +381,7 @@ class Service:
         ``not_monotone``, ``out_of_range``, ``bad_length``, ``busy``, ...) or ``timeout`` (no
         answer to a step within ``timeout_s``).
         """
-        from ..estimate.models import Calibration, TableCalibration
+        from ..estimate.models import Calibration, DesaturatedCurve, TableCalibration
 
         with self._lock:
             sess = find_board(self.sessions, board)
@@ -391,23 +393,31 @@ class Service:
             stroke_min_m = table.stroke_min_m if stroke_min_m is None else stroke_min_m
             stroke_max_m = table.stroke_max_m if stroke_max_m is None else stroke_max_m
             frequency_hz = table.cal_frequency_hz if frequency_hz is None else frequency_hz
-            table = table.position
-        if not isinstance(table, TableCalibration):
-            raise ValueError(f"a board stores a TableCalibration, got {type(table).__name__}")
-        import numpy as np
+            table = table.position if table.desaturated is None else table.desaturated
+        box = {
+            "stroke_min_m": c.stroke_min_m if stroke_min_m is None else stroke_min_m,
+            "stroke_max_m": c.stroke_max_m if stroke_max_m is None else stroke_max_m,
+            "frequency_hz": c.cal_frequency_hz if frequency_hz is None else frequency_hz,
+            "method": int(method),
+            "date_unix_s": int(time.time()) if date_unix_s is None else int(date_unix_s),
+        }
+        if isinstance(table, DesaturatedCurve):  # a curve record (PROTOCOL.md 4.8)
+            if len(table.inductance_h) > CAL_RECORD_MAX_N_CURVE:
+                raise ValueError(
+                    f"a curve record holds at most {CAL_RECORD_MAX_N_CURVE} knots, the curve has "
+                    f"{len(table.inductance_h)} (tools.calibrate.store.board_calibration picks them)"
+                )
+            record = CalRecord.curve(
+                table.inductance_h, table.position_m, table.saturation_per_a2, i_max_a=table.current_max_a, **box
+            )
+        elif isinstance(table, TableCalibration):
+            import numpy as np
 
-        if not np.all(np.isfinite(table.position_m_table)):
-            raise ValueError("a board stores finite tables only: the table has NaN cells (uncalibrated region)")
-        record = CalRecord.table(
-            table.inductance_h,
-            table.current_a,
-            table.position_m_table,
-            stroke_min_m=c.stroke_min_m if stroke_min_m is None else stroke_min_m,
-            stroke_max_m=c.stroke_max_m if stroke_max_m is None else stroke_max_m,
-            frequency_hz=c.cal_frequency_hz if frequency_hz is None else frequency_hz,
-            method=int(method),
-            date_unix_s=int(time.time()) if date_unix_s is None else int(date_unix_s),
-        )
+            if not np.all(np.isfinite(table.position_m_table)):
+                raise ValueError("a board stores finite tables only: the table has NaN cells (uncalibrated region)")
+            record = CalRecord.table(table.inductance_h, table.current_a, table.position_m_table, **box)
+        else:
+            raise ValueError(f"a board stores a TableCalibration or a DesaturatedCurve, got {type(table).__name__}")
         self._write_record(sess, record, timeout_s)
         with self._lock:
             sess.want_info()  # the new table is the board's now: run on it

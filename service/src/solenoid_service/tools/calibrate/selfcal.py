@@ -285,6 +285,7 @@ def calibration_of(report: SelfCalReport, constants: BoardConstants, f_carrier_h
         cal_frequency_hz=float(f_carrier_hz),
         description=description,
         damping_n_s_per_m=2.0 * zeta * k / report.omega_rad_s,
+        desaturated=report.curve,  # what a board stores as it is (solenoid-calibrate --store)
     )
 
 

@@ -5,8 +5,14 @@ plugs and plays on it (``calibration.source`` = ``board_table``). The file's pos
 be a table ``x(L, I)``; the mechanics in the file (alpha, spring, mass) are not stored: hosts keep
 taking those from INFO page 2.
 
-A record holds at most 8 currents x 32 inductances, finite, inside the stroke and strictly
-monotonic in L (PROTOCOL.md 4.8); ``--self`` and the DC sweep write larger tables, with NaN cells
+A ``--self`` file holds the de-saturated curve its table expands; it is stored as a curve record
+(up to 128 of the curve's knots and kappa, PROTOCOL.md 4.8), which a fresh host expands into the
+same table: plug and play then runs within a micrometre of the file. A board that does not know
+curve records (an older firmware) refuses one as ``unsupported``; store a resampled table then.
+
+Any other table goes as a table record. A table record holds at most 8 currents x 32
+inductances, finite, inside the stroke and strictly monotonic in L (PROTOCOL.md 4.8); the DC
+sweep writes larger tables, with NaN cells
 and positions a little past the stops. :func:`board_calibration` resamples such a table onto one
 the board accepts (:func:`~...estimate.board_table.board_sized`: NaN filled, positions clamped
 into the stroke with the plateaus at the stops kept, knots picked on the file's grid, the cells
@@ -26,12 +32,18 @@ import dataclasses
 import time
 
 from solenoid_protocol import CalMethod
-from solenoid_protocol.calrecord import CAL_RECORD_MAX_N_I, CAL_RECORD_MAX_N_L, CalRecord, check_record
+from solenoid_protocol.calrecord import (
+    CAL_RECORD_MAX_N_CURVE,
+    CAL_RECORD_MAX_N_I,
+    CAL_RECORD_MAX_N_L,
+    CalRecord,
+    check_record,
+)
 from solenoid_protocol.codec import CalRecordStatus
 
 from ...config import ServiceConfig
 from ...errors import BoardNotFound, CalibrationError, CommandRejected
-from ...estimate.board_table import BoardTable, board_sized
+from ...estimate.board_table import BoardCurve, BoardTable, board_curve, board_sized
 from ...estimate.calfile import load_calibration
 from ...estimate.models import Calibration, TableCalibration
 from .procedure import CalibrateError
@@ -39,26 +51,46 @@ from .procedure import CalibrateError
 __all__ = ["METHODS", "DEFAULT_MAX_RESAMPLE_ERROR_UM", "board_calibration", "store_file"]
 
 #: ``--store-max-resample-error-um`` default: the largest position difference (um) between the
-#: file's table and the resampled one the board stores, beyond which ``--store`` refuses. 25, not
-#: tighter: the board's 8 x 32 record with shared inductance knots cannot follow the kink where
-#: each current's row meets a stop (``estimate.board_table``, "What limits the error"), and a real
-#: ``--self`` table keeps 12-20 um there however the cells are fitted, while away from the stops it
-#: agrees within 8 um, and at the bench's static levels within 0.25 um (selfcal row,
-#: ``store_same_run_diff_max``). A tighter bound refused every real ``--self`` table; 25 still
-#: refuses a table the record cannot hold at all.
+#: file's table and what the board stores, beyond which ``--store`` refuses. A ``--self`` file
+#: goes as a curve record and differs by well under 1 um. 25 is for a table record: the board's
+#: 8 x 32 record with shared inductance knots cannot follow the kink where each current's row
+#: meets a stop (``estimate.board_table``, "What limits the error"), and a real ``--self`` table
+#: stored that way kept 12-20 um there however the cells were fitted, while away from the stops it
+#: agreed within 8 um. A tighter bound refused every such table; 25 still refuses a table the
+#: record cannot hold at all.
 DEFAULT_MAX_RESAMPLE_ERROR_UM = 25.0
 
 #: ``--store-method`` choices: how the table was made (INFO page 3 ``cal_rec_method``).
 METHODS = {m.name.lower(): m for m in CalMethod if m is not CalMethod.NONE}
 
 
-def board_calibration(cal: Calibration) -> tuple[Calibration, BoardTable]:
+def board_calibration(cal: Calibration) -> tuple[Calibration, BoardTable | BoardCurve]:
     """``cal`` with its table resampled onto what a board's record holds, and the resampling.
 
+    A self-calibration (``cal.desaturated``) goes as a curve record: its de-saturated curve on up
+    to 128 of its own knots (:func:`~...estimate.board_table.board_curve`), well under a
+    micrometre from the file. Any other table is resampled onto an 8 x 32 table record.
     The record is checked with the board's own rules (:func:`~solenoid_protocol.calrecord.check_record`)
     before anything is sent. Raises :class:`~...errors.CalibrationError` (not a table, or a
     table no resampling makes storable).
     """
+    if cal.desaturated is not None:
+        fit = board_curve(cal.desaturated, max_knots=CAL_RECORD_MAX_N_CURVE)
+        c = fit.curve
+        record = CalRecord.curve(
+            c.inductance_h,
+            c.position_m,
+            c.saturation_per_a2,
+            i_max_a=c.current_max_a,
+            stroke_min_m=cal.stroke_min_m,
+            stroke_max_m=cal.stroke_max_m,
+            frequency_hz=cal.cal_frequency_hz,
+        )
+        status = check_record(record.begin(), record.words())
+        if status is not CalRecordStatus.OK:
+            raise CalibrationError(f"the curve record would be refused by the board: {status.name.lower()}")
+        desc = f"{cal.description} [curve of {fit.to_knots} knots for the board]"
+        return dataclasses.replace(cal, position=c.table(), desaturated=c, description=desc), fit
     if not isinstance(cal.position, TableCalibration):
         raise CalibrationError(f"the position model is a {cal.position.kind}; a board stores a table x(L, I) only")
     sized = board_sized(
@@ -83,7 +115,7 @@ def board_calibration(cal: Calibration) -> tuple[Calibration, BoardTable]:
     if sized.unchanged:
         return cal, sized
     desc = f"{cal.description} [resampled to {sized.to_shape[0]} x {sized.to_shape[1]} for the board]"
-    return dataclasses.replace(cal, position=t, description=desc), sized
+    return dataclasses.replace(cal, position=t, description=desc, desaturated=None), sized
 
 
 def store_file(
