@@ -502,6 +502,67 @@ def test_a_self_calibration_goes_as_a_curve_and_a_fresh_host_reads_what_the_file
         fresh.stop()
 
 
+@slow
+def test_a_board_that_knows_only_tables_gets_the_files_table_instead_of_its_curve(rig, capsys, monkeypatch):
+    """PROTOCOL.md 4.8, compatibility: a firmware of the table-only release answers a curve's
+    CMD_CAL_BEGIN with ``unsupported``; ``--store`` then stores the file's table, resampled."""
+    tmp_path = rig.tmp
+    import types
+
+    from solenoid_protocol import calrecord as real
+    from solenoid_service.estimate.models import DesaturatedCurve
+    from solenoid_service.tools import calibrate
+    from solenoid_sim import nvram as sim_nvram
+
+    def old_check_header(header):
+        if int(header.cal_rec_model) != codec.CAL_RECORD_MODEL_TABLE:
+            return codec.CalRecordStatus.UNSUPPORTED
+        return real.check_header(header)
+
+    # the simulated firmware's rule book only (the host's is the real one)
+    old_rules = types.SimpleNamespace(**{**vars(real), "check_header": old_check_header})
+    monkeypatch.setattr(sim_nvram, "calrecord", old_rules)
+    svc, _ = rig.service("reader")
+    try:
+        svc.wait_for_board(BOARD, ONLINE_S)
+        info = svc.info(BOARD)
+        board_cal = loads_calibration(info["calibration"]["toml"])
+    finally:
+        svc.stop()
+    c = info["info"]["calibration"]
+    lo, hi = c["stroke_min_m"], c["stroke_max_m"]
+    x = np.linspace(hi + 50e-6, lo - 50e-6, 801)
+    s = (hi + 50e-6 - x) / (hi - lo + 100e-6)
+    lu = 0.95 * c["l_min_h"] + (1.05 * c["l_max_h"] - 0.95 * c["l_min_h"]) * s**1.25
+    curve = DesaturatedCurve(tuple(lu), tuple(x), 0.5, 0.3)
+    path = tmp_path / "self-curve.toml"
+    save_calibration(
+        Calibration(**{**board_cal.__dict__, "position": curve.table(), "desaturated": curve, "description": "c"}),
+        path,
+    )
+    config = tmp_path / "store.toml"
+    config.write_text(
+        "\n".join(
+            [
+                "[[can]]",
+                'interface = "virtual"',
+                f'channel = "{rig.channel}"',
+                'options = { protocol = "CAN_FD" }',
+                "[zenoh]",
+                f'listen = ["tcp/127.0.0.1:{free_port()}"]',
+            ]
+        )
+        + "\n"
+    )
+    args = ["--config", str(config), "--board", BOARD, "--online-timeout-s", str(ONLINE_S)]
+    assert calibrate.main([*args, "--store", str(path), "--store-max-resample-error-um", "100"]) == 0
+    out = capsys.readouterr().out
+    assert "does not take curve records (unsupported): storing the table instead" in out, out
+    stored = Nvram(rig.nvram_path).get(100001)
+    assert stored is not None and stored.header.cal_rec_model == codec.CAL_RECORD_MODEL_TABLE
+    assert stored.header.cal_rec_n_l <= 32 and stored.header.cal_rec_n_i <= 8
+
+
 def _page2(info: dict) -> codec.InfoCalibration:
     return codec.InfoCalibration(**info["info"]["calibration"])
 

@@ -8,7 +8,8 @@ taking those from INFO page 2.
 A ``--self`` file holds the de-saturated curve its table expands; it is stored as a curve record
 (up to 128 of the curve's knots and kappa, PROTOCOL.md 4.8), which a fresh host expands into the
 same table: plug and play then runs within a micrometre of the file. A board that does not know
-curve records (an older firmware) refuses one as ``unsupported``; store a resampled table then.
+curve records (an older firmware) refuses one as ``unsupported`` and keeps what it had;
+:func:`store_file` then stores the file's table, resampled, instead (and says so).
 
 Any other table goes as a table record. A table record holds at most 8 currents x 32
 inductances, finite, inside the stroke and strictly monotonic in L (PROTOCOL.md 4.8); the DC
@@ -139,17 +140,25 @@ def store_file(
 
     from ...runtime.service import Service
 
+    def sized_for_board(file_cal: Calibration):
+        try:
+            cal, sized = board_calibration(file_cal)
+        except CalibrationError as err:
+            raise CalibrationError(f"{path}: {err}") from err
+        say(f"{path}: {sized.summary()}")
+        if sized.max_error_m * 1e6 > max_resample_error_um:
+            raise CalibrationError(
+                f"{path}: not stored: resampling to {sized.to_shape[0]} x {sized.to_shape[1]} moves a position by up "
+                f"to {sized.max_error_m * 1e6:.1f} um (RMS {sized.rms_error_m * 1e6:.1f} um), more than "
+                f"--store-max-resample-error-um {max_resample_error_um:g}; raise it to store this table anyway"
+            )
+        return cal, sized
+
     try:
-        cal, sized = board_calibration(load_calibration(path))
+        file_cal = load_calibration(path)
     except CalibrationError as err:
         raise CalibrationError(f"{path}: {err}") from err
-    say(f"{path}: {sized.summary()}")
-    if sized.max_error_m * 1e6 > max_resample_error_um:
-        raise CalibrationError(
-            f"{path}: not stored: resampling to {sized.to_shape[0]} x {sized.to_shape[1]} moves a position by up "
-            f"to {sized.max_error_m * 1e6:.1f} um (RMS {sized.rms_error_m * 1e6:.1f} um), more than "
-            f"--store-max-resample-error-um {max_resample_error_um:g}; raise it to store this table anyway"
-        )
+    cal, sized = sized_for_board(file_cal)
     try:
         session = zenoh.open(cfg.zenoh.to_zenoh())
     except Exception as err:  # zenoh.ZError: endpoint in use (a running solenoid-service?)
@@ -163,7 +172,16 @@ def store_file(
         try:
             # Each step waits as long as the board may take to come online: a board's answer
             # comes within a millisecond, a loaded host's (or simulator's) much later.
-            done = svc.store_calibration(name, cal, method=METHODS[method], timeout_s=online_timeout_s)
+            try:
+                done = svc.store_calibration(name, cal, method=METHODS[method], timeout_s=online_timeout_s)
+            except CommandRejected as err:
+                if err.reason != "unsupported" or cal.desaturated is None:
+                    raise
+                # A firmware that knows only table records (PROTOCOL.md 4.8, compatibility): it
+                # kept what it had; the table the file expands, resampled, is what it can hold.
+                say(f"board {name} does not take curve records ({err.reason}): storing the table instead")
+                cal, sized = sized_for_board(dataclasses.replace(file_cal, desaturated=None))
+                done = svc.store_calibration(name, cal, method=METHODS[method], timeout_s=online_timeout_s)
         except CommandRejected as err:  # (a ValueError too: caught first)
             raise CalibrateError(f"board {name} did not store the record: {err.reason} ({err})") from err
         except ValueError as err:
@@ -175,6 +193,7 @@ def store_file(
         return {
             "board": name,
             **done,
+            "record": "curve" if cal.desaturated is not None else "table",
             "from_shape": list(sized.from_shape),
             "to_shape": list(sized.to_shape),
             "resample_max_error_m": sized.max_error_m,
