@@ -327,13 +327,15 @@ def run_case(
     sim_args: Sequence[str] = (),
     settle_s: float = 1.5,
     timing: bool = False,
+    boards: Sequence[dict] = (),
 ) -> RunResult:
     """Start sim (two boards), service, controller; record ``duration_s`` after the loop is active.
 
     ``master_scenario``: the master's ``--node-scenario`` value plus any ``--set`` arguments for it
     are not possible per node, so scenario variants are TOML files written by the caller.
     ``timing``: also observe the loop from outside (command puts on Zenoh, SetDrive frames on the
-    bus, the true coil current) for the loop-timing stages.
+    bus, the true coil current) for the loop-timing stages. ``boards``: the service's ``[[board]]``
+    tables (e.g. a ``calibration_file`` per serial).
 
     A run that cannot be measured (boards not online, controller never active, simulator late,
     a trip in the window) comes back with ``valid`` False and the reason, never as an exception:
@@ -377,7 +379,7 @@ def run_case(
                 name="sim",
                 nice=SIM_NICE,
             )
-            svc = start_service(rig, ServiceSpec("svc", PREFIX, [bus]), hub_port + 1)
+            svc = start_service(rig, ServiceSpec("svc", PREFIX, [bus], boards=boards), hub_port + 1)
             ok = rig.hub.wait(lambda: rig.hub.alive(PREFIX, MASTER) and rig.hub.alive(PREFIX, SLAVE), 240.0)
             if not ok:
                 return invalid("boards not online within 240 s")

@@ -573,6 +573,18 @@ def _level_row(data: RunData, bench: Bench, lo_s: float, hi_s: float, lv: Level)
     return row
 
 
+def static_limits(rows: Sequence[dict], variant: str) -> str:
+    """Where a static RMS comes from: the RMS of each kind of level, with its range of true positions."""
+    parts = []
+    for how, text in (("free", "free equilibria"), ("stop", "on the stops"), ("open", "pushed open")):
+        sel = [r for r in rows if r["how"] == how and r["err_m"].get(variant) is not None]
+        if sel:
+            e = np.array([r["err_m"][variant] for r in sel])
+            x = np.array([r["x_true_m"] for r in sel]) * 1e3
+            parts.append(f"{text} ({x.min():.2f}-{x.max():.2f} mm) {rms(e) * 1e6:.1f} um RMS")
+    return "by level: " + ", ".join(parts)
+
+
 def errors_of(rows: Sequence[dict], variant: str, hows: Sequence[str]) -> np.ndarray:
     return np.array(
         [r["err_m"][variant] for r in rows if r["how"] in hows and r["err_m"].get(variant) is not None], dtype=float
@@ -923,7 +935,7 @@ def report_profile(ctx: Ctx, d: dict, kinds: Sequence[str]) -> None:
             "<= 20 um",
             None if e is None and self_ok else (e is not None and e <= GOAL_STATIC_M),
             limit=GOAL_STATIC_M,
-            limited_by=reason,
+            limited_by=reason or (static_limits(rows, "self-impedance") if e is not None and e > GOAL_STATIC_M else ""),
             profile=p,
         )
         e = _rms_or_none(errors_of(rows, "self-impedance", ("held",))) if self_ok else None
@@ -1030,12 +1042,13 @@ def report_profile(ctx: Ctx, d: dict, kinds: Sequence[str]) -> None:
                 profile=p,
             )
         else:
-            # "Equal to the row above" is judged on one motion: the row above's calibration (the
-            # file, a service of its own) and the stored table (a fresh service, the board after a
-            # power cycle) estimate the same levels side by side. Across two runs the same level,
-            # same true position and same file differ by up to ~3 um (selfcal_store_rerun.json at
-            # 952beb5: the bench's run-to-run repeatability, not the store), so the earlier run's
-            # figure is recorded beside it, not judged.
+            # "Equal to the row above": the stored calibration's static RMS (a fresh service, the
+            # board after a power cycle) against the static part's with the file (the row above,
+            # an earlier run of the same levels), and, on one motion, the stored record against
+            # the file itself (a service of its own beside it), per level: both within 1 um. (The
+            # run-to-run part is small: the same levels with the same file agree within ~0.4 um
+            # across the two runs of selfcal.json at 9afb932; earlier runs that stored an 8 x 32
+            # table differed by up to 8 um per level, which was the table's resampling.)
             a, f_rms, b = st.get("board_table_rms_m"), st.get("file_rms_m"), st.get("row_above_rms_m")
             diff_same = abs(a - f_rms) if a is not None and f_rms is not None else None
             diff_above = abs(a - b) if a is not None and b is not None else None
@@ -1054,6 +1067,8 @@ def report_profile(ctx: Ctx, d: dict, kinds: Sequence[str]) -> None:
                 and same <= GOAL_STORE_M
                 and diff_same is not None
                 and diff_same <= GOAL_STORE_M
+                and diff_above is not None
+                and diff_above <= GOAL_STORE_M
             )
             lim = [] if st["source_kind"] == "self" else [f"stored the DC-sweep table ({reason})"]
             rs = st.get("resampled") or {}
@@ -1064,7 +1079,7 @@ def report_profile(ctx: Ctx, d: dict, kinds: Sequence[str]) -> None:
                 lim.append(f"calibration.source = {st.get('source')!r} ({st.get('fallback_reason')})")
             res.goal(
                 f"selfcal: stored on the board, power cycle, plug and play, {p}",
-                diff_same,
+                diff_above,
                 "m",
                 "equal to the row above within 1 um",
                 met and st["source_kind"] == "self",
