@@ -14,6 +14,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from solenoid_protocol import codec
 from solenoid_protocol.calrecord import CalRecord, check_record
@@ -192,3 +194,30 @@ def test_a_board_that_knows_only_tables_refuses_a_curve_as_unsupported():
     p = host_pipeline(old_begin, rec.words())
     st = p.calibration_status
     assert st["source"] == "INFO" and st["fallback_reason"] == "board table refused: unsupported", st
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(2, 128),
+    kappa=st.floats(0.0, 60.0),
+    i_max=st.floats(1e-3, 0.5),
+    seed=st.integers(0, 2**32 - 1),
+    falling=st.booleans(),
+)
+def test_any_curve_record_the_board_accepts_gives_a_host_calibration_or_a_reason(n, kappa, i_max, seed, falling):
+    """Whatever a board stores that passes its rules, a fresh host runs on it or falls back to page 2
+    with a reason: it never raises (a board's flash is input)."""
+    rng = np.random.default_rng(seed)
+    lh = 0.005 + np.cumsum(rng.uniform(1e-6, 1e-3, n))
+    xs = np.sort(rng.uniform(-0.2e-3, 5.2e-3, n))
+    xs = np.linspace(xs[0], xs[-1] + 1e-5, n)  # strictly monotone after the f32 rounding
+    rec = CalRecord.curve(
+        lh, xs[::-1] if falling else xs, kappa, i_max_a=i_max, stroke_min_m=0.0, stroke_max_m=0.005,
+        frequency_hz=1000.0,
+    )  # fmt: skip
+    if check_record(rec.begin(), rec.words()) is not CalRecordStatus.OK:
+        return  # the board refuses it (kappa i_max^2 > 4 and the like): nothing reaches a host
+    st_ = host_pipeline(rec.begin(), rec.words()).calibration_status
+    assert st_["source"] in ("board_table", "INFO"), st_
+    if st_["source"] == "INFO":
+        assert st_["fallback_reason"], st_
