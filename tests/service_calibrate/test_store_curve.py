@@ -10,6 +10,7 @@ INFO -> a fresh host's pipeline, and hold the host's table to the file's.
 from __future__ import annotations
 
 import dataclasses
+import math
 from types import SimpleNamespace
 
 import numpy as np
@@ -221,3 +222,31 @@ def test_any_curve_record_the_board_accepts_gives_a_host_calibration_or_a_reason
     assert st_["source"] in ("board_table", "INFO"), st_
     if st_["source"] == "INFO":
         assert st_["fallback_reason"], st_
+
+
+def test_a_force_command_converts_on_a_table_calibration():
+    """set_force on a self-calibrated board: F = (alpha/2)|dL/dx(x, I)| I^2 solved for I at the last
+    position. With dL/dx taken at 1 A, beyond a table's currents, every force needed nan A and the
+    service refused it (seen live: the bilateral loop on stored calibrations could not drive)."""
+    cal = calibration(made_up_curve())
+    small, _ = board_calibration(cal)
+    c = small.desaturated
+    rec = CalRecord.curve(
+        c.inductance_h, c.position_m, c.saturation_per_a2, i_max_a=c.current_max_a,
+        stroke_min_m=0.0, stroke_max_m=0.005, frequency_hz=1000.0,
+    )  # fmt: skip
+    p = host_pipeline(rec.begin(), rec.words())
+    assert p.calibration_status["source"] == "board_table"
+    assert p.force_to_current is None  # no position yet
+    for x in (0.5e-3, 2.0e-3, 4.0e-3):
+        p.last_valid_position_m = x
+        conv = p.force_to_current
+        for f in (1e-3, 0.02, 0.1):
+            i = conv(f)
+            assert math.isfinite(i) and i > 0, (x, f, i)
+            if i <= I_MAX:  # inside the calibrated currents the law is met exactly
+                assert float(p.calibration.force_mag_n(x, i)) == pytest.approx(f, rel=1e-6)
+        assert conv(0.0) == 0.0
+    # beyond the calibrated currents the law is held at its edge: still a number, and larger
+    p.last_valid_position_m = 4.5e-3
+    assert p.force_to_current(0.5) > p.force_to_current(0.1)

@@ -526,15 +526,47 @@ class BoardPipeline:
     # ------------------------------------------------------------------ helpers for commands/info
     @property
     def force_to_current(self):
-        """``f -> I`` with ``F_mag = (alpha/2)|dL/dx| I^2`` at the last valid position; None without one."""
+        """``f -> I`` with ``F_mag = (alpha/2)|dL/dx(x, I)| I^2`` at the last valid position; None
+        without one.
+
+        The quadratic's ``dL/dx`` does not depend on the current: one division. A table's or a
+        surface's does (saturation) and is defined only up to the largest calibrated current: the
+        force per A^2 is taken at the current being solved for, held inside the calibrated range
+        (its edge value beyond, as the force law does), by fixed-point iteration from the middle
+        of the range. It converges in a few steps (``|dL/dx|`` changes a few per cent over the
+        range). (Taken at 1 A, as it was, a table had no ``dL/dx``: every force command was
+        refused as needing ``nan`` A.)
+        """
         x = self.last_valid_position_m
         if x is None or self.calibration is None:
             return None
         cal = self.calibration
+        pos = cal.position
+        if isinstance(pos, TableCalibration):
+            i_lo, i_hi = float(pos.current_a[0]), float(pos.current_a[-1])
+        elif hasattr(pos, "i_max_a"):  # SurfaceCalibration
+            i_lo, i_hi = 0.0, float(pos.i_max_a)
+        else:  # the quadratic: no current dependence
+            i_lo = i_hi = 1.0
+
+        def per_a2(i_a: float) -> float:
+            ie = min(max(abs(i_a), i_lo), i_hi)
+            if ie <= 0.0:
+                ie = 0.5 * i_hi
+            return float(cal.force_mag_n(x, ie)) / (ie * ie)
 
         def convert(force_n: float) -> float:
-            f_unit = float(cal.force_mag_n(x, 1.0))  # force per A^2
-            return math.sqrt(force_n / f_unit) if f_unit > 0 else float("nan")
+            f = max(float(force_n), 0.0)
+            i = 0.5 * (i_lo + i_hi)
+            for _ in range(20):
+                f_unit = per_a2(i)
+                if not f_unit > 0:  # NaN too
+                    return float("nan")
+                i_new = math.sqrt(f / f_unit)
+                if abs(i_new - i) <= 1e-9:
+                    return i_new
+                i = i_new
+            return i
 
         return convert
 
