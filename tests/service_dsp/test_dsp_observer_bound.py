@@ -22,6 +22,7 @@ from solenoid_service.estimate.observer import (
     estimator_figures,
     inertia_noise_bound,
     kalman_delay_noise,
+    update_batch,
 )
 
 M_KG = 4.8e-3
@@ -96,12 +97,19 @@ def test_frontier_is_a_lower_envelope():
         assert o.force_noise_n >= 0.98 * bound_at(o.delay_s), o
 
 
+def _run(est, t, z):
+    """``est.update(t, z, 0 A, valid, t_report_s=t + DELAY)`` for each sample, as ``update_batch``
+    does it: the Kalman filter's compiled loop, which gives the results of ``update`` called in a
+    loop (tests/service_dsp/test_dsp_kf_compiled.py holds it to that) at a fraction of the time."""
+    return update_batch(est, t, z, np.zeros(t.size), np.ones(t.size, dtype=bool), t + DELAY).force_ext_n
+
+
 def _rest_noise(est, n=20000, seed=1):
     rng = np.random.default_rng(seed)
     x_rest = CAL.x0_m  # no current: the spring's rest gap
     t = 0.5 + DT * np.arange(n)
     z = x_rest + SIGMA * rng.standard_normal(n)
-    f = np.array([est.update(tt, zz, 0.0, True, t_report_s=tt + DELAY).force_ext_n for tt, zz in zip(t, z)])
+    f = _run(est, t, z)
     return float(np.std(f[500:]))
 
 
@@ -128,19 +136,21 @@ def _ou_run(est, cal, *, duration_s=40.0, sigma_f=0.03, tau_s=0.2, seed=5, fine_
     an OU force, seen as the pipeline sees it: each estimate the 2 ms window's mean position plus
     white noise SIGMA, stamped at the window centre, reported DELAY later. Returns the report
     instants, the estimates and the true force on the fine grid."""
-    from scipy.signal import lsim
+    from scipy.signal import cont2discrete, lfilter
 
     rng = np.random.default_rng(seed)
     n = int(duration_s / fine_s)
     a = math.exp(-fine_s / tau_s)
     w = rng.standard_normal(n) * sigma_f * math.sqrt(1 - a * a)
-    f = np.zeros(n)
-    for j in range(1, n):
-        f[j] = a * f[j - 1] + w[j]
+    w[0] = 0.0  # f[0] = 0, then f[j] = a f[j-1] + w[j]: the same values as that loop in Python
+    f = lfilter([1.0], [1.0, -a], w)
     t = fine_s * np.arange(n)
     m, k, c = cal.mass_kg, cal.spring_k_n_per_m, cal.damping_n_s_per_m
-    # deviation from x0: m y'' + c y' + k y = -F
-    _, y, _ = lsim(([-1.0], [m, c, k]), f, t, interp=True)
+    # deviation from x0: m y'' + c y' + k y = -F, the force linear between the fine steps: what
+    # lsim(..., interp=True) integrates, in closed form (its first-order hold), as a filter; the
+    # same path to ~1e-12 of its size (lsim steps it in a Python loop, seconds on 400,000 points)
+    num, den, _ = cont2discrete(([-1.0], [m, c, k]), fine_s, method="foh")
+    y = lfilter(np.ravel(num), den, f)
     x = cal.x0_m + y
     per = int(round(DT / fine_s))
     half = per  # 2 ms window = 2 cycles
@@ -148,7 +158,7 @@ def _ou_run(est, cal, *, duration_s=40.0, sigma_f=0.03, tau_s=0.2, seed=5, fine_
     csum = np.concatenate([[0.0], np.cumsum(x)])
     z = (csum[centres + half] - csum[centres - half]) / (2 * half) + SIGMA * rng.standard_normal(centres.size)
     tc = t[centres] - 0.5 * fine_s  # the window [c - half, c + half) is centred half a step early
-    fh = np.array([est.update(tt, zz, 0.0, True, t_report_s=tt + DELAY).force_ext_n for tt, zz in zip(tc, z)])
+    fh = _run(est, tc, z)
     return tc + DELAY, fh, t, f
 
 
