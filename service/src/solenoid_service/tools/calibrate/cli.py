@@ -280,8 +280,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--store",
         metavar="FILE",
-        help="do not calibrate: write the table x(L, I) of calibration FILE to the board, which keeps it "
-        "and reports it in INFO (PROTOCOL.md 4.8); local only, never offered on Zenoh",
+        help="do not calibrate: write the calibration x(L, I) of FILE to the board, which keeps it "
+        "and reports it in INFO (PROTOCOL.md 4.8): a --self file as its de-saturated curve (a curve "
+        "record), any other table as a table record; local only, never offered on Zenoh",
     )
     p.add_argument(
         "--store-method",
@@ -295,7 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=store.DEFAULT_MAX_RESAMPLE_ERROR_UM,
         metavar="UM",
         help="with --store: a table larger than the board holds (8 currents x 32 inductances) is "
-        "resampled; refuse to store it when that moves a position by more than UM micrometres "
+        "resampled, a curve put on at most 128 of its knots; refuse to store when that moves a "
+        "position by more than UM micrometres "
         f"(default {store.DEFAULT_MAX_RESAMPLE_ERROR_UM:g})",
     )
     p.add_argument("--plot", metavar="FILE", help="PNG to write (default: the --out file with .png)")
