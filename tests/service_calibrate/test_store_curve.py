@@ -62,6 +62,17 @@ def calibration(curve: DesaturatedCurve) -> Calibration:
     )
 
 
+def stored_record_of(cal: Calibration) -> CalRecord:
+    """The curve record ``--store`` sends for ``cal`` (its curve on the board's knots)."""
+    small, _ = board_calibration(cal)
+    c = small.desaturated
+    assert c is not None
+    return CalRecord.curve(
+        c.inductance_h, c.position_m, c.saturation_per_a2, i_max_a=c.current_max_a,
+        stroke_min_m=STROKE_M[0], stroke_max_m=STROKE_M[1], frequency_hz=1000.0,
+    )  # fmt: skip
+
+
 def firmware_stores(rec: CalRecord) -> Nvram:
     """The simulated board's write path (BEGIN, DATA..., COMMIT), drive off; its flash."""
     nv = Nvram(None)
@@ -133,15 +144,7 @@ def test_a_curve_record_plugs_and_plays_within_a_fraction_of_a_micrometre_of_the
     small, fit = board_calibration(cal)
     assert small.desaturated is not None and fit.to_knots <= 128
     assert fit.max_error_m < 0.3e-6, fit.summary()  # 128 knots of a smooth curve (0.15 um here)
-    rec = CalRecord.curve(
-        small.desaturated.inductance_h,
-        small.desaturated.position_m,
-        small.desaturated.saturation_per_a2,
-        i_max_a=small.desaturated.current_max_a,
-        stroke_min_m=STROKE_M[0],
-        stroke_max_m=STROKE_M[1],
-        frequency_hz=1000.0,
-    )
+    rec = stored_record_of(cal)
     nv = firmware_stores(rec)
     stored = nv.get(100001)
     assert check_record(stored.header, stored.words) is CalRecordStatus.OK
@@ -181,13 +184,7 @@ def test_the_knots_are_the_curves_own_and_the_error_is_measured_at_them():
 def test_a_board_that_knows_only_tables_refuses_a_curve_as_unsupported():
     """The compatibility rule (PROTOCOL.md 4.8): a first-release board answers CMD_CAL_BEGIN of an
     unknown model with ``unsupported`` and keeps what it had; the host then stores a table."""
-    cal = calibration(made_up_curve())
-    small, _ = board_calibration(cal)
-    c = small.desaturated
-    rec = CalRecord.curve(
-        c.inductance_h, c.position_m, c.saturation_per_a2, i_max_a=c.current_max_a,
-        stroke_min_m=0.0, stroke_max_m=0.005, frequency_hz=1000.0,
-    )  # fmt: skip
+    rec = stored_record_of(calibration(made_up_curve()))
     old_begin = dataclasses.replace(rec.begin(), cal_rec_model=7)  # a model this board does not know
     cs = CalStore(Nvram(None), 100001)
     assert CalRecordStatus(cs.begin(old_begin).cal_record_status) is CalRecordStatus.UNSUPPORTED
@@ -228,13 +225,7 @@ def test_a_force_command_converts_on_a_table_calibration():
     """set_force on a self-calibrated board: F = (alpha/2)|dL/dx(x, I)| I^2 solved for I at the last
     position. With dL/dx taken at 1 A, beyond a table's currents, every force needed nan A and the
     service refused it (seen live: the bilateral loop on stored calibrations could not drive)."""
-    cal = calibration(made_up_curve())
-    small, _ = board_calibration(cal)
-    c = small.desaturated
-    rec = CalRecord.curve(
-        c.inductance_h, c.position_m, c.saturation_per_a2, i_max_a=c.current_max_a,
-        stroke_min_m=0.0, stroke_max_m=0.005, frequency_hz=1000.0,
-    )  # fmt: skip
+    rec = stored_record_of(calibration(made_up_curve()))
     p = host_pipeline(rec.begin(), rec.words())
     assert p.calibration_status["source"] == "board_table"
     assert p.force_to_current is None  # no position yet

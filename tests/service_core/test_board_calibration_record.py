@@ -164,6 +164,39 @@ def made_up_table(info: dict) -> TableCalibration:
     return TableCalibration(lh, ia, np.array(rows))
 
 
+def store_args(rig) -> list[str]:
+    """``solenoid-calibrate`` arguments for the rig's board: a config on its virtual bus (a Zenoh
+    listener of its own on loopback)."""
+    config = rig.tmp / "store.toml"
+    config.write_text(
+        "\n".join(
+            [
+                "[[can]]",
+                'interface = "virtual"',
+                f'channel = "{rig.channel}"',
+                'options = { protocol = "CAN_FD" }',
+                "[zenoh]",
+                f'listen = ["tcp/127.0.0.1:{free_port()}"]',
+            ]
+        )
+        + "\n"
+    )
+    return ["--config", str(config), "--board", BOARD, "--online-timeout-s", str(ONLINE_S)]
+
+
+def self_like_curve(info: dict):
+    """What ``--self`` measures, made up: L_u falls from 1.05 x l_max 50 um before the closed stop
+    to 0.95 x l_min 50 um past the open one, curved; kappa 0.5 1/A^2 up to 0.3 A."""
+    from solenoid_service.estimate.models import DesaturatedCurve
+
+    c = info["info"]["calibration"]
+    lo, hi = c["stroke_min_m"], c["stroke_max_m"]
+    x = np.linspace(hi + 50e-6, lo - 50e-6, 801)
+    s = (hi + 50e-6 - x) / (hi - lo + 100e-6)
+    lu = 0.95 * c["l_min_h"] + (1.05 * c["l_max_h"] - 0.95 * c["l_min_h"]) * s**1.25
+    return DesaturatedCurve(tuple(lu), tuple(x), 0.5, 0.3)
+
+
 @slow
 def test_board_without_a_table_runs_on_its_info_quadratic(rig):
     svc, states = rig.service("no-table")
@@ -336,21 +369,7 @@ def test_solenoid_calibrate_store_writes_a_calibration_file_to_the_board(rig, ca
     shifted = TableCalibration(table.inductance_h, table.current_a, 0.99 * table.position_m_table)
     path = tmp_path / "table.toml"
     save_calibration(Calibration(**{**board_cal.__dict__, "position": shifted, "description": "store test"}), path)
-    config = tmp_path / "store.toml"
-    config.write_text(
-        "\n".join(
-            [
-                "[[can]]",
-                'interface = "virtual"',
-                f'channel = "{rig.channel}"',
-                'options = { protocol = "CAN_FD" }',
-                "[zenoh]",
-                f'listen = ["tcp/127.0.0.1:{free_port()}"]',
-            ]
-        )
-        + "\n"
-    )
-    args = ["--config", str(config), "--board", BOARD, "--online-timeout-s", str(ONLINE_S)]
+    args = store_args(rig)
     assert calibrate.main([*args, "--store", str(path), "--store-method", "dc_sweep"]) == 0
     out = capsys.readouterr().out
     assert "stored on sn100001" in out and "dc_sweep" in out
@@ -399,21 +418,7 @@ def test_solenoid_calibrate_store_resamples_a_self_sized_table_the_board_then_ho
     path = tmp_path / "self.toml"
     file_cal = Calibration(**{**board_cal.__dict__, "position": big, "description": "self-sized"})
     save_calibration(file_cal, path)
-    config = tmp_path / "store.toml"
-    config.write_text(
-        "\n".join(
-            [
-                "[[can]]",
-                'interface = "virtual"',
-                f'channel = "{rig.channel}"',
-                'options = { protocol = "CAN_FD" }',
-                "[zenoh]",
-                f'listen = ["tcp/127.0.0.1:{free_port()}"]',
-            ]
-        )
-        + "\n"
-    )
-    args = ["--config", str(config), "--board", BOARD, "--online-timeout-s", str(ONLINE_S)]
+    args = store_args(rig)
     _, expected = board_calibration(file_cal)
     # a bound below the resampling's error refuses before anything is written ...
     tight = f"{expected.max_error_m * 1e6 / 2:.3f}"
@@ -440,7 +445,6 @@ def test_a_self_calibration_goes_as_a_curve_and_a_fresh_host_reads_what_the_file
     """``--store`` of a file holding a de-saturated curve (what ``--self`` writes) stores the curve
     record (model 2); after a power cycle a fresh service expands it into the file's table."""
     tmp_path = rig.tmp
-    from solenoid_service.estimate.models import DesaturatedCurve
     from solenoid_service.tools import calibrate
 
     svc, _ = rig.service("reader")
@@ -450,34 +454,13 @@ def test_a_self_calibration_goes_as_a_curve_and_a_fresh_host_reads_what_the_file
         board_cal = loads_calibration(info["calibration"]["toml"])
     finally:
         svc.stop()
-    c = info["info"]["calibration"]
-    lo, hi = c["stroke_min_m"], c["stroke_max_m"]
-    # made up: L_u falls from 1.05 x l_max at 50 um before the closed stop to 0.95 x l_min 50 um
-    # past the open one, curved; kappa 0.5 1/A^2 up to 0.3 A
-    x = np.linspace(hi + 50e-6, lo - 50e-6, 801)
-    s = (hi + 50e-6 - x) / (hi - lo + 100e-6)
-    lu = 0.95 * c["l_min_h"] + (1.05 * c["l_max_h"] - 0.95 * c["l_min_h"]) * s**1.25
-    curve = DesaturatedCurve(tuple(lu), tuple(x), 0.5, 0.3)
+    curve = self_like_curve(info)
     file_cal = Calibration(
         **{**board_cal.__dict__, "position": curve.table(), "desaturated": curve, "description": "self-like"}
     )
     path = tmp_path / "self-curve.toml"
     save_calibration(file_cal, path)
-    config = tmp_path / "store.toml"
-    config.write_text(
-        "\n".join(
-            [
-                "[[can]]",
-                'interface = "virtual"',
-                f'channel = "{rig.channel}"',
-                'options = { protocol = "CAN_FD" }',
-                "[zenoh]",
-                f'listen = ["tcp/127.0.0.1:{free_port()}"]',
-            ]
-        )
-        + "\n"
-    )
-    args = ["--config", str(config), "--board", BOARD, "--online-timeout-s", str(ONLINE_S)]
+    args = store_args(rig)
     assert calibrate.main([*args, "--store", str(path)]) == 0
     out = capsys.readouterr().out
     assert "curve record" in out and "stored on sn100001" in out
@@ -510,7 +493,6 @@ def test_a_board_that_knows_only_tables_gets_the_files_table_instead_of_its_curv
     import types
 
     from solenoid_protocol import calrecord as real
-    from solenoid_service.estimate.models import DesaturatedCurve
     from solenoid_service.tools import calibrate
     from solenoid_sim import nvram as sim_nvram
 
@@ -529,32 +511,13 @@ def test_a_board_that_knows_only_tables_gets_the_files_table_instead_of_its_curv
         board_cal = loads_calibration(info["calibration"]["toml"])
     finally:
         svc.stop()
-    c = info["info"]["calibration"]
-    lo, hi = c["stroke_min_m"], c["stroke_max_m"]
-    x = np.linspace(hi + 50e-6, lo - 50e-6, 801)
-    s = (hi + 50e-6 - x) / (hi - lo + 100e-6)
-    lu = 0.95 * c["l_min_h"] + (1.05 * c["l_max_h"] - 0.95 * c["l_min_h"]) * s**1.25
-    curve = DesaturatedCurve(tuple(lu), tuple(x), 0.5, 0.3)
+    curve = self_like_curve(info)
     path = tmp_path / "self-curve.toml"
     save_calibration(
         Calibration(**{**board_cal.__dict__, "position": curve.table(), "desaturated": curve, "description": "c"}),
         path,
     )
-    config = tmp_path / "store.toml"
-    config.write_text(
-        "\n".join(
-            [
-                "[[can]]",
-                'interface = "virtual"',
-                f'channel = "{rig.channel}"',
-                'options = { protocol = "CAN_FD" }',
-                "[zenoh]",
-                f'listen = ["tcp/127.0.0.1:{free_port()}"]',
-            ]
-        )
-        + "\n"
-    )
-    args = ["--config", str(config), "--board", BOARD, "--online-timeout-s", str(ONLINE_S)]
+    args = store_args(rig)
     assert calibrate.main([*args, "--store", str(path), "--store-max-resample-error-um", "100"]) == 0
     out = capsys.readouterr().out
     assert "does not take curve records (unsupported): storing the table instead" in out, out

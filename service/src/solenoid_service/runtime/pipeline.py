@@ -82,7 +82,7 @@ from ..estimate.inductance import (
     inductance_std_h,
     temperature_from_resistance,
 )
-from ..estimate.models import Calibration, DesaturatedCurve, TableCalibration
+from ..estimate.models import Calibration, DesaturatedCurve, SurfaceCalibration, TableCalibration
 from ..estimate.observer import EstimateBatch, estimator_figures, make_estimator, update_batch
 
 log = logging.getLogger(__name__)
@@ -544,7 +544,7 @@ class BoardPipeline:
         pos = cal.position
         if isinstance(pos, TableCalibration):
             i_lo, i_hi = float(pos.current_a[0]), float(pos.current_a[-1])
-        elif hasattr(pos, "i_max_a"):  # SurfaceCalibration
+        elif isinstance(pos, SurfaceCalibration):
             i_lo, i_hi = 0.0, float(pos.i_max_a)
         else:  # the quadratic: no current dependence
             i_lo = i_hi = 1.0
