@@ -4,7 +4,8 @@ The flights are made here, independently of the module's own integrator and of t
 a coil law of another form than either (``L = (L_a + L_b / (1 + x/g) - s x) / (1 + kappa I**2)``),
 mechanics off INFO's nominal values by a few per cent, a current that decays after the step
 with its own time constant, symplectic Euler at 2 us with static friction above sliding friction,
-and each estimate the mean of ``L`` over its 1 ms window plus white noise.
+and each estimate the mean of ``L`` over its window (1 ms, or the demodulator's 2 ms hopped by 1 ms)
+plus white noise.
 """
 
 import math
@@ -56,8 +57,23 @@ def x_of_l(lh, i):
 
 
 def make_flight(
-    i_r, *, hold_a=0.2, tau_s=2e-3, duration_s=0.7, f_c=F_C, f_s=F_S, seed=1, noise_h=NOISE_H, stroke=STROKE, e=E
+    i_r,
+    *,
+    hold_a=0.2,
+    tau_s=2e-3,
+    duration_s=0.7,
+    f_c=F_C,
+    f_s=F_S,
+    seed=1,
+    noise_h=NOISE_H,
+    stroke=STROKE,
+    e=E,
+    window_s=WINDOW_S,
+    told_window_s=None,
 ) -> Flight:
+    """One release; each estimate the mean over ``window_s`` centred on its instant, one per
+    ``WINDOW_S`` (the demodulator's windows overlap when ``window_s`` is longer); the flight says
+    its window is ``told_window_s`` (default the true one)."""
     rng = np.random.default_rng(seed)
     dt = 2e-6
     n = int(duration_s / dt)
@@ -91,12 +107,16 @@ def make_flight(
                 v, stuck = 0.0, True
         xs[j], vs[j], cur[j] = x, v, i
     TRUTH.update(t=np.arange(n) * dt, x=xs, v=vs)
-    per = int(WINDOW_S / dt)
-    m = n // per
-    lw = l_true(xs[: m * per], cur[: m * per]).reshape(m, per).mean(axis=1)
-    iw = cur[: m * per].reshape(m, per).mean(axis=1)
-    t = (np.arange(m) + 0.5) * WINDOW_S
-    return Flight(t, lw + rng.normal(0, noise_h, m), iw + rng.normal(0, 1e-4, m), i_r, WINDOW_S)
+    hop, span = int(round(WINDOW_S / dt)), int(round(window_s / dt))
+    m = (n - span) // hop + 1
+    csum_l = np.concatenate([[0.0], np.cumsum(l_true(xs, cur))])
+    csum_i = np.concatenate([[0.0], np.cumsum(cur)])
+    start = np.arange(m) * hop
+    lw = (csum_l[start + span] - csum_l[start]) / span
+    iw = (csum_i[start + span] - csum_i[start]) / span
+    t = (start + 0.5 * span) * dt
+    told = window_s if told_window_s is None else told_window_s
+    return Flight(t, lw + rng.normal(0, noise_h, m), iw + rng.normal(0, 1e-4, m), i_r, told)
 
 
 def contacts(currents=(0.12, 0.16, 0.2, 0.25, 0.3), n=200, seed=3):
@@ -221,3 +241,20 @@ def test_a_non_monotone_curve_is_refused(monkeypatch):
     with pytest.raises(SelfCalError, match="not monotone") as ei:
         build_selfcal([make_flight(0.04)], contacts(), PRIOR)
     assert ei.value.reason == "monotone"
+
+
+def _worst_error_m(rep, i_a=0.03):
+    x = np.linspace(0.05e-3, 4.95e-3, 60)
+    return float(np.max(np.abs(rep.table.position_m(l_true(x, i_a), np.full(x.size, i_a)) - x)))
+
+
+def test_the_fit_averages_over_the_demodulators_window():
+    # The service's estimates each average 2 ms, one per 1 ms. Told so, the fit is as good as on
+    # 1 ms windows; told 1 ms (the bug before), the fast part of the flight is read wrong.
+    kw = {"window_s": 2e-3, "seed": 21}
+    right = build_selfcal([make_flight(0.03, **kw)], contacts(), PRIOR)
+    wrong = build_selfcal([make_flight(0.03, told_window_s=1e-3, **kw)], contacts(), PRIOR)
+    e_right, e_wrong = _worst_error_m(right), _worst_error_m(wrong)
+    print(f"\n2 ms windows: worst error {e_right * 1e6:.2f} um told 2 ms, {e_wrong * 1e6:.2f} um told 1 ms")
+    assert e_right < 10e-6
+    assert e_wrong > 1.5 * e_right

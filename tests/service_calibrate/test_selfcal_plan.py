@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 
+from solenoid_service.estimate.dsp import StreamingDemodulator
 from solenoid_service.estimate.selfcal import Flight, Priors, StopContact
 from solenoid_service.tools.calibrate.selfcal import (
     CONTACT_FACTORS,
     RELEASE_FACTORS,
+    estimate_window_s,
     load_record,
     save_record,
     self_plan,
@@ -45,3 +47,13 @@ def test_record_round_trip(tmp_path):
     assert f2[0].release_current_a == 0.03 and f2[0].window_s == 1e-3 and f2[0].adc_saturated == 2
     np.testing.assert_array_equal(f2[0].inductance_h, flights[0].inductance_h)
     np.testing.assert_array_equal(f2[0].t_s, flights[0].t_s)
+
+
+@pytest.mark.parametrize("fs_hz, carrier_hz", [(20000.0, 1000.0), (20000.0, 500.0), (40000.0, 2000.0)])
+def test_a_flight_is_averaged_over_the_service_demodulators_window(fs_hz, carrier_hz):
+    # The flight model averages x(t) over what one estimate saw: the demodulator's window (two
+    # carrier periods), not the period between estimates (a 1 ms model read the TAU0730's fast
+    # first 3 mm 20-50 um off).
+    dm = StreamingDemodulator(fs_hz=fs_hz, f_carrier_hz=carrier_hz)
+    assert estimate_window_s(carrier_hz) == pytest.approx(dm.window_samples / fs_hz)
+    assert estimate_window_s(carrier_hz) == pytest.approx(2.0 * dm.hop / fs_hz)

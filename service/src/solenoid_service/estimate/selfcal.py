@@ -23,7 +23,11 @@ low release current ``I_r``. The spring throws the mover across the stroke; it h
 (``x0 + (x0 - 0) > stroke`` for any usable solenoid with ``x0`` above mid-stroke: for the DS-05A
 3 mm + 3 mm > 5 mm), rebounds and rings down around its equilibrium until static friction holds
 it. The inductance ``L_k`` measured over that flight is ``L(x(t_k), I_r)`` averaged over the
-estimate's window (one carrier period), with ``L(., I_r)`` unknown but smooth and monotone.
+demodulator's window (two carrier periods by default, hopped by one: :mod:`.dsp`), with
+``L(., I_r)`` unknown but smooth and monotone. The window is the demodulator's, not the hop: the
+TAU0730's mover crosses its stroke in ~13 ms, 0.8 mm in one 2 ms window, and a model that averaged
+over 1 ms read the fast first 3 mm of the stroke up to 20-50 um off (recorded TAU0730 flights
+refitted: 17 and 33 um RMS over the stroke with a 1 ms window, 12 and 17 um with the right 2 ms).
 
 The fit is a separable least-squares problem (variable projection). For a given set of
 dynamic parameters ``theta = (omega, zeta, x0, f_c, e, t_r, g_scale)`` (``t_r``: the instant the
@@ -101,7 +105,7 @@ position): the curve from the ~350 estimates of each flight is good to a few um,
 at 21 and 30 mA agree within ~5 um after de-saturation; the window of the closed stop
 (0-0.3 mm, the bridge) is the least certain part; a 6 % error in INFO's ``alpha`` shifts the magnetic term by
 ``0.06 g |L'| I_r**2``: ~1 um at 40 mA, ~6 um at 80 mA; the window averaging is modelled, so
-the motion's smearing of one estimate (0.2 mm per window at full speed) is not an error; the
+the motion's smearing of one estimate (0.4 mm per 2 ms window at full speed) is not an error; the
 saturation law's error enters as ``dx/dL L dkappa I**2``. What is *not* modelled is any
 motion-dependent bias of the inductance estimate itself (the coil's back-EMF at 0.2 m/s); it
 shows in the residual, which the fit bounds (refusal ``fit``).
@@ -137,7 +141,7 @@ START_FITS = 3
 START_NFEV = 8
 #: least_squares iterations per pass of the full fit (it converges in 10-50 from a good start).
 PASS_NFEV = 60
-#: Longest hole in a flight's estimates that the fit bridges, in estimate windows.
+#: Longest hole in a flight's estimates that the fit bridges, in estimate periods (the hop).
 MAX_GAP_CYCLES = 5.0
 #: Longest stretch of a flight fitted (s): the ring-down's later, small cycles add little.
 MAX_FLIGHT_S = 0.35
@@ -187,7 +191,8 @@ class StopContact:
 class Flight:
     """One release: the per-cycle estimates from the step to the release current on.
 
-    ``t_s`` any origin (s); ``window_s`` the estimate's averaging window (one carrier period);
+    ``t_s`` any origin (s); ``window_s`` the estimate's averaging window (the demodulator's
+    window, ``n_cycles`` carrier periods: 2 ms at 1 kHz by default, not the 1 ms between estimates);
     ``adc_saturated`` how many estimates of the record carried ADC_SATURATED (they are not in the
     arrays, but a saturated ADC clips the very samples a flight needs).
     """
@@ -769,7 +774,9 @@ def fit_flight(
     s1 = min(s1, int(np.searchsorted(t, t[s0] + MAX_FLIGHT_S)))
     # A record with a hole (estimates lost or flagged for more than a few cycles) is fitted only
     # up to it: a hole is where the board's stream was disturbed, and the fit needs its timing.
-    holes = np.flatnonzero(np.diff(t[s0:s1]) > MAX_GAP_CYCLES * fl.window_s)
+    # Measured in estimate periods (the hop: the typical spacing), not in averaging windows.
+    hop = float(np.median(np.diff(t))) if t.size > 1 else float(fl.window_s)
+    holes = np.flatnonzero(np.diff(t[s0:s1]) > MAX_GAP_CYCLES * hop)
     if holes.size:
         s1 = s0 + int(holes[0]) + 1
     if s1 - s0 < min_samples:

@@ -30,6 +30,7 @@ import numpy as np
 from solenoid_protocol.payloads import StateFlags
 
 from ... import __version__
+from ...estimate.dsp import DEFAULT_N_CYCLES
 from ...estimate.models import Calibration
 from ...estimate.selfcal import Flight, Priors, SelfCalError, SelfCalReport, StopContact, build_selfcal, stop_contact
 from ...extras import require
@@ -44,6 +45,13 @@ CAPPED_CONTACT_FACTORS = (1.0, 0.9, 0.8, 0.7)
 #: Release currents as fractions of the predicted pull-in current (low: the magnetic term, whose
 #: alpha is INFO's, stays small; three give the saturation axis a check).
 RELEASE_FACTORS = (0.15, 0.22, 0.3)
+
+
+def estimate_window_s(carrier_hz: float) -> float:
+    """The span of the coil that one estimate averages: the service demodulator's window,
+    ``DEFAULT_N_CYCLES`` carrier periods (2 ms at 1 kHz), not the one period between estimates.
+    The flight model averages ``x(t)`` over it (:mod:`...estimate.selfcal`)."""
+    return DEFAULT_N_CYCLES / float(carrier_hz)
 
 
 @dataclass(frozen=True)
@@ -208,7 +216,7 @@ class SelfCalibrator:
         if first.size < 2 or np.max(np.diff(first)) > 5.0e9 / c.carrier_hz():
             raise DriveInterrupted(f"board {c.board}: the estimates of the release at {i_r * 1e3:.0f} mA have a hole")
         c.ui.step_end(f"{t.size} estimates, L {np.min(lh) * 1e3:.4f} .. {np.max(lh) * 1e3:.4f} mH")
-        return Flight((t - t0) * 1e-9, lh, cur, i_r, 1.0 / c.carrier_hz(), adc_saturated=sat)
+        return Flight((t - t0) * 1e-9, lh, cur, i_r, estimate_window_s(c.carrier_hz()), adc_saturated=sat)
 
     def _retried(self, step, what: str, retries: int):
         """``step()``, again after an interruption (the board silent, or its watchdog cut the drive)."""
@@ -400,6 +408,7 @@ def run_self(cal_tool: Calibrator, cfg, opts, display, info_cal: Calibration | N
 
 __all__: Sequence[str] = (
     "SelfPlan",
+    "estimate_window_s",
     "SelfCalibrator",
     "self_plan",
     "run_self",
