@@ -164,6 +164,20 @@ def made_up_table(info: dict) -> TableCalibration:
     return TableCalibration(lh, ia, np.array(rows))
 
 
+def board_info(rig) -> tuple[dict, Calibration]:
+    """The board's info record and the calibration it reports, read by a service that stops
+    again (the test fails if the board reports none)."""
+    svc, _ = rig.service("reader")
+    try:
+        svc.wait_for_board(BOARD, ONLINE_S)
+        info = svc.info(BOARD)
+    finally:
+        svc.stop()
+    toml = info["calibration"]["toml"]
+    assert toml, "the board reports no calibration"
+    return info, loads_calibration(toml)
+
+
 def store_args(rig) -> list[str]:
     """``solenoid-calibrate`` arguments for the rig's board: a config on its virtual bus (a Zenoh
     listener of its own on loopback)."""
@@ -357,13 +371,7 @@ def test_solenoid_calibrate_store_writes_a_calibration_file_to_the_board(rig, ca
     tmp_path = rig.tmp
     from solenoid_service.tools import calibrate
 
-    svc, _ = rig.service("reader")
-    try:
-        svc.wait_for_board(BOARD, ONLINE_S)
-        info = svc.info(BOARD)
-        board_cal = loads_calibration(info["calibration"]["toml"]) if info["calibration"]["toml"] else None
-    finally:
-        svc.stop()
+    info, board_cal = board_info(rig)
     assert board_cal is not None
     table = made_up_table(info)
     shifted = TableCalibration(table.inductance_h, table.current_a, 0.99 * table.position_m_table)
@@ -407,13 +415,7 @@ def test_solenoid_calibrate_store_resamples_a_self_sized_table_the_board_then_ho
     from solenoid_service.tools import calibrate
     from solenoid_service.tools.calibrate.store import board_calibration
 
-    svc, _ = rig.service("reader")
-    try:
-        svc.wait_for_board(BOARD, ONLINE_S)
-        info = svc.info(BOARD)
-        board_cal = loads_calibration(info["calibration"]["toml"])
-    finally:
-        svc.stop()
+    info, board_cal = board_info(rig)
     big = self_sized_table(info)
     path = tmp_path / "self.toml"
     file_cal = Calibration(**{**board_cal.__dict__, "position": big, "description": "self-sized"})
@@ -447,13 +449,7 @@ def test_a_self_calibration_goes_as_a_curve_and_a_fresh_host_reads_what_the_file
     tmp_path = rig.tmp
     from solenoid_service.tools import calibrate
 
-    svc, _ = rig.service("reader")
-    try:
-        svc.wait_for_board(BOARD, ONLINE_S)
-        info = svc.info(BOARD)
-        board_cal = loads_calibration(info["calibration"]["toml"])
-    finally:
-        svc.stop()
+    info, board_cal = board_info(rig)
     curve = self_like_curve(info)
     file_cal = Calibration(
         **{**board_cal.__dict__, "position": curve.table(), "desaturated": curve, "description": "self-like"}
@@ -504,13 +500,7 @@ def test_a_board_that_knows_only_tables_gets_the_files_table_instead_of_its_curv
     # the simulated firmware's rule book only (the host's is the real one)
     old_rules = types.SimpleNamespace(**{**vars(real), "check_header": old_check_header})
     monkeypatch.setattr(sim_nvram, "calrecord", old_rules)
-    svc, _ = rig.service("reader")
-    try:
-        svc.wait_for_board(BOARD, ONLINE_S)
-        info = svc.info(BOARD)
-        board_cal = loads_calibration(info["calibration"]["toml"])
-    finally:
-        svc.stop()
+    info, board_cal = board_info(rig)
     curve = self_like_curve(info)
     path = tmp_path / "self-curve.toml"
     save_calibration(
